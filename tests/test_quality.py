@@ -1,0 +1,375 @@
+"""Quality and topology figures: hand-computed cases, a reference implementation, and agreement
+with the shared measuring tool ../shared/tools/meshcheck.py."""
+from __future__ import annotations
+
+import itertools
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from imgmesh import quality as q
+from imgmesh.io import mesh_from_tets, write_mesh
+
+SHARED = Path(__file__).resolve().parents[1].parent / "shared"
+MESHCHECK = SHARED / "tools" / "meshcheck.py"
+
+REGULAR = np.array([[1, 1, 1], [-1, 1, -1], [1, -1, -1], [-1, -1, 1]], float)
+CORNER = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]], float)
+ONE = np.array([[0, 1, 2, 3]])
+
+
+def kuhn_mesh(shape, label_of_cube):
+    """Kuhn triangulation of a grid of unit cubes (6 tets per cube, conforming across cubes);
+    ``label_of_cube(i, j, k)`` labels each cube (0 leaves it out)."""
+    nx, ny, nz = shape
+    grid = np.stack(np.meshgrid(np.arange(nx + 1), np.arange(ny + 1), np.arange(nz + 1), indexing="ij"), -1)
+    points = grid.reshape(-1, 3).astype(float)
+
+    def vid(p):
+        return (p[0] * (ny + 1) + p[1]) * (nz + 1) + p[2]
+
+    tets, labels = [], []
+    for i, j, k in itertools.product(range(nx), range(ny), range(nz)):
+        lab = label_of_cube(i, j, k)
+        if lab == 0:
+            continue
+        for perm in itertools.permutations(range(3)):
+            p = np.array([i, j, k])
+            path = [vid(p)]
+            for axis in perm:
+                p = p.copy()
+                p[axis] += 1
+                path.append(vid(p))
+            tets.append(path)
+            labels.append(lab)
+    return mesh_from_tets(points, np.array(tets), np.array(labels))
+
+
+def lattice_mesh(n=9, seed=0):
+    """Delaunay of a jittered lattice of [-1, 1]^3 (boundary points jittered in their face),
+    labelled by a nested-spheres rule at the tet centroid."""
+    from scipy.spatial import Delaunay
+
+    rng = np.random.default_rng(seed)
+    g = np.linspace(-1, 1, n)
+    points = np.stack(np.meshgrid(g, g, g, indexing="ij"), -1).reshape(-1, 3)
+    jitter = rng.uniform(-0.3, 0.3, points.shape) * (g[1] - g[0])
+    jitter[np.abs(points) == 1] = 0
+    points = points + jitter
+    tets = Delaunay(points).simplices
+    r = np.linalg.norm(points[tets].mean(axis=1), axis=1)
+    labels = np.where(r < 0.45, 3, np.where(r < 0.8, 2, 1))
+    return mesh_from_tets(points, tets, labels)
+
+
+def torus_grid(n, m):
+    idx = lambda i, j: (i % n) * m + (j % m)  # noqa: E731
+    faces = []
+    for i in range(n):
+        for j in range(m):
+            a, b, c, d = idx(i, j), idx(i + 1, j), idx(i + 1, j + 1), idx(i, j + 1)
+            faces += [[a, b, c], [a, c, d]]
+    return np.array(faces)
+
+
+OCTAHEDRON = np.array([[0, 2, 4], [2, 1, 4], [1, 3, 4], [3, 0, 4], [2, 0, 5], [1, 2, 5], [3, 1, 5], [0, 3, 5]])
+
+
+# --------------------------------------------------------------------------------------------
+# Element measures
+
+
+def test_regular_tet():
+    assert q.signed_volumes(REGULAR, ONE)[0] == pytest.approx(8 / 3)
+    np.testing.assert_allclose(q.dihedral_angles(REGULAR, ONE), math.degrees(math.acos(1 / 3)))
+    assert q.radius_ratio(REGULAR, ONE)[0] == pytest.approx(1.0)
+    assert q.circumradius(REGULAR, ONE)[0] == pytest.approx(math.sqrt(3))
+    assert q.radius_edge_ratio(REGULAR, ONE)[0] == pytest.approx(math.sqrt(6) / 4)
+    # Swapping two vertices flips the sign and nothing else.
+    flipped = np.array([[0, 1, 3, 2]])
+    assert q.signed_volumes(REGULAR, flipped)[0] == pytest.approx(-8 / 3)
+    assert q.radius_ratio(REGULAR, flipped)[0] == pytest.approx(1.0)
+
+
+def test_right_corner_tet():
+    angles = q.dihedral_angles(CORNER, ONE)[0]
+    opposite = math.degrees(math.acos(1 / math.sqrt(3)))
+    # Edges (0,1), (0,2), (0,3) meet at the right corner; (1,2), (1,3), (2,3) face the slanted face.
+    np.testing.assert_allclose(angles, [90, 90, 90, opposite, opposite, opposite])
+    assert q.signed_volumes(CORNER, ONE)[0] == pytest.approx(1 / 6)
+    assert q.circumradius(CORNER, ONE)[0] == pytest.approx(math.sqrt(3) / 2)
+    inradius = 1 / (3 + math.sqrt(3))  # 3V / area = (1/2) / (3/2 + sqrt(3)/2)
+    assert q.inradius(CORNER, ONE)[0] == pytest.approx(inradius)
+    assert q.radius_ratio(CORNER, ONE)[0] == pytest.approx(3 * inradius / (math.sqrt(3) / 2))
+    assert q.radius_edge_ratio(CORNER, ONE)[0] == pytest.approx(math.sqrt(3) / 2)
+
+
+def test_flat_tet():
+    flat = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0]], float)
+    assert q.signed_volumes(flat, ONE)[0] == 0
+    assert q.radius_ratio(flat, ONE)[0] == 0
+    assert np.isinf(q.circumradius(flat, ONE)[0])
+    angles = q.dihedral_angles(flat, ONE)[0]
+    assert np.nanmin(angles) == pytest.approx(0, abs=1e-9) and np.nanmax(angles) == pytest.approx(180)
+
+
+def _dihedral_reference(p):
+    """Plain loop: pi minus the angle between outward normals of the two faces at each edge."""
+    out = []
+    for a, b, c, d in [(0, 1, 2, 3), (0, 2, 1, 3), (0, 3, 1, 2), (1, 2, 0, 3), (1, 3, 0, 2), (2, 3, 0, 1)]:
+        def outward(i, j, k, opposite):
+            n = np.cross(p[j] - p[i], p[k] - p[i])
+            return -n if np.dot(n, p[opposite] - p[i]) > 0 else n
+        n1, n2 = outward(a, b, c, d), outward(a, b, d, c)
+        cos = np.dot(n1, n2) / np.linalg.norm(n1) / np.linalg.norm(n2)
+        out.append(180 - math.degrees(math.acos(np.clip(cos, -1, 1))))
+    return out
+
+
+def test_dihedral_angles_match_reference_on_random_tets():
+    rng = np.random.default_rng(1)
+    points = rng.normal(size=(200, 3))
+    tets = np.array([rng.choice(200, 4, replace=False) for _ in range(50)])
+    ours = q.dihedral_angles(points, tets)
+    ref = np.array([_dihedral_reference(points[t]) for t in tets])
+    np.testing.assert_allclose(ours, ref, atol=1e-7)
+    assert np.all((ours > 0) & (ours < 180))
+
+
+def test_bad_input_is_rejected():
+    with pytest.raises(ValueError, match="points"):
+        q.dihedral_angles(np.zeros((4, 2)), ONE)
+    with pytest.raises(ValueError, match="outside"):
+        q.signed_volumes(CORNER, np.array([[0, 1, 2, 4]]))
+    with pytest.raises(TypeError, match="integer"):
+        q.radius_ratio(CORNER, ONE.astype(float))
+
+
+# --------------------------------------------------------------------------------------------
+# Interfaces
+
+
+def test_interface_faces_two_tets():
+    points = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 1, 1]], float)
+    mesh = mesh_from_tets(points, [[0, 1, 2, 3], [1, 2, 3, 4]], [1, 2])
+    pairs = [tuple(p) for p in mesh.face_patches]
+    assert sorted(pairs) == [(0, 1)] * 3 + [(0, 2)] * 3 + [(1, 2)]
+    shared = mesh.faces[mesh.face_patches[:, 1] == 2][mesh.face_patches[mesh.face_patches[:, 1] == 2, 0] == 1]
+    assert sorted(shared[0].tolist()) == [1, 2, 3]
+    normal = np.cross(points[shared[0, 1]] - points[shared[0, 0]], points[shared[0, 2]] - points[shared[0, 0]])
+    # Out of label 2 (the tet holding vertex 4) into label 1 (the tet holding vertex 0).
+    assert np.dot(normal, points[0] - points[4]) > 0
+    assert q.faces_in_more_than_two_tets(mesh.tets) == 0
+
+
+def _assert_oriented_out_of_larger_label(mesh):
+    """Each interface face's normal points away from the centroid of the tet of its larger label."""
+    tets = mesh.tets
+    by_face = {}
+    for t, tet in enumerate(tets):
+        for face in itertools.combinations(tet, 3):
+            by_face.setdefault(tuple(sorted(face)), []).append(t)
+    p = mesh.points
+    for face, (a, b) in zip(mesh.faces, mesh.face_patches):
+        owners = by_face[tuple(sorted(face))]
+        owner = next(t for t in owners if mesh.tet_labels[t] == b)
+        normal = np.cross(p[face[1]] - p[face[0]], p[face[2]] - p[face[0]])
+        assert np.dot(normal, p[face].mean(axis=0) - p[tets[owner]].mean(axis=0)) > 0
+
+
+def test_interface_faces_orientation_and_layout():
+    mesh = lattice_mesh(n=6)
+    _assert_oriented_out_of_larger_label(mesh)
+    assert np.all(mesh.face_patches[:, 0] < mesh.face_patches[:, 1])
+    # Sorted by patch: each patch a contiguous block.
+    keys = mesh.face_patches[:, 0] * 10 + mesh.face_patches[:, 1]
+    assert np.all(np.diff(keys) >= 0)
+    # The outer boundary is the cube's surface: 6 * 5 * 5 * 2 triangles.
+    assert len(mesh.patch(0, 1)) == 300
+
+
+def test_interface_counts_on_hand_built_blocks():
+    # Two labels, each a 2x4x4 block of cubes: the interface x = 2 has 4 * 4 * 2 triangles.
+    mesh = kuhn_mesh((4, 4, 4), lambda i, j, k: 1 if i < 2 else 2)
+    assert len(mesh.patch(1, 2)) == 32
+    assert len(mesh.patch(0, 1)) == len(mesh.patch(0, 2)) == (2 * 4 * 4 + 16) * 2
+    assert q.surface_betti(mesh.patch(1, 2)) == (1, 0, 0)  # a square
+    for lab in (1, 2):
+        boundary = mesh.faces[np.any(mesh.face_patches == lab, axis=1)]
+        assert q.surface_betti(boundary) == (1, 0, 1)
+        assert q.is_watertight(boundary)
+    _assert_oriented_out_of_larger_label(mesh)
+
+
+def test_non_manifold_patch_edges_and_shared_faces():
+    faces = np.array([[0, 1, 2], [1, 0, 3], [0, 1, 4], [0, 1, 5]])
+    same = np.array([[1, 2]] * 4)
+    rows = q.non_manifold_patch_edges(faces, same)
+    assert rows.tolist() == [[0, 1, 1, 2]]
+    mixed = np.array([[1, 2], [1, 2], [2, 3], [1, 3]])
+    assert len(q.non_manifold_patch_edges(faces, mixed)) == 0
+    three_tets = np.array([[0, 1, 2, 3], [0, 1, 2, 4], [0, 1, 2, 5]])
+    assert q.faces_in_more_than_two_tets(three_tets) == 1
+
+
+# --------------------------------------------------------------------------------------------
+# Topology
+
+
+def test_surface_betti_sphere_torus_and_open_surfaces():
+    assert q.surface_betti(OCTAHEDRON) == (1, 0, 1)
+    assert q.is_watertight(OCTAHEDRON)
+    assert q.surface_betti(torus_grid(4, 3)) == (1, 2, 1)
+    assert q.surface_betti(torus_grid(7, 5)) == (1, 2, 1)
+    assert q.is_watertight(torus_grid(4, 3))
+    disk = OCTAHEDRON[:4]
+    assert q.surface_betti(disk) == (1, 0, 0) and not q.is_watertight(disk)
+    annulus = torus_grid(4, 3)[: 2 * 3 * 2]  # two of the four rings of the torus
+    assert q.surface_betti(annulus) == (1, 1, 0)
+    assert q.surface_betti(np.concatenate([OCTAHEDRON, OCTAHEDRON + 6])) == (2, 0, 2)
+    # Two spheres sharing one vertex (a wedge): one component, no loop, two cavities.
+    wedge = np.concatenate([OCTAHEDRON, np.where(OCTAHEDRON == 0, 0, OCTAHEDRON + 6)])
+    assert q.surface_betti(wedge) == (1, 0, 2)
+    assert q.surface_betti(np.zeros((0, 3), int)) == (0, 0, 0)
+
+
+def test_surface_betti_ignores_orientation_but_sees_non_orientability():
+    rng = np.random.default_rng(3)
+    torus = torus_grid(6, 4)
+    flip = rng.random(len(torus)) < 0.5
+    torus[flip] = torus[flip][:, ::-1]
+    assert q.surface_betti(torus) == (1, 2, 1)
+    # A Klein bottle: the torus grid glued with a reflection; over the rationals b1 = 1, b2 = 0.
+    n, m = 5, 4
+
+    def idx(i, j):
+        if i >= n:
+            i, j = i - n, -j
+        return i * m + j % m
+
+    klein = np.array([f for i in range(n) for j in range(m)
+                      for f in ([idx(i, j), idx(i + 1, j), idx(i + 1, j + 1)],
+                                [idx(i, j), idx(i + 1, j + 1), idx(i, j + 1)])])
+    assert q.is_watertight(klein)
+    assert q.surface_betti(klein) == (1, 1, 0)
+
+
+def test_boundaries_of_hand_built_ball_and_solid_torus():
+    ball = kuhn_mesh((4, 4, 4), lambda i, j, k: 2 if 1 <= i <= 2 and 1 <= j <= 2 and 1 <= k <= 2 else 1)
+    assert q.surface_betti(ball.patch(1, 2)) == (1, 0, 1)
+    ring = kuhn_mesh((6, 6, 3), lambda i, j, k: 2 if k == 1 and 1 <= min(i, j) and max(i, j) <= 4
+                     and not (2 <= i <= 3 and 2 <= j <= 3) else 1)
+    assert q.surface_betti(ring.patch(1, 2)) == (1, 2, 1)
+    assert q.is_watertight(ring.patch(1, 2))
+    figures = q.quality(ring)
+    assert figures["label_boundaries"][2]["betti"] == [1, 2, 1]
+    assert figures["label_boundaries"][1]["betti"] == [2, 2, 2]  # outer box and the torus hole
+    assert figures["non_manifold_patch_edges"] == 0
+
+
+def test_vertex_dim_four_columns():
+    # Four labels, the quadrant columns of a 4x4x4 box: they meet along the line x = y = 2.
+    mesh = kuhn_mesh((4, 4, 4), lambda i, j, k: 1 + (i >= 2) + 2 * (j >= 2))
+    p = mesh.points
+    on_x, on_y = p[:, 0] == 2, p[:, 1] == 2
+    on_box = np.any((p == 0) | (p == 4), axis=1)
+    expected = np.full(len(p), 3)
+    expected[on_x | on_y | on_box] = 2
+    expected[(on_x & on_y) | ((on_x | on_y) & on_box)] = 1
+    expected[on_x & on_y & ((p[:, 2] == 0) | (p[:, 2] == 4))] = 0
+    np.testing.assert_array_equal(mesh.vertex_dim, expected)
+    np.testing.assert_array_equal(q.vertex_dim(mesh.tets, mesh.tet_labels, mesh.n_points), expected)
+
+
+def test_vertex_dim_single_label_and_unused_points():
+    mesh = kuhn_mesh((2, 2, 2), lambda i, j, k: 5)
+    dims = q.vertex_dim(mesh.tets, mesh.tet_labels, mesh.n_points + 2)
+    assert dims[-2:].tolist() == [3, 3]
+    centre = np.flatnonzero(np.all(mesh.points == 1, axis=1))
+    assert dims[centre].tolist() == [3]
+    assert np.all(dims[: mesh.n_points][np.any((mesh.points == 0) | (mesh.points == 2), axis=1)] == 2)
+
+
+# --------------------------------------------------------------------------------------------
+# The report dict
+
+
+def test_quality_dict_is_json_and_consistent():
+    mesh = lattice_mesh(n=7)
+    figures = q.quality(mesh)
+    back = json.loads(json.dumps(figures))
+    assert back["tets"] == mesh.n_tets
+    assert sum(figures["volume_by_label"].values()) == pytest.approx(8.0)
+    assert figures["inverted_or_flat_tets"] == 0
+    assert figures["interface_triangles"] == len(mesh.faces)
+    assert sum(figures["dihedral"]["histogram"]["counts"]) == 6 * mesh.n_tets
+    assert sum(figures["by_label"][2]["radius_ratio_histogram"]["counts"]) == np.sum(mesh.tet_labels == 2)
+    assert sum(figures["vertex_dims"].values()) == mesh.n_points
+    assert figures["min_dihedral"] == pytest.approx(q.dihedral_angles(mesh.points, mesh.tets).min())
+
+
+class _Oracle(SimpleNamespace):
+    def label_volumes(self):
+        return self.volumes
+
+
+def test_quality_with_image_oracle_finds_missing_components():
+    # A label image 8x8x8 of 1 mm voxels centred on [0.5, 7.5]; label 1 everywhere but a 2x2x2
+    # block of label 2 in one corner that the mesh below does not hold.
+    array = np.ones((8, 8, 8), np.int32)
+    array[6:, 6:, 6:] = 2
+    oracle = _Oracle(array=array, affine=np.eye(4), volumes={1: 504.0, 2: 8.0})
+    mesh = kuhn_mesh((8, 8, 8), lambda i, j, k: 1)
+    figures = q.quality(mesh, oracle)
+    assert figures["voxel_volume_by_label"] == {1: 504.0, 2: 8.0}
+    assert figures["components_of_8_voxels_or_more"] == 2
+    assert figures["missing_components"] == [[2, 8]]
+    assert figures["volume_relative_error_by_label"][1] == pytest.approx((512 - 504) / 504)
+    assert figures["volume_relative_error_by_label"][2] == pytest.approx(-1.0)
+    meshed = kuhn_mesh((8, 8, 8), lambda i, j, k: 2 if min(i, j, k) >= 6 else 1)
+    assert q.quality(meshed, oracle)["missing_components"] == []
+
+
+@pytest.mark.skipif(not MESHCHECK.is_file(), reason="../shared/tools/meshcheck.py is not present")
+def test_figures_agree_with_meshcheck(tmp_path):
+    import nibabel as nib
+
+    mesh = lattice_mesh(n=7, seed=5)
+    path = tmp_path / "lattice.vtu"
+    write_mesh(mesh, path)
+    # A label image over the same cube: nested spheres at 0.25 mm voxels, plus a far blob of
+    # label 3 that the mesh misses.
+    g = np.linspace(-1, 1, 9)
+    ijk = np.stack(np.meshgrid(g, g, g, indexing="ij"), -1)
+    r = np.linalg.norm(ijk, axis=-1)
+    array = np.where(r < 0.45, 3, np.where(r < 0.8, 2, 1)).astype(np.int16)
+    array[:2, :2, :2] = 3
+    affine = np.diag([0.25, 0.25, 0.25, 1.0])
+    affine[:3, 3] = -1
+    image = tmp_path / "labels.nii.gz"
+    nib.save(nib.Nifti1Image(array, affine), image)
+
+    run = subprocess.run([sys.executable, str(MESHCHECK), str(path), "--image", str(image)],
+                         cwd=SHARED, capture_output=True, text=True, check=True, timeout=120)
+    theirs = json.loads(run.stdout)
+    ours = json.loads(json.dumps(q.quality(mesh, SimpleNamespace(array=array, affine=affine))))
+    for key in ("vertices", "tets", "inverted_or_flat_tets", "faces_in_more_than_two_tets",
+                "interface_triangles", "interface_patches", "non_manifold_patch_edges",
+                "components_of_8_voxels_or_more", "missing_components"):
+        assert ours[key] == theirs[key], key
+    for key in ("volume_by_label", "voxel_volume_by_label"):
+        assert ours[key].keys() == theirs[key].keys()
+        for lab in ours[key]:
+            assert ours[key][lab] == pytest.approx(theirs[key][lab], rel=1e-12)
+    # meshcheck.py measures the angle between the normals e x (c - a) and e x (d - a) with the
+    # sign flipped, i.e. 180 degrees minus the interior dihedral angle (it gives 109.47 for the
+    # regular tet); its minimum is our 180 - maximum and vice versa.
+    assert ours["min_dihedral"] == pytest.approx(180 - theirs["max_dihedral"], abs=1e-9)
+    assert ours["max_dihedral"] == pytest.approx(180 - theirs["min_dihedral"], abs=1e-9)
+    assert ours["missing_components"] == [[3, 8]]
