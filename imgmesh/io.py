@@ -252,50 +252,131 @@ def _write_medit(mesh: Mesh, tmp: Path) -> None:
     meshio.medit.write(str(tmp), meshio.Mesh(mesh.points, cells, cell_data={"medit:ref": refs}))
 
 
-def _gmsh_model(mesh: Mesh, with_entities: bool):
-    """One cell block per physical group (tag = elementary entity tag), physical names in
-    field_data and, for MSH 4.1, the entity each node is classified on."""
-    import meshio
+def _gmsh_groups(mesh: Mesh):
+    """Physical groups: one per label (dim 3, tag = label) and one per patch (dim 2, tag = id).
 
+    Returns ``labels, pairs, patch_ids, blocks`` with ``blocks`` a list of
+    ``(dim, tag, name, cells)``, volumes first.
+    """
     labels = np.unique(mesh.tet_labels)
     pairs, patch_ids = patch_table(mesh.face_patches)
-    cells, physical, field_data = [], [], {}
-    for lab in labels:
-        block = mesh.tets[mesh.tet_labels == lab].astype(np.int64)
-        cells.append(("tetra", block))
-        physical.append(np.full(len(block), lab, np.int32))
-        field_data[f"label_{lab}"] = np.array([lab, 3])
-    for k, (a, b) in enumerate(pairs, start=1):
-        block = mesh.faces[patch_ids == k].astype(np.int64)
-        cells.append(("triangle", block))
-        physical.append(np.full(len(block), k, np.int32))
-        field_data[f"interface_{a}_{b}"] = np.array([k, 2])
-    point_data = {}
-    if with_entities:
-        # A node lies on a surface entity if it is on an interface face, else in the volume of
-        # one of its tets; unused nodes go to the first volume.
-        dim_tags = np.empty((mesh.n_points, 2), np.int64)
-        dim_tags[:, 0] = 3
-        dim_tags[:, 1] = labels[0] if len(labels) else 1
-        dim_tags[mesh.tets.ravel(), 1] = np.repeat(mesh.tet_labels, 4)
-        if len(mesh.faces):
-            dim_tags[mesh.faces.ravel(), 0] = 2
-            dim_tags[mesh.faces.ravel(), 1] = np.repeat(patch_ids, 3)
-        point_data["gmsh:dim_tags"] = dim_tags
-    return meshio.Mesh(
+    blocks = [(3, int(lab), f"label_{lab}", mesh.tets[mesh.tet_labels == lab].astype(np.int64))
+              for lab in labels]
+    blocks += [(2, k, f"interface_{a}_{b}", mesh.faces[patch_ids == k].astype(np.int64))
+               for k, (a, b) in enumerate(pairs, start=1)]
+    return labels, pairs, patch_ids, blocks
+
+
+def _write_gmsh22(mesh: Mesh, tmp: Path, binary: bool) -> None:
+    import meshio
+
+    _, _, _, blocks = _gmsh_groups(mesh)
+    cells = [("tetra" if dim == 3 else "triangle", cells) for dim, _, _, cells in blocks]
+    physical = [np.full(len(cells), tag, np.int32) for _, tag, _, cells in blocks]
+    model = meshio.Mesh(
         mesh.points,
         cells,
-        point_data=point_data,
         cell_data={"gmsh:physical": physical, "gmsh:geometrical": [p.copy() for p in physical]},
-        field_data=field_data,
+        field_data={name: np.array([tag, dim]) for dim, tag, name, _ in blocks},
     )
+    meshio.gmsh.write(str(tmp), model, fmt_version="2.2", binary=binary)
+
+
+def _write_gmsh41(mesh: Mesh, tmp: Path, binary: bool) -> None:
+    """MSH 4.1 with one elementary entity per physical group.
+
+    Written here rather than by meshio, whose 4.1 writer lists only the entities that some node is
+    classified on, so that an entity all of whose nodes lie on other entities (a thin layer, a
+    patch touching another everywhere) is missing and the file does not read back.
+    """
+    labels, pairs, patch_ids, blocks = _gmsh_groups(mesh)
+    if not len(labels):
+        raise ValueError("a Gmsh file needs at least one tet")
+    # Each node is classified on one entity: the lowest-numbered patch it lies on, else the
+    # volume of one of its tets; nodes in no tet go to the first volume.
+    node_dim = np.full(mesh.n_points, 3, np.int64)
+    node_tag = np.full(mesh.n_points, int(labels[0]), np.int64)
+    node_tag[mesh.tets.ravel()] = np.repeat(mesh.tet_labels, 4)
+    if len(mesh.faces):
+        on_surface = np.full(mesh.n_points, np.iinfo(np.int64).max)
+        np.minimum.at(on_surface, mesh.faces.ravel(), np.repeat(patch_ids, 3).astype(np.int64))
+        hit = on_surface != np.iinfo(np.int64).max
+        node_dim[hit], node_tag[hit] = 2, on_surface[hit]
+    size_t, c_int, c_double = np.uint64, np.int32, np.float64
+
+    def ints(values, dtype):
+        values = np.asarray(values)
+        return values.astype(dtype).tobytes() if binary else (" ".join(map(str, values.ravel().tolist())) + " ").encode()
+
+    def floats(values):
+        values = np.asarray(values, np.float64)
+        return values.tobytes() if binary else (" ".join(repr(float(v)) for v in values.ravel()) + " ").encode()
+
+    def end_line():
+        return b"" if binary else b"\n"
+
+    with open(tmp, "wb") as fh:
+        fh.write(b"$MeshFormat\n")
+        fh.write(f"4.1 {int(binary)} 8\n".encode())
+        if binary:
+            fh.write(np.array([1], c_int).tobytes() + b"\n")
+        fh.write(b"$EndMeshFormat\n")
+        fh.write(b"$PhysicalNames\n" + f"{len(blocks)}\n".encode())
+        for dim, tag, name, _ in sorted(blocks, key=lambda blk: blk[:2]):
+            fh.write(f'{dim} {tag} "{name}"\n'.encode())
+        fh.write(b"$EndPhysicalNames\n")
+
+        fh.write(b"$Entities\n")
+        n_surfaces = len(pairs)
+        fh.write(ints([0, 0, n_surfaces, len(labels)], size_t) + end_line())
+        for dim, tag, _, cells in sorted(blocks, key=lambda blk: blk[:2]):
+            xyz = mesh.points[np.unique(cells)]
+            fh.write(ints([tag], c_int) + floats(np.concatenate([xyz.min(axis=0), xyz.max(axis=0)])))
+            fh.write(ints([1], size_t) + ints([tag], c_int))
+            if dim == 2:
+                fh.write(ints([0], size_t))
+            else:
+                # Bounding surfaces, signed: + where the patch normal points out of this volume
+                # (the volume is the larger label of the pair).
+                bound = [k if b == tag else -k for k, (a, b) in enumerate(pairs, start=1) if tag in (a, b)]
+                fh.write(ints([len(bound)], size_t) + (ints(bound, c_int) if bound else b""))
+            fh.write(end_line())
+        fh.write(b"$EndEntities\n")
+
+        fh.write(b"$Nodes\n")
+        entity_keys = np.unique(np.stack([node_dim, node_tag], axis=1), axis=0)
+        fh.write(ints([len(entity_keys), mesh.n_points, 1, mesh.n_points], size_t) + end_line())
+        for dim, tag in entity_keys:
+            ids = np.flatnonzero((node_dim == dim) & (node_tag == tag))
+            fh.write(ints([dim, tag, 0], c_int) + ints([len(ids)], size_t) + end_line())
+            if binary:
+                fh.write((ids + 1).astype(size_t).tobytes() + mesh.points[ids].astype(c_double).tobytes())
+            else:
+                np.savetxt(fh, ids + 1, fmt="%d")
+                np.savetxt(fh, mesh.points[ids], fmt="%.17g")
+        fh.write(b"\n$EndNodes\n" if binary else b"$EndNodes\n")
+
+        fh.write(b"$Elements\n")
+        total = sum(len(cells) for *_, cells in blocks)
+        fh.write(ints([len(blocks), total, 1, total], size_t) + end_line())
+        next_tag = 1
+        for dim, tag, _, cells in blocks:
+            element_type = 4 if dim == 3 else 2
+            fh.write(ints([dim, tag, element_type], c_int) + ints([len(cells)], size_t) + end_line())
+            rows = np.column_stack([np.arange(next_tag, next_tag + len(cells)), cells + 1])
+            if binary:
+                fh.write(rows.astype(size_t).tobytes())
+            else:
+                np.savetxt(fh, rows, fmt="%d")
+            next_tag += len(cells)
+        fh.write(b"\n$EndElements\n" if binary else b"$EndElements\n")
 
 
 def _write_gmsh(mesh: Mesh, tmp: Path, version: str, binary: bool) -> None:
-    import meshio
-
-    model = _gmsh_model(mesh, with_entities=version == "4.1")
-    meshio.gmsh.write(str(tmp), model, fmt_version=version, binary=binary)
+    if version == "4.1":
+        _write_gmsh41(mesh, tmp, binary)
+    else:
+        _write_gmsh22(mesh, tmp, binary)
 
 
 def _write_abaqus(mesh: Mesh, tmp: Path) -> None:
