@@ -1,0 +1,518 @@
+"""The ``imgmesh`` command line.
+
+::
+
+    imgmesh info INPUT [--json]
+    imgmesh mesh INPUT OUTPUT [criteria and options]
+    imgmesh report MESH [--image INPUT] [--out DIR]
+    imgmesh phantom NAME OUTPUT [--spacing S]
+
+Exit codes: 0 success, 2 a user error (bad path, unknown format, bad option value, labels not in
+the image, criteria that cannot terminate) reported as one line ``imgmesh: error: ...`` before
+any work, 1 an internal failure (a one-line message; the traceback only with ``--debug``),
+130 interrupted (Ctrl-C). Outputs are written atomically: a failed or interrupted run leaves no
+partial file and an existing output untouched.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import os
+import sys
+import time
+import traceback
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["main", "build_parser", "UsageError"]
+
+PHANTOMS = ("nested_spheres", "torus", "three_junction", "shepp_logan")
+#: Optimizer names the mesher will know; none is available yet.
+PLANNED_OPTIMIZERS = ("perturb", "exude", "odt", "lloyd")
+MAX_FACET_ANGLE = 30.0
+MIN_RADIUS_EDGE = 2.0
+
+
+class UsageError(Exception):
+    """A user error: reported as one line, exit code 2."""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # noqa: D401 - argparse hook
+        raise UsageError(message)
+
+
+# ---------------------------------------------------------------------------------------------
+# Option values
+
+
+def _finite_float(text: str, option: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise UsageError(f"{option}: expected a number, got {text!r}") from None
+    if not math.isfinite(value):
+        raise UsageError(f"{option}: expected a finite number, got {text!r}")
+    return value
+
+
+def _positive(text, option: str) -> float | None:
+    if text is None:
+        return None
+    value = _finite_float(text, option)
+    if value <= 0:
+        raise UsageError(f"{option}: must be positive, got {text}")
+    return value
+
+
+def _label_list(text, option: str) -> list[int] | None:
+    if text is None:
+        return None
+    items = [t.strip() for t in text.split(",")]
+    try:
+        labels = [int(t) for t in items]
+    except ValueError:
+        raise UsageError(f"{option}: expected comma-separated integer labels like 1,2,3, got {text!r}") from None
+    if not labels or any(lab <= 0 for lab in labels):
+        raise UsageError(f"{option}: labels must be positive integers, got {text!r}")
+    return labels
+
+
+def _size_map(text, option: str) -> dict[int, float] | None:
+    if text is None:
+        return None
+    sizes = {}
+    for item in text.split(","):
+        label, sep, size = item.partition("=")
+        try:
+            lab = int(label)
+        except ValueError:
+            lab = None
+        if not sep or lab is None:
+            raise UsageError(f"{option}: expected LABEL=SIZE[,LABEL=SIZE...] like 4=2,5=3, got {text!r}")
+        if lab <= 0:
+            raise UsageError(f"{option}: labels must be positive integers, got {label!r}")
+        sizes[lab] = _positive(size, f"{option} {lab}")
+    return sizes
+
+
+def _optimizers(text: str) -> tuple[str, ...]:
+    names = [t.strip().lower() for t in text.split(",") if t.strip()]
+    if names == ["none"]:
+        return ()
+    unknown = [n for n in names if n not in PLANNED_OPTIMIZERS]
+    if unknown or not names:
+        raise UsageError(f"--optimize: unknown optimizer {', '.join(unknown) or text!r}; "
+                         f"use none (later: {', '.join(PLANNED_OPTIMIZERS)})")
+    raise UsageError(f"--optimize {text}: no optimizer is available yet; use --optimize none")
+
+
+def _input_file(text: str, what: str = "INPUT") -> Path:
+    path = Path(text)
+    if not path.exists():
+        raise UsageError(f"{what} {text!r}: no such file or directory")
+    return path
+
+
+def _output_target(text: str, what: str = "OUTPUT") -> Path:
+    path = Path(text)
+    if path.is_dir():
+        raise UsageError(f"{what} {text!r} is a directory")
+    parent = path.parent
+    if not parent.is_dir():
+        raise UsageError(f"{what} {text!r}: directory {os.fspath(parent)!r} does not exist")
+    if not os.access(parent, os.W_OK):
+        raise UsageError(f"{what} {text!r}: directory {os.fspath(parent)!r} is not writable")
+    return path
+
+
+def _output_directory(text: str, what: str) -> Path:
+    path = Path(text)
+    if path.exists() and not path.is_dir():
+        raise UsageError(f"{what} {text!r} exists and is not a directory")
+    if not path.parent.is_dir():
+        raise UsageError(f"{what} {text!r}: directory {os.fspath(path.parent)!r} does not exist")
+    return path
+
+
+def _load_image(path: Path, **kwargs):
+    from oracles.base import OracleError
+    from oracles.image import LabeledImage
+
+    try:
+        return LabeledImage.from_file(path, **kwargs)
+    except (OracleError, OSError) as exc:
+        raise UsageError(f"INPUT {os.fspath(path)!r}: {exc}") from exc
+
+
+def _check_labels(labels, image, option: str) -> None:
+    if labels is None:
+        return
+    present = set(int(v) for v in image.label_values)
+    missing = [lab for lab in labels if lab not in present]
+    if missing:
+        raise UsageError(f"{option}: label(s) {', '.join(map(str, missing))} not in the image "
+                         f"(labels: {', '.join(map(str, sorted(present)))})")
+
+
+# ---------------------------------------------------------------------------------------------
+# info
+
+
+def _image_summary(path: Path, image) -> dict:
+    volumes = image.label_volumes()
+    counts = image.voxel_counts()
+    components = image.components()
+    labels = []
+    for lab in (int(v) for v in image.label_values):
+        sizes = np.asarray(components.get(lab, []))
+        labels.append({
+            "label": lab,
+            "voxels": int(counts[lab]),
+            "volume_mm3": float(volumes[lab]),
+            "components": int(len(sizes)),
+            "largest_component": int(sizes.max()) if len(sizes) else 0,
+            "single_voxel_components": int(np.sum(sizes == 1)),
+        })
+    lo, hi = image.bbox
+    return {
+        "path": os.fspath(path),
+        "shape": [int(s) for s in image.shape],
+        "spacing": [float(s) for s in image.spacing],
+        "origin": [float(s) for s in image.origin],
+        "affine": np.asarray(image.affine, float).tolist(),
+        "bbox": [np.asarray(lo, float).tolist(), np.asarray(hi, float).tolist()],
+        "voxel_volume_mm3": float(abs(np.linalg.det(np.asarray(image.affine)[:3, :3]))),
+        "labels": labels,
+        "component_connectivity": "6 (face-sharing voxels)",
+    }
+
+
+def _cmd_info(args) -> int:
+    path = _input_file(args.input)
+    image = _load_image(path)
+    summary = _image_summary(path, image)
+    if args.json:
+        print(json.dumps(summary, indent=1))
+        return 0
+    fmt = lambda xs: " x ".join(f"{x:g}" for x in xs)  # noqa: E731
+    print(f"file     {summary['path']}")
+    print(f"shape    {fmt(summary['shape'])} voxels")
+    print(f"spacing  {fmt(summary['spacing'])} mm  (voxel volume {summary['voxel_volume_mm3']:g} mm^3)")
+    print(f"origin   {fmt(summary['origin'])} mm")
+    print("affine   (voxel centre (i, j, k) -> world (x, y, z), RAS)")
+    for row in summary["affine"]:
+        print("         " + " ".join(f"{v:10.4f}" for v in row))
+    print(f"labels   {len(summary['labels'])}; components are {summary['component_connectivity']}")
+    print(f"{'label':>8} {'voxels':>10} {'volume mm^3':>14} {'components':>11} {'largest':>10} {'1-voxel':>8}")
+    for row in summary["labels"]:
+        print(f"{row['label']:>8} {row['voxels']:>10} {row['volume_mm3']:>14.1f} {row['components']:>11} "
+              f"{row['largest_component']:>10} {row['single_voxel_components']:>8}")
+    return 0
+
+
+# ---------------------------------------------------------------------------------------------
+# mesh
+
+
+class _Progress:
+    """Turns the mesher's progress callback into a tqdm bar on stderr."""
+
+    def __init__(self, enabled: bool):
+        self.bar = None
+        if enabled:
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=None, unit=" vertices", file=sys.stderr, dynamic_ncols=True,
+                            bar_format="{desc} {n_fmt}{unit} [{elapsed}] {postfix}")
+
+    def __call__(self, info: dict) -> None:
+        if self.bar is None:
+            return
+        self.bar.set_description_str(str(info.get("stage", "meshing")), refresh=False)
+        vertices = info.get("vertices")
+        if isinstance(vertices, (int, np.integer)):
+            self.bar.n = int(vertices)
+        postfix = {k: info[k] for k in ("bad_facets", "bad_cells") if k in info}
+        self.bar.set_postfix(postfix, refresh=False)
+        self.bar.refresh()
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+def _mesh_options(args) -> dict:
+    """Validate every option of ``imgmesh mesh`` that needs no file."""
+    options = {
+        "facet_size": _positive(args.facet_size, "--facet-size"),
+        "facet_distance": _positive(args.facet_distance, "--facet-distance"),
+        "cell_size": _positive(args.cell_size, "--cell-size"),
+        "sizes": _size_map(args.sizes, "--sizes"),
+        "labels": _label_list(args.labels, "--labels"),
+        "exclude": _label_list(args.exclude, "--exclude"),
+        "smooth": _positive(args.smooth, "--smooth"),
+        "time_limit": _positive(args.time_limit, "--time-limit"),
+        "optimize": _optimizers(args.optimize),
+    }
+    angle = _finite_float(args.facet_angle, "--facet-angle")
+    if not 0 < angle <= MAX_FACET_ANGLE:
+        raise UsageError(f"--facet-angle: must be in (0, {MAX_FACET_ANGLE:g}] degrees "
+                         f"(refinement cannot terminate above {MAX_FACET_ANGLE:g}), got {args.facet_angle}")
+    ratio = _finite_float(args.radius_edge, "--radius-edge")
+    if ratio < MIN_RADIUS_EDGE:
+        raise UsageError(f"--radius-edge: must be at least {MIN_RADIUS_EDGE:g} "
+                         f"(refinement cannot terminate below), got {args.radius_edge}")
+    options["facet_angle"], options["radius_edge"] = angle, ratio
+    if options["labels"] and options["exclude"] and not set(options["labels"]) - set(options["exclude"]):
+        raise UsageError("--labels/--exclude leave no label to mesh")
+    return options
+
+
+def _cmd_mesh(args) -> int:
+    from . import io as mesh_io
+
+    options = _mesh_options(args)
+    input_path = _input_file(args.input)
+    output = _output_target(args.output)
+    try:
+        output_format = mesh_io.mesh_format(output)
+    except mesh_io.MeshFormatError as exc:
+        raise UsageError(f"OUTPUT {exc}") from None
+    surfaces = _output_directory(args.surfaces, "--surfaces") if args.surfaces else None
+
+    image = _load_image(input_path, **({"smooth": options["smooth"]} if options["smooth"] else {}))
+    _check_labels(options["labels"], image, "--labels")
+    _check_labels(options["exclude"], image, "--exclude")
+    if options["sizes"]:
+        _check_labels(sorted(options["sizes"]), image, "--sizes")
+    oracle = image
+    if options["labels"]:
+        oracle = oracle.select(options["labels"])
+    if options["exclude"]:
+        keep = set(int(v) for v in oracle.label_values) - set(options["exclude"])
+        if not keep:
+            raise UsageError("--labels/--exclude leave no label to mesh")
+        oracle = oracle.exclude(options["exclude"])
+
+    from . import api
+    from .quality import dihedral_angles, volume_by_label
+
+    cell_size = options["cell_size"]
+    if options["sizes"]:
+        default = cell_size if cell_size is not None else api.default_sizes(oracle)["cell_size"]
+        cell_size = {**options["sizes"], "default": default}
+    progress = _Progress(enabled=not args.quiet)
+    start = time.perf_counter()
+    try:
+        result = api.mesh(
+            oracle,
+            facet_angle=options["facet_angle"],
+            facet_size=options["facet_size"],
+            facet_distance=options["facet_distance"],
+            cell_radius_edge_ratio=options["radius_edge"],
+            cell_size=cell_size,
+            seed=args.seed,
+            progress=progress,
+            time_limit=options["time_limit"],
+        )
+    except (api.MeshingError, api.CriteriaError) as exc:
+        raise UsageError(str(exc)) from exc
+    finally:
+        progress.close()
+    seconds = time.perf_counter() - start
+    if result.n_tets == 0:
+        raise RuntimeError("the mesher returned no tetrahedra")
+    if output_format == "gmsh" and result.tet_labels.min() <= 0:
+        raise RuntimeError("the mesher returned tets of label <= 0")
+    mesh_io.write_mesh(result, output, msh_version=args.msh_version, surfaces_dir=surfaces)
+
+    dihedral = dihedral_angles(result.points, result.tets)
+    reference = oracle.label_volumes()
+    volumes = volume_by_label(result)
+    summary = {
+        "input": os.fspath(input_path),
+        "output": os.fspath(output),
+        "vertices": int(result.n_points),
+        "tets": int(result.n_tets),
+        "interface_triangles": int(len(result.faces)),
+        "min_dihedral": float(np.nanmin(dihedral)),
+        "max_dihedral": float(np.nanmax(dihedral)),
+        "seconds": seconds,
+        "complete": bool(result.info.get("complete", True)),
+        "labels": [
+            {"label": lab, "volume": volumes.get(lab, 0.0), "voxel_volume": ref,
+             "relative_error": (volumes.get(lab, 0.0) - ref) / ref if ref else None}
+            for lab, ref in sorted((int(k), float(v)) for k, v in reference.items())
+        ],
+    }
+    if surfaces is not None:
+        summary["surfaces"] = os.fspath(surfaces)
+    if args.json:
+        print(json.dumps(summary, indent=1))
+    elif not args.quiet:
+        print(f"wrote {summary['output']}: {summary['vertices']} vertices, {summary['tets']} tets, "
+              f"{summary['interface_triangles']} interface triangles in {seconds:.1f} s")
+        print(f"dihedral angles {summary['min_dihedral']:.2f} to {summary['max_dihedral']:.2f} degrees")
+        if not summary["complete"]:
+            print("stopped at the time limit: the criteria are not all met")
+        print(f"{'label':>8} {'mesh mm^3':>14} {'voxels mm^3':>14} {'error':>8}")
+        for row in summary["labels"]:
+            err = "" if row["relative_error"] is None else f"{100 * row['relative_error']:+.2f}%"
+            print(f"{row['label']:>8} {row['volume']:>14.1f} {row['voxel_volume']:>14.1f} {err:>8}")
+    return 0
+
+
+# ---------------------------------------------------------------------------------------------
+# report, phantom
+
+
+def _cmd_report(args) -> int:
+    from . import io as mesh_io
+
+    mesh_path = _input_file(args.mesh, "MESH")
+    try:
+        mesh_io.mesh_format(mesh_path)
+    except mesh_io.MeshFormatError as exc:
+        raise UsageError(f"MESH {exc}") from None
+    image = None
+    if args.image:
+        image = _load_image(_input_file(args.image, "--image"))
+    out = args.out if args.out else os.fspath(mesh_path.with_name(mesh_path.name.split(".")[0] + "_report"))
+    out_dir = _output_directory(out, "--out")
+    try:
+        mesh = mesh_io.read_mesh(mesh_path)
+    except (mesh_io.MeshReadError, ValueError) as exc:
+        raise UsageError(f"MESH {exc}") from exc
+
+    from .report import write_report
+
+    written = write_report(mesh, out_dir, oracle=image)
+    figures = json.loads(Path(written["json"]).read_text())
+    if not args.quiet:
+        print(f"{mesh_path}: {figures['vertices']} vertices, {figures['tets']} tets, dihedral angles "
+              f"{figures['min_dihedral']:.2f} to {figures['max_dihedral']:.2f} degrees, "
+              f"{figures['non_manifold_patch_edges']} non-manifold patch edges")
+        if image is not None:
+            print(f"missing image components: {len(figures['missing_components'])}")
+        for kind, path in written.items():
+            print(f"wrote {path}")
+    return 0
+
+
+def _cmd_phantom(args) -> int:
+    if args.name not in PHANTOMS:
+        raise UsageError(f"NAME: unknown phantom {args.name!r}; use one of {', '.join(PHANTOMS)}")
+    spacing = _positive(args.spacing, "--spacing")
+    output = _output_target(args.output)
+    if not (output.name.endswith(".nii") or output.name.endswith(".nii.gz")):
+        raise UsageError(f"OUTPUT {args.output!r}: phantoms are written as NIfTI; use .nii or .nii.gz")
+    from oracles import phantoms
+
+    phantom = getattr(phantoms, args.name)()
+    phantom.save(output, spacing=spacing)
+    if not args.quiet:
+        print(f"wrote {output} ({args.name}, spacing {spacing:g})")
+    return 0
+
+
+# ---------------------------------------------------------------------------------------------
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser (errors raise :class:`UsageError` instead of exiting)."""
+    from . import __version__
+
+    parser = _Parser(prog="imgmesh", description="Tetrahedral meshes from segmented volumes.")
+    parser.add_argument("--version", action="version", version=f"imgmesh {__version__}")
+    common = _Parser(add_help=False)
+    common.add_argument("--debug", action="store_true", help="show tracebacks and debug logging")
+    common.add_argument("--quiet", action="store_true", help="no progress bar or summary")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    sub.required = True
+
+    info = sub.add_parser("info", parents=[common], help="describe a label image",
+                          description="Shape, spacing, affine, labels with voxel counts, volumes and "
+                                      "connected components of a label image.")
+    info.add_argument("input", metavar="INPUT", help="label image (.nii/.nii.gz, .nrrd, .mha, .mhd, "
+                                                     ".inr, .npy/.npz, or a DICOM directory)")
+    info.add_argument("--json", action="store_true", help="print JSON")
+    info.set_defaults(func=_cmd_info)
+
+    mesh = sub.add_parser("mesh", parents=[common], help="mesh a label image",
+                          description="Mesh a label image; the output format follows OUTPUT's extension "
+                                      "(.vtu .vtk .mesh .msh .inp .xdmf .npz).")
+    mesh.add_argument("input", metavar="INPUT", help="label image")
+    mesh.add_argument("output", metavar="OUTPUT", help="mesh file")
+    mesh.add_argument("--facet-size", metavar="MM", help="upper bound on interface surface-ball radius")
+    mesh.add_argument("--facet-distance", metavar="MM", help="upper bound on interface-to-surface distance")
+    mesh.add_argument("--cell-size", metavar="MM", help="upper bound on tet circumradius")
+    mesh.add_argument("--radius-edge", metavar="R", default="3", help="upper bound on tet radius-edge ratio "
+                                                                       "(>= 2, default 3)")
+    mesh.add_argument("--facet-angle", metavar="DEG", default="25", help="lower bound on interface "
+                                                                          "triangle angles (<= 30, default 25)")
+    mesh.add_argument("--sizes", metavar="L=S,...", help="per-label cell size, e.g. 4=2,5=3")
+    mesh.add_argument("--labels", metavar="L,...", help="mesh only these labels")
+    mesh.add_argument("--exclude", metavar="L,...", help="mesh all labels but these")
+    mesh.add_argument("--optimize", metavar="NAMES", default="none", help="optimizers after refinement "
+                                                                           "(only 'none' for now)")
+    mesh.add_argument("--smooth", metavar="SIGMA", help="label the image by Gaussian-smoothed indicators "
+                                                        "(sigma in voxels)")
+    mesh.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    mesh.add_argument("--time-limit", metavar="SECONDS", help="stop refinement after this long")
+    mesh.add_argument("--json", action="store_true", help="print the summary as JSON on stdout")
+    mesh.add_argument("--msh-version", choices=("4.1", "2.2"), default="4.1", help="Gmsh file version")
+    mesh.add_argument("--surfaces", metavar="DIR", help="also write one STL per interface patch into DIR")
+    mesh.set_defaults(func=_cmd_mesh)
+
+    report = sub.add_parser("report", parents=[common], help="quality report of a mesh",
+                            description="Quality JSON and PNG figures of a mesh file.")
+    report.add_argument("mesh", metavar="MESH", help="mesh file written by imgmesh")
+    report.add_argument("--image", metavar="INPUT", help="the label image it was made from")
+    report.add_argument("--out", metavar="DIR", help="output directory (default: MESH_report beside it)")
+    report.set_defaults(func=_cmd_report)
+
+    phantom = sub.add_parser("phantom", parents=[common], help="write a phantom label map",
+                             description=f"Write a phantom label map as NIfTI; NAME is one of "
+                                         f"{', '.join(PHANTOMS)}.")
+    phantom.add_argument("name", metavar="NAME")
+    phantom.add_argument("output", metavar="OUTPUT", help=".nii or .nii.gz")
+    phantom.add_argument("--spacing", metavar="MM", default="1", help="voxel size (default 1)")
+    phantom.set_defaults(func=_cmd_phantom)
+    return parser
+
+
+def main(argv=None) -> int:
+    """Run the command line; returns the exit code."""
+    argv = sys.argv[1:] if argv is None else list(argv)
+    try:
+        args = build_parser().parse_args(argv)
+    except UsageError as exc:
+        print(f"imgmesh: error: {exc}", file=sys.stderr)
+        return 2
+    except SystemExit as exc:  # --help, --version
+        return int(exc.code or 0)
+    debug = bool(getattr(args, "debug", False))
+    logging.basicConfig(level=logging.DEBUG if debug else logging.WARNING, stream=sys.stderr,
+                        format="imgmesh: %(name)s: %(levelname)s: %(message)s")
+    try:
+        return args.func(args)
+    except UsageError as exc:
+        print(f"imgmesh: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("imgmesh: interrupted; no output written", file=sys.stderr)
+        return 130
+    except Exception as exc:  # noqa: BLE001 - the one place that turns failures into exit codes
+        if debug:
+            traceback.print_exc()
+        print(f"imgmesh: internal error: {type(exc).__name__}: {exc}"
+              + ("" if debug else " (run with --debug for the traceback)"), file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
