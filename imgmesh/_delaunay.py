@@ -1,0 +1,661 @@
+"""Numba kernels of the incremental regular triangulation (insertion, location, queries).
+
+State is a set of plain arrays so that other compiled code can call these kernels directly:
+
+``pts (V, 3) f8, wts (V,) f8, vstat (V,) i1, vtet (V,) i4, vmark (V,) i8`` -- vertices;
+``tv (T, 4) i4, tn (T, 4) i4, alive (T,) bool, mark (T,) i8`` -- tetrahedra;
+``meta (16,) i8`` -- scalars (see the ``M_*`` constants);
+``cav (W,) i4, bnd (W2,) i4, newt (W2,) i4, hkey (H,) i8, hval (H,) i4, hstamp (H,) i8`` --
+work space of one insertion (``H`` a power of two).
+
+Tetrahedra.  ``tv[t]`` lists four vertex ids, ``-1`` (:data:`INF`) for the infinite vertex;
+``tn[t, i]`` is the tetrahedron across the face opposite ``tv[t, i]``.  Finite tetrahedra are
+positively oriented (``orient3d > 0``).  An infinite tetrahedron is oriented as if the infinite
+vertex were a finite point beyond its hull face: replacing ``INF`` by such a point gives a
+positive tetrahedron.  Dead tetrahedra are chained in a free list through ``tn[t, 0]``.
+
+Conflicts.  A point ``p`` conflicts with a finite tetrahedron when the perturbed power test is
+positive; with an infinite one when ``p`` lies strictly beyond its hull face, or on the hull
+plane and in conflict with the finite tetrahedron across that face (the limit of the orthosphere;
+the perturbed value does not depend on that tetrahedron's fourth vertex, so the rule is the
+2D perturbed test of Devillers & Teillaud on the hull plane).  Cavities are found by breadth-first
+search from the tetrahedron containing ``p`` and re-triangulated by Bowyer-Watson: each boundary
+face ``(c, j)`` of the cavity gives ``c`` with vertex ``j`` replaced by ``p``, which keeps the
+orientation convention.
+"""
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from ._predicates import orient2d_exact, orient3d, power_test_sos
+
+INF = -1
+
+# vertex_status values
+V_IN = 0
+V_HIDDEN = 1
+V_DUPLICATE = 2
+V_REMOVED = 3
+V_PENDING = 4  # stored, waiting for four affinely independent points
+
+# insertion results (negative: retry after growing)
+R_INSERTED = 0
+R_HIDDEN = 1
+R_DUPLICATE = 2
+R_NEED_TETS = -1
+R_NEED_WORK = -2
+
+# meta slots
+M_USED = 0  # high-water mark of tetrahedron slots
+M_FREE = 1  # head of the free list (-1: empty)
+M_NFREE = 2
+M_STAMP = 3
+M_RNG = 4
+M_LAST = 5  # a recently created tetrahedron (location hint)
+M_NCAV = 6  # size of the last cavity
+M_NNEW = 7  # number of tetrahedra created by the last insertion
+M_NHIDDEN = 8
+M_WEIGHTED = 9  # 1 once any non-zero weight was inserted
+M_NALIVE = 10
+META_SIZE = 16
+
+_LCG_A = 6364136223846793005
+_LCG_C = 1442695040888963407
+
+
+# --------------------------------------------------------------------------------------------
+# small helpers
+# --------------------------------------------------------------------------------------------
+@njit(cache=True)
+def new_meta():
+    meta = np.zeros(META_SIZE, dtype=np.int64)
+    meta[M_FREE] = -1
+    meta[M_LAST] = -1
+    meta[M_RNG] = 88172645463325252
+    return meta
+
+
+@njit(cache=True)
+def inf_index(tv, t):
+    for i in range(4):
+        if tv[t, i] < 0:
+            return i
+    return -1
+
+
+@njit(cache=True)
+def is_finite(tv, t):
+    return tv[t, 0] >= 0 and tv[t, 1] >= 0 and tv[t, 2] >= 0 and tv[t, 3] >= 0
+
+
+@njit(cache=True)
+def _coord(pts, tv, t, i, f, px, py, pz):
+    if i == f:
+        return px, py, pz
+    u = tv[t, i]
+    return pts[u, 0], pts[u, 1], pts[u, 2]
+
+
+@njit(cache=True)
+def orient_sub(pts, tv, t, f, px, py, pz):
+    """orient3d of tetrahedron ``t`` with its vertex ``f`` replaced by ``p``.
+
+    The other three vertices must be finite.
+    """
+    ax, ay, az = _coord(pts, tv, t, 0, f, px, py, pz)
+    bx, by, bz = _coord(pts, tv, t, 1, f, px, py, pz)
+    cx, cy, cz = _coord(pts, tv, t, 2, f, px, py, pz)
+    dx, dy, dz = _coord(pts, tv, t, 3, f, px, py, pz)
+    return orient3d(ax, ay, az, bx, by, bz, cx, cy, cz, dx, dy, dz)
+
+
+@njit(cache=True)
+def power_ids(pts, wts, a, b, c, d, px, py, pz, pw, pid):
+    """Perturbed power test of point ``p`` (index ``pid``) against finite ``(a, b, c, d)``."""
+    return power_test_sos(
+        pts[a, 0], pts[a, 1], pts[a, 2], wts[a], a,
+        pts[b, 0], pts[b, 1], pts[b, 2], wts[b], b,
+        pts[c, 0], pts[c, 1], pts[c, 2], wts[c], c,
+        pts[d, 0], pts[d, 1], pts[d, 2], wts[d], d,
+        px, py, pz, pw, pid,
+    )
+
+
+@njit(cache=True)
+def in_conflict(pts, wts, tv, tn, t, px, py, pz, pw, pid):
+    """Whether point ``p`` (weight ``pw``, index ``pid``) conflicts with tetrahedron ``t``."""
+    a = tv[t, 0]
+    b = tv[t, 1]
+    c = tv[t, 2]
+    d = tv[t, 3]
+    if a >= 0 and b >= 0 and c >= 0 and d >= 0:
+        return power_ids(pts, wts, a, b, c, d, px, py, pz, pw, pid) > 0
+    k = inf_index(tv, t)
+    s = orient_sub(pts, tv, t, k, px, py, pz)
+    if s != 0:
+        return s > 0
+    n = tn[t, k]
+    return power_ids(pts, wts, tv[n, 0], tv[n, 1], tv[n, 2], tv[n, 3], px, py, pz, pw, pid) > 0
+
+
+@njit(cache=True)
+def any_alive(alive, meta):
+    for t in range(meta[M_USED]):
+        if alive[t]:
+            return t
+    return -1
+
+
+# --------------------------------------------------------------------------------------------
+# point location: stochastic visibility walk
+# --------------------------------------------------------------------------------------------
+@njit(cache=True)
+def locate(pts, tv, tn, alive, meta, px, py, pz, hint):
+    """A live tetrahedron whose closure contains ``p``; an infinite one (whose hull face sees
+    ``p`` strictly) when ``p`` is outside the convex hull.  ``-1`` if there is no tetrahedron."""
+    used = meta[M_USED]
+    t = hint
+    if t < 0 or t >= used or not alive[t]:
+        t = meta[M_LAST]
+        if t < 0 or t >= used or not alive[t]:
+            t = any_alive(alive, meta)
+            if t < 0:
+                return -1
+    k = inf_index(tv, t)
+    if k >= 0:
+        if orient_sub(pts, tv, t, k, px, py, pz) > 0:
+            return t
+        t = tn[t, k]
+    rng = meta[M_RNG]
+    prev = -1
+    while True:
+        rng = rng * _LCG_A + _LCG_C
+        r = (rng >> 40) & 3
+        moved = False
+        for s in range(4):
+            f = (r + s) & 3
+            n = tn[t, f]
+            if n == prev:
+                continue
+            if orient_sub(pts, tv, t, f, px, py, pz) < 0:
+                prev = t
+                t = n
+                moved = True
+                break
+        if not moved:
+            break
+        if not is_finite(tv, t):
+            break
+    meta[M_RNG] = rng
+    return t
+
+
+# --------------------------------------------------------------------------------------------
+# cavity search (no mutation of the triangulation)
+# --------------------------------------------------------------------------------------------
+@njit(cache=True)
+def find_cavity(pts, wts, tv, tn, alive, mark, meta, cav, bnd, px, py, pz, pw, pid, t):
+    """Breadth-first conflict search from ``t`` (which must be in conflict).
+
+    Fills ``cav[:ncav]`` with the conflicting tetrahedra and ``bnd[:nb]`` with the boundary faces
+    encoded ``4 * tet + face``.  Returns ``(ncav, nb)``, or ``(R_NEED_WORK, 0)`` on overflow.
+    """
+    stamp = meta[M_STAMP] + 2
+    meta[M_STAMP] = stamp
+    w = cav.shape[0]
+    wb = bnd.shape[0]
+    cav[0] = t
+    mark[t] = stamp
+    ncav = 1
+    nb = 0
+    i = 0
+    while i < ncav:
+        c = cav[i]
+        i += 1
+        for j in range(4):
+            n = tn[c, j]
+            mn = mark[n]
+            if mn == stamp:
+                continue
+            if mn == stamp + 1 or not in_conflict(pts, wts, tv, tn, n, px, py, pz, pw, pid):
+                mark[n] = stamp + 1
+                if nb >= wb:
+                    return R_NEED_WORK, 0
+                bnd[nb] = 4 * c + j
+                nb += 1
+            else:
+                mark[n] = stamp
+                if ncav >= w:
+                    return R_NEED_WORK, 0
+                cav[ncav] = n
+                ncav += 1
+    return ncav, nb
+
+
+@njit(cache=True)
+def _classify(pts, wts, vstat, tv, tn, alive, meta, px, py, pz, pw, pid, hint):
+    """Locate ``p`` and classify it: returns ``(status, t)`` with status ``R_INSERTED`` (``t`` in
+    conflict), ``R_DUPLICATE`` (``t`` = the existing vertex) or ``R_HIDDEN``."""
+    t = locate(pts, tv, tn, alive, meta, px, py, pz, hint)
+    if is_finite(tv, t):
+        for i in range(4):
+            u = tv[t, i]
+            if pts[u, 0] == px and pts[u, 1] == py and pts[u, 2] == pz:
+                return R_DUPLICATE, u
+        if not in_conflict(pts, wts, tv, tn, t, px, py, pz, pw, pid):
+            return R_HIDDEN, t
+    return R_INSERTED, t
+
+
+@njit(cache=True)
+def conflict_region(pts, wts, vstat, tv, tn, alive, mark, meta, cav, bnd,
+                    px, py, pz, pw, pid, hint):
+    """Tetrahedra that inserting ``p`` would delete: returns ``ncav`` (``cav[:ncav]``), ``0`` for
+    duplicate or hidden points, or ``R_NEED_WORK``."""
+    st, t = _classify(pts, wts, vstat, tv, tn, alive, meta, px, py, pz, pw, pid, hint)
+    if st != R_INSERTED:
+        return 0
+    ncav, nb = find_cavity(pts, wts, tv, tn, alive, mark, meta, cav, bnd,
+                           px, py, pz, pw, pid, t)
+    return ncav
+
+
+# --------------------------------------------------------------------------------------------
+# insertion
+# --------------------------------------------------------------------------------------------
+@njit(cache=True)
+def _alloc(tn, alive, meta):
+    f = meta[M_FREE]
+    if f >= 0:
+        meta[M_FREE] = tn[f, 0]
+        meta[M_NFREE] -= 1
+        t = f
+    else:
+        t = meta[M_USED]
+        meta[M_USED] = t + 1
+    alive[t] = True
+    return t
+
+
+@njit(cache=True)
+def _release(tn, alive, meta, t):
+    alive[t] = False
+    tn[t, 0] = meta[M_FREE]
+    meta[M_FREE] = t
+    meta[M_NFREE] += 1
+
+
+@njit(cache=True)
+def free_slots(tv, meta):
+    return meta[M_NFREE] + tv.shape[0] - meta[M_USED]
+
+
+@njit(cache=True)
+def _edge_hash(key, mask):
+    return ((key * 0x9E3779B1) ^ (key >> 29)) & mask
+
+
+@njit(cache=True)
+def fill_cavity(tv, tn, alive, meta, vstat, vtet, vmark, cav, ncav, bnd, nb, newt,
+                hkey, hval, hstamp, v):
+    """Bowyer-Watson: replace the cavity ``cav[:ncav]`` (boundary ``bnd[:nb]``) by the cone from
+    vertex ``v``; new tetrahedra in ``newt[:nb]``.  Capacity must have been checked."""
+    stamp = meta[M_STAMP]
+    mask = hkey.shape[0] - 1
+    for q in range(nb):
+        code = bnd[q]
+        c = code >> 2
+        j = code & 3
+        nt = _alloc(tn, alive, meta)
+        newt[q] = nt
+        o = tn[c, j]
+        for i in range(4):
+            tv[nt, i] = tv[c, i]
+        tv[nt, j] = v
+        tn[nt, j] = o
+        for i in range(4):
+            if tn[o, i] == c:
+                tn[o, i] = nt
+                break
+    for q in range(nb):
+        nt = newt[q]
+        j = bnd[q] & 3
+        for k in range(4):
+            if k == j:
+                continue
+            a = -2
+            b = -2
+            for m in range(4):
+                if m != j and m != k:
+                    if a == -2:
+                        a = tv[nt, m]
+                    else:
+                        b = tv[nt, m]
+            if a > b:
+                a, b = b, a
+            key = (np.int64(a + 1) << 32) | np.int64(b + 1)
+            s = _edge_hash(key, mask)
+            while True:
+                if hstamp[s] != stamp:
+                    hstamp[s] = stamp
+                    hkey[s] = key
+                    hval[s] = 4 * nt + k
+                    break
+                if hkey[s] == key:
+                    other = hval[s]
+                    nt2 = other >> 2
+                    tn[nt, k] = nt2
+                    tn[nt2, other & 3] = nt
+                    break
+                s = (s + 1) & mask
+    for q in range(nb):
+        nt = newt[q]
+        for i in range(4):
+            u = tv[nt, i]
+            if u >= 0:
+                vtet[u] = nt
+    if meta[M_WEIGHTED] != 0:
+        # vertices of the cavity that are not on its boundary are now hidden
+        for q in range(nb):
+            nt = newt[q]
+            for i in range(4):
+                u = tv[nt, i]
+                if u >= 0:
+                    vmark[u] = stamp
+        for q in range(ncav):
+            c = cav[q]
+            for i in range(4):
+                u = tv[c, i]
+                if u >= 0 and vmark[u] != stamp:
+                    vmark[u] = stamp
+                    vstat[u] = V_HIDDEN
+                    vtet[u] = -1
+                    meta[M_NHIDDEN] += 1
+    for q in range(ncav):
+        _release(tn, alive, meta, cav[q])
+    vstat[v] = V_IN
+    meta[M_LAST] = newt[0]
+    meta[M_NCAV] = ncav
+    meta[M_NNEW] = nb
+    meta[M_NALIVE] += nb - ncav
+
+
+@njit(cache=True)
+def insert_vertex(pts, wts, vstat, vtet, vmark, tv, tn, alive, mark, meta,
+                  cav, bnd, newt, hkey, hval, hstamp, v, hint):
+    """Insert vertex ``v`` (coordinates already in ``pts[v]``).
+
+    Returns ``(status, info)``: ``(R_INSERTED, first new tet)``, ``(R_DUPLICATE, existing
+    vertex)``, ``(R_HIDDEN, containing tet)``, or ``(R_NEED_TETS | R_NEED_WORK, 0)`` with the
+    triangulation unchanged.  Cavity in ``cav[:meta[M_NCAV]]``, new tets in
+    ``newt[:meta[M_NNEW]]``; the deleted tets keep their ``tv`` rows until they are reused.
+    """
+    px = pts[v, 0]
+    py = pts[v, 1]
+    pz = pts[v, 2]
+    pw = wts[v]
+    if pw != 0.0:
+        meta[M_WEIGHTED] = 1
+    meta[M_NCAV] = 0
+    meta[M_NNEW] = 0
+    st, t = _classify(pts, wts, vstat, tv, tn, alive, meta, px, py, pz, pw, v, hint)
+    if st == R_DUPLICATE:
+        vstat[v] = V_DUPLICATE
+        vtet[v] = -1
+        return R_DUPLICATE, t
+    if st == R_HIDDEN:
+        vstat[v] = V_HIDDEN
+        vtet[v] = -1
+        meta[M_NHIDDEN] += 1
+        return R_HIDDEN, t
+    ncav, nb = find_cavity(pts, wts, tv, tn, alive, mark, meta, cav, bnd,
+                           px, py, pz, pw, v, t)
+    if ncav < 0:
+        return R_NEED_WORK, 0
+    if hkey.shape[0] < 4 * nb or newt.shape[0] < nb:
+        return R_NEED_WORK, 0
+    if free_slots(tv, meta) < nb:
+        return R_NEED_TETS, 0
+    fill_cavity(tv, tn, alive, meta, vstat, vtet, vmark, cav, ncav, bnd, nb, newt,
+                hkey, hval, hstamp, v)
+    return R_INSERTED, newt[0]
+
+
+@njit(cache=True)
+def insert_many(pts, wts, vstat, vtet, vmark, tv, tn, alive, mark, meta,
+                cav, bnd, newt, hkey, hval, hstamp, order, start, out):
+    """Insert ``order[start:]`` one after the other, each located from the previous one.
+
+    ``out[i]`` receives the id of ``order[i]``'s vertex (the existing vertex for duplicates).
+    Returns ``(next_index, code)``; ``code < 0`` asks the caller to grow and call again.
+    """
+    for i in range(start, order.shape[0]):
+        v = order[i]
+        st, info = insert_vertex(pts, wts, vstat, vtet, vmark, tv, tn, alive, mark, meta,
+                                 cav, bnd, newt, hkey, hval, hstamp, v, meta[M_LAST])
+        if st < 0:
+            return i, st
+        out[i] = info if st == R_DUPLICATE else v
+    return order.shape[0], 0
+
+
+# --------------------------------------------------------------------------------------------
+# first simplex
+# --------------------------------------------------------------------------------------------
+@njit(cache=True)
+def find_simplex(pts, cand):
+    """Positions ``(i0, i1, i2, i3)`` in ``cand`` of four affinely independent points (the first
+    ones in ``cand`` order), or ``-1`` entries if the points are degenerate."""
+    n = cand.shape[0]
+    res = np.full(4, -1, dtype=np.int64)
+    if n == 0:
+        return res
+    a = cand[0]
+    res[0] = 0
+    i1 = -1
+    for i in range(1, n):
+        b = cand[i]
+        if pts[b, 0] != pts[a, 0] or pts[b, 1] != pts[a, 1] or pts[b, 2] != pts[a, 2]:
+            i1 = i
+            break
+    if i1 < 0:
+        return res
+    res[1] = i1
+    b = cand[i1]
+    i2 = -1
+    for i in range(i1 + 1, n):
+        c = cand[i]
+        if (orient2d_exact(pts[a, 0], pts[a, 1], pts[b, 0], pts[b, 1], pts[c, 0], pts[c, 1]) != 0
+                or orient2d_exact(pts[a, 1], pts[a, 2], pts[b, 1], pts[b, 2],
+                                  pts[c, 1], pts[c, 2]) != 0
+                or orient2d_exact(pts[a, 0], pts[a, 2], pts[b, 0], pts[b, 2],
+                                  pts[c, 0], pts[c, 2]) != 0):
+            i2 = i
+            break
+    if i2 < 0:
+        return res
+    res[2] = i2
+    c = cand[i2]
+    for i in range(i2 + 1, n):
+        d = cand[i]
+        if orient3d(pts[a, 0], pts[a, 1], pts[a, 2], pts[b, 0], pts[b, 1], pts[b, 2],
+                    pts[c, 0], pts[c, 1], pts[c, 2], pts[d, 0], pts[d, 1], pts[d, 2]) != 0:
+            res[3] = i
+            break
+    return res
+
+
+@njit(cache=True)
+def link_brute(tv, tn, tets):
+    """Set the neighbours among the tetrahedra ``tets`` by comparing faces (small sets only)."""
+    m = tets.shape[0]
+    for x in range(m):
+        t = tets[x]
+        for i in range(4):
+            for y in range(m):
+                s = tets[y]
+                if s == t:
+                    continue
+                # face of t opposite i shared with s?
+                shared = 0
+                for k in range(4):
+                    if k == i:
+                        continue
+                    for l in range(4):
+                        if tv[s, l] == tv[t, k]:
+                            shared += 1
+                            break
+                if shared == 3:
+                    tn[t, i] = s
+                    break
+
+
+@njit(cache=True)
+def make_simplex(pts, vstat, vtet, tv, tn, alive, meta, a, b, c, d):
+    """Build the first tetrahedron on vertices ``a, b, c, d`` (affinely independent) and its four
+    infinite neighbours."""
+    if orient3d(pts[a, 0], pts[a, 1], pts[a, 2], pts[b, 0], pts[b, 1], pts[b, 2],
+                pts[c, 0], pts[c, 1], pts[c, 2], pts[d, 0], pts[d, 1], pts[d, 2]) < 0:
+        c, d = d, c
+    tets = np.empty(5, dtype=np.int64)
+    for i in range(5):
+        tets[i] = _alloc(tn, alive, meta)
+    t0 = tets[0]
+    tv[t0, 0] = a
+    tv[t0, 1] = b
+    tv[t0, 2] = c
+    tv[t0, 3] = d
+    for j in range(4):
+        t = tets[j + 1]
+        for i in range(4):
+            tv[t, i] = tv[t0, i]
+        tv[t, j] = INF
+        # flip the orientation: swap the first two positions other than j
+        p0 = 0 if j != 0 else 1
+        p1 = p0 + 1
+        if p1 == j:
+            p1 += 1
+        tmp = tv[t, p0]
+        tv[t, p0] = tv[t, p1]
+        tv[t, p1] = tmp
+    link_brute(tv, tn, tets)
+    for u in (a, b, c, d):
+        vtet[u] = t0
+        vstat[u] = V_IN
+    meta[M_LAST] = t0
+    meta[M_NALIVE] = 5
+
+
+# --------------------------------------------------------------------------------------------
+# queries
+# --------------------------------------------------------------------------------------------
+@njit(cache=True)
+def incident_tets(tv, tn, mark, meta, vtet, v, out):
+    """Tetrahedra incident to vertex ``v`` (finite and infinite) into ``out``; returns the count,
+    or ``-1`` if ``out`` is too small."""
+    t0 = vtet[v]
+    if t0 < 0:
+        return 0
+    stamp = meta[M_STAMP] + 2
+    meta[M_STAMP] = stamp
+    out[0] = t0
+    mark[t0] = stamp
+    n = 1
+    i = 0
+    while i < n:
+        t = out[i]
+        i += 1
+        for j in range(4):
+            if tv[t, j] == v:
+                continue
+            s = tn[t, j]
+            if mark[s] == stamp:
+                continue
+            mark[s] = stamp
+            if n >= out.shape[0]:
+                return -1
+            out[n] = s
+            n += 1
+    return n
+
+
+@njit(cache=True)
+def finite_mask(tv, alive, used):
+    m = np.zeros(used, dtype=np.bool_)
+    for t in range(used):
+        if alive[t] and tv[t, 0] >= 0 and tv[t, 1] >= 0 and tv[t, 2] >= 0 and tv[t, 3] >= 0:
+            m[t] = True
+    return m
+
+
+@njit(cache=True)
+def check_kernel(pts, wts, vstat, vtet, tv, tn, alive, meta, nv):
+    """Validity check.  Returns ``(code, tet, face)``; code 0 means valid.
+
+    1 dead neighbour, 2 asymmetric adjacency, 3 mismatched shared face, 4 non-positive finite
+    tet, 5 non-positive infinite tet (hull not convex-oriented), 6 face not locally regular,
+    7 vertex_tet wrong, 8 live-count mismatch, 9 duplicate vertex in a tet.
+    """
+    used = meta[M_USED]
+    nalive = 0
+    for t in range(used):
+        if not alive[t]:
+            continue
+        nalive += 1
+        for i in range(4):
+            for k in range(i + 1, 4):
+                if tv[t, i] == tv[t, k]:
+                    return 9, t, i
+        k = inf_index(tv, t)
+        if k < 0:
+            a, b, c, d = tv[t, 0], tv[t, 1], tv[t, 2], tv[t, 3]
+            if orient3d(pts[a, 0], pts[a, 1], pts[a, 2], pts[b, 0], pts[b, 1], pts[b, 2],
+                        pts[c, 0], pts[c, 1], pts[c, 2], pts[d, 0], pts[d, 1], pts[d, 2]) <= 0:
+                return 4, t, -1
+        for i in range(4):
+            s = tn[t, i]
+            if s < 0 or s >= used or not alive[s]:
+                return 1, t, i
+            back = -1
+            for j in range(4):
+                if tn[s, j] == t:
+                    back = j
+            if back < 0:
+                return 2, t, i
+            # the shared face must have the same vertices
+            for m in range(4):
+                if m == i:
+                    continue
+                found = False
+                for l in range(4):
+                    if l != back and tv[s, l] == tv[t, m]:
+                        found = True
+                if not found:
+                    return 3, t, i
+            q = tv[s, back]
+            if q < 0:
+                continue
+            if k >= 0 and i == k:
+                # the finite tet behind the hull face lies on the inner side
+                if orient_sub(pts, tv, t, k, pts[q, 0], pts[q, 1], pts[q, 2]) >= 0:
+                    return 5, t, i
+                continue
+            if in_conflict(pts, wts, tv, tn, t, pts[q, 0], pts[q, 1], pts[q, 2], wts[q], q):
+                if k >= 0:
+                    return 5, t, i
+                return 6, t, i
+    if nalive != meta[M_NALIVE]:
+        return 8, -1, -1
+    for v in range(nv):
+        if vstat[v] == V_IN:
+            t = vtet[v]
+            if t < 0 or t >= used or not alive[t]:
+                return 7, v, -1
+            ok = False
+            for i in range(4):
+                if tv[t, i] == v:
+                    ok = True
+            if not ok:
+                return 7, v, -1
+    return 0, -1, -1

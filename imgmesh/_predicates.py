@@ -1,0 +1,497 @@
+"""Exact geometric predicates for the regular triangulation (numba kernels).
+
+Three predicates are provided, each in three stages:
+
+1. **Floating-point filter** with a proven semi-static error bound.  The determinant is evaluated
+   in double precision on the coordinate differences, together with its *permanent* (the same
+   expression with every term replaced by its absolute value).  Every monomial of the expanded
+   determinant is a product of at most ``k`` rounded differences (each carrying one relative error
+   ``eps = 2**-53``) and passes through at most ``D`` further rounded operations, so the computed
+   value differs from the exact one by at most ``gamma_(k+D) * permanent`` (Higham, *Accuracy and
+   Stability of Numerical Algorithms*, §3.1; the same argument as Shewchuk's ``errboundA``).
+   For ``orient3d`` ``k + D = 3 + 5 = 8`` and we use ``12 eps``; for the power test
+   ``k + D <= 5 + 8 = 13`` and we use ``20 eps``.  The slack also covers the rounding of the
+   permanent itself.  Under- and overflow are not covered (coordinates must stay within
+   ``1e-60 < |x| < 1e60`` or be zero), as in Shewchuk's predicates.
+2. **Integer stage.**  When all inputs are integers and the computed permanent is below ``2**53``,
+   every intermediate value of the double evaluation is an integer of magnitude at most the
+   permanent, hence exactly representable, so the filtered value *is* exact.  This makes integer
+   lattices, which are cospherical everywhere, as fast as generic input.
+3. **Exact stage** by floating-point expansion arithmetic (J. R. Shewchuk, *Adaptive Precision
+   Floating-Point Arithmetic and Fast Robust Geometric Predicates*, 1997): every difference is
+   formed exactly as a two-component expansion (Two-Diff), products by Scale-Expansion, sums by
+   Fast-Expansion-Sum, all with zero elimination.  Zero elimination keeps expansions of exactly
+   representable inputs at one or two components, so the exact stage is also cheap on grid data.
+   Written from the paper's description of the algorithms.
+
+Conventions
+-----------
+``orient3d(a, b, c, d) = det[b - a, c - a, d - a]``: positive when ``(a, b, c, d)`` is a
+positively oriented (right-handed) tetrahedron, e.g. the unit corner ``(0,0,0), (1,0,0),
+(0,1,0), (0,0,1)``.
+
+``power_test(a, b, c, d, e)`` with weights ``w``: with ``(a, b, c, d)`` positively oriented, it is
+positive when ``e`` lies strictly inside the orthosphere of the four weighted points (``e`` is in
+conflict with the tetrahedron), negative outside, zero on it.  With all weights zero it is the
+insphere test.  It is the sign of ``-P`` where ``P`` is the 5x5 determinant with rows
+``(x, y, z, x^2 + y^2 + z^2 - w, 1)``; ``P`` is evaluated on differences to ``e`` as the 4x4
+determinant with rows ``(p - e, |p - e|^2 - (w_p - w_e))``.
+
+Symbolic perturbation (``power_test_sos``): the lifted coordinate of vertex ``i`` is raised by
+``delta_i`` with ``delta_i >> delta_j`` whenever ``i > j`` (vertex index order, as in
+Devillers & Teillaud, *Perturbations for Delaunay and weighted Delaunay 3D triangulations*, 2011).
+``P`` is linear in each lifted coordinate, ``P = P_0 + sum_k (-1)^k delta_k O_k`` with ``O_k`` the
+orientation of the four other points, so the sign of the perturbed test is that of the first
+non-zero ``O_k`` in decreasing index order.  It is never zero when ``(a, b, c, d)`` is not flat.
+"""
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+__all__ = [
+    "orient3d",
+    "orient3d_exact",
+    "orient2d_exact",
+    "power_test",
+    "power_test_exact",
+    "power_test_sos",
+    "insphere",
+]
+
+_EPS = 2.0**-53
+_SPLITTER = 134217729.0  # 2**27 + 1
+_O3D_BOUND = 12.0 * _EPS
+_POW_BOUND = 20.0 * _EPS
+_O2D_BOUND = 8.0 * _EPS
+_INT_LIMIT = 2.0**53
+
+
+# --------------------------------------------------------------------------------------------
+# Error-free transformations and expansion arithmetic (Shewchuk 1997, sections 2.4-2.8)
+# --------------------------------------------------------------------------------------------
+@njit(cache=True)
+def _two_sum(a, b):
+    x = a + b
+    bv = x - a
+    av = x - bv
+    return x, (a - av) + (b - bv)
+
+
+@njit(cache=True)
+def _split(a):
+    c = _SPLITTER * a
+    hi = c - (c - a)
+    return hi, a - hi
+
+
+@njit(cache=True)
+def _two_product(a, b):
+    x = a * b
+    ahi, alo = _split(a)
+    bhi, blo = _split(b)
+    err = x - ahi * bhi
+    err = err - alo * bhi
+    err = err - ahi * blo
+    return x, alo * blo - err
+
+
+@njit(cache=True)
+def _diff_expansion(a, b):
+    """Exact ``a - b`` as a zero-eliminated expansion (increasing magnitude)."""
+    x = a - b
+    bv = a - x
+    av = x + bv
+    y = (a - av) + (bv - b)
+    if y != 0.0:
+        out = np.empty(2)
+        out[0] = y
+        out[1] = x
+        return out
+    out = np.empty(1)
+    out[0] = x
+    return out
+
+
+@njit(cache=True)
+def _exp_sum(e, f):
+    """Exact ``e + f`` of two nonoverlapping expansions (Fast-Expansion-Sum, zero elimination)."""
+    ne = e.shape[0]
+    nf = f.shape[0]
+    h = np.empty(ne + nf)
+    i = 0
+    j = 0
+    # Take the components in order of increasing magnitude (a merge).
+    if j >= nf or (i < ne and abs(e[i]) <= abs(f[j])):
+        q = e[i]
+        i += 1
+    else:
+        q = f[j]
+        j += 1
+    n = 0
+    while i < ne or j < nf:
+        if j >= nf or (i < ne and abs(e[i]) <= abs(f[j])):
+            g = e[i]
+            i += 1
+        else:
+            g = f[j]
+            j += 1
+        q, err = _two_sum(q, g)
+        if err != 0.0:
+            h[n] = err
+            n += 1
+    if q != 0.0 or n == 0:
+        h[n] = q
+        n += 1
+    return h[:n]
+
+
+@njit(cache=True)
+def _exp_scale(e, b):
+    """Exact ``e * b`` for an expansion ``e`` and a double ``b`` (Scale-Expansion, zero elim.)."""
+    ne = e.shape[0]
+    h = np.empty(2 * ne)
+    n = 0
+    q, low = _two_product(e[0], b)
+    if low != 0.0:
+        h[n] = low
+        n += 1
+    for i in range(1, ne):
+        hi, lo = _two_product(e[i], b)
+        q, err = _two_sum(q, lo)
+        if err != 0.0:
+            h[n] = err
+            n += 1
+        q, err = _two_sum(hi, q)
+        if err != 0.0:
+            h[n] = err
+            n += 1
+    if q != 0.0 or n == 0:
+        h[n] = q
+        n += 1
+    return h[:n]
+
+
+@njit(cache=True)
+def _exp_mul(e, f):
+    """Exact product of two expansions: sum of ``e * f_j`` over the components of ``f``."""
+    acc = _exp_scale(e, f[0])
+    for j in range(1, f.shape[0]):
+        acc = _exp_sum(acc, _exp_scale(e, f[j]))
+    return acc
+
+
+@njit(cache=True)
+def _exp_neg(e):
+    return -e
+
+
+@njit(cache=True)
+def _exp_sign(e):
+    top = e[e.shape[0] - 1]
+    if top > 0.0:
+        return 1
+    if top < 0.0:
+        return -1
+    return 0
+
+
+@njit(cache=True)
+def _exp_minor2(a, b, c, d):
+    """Exact ``a * d - b * c`` for expansions."""
+    return _exp_sum(_exp_mul(a, d), _exp_neg(_exp_mul(b, c)))
+
+
+@njit(cache=True)
+def _exp_minor3(x0, x1, x2, m12, m02, m01):
+    """Exact ``x0 * m12 - x1 * m02 + x2 * m01``."""
+    s = _exp_sum(_exp_mul(x0, m12), _exp_neg(_exp_mul(x1, m02)))
+    return _exp_sum(s, _exp_mul(x2, m01))
+
+
+@njit(cache=True)
+def _is_int(x):
+    return x == np.floor(x)
+
+
+# --------------------------------------------------------------------------------------------
+# orient2d (used only to find an initial non-degenerate simplex)
+# --------------------------------------------------------------------------------------------
+@njit(cache=True)
+def orient2d_exact(ax, ay, bx, by, cx, cy):
+    """Exact sign of ``det[b - a, c - a]`` in the plane."""
+    ux = bx - ax
+    uy = by - ay
+    vx = cx - ax
+    vy = cy - ay
+    det = ux * vy - uy * vx
+    perm = abs(ux * vy) + abs(uy * vx)
+    bound = _O2D_BOUND * perm
+    if det > bound:
+        return 1
+    if -det > bound:
+        return -1
+    eux = _diff_expansion(bx, ax)
+    euy = _diff_expansion(by, ay)
+    evx = _diff_expansion(cx, ax)
+    evy = _diff_expansion(cy, ay)
+    return _exp_sign(_exp_minor2(eux, euy, evx, evy))
+
+
+# --------------------------------------------------------------------------------------------
+# orient3d
+# --------------------------------------------------------------------------------------------
+@njit(cache=True)
+def orient3d_exact(ax, ay, az, bx, by, bz, cx, cy, cz, dx, dy, dz):
+    """Sign of ``det[b - a, c - a, d - a]`` by expansion arithmetic only (no filter)."""
+    ux = _diff_expansion(bx, ax)
+    uy = _diff_expansion(by, ay)
+    uz = _diff_expansion(bz, az)
+    vx = _diff_expansion(cx, ax)
+    vy = _diff_expansion(cy, ay)
+    vz = _diff_expansion(cz, az)
+    wx = _diff_expansion(dx, ax)
+    wy = _diff_expansion(dy, ay)
+    wz = _diff_expansion(dz, az)
+    m_yz = _exp_minor2(vy, vz, wy, wz)  # vy*wz - vz*wy
+    m_xz = _exp_minor2(vx, vz, wx, wz)  # vx*wz - vz*wx
+    m_xy = _exp_minor2(vx, vy, wx, wy)  # vx*wy - vy*wx
+    return _exp_sign(_exp_minor3(ux, uy, uz, m_yz, m_xz, m_xy))
+
+
+@njit(cache=True)
+def orient3d(ax, ay, az, bx, by, bz, cx, cy, cz, dx, dy, dz):
+    """Exact sign (+1, 0, -1) of ``det[b - a, c - a, d - a]``.
+
+    Positive for a positively oriented tetrahedron ``(a, b, c, d)``.
+    """
+    ux = bx - ax
+    uy = by - ay
+    uz = bz - az
+    vx = cx - ax
+    vy = cy - ay
+    vz = cz - az
+    wx = dx - ax
+    wy = dy - ay
+    wz = dz - az
+    p1 = vy * wz
+    p2 = vz * wy
+    p3 = vx * wz
+    p4 = vz * wx
+    p5 = vx * wy
+    p6 = vy * wx
+    det = ux * (p1 - p2) - uy * (p3 - p4) + uz * (p5 - p6)
+    perm = (
+        abs(ux) * (abs(p1) + abs(p2))
+        + abs(uy) * (abs(p3) + abs(p4))
+        + abs(uz) * (abs(p5) + abs(p6))
+    )
+    bound = _O3D_BOUND * perm
+    if det > bound:
+        return 1
+    if -det > bound:
+        return -1
+    if perm < _INT_LIMIT and (
+        _is_int(ax) and _is_int(ay) and _is_int(az) and _is_int(bx) and _is_int(by)
+        and _is_int(bz) and _is_int(cx) and _is_int(cy) and _is_int(cz) and _is_int(dx)
+        and _is_int(dy) and _is_int(dz)
+    ):
+        if det > 0.0:
+            return 1
+        if det < 0.0:
+            return -1
+        return 0
+    return orient3d_exact(ax, ay, az, bx, by, bz, cx, cy, cz, dx, dy, dz)
+
+
+# --------------------------------------------------------------------------------------------
+# power test (insphere on lifted weighted points)
+# --------------------------------------------------------------------------------------------
+@njit(cache=True)
+def power_test_exact(ax, ay, az, aw, bx, by, bz, bw, cx, cy, cz, cw, dx, dy, dz, dw,
+                     ex, ey, ez, ew):
+    """Unperturbed power test by expansion arithmetic only (no filter); see module docstring."""
+    xa = _diff_expansion(ax, ex)
+    ya = _diff_expansion(ay, ey)
+    za = _diff_expansion(az, ez)
+    xb = _diff_expansion(bx, ex)
+    yb = _diff_expansion(by, ey)
+    zb = _diff_expansion(bz, ez)
+    xc = _diff_expansion(cx, ex)
+    yc = _diff_expansion(cy, ey)
+    zc = _diff_expansion(cz, ez)
+    xd = _diff_expansion(dx, ex)
+    yd = _diff_expansion(dy, ey)
+    zd = _diff_expansion(dz, ez)
+    la = _exp_sum(
+        _exp_sum(_exp_sum(_exp_mul(xa, xa), _exp_mul(ya, ya)), _exp_mul(za, za)),
+        _exp_neg(_diff_expansion(aw, ew)),
+    )
+    lb = _exp_sum(
+        _exp_sum(_exp_sum(_exp_mul(xb, xb), _exp_mul(yb, yb)), _exp_mul(zb, zb)),
+        _exp_neg(_diff_expansion(bw, ew)),
+    )
+    lc = _exp_sum(
+        _exp_sum(_exp_sum(_exp_mul(xc, xc), _exp_mul(yc, yc)), _exp_mul(zc, zc)),
+        _exp_neg(_diff_expansion(cw, ew)),
+    )
+    ld = _exp_sum(
+        _exp_sum(_exp_sum(_exp_mul(xd, xd), _exp_mul(yd, yd)), _exp_mul(zd, zd)),
+        _exp_neg(_diff_expansion(dw, ew)),
+    )
+    ab = _exp_minor2(ya, za, yb, zb)
+    ac = _exp_minor2(ya, za, yc, zc)
+    ad = _exp_minor2(ya, za, yd, zd)
+    bc = _exp_minor2(yb, zb, yc, zc)
+    bd = _exp_minor2(yb, zb, yd, zd)
+    cd = _exp_minor2(yc, zc, yd, zd)
+    m_bcd = _exp_minor3(xb, xc, xd, cd, bd, bc)
+    m_acd = _exp_minor3(xa, xc, xd, cd, ad, ac)
+    m_abd = _exp_minor3(xa, xb, xd, bd, ad, ab)
+    m_abc = _exp_minor3(xa, xb, xc, bc, ac, ab)
+    # P = lb*M(acd) + ld*M(abc) - la*M(bcd) - lc*M(abd); the test is -sign(P).
+    pos = _exp_sum(_exp_mul(lb, m_acd), _exp_mul(ld, m_abc))
+    neg = _exp_sum(_exp_mul(la, m_bcd), _exp_mul(lc, m_abd))
+    return -_exp_sign(_exp_sum(pos, _exp_neg(neg)))
+
+
+@njit(cache=True)
+def power_test(ax, ay, az, aw, bx, by, bz, bw, cx, cy, cz, cw, dx, dy, dz, dw,
+               ex, ey, ez, ew):
+    """Exact unperturbed power test: +1 if ``e`` is in conflict with ``(a, b, c, d)``.
+
+    ``(a, b, c, d)`` must be positively oriented; ``*w`` are the weights.  Zero when ``e`` lies
+    on the orthosphere.  See the module docstring for the derivation of the filter bound.
+    """
+    xa = ax - ex
+    ya = ay - ey
+    za = az - ez
+    xb = bx - ex
+    yb = by - ey
+    zb = bz - ez
+    xc = cx - ex
+    yc = cy - ey
+    zc = cz - ez
+    xd = dx - ex
+    yd = dy - ey
+    zd = dz - ez
+    wa = aw - ew
+    wb = bw - ew
+    wc = cw - ew
+    wd = dw - ew
+    sa = xa * xa + ya * ya + za * za
+    sb = xb * xb + yb * yb + zb * zb
+    sc = xc * xc + yc * yc + zc * zc
+    sd = xd * xd + yd * yd + zd * zd
+    la = sa - wa
+    lb = sb - wb
+    lc = sc - wc
+    ld = sd - wd
+    pla = sa + abs(wa)
+    plb = sb + abs(wb)
+    plc = sc + abs(wc)
+    pld = sd + abs(wd)
+
+    t1 = ya * zb
+    t2 = za * yb
+    ab = t1 - t2
+    pab = abs(t1) + abs(t2)
+    t1 = ya * zc
+    t2 = za * yc
+    ac = t1 - t2
+    pac = abs(t1) + abs(t2)
+    t1 = ya * zd
+    t2 = za * yd
+    ad = t1 - t2
+    pad = abs(t1) + abs(t2)
+    t1 = yb * zc
+    t2 = zb * yc
+    bc = t1 - t2
+    pbc = abs(t1) + abs(t2)
+    t1 = yb * zd
+    t2 = zb * yd
+    bd = t1 - t2
+    pbd = abs(t1) + abs(t2)
+    t1 = yc * zd
+    t2 = zc * yd
+    cd = t1 - t2
+    pcd = abs(t1) + abs(t2)
+
+    m_bcd = xb * cd - xc * bd + xd * bc
+    p_bcd = abs(xb) * pcd + abs(xc) * pbd + abs(xd) * pbc
+    m_acd = xa * cd - xc * ad + xd * ac
+    p_acd = abs(xa) * pcd + abs(xc) * pad + abs(xd) * pac
+    m_abd = xa * bd - xb * ad + xd * ab
+    p_abd = abs(xa) * pbd + abs(xb) * pad + abs(xd) * pab
+    m_abc = xa * bc - xb * ac + xc * ab
+    p_abc = abs(xa) * pbc + abs(xb) * pac + abs(xc) * pab
+
+    det = (lb * m_acd + ld * m_abc) - (la * m_bcd + lc * m_abd)
+    perm = (plb * p_acd + pld * p_abc) + (pla * p_bcd + plc * p_abd)
+    bound = _POW_BOUND * perm
+    if det > bound:
+        return -1
+    if -det > bound:
+        return 1
+    if perm < _INT_LIMIT and (
+        _is_int(ax) and _is_int(ay) and _is_int(az) and _is_int(aw)
+        and _is_int(bx) and _is_int(by) and _is_int(bz) and _is_int(bw)
+        and _is_int(cx) and _is_int(cy) and _is_int(cz) and _is_int(cw)
+        and _is_int(dx) and _is_int(dy) and _is_int(dz) and _is_int(dw)
+        and _is_int(ex) and _is_int(ey) and _is_int(ez) and _is_int(ew)
+    ):
+        if det > 0.0:
+            return -1
+        if det < 0.0:
+            return 1
+        return 0
+    return power_test_exact(ax, ay, az, aw, bx, by, bz, bw, cx, cy, cz, cw, dx, dy, dz, dw,
+                            ex, ey, ez, ew)
+
+
+@njit(cache=True)
+def insphere(ax, ay, az, bx, by, bz, cx, cy, cz, dx, dy, dz, ex, ey, ez):
+    """Exact insphere test: +1 if ``e`` is strictly inside the sphere of positive ``(a,b,c,d)``."""
+    return power_test(ax, ay, az, 0.0, bx, by, bz, 0.0, cx, cy, cz, 0.0, dx, dy, dz, 0.0,
+                      ex, ey, ez, 0.0)
+
+
+@njit(cache=True)
+def _orient_of_four(x, y, z, skip):
+    """orient3d of the four points of ``(x, y, z)[0:5]`` other than ``skip``, in order."""
+    idx = np.empty(4, dtype=np.int64)
+    n = 0
+    for i in range(5):
+        if i != skip:
+            idx[n] = i
+            n += 1
+    a = idx[0]
+    b = idx[1]
+    c = idx[2]
+    d = idx[3]
+    return orient3d(x[a], y[a], z[a], x[b], y[b], z[b], x[c], y[c], z[c], x[d], y[d], z[d])
+
+
+@njit(cache=True)
+def power_test_sos(ax, ay, az, aw, ia, bx, by, bz, bw, ib, cx, cy, cz, cw, ic,
+                   dx, dy, dz, dw, id_, ex, ey, ez, ew, ie):
+    """Perturbed power test: like :func:`power_test` but never zero for non-flat ``(a,b,c,d)``.
+
+    ``ia .. ie`` are the (distinct) vertex indices that order the symbolic perturbation.
+    """
+    s = power_test(ax, ay, az, aw, bx, by, bz, bw, cx, cy, cz, cw, dx, dy, dz, dw,
+                   ex, ey, ez, ew)
+    if s != 0:
+        return s
+    x = np.array((ax, bx, cx, dx, ex))
+    y = np.array((ay, by, cy, dy, ey))
+    z = np.array((az, bz, cz, dz, ez))
+    ids = np.array((ia, ib, ic, id_, ie), dtype=np.int64)
+    order = np.argsort(-ids)
+    for r in range(5):
+        k = order[r]
+        o = _orient_of_four(x, y, z, k)
+        if o != 0:
+            # d(-P)/d(delta_k) = -(-1)^k O_k
+            return o if k % 2 == 1 else -o
+    return 0

@@ -1,0 +1,527 @@
+"""Incremental regular (weighted Delaunay) triangulation with exact predicates.
+
+The triangulation of a set of weighted points ``(p_i, w_i)`` is the projection of the lower
+convex hull of the lifted points ``(p_i, |p_i|^2 - w_i)``; with all weights zero it is the
+Delaunay triangulation.  Predicates are exact (:mod:`imgmesh._predicates`) and ties are broken by
+a symbolic perturbation of the lifted coordinates in vertex-index order, so the result is always
+a valid triangulation of the convex hull, also on lattices where every five corners of a voxel
+are cospherical.
+
+State is kept in plain arrays (see :mod:`imgmesh._delaunay`); the arrays exposed by
+:class:`Triangulation` are read-only views valid until the next mutation.
+
+Conventions
+-----------
+* :data:`INFINITE` (``-1``) is the id of the infinite vertex that closes the hull.
+* Finite tets are positively oriented (``orient3d > 0``).  An infinite tet is oriented as if the
+  infinite vertex were a finite point beyond its hull face.
+* ``tet_neighbors[t, i]`` is the tet across the face opposite ``tet_vertices[t, i]``.
+* Rows of dead tets (``tet_alive[t] == False``) are garbage, except that the vertex rows of the
+  tets deleted by the last :meth:`Triangulation.insert` stay readable until the next mutation:
+  a single insertion never reuses the ids it deletes.
+"""
+from __future__ import annotations
+
+import logging
+from typing import NamedTuple
+
+import numpy as np
+
+from . import _delaunay as _k
+
+from ._delaunay_sort import brio_order
+
+__all__ = ["INFINITE", "InsertResult", "Triangulation", "TriangulationError", "delaunay"]
+
+logger = logging.getLogger(__name__)
+
+INFINITE = -1
+
+_EMPTY = np.zeros(0, dtype=np.int32)
+
+
+class TriangulationError(ValueError):
+    """Raised by :meth:`Triangulation.check` when the triangulation is invalid."""
+
+
+class InsertResult(NamedTuple):
+    """Result of :meth:`Triangulation.insert`.
+
+    Attributes
+    ----------
+    vertex : int
+        Id of the new vertex, or of the existing vertex for a duplicate.
+    status : str
+        ``"inserted"``, ``"duplicate"`` or ``"hidden"``.
+    created : (K,) int32 array
+        Ids of the new tets (empty unless inserted).
+    deleted : (D,) int32 array
+        Ids of the tets of the cavity, now dead (empty unless inserted).  Disjoint from
+        ``created``; their ``tet_vertices`` rows stay readable until the next mutation.
+    """
+
+    vertex: int
+    status: str
+    created: np.ndarray
+    deleted: np.ndarray
+
+
+def _as_points(points, name="points") -> np.ndarray:
+    arr = np.asarray(points, dtype=np.float64)
+    if arr.ndim != 2 or arr.shape[1] != 3:
+        raise ValueError(f"{name} must have shape (N, 3), got {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} must be finite")
+    return np.ascontiguousarray(arr)
+
+
+def _as_weights(weights, n, name="weights") -> np.ndarray:
+    if weights is None:
+        return np.zeros(n, dtype=np.float64)
+    arr = np.asarray(weights, dtype=np.float64).reshape(-1)
+    if arr.shape[0] != n:
+        raise ValueError(f"{name} must have shape ({n},), got {np.shape(weights)}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} must be finite")
+    return np.ascontiguousarray(arr)
+
+
+def _pow2(n: int) -> int:
+    return 1 << max(4, int(n - 1).bit_length())
+
+
+class Triangulation:
+    """Incremental regular triangulation of weighted points in 3D.
+
+    Parameters
+    ----------
+    capacity : int
+        Initial number of tet slots (grown by doubling).
+
+    Notes
+    -----
+    Vertex ids are assigned in insertion order and never change (:meth:`move` and
+    :meth:`set_weight` keep the id).  Until four affinely independent points have been inserted
+    there are no tets; such points are stored with status ``4`` (pending).
+    """
+
+    def __init__(self, *, capacity: int = 1024):
+        capacity = int(capacity)
+        if capacity < 8:
+            raise ValueError(f"capacity must be >= 8, got {capacity}")
+        self._nv = 0
+        self._alloc_vertices(64)
+        self._alloc_tets(capacity)
+        self._meta = _k.new_meta()
+        self._alloc_work(1024)
+        self._pending: list[int] = []
+
+    # ---------------------------------------------------------------- storage management
+    def _alloc_vertices(self, cap: int) -> None:
+        old = getattr(self, "_pts", None)
+        pts = np.zeros((cap, 3))
+        wts = np.zeros(cap)
+        vstat = np.full(cap, _k.V_REMOVED, dtype=np.int8)
+        vtet = np.full(cap, -1, dtype=np.int32)
+        vmark = np.zeros(cap, dtype=np.int64)
+        if old is not None:
+            n = self._nv
+            pts[:n] = self._pts[:n]
+            wts[:n] = self._wts[:n]
+            vstat[:n] = self._vstat[:n]
+            vtet[:n] = self._vtet[:n]
+            vmark[:n] = self._vmark[:n]
+        self._pts, self._wts, self._vstat, self._vtet, self._vmark = pts, wts, vstat, vtet, vmark
+
+    def _reserve_vertices(self, n_more: int) -> None:
+        need = self._nv + n_more
+        if need > self._pts.shape[0]:
+            self._alloc_vertices(max(need, 2 * self._pts.shape[0]))
+
+    def _alloc_tets(self, cap: int) -> None:
+        old = getattr(self, "_tv", None)
+        tv = np.full((cap, 4), -2, dtype=np.int32)
+        tn = np.full((cap, 4), -1, dtype=np.int32)
+        alive = np.zeros(cap, dtype=np.bool_)
+        mark = np.zeros(cap, dtype=np.int64)
+        if old is not None:
+            n = old.shape[0]
+            tv[:n] = self._tv
+            tn[:n] = self._tn
+            alive[:n] = self._alive
+            mark[:n] = self._mark
+        self._tv, self._tn, self._alive, self._mark = tv, tn, alive, mark
+
+    def _reserve_tets(self, n_free: int) -> None:
+        free = int(_k.free_slots(self._tv, self._meta))
+        if free < n_free:
+            cap = self._tv.shape[0]
+            self._alloc_tets(max(2 * cap, cap + n_free - free))
+
+    def _alloc_work(self, w: int) -> None:
+        self._cav = np.zeros(w, dtype=np.int32)
+        self._bnd = np.zeros(2 * w + 8, dtype=np.int32)
+        self._newt = np.zeros(2 * w + 8, dtype=np.int32)
+        h = _pow2(8 * w + 32)
+        self._hkey = np.zeros(h, dtype=np.int64)
+        self._hval = np.zeros(h, dtype=np.int32)
+        self._hstamp = np.zeros(h, dtype=np.int64)
+
+    def _grow(self, code: int) -> None:
+        if code == _k.R_NEED_TETS:
+            self._reserve_tets(self._tv.shape[0])
+        else:
+            self._alloc_work(2 * self._cav.shape[0])
+
+    @property
+    def _state(self):
+        return (self._pts, self._wts, self._vstat, self._vtet, self._vmark, self._tv, self._tn,
+                self._alive, self._mark, self._meta, self._cav, self._bnd, self._newt,
+                self._hkey, self._hval, self._hstamp)
+
+    # ---------------------------------------------------------------- read-only state
+    @property
+    def n_vertices(self) -> int:
+        return self._nv
+
+    @property
+    def points(self) -> np.ndarray:
+        """(n_vertices, 3) float64 vertex coordinates (view)."""
+        return self._pts[: self._nv]
+
+    @property
+    def weights(self) -> np.ndarray:
+        """(n_vertices,) float64 vertex weights (view)."""
+        return self._wts[: self._nv]
+
+    @property
+    def capacity(self) -> int:
+        return self._tv.shape[0]
+
+    @property
+    def tet_vertices(self) -> np.ndarray:
+        """(capacity, 4) int32; ``INFINITE`` for the infinite vertex; valid where alive."""
+        return self._tv
+
+    @property
+    def tet_neighbors(self) -> np.ndarray:
+        """(capacity, 4) int32; neighbour across the face opposite local vertex ``i``."""
+        return self._tn
+
+    @property
+    def tet_alive(self) -> np.ndarray:
+        """(capacity,) bool."""
+        return self._alive
+
+    @property
+    def vertex_tet(self) -> np.ndarray:
+        """(n_vertices,) int32 one live tet incident to each vertex, -1 if not a vertex."""
+        return self._vtet[: self._nv]
+
+    @property
+    def vertex_status(self) -> np.ndarray:
+        """(n_vertices,) int8: 0 vertex, 1 hidden, 2 duplicate, 3 removed, 4 pending."""
+        return self._vstat[: self._nv]
+
+    @property
+    def n_tets(self) -> int:
+        """Number of live tets, infinite ones included."""
+        return int(self._meta[_k.M_NALIVE])
+
+    @property
+    def dimension_complete(self) -> bool:
+        """Whether the triangulation has tets (four affinely independent points were seen)."""
+        return self._meta[_k.M_NALIVE] > 0
+
+    # ---------------------------------------------------------------- construction
+    @classmethod
+    def from_points(cls, points, weights=None, *, seed: int = 0) -> Triangulation:
+        """Triangulate ``points`` in one batch (BRIO + Hilbert order).
+
+        Parameters
+        ----------
+        points : (N, 3) float array
+        weights : (N,) float array, optional
+        seed : int
+            Seed of the BRIO round assignment.
+
+        Returns
+        -------
+        Triangulation
+            Vertex ``i`` is ``points[i]``; duplicates get status 2, hidden points status 1.
+        """
+        pts = _as_points(points)
+        wts = _as_weights(weights, pts.shape[0])
+        tri = cls(capacity=max(64, int(6.9 * pts.shape[0]) + 64))
+        tri._insert_batch(pts, wts, seed=seed)
+        return tri
+
+    def insert_points(self, points, weights=None, *, seed: int = 0) -> np.ndarray:
+        """Insert a batch of points (BRIO + Hilbert order).
+
+        Returns
+        -------
+        (N,) int32 array
+            Vertex id of each point: its new id, the id of the existing vertex for a duplicate
+            (the duplicate's own slot then has status 2), or its new id flagged hidden.
+        """
+        pts = _as_points(points)
+        wts = _as_weights(weights, pts.shape[0])
+        return self._insert_batch(pts, wts, seed=seed)
+
+    def _insert_batch(self, pts: np.ndarray, wts: np.ndarray, *, seed: int) -> np.ndarray:
+        n = pts.shape[0]
+        self._reserve_vertices(n)
+        base = self._nv
+        self._pts[base: base + n] = pts
+        self._wts[base: base + n] = wts
+        self._vstat[base: base + n] = _k.V_PENDING
+        self._vtet[base: base + n] = -1
+        self._nv = base + n
+        order = brio_order(pts, seed=seed) + base
+        out = np.arange(base, base + n, dtype=np.int64)
+        if not self.dimension_complete:
+            cand = np.concatenate([np.asarray(self._pending, dtype=np.int64), order])
+            self._pending = []
+            sel = _k.find_simplex(self._pts, cand)
+            if sel[3] < 0:
+                self._pending = [int(v) for v in cand]
+                return out.astype(np.int32)
+            first = cand[sel]
+            _k.make_simplex(self._pts, self._vstat, self._vtet, self._tv, self._tn, self._alive,
+                            self._meta, *[int(v) for v in first])
+            if np.any(self._wts[first] != 0.0):
+                self._meta[_k.M_WEIGHTED] = 1
+            keep = np.ones(cand.shape[0], dtype=bool)
+            keep[sel] = False
+            order = cand[keep]
+            pos = np.full(self._nv, -1, dtype=np.int64)
+            pos[base:] = np.arange(n)
+        else:
+            pos = None
+        res = order.copy()
+        start = 0
+        while start < order.shape[0]:
+            self._reserve_tets(64)
+            start, code = _k.insert_many(*self._state, order, start, res)
+            if code < 0:
+                self._grow(code)
+        if pos is None:
+            out[order - base] = res
+        else:
+            sel_mask = pos[order] >= 0
+            out[pos[order[sel_mask]]] = res[sel_mask]
+        return out.astype(np.int32)
+
+    def insert(self, point, weight: float = 0.0, *, hint: int = -1) -> InsertResult:
+        """Insert one weighted point.
+
+        Parameters
+        ----------
+        point : (3,) float
+        weight : float
+        hint : int
+            A tet near the point (any live tet id); -1 uses the last created tet.
+
+        Returns
+        -------
+        InsertResult
+            Duplicates (a point equal to an existing vertex, whatever its weight) consume no id.
+        """
+        x, y, z = float(point[0]), float(point[1]), float(point[2])
+        weight = float(weight)
+        v = self._nv
+        if v >= self._pts.shape[0]:
+            self._reserve_vertices(1)
+        pts = self._pts
+        pts[v, 0] = x
+        pts[v, 1] = y
+        pts[v, 2] = z
+        self._wts[v] = weight
+        if not (np.isfinite(x) and np.isfinite(y) and np.isfinite(z) and np.isfinite(weight)):
+            raise ValueError(f"point and weight must be finite, got {point!r}, {weight!r}")
+        self._nv = v + 1
+        if self._meta[_k.M_NALIVE] == 0:
+            return self._insert_pending(v)
+        while True:
+            if self._tv.shape[0] - self._meta[_k.M_USED] + self._meta[_k.M_NFREE] < 256:
+                self._reserve_tets(256)
+            st, info = _k.insert_vertex(*self._state, v, hint)
+            if st >= 0:
+                break
+            self._grow(st)
+        if st == _k.R_INSERTED:
+            meta = self._meta
+            return InsertResult(v, "inserted", self._newt[: meta[_k.M_NNEW]].copy(),
+                                self._cav[: meta[_k.M_NCAV]].copy())
+        if st == _k.R_DUPLICATE:
+            self._nv = v
+            self._vstat[v] = _k.V_REMOVED
+            return InsertResult(int(info), "duplicate", _EMPTY, _EMPTY)
+        return InsertResult(v, "hidden", _EMPTY, _EMPTY)
+
+    def _insert_pending(self, v: int) -> InsertResult:
+        pts = self._pts
+        for u in self._pending:
+            if np.array_equal(pts[u], pts[v]):
+                self._nv = v
+                self._vstat[v] = _k.V_REMOVED
+                return InsertResult(int(u), "duplicate", _EMPTY, _EMPTY)
+        self._vstat[v] = _k.V_PENDING
+        self._vtet[v] = -1
+        self._pending.append(v)
+        cand = np.asarray(self._pending, dtype=np.int64)
+        sel = _k.find_simplex(pts, cand)
+        if sel[3] < 0:
+            return InsertResult(v, "inserted", _EMPTY, _EMPTY)
+        self._pending = []
+        first = cand[sel]
+        _k.make_simplex(pts, self._vstat, self._vtet, self._tv, self._tn, self._alive,
+                        self._meta, *[int(u) for u in first])
+        if np.any(self._wts[first] != 0.0):
+            self._meta[_k.M_WEIGHTED] = 1
+        keep = np.ones(cand.shape[0], dtype=bool)
+        keep[sel] = False
+        rest = cand[keep]
+        res = rest.copy()
+        start = 0
+        while start < rest.shape[0]:
+            self._reserve_tets(64)
+            start, code = _k.insert_many(*self._state, rest, start, res)
+            if code < 0:
+                self._grow(code)
+        alive = np.flatnonzero(self._alive[: self._meta[_k.M_USED]]).astype(np.int32)
+        status = "inserted" if self._vstat[v] == _k.V_IN else "hidden"
+        return InsertResult(v, status, alive, _EMPTY)
+
+    # ---------------------------------------------------------------- queries
+    def locate(self, point, *, hint: int = -1) -> int:
+        """Id of a live tet whose closure contains ``point`` (an infinite tet whose hull face
+        sees the point if it is outside the hull); -1 if there are no tets yet."""
+        return int(_k.locate(self._pts, self._tv, self._tn, self._alive, self._meta,
+                             float(point[0]), float(point[1]), float(point[2]), int(hint)))
+
+    def conflict_region(self, point, weight: float = 0.0, *, hint: int = -1) -> np.ndarray:
+        """Tets that inserting ``(point, weight)`` would delete, without inserting it.
+
+        Returns
+        -------
+        (D,) int32 array
+            Empty for a duplicate or hidden point (or before the first tet exists).
+        """
+        if self._meta[_k.M_NALIVE] == 0:
+            return _EMPTY
+        while True:
+            n = _k.conflict_region(self._pts, self._wts, self._vstat, self._tv, self._tn,
+                                   self._alive, self._mark, self._meta, self._cav, self._bnd,
+                                   float(point[0]), float(point[1]), float(point[2]),
+                                   float(weight), self._nv, int(hint))
+            if n >= 0:
+                return self._cav[:n].copy()
+            self._alloc_work(2 * self._cav.shape[0])
+
+    def finite_tet_ids(self) -> np.ndarray:
+        """(M,) int32 ids of the live finite tets."""
+        used = int(self._meta[_k.M_USED])
+        return np.flatnonzero(_k.finite_mask(self._tv, self._alive, used)).astype(np.int32)
+
+    def finite_tets(self) -> np.ndarray:
+        """(M, 4) int32 vertex ids of the live finite tets, positively oriented."""
+        return self._tv[self.finite_tet_ids()]
+
+    def is_infinite(self, tets) -> np.ndarray:
+        """(K,) bool: whether each tet has the infinite vertex."""
+        t = np.asarray(tets, dtype=np.int64)
+        return np.any(self._tv[t] < 0, axis=-1)
+
+    def incident_tets(self, vertex: int) -> np.ndarray:
+        """(K,) int32 live tets incident to ``vertex``, infinite ones included (empty if the
+        vertex is hidden, duplicate or removed)."""
+        v = self._check_vertex(vertex)
+        buf = np.empty(256, dtype=np.int32)
+        while True:
+            n = _k.incident_tets(self._tv, self._tn, self._mark, self._meta, self._vtet, v, buf)
+            if n >= 0:
+                return buf[:n].copy()
+            buf = np.empty(2 * buf.shape[0], dtype=np.int32)
+
+    def _finite_tet_array(self, tets) -> np.ndarray:
+        t = np.asarray(tets, dtype=np.int64).reshape(-1)
+        if t.size and (t.min() < 0 or t.max() >= self._tv.shape[0]):
+            raise ValueError("tets contains ids out of range")
+        verts = self._tv[t]
+        if np.any(verts < 0):
+            raise ValueError("tets must be finite tets (no infinite vertex)")
+        return verts
+
+    def circumcenters(self, tets) -> np.ndarray:
+        """(K, 3) float64 circumcentres of finite tets (weights ignored)."""
+        return self._centers(self._finite_tet_array(tets), weighted=False)
+
+    def power_centers(self, tets) -> np.ndarray:
+        """(K, 3) float64 power (orthogonal) centres of finite tets."""
+        return self._centers(self._finite_tet_array(tets), weighted=True)
+
+    def _centers(self, verts: np.ndarray, *, weighted: bool) -> np.ndarray:
+        p = self._pts[verts]
+        a = p[:, 0]
+        u = p[:, 1] - a
+        v = p[:, 2] - a
+        w = p[:, 3] - a
+        ru = np.einsum("ij,ij->i", u, u)
+        rv = np.einsum("ij,ij->i", v, v)
+        rw = np.einsum("ij,ij->i", w, w)
+        if weighted:
+            wt = self._wts[verts]
+            ru = ru - (wt[:, 1] - wt[:, 0])
+            rv = rv - (wt[:, 2] - wt[:, 0])
+            rw = rw - (wt[:, 3] - wt[:, 0])
+        vw = np.cross(v, w)
+        wu = np.cross(w, u)
+        uv = np.cross(u, v)
+        den = 2.0 * np.einsum("ij,ij->i", u, vw)
+        num = ru[:, None] * vw + rv[:, None] * wu + rw[:, None] * uv
+        return a + num / den[:, None]
+
+    def _check_vertex(self, vertex) -> int:
+        v = int(vertex)
+        if v < 0 or v >= self._nv:
+            raise ValueError(f"vertex {vertex} out of range [0, {self._nv})")
+        return v
+
+    # ---------------------------------------------------------------- validation
+    def check(self) -> None:
+        """Check topology, orientation, local regularity and vertex bookkeeping.
+
+        Raises
+        ------
+        TriangulationError
+            Describing the first violation found.
+        """
+        if self._meta[_k.M_NALIVE] == 0:
+            return
+        code, t, f = _k.check_kernel(self._pts, self._wts, self._vstat, self._vtet, self._tv,
+                                     self._tn, self._alive, self._meta, self._nv)
+        if code != 0:
+            what = {1: "dead or invalid neighbour", 2: "asymmetric adjacency",
+                    3: "shared face mismatch", 4: "non-positive finite tet",
+                    5: "hull not convex / infinite tet misoriented",
+                    6: "face not locally regular", 7: "vertex_tet inconsistent",
+                    8: "live tet count mismatch", 9: "repeated vertex in a tet"}[int(code)]
+            raise TriangulationError(f"invalid triangulation: {what} (tet/vertex {t}, face {f})")
+
+
+def delaunay(points, weights=None) -> np.ndarray:
+    """Delaunay (or regular, with ``weights``) tetrahedralization of ``points``.
+
+    Parameters
+    ----------
+    points : (N, 3) float array
+    weights : (N,) float array, optional
+
+    Returns
+    -------
+    (M, 4) int32 array
+        Positively oriented tets over all finite cells, indexing ``points``.
+    """
+    return Triangulation.from_points(points, weights).finite_tets()
