@@ -9,7 +9,7 @@ from scipy.spatial import Delaunay
 
 from imgmesh.delaunay import INFINITE, Triangulation, TriangulationError, delaunay
 
-from _exact_check import check_triangulation, orient, scaled_hull_volume6, to_exact
+from test_delaunay_checks import check_triangulation, orient, scaled_hull_volume6, to_exact
 
 
 def _tetset(t):
@@ -179,7 +179,7 @@ def test_weighted_random_and_hidden():
     assert np.any(st_ == 1), "expected some hidden points with such weights"
     # hidden points lie in a tet whose orthosphere they do not penetrate (exact)
     P, W = to_exact(tri.points, tri.weights)
-    from _exact_check import lifted_det
+    from test_delaunay_checks import lifted_det
     for v in np.flatnonzero(st_ == 1)[:50]:
         t = tri.locate(tri.points[v])
         tv = tri.tet_vertices[t]
