@@ -1,0 +1,464 @@
+"""Numba kernels of the refinement engine (:mod:`imgmesh.refine`).
+
+They read the triangulation's arrays (``tet_vertices``, ``tet_neighbors``, ``tet_alive``,
+``points``; the infinite vertex is ``-1``) and the engine's per-tet and per-facet records, and
+never call back into Python. Geometry here is floating point on purpose: it only decides *what*
+to refine and in which order; the triangulation's validity rests on its own exact predicates.
+
+Facet ``i`` of a tet is the face opposite its local vertex ``i``.
+"""
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+# Local vertex indices of the face opposite local vertex i. Kernels that need a face's
+# orientation compute it from the opposite vertex, so the order here carries no convention.
+FACE_VERTICES = np.array([[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]], dtype=np.int64)
+
+
+@njit(cache=True)
+def find_changed(tet_vertices, tet_alive, snap_vertices, snap_alive, n_tets):
+    """Ids of live tets whose vertices differ from the snapshot, and update the snapshot.
+
+    Returns
+    -------
+    (K,) int64 array of tet ids.
+    """
+    out = np.empty(n_tets, np.int64)
+    k = 0
+    for t in range(n_tets):
+        alive = tet_alive[t]
+        if not alive:
+            snap_alive[t] = False
+            continue
+        same = snap_alive[t]
+        if same:
+            for c in range(4):
+                if tet_vertices[t, c] != snap_vertices[t, c]:
+                    same = False
+                    break
+        if not same:
+            out[k] = t
+            k += 1
+            for c in range(4):
+                snap_vertices[t, c] = tet_vertices[t, c]
+            snap_alive[t] = True
+    return out[:k]
+
+
+@njit(cache=True)
+def tet_geometry(tet_vertices, points, ids, cc, r2, min_edge2):
+    """Circumcentre, squared circumradius and squared shortest edge of tets ``ids``.
+
+    Infinite tets get ``nan`` centres and infinite radii.
+    """
+    for k in range(ids.shape[0]):
+        t = ids[k]
+        v0 = tet_vertices[t, 0]
+        v1 = tet_vertices[t, 1]
+        v2 = tet_vertices[t, 2]
+        v3 = tet_vertices[t, 3]
+        if v0 < 0 or v1 < 0 or v2 < 0 or v3 < 0:
+            cc[t, 0] = np.nan
+            cc[t, 1] = np.nan
+            cc[t, 2] = np.nan
+            r2[t] = np.inf
+            min_edge2[t] = np.inf
+            continue
+        ax, ay, az = points[v0, 0], points[v0, 1], points[v0, 2]
+        bx, by, bz = points[v1, 0] - ax, points[v1, 1] - ay, points[v1, 2] - az
+        cx, cy, cz = points[v2, 0] - ax, points[v2, 1] - ay, points[v2, 2] - az
+        dx, dy, dz = points[v3, 0] - ax, points[v3, 1] - ay, points[v3, 2] - az
+        b2 = bx * bx + by * by + bz * bz
+        c2 = cx * cx + cy * cy + cz * cz
+        d2 = dx * dx + dy * dy + dz * dz
+        # Cramer's rule on [b; c; d] x = 0.5 [b2, c2, d2].
+        det = bx * (cy * dz - cz * dy) - by * (cx * dz - cz * dx) + bz * (cx * dy - cy * dx)
+        if det == 0.0:
+            cc[t, 0] = np.nan
+            cc[t, 1] = np.nan
+            cc[t, 2] = np.nan
+            r2[t] = np.inf
+        else:
+            inv = 0.5 / det
+            x = (b2 * (cy * dz - cz * dy) - by * (c2 * dz - cz * d2) + bz * (c2 * dy - cy * d2)) * inv
+            y = (bx * (c2 * dz - cz * d2) - b2 * (cx * dz - cz * dx) + bz * (cx * d2 - c2 * dx)) * inv
+            z = (bx * (cy * d2 - c2 * dy) - by * (cx * d2 - c2 * dx) + b2 * (cx * dy - cy * dx)) * inv
+            cc[t, 0] = ax + x
+            cc[t, 1] = ay + y
+            cc[t, 2] = az + z
+            r2[t] = x * x + y * y + z * z
+        m = b2
+        if c2 < m:
+            m = c2
+        if d2 < m:
+            m = d2
+        for p, q in ((v1, v2), (v1, v3), (v2, v3)):
+            ex = points[p, 0] - points[q, 0]
+            ey = points[p, 1] - points[q, 1]
+            ez = points[p, 2] - points[q, 2]
+            e2 = ex * ex + ey * ey + ez * ez
+            if e2 < m:
+                m = e2
+        min_edge2[t] = m
+
+
+@njit(cache=True)
+def _mirror_index(tet_neighbors, n, t):
+    for j in range(4):
+        if tet_neighbors[n, j] == t:
+            return j
+    return -1
+
+
+@njit(cache=True)
+def facet_segments(ids, changed_mark, tet_vertices, tet_neighbors, labels, cc, points,
+                   lo, hi, restricted):
+    """Dual Voronoi segments of the facets of tets ``ids`` whose two sides have different labels.
+
+    Every facet of a changed tet is visited once (pairs of changed tets by the smaller id).
+    Facets with equal labels on both sides are marked not restricted, on both sides. For a
+    restricted facet between a finite tet and an infinite one, the dual Voronoi ray leaves the
+    finite tet's circumcentre along the facet's outward normal and is clipped beyond the box
+    ``[lo, hi]`` (where every label is 0).
+
+    Returns
+    -------
+    rows : (R, 4) int64 array
+        ``t, i, n, j``: the facet as facet ``i`` of tet ``t`` and facet ``j`` of tet ``n``.
+    a, b : (R, 3) float64 arrays
+        Segment ends, ``a`` on the side of ``t`` and ``b`` on the side of ``n``.
+    """
+    cap = ids.shape[0] * 4
+    rows = np.empty((cap, 4), np.int64)
+    a = np.empty((cap, 3))
+    b = np.empty((cap, 3))
+    r = 0
+    diag = 0.0
+    for c in range(3):
+        diag += (hi[c] - lo[c]) ** 2
+    diag = np.sqrt(diag)
+    for k in range(ids.shape[0]):
+        t = ids[k]
+        for i in range(4):
+            n = tet_neighbors[t, i]
+            if changed_mark[n] and n < t:
+                continue
+            j = _mirror_index(tet_neighbors, n, t)
+            if labels[t] == labels[n]:
+                restricted[t, i] = False
+                restricted[n, j] = False
+                continue
+            t_inf = tet_vertices[t, 0] < 0 or tet_vertices[t, 1] < 0 or tet_vertices[t, 2] < 0 or tet_vertices[t, 3] < 0
+            n_inf = tet_vertices[n, 0] < 0 or tet_vertices[n, 1] < 0 or tet_vertices[n, 2] < 0 or tet_vertices[n, 3] < 0
+            if t_inf and n_inf:
+                restricted[t, i] = False
+                restricted[n, j] = False
+                continue
+            rows[r, 0] = t
+            rows[r, 1] = i
+            rows[r, 2] = n
+            rows[r, 3] = j
+            if not t_inf and not n_inf:
+                for c in range(3):
+                    a[r, c] = cc[t, c]
+                    b[r, c] = cc[n, c]
+            else:
+                # finite side f with local facet index fi; ray from cc[f] outwards.
+                if t_inf:
+                    f, fi = n, j
+                else:
+                    f, fi = t, i
+                p0 = points[tet_vertices[f, FACE_VERTICES[fi, 0]]]
+                p1 = points[tet_vertices[f, FACE_VERTICES[fi, 1]]]
+                p2 = points[tet_vertices[f, FACE_VERTICES[fi, 2]]]
+                q = points[tet_vertices[f, fi]]
+                ux, uy, uz = p1[0] - p0[0], p1[1] - p0[1], p1[2] - p0[2]
+                vx, vy, vz = p2[0] - p0[0], p2[1] - p0[1], p2[2] - p0[2]
+                nx = uy * vz - uz * vy
+                ny = uz * vx - ux * vz
+                nz = ux * vy - uy * vx
+                s = nx * (q[0] - p0[0]) + ny * (q[1] - p0[1]) + nz * (q[2] - p0[2])
+                if s > 0:
+                    nx, ny, nz = -nx, -ny, -nz
+                nl = np.sqrt(nx * nx + ny * ny + nz * nz)
+                far = 0.0
+                for c in range(3):
+                    e = max(abs(cc[f, c] - lo[c]), abs(cc[f, c] - hi[c]))
+                    far += e * e
+                length = np.sqrt(far) + diag + 1.0
+                start = cc[f]
+                end0 = start[0] + nx / nl * length
+                end1 = start[1] + ny / nl * length
+                end2 = start[2] + nz / nl * length
+                if t_inf:
+                    a[r, 0], a[r, 1], a[r, 2] = end0, end1, end2
+                    b[r, 0], b[r, 1], b[r, 2] = start[0], start[1], start[2]
+                else:
+                    a[r, 0], a[r, 1], a[r, 2] = start[0], start[1], start[2]
+                    b[r, 0], b[r, 1], b[r, 2] = end0, end1, end2
+            r += 1
+    return rows[:r], a[:r], b[:r]
+
+
+@njit(cache=True)
+def facet_shape(rows, tet_vertices, points, centers, vertex_kind, surface_kind):
+    """Shape figures of restricted facets.
+
+    Returns
+    -------
+    rf2 : (R,) squared radius of the surface Delaunay ball centred at ``centers``
+    dist : (R,) distance between the facet's circumcentre and ``centers``
+    sin_min : (R,) sine of the facet's smallest angle
+    off_surface : (R,) bool, a vertex of the facet is not a surface vertex
+    """
+    m = rows.shape[0]
+    rf2 = np.empty(m)
+    dist = np.empty(m)
+    sin_min = np.empty(m)
+    off = np.zeros(m, np.bool_)
+    for k in range(m):
+        t = rows[k, 0]
+        i = rows[k, 1]
+        if tet_vertices[t, 0] < 0 or tet_vertices[t, 1] < 0 or tet_vertices[t, 2] < 0 or tet_vertices[t, 3] < 0:
+            t = rows[k, 2]
+            i = rows[k, 3]
+        va = tet_vertices[t, FACE_VERTICES[i, 0]]
+        vb = tet_vertices[t, FACE_VERTICES[i, 1]]
+        vc = tet_vertices[t, FACE_VERTICES[i, 2]]
+        if vertex_kind[va] != surface_kind or vertex_kind[vb] != surface_kind or vertex_kind[vc] != surface_kind:
+            off[k] = True
+        pa = points[va]
+        pb = points[vb]
+        pc = points[vc]
+        d0 = centers[k, 0] - pa[0]
+        d1 = centers[k, 1] - pa[1]
+        d2 = centers[k, 2] - pa[2]
+        rf2[k] = d0 * d0 + d1 * d1 + d2 * d2
+        ux, uy, uz = pb[0] - pa[0], pb[1] - pa[1], pb[2] - pa[2]
+        vx, vy, vz = pc[0] - pa[0], pc[1] - pa[1], pc[2] - pa[2]
+        wx, wy, wz = pc[0] - pb[0], pc[1] - pb[1], pc[2] - pb[2]
+        nx = uy * vz - uz * vy
+        ny = uz * vx - ux * vz
+        nz = ux * vy - uy * vx
+        n2 = nx * nx + ny * ny + nz * nz
+        u2 = ux * ux + uy * uy + uz * uz
+        v2 = vx * vx + vy * vy + vz * vz
+        w2 = wx * wx + wy * wy + wz * wz
+        if n2 == 0.0:
+            dist[k] = np.inf
+            sin_min[k] = 0.0
+            continue
+        # circumcentre of the triangle: pa + (u2 (v x n) + v2 (n x u)) / (2 |n|^2)
+        vxn0 = vy * nz - vz * ny
+        vxn1 = vz * nx - vx * nz
+        vxn2 = vx * ny - vy * nx
+        nxu0 = ny * uz - nz * uy
+        nxu1 = nz * ux - nx * uz
+        nxu2 = nx * uy - ny * ux
+        inv = 0.5 / n2
+        ccx = pa[0] + (u2 * vxn0 + v2 * nxu0) * inv
+        ccy = pa[1] + (u2 * vxn1 + v2 * nxu1) * inv
+        ccz = pa[2] + (u2 * vxn2 + v2 * nxu2) * inv
+        e0 = centers[k, 0] - ccx
+        e1 = centers[k, 1] - ccy
+        e2 = centers[k, 2] - ccz
+        dist[k] = np.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
+        # smallest angle is opposite the shortest edge: sin = |n| / (product of the two other edges)
+        area2 = np.sqrt(n2)
+        if u2 <= v2 and u2 <= w2:
+            s = area2 / np.sqrt(v2 * w2)
+        elif v2 <= u2 and v2 <= w2:
+            s = area2 / np.sqrt(u2 * w2)
+        else:
+            s = area2 / np.sqrt(u2 * v2)
+        sin_min[k] = s
+    return rf2, dist, sin_min, off
+
+
+@njit(cache=True)
+def select_independent(cand_points, cand_tet, cand_facet, order, use_encroachment,
+                       tet_vertices, tet_neighbors, cc, r2, restricted, f_center, f_r2,
+                       f_refinable, visit, claim, stack, round_stamp, visit_stamp0):
+    """Choose candidates whose conflict regions are pairwise disjoint, worst first.
+
+    The conflict region of a point is found by a breadth-first walk from ``cand_tet`` over
+    finite tets whose circumball contains it. With ``use_encroachment`` (cell candidates,
+    Rule 2), a candidate inside the surface Delaunay ball of a restricted facet met on the way
+    is replaced by that facet's ball centre, or dropped when the facet is too small to refine.
+
+    Returns
+    -------
+    accepted : (K,) bool
+    out_points : (K, 3) float64, the point to insert for each accepted candidate
+    out_facet : (K, 2) int64, ``(t, i)`` of the facet whose centre replaced it, or -1
+    visit_stamp : int, the last visit stamp used (the caller keeps it increasing)
+    """
+    k_total = cand_points.shape[0]
+    accepted = np.zeros(k_total, np.bool_)
+    out_points = np.empty((k_total, 3))
+    out_facet = np.full((k_total, 2), -1, np.int64)
+    vs = visit_stamp0
+    for oi in range(order.shape[0]):
+        k = order[oi]
+        px = cand_points[k, 0]
+        py = cand_points[k, 1]
+        pz = cand_points[k, 2]
+        start = cand_tet[k]
+        replaced = False
+        ok = True
+        for attempt in range(2):
+            vs += 1
+            top = 0
+            stack[0] = start
+            visit[start] = vs
+            top = 1
+            head = 0
+            enc_t = -1
+            enc_i = -1
+            enc_r2 = -1.0
+            clash = False
+            while head < top:
+                t = stack[head]
+                head += 1
+                if claim[t] == round_stamp:
+                    clash = True
+                if use_encroachment and not replaced:
+                    for i in range(4):
+                        if restricted[t, i]:
+                            e0 = px - f_center[t, i, 0]
+                            e1 = py - f_center[t, i, 1]
+                            e2 = pz - f_center[t, i, 2]
+                            if e0 * e0 + e1 * e1 + e2 * e2 < f_r2[t, i] and f_r2[t, i] > enc_r2:
+                                enc_r2 = f_r2[t, i]
+                                enc_t = t
+                                enc_i = i
+                for i in range(4):
+                    n = tet_neighbors[t, i]
+                    if n < 0 or visit[n] == vs:
+                        continue
+                    if tet_vertices[n, 0] < 0 or tet_vertices[n, 1] < 0 or tet_vertices[n, 2] < 0 or tet_vertices[n, 3] < 0:
+                        continue
+                    e0 = px - cc[n, 0]
+                    e1 = py - cc[n, 1]
+                    e2 = pz - cc[n, 2]
+                    if e0 * e0 + e1 * e1 + e2 * e2 < r2[n]:
+                        visit[n] = vs
+                        if top < stack.shape[0]:
+                            stack[top] = n
+                            top += 1
+            if enc_t >= 0 and not replaced:
+                if not f_refinable[enc_t, enc_i]:
+                    ok = False
+                    break
+                replaced = True
+                px = f_center[enc_t, enc_i, 0]
+                py = f_center[enc_t, enc_i, 1]
+                pz = f_center[enc_t, enc_i, 2]
+                out_facet[k, 0] = enc_t
+                out_facet[k, 1] = enc_i
+                start = enc_t
+                continue
+            if clash:
+                ok = False
+            break
+        if not ok:
+            continue
+        # claim the conflict region (the visit list of the last walk)
+        for h in range(top):
+            claim[stack[h]] = round_stamp
+        accepted[k] = True
+        out_points[k, 0] = px
+        out_points[k, 1] = py
+        out_points[k, 2] = pz
+    return accepted, out_points, out_facet, vs
+
+
+@njit(cache=True)
+def fan_problems(faces, patch, n_vertices):
+    """Flag (vertex, patch) places whose faces around the vertex are not one edge-connected fan.
+
+    Parameters
+    ----------
+    faces : (F, 3) int64 vertex ids
+    patch : (F,) int64 patch index of each face
+    n_vertices : int
+
+    Returns
+    -------
+    (F,) int64: a group id per problem place for the faces of that place, else -1
+    (a face in several problem places carries the last one).
+    """
+    f = faces.shape[0]
+    group = np.full(f, -1, np.int64)
+    deg = np.zeros(n_vertices + 1, np.int64)
+    for k in range(f):
+        for c in range(3):
+            deg[faces[k, c] + 1] += 1
+    for v in range(n_vertices):
+        deg[v + 1] += deg[v]
+    fill = deg[:-1].copy()
+    inc = np.empty(3 * f, np.int64)
+    for k in range(f):
+        for c in range(3):
+            v = faces[k, c]
+            inc[fill[v]] = k
+            fill[v] += 1
+    n_groups = 0
+    parent = np.empty(64, np.int64)
+    for v in range(n_vertices):
+        s, e = deg[v], deg[v + 1]
+        m = e - s
+        if m < 2:
+            continue
+        local = inc[s:e].copy()
+        # sort the incident faces by patch (insertion sort: m is small)
+        for a in range(1, m):
+            x = local[a]
+            b = a - 1
+            while b >= 0 and patch[local[b]] > patch[x]:
+                local[b + 1] = local[b]
+                b -= 1
+            local[b + 1] = x
+        if parent.shape[0] < m:
+            parent = np.empty(2 * m, np.int64)
+        a = 0
+        while a < m:
+            b = a
+            while b < m and patch[local[b]] == patch[local[a]]:
+                b += 1
+            # faces local[a:b] share vertex v and patch; union those sharing another vertex
+            for x in range(a, b):
+                parent[x] = x
+            for x in range(a, b):
+                fx = local[x]
+                for y in range(x + 1, b):
+                    fy = local[y]
+                    shared = 0
+                    for c in range(3):
+                        u = faces[fx, c]
+                        if u == v:
+                            continue
+                        for d in range(3):
+                            if faces[fy, d] == u:
+                                shared += 1
+                    if shared > 0:
+                        rx = x
+                        while parent[rx] != rx:
+                            rx = parent[rx]
+                        ry = y
+                        while parent[ry] != ry:
+                            ry = parent[ry]
+                        if rx != ry:
+                            parent[ry] = rx
+            roots = 0
+            for x in range(a, b):
+                if parent[x] == x:
+                    roots += 1
+            if roots > 1:
+                for x in range(a, b):
+                    group[local[x]] = n_groups
+                n_groups += 1
+            a = b
+    return group

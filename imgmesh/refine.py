@@ -1,0 +1,578 @@
+"""Restricted Delaunay refinement of a labelled partition (Boissonnat et al., seeds/003 §3-4.4).
+
+The engine keeps a regular triangulation (:class:`imgmesh.delaunay.Triangulation`) of an
+enlarged bounding box and labels each tet with the oracle's label at its circumcentre
+(Del|P(E)). A facet whose two tets carry different labels is *restricted*: it is an interface
+face, and its surface Delaunay ball is centred where its dual Voronoi edge crosses the interface
+(``oracle.intersect``). Refinement inserts
+
+- Rule 1: the surface-ball centres of bad restricted facets (too large, too far from the
+  interface, a small angle, or a vertex that is not on an interface);
+- Rule 2, once no facet is bad: circumcentres of bad tets of non-background labels (radius-edge
+  ratio, size), unless the circumcentre falls inside the surface ball of a restricted facet, in
+  which case that facet's centre is inserted instead;
+- then, with ``facet_topology="manifold"``, surface-ball centres of the largest facets around
+  non-manifold patch edges and vertices whose link in a patch is not a single fan.
+
+Work proceeds in *rounds*. Each round re-evaluates only the tets that changed, collects all bad
+elements of the current rule, orders them worst first and keeps those whose conflict regions are
+pairwise disjoint (the others wait for the next round), then inserts them in one batch. This is
+the sequential algorithm's order up to the independence of far-apart insertions, keeps every
+step vectorised, and is deterministic.
+"""
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from . import _refine as K
+from .criteria import Criteria
+from .delaunay import Triangulation
+from .mesh import CORNER, INTERIOR, JUNCTION, SURFACE, Mesh
+
+logger = logging.getLogger(__name__)
+
+# Kinds of triangulation vertices while refining.
+KIND_FAR = 0  # corners of the enlarged bounding box; never part of the mesh
+KIND_SURFACE = 2  # seeds and surface Delaunay ball centres: on an interface
+KIND_INTERIOR = 3  # tet circumcentres
+
+__all__ = ["RefinementStats", "refine"]
+
+
+@dataclass
+class RefinementStats:
+    """Counts and timings of one refinement run."""
+
+    rounds: int = 0
+    seeds: int = 0
+    facet_insertions: int = 0
+    cell_insertions: int = 0
+    manifold_insertions: int = 0
+    duplicates: int = 0
+    complete: bool = True
+    stop_reason: str = ""
+    seconds: dict = field(default_factory=dict)
+
+
+class _Refiner:
+    def __init__(self, oracle, criteria: Criteria, *, relative_error: float, facet_topology: str,
+                 progress, time_limit, max_vertices):
+        self.oracle = oracle
+        self.criteria = criteria
+        self.relative_error = float(relative_error)
+        self.facet_topology = facet_topology
+        self.progress = progress
+        self.time_limit = time_limit
+        self.max_vertices = max_vertices
+        self.stats = RefinementStats()
+        lo, hi = oracle.bbox
+        self.lo = np.asarray(lo, dtype=np.float64).copy()
+        self.hi = np.asarray(hi, dtype=np.float64).copy()
+        self.diag = float(np.linalg.norm(self.hi - self.lo))
+        self.sin_bound = math.sin(math.radians(criteria.facet_angle))
+        self._timers: dict[str, float] = {}
+        self.tri = Triangulation(capacity=4096)
+        self.cap = 0
+        self.kind = np.zeros(0, np.int8)
+        self._visit_stamp = 0
+        self._round_stamp = 0
+
+    # ------------------------------------------------------------------ storage
+    def _ensure_capacity(self) -> None:
+        cap = self.tri.tet_vertices.shape[0]
+        if cap == self.cap:
+            return
+        old = self.cap
+
+        def grow(arr, fill):
+            new = np.full((cap,) + arr.shape[1:], fill, dtype=arr.dtype)
+            new[:old] = arr[:old]
+            return new
+
+        if old == 0:
+            self.snap_vertices = np.full((cap, 4), -2, np.int32)
+            self.snap_alive = np.zeros(cap, np.bool_)
+            self.label = np.zeros(cap, np.int32)
+            self.cc = np.full((cap, 3), np.nan)
+            self.r2 = np.full(cap, np.inf)
+            self.min_edge2 = np.full(cap, np.inf)
+            self.c_bad = np.zeros(cap)
+            self.c_stuck = np.zeros(cap, np.bool_)
+            self.restricted = np.zeros((cap, 4), np.bool_)
+            self.f_center = np.full((cap, 4, 3), np.nan)
+            self.f_r2 = np.zeros((cap, 4))
+            self.f_bad = np.zeros((cap, 4))
+            self.f_refinable = np.zeros((cap, 4), np.bool_)
+            self.f_stuck = np.zeros((cap, 4), np.bool_)
+            self.changed_mark = np.zeros(cap, np.bool_)
+            self.visit = np.zeros(cap, np.int64)
+            self.claim = np.zeros(cap, np.int64)
+            self.stack = np.zeros(cap, np.int64)
+        else:
+            self.snap_vertices = grow(self.snap_vertices, -2)
+            self.snap_alive = grow(self.snap_alive, False)
+            self.label = grow(self.label, 0)
+            self.cc = grow(self.cc, np.nan)
+            self.r2 = grow(self.r2, np.inf)
+            self.min_edge2 = grow(self.min_edge2, np.inf)
+            self.c_bad = grow(self.c_bad, 0.0)
+            self.c_stuck = grow(self.c_stuck, False)
+            self.restricted = grow(self.restricted, False)
+            self.f_center = grow(self.f_center, np.nan)
+            self.f_r2 = grow(self.f_r2, 0.0)
+            self.f_bad = grow(self.f_bad, 0.0)
+            self.f_refinable = grow(self.f_refinable, False)
+            self.f_stuck = grow(self.f_stuck, False)
+            self.changed_mark = grow(self.changed_mark, False)
+            self.visit = grow(self.visit, 0)
+            self.claim = grow(self.claim, 0)
+            self.stack = np.zeros(cap, np.int64)
+        self.cap = cap
+
+    def _insert(self, points: np.ndarray, kind: int | np.ndarray) -> np.ndarray:
+        """Insert points, record their kinds; returns the vertex ids and the duplicate mask."""
+        if len(points) == 0:
+            return np.zeros(0, np.int64), np.zeros(0, np.bool_)
+        n_before = self.tri.n_vertices
+        ids = np.asarray(self.tri.insert_points(np.ascontiguousarray(points, dtype=np.float64)), np.int64)
+        n_after = self.tri.n_vertices
+        if n_after > len(self.kind):
+            grown = np.full(max(n_after, 2 * len(self.kind)), KIND_INTERIOR, np.int8)
+            grown[: len(self.kind)] = self.kind
+            self.kind = grown
+        status = np.asarray(self.tri.vertex_status)[ids]
+        duplicate = (status == 2) | (ids < n_before)
+        fresh = ~duplicate
+        kinds = np.broadcast_to(np.asarray(kind, np.int8), ids.shape)
+        self.kind[ids[fresh]] = kinds[fresh]
+        self.stats.duplicates += int(duplicate.sum())
+        return ids, duplicate
+
+    # --------------------------------------------------------------- evaluation
+    def _tick(self, name: str, t0: float) -> None:
+        self._timers[name] = self._timers.get(name, 0.0) + time.perf_counter() - t0
+
+    def _update(self) -> None:
+        """Re-evaluate tets and facets that changed since the last call."""
+        t0 = time.perf_counter()
+        self._ensure_capacity()
+        tri = self.tri
+        tv, tn, alive = tri.tet_vertices, tri.tet_neighbors, tri.tet_alive
+        changed = K.find_changed(tv, alive, self.snap_vertices, self.snap_alive, tv.shape[0])
+        if len(changed) == 0:
+            return
+        points = tri.points
+        K.tet_geometry(tv, points, changed, self.cc, self.r2, self.min_edge2)
+        finite = np.isfinite(self.cc[changed, 0])
+        fin_ids = changed[finite]
+        self.label[changed[~finite]] = 0
+        self._tick("geometry", t0)
+        t0 = time.perf_counter()
+        if len(fin_ids):
+            self.label[fin_ids] = np.asarray(self.oracle.labels(self.cc[fin_ids]), np.int32)
+        self._tick("labels", t0)
+
+        # cells
+        t0 = time.perf_counter()
+        self.c_stuck[changed] = False
+        self.c_bad[changed] = 0.0
+        cells = fin_ids[self.label[fin_ids] != 0]
+        if len(cells):
+            r = np.sqrt(self.r2[cells])
+            ratio = r / np.sqrt(self.min_edge2[cells])
+            size = self.criteria.cell_size.evaluate(self.cc[cells], self.label[cells])
+            has_far = (self.kind[tv[cells]] == KIND_FAR).any(axis=1)
+            badness = np.maximum(r / size, ratio / self.criteria.cell_radius_edge_ratio)
+            badness = np.where(has_far, 1e6 + r, badness)
+            bad = ((badness > 1.0) | has_far) & (r >= self.criteria.min_size)
+            self.c_bad[cells] = np.where(bad, badness, 0.0)
+        self._tick("cells", t0)
+
+        # facets
+        t0 = time.perf_counter()
+        self.changed_mark[changed] = True
+        rows, a, b = K.facet_segments(changed, self.changed_mark, tv, tn, self.label, self.cc,
+                                      points, self.lo, self.hi, self.restricted)
+        self.changed_mark[changed] = False
+        self._tick("facet_segments", t0)
+        finite_ends = np.isfinite(a).all(axis=1) & np.isfinite(b).all(axis=1)
+        if not finite_ends.all():
+            # a tet too flat for a floating-point circumcentre: its facets wait for refinement
+            # around it rather than being judged on a meaningless dual edge
+            gone = rows[~finite_ends]
+            self.restricted[gone[:, 0], gone[:, 1]] = False
+            self.restricted[gone[:, 2], gone[:, 3]] = False
+            rows, a, b = rows[finite_ends], a[finite_ends], b[finite_ends]
+        if len(rows) == 0:
+            return
+        t0 = time.perf_counter()
+        centers, _, _ = self.oracle.intersect(a, b, relative_error=self.relative_error)
+        centers = np.asarray(centers, dtype=np.float64)
+        self._tick("intersect", t0)
+        t0 = time.perf_counter()
+        ok = np.isfinite(centers).all(axis=1)
+        t_side, i_side, n_side, j_side = rows[:, 0], rows[:, 1], rows[:, 2], rows[:, 3]
+        rf2, dist, sin_min, off = K.facet_shape(rows, tv, points, np.where(ok[:, None], centers, 0.0),
+                                                self.kind, KIND_SURFACE)
+        la = self.label[t_side]
+        lb = self.label[n_side]
+        rf = np.sqrt(rf2)
+        fsize = np.minimum(self._side_sizing(self.criteria.facet_size, centers, la),
+                           self._side_sizing(self.criteria.facet_size, centers, lb))
+        fdist = np.minimum(self._side_sizing(self.criteria.facet_distance, centers, la),
+                           self._side_sizing(self.criteria.facet_distance, centers, lb))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            badness = np.maximum(rf / fsize, dist / fdist)
+            if self.sin_bound > 0:
+                badness = np.maximum(badness, self.sin_bound / np.maximum(sin_min, 1e-300))
+        badness = np.where(off, 1e6 + rf, badness)
+        refinable = rf >= self.criteria.min_size
+        bad = (badness > 1.0) & refinable & ok
+        fbad = np.where(bad, badness, 0.0)
+        for tt, ii in ((t_side, i_side), (n_side, j_side)):
+            self.restricted[tt, ii] = ok
+            self.f_center[tt, ii] = centers
+            self.f_r2[tt, ii] = rf2
+            self.f_bad[tt, ii] = fbad
+            self.f_refinable[tt, ii] = refinable & ok
+            self.f_stuck[tt, ii] = False
+        self._tick("facets", t0)
+
+    @staticmethod
+    def _side_sizing(sizing, points, labels) -> np.ndarray:
+        vals = sizing.evaluate(points, labels)
+        return np.where(labels == 0, np.inf, vals)
+
+    # ---------------------------------------------------------------- selection
+    def _facet_candidates(self):
+        """Bad restricted facets, once each: ``(t, i)`` with ``t`` the smaller tet id."""
+        cap = self.cap
+        alive = self.tri.tet_alive[:cap]
+        nbr = self.tri.tet_neighbors[:cap]
+        mask = (self.f_bad[:cap] > 0) & ~self.f_stuck[:cap] & alive[:, None]
+        mask &= np.arange(cap)[:, None] < nbr
+        t, i = np.nonzero(mask)
+        return t.astype(np.int64), i.astype(np.int64)
+
+    def _select(self, points, start, badness, *, encroachment: bool):
+        order = np.lexsort((np.arange(len(badness)), -badness)).astype(np.int64)
+        self._round_stamp += 1
+        accepted, out_points, out_facet, vs = K.select_independent(
+            np.ascontiguousarray(points, dtype=np.float64), np.ascontiguousarray(start, np.int64),
+            np.zeros((len(points), 2), np.int64), order, encroachment,
+            self.tri.tet_vertices, self.tri.tet_neighbors, self.cc, self.r2, self.restricted,
+            self.f_center, self.f_r2, self.f_refinable, self.visit, self.claim, self.stack,
+            self._round_stamp, self._visit_stamp)
+        self._visit_stamp = int(vs)
+        return accepted, out_points, out_facet
+
+    def _finite_side(self, t, i):
+        """For facets ``(t, i)``: the finite tet of the two, for starting conflict walks."""
+        n = self.tri.tet_neighbors[t, i].astype(np.int64)
+        t_inf = (self.tri.tet_vertices[t] < 0).any(axis=1)
+        return np.where(t_inf, n, t)
+
+    def _refine_facets(self, t, i) -> int:
+        points = self.f_center[t, i]
+        start = self._finite_side(t, i)
+        accepted, out_points, _ = self._select(points, start, self.f_bad[t, i], encroachment=False)
+        pts = out_points[accepted]
+        _, dup = self._insert(pts, KIND_SURFACE)
+        if dup.any():
+            self.f_stuck[t[accepted][dup], i[accepted][dup]] = True
+        return int((~dup).sum())
+
+    def _refine_cells(self, cells) -> int:
+        points = self.cc[cells]
+        accepted, out_points, out_facet = self._select(points, cells, self.c_bad[cells], encroachment=True)
+        if not accepted.any():
+            # every candidate encroaches a facet too small to refine: give up on them
+            self.c_stuck[cells] = True
+            return 0
+        sel = np.flatnonzero(accepted)
+        kinds = np.where(out_facet[sel, 0] >= 0, KIND_SURFACE, KIND_INTERIOR).astype(np.int8)
+        _, dup = self._insert(out_points[sel], kinds)
+        if dup.any():
+            self.c_stuck[cells[sel[dup]]] = True
+        # candidates dropped because they encroach an unrefinable facet will not be retried
+        dropped = ~accepted & self._dropped_mask(cells)
+        self.c_stuck[cells[dropped]] = True
+        return int((~dup).sum())
+
+    def _dropped_mask(self, cells):
+        # a candidate is "dropped" (never insertable) when its circumcentre lies in the surface
+        # ball of an unrefinable facet of its own tet; rejected-for-clash candidates are retried
+        t = cells
+        centers = self.f_center[t]
+        d2 = ((centers - self.cc[t][:, None, :]) ** 2).sum(axis=2)
+        inside = self.restricted[t] & (d2 < self.f_r2[t]) & ~self.f_refinable[t]
+        return inside.any(axis=1)
+
+    # ----------------------------------------------------------------- topology
+    def _restricted_faces(self):
+        """Current interface faces: (F, 3) vertex ids, (F, 2) sorted label pairs, (F,) t, (F,) i."""
+        cap = self.cap
+        alive = self.tri.tet_alive[:cap]
+        nbr = self.tri.tet_neighbors[:cap]
+        mask = self.restricted[:cap] & alive[:, None] & (np.arange(cap)[:, None] < nbr)
+        t, i = np.nonzero(mask)
+        t = t.astype(np.int64)
+        i = i.astype(np.int64)
+        fin = self._finite_side(t, i)
+        fi = np.where(fin == t, i, 0)
+        swap = fin != t
+        if swap.any():
+            n = nbr[t[swap], i[swap]]
+            fi[swap] = [int(np.flatnonzero(nbr[nn] == tt)[0]) for nn, tt in zip(n, t[swap])]
+        tv = self.tri.tet_vertices
+        faces = tv[fin[:, None], K.FACE_VERTICES[fi]]
+        la = self.label[t]
+        lb = self.label[nbr[t, i]]
+        pairs = np.sort(np.stack([la, lb], axis=1), axis=1)
+        return faces, pairs, t, i, fin, fi
+
+    def _manifold_candidates(self):
+        faces, pairs, t, i, _, _ = self._restricted_faces()
+        if len(faces) == 0:
+            return np.zeros(0, np.int64), np.zeros(0, np.int64), 0
+        bad_faces = _non_manifold_faces(faces, pairs)
+        refinable = self.f_refinable[t, i] & ~self.f_stuck[t, i]
+        n_problems = int(bad_faces.max() + 1) if len(bad_faces) and bad_faces.max() >= 0 else 0
+        # bad_faces[k] = problem group id or -1; keep the largest refinable face per group
+        sel = (bad_faces >= 0) & refinable
+        if not sel.any():
+            return np.zeros(0, np.int64), np.zeros(0, np.int64), n_problems
+        groups = bad_faces[sel]
+        r2 = self.f_r2[t[sel], i[sel]]
+        order = np.lexsort((-r2, groups))
+        first = np.r_[True, groups[order][1:] != groups[order][:-1]]
+        pick = np.flatnonzero(sel)[order[first]]
+        return t[pick], i[pick], n_problems
+
+    # --------------------------------------------------------------------- main
+    def _report(self, stage, **extra):
+        if self.progress is not None:
+            info = {"stage": stage, "round": self.stats.rounds, "vertices": int(self.tri.n_vertices)}
+            info.update(extra)
+            self.progress(info)
+
+    def run(self) -> Mesh:
+        start_time = time.perf_counter()
+        crit = self.criteria
+        margin = 0.25 * self.diag + 4 * crit.min_size
+        lo, hi = self.lo - margin, self.hi + margin
+        corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+        self._insert(corners, KIND_FAR)
+        t0 = time.perf_counter()
+        seeds, _ = self.oracle.seed_points()
+        seeds = np.asarray(seeds, dtype=np.float64).reshape(-1, 3)
+        self._tick("seeds", t0)
+        if len(seeds) == 0:
+            from .api import MeshingError
+
+            raise MeshingError("the oracle returned no seed points: it has no interface to mesh")
+        t0 = time.perf_counter()
+        self._insert(seeds, KIND_SURFACE)
+        self._tick("insert", t0)
+        self.stats.seeds = len(seeds)
+        logger.info("seeded %d interface points", len(seeds))
+        self._report("seeds", seeds=len(seeds))
+
+        stage = "facets"
+        while True:
+            if self.time_limit is not None and time.perf_counter() - start_time > self.time_limit:
+                self.stats.complete = False
+                self.stats.stop_reason = f"time limit of {self.time_limit} s reached"
+                logger.warning("refinement stopped: %s", self.stats.stop_reason)
+                break
+            if self.max_vertices is not None and self.tri.n_vertices >= self.max_vertices:
+                self.stats.complete = False
+                self.stats.stop_reason = f"max_vertices={self.max_vertices} reached"
+                logger.warning("refinement stopped: %s", self.stats.stop_reason)
+                break
+            self._update()
+            self.stats.rounds += 1
+            t0 = time.perf_counter()
+            ft, fi = self._facet_candidates()
+            if len(ft):
+                stage = "facets"
+                n = self._refine_facets(ft, fi)
+                self.stats.facet_insertions += n
+                self._tick("refine_facets", t0)
+                self._report(stage, bad_facets=len(ft), inserted=n)
+                if n == 0:
+                    self.f_stuck[ft, fi] = True
+                continue
+            cap = self.cap
+            cells = np.flatnonzero((self.c_bad[:cap] > 0) & ~self.c_stuck[:cap] & self.tri.tet_alive[:cap])
+            if len(cells):
+                stage = "cells"
+                n = self._refine_cells(cells.astype(np.int64))
+                self.stats.cell_insertions += n
+                self._tick("refine_cells", t0)
+                self._report(stage, bad_facets=0, bad_cells=len(cells), inserted=n)
+                continue
+            if self.facet_topology == "manifold":
+                mt, mi, n_problems = self._manifold_candidates()
+                self._tick("manifold_check", t0)
+                if len(mt):
+                    stage = "manifold"
+                    t0 = time.perf_counter()
+                    n = self._refine_facets(mt, mi)
+                    self.stats.manifold_insertions += n
+                    self._tick("refine_manifold", t0)
+                    self._report(stage, bad_facets=0, bad_cells=0, non_manifold=n_problems, inserted=n)
+                    if n == 0:
+                        self.f_stuck[mt, mi] = True
+                    continue
+                if n_problems:
+                    self.stats.stop_reason = (
+                        f"{n_problems} non-manifold places left whose faces are below min_size"
+                    )
+                    logger.warning("refinement finished with %s", self.stats.stop_reason)
+            break
+        self.stats.seconds = dict(self._timers)
+        self.stats.seconds["total"] = time.perf_counter() - start_time
+        self._report("done", bad_facets=0, bad_cells=0)
+        return self._extract()
+
+    # ------------------------------------------------------------------ output
+    def _extract(self) -> Mesh:
+        self._update()
+        tri = self.tri
+        cap = self.cap
+        alive = tri.tet_alive[:cap]
+        tv = tri.tet_vertices[:cap]
+        finite = alive & (tv >= 0).all(axis=1)
+        keep = np.flatnonzero(finite & (self.label[:cap] != 0))
+        tets = tv[keep].astype(np.int64)
+        tet_labels = self.label[keep]
+        faces, pairs, t, i, fin, fi = self._restricted_faces()
+        faces = faces.astype(np.int64)
+        # orient each face so that its normal points from label pairs[:, 0] to pairs[:, 1]
+        pts = tri.points
+        if len(faces):
+            p0, p1, p2 = pts[faces[:, 0]], pts[faces[:, 1]], pts[faces[:, 2]]
+            normal = np.cross(p1 - p0, p2 - p0)
+            opp = pts[tv[fin, fi]]
+            into_fin = np.einsum("ij,ij->i", normal, opp - p0) > 0
+            fin_is_low = self.label[fin] == pairs[:, 0]
+            flip = into_fin == fin_is_low
+            faces[flip] = faces[flip][:, [0, 2, 1]]
+        used = np.unique(tets)
+        remap = np.full(tri.n_vertices, -1, np.int64)
+        remap[used] = np.arange(len(used))
+        points = pts[used]
+        tets = remap[tets]
+        faces = remap[faces] if len(faces) else np.zeros((0, 3), np.int64)
+        if len(faces) and (faces < 0).any():
+            raise RuntimeError("an interface face has a vertex that belongs to no labelled tet")
+        vertex_dim = _vertex_dims(len(points), faces, pairs)
+        info = {
+            "rounds": self.stats.rounds,
+            "seeds": self.stats.seeds,
+            "facet_insertions": self.stats.facet_insertions,
+            "cell_insertions": self.stats.cell_insertions,
+            "manifold_insertions": self.stats.manifold_insertions,
+            "complete": self.stats.complete,
+            "stop_reason": self.stats.stop_reason,
+            "seconds": self.stats.seconds,
+        }
+        return Mesh(points, tets, tet_labels, faces, pairs, vertex_dim, info=info)
+
+
+def _edge_table(faces, pairs):
+    """Edges of every face with their patch: (3F, 2) sorted vertex pairs and the face index."""
+    f = len(faces)
+    edges = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    edges = np.sort(edges, axis=1)
+    owner = np.tile(np.arange(f), 3)
+    return edges, owner
+
+
+def _non_manifold_faces(faces, pairs) -> np.ndarray:
+    """Group id of a non-manifold place for each face touching one, else -1.
+
+    A place is a patch edge used by more than two faces of its patch, or a (vertex, patch)
+    whose faces around the vertex do not form a single edge-connected fan.
+    """
+    faces = np.asarray(faces, np.int64)
+    pairs = np.asarray(pairs, np.int64)
+    f = len(faces)
+    group = np.full(f, -1, np.int64)
+    _, patch = np.unique(pairs, axis=0, return_inverse=True)
+    patch = patch.reshape(-1)
+    edges, owner = _edge_table(faces, pairs)
+    key = np.stack([edges[:, 0], edges[:, 1], patch[owner]], axis=1)
+    _, inv, counts = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+    inv = inv.reshape(-1)
+    bad_edge = counts[inv] > 2
+    next_group = 0
+    if bad_edge.any():
+        ids = inv[bad_edge]
+        uniq, g = np.unique(ids, return_inverse=True)
+        group[owner[bad_edge]] = g
+        next_group = len(uniq)
+    # vertex fans: faces around (vertex, patch) connected through edges at that vertex
+    nv = int(faces.max()) + 1
+    bad_vertex_groups = K.fan_problems(faces, patch.astype(np.int64), nv)
+    sel = bad_vertex_groups >= 0
+    group[sel & (group < 0)] = bad_vertex_groups[sel & (group < 0)] + next_group
+    return group
+
+
+def _vertex_dims(n_points, faces, pairs) -> np.ndarray:
+    """0 corner, 1 junction curve, 2 surface, 3 interior, from the interface faces.
+
+    An edge is a junction edge when faces of two or more patches share it. A vertex on no face
+    is interior; on faces but no junction edge, surface; on exactly two junction edges, junction
+    curve; on one or three and more, corner (where junction curves meet or end).
+    """
+    dim = np.full(n_points, INTERIOR, np.int8)
+    if len(faces) == 0:
+        return dim
+    _, patch = np.unique(pairs, axis=0, return_inverse=True)
+    patch = patch.reshape(-1)
+    edges, owner = _edge_table(faces, pairs)
+    dim[np.unique(faces)] = SURFACE
+    ep = np.unique(np.stack([edges[:, 0], edges[:, 1], patch[owner]], axis=1), axis=0)
+    e_unique, n_patches = np.unique(ep[:, :2], axis=0, return_counts=True)
+    junction = e_unique[n_patches >= 2]
+    if len(junction):
+        count = np.bincount(junction.ravel(), minlength=n_points)
+        on = count > 0
+        dim[on & (count == 2)] = JUNCTION
+        dim[on & (count != 2)] = CORNER
+    return dim
+
+
+def refine(oracle, criteria: Criteria, *, relative_error: float = 1e-3, facet_topology: str = "manifold",
+           progress=None, time_limit=None, max_vertices=None) -> Mesh:
+    """Run restricted Delaunay refinement of ``oracle`` under ``criteria``.
+
+    Parameters
+    ----------
+    oracle : LabelOracle
+    criteria : Criteria
+    relative_error : float
+        Bisection tolerance relative to ``oracle.resolution``.
+    facet_topology : {"manifold", "any"}
+        With "manifold", refine until every interface patch is a 2-manifold.
+    progress : callable, optional
+        Called with a dict (``stage``, ``round``, ``vertices``, ``bad_facets``, ``bad_cells``, ...).
+    time_limit : float, optional
+        Seconds after which refinement stops (``mesh.info["complete"]`` is then False).
+    max_vertices : int, optional
+        Stop once the triangulation has this many vertices.
+
+    Returns
+    -------
+    Mesh
+    """
+    return _Refiner(oracle, criteria, relative_error=relative_error, facet_topology=facet_topology,
+                    progress=progress, time_limit=time_limit, max_vertices=max_vertices).run()
