@@ -526,9 +526,10 @@ def _stage_surfaces(mesh: Mesh, directory: Path, fmt: str, staging) -> list[Path
 def write_surfaces(mesh: Mesh, directory, *, format: str = "stl") -> list[Path]:
     """Write one triangle surface per interface patch, ``interface_A_B.stl`` (or ``.ply``).
 
-    Each surface holds the patch's faces with the orientation of
-    :func:`imgmesh.quality.interface_faces` (normals out of the larger label ``B``; out of the
-    mesh for ``A = 0``). The files are written by trimesh, all or nothing.
+    Each surface holds the patch's faces with the orientation of ``mesh.faces`` (for meshes from
+    :func:`mesh_from_tets` and :func:`read_mesh`, that of :func:`imgmesh.quality.interface_faces`:
+    normals from ``A`` to ``B``, so into the tissue for ``A = 0``). The files are written by
+    trimesh, all or nothing.
 
     Parameters
     ----------

@@ -14,9 +14,10 @@ Conventions
   tet has ``arccos(1/3) = 70.53°`` everywhere).
 - Interface faces (:func:`interface_faces`) are the faces between tets of different labels, with
   label 0 standing for the outside of the mesh. Each face carries the ordered label pair
-  ``(a, b)``, ``a < b``, and is oriented so that its right-handed normal points **out of the region
-  of the larger label** ``b`` into ``a``. So every patch ``(0, L)`` of the mesh's outer boundary
-  has outward normals, and every patch is consistently oriented.
+  ``(a, b)``, ``a < b``, and is oriented so that its right-handed normal points **from** ``a``
+  **to** ``b``: out of the region of the smaller label into the larger one. Every patch is thus
+  consistently oriented; on the mesh's outer boundary, patch ``(0, L)``, normals point into the
+  tissue ``L`` (the mesher, ``imgmesh.refine``, uses the same rule).
 """
 from __future__ import annotations
 
@@ -37,6 +38,7 @@ __all__ = [
     "faces_in_more_than_two_tets",
     "non_manifold_patch_edges",
     "surface_betti",
+    "NonManifoldSurfaceError",
     "is_watertight",
     "vertex_dim",
     "quality",
@@ -274,8 +276,8 @@ def interface_faces(tets, tet_labels) -> tuple[np.ndarray, np.ndarray]:
     Returns
     -------
     faces : (F, 3) int32 array
-        Each interface triangle once, oriented with its normal pointing out of the region of the
-        larger label of its pair.
+        Each interface triangle once, oriented with its normal pointing from the smaller label
+        of its pair to the larger (into the tet for a boundary face).
     patches : (F, 2) int32 array
         The label pair ``(a, b)``, ``a < b``, on the two sides; ``a = 0`` on the mesh boundary.
         Rows are sorted by pair, so each patch is a contiguous block.
@@ -297,13 +299,13 @@ def interface_faces(tets, tet_labels) -> tuple[np.ndarray, np.ndarray]:
     keep = label_first != label_second
     first, second, two = first[keep], second[keep], two[keep]
     label_first, label_second = label_first[keep], label_second[keep]
-    # The face is taken from the tet of the larger label (its outward orientation points out of
-    # that label); on the boundary the tet's face points out of the tet, which is right when the
-    # tet label exceeds 0 and flipped otherwise.
-    from_second = two & (label_second > label_first)
+    # The face is taken from the tet of the smaller label, whose outward orientation points from
+    # that label to the other; on the boundary the tet's outward face points from the tet to the
+    # outside (label 0), so it is flipped when the tet label exceeds 0.
+    from_second = two & (label_second < label_first)
     src = np.where(from_second, second, first)
     tri = faces[src].copy()
-    flip = ~two & (label_first < 0)
+    flip = ~two & (label_first > 0)
     tri[flip] = tri[flip][:, ::-1]
     pairs = np.sort(np.stack([label_first, label_second], axis=1), axis=1)
     # Sort by patch, then by the face's sorted vertex ids, for a deterministic layout.
@@ -359,28 +361,39 @@ def _components(n_nodes: int, a: np.ndarray, b: np.ndarray) -> tuple[int, np.nda
     return connected_components(graph, directed=False)
 
 
+class NonManifoldSurfaceError(ValueError):
+    """A triangle surface with an edge in more than two triangles, where Betti numbers from the
+    Euler characteristic are not determined."""
+
+
 def surface_betti(faces) -> tuple[int, int, int]:
     """Betti numbers ``(b0, b1, b2)`` (rational coefficients) of a triangle surface.
 
     Parameters
     ----------
     faces : (F, 3) int array
-        Triangles by vertex id; only vertices used by some face count.
+        Triangles by vertex id; only vertices used by some face count. Every edge must lie in
+        at most two triangles.
 
     Returns
     -------
     (b0, b1, b2) : tuple of int
-        - ``b0``: connected components (vertices joined by triangle edges).
+        - ``b0``: connected components (vertices joined by triangle edges; two pieces touching
+          at a single vertex are one component).
         - ``b2``: closed orientable pieces: classes of triangles joined across edges in which
-          every edge lies in exactly two triangles of the class and which admit a consistent
-          orientation (the given orientation need not be consistent).
+          every edge lies in exactly two triangles and which admit a consistent orientation
+          (the given orientation need not be consistent).
         - ``b1 = b0 + b2 - chi`` with the Euler characteristic ``chi = V - E + F``.
 
-        A sphere gives (1, 0, 1), a torus (1, 2, 1), a disk (1, 0, 0), an annulus (1, 1, 0);
-        surfaces with boundary are handled exactly (b1 counts independent loops). The result is
-        exact homology whenever every edge lies in at most two triangles; where an edge lies in
-        more, b2 counts only the closed orientable pieces defined above (the true ``b2`` can be
-        larger) and b1 follows from it.
+        A sphere gives (1, 0, 1), a torus (1, 2, 1), a disk (1, 0, 0), an annulus (1, 1, 0), a
+        Klein bottle (1, 1, 0). Surfaces with boundary are handled exactly (b1 counts the
+        independent loops, boundary loops included); the result is the homology of the complex.
+
+    Raises
+    ------
+    NonManifoldSurfaceError
+        When some edge lies in more than two triangles: then the 2-cycles are not the closed
+        pieces above and this function does not guess.
     """
     faces = _check_faces(faces)
     if len(faces) == 0:
@@ -391,37 +404,34 @@ def surface_betti(faces) -> tuple[int, int, int]:
     directed = _face_edges(local)
     undirected = np.sort(directed, axis=1)
     order, starts, counts = _group_rows(undirected)
+    if np.any(counts > 2):
+        raise NonManifoldSurfaceError(
+            f"faces: {int(np.sum(counts > 2))} edges lie in more than two triangles; "
+            "Betti numbers are computed for surfaces whose edges lie in at most two")
     n_vertices, n_edges = len(used), len(starts)
     chi = n_vertices - n_edges + n_faces
 
     b0, _ = _components(n_vertices, undirected[:, 0], undirected[:, 1])
 
-    # Face adjacency across edges held by exactly two faces, with whether the two faces traverse
-    # the edge in opposite directions (consistently oriented) or the same direction.
+    # Faces joined across two-face edges, and whether the two run the edge the same way (then
+    # exactly one of them must be flipped for a consistent orientation).
     pair = counts == 2
-    f_first = order[starts[pair]] % n_faces
-    f_second = order[starts[pair] + 1] % n_faces
-    same_direction = np.all(directed[order[starts[pair]]] == directed[order[starts[pair] + 1]], axis=1)
-    # Classes of faces joined across any edge (through edges of >2 faces too).
-    edge_of_row = np.empty(len(undirected), np.int64)
-    edge_of_row[order] = np.repeat(np.arange(n_edges), counts)
-    face_of_row = np.arange(len(undirected)) % n_faces
-    n_classes, face_class = _components(n_faces + n_edges, face_of_row, n_faces + edge_of_row)
-    face_class = face_class[:n_faces]
-    # A class is closed when all edges of its faces are held by exactly two faces.
-    edge_count_of_row = counts[edge_of_row]
+    first_row, second_row = order[starts[pair]], order[starts[pair] + 1]
+    f_first, f_second = first_row % n_faces, second_row % n_faces
+    same_direction = np.all(directed[first_row] == directed[second_row], axis=1)
+    n_classes, face_class = _components(n_faces, f_first, f_second)
+    # A class is open when one of its edges lies in a single face.
     open_class = np.zeros(n_classes, bool)
-    np.logical_or.at(open_class, face_class[face_of_row], edge_count_of_row != 2)
-    # Orientability: a face flips or not; across each two-face edge the flips must differ when the
-    # faces run the edge the same way. Solve it on the doubled graph (face, flip): a class is
-    # orientable when (f, 0) and (f, 1) fall in different components.
+    open_class[face_class[order[starts[counts == 1]] % n_faces]] = True
+    # Orientability on the doubled graph (face, flipped?): a class is orientable when (f, 0) and
+    # (f, 1) fall in different components.
     shift = same_direction.astype(np.int64) * n_faces
     a = np.concatenate([f_first, f_first + n_faces])
     b = np.concatenate([f_second + shift, (f_second + n_faces + shift) % (2 * n_faces)])
     _, doubled = _components(2 * n_faces, a, b)
-    contradiction = np.zeros(n_classes, bool)
-    np.logical_or.at(contradiction, face_class, doubled[:n_faces] == doubled[n_faces:])
-    b2 = int(np.count_nonzero(~open_class & ~contradiction))
+    non_orientable = np.zeros(n_classes, bool)
+    non_orientable[face_class[doubled[:n_faces] == doubled[n_faces:]]] = True
+    b2 = int(np.count_nonzero(~open_class & ~non_orientable))
     b1 = b0 + b2 - chi
     return int(b0), int(b1), b2
 
@@ -568,22 +578,23 @@ def _surface_figures(faces: np.ndarray, patches: np.ndarray) -> tuple[list, dict
     inverse = np.asarray(inverse).ravel()
     for k, (a, b) in enumerate(pairs):
         sel = faces[inverse == k]
-        b0, b1, b2 = surface_betti(sel)
-        patch_rows.append({
-            "patch": [int(a), int(b)],
-            "triangles": int(len(sel)),
-            "betti": [b0, b1, b2],
-            "watertight": is_watertight(sel),
-        })
+        patch_rows.append({"patch": [int(a), int(b)], **_surface_entry(sel)})
     boundaries = {}
     for lab in np.unique(patches):
-        if lab == 0:
-            continue
-        sel = faces[np.any(patches == lab, axis=1)]
-        b0, b1, b2 = surface_betti(sel)
-        boundaries[int(lab)] = {"triangles": int(len(sel)), "betti": [b0, b1, b2],
-                                "watertight": is_watertight(sel)}
+        if lab != 0:
+            boundaries[int(lab)] = _surface_entry(faces[np.any(patches == lab, axis=1)])
     return patch_rows, boundaries
+
+
+def _surface_entry(faces: np.ndarray) -> dict:
+    _, _, counts = _group_rows(np.sort(_face_edges(faces.astype(np.int64)), axis=1))
+    crowded = int(np.sum(counts > 2))
+    return {
+        "triangles": int(len(faces)),
+        "betti": None if crowded else list(surface_betti(faces)),
+        "edges_in_more_than_two_triangles": crowded,
+        "watertight": bool(len(faces)) and bool(np.all(counts == 2)),
+    }
 
 
 def quality(mesh, oracle=None, *, dihedral_bins: int = 36, ratio_bins: int = 20) -> dict:
@@ -610,7 +621,8 @@ def quality(mesh, oracle=None, *, dihedral_bins: int = 36, ratio_bins: int = 20)
         ``components_of_8_voxels_or_more``, ``missing_components``), plus ``points``,
         dihedral and radius-ratio summaries and histograms (overall and ``by_label``), the
         radius-edge ratio, per-patch triangle counts, Betti numbers and watertightness
-        (``patches``), the same for the closed boundary of each label (``label_boundaries``),
+        (``patches``; ``betti`` is None where an edge lies in more than two of the surface's
+        triangles), the same for the closed boundary of each label (``label_boundaries``),
         and vertex counts by dimension (``vertex_dims``). Dict keys that are labels are ints.
     """
     points, tets = _as_points_tets(mesh.points, mesh.tets)

@@ -272,9 +272,9 @@ def test_write_surfaces_closed_patches_are_watertight_and_outward(tmp_path, fmt)
     for path in written:
         surface = trimesh.load(path, process=True)
         assert surface.is_watertight
-        # Normals out of the larger label: out of the box for (0, 5), out of label 5 into the
-        # ball for (2, 5), so that patch encloses a negative volume.
-        expected = 64.0 if path.name.startswith("interface_0_5") else -8.0
+        # Normals from the smaller label to the larger: into the box for (0, 5) (a negative
+        # enclosed volume), out of the ball into label 5 for (2, 5).
+        expected = -64.0 if path.name.startswith("interface_0_5") else 8.0
         assert surface.volume == pytest.approx(expected)
 
 

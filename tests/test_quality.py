@@ -163,13 +163,14 @@ def test_interface_faces_two_tets():
     shared = mesh.faces[mesh.face_patches[:, 1] == 2][mesh.face_patches[mesh.face_patches[:, 1] == 2, 0] == 1]
     assert sorted(shared[0].tolist()) == [1, 2, 3]
     normal = np.cross(points[shared[0, 1]] - points[shared[0, 0]], points[shared[0, 2]] - points[shared[0, 0]])
-    # Out of label 2 (the tet holding vertex 4) into label 1 (the tet holding vertex 0).
-    assert np.dot(normal, points[0] - points[4]) > 0
+    # From label 1 (the tet holding vertex 0) to label 2 (the tet holding vertex 4).
+    assert np.dot(normal, points[4] - points[0]) > 0
     assert q.faces_in_more_than_two_tets(mesh.tets) == 0
 
 
-def _assert_oriented_out_of_larger_label(mesh):
-    """Each interface face's normal points away from the centroid of the tet of its larger label."""
+def _assert_oriented_from_a_to_b(mesh):
+    """Each interface face's normal points away from the tet of the smaller label of its pair
+    (towards the tet, for a boundary face with a = 0)."""
     tets = mesh.tets
     by_face = {}
     for t, tet in enumerate(tets):
@@ -178,14 +179,15 @@ def _assert_oriented_out_of_larger_label(mesh):
     p = mesh.points
     for face, (a, b) in zip(mesh.faces, mesh.face_patches):
         owners = by_face[tuple(sorted(face))]
-        owner = next(t for t in owners if mesh.tet_labels[t] == b)
         normal = np.cross(p[face[1]] - p[face[0]], p[face[2]] - p[face[0]])
-        assert np.dot(normal, p[face].mean(axis=0) - p[tets[owner]].mean(axis=0)) > 0
+        owner = next(t for t in owners if mesh.tet_labels[t] == (a if a != 0 else b))
+        away = p[face].mean(axis=0) - p[tets[owner]].mean(axis=0)
+        assert np.dot(normal, away if a != 0 else -away) > 0
 
 
 def test_interface_faces_orientation_and_layout():
     mesh = lattice_mesh(n=6)
-    _assert_oriented_out_of_larger_label(mesh)
+    _assert_oriented_from_a_to_b(mesh)
     assert np.all(mesh.face_patches[:, 0] < mesh.face_patches[:, 1])
     # Sorted by patch: each patch a contiguous block.
     keys = mesh.face_patches[:, 0] * 10 + mesh.face_patches[:, 1]
@@ -204,7 +206,7 @@ def test_interface_counts_on_hand_built_blocks():
         boundary = mesh.faces[np.any(mesh.face_patches == lab, axis=1)]
         assert q.surface_betti(boundary) == (1, 0, 1)
         assert q.is_watertight(boundary)
-    _assert_oriented_out_of_larger_label(mesh)
+    _assert_oriented_from_a_to_b(mesh)
 
 
 def test_non_manifold_patch_edges_and_shared_faces():
@@ -237,6 +239,9 @@ def test_surface_betti_sphere_torus_and_open_surfaces():
     wedge = np.concatenate([OCTAHEDRON, np.where(OCTAHEDRON == 0, 0, OCTAHEDRON + 6)])
     assert q.surface_betti(wedge) == (1, 0, 2)
     assert q.surface_betti(np.zeros((0, 3), int)) == (0, 0, 0)
+    # Three sheets on one edge: the 2-cycles are not closed pieces any more; no guess.
+    with pytest.raises(q.NonManifoldSurfaceError, match="1 edges"):
+        q.surface_betti(np.array([[0, 1, 2], [1, 0, 3], [0, 1, 4]]))
 
 
 def test_surface_betti_ignores_orientation_but_sees_non_orientability():
