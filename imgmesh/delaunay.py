@@ -28,6 +28,7 @@ from typing import NamedTuple
 import numpy as np
 
 from . import _delaunay as _k
+from . import _delaunay_remove as _r
 
 from ._delaunay_sort import brio_order
 
@@ -281,24 +282,33 @@ class Triangulation:
         order = brio_order(pts, seed=seed) + base
         out = np.arange(base, base + n, dtype=np.int64)
         if not self.dimension_complete:
-            cand = np.concatenate([np.asarray(self._pending, dtype=np.int64), order])
+            order = np.concatenate([np.asarray(self._pending, dtype=np.int64), order])
             self._pending = []
-            sel = _k.find_simplex(self._pts, cand)
-            if sel[3] < 0:
-                self._pending = [int(v) for v in cand]
-                return out.astype(np.int32)
-            first = cand[sel]
-            _k.make_simplex(self._pts, self._vstat, self._vtet, self._tv, self._tn, self._alive,
-                            self._meta, *[int(v) for v in first])
-            if np.any(self._wts[first] != 0.0):
-                self._meta[_k.M_WEIGHTED] = 1
-            keep = np.ones(cand.shape[0], dtype=bool)
-            keep[sel] = False
-            order = cand[keep]
-            pos = np.full(self._nv, -1, dtype=np.int64)
-            pos[base:] = np.arange(n)
-        else:
-            pos = None
+            order = self._start(order)
+        res = self._insert_ids(order)
+        m = order >= base
+        out[order[m] - base] = res[m]
+        return out.astype(np.int32)
+
+    def _start(self, cand: np.ndarray) -> np.ndarray:
+        """Build the first tet from the first four affinely independent vertices of ``cand``;
+        returns the vertices still to insert (all of ``cand`` stay pending if degenerate)."""
+        sel = _k.find_simplex(self._pts, cand)
+        if sel[3] < 0:
+            self._pending = [int(u) for u in cand]
+            return cand[:0]
+        first = cand[sel]
+        _k.make_simplex(self._pts, self._vstat, self._vtet, self._tv, self._tn, self._alive,
+                        self._meta, *[int(u) for u in first])
+        if np.any(self._wts[first] != 0.0):
+            self._meta[_k.M_WEIGHTED] = 1
+        keep = np.ones(cand.shape[0], dtype=bool)
+        keep[sel] = False
+        return cand[keep]
+
+    def _insert_ids(self, order: np.ndarray) -> np.ndarray:
+        """Insert stored vertices ``order`` (int64) one after the other; returns their ids
+        (the existing vertex for duplicates)."""
         res = order.copy()
         start = 0
         while start < order.shape[0]:
@@ -306,12 +316,7 @@ class Triangulation:
             start, code = _k.insert_many(*self._state, order, start, res)
             if code < 0:
                 self._grow(code)
-        if pos is None:
-            out[order - base] = res
-        else:
-            sel_mask = pos[order] >= 0
-            out[pos[order[sel_mask]]] = res[sel_mask]
-        return out.astype(np.int32)
+        return res
 
     def insert(self, point, weight: float = 0.0, *, hint: int = -1) -> InsertResult:
         """Insert one weighted point.
@@ -369,30 +374,137 @@ class Triangulation:
                 return InsertResult(int(u), "duplicate", _EMPTY, _EMPTY)
         self._vstat[v] = _k.V_PENDING
         self._vtet[v] = -1
-        self._pending.append(v)
-        cand = np.asarray(self._pending, dtype=np.int64)
-        sel = _k.find_simplex(pts, cand)
-        if sel[3] < 0:
-            return InsertResult(v, "inserted", _EMPTY, _EMPTY)
+        cand = np.asarray(self._pending + [v], dtype=np.int64)
         self._pending = []
-        first = cand[sel]
-        _k.make_simplex(pts, self._vstat, self._vtet, self._tv, self._tn, self._alive,
-                        self._meta, *[int(u) for u in first])
-        if np.any(self._wts[first] != 0.0):
-            self._meta[_k.M_WEIGHTED] = 1
-        keep = np.ones(cand.shape[0], dtype=bool)
-        keep[sel] = False
-        rest = cand[keep]
-        res = rest.copy()
-        start = 0
-        while start < rest.shape[0]:
-            self._reserve_tets(64)
-            start, code = _k.insert_many(*self._state, rest, start, res)
-            if code < 0:
-                self._grow(code)
+        rest = self._start(cand)
+        if not self.dimension_complete:
+            return InsertResult(v, "inserted", _EMPTY, _EMPTY)
+        self._insert_ids(rest)
         alive = np.flatnonzero(self._alive[: self._meta[_k.M_USED]]).astype(np.int32)
         status = "inserted" if self._vstat[v] == _k.V_IN else "hidden"
         return InsertResult(v, status, alive, _EMPTY)
+
+    # ---------------------------------------------------------------- removal, move, weights
+    def remove(self, vertex: int) -> None:
+        """Remove a vertex (or forget a hidden or pending one).
+
+        The star is re-triangulated in place; hidden points that the removal uncovers are
+        inserted.  When the link of a hull vertex is coplanar the whole triangulation is rebuilt
+        (tet ids then change).  The vertex id is not reused; its status becomes 3.
+
+        Raises
+        ------
+        ValueError
+            If ``vertex`` is out of range, a duplicate or already removed.
+        """
+        v = self._check_vertex(vertex)
+        self._detach(v)
+
+    def _detach(self, v: int) -> None:
+        st = int(self._vstat[v])
+        if st == _k.V_IN:
+            self._remove_in(v)
+        elif st == _k.V_HIDDEN:
+            _r.forget_hidden(self._vstat, self._meta, np.array([v]), _k.V_REMOVED)
+        elif st == _k.V_PENDING:
+            self._pending.remove(v)
+            self._vstat[v] = _k.V_REMOVED
+        else:
+            name = {_k.V_DUPLICATE: "a duplicate", _k.V_REMOVED: "removed"}[st]
+            raise ValueError(f"vertex {v} is {name}, not in the triangulation")
+
+    def _remove_in(self, v: int) -> None:
+        box = np.empty(6)
+        while True:
+            code = _r.remove_vertex(self._pts, self._wts, self._vstat, self._vtet, self._vmark,
+                                    self._tv, self._tn, self._alive, self._mark, self._meta,
+                                    self._cav, self._newt, v, box)
+            if code == _r.RM_OK:
+                break
+            if code == _k.R_NEED_TETS:
+                self._reserve_tets(self._tv.shape[0])
+            elif code == _k.R_NEED_WORK:
+                self._alloc_work(2 * self._cav.shape[0])
+            else:
+                self._rebuild(v)
+                return
+        if self._meta[_k.M_NHIDDEN] > 0:
+            ids = _r.hidden_in_box(self._pts, self._vstat, self._nv, box)
+            if ids.size:
+                _r.forget_hidden(self._vstat, self._meta, ids, _k.V_PENDING)
+                self._insert_ids(ids)
+
+    def _rebuild(self, removed: int) -> None:
+        logger.debug("rebuilding the triangulation after removing hull vertex %d", removed)
+        self._vstat[removed] = _k.V_REMOVED
+        self._vtet[removed] = -1
+        st = self._vstat[: self._nv]
+        cand = np.flatnonzero((st == _k.V_IN) | (st == _k.V_HIDDEN)).astype(np.int64)
+        cand = np.concatenate([np.asarray(self._pending, dtype=np.int64), cand])
+        self._pending = []
+        self._vstat[cand] = _k.V_PENDING
+        self._vtet[cand] = -1
+        stamp = int(self._meta[_k.M_STAMP])
+        weighted = int(self._meta[_k.M_WEIGHTED])
+        self._meta[:] = _k.new_meta()
+        self._meta[_k.M_STAMP] = stamp
+        self._meta[_k.M_WEIGHTED] = weighted
+        self._tv[:] = -2
+        self._tn[:] = -1
+        self._alive[:] = False
+        order = cand[brio_order(self._pts[cand])]
+        self._insert_ids(self._start(order))
+
+    def _reinsert(self, v: int, hint: int = -1) -> int:
+        """Insert the stored vertex ``v`` again (same id); returns its id, or the existing
+        vertex's id if it is now a duplicate."""
+        self._vstat[v] = _k.V_PENDING
+        self._vtet[v] = -1
+        if not self.dimension_complete:
+            for u in self._pending:
+                if np.array_equal(self._pts[u], self._pts[v]):
+                    self._vstat[v] = _k.V_DUPLICATE
+                    return int(u)
+            self._insert_ids(self._start(np.asarray(self._pending + [v], dtype=np.int64)))
+            return v
+        while True:
+            self._reserve_tets(256)
+            st, info = _k.insert_vertex(*self._state, v, hint)
+            if st >= 0:
+                break
+            self._grow(st)
+        return int(info) if st == _k.R_DUPLICATE else v
+
+    def move(self, vertex: int, new_point) -> int:
+        """Move a vertex (remove, then insert at ``new_point`` with the same id and weight).
+
+        Returns
+        -------
+        int
+            ``vertex`` itself, or the id of the existing vertex at ``new_point`` if the moved
+            point is a duplicate (``vertex`` then gets status 2).  A moved point that becomes
+            hidden keeps its id with status 1.
+        """
+        v = self._check_vertex(vertex)
+        p = np.asarray(new_point, dtype=np.float64).reshape(-1)
+        if p.shape != (3,) or not np.all(np.isfinite(p)):
+            raise ValueError(f"new_point must be 3 finite coordinates, got {new_point!r}")
+        self._detach(v)
+        self._pts[v] = p
+        return self._reinsert(v)
+
+    def set_weight(self, vertex: int, weight: float) -> None:
+        """Change the weight of a vertex (hidden vertices may appear or disappear)."""
+        v = self._check_vertex(vertex)
+        weight = float(weight)
+        if not np.isfinite(weight):
+            raise ValueError(f"weight must be finite, got {weight!r}")
+        if self._vstat[v] == _k.V_PENDING:
+            self._wts[v] = weight
+            return
+        self._detach(v)
+        self._wts[v] = weight
+        self._reinsert(v)
 
     # ---------------------------------------------------------------- queries
     def locate(self, point, *, hint: int = -1) -> int:

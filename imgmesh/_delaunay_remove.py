@@ -1,0 +1,362 @@
+"""Numba kernel of vertex removal from the regular triangulation.
+
+The star of the vertex ``v`` (all tets incident to it, infinite ones included) is a ball whose
+boundary is the link of ``v``.  After removal the hole is filled by tets of the regular
+triangulation of the remaining points; every such tet, and every face of the link, is also a
+simplex of the regular triangulation of the *link vertices alone* (a lower-hull facet of a lifted
+point set stays a lower-hull facet of any subset holding its vertices; the same holds for hull
+faces).  So we triangulate the link vertices in a small separate triangulation with the same
+kernels, local ids sorted like the global ids so that the symbolic perturbation (vertex-index
+order) is the same, find the link faces in it, and copy the tets on the inner side of the link.
+This is the approach of Devillers & Teillaud (*Perturbations and vertex removal in a 3D Delaunay
+triangulation*, SODA 2003).  When the link vertices are coplanar (only possible for some hull
+vertices) the caller rebuilds instead.
+"""
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from ._delaunay import (
+    INF,
+    M_LAST,
+    M_NALIVE,
+    M_NHIDDEN,
+    M_STAMP,
+    M_WEIGHTED,
+    R_NEED_TETS,
+    R_NEED_WORK,
+    V_HIDDEN,
+    V_IN,
+    V_REMOVED,
+    _release,
+    _alloc,
+    find_simplex,
+    free_slots,
+    insert_many,
+    make_simplex,
+    new_meta,
+)
+
+RM_OK = 0
+RM_DEGENERATE = 3  # caller must rebuild from scratch
+RM_NOT_VERTEX = 4
+
+
+@njit(cache=True)
+def _grow_tets(tv, tn, alive, mark):
+    cap = tv.shape[0]
+    tv2 = np.full((2 * cap, 4), -2, dtype=np.int32)
+    tn2 = np.full((2 * cap, 4), -1, dtype=np.int32)
+    alive2 = np.zeros(2 * cap, dtype=np.bool_)
+    mark2 = np.zeros(2 * cap, dtype=np.int64)
+    tv2[:cap] = tv
+    tn2[:cap] = tn
+    alive2[:cap] = alive
+    mark2[:cap] = mark
+    return tv2, tn2, alive2, mark2
+
+
+@njit(cache=True)
+def _work(w):
+    h = 16
+    while h < 8 * w + 32:
+        h *= 2
+    return (np.zeros(w, dtype=np.int32), np.zeros(2 * w + 8, dtype=np.int32),
+            np.zeros(2 * w + 8, dtype=np.int32), np.zeros(h, dtype=np.int64),
+            np.zeros(h, dtype=np.int32), np.zeros(h, dtype=np.int64))
+
+
+@njit(cache=True)
+def triangulate_small(pts, wts, weighted):
+    """Regular triangulation of a few points inserted in index order.
+
+    Returns ``(ok, tv, tn, alive, meta, vstat)``; ``ok`` is False when the points are coplanar
+    or some point did not become a vertex.
+    """
+    n = pts.shape[0]
+    vstat = np.full(n, V_REMOVED, dtype=np.int8)
+    vtet = np.full(n, -1, dtype=np.int32)
+    vmark = np.zeros(n, dtype=np.int64)
+    cap = 8 * n + 64
+    tv = np.full((cap, 4), -2, dtype=np.int32)
+    tn = np.full((cap, 4), -1, dtype=np.int32)
+    alive = np.zeros(cap, dtype=np.bool_)
+    mark = np.zeros(cap, dtype=np.int64)
+    meta = new_meta()
+    meta[M_WEIGHTED] = weighted
+    cand = np.arange(n)
+    sel = find_simplex(pts, cand)
+    if sel[3] < 0:
+        return False, tv, tn, alive, meta, vstat
+    make_simplex(pts, vstat, vtet, tv, tn, alive, meta, sel[0], sel[1], sel[2], sel[3])
+    rest = np.empty(n - 4, dtype=np.int64)
+    k = 0
+    for i in range(n):
+        if i != sel[0] and i != sel[1] and i != sel[2] and i != sel[3]:
+            rest[k] = i
+            k += 1
+    out = rest.copy()
+    w = 64
+    cav, bnd, newt, hkey, hval, hstamp = _work(w)
+    start = 0
+    while start < rest.shape[0]:
+        start, code = insert_many(pts, wts, vstat, vtet, vmark, tv, tn, alive, mark, meta,
+                                  cav, bnd, newt, hkey, hval, hstamp, rest, start, out)
+        if code == R_NEED_TETS:
+            tv, tn, alive, mark = _grow_tets(tv, tn, alive, mark)
+        elif code == R_NEED_WORK:
+            w *= 2
+            cav, bnd, newt, hkey, hval, hstamp = _work(w)
+    for i in range(n):
+        if vstat[i] != V_IN:
+            return False, tv, tn, alive, meta, vstat
+    return True, tv, tn, alive, meta, vstat
+
+
+@njit(cache=True)
+def _parity(x, y):
+    """+1 if tuple ``x`` is an even permutation of ``y`` (same elements), -1 if odd."""
+    perm = np.empty(4, dtype=np.int64)
+    for i in range(4):
+        for j in range(4):
+            if y[j] == x[i]:
+                perm[i] = j
+    sign = 1
+    for i in range(4):
+        for j in range(i + 1, 4):
+            if perm[i] > perm[j]:
+                sign = -sign
+    return sign
+
+
+@njit(cache=True)
+def remove_vertex(pts, wts, vstat, vtet, vmark, tv, tn, alive, mark, meta, cav, newt, v, box):
+    """Remove vertex ``v``.  Returns a code: ``RM_OK``, ``R_NEED_TETS`` / ``R_NEED_WORK`` (grow
+    and retry; nothing changed), ``RM_DEGENERATE`` (rebuild; nothing changed) or
+    ``RM_NOT_VERTEX``.  On success ``box[:6]`` is the bounding box of the old star (where hidden
+    points may reappear) and ``newt[:meta[7]]`` the new tets."""
+    if vstat[v] != V_IN:
+        return RM_NOT_VERTEX
+    # 1. star of v
+    stamp = meta[M_STAMP] + 2
+    meta[M_STAMP] = stamp
+    t0 = vtet[v]
+    cav[0] = t0
+    mark[t0] = stamp
+    ns = 1
+    i = 0
+    while i < ns:
+        t = cav[i]
+        i += 1
+        for j in range(4):
+            if tv[t, j] == v:
+                continue
+            s = tn[t, j]
+            if mark[s] == stamp:
+                continue
+            # s is incident to v iff it contains v
+            inc = False
+            for k in range(4):
+                if tv[s, k] == v:
+                    inc = True
+            if not inc:
+                continue
+            mark[s] = stamp
+            if ns >= cav.shape[0]:
+                return R_NEED_WORK
+            cav[ns] = s
+            ns += 1
+    # 2. link vertices (global ids, sorted)
+    nl = 0
+    lk = np.empty(3 * ns + 4, dtype=np.int64)
+    for q in range(ns):
+        t = cav[q]
+        for j in range(4):
+            u = tv[t, j]
+            if u >= 0 and u != v and vmark[u] != stamp:
+                vmark[u] = stamp
+                lk[nl] = u
+                nl += 1
+    lk = np.sort(lk[:nl])
+    if nl < 4:
+        return RM_DEGENERATE
+    lp = np.empty((nl, 3))
+    lw = np.empty(nl)
+    for a in range(nl):
+        u = lk[a]
+        lp[a, 0] = pts[u, 0]
+        lp[a, 1] = pts[u, 1]
+        lp[a, 2] = pts[u, 2]
+        lw[a] = wts[u]
+    ok, stv, stn, salive, smeta, svstat = triangulate_small(lp, lw, meta[M_WEIGHTED])
+    if not ok:
+        return RM_DEGENERATE
+    sused = smeta[0]
+    # 3. faces of the small triangulation, keyed by their sorted local vertex triple
+    kk = nl + 1
+    nf = 0
+    fkeys = np.empty(4 * sused, dtype=np.int64)
+    fcode = np.empty(4 * sused, dtype=np.int64)
+    tri3 = np.empty(3, dtype=np.int64)
+    for t in range(sused):
+        if not salive[t]:
+            continue
+        for f in range(4):
+            m = 0
+            for j in range(4):
+                if j != f:
+                    u = stv[t, j]
+                    tri3[m] = nl if u < 0 else u
+                    m += 1
+            tri3.sort()
+            fkeys[nf] = (tri3[0] * kk + tri3[1]) * kk + tri3[2]
+            fcode[nf] = 4 * t + f
+            nf += 1
+    fkeys = fkeys[:nf]
+    fcode = fcode[:nf]
+    order = np.argsort(fkeys)
+    fkeys = fkeys[order]
+    fcode = fcode[order]
+    # 4. match every link face to the small tet on v's side
+    bout = np.full(4 * sused, -1, dtype=np.int64)  # outside big tet across (T, f)
+    bstar = np.full(4 * sused, -1, dtype=np.int64)  # big star tet of that face
+    inside = np.zeros(sused, dtype=np.bool_)
+    queue = np.empty(sused, dtype=np.int64)
+    nq = 0
+    x = np.empty(4, dtype=np.int64)
+    y = np.empty(4, dtype=np.int64)
+    for q in range(ns):
+        s = cav[q]
+        iv = -1
+        for j in range(4):
+            if tv[s, j] == v:
+                iv = j
+        m = 0
+        for j in range(4):
+            u = tv[s, j]
+            if u < 0:
+                x[j] = -1
+            elif u == v:
+                x[j] = -3
+            else:
+                x[j] = np.searchsorted(lk, u)
+            if j != iv:
+                tri3[m] = nl if x[j] < 0 else x[j]
+                m += 1
+        tri3.sort()
+        key = (tri3[0] * kk + tri3[1]) * kk + tri3[2]
+        pos = np.searchsorted(fkeys, key)
+        found = False
+        while pos < nf and fkeys[pos] == key:
+            c = fcode[pos]
+            tt = c >> 2
+            f = c & 3
+            x[iv] = stv[tt, f]
+            for j in range(4):
+                y[j] = stv[tt, j]
+            if _parity(x, y) > 0:
+                if bout[c] >= 0:
+                    return RM_DEGENERATE
+                bout[c] = tn[s, iv]
+                bstar[c] = s
+                if not inside[tt]:
+                    inside[tt] = True
+                    queue[nq] = tt
+                    nq += 1
+                found = True
+                break
+            pos += 1
+        x[iv] = -3
+        if not found:
+            return RM_DEGENERATE
+    # 5. flood the inside of the link
+    qi = 0
+    while qi < nq:
+        tt = queue[qi]
+        qi += 1
+        for f in range(4):
+            if bout[4 * tt + f] >= 0:
+                continue
+            nb = stn[tt, f]
+            if not inside[nb]:
+                inside[nb] = True
+                if nq >= sused:
+                    return RM_DEGENERATE
+                queue[nq] = nb
+                nq += 1
+    if free_slots(tv, meta) < nq:
+        return R_NEED_TETS
+    if newt.shape[0] < nq:
+        return R_NEED_WORK
+    # 6. copy the inside tets
+    smap = np.full(sused, -1, dtype=np.int64)
+    for a in range(nq):
+        tt = queue[a]
+        nt = _alloc(tn, alive, meta)
+        smap[tt] = nt
+        newt[a] = nt
+        for j in range(4):
+            u = stv[tt, j]
+            tv[nt, j] = INF if u < 0 else lk[u]
+    for a in range(nq):
+        tt = queue[a]
+        nt = smap[tt]
+        for f in range(4):
+            c = 4 * tt + f
+            if bout[c] >= 0:
+                o = bout[c]
+                s = bstar[c]
+                tn[nt, f] = o
+                for k in range(4):
+                    if tn[o, k] == s:
+                        tn[o, k] = nt
+                        break
+            else:
+                tn[nt, f] = smap[stn[tt, f]]
+        for j in range(4):
+            u = tv[nt, j]
+            if u >= 0:
+                vtet[u] = nt
+    # 7. bounding box of the old star, then release it
+    for d in range(3):
+        box[d] = pts[v, d]
+        box[3 + d] = pts[v, d]
+    for a in range(nl):
+        for d in range(3):
+            box[d] = min(box[d], lp[a, d])
+            box[3 + d] = max(box[3 + d], lp[a, d])
+    for q in range(ns):
+        _release(tn, alive, meta, cav[q])
+    vstat[v] = V_REMOVED
+    vtet[v] = -1
+    meta[M_NALIVE] += nq - ns
+    meta[M_LAST] = newt[0]
+    meta[7] = nq
+    return RM_OK
+
+
+@njit(cache=True)
+def hidden_in_box(pts, vstat, nv, box):
+    """Hidden vertices whose point lies in ``box`` (lo, hi); their status is reset to pending so
+    that they can be inserted again."""
+    out = np.empty(nv, dtype=np.int64)
+    n = 0
+    for u in range(nv):
+        if vstat[u] == V_HIDDEN:
+            p0 = pts[u, 0]
+            p1 = pts[u, 1]
+            p2 = pts[u, 2]
+            if (box[0] <= p0 <= box[3] and box[1] <= p1 <= box[4] and box[2] <= p2 <= box[5]):
+                out[n] = u
+                n += 1
+    return out[:n]
+
+
+@njit(cache=True)
+def forget_hidden(vstat, meta, ids, new_status):
+    """Mark hidden vertices ``ids`` as ``new_status`` before re-insertion or removal."""
+    for u in ids:
+        if vstat[u] == V_HIDDEN:
+            meta[M_NHIDDEN] -= 1
+        vstat[u] = new_status

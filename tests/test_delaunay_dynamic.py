@@ -1,0 +1,127 @@
+"""Removal, move and weight change keep the regular triangulation valid (exact checks)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from imgmesh.delaunay import Triangulation
+
+from test_delaunay_checks import check_triangulation
+
+
+def _tetset(t):
+    return set(map(tuple, np.sort(np.asarray(t), axis=1).tolist()))
+
+
+def _same_as_fresh(tri):
+    """The perturbed regular triangulation is unique: rebuilding from the surviving vertices (in
+    id order, so the perturbation order is the same) must give the same tets."""
+    st = tri.vertex_status
+    keep = np.flatnonzero((st == 0) | (st == 1))
+    fresh = Triangulation()
+    ids = fresh.insert_points(tri.points[keep], tri.weights[keep])
+    assert np.array_equal(ids, np.arange(keep.size))
+    assert np.array_equal(fresh.vertex_status == 0, st[keep] == 0)
+    mapped = keep[fresh.finite_tets()]
+    assert _tetset(mapped) == _tetset(tri.finite_tets())
+
+
+@pytest.mark.parametrize("kind", ["random", "lattice", "weighted"])
+def test_random_operations(kind):
+    rng = np.random.default_rng({"random": 0, "lattice": 1, "weighted": 2}[kind])
+    if kind == "random":
+        pts = rng.random((400, 3))
+        w = None
+        step = 0.05
+    elif kind == "lattice":
+        pts = np.mgrid[0:7, 0:7, 0:7].reshape(3, -1).T.astype(float)
+        w = None
+        step = 0.5
+    else:
+        pts = rng.integers(0, 10, (400, 3)).astype(float)
+        w = rng.integers(0, 5, 400).astype(float)
+        step = 1.0
+    tri = Triangulation.from_points(pts, w)
+    counts = {"insert": 0, "remove": 0, "move": 0, "weight": 0}
+    for it in range(1500):
+        st = tri.vertex_status
+        live = np.flatnonzero(st == 0)
+        op = rng.integers(0, 4) if live.size > 60 else 0
+        if op == 0:
+            if kind == "random":
+                p = rng.random(3)
+            else:
+                p = rng.integers(0, 14, 3) * 0.5
+            wt = float(rng.integers(0, 5)) if kind == "weighted" else 0.0
+            tri.insert(p, wt)
+            counts["insert"] += 1
+        else:
+            v = int(rng.choice(live))
+            if op == 1:
+                tri.remove(v)
+                assert tri.vertex_status[v] == 3
+                counts["remove"] += 1
+            elif op == 2:
+                q = tri.points[v] + rng.integers(-1, 2, 3) * step
+                r = tri.move(v, q)
+                assert np.array_equal(tri.points[r], q)
+                counts["move"] += 1
+            else:
+                wt = float(rng.integers(0, 6)) if kind == "weighted" else 0.0
+                tri.set_weight(v, wt)
+                assert tri.weights[v] == wt
+                counts["weight"] += 1
+        if it % 250 == 0:
+            tri.check()
+    tri.check()
+    check_triangulation(tri, tri.points, tri.weights)
+    _same_as_fresh(tri)
+    assert min(counts.values()) > 200
+
+
+def test_remove_hull_vertices_down_to_degenerate():
+    """Removing hull corners exercises the coplanar-link rebuild and the pending state."""
+    pts = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 1, 1], [0.25, 0.25, 0.25]])
+    tri = Triangulation.from_points(pts)
+    tri.check()
+    tri.remove(4)
+    tri.check()
+    check_triangulation(tri, tri.points)
+    tri.remove(3)  # left: (0,0,0), (1,0,0), (0,1,0), (.25,.25,.25)
+    tri.check()
+    tri.remove(5)  # three points left: no tets
+    assert not tri.dimension_complete
+    assert tri.finite_tets().shape[0] == 0
+    tri.insert([0.0, 0.0, 2.0])
+    tri.check()
+    assert tri.finite_tets().shape[0] == 1
+
+
+def test_hidden_point_reappears():
+    pts = np.array([[0, 0, 0], [4, 0, 0], [0, 4, 0], [0, 0, 4], [4, 4, 4]], dtype=float)
+    tri = Triangulation.from_points(pts, np.zeros(5))
+    # a point with a very negative weight is hidden
+    r = tri.insert([1.0, 1.0, 1.0], -50.0)
+    assert r.status == "hidden" and tri.vertex_status[r.vertex] == 1
+    # a heavy point hides its neighbour, lowering the weight uncovers it again
+    heavy = tri.insert([1.2, 1.0, 1.0], 0.0).vertex
+    tri.set_weight(heavy, 30.0)
+    tri.check()
+    tri.set_weight(r.vertex, 0.0)
+    assert tri.vertex_status[r.vertex] in (0, 1)
+    tri.check()
+    tri.remove(heavy)
+    tri.check()
+    assert tri.vertex_status[r.vertex] == 0
+    check_triangulation(tri, tri.points, tri.weights)
+
+
+def test_remove_errors():
+    tri = Triangulation.from_points(np.random.default_rng(3).random((50, 3)))
+    tri.remove(3)
+    with pytest.raises(ValueError):
+        tri.remove(3)
+    with pytest.raises(ValueError):
+        tri.remove(50)
+    with pytest.raises(ValueError):
+        tri.move(4, [0.0, 0.0])
