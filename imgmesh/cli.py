@@ -16,6 +16,7 @@ partial file and an existing output untouched.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import logging
 import math
@@ -227,7 +228,7 @@ class _Progress:
             from tqdm import tqdm
 
             self.bar = tqdm(total=None, unit=" vertices", file=sys.stderr, dynamic_ncols=True,
-                            bar_format="{desc} {n_fmt}{unit} [{elapsed}] {postfix}")
+                            bar_format="{desc}: {n_fmt}{unit} [{elapsed}{postfix}]")
 
     def __call__(self, info: dict) -> None:
         if self.bar is None:
@@ -243,6 +244,15 @@ class _Progress:
     def close(self) -> None:
         if self.bar is not None:
             self.bar.close()
+
+
+def _logging_through(progress: "_Progress"):
+    """While the bar is shown, route log records through tqdm so they do not break its line."""
+    if progress.bar is None:
+        return contextlib.nullcontext()
+    from tqdm.contrib.logging import logging_redirect_tqdm
+
+    return logging_redirect_tqdm()
 
 
 def _mesh_options(args) -> dict:
@@ -308,17 +318,18 @@ def _cmd_mesh(args) -> int:
     progress = _Progress(enabled=not args.quiet)
     start = time.perf_counter()
     try:
-        result = api.mesh(
-            oracle,
-            facet_angle=options["facet_angle"],
-            facet_size=options["facet_size"],
-            facet_distance=options["facet_distance"],
-            cell_radius_edge_ratio=options["radius_edge"],
-            cell_size=cell_size,
-            seed=args.seed,
-            progress=progress,
-            time_limit=options["time_limit"],
-        )
+        with _logging_through(progress):
+            result = api.mesh(
+                oracle,
+                facet_angle=options["facet_angle"],
+                facet_size=options["facet_size"],
+                facet_distance=options["facet_distance"],
+                cell_radius_edge_ratio=options["radius_edge"],
+                cell_size=cell_size,
+                seed=args.seed,
+                progress=progress,
+                time_limit=options["time_limit"],
+            )
     except (api.MeshingError, api.CriteriaError) as exc:
         raise UsageError(str(exc)) from exc
     finally:
@@ -497,7 +508,7 @@ def main(argv=None) -> int:
         return int(exc.code or 0)
     debug = bool(getattr(args, "debug", False))
     logging.basicConfig(level=logging.DEBUG if debug else logging.WARNING, stream=sys.stderr,
-                        format="imgmesh: %(name)s: %(levelname)s: %(message)s")
+                        format="imgmesh: %(levelname)s: %(message)s")
     try:
         return args.func(args)
     except UsageError as exc:

@@ -1,0 +1,360 @@
+"""The ``imgmesh`` command line: subprocess runs for exit codes and messages, in-process runs of
+``imgmesh mesh`` with a stand-in mesher (so that these tests do not depend on, or wait for, the
+real one)."""
+from __future__ import annotations
+
+import itertools
+import json
+import os
+import subprocess
+import sys
+import types
+from pathlib import Path
+
+import nibabel as nib
+import numpy as np
+import pytest
+
+import imgmesh
+from imgmesh import cli
+from imgmesh.io import mesh_from_tets, read_mesh, write_mesh
+
+REPO = Path(__file__).resolve().parents[1]
+HEAD_2MM = REPO / "sample_volumes" / "mni_head_labels_2mm.nii.gz"
+
+
+def run(*args, cwd=None):
+    return subprocess.run([sys.executable, "-m", "imgmesh.cli", *map(str, args)], capture_output=True,
+                          text=True, timeout=120, cwd=cwd)
+
+
+def assert_usage_error(result, *fragments):
+    assert result.returncode == 2, (result.returncode, result.stderr)
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1, result.stderr
+    assert lines[0].startswith("imgmesh: error: "), lines[0]
+    for fragment in fragments:
+        assert fragment in lines[0], (fragment, lines[0])
+    assert "Traceback" not in result.stderr
+    assert result.stdout == ""
+
+
+@pytest.fixture(scope="module")
+def image_path(tmp_path_factory):
+    """A rotated, anisotropic 12x10x8 label image: label 2 a block inside label 1, label 3 two
+    separate single voxels, background 0 around."""
+    array = np.zeros((12, 10, 8), np.int16)
+    array[1:11, 1:9, 1:7] = 1
+    array[4:8, 3:7, 2:6] = 2
+    array[1, 1, 1] = 3
+    array[10, 8, 6] = 3
+    c, s = np.cos(0.3), np.sin(0.3)
+    affine = np.eye(4)
+    affine[:3, :3] = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]) @ np.diag([1.5, 2.0, 2.5])
+    affine[:3, 3] = [-10.0, 5.0, 20.0]
+    path = tmp_path_factory.mktemp("images") / "labels.nii.gz"
+    nib.save(nib.Nifti1Image(array, affine), path)
+    return path
+
+
+# --------------------------------------------------------------------------------------------
+# info
+
+
+def test_info_json_matches_nibabel(image_path):
+    result = run("info", image_path, "--json")
+    assert result.returncode == 0, result.stderr
+    info = json.loads(result.stdout)
+    img = nib.load(image_path)
+    array = np.asarray(img.dataobj)
+    assert info["shape"] == list(array.shape)
+    np.testing.assert_allclose(info["affine"], img.affine, atol=1e-6)
+    np.testing.assert_allclose(info["spacing"], [1.5, 2.0, 2.5], rtol=1e-6)
+    voxel = abs(np.linalg.det(img.affine[:3, :3]))
+    rows = {row["label"]: row for row in info["labels"]}
+    assert sorted(rows) == [1, 2, 3]
+    for lab, row in rows.items():
+        assert row["voxels"] == int(np.sum(array == lab))
+        assert row["volume_mm3"] == pytest.approx(row["voxels"] * voxel, rel=1e-6)
+    assert rows[3]["components"] == 2 and rows[3]["single_voxel_components"] == 2
+    assert rows[1]["components"] == 1 and rows[2]["components"] == 1
+
+
+def test_info_text(image_path):
+    result = run("info", image_path)
+    assert result.returncode == 0, result.stderr
+    assert "shape    12 x 10 x 8 voxels" in result.stdout
+    assert "spacing  1.5 x 2 x 2.5 mm" in result.stdout
+
+
+@pytest.mark.skipif(not HEAD_2MM.is_file(), reason="sample head volume not present")
+def test_info_on_the_sample_head():
+    result = run("info", HEAD_2MM, "--json")
+    assert result.returncode == 0, result.stderr
+    info = json.loads(result.stdout)
+    array = np.asarray(nib.load(HEAD_2MM).dataobj)
+    assert info["shape"] == list(array.shape)
+    assert {row["label"]: row["voxels"] for row in info["labels"]} == {
+        int(v): int(c) for v, c in zip(*np.unique(array, return_counts=True)) if v != 0}
+
+
+def test_info_errors(tmp_path):
+    assert_usage_error(run("info", tmp_path / "missing.nii.gz"), "missing.nii.gz", "no such file")
+    bad = tmp_path / "labels.txt"
+    bad.write_text("1 2 3")
+    assert_usage_error(run("info", bad), "labels.txt")
+    truncated = tmp_path / "cut.nii.gz"
+    truncated.write_bytes(b"\x1f\x8b\x08\x00garbage")
+    assert_usage_error(run("info", truncated), "cut.nii.gz")
+    assert_usage_error(run("info"), "INPUT")
+    assert_usage_error(run("frobnicate"), "frobnicate")
+
+
+def test_help_and_version():
+    assert run("--help").returncode == 0
+    result = run("--version")
+    assert result.returncode == 0 and imgmesh.__version__ in result.stdout
+
+
+# --------------------------------------------------------------------------------------------
+# mesh: every bad input is refused before any work, with nothing left behind
+
+BAD_MESH_OPTIONS = [
+    (["--facet-angle", "31"], ["--facet-angle", "30"]),
+    (["--facet-angle", "0"], ["--facet-angle"]),
+    (["--radius-edge", "1.9"], ["--radius-edge", "at least 2"]),
+    (["--facet-size", "0"], ["--facet-size", "positive"]),
+    (["--facet-distance", "-1"], ["--facet-distance", "positive"]),
+    (["--cell-size", "abc"], ["--cell-size", "number"]),
+    (["--cell-size", "nan"], ["--cell-size", "finite"]),
+    (["--sizes", "1:2"], ["--sizes", "LABEL=SIZE"]),
+    (["--sizes", "1=0"], ["--sizes 1", "positive"]),
+    (["--labels", "1,x"], ["--labels", "integer"]),
+    (["--exclude", "-1"], ["--exclude", "positive"]),
+    (["--labels", "1", "--exclude", "1"], ["leave no label"]),
+    (["--optimize", "perturb,exude"], ["--optimize", "no optimizer is available yet"]),
+    (["--optimize", "polish"], ["--optimize", "polish"]),
+    (["--smooth", "0"], ["--smooth", "positive"]),
+    (["--time-limit", "0"], ["--time-limit", "positive"]),
+    (["--seed", "x"], ["--seed"]),
+    (["--msh-version", "3"], ["--msh-version"]),
+    (["--frobnicate"], ["--frobnicate"]),
+]
+
+BAD_MESH_LABELS = [
+    (["--labels", "1,9"], ["--labels", "9", "not in the image"]),
+    (["--exclude", "7"], ["--exclude", "7", "not in the image"]),
+    (["--sizes", "2=1,8=2"], ["--sizes", "8", "not in the image"]),
+    (["--exclude", "1,2,3"], ["leave no label"]),
+]
+
+
+@pytest.mark.parametrize("options, fragments", BAD_MESH_OPTIONS + BAD_MESH_LABELS,
+                         ids=[" ".join(o) for o, _ in BAD_MESH_OPTIONS + BAD_MESH_LABELS])
+def test_mesh_bad_options(image_path, tmp_path, options, fragments):
+    existing = tmp_path / "existing.vtu"
+    existing.write_bytes(b"previous")
+    assert_usage_error(run("mesh", image_path, existing, *options), *fragments)
+    assert existing.read_bytes() == b"previous"
+    assert os.listdir(tmp_path) == ["existing.vtu"]
+
+
+def test_mesh_bad_paths(image_path, tmp_path):
+    assert_usage_error(run("mesh", tmp_path / "nope.nii.gz", tmp_path / "out.vtu"), "INPUT", "nope.nii.gz")
+    assert_usage_error(run("mesh", image_path, tmp_path / "out.stl"), "OUTPUT", "out.stl", "unknown mesh format")
+    assert_usage_error(run("mesh", image_path, tmp_path / "no" / "out.vtu"), "OUTPUT", "does not exist")
+    assert_usage_error(run("mesh", image_path, tmp_path), "is a directory")
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    assert_usage_error(run("mesh", image_path, tmp_path / "out.vtu", "--surfaces", blocker),
+                       "--surfaces", "not a directory")
+    assert_usage_error(run("mesh", image_path), "OUTPUT")
+    bad = tmp_path / "bad.nii.gz"
+    bad.write_bytes(b"not an image")
+    assert_usage_error(run("mesh", bad, tmp_path / "out.vtu"), "INPUT", "bad.nii.gz")
+    assert sorted(os.listdir(tmp_path)) == ["bad.nii.gz", "file"]
+
+
+# --------------------------------------------------------------------------------------------
+# mesh with a stand-in mesher
+
+
+def _box_mesh(oracle, n=6):
+    """Kuhn triangulation of the oracle's box, tets labelled by the oracle at their centroids."""
+    lo, hi = (np.asarray(b, float) for b in oracle.bbox)
+    g = [np.linspace(lo[d], hi[d], n + 1) for d in range(3)]
+    points = np.stack(np.meshgrid(*g, indexing="ij"), -1).reshape(-1, 3)
+    vid = lambda p: (p[0] * (n + 1) + p[1]) * (n + 1) + p[2]  # noqa: E731
+    tets = []
+    for cube in itertools.product(range(n), repeat=3):
+        for perm in itertools.permutations(range(3)):
+            p = list(cube)
+            path = [vid(p)]
+            for axis in perm:
+                p[axis] += 1
+                path.append(vid(p))
+            tets.append(path)
+    tets = np.array(tets)
+    labels = oracle.labels(points[tets].mean(axis=1))
+    keep = labels > 0
+    return mesh_from_tets(points, tets[keep], labels[keep], info={"complete": True})
+
+
+@pytest.fixture
+def fake_api(monkeypatch):
+    calls = []
+    api = types.ModuleType("imgmesh.api")
+
+    class MeshingError(ValueError):
+        pass
+
+    class CriteriaError(ValueError):
+        pass
+
+    def mesh(oracle, **kwargs):
+        calls.append((oracle, kwargs))
+        if kwargs.get("progress"):
+            kwargs["progress"]({"stage": "facets", "vertices": 10, "bad_facets": 3, "bad_cells": 0})
+        behaviour = api.behaviour
+        if behaviour is not None:
+            raise behaviour
+        return _box_mesh(oracle)
+
+    api.mesh, api.MeshingError, api.CriteriaError = mesh, MeshingError, CriteriaError
+    api.default_sizes = lambda oracle: {"facet_size": 4.0, "facet_distance": 1.0, "cell_size": 4.0}
+    api.behaviour = None
+    api.calls = calls
+    monkeypatch.setitem(sys.modules, "imgmesh.api", api)
+    monkeypatch.setattr(imgmesh, "api", api, raising=False)
+    return api
+
+
+def test_mesh_writes_output_summary_and_surfaces(image_path, tmp_path, fake_api, capsys):
+    out = tmp_path / "head.msh"
+    code = cli.main(["mesh", str(image_path), str(out), "--json", "--quiet", "--facet-size", "3",
+                     "--facet-distance", "0.5", "--cell-size", "4", "--radius-edge", "2.5", "--facet-angle", "30",
+                     "--sizes", "2=1.5", "--exclude", "3", "--seed", "7", "--time-limit", "60",
+                     "--surfaces", str(tmp_path / "surfaces"), "--msh-version", "2.2"])
+    captured = capsys.readouterr()
+    assert code == 0, captured.err
+    summary = json.loads(captured.out)
+    oracle, kwargs = fake_api.calls[0]
+    assert kwargs["facet_size"] == 3 and kwargs["facet_distance"] == 0.5 and kwargs["facet_angle"] == 30
+    assert kwargs["cell_radius_edge_ratio"] == 2.5 and kwargs["seed"] == 7 and kwargs["time_limit"] == 60
+    assert kwargs["cell_size"] == {2: 1.5, "default": 4.0}
+    assert sorted(int(v) for v in oracle.label_values) == [1, 2]
+    mesh = read_mesh(out)
+    assert summary["tets"] == mesh.n_tets and summary["vertices"] == mesh.n_points
+    assert [row["label"] for row in summary["labels"]] == [1, 2]
+    assert out.read_bytes().startswith(b"$MeshFormat\n2.2")
+    import trimesh
+
+    from imgmesh.quality import quality
+
+    patches = {f"interface_{a}_{b}.stl": row["watertight"] for row in quality(mesh)["patches"]
+               for a, b in [row["patch"]]}
+    assert sorted(os.listdir(tmp_path / "surfaces")) == sorted(patches)
+    assert patches["interface_0_1.stl"]  # the outer skin is closed
+    for name, watertight in patches.items():
+        assert trimesh.load(tmp_path / "surfaces" / name).is_watertight == watertight
+
+
+def test_mesh_text_summary_and_default_cell_size(image_path, tmp_path, fake_api, capsys):
+    out = tmp_path / "head.vtu"
+    assert cli.main(["mesh", str(image_path), str(out), "--sizes", "1=2"]) == 0
+    captured = capsys.readouterr()
+    assert f"wrote {out}" in captured.out and "dihedral angles" in captured.out
+    assert "facets" in captured.err  # the progress bar
+    assert fake_api.calls[0][1]["cell_size"] == {1: 2.0, "default": 4.0}
+    assert read_mesh(out).n_tets > 0
+
+
+def test_mesh_interrupted_leaves_existing_output(image_path, tmp_path, fake_api, capsys):
+    out = tmp_path / "head.vtu"
+    out.write_bytes(b"previous")
+    fake_api.behaviour = KeyboardInterrupt()
+    assert cli.main(["mesh", str(image_path), str(out), "--quiet"]) == 130
+    assert "interrupted" in capsys.readouterr().err
+    assert out.read_bytes() == b"previous" and os.listdir(tmp_path) == ["head.vtu"]
+
+
+def test_mesh_interrupted_while_writing(image_path, tmp_path, fake_api, monkeypatch, capsys):
+    out = tmp_path / "head.npz"
+    import imgmesh.io as mio
+
+    def interrupt(mesh, tmp):
+        tmp.write_bytes(b"half")
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(mio, "_write_npz", interrupt)
+    assert cli.main(["mesh", str(image_path), str(out), "--quiet"]) == 130
+    assert os.listdir(tmp_path) == []
+
+
+def test_mesh_internal_failure_and_debug(image_path, tmp_path, fake_api, capsys):
+    out = tmp_path / "head.vtu"
+    fake_api.behaviour = RuntimeError("triangulation exploded")
+    assert cli.main(["mesh", str(image_path), str(out), "--quiet"]) == 1
+    err = capsys.readouterr().err
+    assert "imgmesh: internal error: RuntimeError: triangulation exploded" in err and "Traceback" not in err
+    assert cli.main(["mesh", str(image_path), str(out), "--quiet", "--debug"]) == 1
+    assert "Traceback" in capsys.readouterr().err
+    assert os.listdir(tmp_path) == []
+
+
+def test_mesh_criteria_error_from_the_mesher_is_a_usage_error(image_path, tmp_path, fake_api, capsys):
+    fake_api.behaviour = fake_api.CriteriaError("facet_size: too small for this image")
+    assert cli.main(["mesh", str(image_path), str(tmp_path / "o.vtu"), "--quiet"]) == 2
+    assert capsys.readouterr().err.strip() == "imgmesh: error: facet_size: too small for this image"
+
+
+# --------------------------------------------------------------------------------------------
+# report, phantom
+
+
+def test_report_writes_json_and_figures(image_path, tmp_path):
+    from oracles.image import LabeledImage
+
+    mesh = _box_mesh(LabeledImage.from_file(image_path), n=8)
+    mesh_path = tmp_path / "m.mesh"
+    write_mesh(mesh, mesh_path)
+    result = run("report", mesh_path, "--image", image_path, "--out", tmp_path / "rep")
+    assert result.returncode == 0, result.stderr
+    assert sorted(os.listdir(tmp_path / "rep")) == ["dihedral_angles.png", "quality.json", "radius_ratio.png",
+                                                   "slice.png"]
+    figures = json.loads((tmp_path / "rep" / "quality.json").read_text())
+    assert figures["tets"] == mesh.n_tets and "missing_components" in figures
+    for name in ("dihedral_angles.png", "radius_ratio.png", "slice.png"):
+        assert (tmp_path / "rep" / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # Default output directory beside the mesh.
+    assert run("report", mesh_path, "--quiet").returncode == 0
+    assert (tmp_path / "m_report" / "quality.json").is_file()
+
+
+def test_report_errors(tmp_path, image_path):
+    assert_usage_error(run("report", tmp_path / "none.vtu"), "MESH", "none.vtu")
+    bad = tmp_path / "m.stl"
+    bad.write_text("solid")
+    assert_usage_error(run("report", bad), "MESH", "unknown mesh format")
+    garbage = tmp_path / "g.vtu"
+    garbage.write_text("garbage")
+    assert_usage_error(run("report", garbage, "--out", tmp_path / "r"), "MESH", "g.vtu")
+    assert not (tmp_path / "r").exists()
+
+
+@pytest.mark.parametrize("name", cli.PHANTOMS)
+def test_phantom_writes_a_label_map(tmp_path, name):
+    out = tmp_path / f"{name}.nii.gz"
+    result = run("phantom", name, out, "--spacing", "6")
+    assert result.returncode == 0, result.stderr
+    img = nib.load(out)
+    labels = np.unique(np.asarray(img.dataobj))
+    assert labels[0] == 0 and len(labels) >= 2
+    np.testing.assert_allclose(img.header.get_zooms()[:3], 6.0)
+
+
+def test_phantom_errors(tmp_path):
+    assert_usage_error(run("phantom", "teapot", tmp_path / "t.nii.gz"), "teapot", "nested_spheres")
+    assert_usage_error(run("phantom", "torus", tmp_path / "t.nii.gz", "--spacing", "0"), "--spacing")
+    assert_usage_error(run("phantom", "torus", tmp_path / "t.vtu"), "NIfTI")
+    assert os.listdir(tmp_path) == []
