@@ -1,0 +1,383 @@
+"""Numba kernels of the oracles: voxel lookup, batched bisection, interface components.
+
+Every kernel takes only arrays and scalars. Conventions shared by all of them:
+
+- ``grid`` is a C-contiguous ``(I, J, K) int32`` label volume.
+- ``minv`` ``(3, 3)`` and ``t`` ``(3,)`` map world to continuous voxel index:
+  ``v = minv @ (p - t)`` (``t`` is the world position of voxel centre ``(0, 0, 0)``).
+- Index-space box of the image: ``-0.5 <= v < n - 0.5``; outside it every labeling is 0.
+- Comparisons are done in floating point before any cast to int, so NaN points fall outside.
+
+The plain-numpy reference implementations are in ``tests/test_oracle_kernels.py``.
+"""
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+@njit(cache=True, inline="always")
+def _to_index(minv, t, x, y, z):
+    dx = x - t[0]
+    dy = y - t[1]
+    dz = z - t[2]
+    v0 = minv[0, 0] * dx + minv[0, 1] * dy + minv[0, 2] * dz
+    v1 = minv[1, 0] * dx + minv[1, 1] * dy + minv[1, 2] * dz
+    v2 = minv[2, 0] * dx + minv[2, 1] * dy + minv[2, 2] * dz
+    return v0, v1, v2
+
+
+@njit(cache=True, inline="always")
+def _nearest_at(grid, v0, v1, v2):
+    ni, nj, nk = grid.shape
+    w0 = v0 + 0.5
+    w1 = v1 + 0.5
+    w2 = v2 + 0.5
+    # truncation equals floor once the value is known to be >= 0 (NaN fails the test)
+    if w0 >= 0.0 and w0 < ni and w1 >= 0.0 and w1 < nj and w2 >= 0.0 and w2 < nk:
+        return grid[int(w0), int(w1), int(w2)]
+    return 0
+
+
+@njit(cache=True, inline="always")
+def _linear_at(grid, v0, v1, v2, labs, ws):
+    """Labelled trilinear: the label with the largest summed corner weight, ties to the smaller."""
+    ni, nj, nk = grid.shape
+    f0 = np.floor(v0)
+    f1 = np.floor(v1)
+    f2 = np.floor(v2)
+    if not (f0 >= -1.0 and f0 <= ni - 1 and f1 >= -1.0 and f1 <= nj - 1 and f2 >= -1.0 and f2 <= nk - 1):
+        return 0
+    i0 = int(f0)
+    j0 = int(f1)
+    k0 = int(f2)
+    fx = v0 - f0
+    fy = v1 - f1
+    fz = v2 - f2
+    inside = i0 >= 0 and i0 + 1 < ni and j0 >= 0 and j0 + 1 < nj and k0 >= 0 and k0 + 1 < nk
+    if inside:
+        l0 = grid[i0, j0, k0]
+        if (
+            grid[i0, j0, k0 + 1] == l0
+            and grid[i0, j0 + 1, k0] == l0
+            and grid[i0, j0 + 1, k0 + 1] == l0
+            and grid[i0 + 1, j0, k0] == l0
+            and grid[i0 + 1, j0, k0 + 1] == l0
+            and grid[i0 + 1, j0 + 1, k0] == l0
+            and grid[i0 + 1, j0 + 1, k0 + 1] == l0
+        ):
+            return l0
+    nu = 0
+    for di in range(2):
+        ii = i0 + di
+        wx = fx if di == 1 else 1.0 - fx
+        for dj in range(2):
+            jj = j0 + dj
+            wy = fy if dj == 1 else 1.0 - fy
+            wxy = wx * wy
+            for dk in range(2):
+                kk = k0 + dk
+                wz = fz if dk == 1 else 1.0 - fz
+                w = wxy * wz
+                if ii >= 0 and ii < ni and jj >= 0 and jj < nj and kk >= 0 and kk < nk:
+                    lab = grid[ii, jj, kk]
+                else:
+                    lab = 0
+                found = False
+                for u in range(nu):
+                    if labs[u] == lab:
+                        ws[u] += w
+                        found = True
+                        break
+                if not found:
+                    labs[nu] = lab
+                    ws[nu] = w
+                    nu += 1
+    best = labs[0]
+    bestw = ws[0]
+    for u in range(1, nu):
+        if ws[u] > bestw or (ws[u] == bestw and labs[u] < best):
+            best = labs[u]
+            bestw = ws[u]
+    return best
+
+
+@njit(cache=True, inline="always")
+def _smooth_at(smoothed, label_ids, v0, v1, v2, vals):
+    """Argmax of trilinearly interpolated smoothed indicators; background = 1 - sum."""
+    ni, nj, nk, nl = smoothed.shape
+    if not (v0 >= -0.5 and v0 < ni - 0.5 and v1 >= -0.5 and v1 < nj - 0.5 and v2 >= -0.5 and v2 < nk - 0.5):
+        return 0
+    f0 = np.floor(v0)
+    f1 = np.floor(v1)
+    f2 = np.floor(v2)
+    i0 = int(f0)
+    j0 = int(f1)
+    k0 = int(f2)
+    fx = v0 - f0
+    fy = v1 - f1
+    fz = v2 - f2
+    for m in range(nl):
+        vals[m] = 0.0
+    for di in range(2):
+        ii = i0 + di
+        wx = fx if di == 1 else 1.0 - fx
+        for dj in range(2):
+            jj = j0 + dj
+            wy = fy if dj == 1 else 1.0 - fy
+            wxy = wx * wy
+            for dk in range(2):
+                kk = k0 + dk
+                wz = fz if dk == 1 else 1.0 - fz
+                w = wxy * wz
+                if ii >= 0 and ii < ni and jj >= 0 and jj < nj and kk >= 0 and kk < nk:
+                    for m in range(nl):
+                        vals[m] += w * smoothed[ii, jj, kk, m]
+    total = 0.0
+    for m in range(nl):
+        total += vals[m]
+    best = 0
+    bestw = 1.0 - total
+    for m in range(nl):
+        if vals[m] > bestw:
+            best = label_ids[m]
+            bestw = vals[m]
+    return best
+
+
+@njit(cache=True)
+def labels_nearest(grid, minv, t, points, out):
+    """Nearest-voxel labels of ``points (N, 3)`` into ``out (N,) int32``."""
+    for n in range(points.shape[0]):
+        v0, v1, v2 = _to_index(minv, t, points[n, 0], points[n, 1], points[n, 2])
+        out[n] = _nearest_at(grid, v0, v1, v2)
+
+
+@njit(cache=True)
+def labels_linear(grid, minv, t, points, out):
+    """Labelled-trilinear labels of ``points (N, 3)`` into ``out (N,) int32``."""
+    labs = np.empty(8, np.int32)
+    ws = np.empty(8, np.float64)
+    for n in range(points.shape[0]):
+        v0, v1, v2 = _to_index(minv, t, points[n, 0], points[n, 1], points[n, 2])
+        out[n] = _linear_at(grid, v0, v1, v2, labs, ws)
+
+
+@njit(cache=True)
+def labels_smooth(smoothed, label_ids, minv, t, points, out):
+    """Smoothed-indicator labels; ``smoothed`` is ``(I, J, K, L) float32`` for ``label_ids (L,)``."""
+    vals = np.empty(smoothed.shape[3], np.float64)
+    for n in range(points.shape[0]):
+        v0, v1, v2 = _to_index(minv, t, points[n, 0], points[n, 1], points[n, 2])
+        out[n] = _smooth_at(smoothed, label_ids, v0, v1, v2, vals)
+
+
+# Bisection, one kernel per labeling (a run-time switch inside the loop costs 2-3x).
+# Rule shared with Oracle.intersect: the midpoint replaces the a-end when its label equals
+# the a-end label, otherwise it replaces the b-end and its label becomes the b-end label.
+# ``lo``/``hi``/``lb`` are updated in place; ``steps[k]`` halvings for segment k.
+
+
+@njit(cache=True)
+def bisect_nearest(grid, minv, t, lo, hi, la, lb, steps):
+    for n in range(lo.shape[0]):
+        a0, a1, a2 = lo[n, 0], lo[n, 1], lo[n, 2]
+        b0, b1, b2 = hi[n, 0], hi[n, 1], hi[n, 2]
+        lab_a = la[n]
+        lab_b = lb[n]
+        for _ in range(steps[n]):
+            m0 = 0.5 * (a0 + b0)
+            m1 = 0.5 * (a1 + b1)
+            m2 = 0.5 * (a2 + b2)
+            v0, v1, v2 = _to_index(minv, t, m0, m1, m2)
+            lm = _nearest_at(grid, v0, v1, v2)
+            if lm == lab_a:
+                a0, a1, a2 = m0, m1, m2
+            else:
+                b0, b1, b2 = m0, m1, m2
+                lab_b = lm
+        lo[n, 0], lo[n, 1], lo[n, 2] = a0, a1, a2
+        hi[n, 0], hi[n, 1], hi[n, 2] = b0, b1, b2
+        lb[n] = lab_b
+
+
+@njit(cache=True)
+def bisect_linear(grid, minv, t, lo, hi, la, lb, steps):
+    labs = np.empty(8, np.int32)
+    ws = np.empty(8, np.float64)
+    for n in range(lo.shape[0]):
+        a0, a1, a2 = lo[n, 0], lo[n, 1], lo[n, 2]
+        b0, b1, b2 = hi[n, 0], hi[n, 1], hi[n, 2]
+        lab_a = la[n]
+        lab_b = lb[n]
+        for _ in range(steps[n]):
+            m0 = 0.5 * (a0 + b0)
+            m1 = 0.5 * (a1 + b1)
+            m2 = 0.5 * (a2 + b2)
+            v0, v1, v2 = _to_index(minv, t, m0, m1, m2)
+            lm = _linear_at(grid, v0, v1, v2, labs, ws)
+            if lm == lab_a:
+                a0, a1, a2 = m0, m1, m2
+            else:
+                b0, b1, b2 = m0, m1, m2
+                lab_b = lm
+        lo[n, 0], lo[n, 1], lo[n, 2] = a0, a1, a2
+        hi[n, 0], hi[n, 1], hi[n, 2] = b0, b1, b2
+        lb[n] = lab_b
+
+
+@njit(cache=True)
+def bisect_smooth(smoothed, label_ids, minv, t, lo, hi, la, lb, steps):
+    vals = np.empty(smoothed.shape[3], np.float64)
+    for n in range(lo.shape[0]):
+        a0, a1, a2 = lo[n, 0], lo[n, 1], lo[n, 2]
+        b0, b1, b2 = hi[n, 0], hi[n, 1], hi[n, 2]
+        lab_a = la[n]
+        lab_b = lb[n]
+        for _ in range(steps[n]):
+            m0 = 0.5 * (a0 + b0)
+            m1 = 0.5 * (a1 + b1)
+            m2 = 0.5 * (a2 + b2)
+            v0, v1, v2 = _to_index(minv, t, m0, m1, m2)
+            lm = _smooth_at(smoothed, label_ids, v0, v1, v2, vals)
+            if lm == lab_a:
+                a0, a1, a2 = m0, m1, m2
+            else:
+                b0, b1, b2 = m0, m1, m2
+                lab_b = lm
+        lo[n, 0], lo[n, 1], lo[n, 2] = a0, a1, a2
+        hi[n, 0], hi[n, 1], hi[n, 2] = b0, b1, b2
+        lb[n] = lab_b
+
+
+@njit(cache=True, inline="always")
+def _find(parent, x):
+    while parent[x] != x:
+        parent[x] = parent[parent[x]]
+        x = parent[x]
+    return x
+
+
+@njit(cache=True, inline="always")
+def _union(parent, x, y):
+    rx = _find(parent, x)
+    ry = _find(parent, y)
+    if rx < ry:
+        parent[ry] = rx
+    elif ry < rx:
+        parent[rx] = ry
+
+
+@njit(cache=True)
+def interface_face_components(grid):
+    """Faces between face-adjacent voxels of different labels, grouped into components.
+
+    A face is identified by its axis ``d`` and its lower voxel (linear index); it separates
+    that voxel from the next one along ``d``. Two faces are joined when they share a grid
+    edge around which the four voxels form exactly two arcs of labels (one label change on
+    each side of the edge: a manifold edge of a two-label interface). Junction edges (three
+    or four arcs) join nothing, which can only split a component, never merge two.
+
+    Returns
+    -------
+    axis : (F,) int8
+    lower : (F,) int64
+        Linear (C-order) index of the lower voxel of each face.
+    comp : (F,) int32
+        Component id, numbered by first appearance.
+    ncomp : int
+    """
+    ni, nj, nk = grid.shape
+    n = (ni, nj, nk)
+    stride = (nj * nk, nk, 1)
+    total = ni * nj * nk
+    flat = grid.ravel()
+    nf = 0
+    for i in range(ni):
+        for j in range(nj):
+            for k in range(nk):
+                lab = grid[i, j, k]
+                if i + 1 < ni and grid[i + 1, j, k] != lab:
+                    nf += 1
+                if j + 1 < nj and grid[i, j + 1, k] != lab:
+                    nf += 1
+                if k + 1 < nk and grid[i, j, k + 1] != lab:
+                    nf += 1
+    axis = np.empty(nf, np.int8)
+    lower = np.empty(nf, np.int64)
+    index = np.full(3 * total, -1, np.int32)
+    f = 0
+    for i in range(ni):
+        for j in range(nj):
+            for k in range(nk):
+                lab = grid[i, j, k]
+                lin = (i * nj + j) * nk + k
+                if i + 1 < ni and grid[i + 1, j, k] != lab:
+                    axis[f] = 0
+                    lower[f] = lin
+                    index[lin] = f
+                    f += 1
+                if j + 1 < nj and grid[i, j + 1, k] != lab:
+                    axis[f] = 1
+                    lower[f] = lin
+                    index[total + lin] = f
+                    f += 1
+                if k + 1 < nk and grid[i, j, k + 1] != lab:
+                    axis[f] = 2
+                    lower[f] = lin
+                    index[2 * total + lin] = f
+                    f += 1
+    parent = np.arange(nf).astype(np.int32)
+    for e in range(3):
+        u = (e + 1) % 3
+        w = (e + 2) % 3
+        su = stride[u]
+        sw = stride[w]
+        for i in range(ni):
+            for j in range(nj):
+                for k in range(nk):
+                    c = (i, j, k)
+                    if c[u] + 1 >= n[u] or c[w] + 1 >= n[w]:
+                        continue
+                    v0 = (i * nj + j) * nk + k
+                    v1 = v0 + su
+                    v2 = v1 + sw
+                    v3 = v0 + sw
+                    l0 = flat[v0]
+                    l1 = flat[v1]
+                    l2 = flat[v2]
+                    l3 = flat[v3]
+                    c01 = l0 != l1
+                    c12 = l1 != l2
+                    c23 = l2 != l3
+                    c30 = l3 != l0
+                    if int(c01) + int(c12) + int(c23) + int(c30) != 2:
+                        continue
+                    first = -1
+                    second = -1
+                    if c01:
+                        first = index[u * total + v0]
+                    if c12:
+                        g = index[w * total + v1]
+                        if first < 0:
+                            first = g
+                        else:
+                            second = g
+                    if c23:
+                        g = index[u * total + v3]
+                        if first < 0:
+                            first = g
+                        else:
+                            second = g
+                    if c30:
+                        second = index[w * total + v0]
+                    _union(parent, first, second)
+    comp = np.empty(nf, np.int32)
+    remap = np.full(nf, -1, np.int32)
+    ncomp = 0
+    for f in range(nf):
+        r = _find(parent, f)
+        if remap[r] < 0:
+            remap[r] = ncomp
+            ncomp += 1
+        comp[f] = remap[r]
+    return axis, lower, comp, ncomp

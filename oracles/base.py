@@ -1,0 +1,425 @@
+"""The labeling-function oracle protocol, its shared base class, input checks and errors.
+
+An oracle answers "which label is at point p?" for batches of world points, and knows its
+bounding box, its resolution and where its interfaces are (``seed_points``). The mesher sees
+the domain only through this protocol (see ``DESIGN.md``).
+"""
+from __future__ import annotations
+
+import abc
+import logging
+import math
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+logger = logging.getLogger(__name__)
+
+__all__ = [
+    "OracleError",
+    "ImageReadError",
+    "LabelOracle",
+    "Oracle",
+    "as_points",
+    "as_label_array",
+    "bisection_steps",
+    "check_affine",
+    "make_affine",
+]
+
+INT32_MAX = np.iinfo(np.int32).max
+#: Bisection never runs more steps than this (a double has a 53-bit mantissa; 128 halvings
+#: of any finite segment are far below its spacing).
+MAX_BISECTION_STEPS = 128
+#: Direction cosines must be orthonormal to this tolerance (float32 headers round to ~1e-7).
+ORTHONORMAL_TOLERANCE = 1e-4
+
+
+class OracleError(ValueError):
+    """Bad input to an oracle; the message names the offending argument or path."""
+
+
+class ImageReadError(OracleError, OSError):
+    """A label file is missing, unreadable, truncated or of an unknown format."""
+
+
+@runtime_checkable
+class LabelOracle(Protocol):
+    """What the mesher needs to know about a domain.
+
+    Attributes
+    ----------
+    bbox : tuple of (3,) float64 arrays
+        ``(lo, hi)``: world box outside which the label is 0.
+    resolution : float
+        The smallest length the oracle resolves (minimum voxel spacing for images).
+    label_values : (L,) int32 array
+        The sorted non-zero labels.
+    """
+
+    @property
+    def bbox(self) -> tuple[np.ndarray, np.ndarray]: ...
+
+    @property
+    def resolution(self) -> float: ...
+
+    @property
+    def label_values(self) -> np.ndarray: ...
+
+    def labels(self, points: np.ndarray) -> np.ndarray:
+        """Labels ``(N,) int32`` of world points ``(N, 3) float64``."""
+        ...
+
+    def intersect(
+        self, a: np.ndarray, b: np.ndarray, *, relative_error: float = 1e-3
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Crossing points of segments ``a[k] -> b[k]`` by bisection."""
+        ...
+
+    def seed_points(self) -> tuple[np.ndarray, np.ndarray]:
+        """Points on every connected component of every interface and their label pairs."""
+        ...
+
+
+# ----------------------------------------------------------------------------------------
+# input checks shared by all oracles and readers
+
+
+def as_points(points, name: str = "points") -> np.ndarray:
+    """Return ``points`` as a C-contiguous ``(N, 3) float64`` array.
+
+    Raises
+    ------
+    OracleError
+        If the array is not two-dimensional with three columns, or not numeric.
+    """
+    try:
+        arr = np.asarray(points, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise OracleError(f"{name}: cannot convert to a float64 array ({exc})") from None
+    if arr.ndim != 2 or arr.shape[1] != 3:
+        raise OracleError(f"{name}: expected an (N, 3) array of world points, got shape {arr.shape}")
+    return np.ascontiguousarray(arr)
+
+
+def as_label_array(data, name: str = "array", *, allow_empty: bool = False) -> np.ndarray:
+    """Validate a label volume and return it as C-contiguous ``(I, J, K) int32``.
+
+    Accepted: integer or boolean arrays, and float arrays holding whole numbers. Trailing
+    singleton axes beyond the third (NIfTI's 4D/5D with one volume) are dropped.
+
+    Raises
+    ------
+    OracleError
+        For fewer than three axes, a non-singleton fourth (or later) axis, an empty volume,
+        non-numeric data, float values that are not whole numbers (NaN included), negative
+        labels, labels above the int32 range, or (unless ``allow_empty``) a volume with no
+        non-zero label.
+    """
+    arr = np.asanyarray(data)
+    if arr.ndim < 3:
+        raise OracleError(f"{name}: expected a 3D label volume, got {arr.ndim}D data of shape {arr.shape}")
+    if arr.ndim > 3:
+        if any(s != 1 for s in arr.shape[3:]):
+            raise OracleError(
+                f"{name}: expected a 3D label volume, got shape {arr.shape} "
+                "(a 4th or later axis with more than one entry: a time series or vector image?)"
+            )
+        arr = arr.reshape(arr.shape[:3])
+    if min(arr.shape) == 0:
+        raise OracleError(f"{name}: the label volume is empty (shape {arr.shape})")
+    kind = arr.dtype.kind
+    if kind == "b":
+        return np.ascontiguousarray(arr, dtype=np.int32)
+    if kind == "f":
+        if not np.all(np.isfinite(arr)):
+            raise OracleError(f"{name}: float labels contain NaN or infinite values")
+        if not np.array_equal(arr, np.floor(arr)):
+            raise OracleError(f"{name}: float labels are not whole numbers (a probability or intensity map?)")
+    elif kind not in "iu":
+        raise OracleError(f"{name}: labels must be integers (or whole floats), got dtype {arr.dtype}")
+    lo = arr.min()
+    hi = arr.max()
+    if lo < 0:
+        raise OracleError(f"{name}: negative label {lo} (labels must be >= 0, 0 is background)")
+    if hi > INT32_MAX:
+        raise OracleError(f"{name}: label {hi} does not fit in int32 (max {INT32_MAX})")
+    if hi == 0 and not allow_empty:
+        raise OracleError(f"{name}: the volume holds only background (label 0)")
+    return np.ascontiguousarray(arr, dtype=np.int32)
+
+
+def _as_vector3(value, name: str) -> np.ndarray:
+    try:
+        vec = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise OracleError(f"{name}: expected three numbers, got {value!r}") from None
+    if vec.ndim == 0:
+        vec = np.full(3, float(vec))
+    if vec.shape != (3,):
+        raise OracleError(f"{name}: expected three numbers, got shape {vec.shape}")
+    return vec
+
+
+def check_spacing(spacing, name: str = "spacing") -> np.ndarray:
+    """Return a ``(3,) float64`` spacing; scalars are broadcast.
+
+    Raises
+    ------
+    OracleError
+        For zero, negative, NaN or infinite entries.
+    """
+    vec = _as_vector3(spacing, name)
+    if not np.all(np.isfinite(vec)) or np.any(vec <= 0):
+        raise OracleError(f"{name}: spacing must be positive and finite, got {vec.tolist()}")
+    return vec
+
+
+def check_direction(direction, name: str = "direction") -> np.ndarray:
+    """Return a ``(3, 3) float64`` direction-cosine matrix (columns: the i, j, k axes).
+
+    Raises
+    ------
+    OracleError
+        If the matrix is singular or not orthonormal (to ``ORTHONORMAL_TOLERANCE``).
+    """
+    try:
+        mat = np.asarray(direction, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise OracleError(f"{name}: expected a 3x3 matrix, got {direction!r}") from None
+    if mat.shape != (3, 3):
+        raise OracleError(f"{name}: expected a 3x3 matrix, got shape {mat.shape}")
+    if not np.all(np.isfinite(mat)):
+        raise OracleError(f"{name}: direction cosines contain NaN or infinite values")
+    det = np.linalg.det(mat)
+    if abs(det) < 1e-12:
+        raise OracleError(f"{name}: the direction matrix is singular (determinant {det:.3g})")
+    err = np.abs(mat.T @ mat - np.eye(3)).max()
+    if err > ORTHONORMAL_TOLERANCE:
+        raise OracleError(
+            f"{name}: the direction matrix is not orthonormal (|D^T D - I| = {err:.3g}); "
+            "sheared or scaled direction cosines are not supported"
+        )
+    return mat
+
+
+def make_affine(spacing, origin=None, direction=None) -> np.ndarray:
+    """Voxel-centre-to-world affine ``(4, 4) float64`` from spacing, origin and direction.
+
+    ``world = origin + direction @ diag(spacing) @ (i, j, k)``.
+    """
+    sp = check_spacing(spacing, "spacing")
+    org = np.zeros(3) if origin is None else _as_vector3(origin, "origin")
+    if not np.all(np.isfinite(org)):
+        raise OracleError(f"origin: must be finite, got {org.tolist()}")
+    rot = np.eye(3) if direction is None else check_direction(direction, "direction")
+    aff = np.eye(4)
+    aff[:3, :3] = rot * sp[None, :]
+    aff[:3, 3] = org
+    return aff
+
+
+def check_affine(affine, name: str = "affine") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Validate a voxel-to-world affine.
+
+    Returns
+    -------
+    affine : (4, 4) float64
+    spacing : (3,) float64
+        Column norms of the linear part.
+    direction : (3, 3) float64
+        Orthonormal direction cosines (columns).
+
+    Raises
+    ------
+    OracleError
+        For a wrong shape, non-finite entries, a last row other than ``(0, 0, 0, 1)``,
+        zero spacing, or a singular / non-orthonormal direction.
+    """
+    try:
+        aff = np.array(affine, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise OracleError(f"{name}: expected a 4x4 matrix, got {affine!r}") from None
+    if aff.shape != (4, 4):
+        raise OracleError(f"{name}: expected a 4x4 matrix, got shape {aff.shape}")
+    if not np.all(np.isfinite(aff)):
+        raise OracleError(f"{name}: contains NaN or infinite values")
+    if not np.allclose(aff[3], [0.0, 0.0, 0.0, 1.0]):
+        raise OracleError(f"{name}: last row must be (0, 0, 0, 1), got {aff[3].tolist()}")
+    spacing = np.linalg.norm(aff[:3, :3], axis=0)
+    check_spacing(spacing, f"{name} (column norms = spacing)")
+    direction = check_direction(aff[:3, :3] / spacing[None, :], f"{name} (direction cosines)")
+    aff[3] = (0.0, 0.0, 0.0, 1.0)
+    return aff, spacing, direction
+
+
+def check_relative_error(relative_error) -> float:
+    try:
+        rel = float(relative_error)
+    except (TypeError, ValueError):
+        raise OracleError(f"relative_error: expected a positive number, got {relative_error!r}") from None
+    if not math.isfinite(rel) or rel <= 0:
+        raise OracleError(f"relative_error: must be positive and finite, got {relative_error!r}")
+    return rel
+
+
+def bisection_steps(a: np.ndarray, b: np.ndarray, tolerance: float) -> np.ndarray:
+    """Number of halvings that make each segment ``a[k] -> b[k]`` shorter than ``tolerance``.
+
+    Shared by every ``intersect`` implementation so that compiled and generic bisection run
+    exactly the same steps.
+
+    Returns
+    -------
+    (K,) int32
+    """
+    length = np.sqrt(np.sum((b - a) ** 2, axis=1))
+    ratio = length / tolerance
+    steps = np.zeros(len(a), dtype=np.int32)
+    need = ratio >= 1.0
+    if np.any(need):
+        # 2**n > ratio  <=>  n = floor(log2(ratio)) + 1
+        steps[need] = np.minimum(np.floor(np.log2(ratio[need])) + 1, MAX_BISECTION_STEPS).astype(np.int32)
+    return steps
+
+
+def check_segments(a, b, relative_error) -> tuple[np.ndarray, np.ndarray, float]:
+    """Validate the arguments of ``intersect``."""
+    pa = as_points(a, "a")
+    pb = as_points(b, "b")
+    if pa.shape != pb.shape:
+        raise OracleError(f"a, b: segment ends must have the same shape, got {pa.shape} and {pb.shape}")
+    if not (np.all(np.isfinite(pa)) and np.all(np.isfinite(pb))):
+        raise OracleError("a, b: segment ends must be finite")
+    return pa, pb, check_relative_error(relative_error)
+
+
+# ----------------------------------------------------------------------------------------
+# the shared base class
+
+
+class Oracle(abc.ABC):
+    """Base class of the oracles: the shared ``intersect`` and grid seeding.
+
+    Subclasses implement ``bbox``, ``resolution``, ``label_values``, ``labels`` and
+    ``seed_points``; they may override ``intersect`` with a compiled kernel that returns
+    exactly the same result.
+    """
+
+    @property
+    @abc.abstractmethod
+    def bbox(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(lo, hi)`` (3,) float64 world box outside which the label is 0."""
+
+    @property
+    @abc.abstractmethod
+    def resolution(self) -> float:
+        """The smallest length the oracle resolves."""
+
+    @property
+    @abc.abstractmethod
+    def label_values(self) -> np.ndarray:
+        """``(L,) int32`` sorted non-zero labels."""
+
+    @abc.abstractmethod
+    def labels(self, points) -> np.ndarray:
+        """Labels ``(N,) int32`` of world points ``(N, 3)``."""
+
+    @abc.abstractmethod
+    def seed_points(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(points (S, 3) float64, pairs (S, 2) int32)`` on every interface component."""
+
+    def intersect(self, a, b, *, relative_error: float = 1e-3):
+        """Crossing points of the segments ``a[k] -> b[k]`` by batched bisection.
+
+        All segments advance together: one ``labels`` call per bisection step.
+
+        Parameters
+        ----------
+        a, b : (K, 3) float64
+            Segment ends (finite).
+        relative_error : float
+            Bisection stops when the bracket is shorter than
+            ``relative_error * self.resolution``.
+
+        Returns
+        -------
+        points : (K, 3) float64
+            Midpoint of the final bracket; NaN for segments whose end labels are equal.
+        label_a, label_b : (K,) int32
+            Labels at the a-side and b-side ends of the final bracket (equal, and equal to
+            the end label, where the end labels are equal).
+        """
+        pa, pb, rel = check_segments(a, b, relative_error)
+        tol = rel * float(self.resolution)
+        la = np.asarray(self.labels(pa), dtype=np.int32).copy()
+        lb = np.asarray(self.labels(pb), dtype=np.int32).copy()
+        active = la != lb
+        steps = bisection_steps(pa, pb, tol)
+        steps[~active] = 0
+        lo = pa.copy()
+        hi = pb.copy()
+        rows = np.flatnonzero(steps > 0)
+        step = 0
+        while rows.size:
+            mid = 0.5 * (lo[rows] + hi[rows])
+            lm = np.asarray(self.labels(mid), dtype=np.int32)
+            on_a = lm == la[rows]
+            lo[rows[on_a]] = mid[on_a]
+            moved_b = rows[~on_a]
+            hi[moved_b] = mid[~on_a]
+            lb[moved_b] = lm[~on_a]
+            step += 1
+            rows = rows[steps[rows] > step]
+        points = 0.5 * (lo + hi)
+        points[~active] = np.nan
+        lb[~active] = la[~active]
+        return points, la, lb
+
+    # -- seeding from a label grid (shared by images and implicit oracles) ------------------
+
+    def _seeds_from_grid(
+        self, grid: np.ndarray, affine: np.ndarray, *, max_per_component: int
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Seeds from a label grid whose outer layer is label 0.
+
+        Every pair of face-adjacent grid nodes with different labels is a crossing; crossings
+        are grouped into connected components per label pair (two crossings are joined when
+        their dual faces share a grid edge around which exactly two labels alternate), and
+        each component contributes up to ``max_per_component`` crossings spread along the
+        first grid axis. Each chosen segment between the two node centres is bisected with
+        this oracle's own ``labels``, so every seed lies on an interface of the oracle.
+        Crossings whose node labels (as the oracle sees them) are equal are dropped.
+        """
+        from ._kernels import interface_face_components
+
+        grid = np.ascontiguousarray(grid, dtype=np.int32)
+        axis, lower, comp, ncomp = interface_face_components(grid)
+        if ncomp == 0:
+            return np.empty((0, 3)), np.empty((0, 2), dtype=np.int32)
+        ijk = np.stack(np.unravel_index(lower, grid.shape), axis=1)
+        counts = np.bincount(comp, minlength=ncomp)
+        take = np.clip((counts + 63) // 64, 1, max(1, int(max_per_component)))
+        order = np.lexsort((ijk[:, 0], comp))
+        start = np.concatenate(([0], np.cumsum(counts)[:-1]))
+        comp_of_pick = np.repeat(np.arange(ncomp), take)
+        rank = np.arange(comp_of_pick.size) - np.repeat(np.cumsum(take) - take, take)
+        offset = ((rank + 0.5) * counts[comp_of_pick] / take[comp_of_pick]).astype(np.int64)
+        picked = order[start[comp_of_pick] + offset]
+        lo_idx = ijk[picked].astype(np.float64)
+        hi_idx = lo_idx.copy()
+        hi_idx[np.arange(picked.size), axis[picked]] += 1.0
+        a = lo_idx @ affine[:3, :3].T + affine[:3, 3]
+        b = hi_idx @ affine[:3, :3].T + affine[:3, 3]
+        points, la, lb = self.intersect(a, b)
+        keep = la != lb
+        if not np.all(keep):
+            logger.info(
+                "seed_points: %d of %d chosen crossings have equal labels under this oracle's "
+                "labeling (interface hidden by interpolation/smoothing); dropped",
+                int((~keep).sum()),
+                keep.size,
+            )
+        pairs = np.stack([np.minimum(la, lb), np.maximum(la, lb)], axis=1)[keep].astype(np.int32)
+        logger.debug("seed_points: %d components, %d seeds", ncomp, int(keep.sum()))
+        return np.ascontiguousarray(points[keep]), np.ascontiguousarray(pairs)

@@ -1,0 +1,445 @@
+"""LabeledImage: the oracle of a segmented volume (label map plus voxel-to-world affine)."""
+from __future__ import annotations
+
+import logging
+import os
+
+import numpy as np
+
+from . import _kernels
+from .base import (
+    Oracle,
+    OracleError,
+    as_label_array,
+    as_points,
+    bisection_steps,
+    check_affine,
+    check_segments,
+    make_affine,
+)
+
+logger = logging.getLogger(__name__)
+
+__all__ = ["LabeledImage", "INTERPOLATIONS"]
+
+INTERPOLATIONS = ("nearest", "linear", "smooth")
+
+
+class LabeledImage(Oracle):
+    """Labeling-function oracle of a label volume.
+
+    Parameters
+    ----------
+    array : (I, J, K) array of non-negative whole numbers
+        The label map in file index order; 0 is background. Float arrays holding whole
+        numbers are accepted; trailing singleton axes are dropped.
+    affine : (4, 4) array, optional
+        Maps voxel centre ``(i, j, k)`` to world ``(x, y, z)``. Mutually exclusive with
+        ``spacing``/``origin``/``direction``.
+    spacing : float or (3,) floats, optional
+        Voxel size (default 1). ``world = origin + direction @ diag(spacing) @ (i, j, k)``.
+    origin : (3,) floats, optional
+        World position of voxel centre ``(0, 0, 0)`` (default 0).
+    direction : (3, 3) array, optional
+        Orthonormal direction cosines, columns are the i, j, k axes (default identity).
+    background : int
+        The value that means "no tissue" in ``array``; it is stored as 0. When it is not 0,
+        the array must not contain 0.
+    interpolation : {"linear", "nearest", "smooth"}
+        ``nearest``: label of the nearest voxel centre (exact voxel volumes, staircase
+        interfaces). ``linear``: labelled trilinear: each label gets the summed trilinear
+        weights of the 8 surrounding voxel centres that hold it, the largest wins, ties go to
+        the smaller label; neighbours outside the image count as background. ``smooth``:
+        per-label Gaussian-smoothed indicator volumes, interpolated trilinearly, argmax
+        (background = 1 - sum of the others), ties to the smaller label.
+    smooth : float, optional
+        Gaussian sigma in voxels (per axis, in index units); giving it selects
+        ``interpolation="smooth"``. ``interpolation="smooth"`` alone uses sigma 1.
+
+    Notes
+    -----
+    Every labeling is 0 outside the image's voxel extent (half a voxel beyond the outer
+    voxel centres) and gives each voxel centre its own label under ``nearest`` and
+    ``linear``. Points with NaN coordinates get label 0.
+    """
+
+    def __init__(
+        self,
+        array,
+        affine=None,
+        *,
+        spacing=None,
+        origin=None,
+        direction=None,
+        background: int = 0,
+        interpolation: str = "linear",
+        smooth: float | None = None,
+    ):
+        arr = as_label_array(array, "array", allow_empty=True)
+        if isinstance(array, np.ndarray) and np.shares_memory(arr, array):
+            arr = arr.copy()  # the stored grid is made read-only; never freeze the caller's array
+        if isinstance(background, bool) or not isinstance(background, (int, np.integer)) or background < 0:
+            raise OracleError(f"background: expected a non-negative integer label, got {background!r}")
+        background = int(background)
+        if background != 0:
+            if np.any(arr == 0):
+                raise OracleError(
+                    f"background: array uses {background} as background but also contains label 0; "
+                    "0 is reserved for background"
+                )
+            arr = np.where(arr == background, 0, arr).astype(np.int32)
+        if affine is not None:
+            if spacing is not None or origin is not None or direction is not None:
+                raise OracleError("affine: give either affine or spacing/origin/direction, not both")
+            aff, sp, rot = check_affine(affine, "affine")
+        else:
+            aff = make_affine(1.0 if spacing is None else spacing, origin, direction)
+            aff, sp, rot = check_affine(aff, "affine")
+        if interpolation not in INTERPOLATIONS:
+            raise OracleError(f"interpolation: expected one of {INTERPOLATIONS}, got {interpolation!r}")
+        sigma = None
+        if smooth is not None:
+            if interpolation == "nearest":
+                raise OracleError("smooth: cannot combine smooth=sigma with interpolation='nearest'")
+            try:
+                sigma = float(smooth)
+            except (TypeError, ValueError):
+                raise OracleError(f"smooth: expected a positive sigma in voxels, got {smooth!r}") from None
+            if not np.isfinite(sigma) or sigma <= 0:
+                raise OracleError(f"smooth: expected a positive sigma in voxels, got {smooth!r}")
+            interpolation = "smooth"
+        elif interpolation == "smooth":
+            sigma = 1.0
+        values, counts = _label_counts(arr)
+        if values.size == 0:
+            raise OracleError("array: the volume holds only background (label 0)")
+        arr.flags.writeable = False
+        self._array = arr
+        self._affine = aff
+        self._spacing = sp
+        self._direction = rot
+        self._minv = np.ascontiguousarray(np.linalg.inv(aff[:3, :3]))
+        self._t = np.ascontiguousarray(aff[:3, 3])
+        self._label_values = values
+        self._counts = counts
+        self._interpolation = interpolation
+        self._sigma = sigma
+        # the kernels read a compact copy when labels fit in a byte (4x less memory traffic)
+        self._grid = arr.astype(np.uint8) if values[-1] <= np.iinfo(np.uint8).max else np.array(arr)
+        self._smoothed = None
+        if interpolation == "smooth":
+            self._smoothed = _smoothed_indicators(arr, values, sigma)
+
+    # -- construction ----------------------------------------------------------------------
+
+    @classmethod
+    def from_file(cls, path: str | os.PathLike, *, spacing=None, origin=None, **kwargs) -> "LabeledImage":
+        """Read a label map (see :func:`oracles.io.read_labels`) into a LabeledImage.
+
+        ``spacing``/``origin`` apply to ``.npy``/``.npz`` files without geometry; the other
+        keywords go to the constructor (``background``, ``interpolation``, ``smooth``).
+        """
+        from .io import read_labels
+
+        array, affine = read_labels(path, spacing=spacing, origin=origin)
+        return cls(array, affine, **kwargs)
+
+    def _derive(self, array, affine=None) -> "LabeledImage":
+        return LabeledImage(
+            array,
+            self._affine if affine is None else affine,
+            interpolation=self._interpolation,
+            smooth=self._sigma if self._interpolation == "smooth" else None,
+        )
+
+    # -- geometry ----------------------------------------------------------------------------
+
+    @property
+    def array(self) -> np.ndarray:
+        """(I, J, K) int32 label grid (C-contiguous, read-only)."""
+        return self._array
+
+    @property
+    def affine(self) -> np.ndarray:
+        """(4, 4) float64 voxel centre ``(i, j, k)`` to world ``(x, y, z)``."""
+        return self._affine.copy()
+
+    @property
+    def spacing(self) -> np.ndarray:
+        """(3,) float64 voxel size along i, j, k."""
+        return self._spacing.copy()
+
+    @property
+    def origin(self) -> np.ndarray:
+        """(3,) float64 world position of voxel centre (0, 0, 0)."""
+        return self._affine[:3, 3].copy()
+
+    @property
+    def direction(self) -> np.ndarray:
+        """(3, 3) float64 direction cosines (columns: the i, j, k axes)."""
+        return self._direction.copy()
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        return tuple(self._array.shape)
+
+    @property
+    def interpolation(self) -> str:
+        return self._interpolation
+
+    @property
+    def sigma(self) -> float | None:
+        """Gaussian sigma in voxels for ``interpolation="smooth"``, else None."""
+        return self._sigma
+
+    @property
+    def bbox(self) -> tuple[np.ndarray, np.ndarray]:
+        """World box of the voxels' full extent (half a voxel beyond the outer centres)."""
+        n = np.array(self._array.shape, dtype=np.float64)
+        corners = np.array([[x, y, z] for x in (-0.5, n[0] - 0.5) for y in (-0.5, n[1] - 0.5) for z in (-0.5, n[2] - 0.5)])
+        world = corners @ self._affine[:3, :3].T + self._affine[:3, 3]
+        return world.min(axis=0), world.max(axis=0)
+
+    @property
+    def resolution(self) -> float:
+        """The smallest voxel spacing."""
+        return float(self._spacing.min())
+
+    @property
+    def label_values(self) -> np.ndarray:
+        """(L,) int32 sorted non-zero labels present in the volume."""
+        return self._label_values.copy()
+
+    def index_to_world(self, ijk) -> np.ndarray:
+        """World coordinates ``(N, 3)`` of (continuous) voxel indices ``(N, 3)``."""
+        idx = as_points(ijk, "ijk")
+        return idx @ self._affine[:3, :3].T + self._affine[:3, 3]
+
+    def world_to_index(self, points) -> np.ndarray:
+        """Continuous voxel indices ``(N, 3)`` of world points ``(N, 3)``."""
+        pts = as_points(points)
+        return (pts - self._t) @ self._minv.T
+
+    # -- the oracle --------------------------------------------------------------------------
+
+    def labels(self, points) -> np.ndarray:
+        """Labels of world points.
+
+        Parameters
+        ----------
+        points : (N, 3) float64
+
+        Returns
+        -------
+        (N,) int32
+        """
+        pts = as_points(points)
+        out = np.empty(pts.shape[0], dtype=np.int32)
+        if self._interpolation == "nearest":
+            _kernels.labels_nearest(self._grid, self._minv, self._t, pts, out)
+        elif self._interpolation == "linear":
+            _kernels.labels_linear(self._grid, self._minv, self._t, pts, out)
+        else:
+            _kernels.labels_smooth(self._smoothed, self._label_values, self._minv, self._t, pts, out)
+        return out
+
+    def intersect(self, a, b, *, relative_error: float = 1e-3):
+        """Crossing points by compiled bisection; same result as :meth:`Oracle.intersect`."""
+        pa, pb, rel = check_segments(a, b, relative_error)
+        tol = rel * self.resolution
+        la = self.labels(pa)
+        lb = self.labels(pb)
+        active = la != lb
+        steps = bisection_steps(pa, pb, tol)
+        steps[~active] = 0
+        lo = pa.copy()
+        hi = pb.copy()
+        if self._interpolation == "nearest":
+            _kernels.bisect_nearest(self._grid, self._minv, self._t, lo, hi, la, lb, steps)
+        elif self._interpolation == "linear":
+            _kernels.bisect_linear(self._grid, self._minv, self._t, lo, hi, la, lb, steps)
+        else:
+            _kernels.bisect_smooth(self._smoothed, self._label_values, self._minv, self._t, lo, hi, la, lb, steps)
+        points = 0.5 * (lo + hi)
+        points[~active] = np.nan
+        lb[~active] = la[~active]
+        return points, la, lb
+
+    def seed_points(self, *, max_per_component: int = 8) -> tuple[np.ndarray, np.ndarray]:
+        """Points on every connected component of every interface.
+
+        Every pair of face-adjacent voxels with different labels (image-border voxels against
+        the outside, label 0, included) is a crossing of the segment between their centres.
+        Crossings are grouped into connected components per label pair (see
+        :func:`oracles._kernels.interface_face_components`; the grouping may split a
+        component, never merge two), and each component yields between 1 and
+        ``max_per_component`` seeds (one per 64 crossings), spread along the i axis. Each
+        seed is the bisected crossing of this oracle's own labeling, to 1e-3 voxel.
+
+        With ``nearest`` and ``linear`` interpolation every voxel centre keeps its own label
+        and the crossing lies at the face centre with exactly the voxels' label pair, so a
+        1-voxel component always gets its seed. With ``smooth`` a thin or tiny structure can
+        disappear from the labeling; a crossing whose two voxel centres then carry the same
+        smoothed label has no interface to sit on and is dropped (logged at INFO), and a
+        crossing whose smoothed labels differ from the voxels' reports the smoothed pair.
+
+        Returns
+        -------
+        points : (S, 3) float64
+        pairs : (S, 2) int32
+            Label pairs ``(a, b)`` with ``a < b`` on the two sides of each seed.
+        """
+        padded = np.pad(self._array, 1)
+        aff = self._affine.copy()
+        aff[:3, 3] = self._affine[:3, 3] - self._affine[:3, :3] @ np.ones(3)
+        return self._seeds_from_grid(padded, aff, max_per_component=max_per_component)
+
+    # -- statistics --------------------------------------------------------------------------
+
+    def label_volumes(self) -> dict[int, float]:
+        """Volume of each non-zero label in world units cubed (voxel count times voxel volume).
+
+        These are the exact volumes of the ``nearest`` labeling.
+        """
+        voxel = float(np.prod(self._spacing))
+        return {int(v): float(c) * voxel for v, c in zip(self._label_values, self._counts)}
+
+    def voxel_counts(self) -> dict[int, int]:
+        """Number of voxels of each non-zero label."""
+        return {int(v): int(c) for v, c in zip(self._label_values, self._counts)}
+
+    def components(self, *, connectivity: int = 1) -> dict[int, np.ndarray]:
+        """Connected components of each non-zero label.
+
+        Parameters
+        ----------
+        connectivity : {1, 2, 3}
+            1: voxels sharing a face (default), 2: also an edge, 3: also a corner.
+
+        Returns
+        -------
+        dict label -> (C,) int64
+            Component sizes in voxels, largest first; ``len`` gives the component count.
+        """
+        from scipy import ndimage
+
+        if connectivity not in (1, 2, 3):
+            raise OracleError(f"connectivity: expected 1, 2 or 3, got {connectivity!r}")
+        structure = ndimage.generate_binary_structure(3, connectivity)
+        out = {}
+        for value in self._label_values:
+            mask = self._array == value
+            objects = ndimage.find_objects(mask.astype(np.int8))
+            sl = objects[0]
+            lab, n = ndimage.label(mask[sl], structure=structure)
+            sizes = np.bincount(lab.ravel(), minlength=n + 1)[1:]
+            out[int(value)] = np.sort(sizes)[::-1].astype(np.int64)
+        return out
+
+    # -- selecting, merging, cropping -----------------------------------------------------------
+
+    def _check_labels(self, labels, name: str) -> np.ndarray:
+        try:
+            vals = np.atleast_1d(np.asarray(labels))
+        except (TypeError, ValueError):
+            raise OracleError(f"{name}: expected integer labels, got {labels!r}") from None
+        if vals.size == 0 or vals.dtype.kind not in "iu":
+            raise OracleError(f"{name}: expected a non-empty sequence of integer labels, got {labels!r}")
+        missing = np.setdiff1d(vals, self._label_values)
+        if missing.size:
+            raise OracleError(
+                f"{name}: label(s) {missing.tolist()} not in the volume (labels: {self._label_values.tolist()})"
+            )
+        return vals.astype(np.int32)
+
+    def select(self, labels) -> "LabeledImage":
+        """Keep only ``labels``; every other label becomes background."""
+        vals = self._check_labels(labels, "labels")
+        return self._derive(np.where(np.isin(self._array, vals), self._array, 0))
+
+    def exclude(self, labels) -> "LabeledImage":
+        """Turn ``labels`` into background."""
+        vals = self._check_labels(labels, "labels")
+        out = np.where(np.isin(self._array, vals), 0, self._array)
+        if not out.any():
+            raise OracleError(f"labels: excluding {vals.tolist()} leaves only background")
+        return self._derive(out)
+
+    def merge(self, mapping) -> "LabeledImage":
+        """Relabel by ``mapping`` ``{old: new}`` (``new`` may be 0, or an existing label)."""
+        if not isinstance(mapping, dict) or not mapping:
+            raise OracleError(f"mapping: expected a non-empty dict {{old: new}}, got {mapping!r}")
+        old = self._check_labels(list(mapping.keys()), "mapping keys")
+        new = []
+        for value in mapping.values():
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or not 0 <= value <= np.iinfo(np.int32).max:
+                raise OracleError(f"mapping: new labels must be int32 integers >= 0, got {value!r}")
+            new.append(int(value))
+        lut = np.arange(int(self._label_values.max()) + 1, dtype=np.int32)
+        lut[old] = np.asarray(new, dtype=np.int32)
+        out = lut[self._array]
+        if not out.any():
+            raise OracleError("mapping: the merged volume holds only background")
+        return self._derive(out)
+
+    def crop(self, lo, hi) -> "LabeledImage":
+        """Keep the voxels whose centres lie in the world box ``[lo, hi]``.
+
+        The result is the smallest index block holding those voxels; for a rotated image,
+        voxels of that block whose centres fall outside the box become background.
+        """
+        blo = np.asarray(lo, dtype=np.float64)
+        bhi = np.asarray(hi, dtype=np.float64)
+        if blo.shape != (3,) or bhi.shape != (3,) or not (np.all(np.isfinite(blo)) and np.all(np.isfinite(bhi))):
+            raise OracleError(f"lo, hi: expected two finite 3-vectors, got {lo!r}, {hi!r}")
+        if np.any(bhi < blo):
+            raise OracleError(f"lo, hi: empty box, hi < lo ({blo.tolist()}, {bhi.tolist()})")
+        corners = np.array([[x, y, z] for x in (blo[0], bhi[0]) for y in (blo[1], bhi[1]) for z in (blo[2], bhi[2])])
+        idx = self.world_to_index(corners)
+        n = np.array(self._array.shape)
+        start = np.maximum(np.ceil(idx.min(axis=0) - 1e-9).astype(int), 0)
+        stop = np.minimum(np.floor(idx.max(axis=0) + 1e-9).astype(int) + 1, n)
+        if np.any(stop <= start):
+            raise OracleError(f"lo, hi: the box {blo.tolist()}..{bhi.tolist()} holds no voxel centre")
+        block = self._array[start[0] : stop[0], start[1] : stop[1], start[2] : stop[2]].copy()
+        aff = self._affine.copy()
+        aff[:3, 3] = self._affine[:3, :3] @ start + self._affine[:3, 3]
+        grid = np.stack(np.meshgrid(*[np.arange(s) for s in block.shape], indexing="ij"), axis=-1).reshape(-1, 3)
+        centres = grid @ aff[:3, :3].T + aff[:3, 3]
+        tol = 1e-9 * max(1.0, float(np.abs(centres).max()))
+        inside = np.all((centres >= blo - tol) & (centres <= bhi + tol), axis=1).reshape(block.shape)
+        block[~inside] = 0
+        if not block.any():
+            raise OracleError(f"lo, hi: the box {blo.tolist()}..{bhi.tolist()} holds only background")
+        return self._derive(block, aff)
+
+    def __repr__(self) -> str:
+        return (
+            f"LabeledImage(shape={self.shape}, spacing={np.round(self._spacing, 6).tolist()}, "
+            f"labels={self._label_values.tolist()}, interpolation={self._interpolation!r})"
+        )
+
+
+def _label_counts(arr: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Sorted non-zero labels (int32) and their voxel counts (int64)."""
+    hi = int(arr.max())
+    if hi < 1 << 20:
+        counts = np.bincount(arr.ravel(), minlength=hi + 1)
+        values = np.flatnonzero(counts)
+        values = values[values > 0]
+        return values.astype(np.int32), counts[values].astype(np.int64)
+    values, counts = np.unique(arr, return_counts=True)
+    keep = values > 0
+    return values[keep].astype(np.int32), counts[keep].astype(np.int64)
+
+
+def _smoothed_indicators(arr: np.ndarray, values: np.ndarray, sigma: float) -> np.ndarray:
+    """(I, J, K, L) float32 Gaussian-smoothed indicator of each label (zero outside the image)."""
+    from scipy import ndimage
+
+    out = np.empty(arr.shape + (values.size,), dtype=np.float32)
+    tmp = np.empty(arr.shape, dtype=np.float32)
+    for m, value in enumerate(values):
+        ndimage.gaussian_filter((arr == value).astype(np.float32), sigma, mode="constant", cval=0.0, output=tmp)
+        out[..., m] = tmp
+    return np.ascontiguousarray(out)
