@@ -254,7 +254,7 @@ class _Refiner:
         cap = self.cap
         alive = self.tri.tet_alive[:cap]
         nbr = self.tri.tet_neighbors[:cap]
-        mask = (self.f_bad[:cap] > 0) & ~self.f_stuck[:cap] & alive[:, None]
+        mask = self.restricted[:cap] & (self.f_bad[:cap] > 0) & ~self.f_stuck[:cap] & alive[:, None]
         mask &= np.arange(cap)[:, None] < nbr
         t, i = np.nonzero(mask)
         return t.astype(np.int64), i.astype(np.int64)
