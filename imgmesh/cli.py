@@ -5,6 +5,7 @@
     imgmesh info INPUT [--json]
     imgmesh mesh INPUT OUTPUT [criteria and options]
     imgmesh report MESH [--image INPUT] [--out DIR]
+    imgmesh convert MESH OUTPUT [--msh-version V] [--surfaces DIR]
     imgmesh phantom NAME OUTPUT [--spacing S]
 
 Exit codes: 0 success, 2 a user error (bad path, unknown format, bad option value, labels not in
@@ -414,6 +415,27 @@ def _cmd_report(args) -> int:
     return 0
 
 
+def _cmd_convert(args) -> int:
+    from . import io as mesh_io
+
+    mesh_path = _input_file(args.mesh, "MESH")
+    output = _output_target(args.output)
+    for what, path in (("MESH", mesh_path), ("OUTPUT", output)):
+        try:
+            mesh_io.mesh_format(path)
+        except mesh_io.MeshFormatError as exc:
+            raise UsageError(f"{what} {exc}") from None
+    surfaces = _output_directory(args.surfaces, "--surfaces") if args.surfaces else None
+    try:
+        mesh = mesh_io.read_mesh(mesh_path)
+    except (mesh_io.MeshReadError, ValueError) as exc:
+        raise UsageError(f"MESH {exc}") from exc
+    mesh_io.write_mesh(mesh, output, msh_version=args.msh_version, surfaces_dir=surfaces)
+    if not args.quiet:
+        print(f"wrote {output}: {mesh.n_points} vertices, {mesh.n_tets} tets")
+    return 0
+
+
 def _cmd_phantom(args) -> int:
     if args.name not in PHANTOMS:
         raise UsageError(f"NAME: unknown phantom {args.name!r}; use one of {', '.join(PHANTOMS)}")
@@ -486,6 +508,15 @@ def build_parser() -> argparse.ArgumentParser:
     report.add_argument("--out", metavar="DIR", help="output directory (default: MESH_report beside it)")
     report.set_defaults(func=_cmd_report)
 
+    convert = sub.add_parser("convert", parents=[common], help="convert a mesh file to another format",
+                             description="Read a mesh (any format imgmesh writes) and write it in the "
+                                         "format of OUTPUT's extension.")
+    convert.add_argument("mesh", metavar="MESH")
+    convert.add_argument("output", metavar="OUTPUT")
+    convert.add_argument("--msh-version", choices=("4.1", "2.2"), default="4.1", help="Gmsh file version")
+    convert.add_argument("--surfaces", metavar="DIR", help="also write one STL per interface patch into DIR")
+    convert.set_defaults(func=_cmd_convert)
+
     phantom = sub.add_parser("phantom", parents=[common], help="write a phantom label map",
                              description=f"Write a phantom label map as NIfTI; NAME is one of "
                                          f"{', '.join(PHANTOMS)}.")
@@ -517,6 +548,11 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:
         print("imgmesh: interrupted; no output written", file=sys.stderr)
         return 130
+    except BrokenPipeError:
+        # stdout closed early (``imgmesh info x --json | head``): not a failure of ours.
+        with contextlib.suppress(OSError):
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
     except Exception as exc:  # noqa: BLE001 - the one place that turns failures into exit codes
         if debug:
             traceback.print_exc()

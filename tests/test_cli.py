@@ -342,6 +342,21 @@ def test_report_errors(tmp_path, image_path):
     assert not (tmp_path / "r").exists()
 
 
+def test_convert(tmp_path, capsys):
+    mesh = _box_mesh(types.SimpleNamespace(bbox=(np.zeros(3), np.ones(3) * 3),
+                                           labels=lambda p: 1 + (p[:, 0] > 1.5).astype(np.int32)), n=4)
+    src = tmp_path / "m.npz"
+    write_mesh(mesh, src)
+    assert cli.main(["convert", str(src), str(tmp_path / "m.msh"), "--msh-version", "2.2"]) == 0
+    assert read_mesh(tmp_path / "m.msh").n_tets == mesh.n_tets
+    assert cli.main(["convert", str(src), str(tmp_path / "m.obj")]) == 2
+    assert cli.main(["convert", str(tmp_path / "none.vtu"), str(tmp_path / "m.vtu")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[0].startswith("imgmesh: error: OUTPUT") and "unknown mesh format" in err[0]
+    assert err[1].startswith("imgmesh: error: MESH") and "none.vtu" in err[1]
+    assert sorted(os.listdir(tmp_path)) == ["m.msh", "m.npz"]
+
+
 @pytest.mark.parametrize("name", cli.PHANTOMS)
 def test_phantom_writes_a_label_map(tmp_path, name):
     out = tmp_path / f"{name}.nii.gz"
@@ -358,3 +373,63 @@ def test_phantom_errors(tmp_path):
     assert_usage_error(run("phantom", "torus", tmp_path / "t.nii.gz", "--spacing", "0"), "--spacing")
     assert_usage_error(run("phantom", "torus", tmp_path / "t.vtu"), "NIfTI")
     assert os.listdir(tmp_path) == []
+
+
+# --------------------------------------------------------------------------------------------
+# End to end with the real mesher
+
+
+def _mesher_available() -> bool:
+    try:
+        import imgmesh.api  # noqa: F401
+        import imgmesh.refine  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not _mesher_available(), reason="imgmesh.api is not available")
+def test_phantom_to_every_format(tmp_path):
+    import meshio
+    import trimesh
+
+    from imgmesh.quality import quality
+
+    image = tmp_path / "spheres.nii.gz"
+    assert run("phantom", "nested_spheres", image, "--spacing", "5").returncode == 0
+    npz = tmp_path / "spheres.npz"
+    result = run("mesh", image, npz, "--facet-size", "20", "--facet-distance", "6", "--cell-size", "20",
+                 "--json", "--quiet", "--surfaces", tmp_path / "surfaces")
+    assert result.returncode == 0, result.stderr
+    summary = json.loads(result.stdout)
+    mesh = read_mesh(npz)
+    assert (summary["vertices"], summary["tets"]) == (mesh.n_points, mesh.n_tets)
+    assert [row["label"] for row in summary["labels"]] == [1, 2, 3]
+    reference = sorted(zip(map(tuple, np.sort(mesh.tets, axis=1).tolist()), mesh.tet_labels.tolist()))
+    for ext in (".vtu", ".vtk", ".mesh", ".msh", ".inp") + ((".xdmf",) if _has("h5py") else ()):
+        out = tmp_path / f"spheres{ext}"
+        assert cli.main(["convert", str(npz), str(out), "--quiet"]) == 0
+        m = meshio.read(out)
+        blocks = [i for i, b in enumerate(m.cells) if b.type == "tetra"]
+        assert len(m.points) == mesh.n_points
+        assert sum(len(m.cells[i].data) for i in blocks) == mesh.n_tets
+        back = read_mesh(out)
+        # Same tets (by coordinates: .msh renumbers the vertices) with the same labels.
+        ids = {tuple(p): k for k, p in enumerate(np.round(mesh.points, 9).tolist())}
+        remap = np.array([ids[tuple(p)] for p in np.round(back.points, 9).tolist()])
+        got = sorted(zip(map(tuple, np.sort(remap[back.tets], axis=1).tolist()), back.tet_labels.tolist()))
+        assert got == reference, ext
+    patches = {f"interface_{a}_{b}.stl": row["watertight"] for row in quality(mesh)["patches"]
+               for a, b in [row["patch"]]}
+    assert sorted(os.listdir(tmp_path / "surfaces")) == sorted(patches)
+    for name, watertight in patches.items():
+        assert trimesh.load(tmp_path / "surfaces" / name).is_watertight == watertight
+
+
+def _has(module: str) -> bool:
+    try:
+        __import__(module)
+    except ImportError:
+        return False
+    return True
