@@ -433,3 +433,22 @@ def _has(module: str) -> bool:
     except ImportError:
         return False
     return True
+
+
+def test_tet_slice_cross_sections():
+    from imgmesh.report import tet_slice
+
+    corner = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]], float)
+    polygons, ids = tet_slice(corner, np.array([[0, 1, 2, 3]]), axis=2, position=0.5)
+    assert ids.tolist() == [0] and len(polygons[0]) == 3
+    x, y = polygons[0].T
+    assert 0.5 * abs(np.dot(x, np.roll(y, 1)) - np.dot(y, np.roll(x, 1))) == pytest.approx(0.125)
+    # A Kuhn-triangulated unit cube cut anywhere inside: the sections tile the unit square.
+    cube = _box_mesh(types.SimpleNamespace(bbox=(np.zeros(3), np.ones(3)), labels=lambda p: np.ones(len(p), np.int32)),
+                     n=1)
+    for axis, position in [(0, 0.3), (1, 0.71), (2, 0.5)]:
+        polygons, _ = tet_slice(cube.points, cube.tets, axis=axis, position=position)
+        area = sum(0.5 * abs(np.dot(p[:, 0], np.roll(p[:, 1], 1)) - np.dot(p[:, 1], np.roll(p[:, 0], 1)))
+                   for p in polygons)
+        assert area == pytest.approx(1.0)
+    assert tet_slice(corner, np.array([[0, 1, 2, 3]]), axis=0, position=2.0)[0] == []
