@@ -39,66 +39,110 @@ def _nearest_at(grid, v0, v1, v2):
 
 
 @njit(cache=True, inline="always")
-def _linear_at(grid, v0, v1, v2, labs, ws):
-    """Labelled trilinear: the label with the largest summed corner weight, ties to the smaller."""
-    ni, nj, nk = grid.shape
+def _linear_cell(v0, v1, v2, ni, nj, nk):
+    """Lower corner ``(i0, j0, k0)`` and fractions of the interpolation cell; ``ok`` is False
+    when all 8 corners are outside the image (or a coordinate is NaN)."""
     f0 = np.floor(v0)
     f1 = np.floor(v1)
     f2 = np.floor(v2)
-    if not (f0 >= -1.0 and f0 <= ni - 1 and f1 >= -1.0 and f1 <= nj - 1 and f2 >= -1.0 and f2 <= nk - 1):
-        return 0
-    i0 = int(f0)
-    j0 = int(f1)
-    k0 = int(f2)
-    fx = v0 - f0
-    fy = v1 - f1
-    fz = v2 - f2
+    ok = f0 >= -1.0 and f0 <= ni - 1 and f1 >= -1.0 and f1 <= nj - 1 and f2 >= -1.0 and f2 <= nk - 1
+    if not ok:
+        return False, 0, 0, 0, 0.0, 0.0, 0.0
+    return True, int(f0), int(f1), int(f2), v0 - f0, v1 - f1, v2 - f2
+
+
+@njit(cache=True, inline="always")
+def _load_cell(grid, i0, j0, k0, labs):
+    """The 8 corner labels of a cell in corner order ``c = 4 di + 2 dj + dk`` (0 outside the
+    image); returns True when all 8 are equal."""
+    ni, nj, nk = grid.shape
     inside = i0 >= 0 and i0 + 1 < ni and j0 >= 0 and j0 + 1 < nj and k0 >= 0 and k0 + 1 < nk
-    if inside:
-        l0 = grid[i0, j0, k0]
-        if (
-            grid[i0, j0, k0 + 1] == l0
-            and grid[i0, j0 + 1, k0] == l0
-            and grid[i0, j0 + 1, k0 + 1] == l0
-            and grid[i0 + 1, j0, k0] == l0
-            and grid[i0 + 1, j0, k0 + 1] == l0
-            and grid[i0 + 1, j0 + 1, k0] == l0
-            and grid[i0 + 1, j0 + 1, k0 + 1] == l0
-        ):
-            return l0
-    nu = 0
+    c = 0
     for di in range(2):
         ii = i0 + di
-        wx = fx if di == 1 else 1.0 - fx
         for dj in range(2):
             jj = j0 + dj
+            for dk in range(2):
+                kk = k0 + dk
+                if inside or (ii >= 0 and ii < ni and jj >= 0 and jj < nj and kk >= 0 and kk < nk):
+                    labs[c] = grid[ii, jj, kk]
+                else:
+                    labs[c] = 0
+                c += 1
+    for c in range(1, 8):
+        if labs[c] != labs[0]:
+            return False
+    return True
+
+
+@njit(cache=True, inline="always")
+def _decide(labs, fx, fy, fz, ws):
+    """Labelled-trilinear decision in a cell with corner labels ``labs``: each label's weight
+    is the sum of its corners' trilinear weights (added in corner order), the largest wins,
+    ties go to the smaller label."""
+    c = 0
+    for di in range(2):
+        wx = fx if di == 1 else 1.0 - fx
+        for dj in range(2):
             wy = fy if dj == 1 else 1.0 - fy
             wxy = wx * wy
             for dk in range(2):
-                kk = k0 + dk
                 wz = fz if dk == 1 else 1.0 - fz
-                w = wxy * wz
-                if ii >= 0 and ii < ni and jj >= 0 and jj < nj and kk >= 0 and kk < nk:
-                    lab = grid[ii, jj, kk]
-                else:
-                    lab = 0
-                found = False
-                for u in range(nu):
-                    if labs[u] == lab:
-                        ws[u] += w
-                        found = True
-                        break
-                if not found:
-                    labs[nu] = lab
-                    ws[nu] = w
-                    nu += 1
-    best = labs[0]
-    bestw = ws[0]
-    for u in range(1, nu):
-        if ws[u] > bestw or (ws[u] == bestw and labs[u] < best):
-            best = labs[u]
-            bestw = ws[u]
+                ws[c] = wxy * wz
+                c += 1
+    # two labels: the common case at an interface
+    l0 = labs[0]
+    s0 = ws[0]
+    l1 = -1
+    s1 = 0.0
+    more = False
+    for c in range(1, 8):
+        lab = labs[c]
+        if lab == l0:
+            s0 += ws[c]
+        elif l1 < 0 or lab == l1:
+            l1 = lab
+            s1 += ws[c]
+        else:
+            more = True
+            break
+    if l1 < 0:
+        return l0
+    if not more:
+        if s0 > s1 or (s0 == s1 and l0 < l1):
+            return l0
+        return l1
+    best = l0
+    bestw = -1.0
+    for c in range(8):
+        lab = labs[c]
+        seen = False
+        for c2 in range(c):
+            if labs[c2] == lab:
+                seen = True
+                break
+        if seen:
+            continue
+        s = ws[c]
+        for c2 in range(c + 1, 8):
+            if labs[c2] == lab:
+                s += ws[c2]
+        if s > bestw or (s == bestw and lab < best):
+            best = lab
+            bestw = s
     return best
+
+
+@njit(cache=True, inline="always")
+def _linear_at(grid, v0, v1, v2, labs, ws):
+    """Labelled trilinear: the label with the largest summed corner weight, ties to the smaller."""
+    ni, nj, nk = grid.shape
+    ok, i0, j0, k0, fx, fy, fz = _linear_cell(v0, v1, v2, ni, nj, nk)
+    if not ok:
+        return 0
+    if _load_cell(grid, i0, j0, k0, labs):
+        return labs[0]
+    return _decide(labs, fx, fy, fz, ws)
 
 
 @njit(cache=True, inline="always")
@@ -155,7 +199,7 @@ def labels_nearest(grid, minv, t, points, out):
 @njit(cache=True)
 def labels_linear(grid, minv, t, points, out):
     """Labelled-trilinear labels of ``points (N, 3)`` into ``out (N,) int32``."""
-    labs = np.empty(8, np.int32)
+    labs = np.empty(8, np.int64)
     ws = np.empty(8, np.float64)
     for n in range(points.shape[0]):
         v0, v1, v2 = _to_index(minv, t, points[n, 0], points[n, 1], points[n, 2])
@@ -172,9 +216,11 @@ def labels_smooth(smoothed, label_ids, minv, t, points, out):
 
 
 # Bisection, one kernel per labeling (a run-time switch inside the loop costs 2-3x).
-# Rule shared with Oracle.intersect: the midpoint replaces the a-end when its label equals
-# the a-end label, otherwise it replaces the b-end and its label becomes the b-end label.
-# ``lo``/``hi``/``lb`` are updated in place; ``steps[k]`` halvings for segment k.
+# Rule shared with Oracle.intersect: the end labels ``la``/``lb`` are computed first (into
+# the output arrays); segments whose end labels are equal are left alone; otherwise the
+# midpoint replaces the a-end when its label equals the a-end label, else it replaces the
+# b-end and its label becomes the b-end label. ``lo``/``hi`` are updated in place;
+# ``steps[k]`` halvings for segment k.
 
 
 @njit(cache=True)
@@ -182,8 +228,14 @@ def bisect_nearest(grid, minv, t, lo, hi, la, lb, steps):
     for n in range(lo.shape[0]):
         a0, a1, a2 = lo[n, 0], lo[n, 1], lo[n, 2]
         b0, b1, b2 = hi[n, 0], hi[n, 1], hi[n, 2]
-        lab_a = la[n]
-        lab_b = lb[n]
+        v0, v1, v2 = _to_index(minv, t, a0, a1, a2)
+        lab_a = _nearest_at(grid, v0, v1, v2)
+        v0, v1, v2 = _to_index(minv, t, b0, b1, b2)
+        lab_b = _nearest_at(grid, v0, v1, v2)
+        la[n] = lab_a
+        lb[n] = lab_b
+        if lab_a == lab_b:
+            continue
         for _ in range(steps[n]):
             m0 = 0.5 * (a0 + b0)
             m1 = 0.5 * (a1 + b1)
@@ -202,19 +254,39 @@ def bisect_nearest(grid, minv, t, lo, hi, la, lb, steps):
 
 @njit(cache=True)
 def bisect_linear(grid, minv, t, lo, hi, la, lb, steps):
-    labs = np.empty(8, np.int32)
+    # Successive midpoints mostly fall in the same interpolation cell: its corner labels are
+    # loaded once (same arithmetic as _linear_at, so the labels are identical).
+    ni, nj, nk = grid.shape
+    labs = np.empty(8, np.int64)
     ws = np.empty(8, np.float64)
     for n in range(lo.shape[0]):
         a0, a1, a2 = lo[n, 0], lo[n, 1], lo[n, 2]
         b0, b1, b2 = hi[n, 0], hi[n, 1], hi[n, 2]
-        lab_a = la[n]
-        lab_b = lb[n]
+        v0, v1, v2 = _to_index(minv, t, a0, a1, a2)
+        lab_a = _linear_at(grid, v0, v1, v2, labs, ws)
+        v0, v1, v2 = _to_index(minv, t, b0, b1, b2)
+        lab_b = _linear_at(grid, v0, v1, v2, labs, ws)
+        la[n] = lab_a
+        lb[n] = lab_b
+        if lab_a == lab_b:
+            continue
+        ci = -(1 << 40)
+        cj = 0
+        ck = 0
+        uniform = False
         for _ in range(steps[n]):
             m0 = 0.5 * (a0 + b0)
             m1 = 0.5 * (a1 + b1)
             m2 = 0.5 * (a2 + b2)
             v0, v1, v2 = _to_index(minv, t, m0, m1, m2)
-            lm = _linear_at(grid, v0, v1, v2, labs, ws)
+            ok, i0, j0, k0, fx, fy, fz = _linear_cell(v0, v1, v2, ni, nj, nk)
+            if not ok:
+                lm = 0
+            else:
+                if i0 != ci or j0 != cj or k0 != ck:
+                    uniform = _load_cell(grid, i0, j0, k0, labs)
+                    ci, cj, ck = i0, j0, k0
+                lm = labs[0] if uniform else _decide(labs, fx, fy, fz, ws)
             if lm == lab_a:
                 a0, a1, a2 = m0, m1, m2
             else:
@@ -231,8 +303,14 @@ def bisect_smooth(smoothed, label_ids, minv, t, lo, hi, la, lb, steps):
     for n in range(lo.shape[0]):
         a0, a1, a2 = lo[n, 0], lo[n, 1], lo[n, 2]
         b0, b1, b2 = hi[n, 0], hi[n, 1], hi[n, 2]
-        lab_a = la[n]
-        lab_b = lb[n]
+        v0, v1, v2 = _to_index(minv, t, a0, a1, a2)
+        lab_a = _smooth_at(smoothed, label_ids, v0, v1, v2, vals)
+        v0, v1, v2 = _to_index(minv, t, b0, b1, b2)
+        lab_b = _smooth_at(smoothed, label_ids, v0, v1, v2, vals)
+        la[n] = lab_a
+        lb[n] = lab_b
+        if lab_a == lab_b:
+            continue
         for _ in range(steps[n]):
             m0 = 0.5 * (a0 + b0)
             m1 = 0.5 * (a1 + b1)

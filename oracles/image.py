@@ -247,11 +247,9 @@ class LabeledImage(Oracle):
         """Crossing points by compiled bisection; same result as :meth:`Oracle.intersect`."""
         pa, pb, rel = check_segments(a, b, relative_error)
         tol = rel * self.resolution
-        la = self.labels(pa)
-        lb = self.labels(pb)
-        active = la != lb
         steps = bisection_steps(pa, pb, tol)
-        steps[~active] = 0
+        la = np.empty(pa.shape[0], dtype=np.int32)
+        lb = np.empty(pa.shape[0], dtype=np.int32)
         lo = pa.copy()
         hi = pb.copy()
         if self._interpolation == "nearest":
@@ -261,8 +259,7 @@ class LabeledImage(Oracle):
         else:
             _kernels.bisect_smooth(self._smoothed, self._label_values, self._minv, self._t, lo, hi, la, lb, steps)
         points = 0.5 * (lo + hi)
-        points[~active] = np.nan
-        lb[~active] = la[~active]
+        points[la == lb] = np.nan
         return points, la, lb
 
     def seed_points(self, *, max_per_component: int = 8) -> tuple[np.ndarray, np.ndarray]:
