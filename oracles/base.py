@@ -389,7 +389,9 @@ class Oracle(abc.ABC):
         each component contributes up to ``max_per_component`` crossings spread along the
         first grid axis. Each chosen segment between the two node centres is bisected with
         this oracle's own ``labels``, so every seed lies on an interface of the oracle.
-        Crossings whose node labels (as the oracle sees them) are equal are dropped.
+        Where the labeling hides a chosen crossing (equal labels at both nodes, e.g. under
+        smoothing), another visible crossing of the same component is used; a component
+        with no visible crossing at all gets no seed (logged at INFO).
         """
         from ._kernels import interface_face_components
 
@@ -406,20 +408,41 @@ class Oracle(abc.ABC):
         rank = np.arange(comp_of_pick.size) - np.repeat(np.cumsum(take) - take, take)
         offset = ((rank + 0.5) * counts[comp_of_pick] / take[comp_of_pick]).astype(np.int64)
         picked = order[start[comp_of_pick] + offset]
-        lo_idx = ijk[picked].astype(np.float64)
-        hi_idx = lo_idx.copy()
-        hi_idx[np.arange(picked.size), axis[picked]] += 1.0
-        a = lo_idx @ affine[:3, :3].T + affine[:3, 3]
-        b = hi_idx @ affine[:3, :3].T + affine[:3, 3]
-        points, la, lb = self.intersect(a, b)
+        points, la, lb = self._bisect_faces(ijk[picked], axis[picked], affine)
         keep = la != lb
-        if not np.all(keep):
-            logger.info(
-                "seed_points: %d of %d chosen crossings have equal labels under this oracle's "
-                "labeling (interface hidden by interpolation/smoothing); dropped",
-                int((~keep).sum()),
-                keep.size,
-            )
-        pairs = np.stack([np.minimum(la, lb), np.maximum(la, lb)], axis=1)[keep].astype(np.int32)
-        logger.debug("seed_points: %d components, %d seeds", ncomp, int(keep.sum()))
-        return np.ascontiguousarray(points[keep]), np.ascontiguousarray(pairs)
+        # a chosen crossing can be hidden by the labeling (smoothing); then look for any
+        # visible crossing of the same component
+        lost = np.setdiff1d(np.arange(ncomp), comp_of_pick[keep])
+        extra = []
+        if lost.size:
+            faces = np.flatnonzero(np.isin(comp, lost))
+            ends = self._face_ends(ijk[faces], axis[faces], affine)
+            visible = faces[self.labels(ends[0]) != self.labels(ends[1])]
+            first = visible[np.unique(comp[visible], return_index=True)[1]]
+            if first.size:
+                extra = [self._bisect_faces(ijk[first], axis[first], affine)]
+            if first.size < lost.size:
+                logger.info(
+                    "seed_points: %d of %d interface components of the grid are hidden by "
+                    "this oracle's labeling and get no seed",
+                    lost.size - first.size,
+                    ncomp,
+                )
+        points = np.concatenate([points[keep]] + [e[0] for e in extra])
+        la = np.concatenate([la[keep]] + [e[1] for e in extra])
+        lb = np.concatenate([lb[keep]] + [e[2] for e in extra])
+        pairs = np.stack([np.minimum(la, lb), np.maximum(la, lb)], axis=1).astype(np.int32)
+        logger.debug("seed_points: %d components, %d seeds", ncomp, len(points))
+        return np.ascontiguousarray(points), np.ascontiguousarray(pairs)
+
+    @staticmethod
+    def _face_ends(ijk: np.ndarray, axis: np.ndarray, affine: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """World positions of the two grid nodes on either side of each face."""
+        lo_idx = ijk.astype(np.float64)
+        hi_idx = lo_idx.copy()
+        hi_idx[np.arange(len(axis)), axis] += 1.0
+        return lo_idx @ affine[:3, :3].T + affine[:3, 3], hi_idx @ affine[:3, :3].T + affine[:3, 3]
+
+    def _bisect_faces(self, ijk, axis, affine):
+        a, b = self._face_ends(ijk, axis, affine)
+        return self.intersect(a, b)

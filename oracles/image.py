@@ -276,9 +276,11 @@ class LabeledImage(Oracle):
         With ``nearest`` and ``linear`` interpolation every voxel centre keeps its own label
         and the crossing lies at the face centre with exactly the voxels' label pair, so a
         1-voxel component always gets its seed. With ``smooth`` a thin or tiny structure can
-        disappear from the labeling; a crossing whose two voxel centres then carry the same
-        smoothed label has no interface to sit on and is dropped (logged at INFO), and a
-        crossing whose smoothed labels differ from the voxels' reports the smoothed pair.
+        disappear from the labeling: a crossing whose two voxel centres then carry the same
+        smoothed label has no interface to sit on, and another crossing of the component is
+        tried; a component hidden everywhere gets no seed (logged at INFO, since the mesher
+        cannot find it either), and a crossing whose smoothed labels differ from the voxels'
+        reports the smoothed pair.
 
         Returns
         -------

@@ -200,7 +200,7 @@ _INR_LITTLE = {"decm", "alpha", "pc"}
 _INR_BIG = {"sun", "sgi", "mips"}
 
 
-def parse_inr_header(header: bytes, p: Path) -> dict:
+def parse_inr_header(header: bytes) -> dict:
     """Parse the ``KEY=value`` lines of an INRIMAGE-4 header."""
     fields = {}
     for line in header.decode("ascii", errors="replace").splitlines()[1:]:
@@ -226,7 +226,7 @@ def _read_inr(p: Path):
     header_len = end + len(_INR_END)
     if header_len % 256:
         raise ImageReadError(f"{p}: INR header is {header_len} bytes, not a multiple of 256")
-    fields = parse_inr_header(raw[:end], p)
+    fields = parse_inr_header(raw[:end])
     try:
         dims = [int(fields[k]) for k in ("XDIM", "YDIM", "ZDIM")]
         vdim = int(fields.get("VDIM", "1"))

@@ -182,6 +182,21 @@ def test_seeds_smooth_drop_hidden_components():
     assert {tuple(p) for p in lab.tolist()} == {(0, 1), (1, 2)}
 
 
+def test_seeds_smooth_fall_back_to_a_visible_crossing():
+    arr = np.zeros((72, 15, 15), dtype=np.int32)
+    arr[1:71, 1:14, 1:14] = 1
+    arr[2:7, 5:10, 5:10] = 2  # a blob that survives smoothing ...
+    arr[7:67, 7, 7] = 2  # ... with a long 1-voxel rod that does not
+    img = LabeledImage(arr, smooth=1.5)
+    rod = img.index_to_world([[40.0, 7.0, 7.0]])
+    assert img.labels(rod).tolist() == [1]
+    # with one seed per component the chosen crossing lies on the (hidden) rod
+    points, pairs = img.seed_points(max_per_component=1)
+    sel = (pairs[:, 0] == 1) & (pairs[:, 1] == 2)
+    assert sel.sum() == 1
+    assert img.world_to_index(points[sel])[0, 0] < 8.0
+
+
 def test_head_2mm_seeds_cover_all_label_pairs():
     img = LabeledImage.from_file(HEAD_2MM)
     points, pairs = img.seed_points()
