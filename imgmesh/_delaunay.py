@@ -2,9 +2,11 @@
 
 State is a set of plain arrays so that other compiled code can call these kernels directly:
 
-``pts (V, 3) f8, wts (V,) f8, vstat (V,) i1, vtet (V,) i4, vmark (V,) i8`` -- vertices;
-``tv (T, 4) i4, tn (T, 4) i4, alive (T,) bool, mark (T,) i8`` -- tetrahedra;
+``pts (V, 3) f8, wts (V,) f8, rank (V,) i8, vstat (V,) i1, vtet (V,) i4, vmark (V,) i8`` -- vertices;
+``tv (T, 4) i4, tn (T, 4) i4, alive (T,) bool, mark (T,) i4`` -- tetrahedra;
 ``meta (16,) i8`` -- scalars (see the ``M_*`` constants);
+``rank[v]`` orders the symbolic perturbation (the final vertex id; it differs from ``v`` only
+while a batch is inserted in spatial order before relabelling);
 ``cav (W,) i4, bnd (W2,) i4, newt (W2,) i4, hkey (H,) i8, hval (H,) i4, hstamp (H,) i8`` --
 work space of one insertion (``H`` a power of two).
 
@@ -28,7 +30,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from ._predicates import orient2d_exact, orient3d, power_test_sos
+from ._predicates import orient2d_exact, orient3d, power_test, sos_perturbation
 
 INF = -1
 
@@ -58,6 +60,7 @@ M_NNEW = 7  # number of tetrahedra created by the last insertion
 M_NHIDDEN = 8
 M_WEIGHTED = 9  # 1 once any non-zero weight was inserted
 M_NALIVE = 10
+M_MARKBASE = 11  # mark[] holds stamp - meta[M_MARKBASE] (int32)
 META_SIZE = 16
 
 _LCG_A = 6364136223846793005
@@ -74,6 +77,19 @@ def new_meta():
     meta[M_LAST] = -1
     meta[M_RNG] = 88172645463325252
     return meta
+
+
+@njit(cache=True, inline="always")
+def tet_stamp(meta, mark):
+    """A fresh stamp: returns ``(stamp, local)``; ``local`` (for ``mark``) stays in int32."""
+    stamp = meta[M_STAMP] + 2
+    meta[M_STAMP] = stamp
+    local = stamp - meta[M_MARKBASE]
+    if local > 2000000000:
+        mark[:] = 0
+        meta[M_MARKBASE] = stamp - 2
+        local = 2
+    return stamp, local
 
 
 @njit(cache=True)
@@ -111,32 +127,51 @@ def orient_sub(pts, tv, t, f, px, py, pz):
 
 
 @njit(cache=True)
-def power_ids(pts, wts, a, b, c, d, px, py, pz, pw, pid):
-    """Perturbed power test of point ``p`` (index ``pid``) against finite ``(a, b, c, d)``."""
-    return power_test_sos(
-        pts[a, 0], pts[a, 1], pts[a, 2], wts[a], a,
-        pts[b, 0], pts[b, 1], pts[b, 2], wts[b], b,
-        pts[c, 0], pts[c, 1], pts[c, 2], wts[c], c,
-        pts[d, 0], pts[d, 1], pts[d, 2], wts[d], d,
-        px, py, pz, pw, pid,
-    )
+def power_ids(pts, wts, rank, a, b, c, d, px, py, pz, pw, pid):
+    """Perturbed power test of point ``p`` (perturbation rank ``pid``) against finite
+    ``(a, b, c, d)``; ``rank[v]`` orders the perturbation of vertex ``v`` (read only on ties)."""
+    ax, ay, az = pts[a, 0], pts[a, 1], pts[a, 2]
+    bx, by, bz = pts[b, 0], pts[b, 1], pts[b, 2]
+    cx, cy, cz = pts[c, 0], pts[c, 1], pts[c, 2]
+    dx, dy, dz = pts[d, 0], pts[d, 1], pts[d, 2]
+    s = power_test(ax, ay, az, wts[a], bx, by, bz, wts[b], cx, cy, cz, wts[c],
+                   dx, dy, dz, wts[d], px, py, pz, pw)
+    if s != 0:
+        return s
+    return sos_perturbation(ax, ay, az, rank[a], bx, by, bz, rank[b], cx, cy, cz, rank[c],
+                            dx, dy, dz, rank[d], px, py, pz, pid)
 
 
 @njit(cache=True)
-def in_conflict(pts, wts, tv, tn, t, px, py, pz, pw, pid):
-    """Whether point ``p`` (weight ``pw``, index ``pid``) conflicts with tetrahedron ``t``."""
-    a = tv[t, 0]
-    b = tv[t, 1]
-    c = tv[t, 2]
-    d = tv[t, 3]
-    if a >= 0 and b >= 0 and c >= 0 and d >= 0:
-        return power_ids(pts, wts, a, b, c, d, px, py, pz, pw, pid) > 0
+def sos_ids(pts, rank, a, b, c, d, px, py, pz, pid):
+    """Perturbation tie-break (the unperturbed power test being zero) for finite tet ids."""
+    return sos_perturbation(pts[a, 0], pts[a, 1], pts[a, 2], rank[a],
+                            pts[b, 0], pts[b, 1], pts[b, 2], rank[b],
+                            pts[c, 0], pts[c, 1], pts[c, 2], rank[c],
+                            pts[d, 0], pts[d, 1], pts[d, 2], rank[d], px, py, pz, pid)
+
+
+@njit(cache=True)
+def _inf_conflict(pts, wts, rank, tv, tn, t, px, py, pz, pw, pid):
     k = inf_index(tv, t)
     s = orient_sub(pts, tv, t, k, px, py, pz)
     if s != 0:
         return s > 0
     n = tn[t, k]
-    return power_ids(pts, wts, tv[n, 0], tv[n, 1], tv[n, 2], tv[n, 3], px, py, pz, pw, pid) > 0
+    return power_ids(pts, wts, rank, tv[n, 0], tv[n, 1], tv[n, 2], tv[n, 3],
+                     px, py, pz, pw, pid) > 0
+
+
+@njit(cache=True)
+def in_conflict(pts, wts, rank, tv, tn, t, px, py, pz, pw, pid):
+    """Whether point ``p`` (weight ``pw``, perturbation rank ``pid``) conflicts with tet ``t``."""
+    a = tv[t, 0]
+    b = tv[t, 1]
+    c = tv[t, 2]
+    d = tv[t, 3]
+    if a >= 0 and b >= 0 and c >= 0 and d >= 0:
+        return power_ids(pts, wts, rank, a, b, c, d, px, py, pz, pw, pid) > 0
+    return _inf_conflict(pts, wts, rank, tv, tn, t, px, py, pz, pw, pid)
 
 
 @njit(cache=True)
@@ -150,7 +185,7 @@ def any_alive(alive, meta):
 # --------------------------------------------------------------------------------------------
 # point location: stochastic visibility walk
 # --------------------------------------------------------------------------------------------
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def locate(pts, tv, tn, alive, meta, px, py, pz, hint):
     """A live tetrahedron whose closure contains ``p``; an infinite one (whose hull face sees
     ``p`` strictly) when ``p`` is outside the convex hull.  ``-1`` if there is no tetrahedron."""
@@ -167,25 +202,42 @@ def locate(pts, tv, tn, alive, meta, px, py, pz, hint):
         if orient_sub(pts, tv, t, k, px, py, pz) > 0:
             return t
         t = tn[t, k]
+    # Hot loop written out by hand: helpers taking arrays cost reference counting here.
     rng = meta[M_RNG]
     prev = -1
     while True:
         rng = rng * _LCG_A + _LCG_C
         r = (rng >> 40) & 3
+        a = tv[t, 0]
+        b = tv[t, 1]
+        c = tv[t, 2]
+        d = tv[t, 3]
+        ax, ay, az = pts[a, 0], pts[a, 1], pts[a, 2]
+        bx, by, bz = pts[b, 0], pts[b, 1], pts[b, 2]
+        cx, cy, cz = pts[c, 0], pts[c, 1], pts[c, 2]
+        dx, dy, dz = pts[d, 0], pts[d, 1], pts[d, 2]
         moved = False
         for s in range(4):
             f = (r + s) & 3
             n = tn[t, f]
             if n == prev:
                 continue
-            if orient_sub(pts, tv, t, f, px, py, pz) < 0:
+            if f == 0:
+                o = orient3d(px, py, pz, bx, by, bz, cx, cy, cz, dx, dy, dz)
+            elif f == 1:
+                o = orient3d(ax, ay, az, px, py, pz, cx, cy, cz, dx, dy, dz)
+            elif f == 2:
+                o = orient3d(ax, ay, az, bx, by, bz, px, py, pz, dx, dy, dz)
+            else:
+                o = orient3d(ax, ay, az, bx, by, bz, cx, cy, cz, px, py, pz)
+            if o < 0:
                 prev = t
                 t = n
                 moved = True
                 break
         if not moved:
             break
-        if not is_finite(tv, t):
+        if tv[t, 0] < 0 or tv[t, 1] < 0 or tv[t, 2] < 0 or tv[t, 3] < 0:
             break
     meta[M_RNG] = rng
     return t
@@ -194,19 +246,18 @@ def locate(pts, tv, tn, alive, meta, px, py, pz, hint):
 # --------------------------------------------------------------------------------------------
 # cavity search (no mutation of the triangulation)
 # --------------------------------------------------------------------------------------------
-@njit(cache=True)
-def find_cavity(pts, wts, tv, tn, alive, mark, meta, cav, bnd, px, py, pz, pw, pid, t):
+@njit(cache=True, inline="always")
+def find_cavity(pts, wts, rank, tv, tn, alive, mark, meta, cav, bnd, px, py, pz, pw, pid, t):
     """Breadth-first conflict search from ``t`` (which must be in conflict).
 
     Fills ``cav[:ncav]`` with the conflicting tetrahedra and ``bnd[:nb]`` with the boundary faces
     encoded ``4 * tet + face``.  Returns ``(ncav, nb)``, or ``(R_NEED_WORK, 0)`` on overflow.
     """
-    stamp = meta[M_STAMP] + 2
-    meta[M_STAMP] = stamp
+    stamp, ls = tet_stamp(meta, mark)
     w = cav.shape[0]
     wb = bnd.shape[0]
     cav[0] = t
-    mark[t] = stamp
+    mark[t] = ls
     ncav = 1
     nb = 0
     i = 0
@@ -216,16 +267,33 @@ def find_cavity(pts, wts, tv, tn, alive, mark, meta, cav, bnd, px, py, pz, pw, p
         for j in range(4):
             n = tn[c, j]
             mn = mark[n]
-            if mn == stamp:
+            if mn == ls:
                 continue
-            if mn == stamp + 1 or not in_conflict(pts, wts, tv, tn, n, px, py, pz, pw, pid):
-                mark[n] = stamp + 1
+            if mn == ls + 1:
+                conflict = False
+            else:
+                va = tv[n, 0]
+                vb = tv[n, 1]
+                vc = tv[n, 2]
+                vd = tv[n, 3]
+                if va >= 0 and vb >= 0 and vc >= 0 and vd >= 0:
+                    r = power_test(pts[va, 0], pts[va, 1], pts[va, 2], wts[va],
+                                   pts[vb, 0], pts[vb, 1], pts[vb, 2], wts[vb],
+                                   pts[vc, 0], pts[vc, 1], pts[vc, 2], wts[vc],
+                                   pts[vd, 0], pts[vd, 1], pts[vd, 2], wts[vd], px, py, pz, pw)
+                    if r == 0:
+                        r = sos_ids(pts, rank, va, vb, vc, vd, px, py, pz, pid)
+                    conflict = r > 0
+                else:
+                    conflict = _inf_conflict(pts, wts, rank, tv, tn, n, px, py, pz, pw, pid)
+            if not conflict:
+                mark[n] = ls + 1
                 if nb >= wb:
                     return R_NEED_WORK, 0
                 bnd[nb] = 4 * c + j
                 nb += 1
             else:
-                mark[n] = stamp
+                mark[n] = ls
                 if ncav >= w:
                     return R_NEED_WORK, 0
                 cav[ncav] = n
@@ -233,8 +301,8 @@ def find_cavity(pts, wts, tv, tn, alive, mark, meta, cav, bnd, px, py, pz, pw, p
     return ncav, nb
 
 
-@njit(cache=True)
-def _classify(pts, wts, vstat, tv, tn, alive, meta, px, py, pz, pw, pid, hint):
+@njit(cache=True, inline="always")
+def _classify(pts, wts, rank, vstat, tv, tn, alive, meta, px, py, pz, pw, pid, hint):
     """Locate ``p`` and classify it: returns ``(status, t)`` with status ``R_INSERTED`` (``t`` in
     conflict), ``R_DUPLICATE`` (``t`` = the existing vertex) or ``R_HIDDEN``."""
     t = locate(pts, tv, tn, alive, meta, px, py, pz, hint)
@@ -243,20 +311,20 @@ def _classify(pts, wts, vstat, tv, tn, alive, meta, px, py, pz, pw, pid, hint):
             u = tv[t, i]
             if pts[u, 0] == px and pts[u, 1] == py and pts[u, 2] == pz:
                 return R_DUPLICATE, u
-        if not in_conflict(pts, wts, tv, tn, t, px, py, pz, pw, pid):
+        if not in_conflict(pts, wts, rank, tv, tn, t, px, py, pz, pw, pid):
             return R_HIDDEN, t
     return R_INSERTED, t
 
 
 @njit(cache=True)
-def conflict_region(pts, wts, vstat, tv, tn, alive, mark, meta, cav, bnd,
+def conflict_region(pts, wts, rank, vstat, tv, tn, alive, mark, meta, cav, bnd,
                     px, py, pz, pw, pid, hint):
     """Tetrahedra that inserting ``p`` would delete: returns ``ncav`` (``cav[:ncav]``), ``0`` for
     duplicate or hidden points, or ``R_NEED_WORK``."""
-    st, t = _classify(pts, wts, vstat, tv, tn, alive, meta, px, py, pz, pw, pid, hint)
+    st, t = _classify(pts, wts, rank, vstat, tv, tn, alive, meta, px, py, pz, pw, pid, hint)
     if st != R_INSERTED:
         return 0
-    ncav, nb = find_cavity(pts, wts, tv, tn, alive, mark, meta, cav, bnd,
+    ncav, nb = find_cavity(pts, wts, rank, tv, tn, alive, mark, meta, cav, bnd,
                            px, py, pz, pw, pid, t)
     return ncav
 
@@ -291,23 +359,33 @@ def free_slots(tv, meta):
     return meta[M_NFREE] + tv.shape[0] - meta[M_USED]
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _edge_hash(key, mask):
     return ((key * 0x9E3779B1) ^ (key >> 29)) & mask
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def fill_cavity(tv, tn, alive, meta, vstat, vtet, vmark, cav, ncav, bnd, nb, newt,
                 hkey, hval, hstamp, v):
     """Bowyer-Watson: replace the cavity ``cav[:ncav]`` (boundary ``bnd[:nb]``) by the cone from
     vertex ``v``; new tetrahedra in ``newt[:nb]``.  Capacity must have been checked."""
     stamp = meta[M_STAMP]
-    mask = hkey.shape[0] - 1
+    # a table of about 4 * nb slots: small enough to stay in L1
+    mask = 15
+    while mask + 1 < 4 * nb:
+        mask = 2 * mask + 1
     for q in range(nb):
         code = bnd[q]
         c = code >> 2
         j = code & 3
-        nt = _alloc(tn, alive, meta)
+        nt = meta[M_FREE]
+        if nt >= 0:
+            meta[M_FREE] = tn[nt, 0]
+            meta[M_NFREE] -= 1
+        else:
+            nt = meta[M_USED]
+            meta[M_USED] = nt + 1
+        alive[nt] = True
         newt[q] = nt
         o = tn[c, j]
         for i in range(4):
@@ -372,8 +450,14 @@ def fill_cavity(tv, tn, alive, meta, vstat, vtet, vmark, cav, ncav, bnd, nb, new
                     vstat[u] = V_HIDDEN
                     vtet[u] = -1
                     meta[M_NHIDDEN] += 1
+    head = meta[M_FREE]
     for q in range(ncav):
-        _release(tn, alive, meta, cav[q])
+        c = cav[q]
+        alive[c] = False
+        tn[c, 0] = head
+        head = c
+    meta[M_FREE] = head
+    meta[M_NFREE] += ncav
     vstat[v] = V_IN
     meta[M_LAST] = newt[0]
     meta[M_NCAV] = ncav
@@ -382,7 +466,7 @@ def fill_cavity(tv, tn, alive, meta, vstat, vtet, vmark, cav, ncav, bnd, nb, new
 
 
 @njit(cache=True)
-def insert_vertex(pts, wts, vstat, vtet, vmark, tv, tn, alive, mark, meta,
+def insert_vertex(pts, wts, rank, vstat, vtet, vmark, tv, tn, alive, mark, meta,
                   cav, bnd, newt, hkey, hval, hstamp, v, hint):
     """Insert vertex ``v`` (coordinates already in ``pts[v]``).
 
@@ -399,7 +483,8 @@ def insert_vertex(pts, wts, vstat, vtet, vmark, tv, tn, alive, mark, meta,
         meta[M_WEIGHTED] = 1
     meta[M_NCAV] = 0
     meta[M_NNEW] = 0
-    st, t = _classify(pts, wts, vstat, tv, tn, alive, meta, px, py, pz, pw, v, hint)
+    pid = rank[v]
+    st, t = _classify(pts, wts, rank, vstat, tv, tn, alive, meta, px, py, pz, pw, pid, hint)
     if st == R_DUPLICATE:
         vstat[v] = V_DUPLICATE
         vtet[v] = -1
@@ -409,8 +494,8 @@ def insert_vertex(pts, wts, vstat, vtet, vmark, tv, tn, alive, mark, meta,
         vtet[v] = -1
         meta[M_NHIDDEN] += 1
         return R_HIDDEN, t
-    ncav, nb = find_cavity(pts, wts, tv, tn, alive, mark, meta, cav, bnd,
-                           px, py, pz, pw, v, t)
+    ncav, nb = find_cavity(pts, wts, rank, tv, tn, alive, mark, meta, cav, bnd,
+                           px, py, pz, pw, pid, t)
     if ncav < 0:
         return R_NEED_WORK, 0
     if hkey.shape[0] < 4 * nb or newt.shape[0] < nb:
@@ -423,7 +508,7 @@ def insert_vertex(pts, wts, vstat, vtet, vmark, tv, tn, alive, mark, meta,
 
 
 @njit(cache=True)
-def insert_many(pts, wts, vstat, vtet, vmark, tv, tn, alive, mark, meta,
+def insert_many(pts, wts, rank, vstat, vtet, vmark, tv, tn, alive, mark, meta,
                 cav, bnd, newt, hkey, hval, hstamp, order, start, out):
     """Insert ``order[start:]`` one after the other, each located from the previous one.
 
@@ -432,7 +517,7 @@ def insert_many(pts, wts, vstat, vtet, vmark, tv, tn, alive, mark, meta,
     """
     for i in range(start, order.shape[0]):
         v = order[i]
-        st, info = insert_vertex(pts, wts, vstat, vtet, vmark, tv, tn, alive, mark, meta,
+        st, info = insert_vertex(pts, wts, rank, vstat, vtet, vmark, tv, tn, alive, mark, meta,
                                  cav, bnd, newt, hkey, hval, hstamp, v, meta[M_LAST])
         if st < 0:
             return i, st
@@ -557,10 +642,9 @@ def incident_tets(tv, tn, mark, meta, vtet, v, out):
     t0 = vtet[v]
     if t0 < 0:
         return 0
-    stamp = meta[M_STAMP] + 2
-    meta[M_STAMP] = stamp
+    stamp, ls = tet_stamp(meta, mark)
     out[0] = t0
-    mark[t0] = stamp
+    mark[t0] = ls
     n = 1
     i = 0
     while i < n:
@@ -570,14 +654,24 @@ def incident_tets(tv, tn, mark, meta, vtet, v, out):
             if tv[t, j] == v:
                 continue
             s = tn[t, j]
-            if mark[s] == stamp:
+            if mark[s] == ls:
                 continue
-            mark[s] = stamp
+            mark[s] = ls
             if n >= out.shape[0]:
                 return -1
             out[n] = s
             n += 1
     return n
+
+
+@njit(cache=True)
+def relabel_tets(tv, meta, base, rank):
+    """Replace every vertex id ``v >= base`` of the used tets by ``rank[v]``."""
+    for t in range(meta[M_USED]):
+        for i in range(4):
+            v = tv[t, i]
+            if v >= base:
+                tv[t, i] = rank[v]
 
 
 @njit(cache=True)
@@ -590,7 +684,7 @@ def finite_mask(tv, alive, used):
 
 
 @njit(cache=True)
-def check_kernel(pts, wts, vstat, vtet, tv, tn, alive, meta, nv):
+def check_kernel(pts, wts, rank, vstat, vtet, tv, tn, alive, meta, nv):
     """Validity check.  Returns ``(code, tet, face)``; code 0 means valid.
 
     1 dead neighbour, 2 asymmetric adjacency, 3 mismatched shared face, 4 non-positive finite
@@ -641,7 +735,8 @@ def check_kernel(pts, wts, vstat, vtet, tv, tn, alive, meta, nv):
                 if orient_sub(pts, tv, t, k, pts[q, 0], pts[q, 1], pts[q, 2]) >= 0:
                     return 5, t, i
                 continue
-            if in_conflict(pts, wts, tv, tn, t, pts[q, 0], pts[q, 1], pts[q, 2], wts[q], q):
+            if in_conflict(pts, wts, rank, tv, tn, t, pts[q, 0], pts[q, 1], pts[q, 2], wts[q],
+                           rank[q]):
                 if k >= 0:
                     return 5, t, i
                 return 6, t, i

@@ -22,7 +22,6 @@ from ._delaunay import (
     M_LAST,
     M_NALIVE,
     M_NHIDDEN,
-    M_STAMP,
     M_WEIGHTED,
     R_NEED_TETS,
     R_NEED_WORK,
@@ -36,6 +35,7 @@ from ._delaunay import (
     insert_many,
     make_simplex,
     new_meta,
+    tet_stamp,
 )
 
 RM_OK = 0
@@ -49,7 +49,7 @@ def _grow_tets(tv, tn, alive, mark):
     tv2 = np.full((2 * cap, 4), -2, dtype=np.int32)
     tn2 = np.full((2 * cap, 4), -1, dtype=np.int32)
     alive2 = np.zeros(2 * cap, dtype=np.bool_)
-    mark2 = np.zeros(2 * cap, dtype=np.int64)
+    mark2 = np.zeros(2 * cap, dtype=np.int32)
     tv2[:cap] = tv
     tn2[:cap] = tn
     alive2[:cap] = alive
@@ -68,7 +68,7 @@ def _work(w):
 
 
 @njit(cache=True)
-def triangulate_small(pts, wts, weighted):
+def triangulate_small(pts, wts, rank, weighted):
     """Regular triangulation of a few points inserted in index order.
 
     Returns ``(ok, tv, tn, alive, meta, vstat)``; ``ok`` is False when the points are coplanar
@@ -82,7 +82,7 @@ def triangulate_small(pts, wts, weighted):
     tv = np.full((cap, 4), -2, dtype=np.int32)
     tn = np.full((cap, 4), -1, dtype=np.int32)
     alive = np.zeros(cap, dtype=np.bool_)
-    mark = np.zeros(cap, dtype=np.int64)
+    mark = np.zeros(cap, dtype=np.int32)
     meta = new_meta()
     meta[M_WEIGHTED] = weighted
     cand = np.arange(n)
@@ -101,7 +101,7 @@ def triangulate_small(pts, wts, weighted):
     cav, bnd, newt, hkey, hval, hstamp = _work(w)
     start = 0
     while start < rest.shape[0]:
-        start, code = insert_many(pts, wts, vstat, vtet, vmark, tv, tn, alive, mark, meta,
+        start, code = insert_many(pts, wts, rank, vstat, vtet, vmark, tv, tn, alive, mark, meta,
                                   cav, bnd, newt, hkey, hval, hstamp, rest, start, out)
         if code == R_NEED_TETS:
             tv, tn, alive, mark = _grow_tets(tv, tn, alive, mark)
@@ -131,7 +131,7 @@ def _parity(x, y):
 
 
 @njit(cache=True)
-def remove_vertex(pts, wts, vstat, vtet, vmark, tv, tn, alive, mark, meta, cav, newt, v, box):
+def remove_vertex(pts, wts, rank, vstat, vtet, vmark, tv, tn, alive, mark, meta, cav, newt, v, box):
     """Remove vertex ``v``.  Returns a code: ``RM_OK``, ``R_NEED_TETS`` / ``R_NEED_WORK`` (grow
     and retry; nothing changed), ``RM_DEGENERATE`` (rebuild; nothing changed) or
     ``RM_NOT_VERTEX``.  On success ``box[:6]`` is the bounding box of the old star (where hidden
@@ -139,11 +139,10 @@ def remove_vertex(pts, wts, vstat, vtet, vmark, tv, tn, alive, mark, meta, cav, 
     if vstat[v] != V_IN:
         return RM_NOT_VERTEX
     # 1. star of v
-    stamp = meta[M_STAMP] + 2
-    meta[M_STAMP] = stamp
+    stamp, ls = tet_stamp(meta, mark)
     t0 = vtet[v]
     cav[0] = t0
-    mark[t0] = stamp
+    mark[t0] = ls
     ns = 1
     i = 0
     while i < ns:
@@ -153,7 +152,7 @@ def remove_vertex(pts, wts, vstat, vtet, vmark, tv, tn, alive, mark, meta, cav, 
             if tv[t, j] == v:
                 continue
             s = tn[t, j]
-            if mark[s] == stamp:
+            if mark[s] == ls:
                 continue
             # s is incident to v iff it contains v
             inc = False
@@ -162,7 +161,7 @@ def remove_vertex(pts, wts, vstat, vtet, vmark, tv, tn, alive, mark, meta, cav, 
                     inc = True
             if not inc:
                 continue
-            mark[s] = stamp
+            mark[s] = ls
             if ns >= cav.shape[0]:
                 return R_NEED_WORK
             cav[ns] = s
@@ -183,13 +182,15 @@ def remove_vertex(pts, wts, vstat, vtet, vmark, tv, tn, alive, mark, meta, cav, 
         return RM_DEGENERATE
     lp = np.empty((nl, 3))
     lw = np.empty(nl)
+    lrank = np.empty(nl, dtype=np.int64)
     for a in range(nl):
         u = lk[a]
+        lrank[a] = rank[u]
         lp[a, 0] = pts[u, 0]
         lp[a, 1] = pts[u, 1]
         lp[a, 2] = pts[u, 2]
         lw[a] = wts[u]
-    ok, stv, stn, salive, smeta, svstat = triangulate_small(lp, lw, meta[M_WEIGHTED])
+    ok, stv, stn, salive, smeta, svstat = triangulate_small(lp, lw, lrank, meta[M_WEIGHTED])
     if not ok:
         return RM_DEGENERATE
     sused = smeta[0]

@@ -260,6 +260,22 @@ def orient3d_exact(ax, ay, az, bx, by, bz, cx, cy, cz, dx, dy, dz):
 
 
 @njit(cache=True)
+def _orient3d_slow(ax, ay, az, bx, by, bz, cx, cy, cz, dx, dy, dz, det, perm):
+    """Integer stage, then the exact stage, when the filter cannot decide."""
+    if perm < _INT_LIMIT and (
+        _is_int(ax) and _is_int(ay) and _is_int(az) and _is_int(bx) and _is_int(by)
+        and _is_int(bz) and _is_int(cx) and _is_int(cy) and _is_int(cz) and _is_int(dx)
+        and _is_int(dy) and _is_int(dz)
+    ):
+        if det > 0.0:
+            return 1
+        if det < 0.0:
+            return -1
+        return 0
+    return orient3d_exact(ax, ay, az, bx, by, bz, cx, cy, cz, dx, dy, dz)
+
+
+@njit(cache=True, inline="always")
 def orient3d(ax, ay, az, bx, by, bz, cx, cy, cz, dx, dy, dz):
     """Exact sign (+1, 0, -1) of ``det[b - a, c - a, d - a]``.
 
@@ -291,17 +307,7 @@ def orient3d(ax, ay, az, bx, by, bz, cx, cy, cz, dx, dy, dz):
         return 1
     if -det > bound:
         return -1
-    if perm < _INT_LIMIT and (
-        _is_int(ax) and _is_int(ay) and _is_int(az) and _is_int(bx) and _is_int(by)
-        and _is_int(bz) and _is_int(cx) and _is_int(cy) and _is_int(cz) and _is_int(dx)
-        and _is_int(dy) and _is_int(dz)
-    ):
-        if det > 0.0:
-            return 1
-        if det < 0.0:
-            return -1
-        return 0
-    return orient3d_exact(ax, ay, az, bx, by, bz, cx, cy, cz, dx, dy, dz)
+    return _orient3d_slow(ax, ay, az, bx, by, bz, cx, cy, cz, dx, dy, dz, det, perm)
 
 
 # --------------------------------------------------------------------------------------------
@@ -356,6 +362,26 @@ def power_test_exact(ax, ay, az, aw, bx, by, bz, bw, cx, cy, cz, cw, dx, dy, dz,
 
 
 @njit(cache=True)
+def _power_test_slow(ax, ay, az, aw, bx, by, bz, bw, cx, cy, cz, cw, dx, dy, dz, dw,
+                     ex, ey, ez, ew, det, perm):
+    """Integer stage, then the exact stage, when the filter cannot decide."""
+    if perm < _INT_LIMIT and (
+        _is_int(ax) and _is_int(ay) and _is_int(az) and _is_int(aw)
+        and _is_int(bx) and _is_int(by) and _is_int(bz) and _is_int(bw)
+        and _is_int(cx) and _is_int(cy) and _is_int(cz) and _is_int(cw)
+        and _is_int(dx) and _is_int(dy) and _is_int(dz) and _is_int(dw)
+        and _is_int(ex) and _is_int(ey) and _is_int(ez) and _is_int(ew)
+    ):
+        if det > 0.0:
+            return -1
+        if det < 0.0:
+            return 1
+        return 0
+    return power_test_exact(ax, ay, az, aw, bx, by, bz, bw, cx, cy, cz, cw, dx, dy, dz, dw,
+                            ex, ey, ez, ew)
+
+
+@njit(cache=True, inline="always")
 def power_test(ax, ay, az, aw, bx, by, bz, bw, cx, cy, cz, cw, dx, dy, dz, dw,
                ex, ey, ez, ew):
     """Exact unperturbed power test: +1 if ``e`` is in conflict with ``(a, b, c, d)``.
@@ -433,20 +459,8 @@ def power_test(ax, ay, az, aw, bx, by, bz, bw, cx, cy, cz, cw, dx, dy, dz, dw,
         return -1
     if -det > bound:
         return 1
-    if perm < _INT_LIMIT and (
-        _is_int(ax) and _is_int(ay) and _is_int(az) and _is_int(aw)
-        and _is_int(bx) and _is_int(by) and _is_int(bz) and _is_int(bw)
-        and _is_int(cx) and _is_int(cy) and _is_int(cz) and _is_int(cw)
-        and _is_int(dx) and _is_int(dy) and _is_int(dz) and _is_int(dw)
-        and _is_int(ex) and _is_int(ey) and _is_int(ez) and _is_int(ew)
-    ):
-        if det > 0.0:
-            return -1
-        if det < 0.0:
-            return 1
-        return 0
-    return power_test_exact(ax, ay, az, aw, bx, by, bz, bw, cx, cy, cz, cw, dx, dy, dz, dw,
-                            ex, ey, ez, ew)
+    return _power_test_slow(ax, ay, az, aw, bx, by, bz, bw, cx, cy, cz, cw, dx, dy, dz, dw,
+                            ex, ey, ez, ew, det, perm)
 
 
 @njit(cache=True)
@@ -457,19 +471,54 @@ def insphere(ax, ay, az, bx, by, bz, cx, cy, cz, dx, dy, dz, ex, ey, ez):
 
 
 @njit(cache=True)
-def _orient_of_four(x, y, z, skip):
-    """orient3d of the four points of ``(x, y, z)[0:5]`` other than ``skip``, in order."""
-    idx = np.empty(4, dtype=np.int64)
-    n = 0
-    for i in range(5):
-        if i != skip:
-            idx[n] = i
-            n += 1
-    a = idx[0]
-    b = idx[1]
-    c = idx[2]
-    d = idx[3]
-    return orient3d(x[a], y[a], z[a], x[b], y[b], z[b], x[c], y[c], z[c], x[d], y[d], z[d])
+def _orient_skip(k, ax, ay, az, bx, by, bz, cx, cy, cz, dx, dy, dz, ex, ey, ez):
+    """orient3d of the four points of ``(a, b, c, d, e)`` other than position ``k``, in order."""
+    if k == 0:
+        return orient3d(bx, by, bz, cx, cy, cz, dx, dy, dz, ex, ey, ez)
+    if k == 1:
+        return orient3d(ax, ay, az, cx, cy, cz, dx, dy, dz, ex, ey, ez)
+    if k == 2:
+        return orient3d(ax, ay, az, bx, by, bz, dx, dy, dz, ex, ey, ez)
+    if k == 3:
+        return orient3d(ax, ay, az, bx, by, bz, cx, cy, cz, ex, ey, ez)
+    return orient3d(ax, ay, az, bx, by, bz, cx, cy, cz, dx, dy, dz)
+
+
+@njit(cache=True)
+def sos_perturbation(ax, ay, az, ia, bx, by, bz, ib, cx, cy, cz, ic, dx, dy, dz, id_,
+                     ex, ey, ez, ie):
+    """Sign of the perturbed power test when the unperturbed one is zero.
+
+    ``P = P_0 + sum_k (-1)^k delta_k O_k``; the test is ``-sign(P)``, decided by the first
+    non-zero ``O_k`` in decreasing order of the vertex indices.
+    """
+    bound = np.int64(2**62)
+    for r in range(5):
+        # position with the largest index below 'bound'
+        k = -1
+        best = np.int64(-(2**62))
+        if best < ia < bound:
+            k = 0
+            best = ia
+        if best < ib < bound:
+            k = 1
+            best = ib
+        if best < ic < bound:
+            k = 2
+            best = ic
+        if best < id_ < bound:
+            k = 3
+            best = id_
+        if best < ie < bound:
+            k = 4
+            best = ie
+        if k < 0:
+            return 0
+        bound = best
+        o = _orient_skip(k, ax, ay, az, bx, by, bz, cx, cy, cz, dx, dy, dz, ex, ey, ez)
+        if o != 0:
+            return o if k % 2 == 1 else -o
+    return 0
 
 
 @njit(cache=True)
@@ -483,15 +532,5 @@ def power_test_sos(ax, ay, az, aw, ia, bx, by, bz, bw, ib, cx, cy, cz, cw, ic,
                    ex, ey, ez, ew)
     if s != 0:
         return s
-    x = np.array((ax, bx, cx, dx, ex))
-    y = np.array((ay, by, cy, dy, ey))
-    z = np.array((az, bz, cz, dz, ez))
-    ids = np.array((ia, ib, ic, id_, ie), dtype=np.int64)
-    order = np.argsort(-ids)
-    for r in range(5):
-        k = order[r]
-        o = _orient_of_four(x, y, z, k)
-        if o != 0:
-            # d(-P)/d(delta_k) = -(-1)^k O_k
-            return o if k % 2 == 1 else -o
-    return 0
+    return sos_perturbation(ax, ay, az, ia, bx, by, bz, ib, cx, cy, cz, ic, dx, dy, dz, id_,
+                            ex, ey, ez, ie)

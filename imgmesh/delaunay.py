@@ -125,6 +125,7 @@ class Triangulation:
         vstat = np.full(cap, _k.V_REMOVED, dtype=np.int8)
         vtet = np.full(cap, -1, dtype=np.int32)
         vmark = np.zeros(cap, dtype=np.int64)
+        rank = np.arange(cap, dtype=np.int64)
         if old is not None:
             n = self._nv
             pts[:n] = self._pts[:n]
@@ -133,6 +134,7 @@ class Triangulation:
             vtet[:n] = self._vtet[:n]
             vmark[:n] = self._vmark[:n]
         self._pts, self._wts, self._vstat, self._vtet, self._vmark = pts, wts, vstat, vtet, vmark
+        self._rank = rank
 
     def _reserve_vertices(self, n_more: int) -> None:
         need = self._nv + n_more
@@ -144,7 +146,7 @@ class Triangulation:
         tv = np.full((cap, 4), -2, dtype=np.int32)
         tn = np.full((cap, 4), -1, dtype=np.int32)
         alive = np.zeros(cap, dtype=np.bool_)
-        mark = np.zeros(cap, dtype=np.int64)
+        mark = np.zeros(cap, dtype=np.int32)
         if old is not None:
             n = old.shape[0]
             tv[:n] = self._tv
@@ -176,7 +178,7 @@ class Triangulation:
 
     @property
     def _state(self):
-        return (self._pts, self._wts, self._vstat, self._vtet, self._vmark, self._tv, self._tn,
+        return (self._pts, self._wts, self._rank, self._vstat, self._vtet, self._vmark, self._tv, self._tn,
                 self._alive, self._mark, self._meta, self._cav, self._bnd, self._newt,
                 self._hkey, self._hval, self._hstamp)
 
@@ -271,23 +273,36 @@ class Triangulation:
         return self._insert_batch(pts, wts, seed=seed)
 
     def _insert_batch(self, pts: np.ndarray, wts: np.ndarray, *, seed: int) -> np.ndarray:
+        # The batch is stored and inserted in BRIO/Hilbert order, so that consecutive
+        # insertions touch nearby memory, with rank[] = final id so that the symbolic
+        # perturbation is the one of the final ids; then the new vertices are relabelled.
         n = pts.shape[0]
         self._reserve_vertices(n)
         base = self._nv
-        self._pts[base: base + n] = pts
-        self._wts[base: base + n] = wts
-        self._vstat[base: base + n] = _k.V_PENDING
-        self._vtet[base: base + n] = -1
+        order = brio_order(pts, seed=seed)
+        sl = slice(base, base + n)
+        self._pts[sl] = pts[order]
+        self._wts[sl] = wts[order]
+        self._rank[sl] = base + order
+        self._vstat[sl] = _k.V_PENDING
+        self._vtet[sl] = -1
         self._nv = base + n
-        order = brio_order(pts, seed=seed) + base
-        out = np.arange(base, base + n, dtype=np.int64)
+        seq = np.arange(base, base + n, dtype=np.int64)
         if not self.dimension_complete:
-            order = np.concatenate([np.asarray(self._pending, dtype=np.int64), order])
+            cand = np.concatenate([np.asarray(self._pending, dtype=np.int64), seq])
             self._pending = []
-            order = self._start(order)
-        res = self._insert_ids(order)
-        m = order >= base
-        out[order[m] - base] = res[m]
+            seq = self._start(cand)
+        res = self._insert_ids(seq)
+        # relabel internal id base + j -> final id base + order[j]
+        rank = self._rank
+        _k.relabel_tets(self._tv, self._meta, base, rank)
+        for arr in (self._pts, self._wts, self._vstat, self._vtet, self._vmark):
+            arr[base + order] = arr[sl].copy()
+        self._pending = [int(rank[u]) for u in self._pending]
+        out = np.arange(base, base + n, dtype=np.int64)
+        m = seq >= base
+        out[rank[seq[m]] - base] = rank[res[m]]
+        rank[sl] = np.arange(base, base + n)
         return out.astype(np.int32)
 
     def _start(self, cand: np.ndarray) -> np.ndarray:
@@ -416,7 +431,7 @@ class Triangulation:
     def _remove_in(self, v: int) -> None:
         box = np.empty(6)
         while True:
-            code = _r.remove_vertex(self._pts, self._wts, self._vstat, self._vtet, self._vmark,
+            code = _r.remove_vertex(self._pts, self._wts, self._rank, self._vstat, self._vtet, self._vmark,
                                     self._tv, self._tn, self._alive, self._mark, self._meta,
                                     self._cav, self._newt, v, box)
             if code == _r.RM_OK:
@@ -524,7 +539,7 @@ class Triangulation:
         if self._meta[_k.M_NALIVE] == 0:
             return _EMPTY
         while True:
-            n = _k.conflict_region(self._pts, self._wts, self._vstat, self._tv, self._tn,
+            n = _k.conflict_region(self._pts, self._wts, self._rank, self._vstat, self._tv, self._tn,
                                    self._alive, self._mark, self._meta, self._cav, self._bnd,
                                    float(point[0]), float(point[1]), float(point[2]),
                                    float(weight), self._nv, int(hint))
@@ -612,7 +627,7 @@ class Triangulation:
         """
         if self._meta[_k.M_NALIVE] == 0:
             return
-        code, t, f = _k.check_kernel(self._pts, self._wts, self._vstat, self._vtet, self._tv,
+        code, t, f = _k.check_kernel(self._pts, self._wts, self._rank, self._vstat, self._vtet, self._tv,
                                      self._tn, self._alive, self._meta, self._nv)
         if code != 0:
             what = {1: "dead or invalid neighbour", 2: "asymmetric adjacency",
