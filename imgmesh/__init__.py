@@ -11,6 +11,21 @@ __version__ = "0.1.0"
 
 logging.getLogger("imgmesh").addHandler(logging.NullHandler())
 
+from .api import MeshingError, mesh  # noqa: E402
+from .criteria import CriteriaError, SizingImage  # noqa: E402
+from .io import MeshFormatError, read_mesh as read, write_mesh  # noqa: E402
 from .mesh import Mesh  # noqa: E402
+from .quality import quality  # noqa: E402
 
-__all__ = ["Mesh", "__version__"]
+__all__ = [
+    "CriteriaError",
+    "Mesh",
+    "MeshFormatError",
+    "MeshingError",
+    "SizingImage",
+    "__version__",
+    "mesh",
+    "quality",
+    "read",
+    "write_mesh",
+]

@@ -27,7 +27,9 @@ class Mesh:
         Interface triangles: faces between tets of different labels, or between a labelled tet
         and the outside (label 0).
     face_patches : (F, 2) int32 array
-        Ordered label pair ``(a, b)`` with ``a < b`` on the two sides of each face.
+        Ordered label pair ``(a, b)`` with ``a < b`` on the two sides of each face; each face's
+        right-hand normal points from the side of label ``a`` to the side of label ``b`` (so
+        faces against the outside, label 0, point into the tissue).
     vertex_dim : (N,) int8 array
         0 corner, 1 junction curve, 2 surface, 3 interior.
     info : dict
@@ -73,6 +75,22 @@ class Mesh:
         lo, hi = min(a, b), max(a, b)
         sel = (self.face_patches[:, 0] == lo) & (self.face_patches[:, 1] == hi)
         return self.faces[sel]
+
+    def write(self, path, **options):
+        """Write the mesh to ``path``, the format chosen by its extension (atomically).
+
+        See :func:`imgmesh.io.write_mesh` for the formats and options.
+        """
+        from .io import write_mesh
+
+        return write_mesh(self, path, **options)
+
+    @classmethod
+    def read(cls, path) -> "Mesh":
+        """Read a mesh written by :meth:`write` (see :func:`imgmesh.io.read_mesh`)."""
+        from .io import read_mesh
+
+        return read_mesh(path)
 
     def to_meshio(self):
         """The mesh as a :class:`meshio.Mesh`: one tetra block and one triangle block.

@@ -32,7 +32,8 @@ import numpy as np
 from . import _refine as K
 from .criteria import Criteria
 from .delaunay import Triangulation
-from .mesh import CORNER, INTERIOR, JUNCTION, SURFACE, Mesh
+from .mesh import Mesh
+from .quality import vertex_dim as vertex_dim_of
 
 logger = logging.getLogger(__name__)
 
@@ -472,7 +473,7 @@ class _Refiner:
         faces = remap[faces] if len(faces) else np.zeros((0, 3), np.int64)
         if len(faces) and (faces < 0).any():
             raise RuntimeError("an interface face has a vertex that belongs to no labelled tet")
-        vertex_dim = _vertex_dims(len(points), faces, pairs)
+        vertex_dim = vertex_dim_of(tets, tet_labels, len(points))
         info = {
             "rounds": self.stats.rounds,
             "seeds": self.stats.seeds,
@@ -524,31 +525,6 @@ def _non_manifold_faces(faces, pairs) -> np.ndarray:
     sel = bad_vertex_groups >= 0
     group[sel & (group < 0)] = bad_vertex_groups[sel & (group < 0)] + next_group
     return group
-
-
-def _vertex_dims(n_points, faces, pairs) -> np.ndarray:
-    """0 corner, 1 junction curve, 2 surface, 3 interior, from the interface faces.
-
-    An edge is a junction edge when faces of two or more patches share it. A vertex on no face
-    is interior; on faces but no junction edge, surface; on exactly two junction edges, junction
-    curve; on one or three and more, corner (where junction curves meet or end).
-    """
-    dim = np.full(n_points, INTERIOR, np.int8)
-    if len(faces) == 0:
-        return dim
-    _, patch = np.unique(pairs, axis=0, return_inverse=True)
-    patch = patch.reshape(-1)
-    edges, owner = _edge_table(faces, pairs)
-    dim[np.unique(faces)] = SURFACE
-    ep = np.unique(np.stack([edges[:, 0], edges[:, 1], patch[owner]], axis=1), axis=0)
-    e_unique, n_patches = np.unique(ep[:, :2], axis=0, return_counts=True)
-    junction = e_unique[n_patches >= 2]
-    if len(junction):
-        count = np.bincount(junction.ravel(), minlength=n_points)
-        on = count > 0
-        dim[on & (count == 2)] = JUNCTION
-        dim[on & (count != 2)] = CORNER
-    return dim
 
 
 def refine(oracle, criteria: Criteria, *, relative_error: float = 1e-3, facet_topology: str = "manifold",
