@@ -15,7 +15,7 @@ from .api import MeshingError, mesh  # noqa: E402
 from .criteria import CriteriaError, SizingImage  # noqa: E402
 from .io import MeshFormatError, read_mesh as read, write_mesh  # noqa: E402
 from .mesh import Mesh  # noqa: E402
-from .quality import quality  # noqa: E402
+from . import quality  # noqa: E402  (a callable module: imgmesh.quality(mesh, oracle=None))
 
 __all__ = [
     "CriteriaError",

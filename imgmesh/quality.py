@@ -22,6 +22,9 @@ Conventions
 from __future__ import annotations
 
 import logging
+import sys
+import types
+
 import numpy as np
 
 logger = logging.getLogger(__name__)
@@ -687,3 +690,14 @@ def quality(mesh, oracle=None, *, dihedral_bins: int = 36, ratio_bins: int = 20)
         if getattr(oracle, "array", None) is not None and getattr(oracle, "affine", None) is not None:
             out.update(_image_figures(oracle, mesh))
     return out
+
+
+class _CallableModule(types.ModuleType):
+    """Lets ``imgmesh.quality(mesh, oracle=None)`` call :func:`quality` while
+    ``imgmesh.quality.dihedral_angles`` and the other figures stay reachable as a module."""
+
+    def __call__(self, mesh, oracle=None, **options) -> dict:
+        return quality(mesh, oracle, **options)
+
+
+sys.modules[__name__].__class__ = _CallableModule

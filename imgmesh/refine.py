@@ -288,9 +288,55 @@ class _Refiner:
             self.f_stuck[t[accepted][dup], i[accepted][dup]] = True
         return int((~dup).sum())
 
-    def _refine_cells(self, cells) -> int:
+    def _seed_candidates(self) -> np.ndarray:
+        """Tets to refine so that every seed becomes a vertex of a restricted facet.
+
+        A seed that no restricted facet touches means its interface component is not yet seen
+        by Del|P(E) (a small blob, or a surface whose few seeds span no tet with a circumcentre
+        inside it). Inserting the circumcentre of the largest tet around such a seed shrinks its
+        Voronoi cell until the interface through the seed crosses a Voronoi edge. Seeds whose
+        surrounding tets are all below ``min_size`` are given up (and logged).
+        """
+        todo = ~self.seed_done
+        if not todo.any():
+            return np.zeros(0, np.int64)
+        faces = self._restricted_faces()[0]
+        covered = np.zeros(self.tri.n_vertices, np.bool_)
+        covered[faces.ravel()] = True
+        self.seed_done |= covered[self.seed_ids]
+        pending = self.seed_ids[~self.seed_done]
+        if len(pending) == 0:
+            return np.zeros(0, np.int64)
+        cap = self.cap
+        tv = self.tri.tet_vertices[:cap]
+        alive = self.tri.tet_alive[:cap] & (tv >= 0).all(axis=1)
+        want = np.zeros(self.tri.n_vertices, np.bool_)
+        want[pending] = True
+        tet_ids, corner = np.nonzero(alive[:, None] & want[np.where(tv >= 0, tv, 0)] & (tv >= 0))
+        if len(tet_ids) == 0:
+            self.seed_done[:] = True
+            return np.zeros(0, np.int64)
+        vert = tv[tet_ids, corner]
+        r2 = self.r2[tet_ids]
+        order = np.lexsort((-r2, vert))
+        first = np.r_[True, vert[order][1:] != vert[order][:-1]]
+        best_tet = tet_ids[order[first]]
+        best_vert = vert[order[first]]
+        small = self.r2[best_tet] < self.criteria.min_size ** 2
+        if small.any():
+            lost = np.isin(self.seed_ids, best_vert[small])
+            self.seed_done |= lost
+            logger.info("%d seeds left uncovered: their tets are below min_size", int(small.sum()))
+        return np.unique(best_tet[~small]).astype(np.int64)
+
+    def _refine_cells(self, cells, *, allow_encroachment: bool = True, kind: int = KIND_INTERIOR) -> int:
         points = self.cc[cells]
-        accepted, out_points, out_facet = self._select(points, cells, self.c_bad[cells], encroachment=True)
+        badness = self.c_bad[cells] if allow_encroachment else self.r2[cells]
+        accepted, out_points, out_facet = self._select(points, cells, badness, encroachment=allow_encroachment)
+        if not allow_encroachment:
+            sel = np.flatnonzero(accepted)
+            _, dup = self._insert(out_points[sel], kind)
+            return int((~dup).sum())
         if not accepted.any():
             # every candidate encroaches a facet too small to refine: give up on them
             self.c_stuck[cells] = True
@@ -378,7 +424,9 @@ class _Refiner:
 
             raise MeshingError("the oracle returned no seed points: it has no interface to mesh")
         t0 = time.perf_counter()
-        self._insert(seeds, KIND_SURFACE)
+        seed_ids, seed_dup = self._insert(seeds, KIND_SURFACE)
+        self.seed_ids = np.unique(seed_ids[~seed_dup])
+        self.seed_done = np.zeros(len(self.seed_ids), np.bool_)
         self._tick("insert", t0)
         self.stats.seeds = len(seeds)
         logger.info("seeded %d interface points", len(seeds))
@@ -408,6 +456,14 @@ class _Refiner:
                 self._report(stage, bad_facets=len(ft), inserted=n)
                 if n == 0:
                     self.f_stuck[ft, fi] = True
+                continue
+            uncovered = self._seed_candidates()
+            if len(uncovered):
+                stage = "seeds"
+                n = self._refine_cells(uncovered, allow_encroachment=False, kind=KIND_INTERIOR)
+                self.stats.cell_insertions += n
+                self._tick("seed_coverage", t0)
+                self._report(stage, bad_facets=0, uncovered_seeds=len(uncovered), inserted=n)
                 continue
             cap = self.cap
             cells = np.flatnonzero((self.c_bad[:cap] > 0) & ~self.c_stuck[:cap] & self.tri.tet_alive[:cap])
