@@ -212,12 +212,14 @@ def facet_shape(rows, tet_vertices, points, centers, vertex_kind, surface_kind):
     dist : (R,) distance between the facet's circumcentre and ``centers``
     sin_min : (R,) sine of the facet's smallest angle
     off_surface : (R,) bool, a vertex of the facet is not a surface vertex
+    vertices : (R, 3) int64, the facet's vertex ids
     """
     m = rows.shape[0]
     rf2 = np.empty(m)
     dist = np.empty(m)
     sin_min = np.empty(m)
     off = np.zeros(m, np.bool_)
+    verts = np.empty((m, 3), np.int64)
     for k in range(m):
         t = rows[k, 0]
         i = rows[k, 1]
@@ -227,6 +229,9 @@ def facet_shape(rows, tet_vertices, points, centers, vertex_kind, surface_kind):
         va = tet_vertices[t, FACE_VERTICES[i, 0]]
         vb = tet_vertices[t, FACE_VERTICES[i, 1]]
         vc = tet_vertices[t, FACE_VERTICES[i, 2]]
+        verts[k, 0] = va
+        verts[k, 1] = vb
+        verts[k, 2] = vc
         if vertex_kind[va] != surface_kind or vertex_kind[vb] != surface_kind or vertex_kind[vc] != surface_kind:
             off[k] = True
         pa = points[va]
@@ -274,7 +279,7 @@ def facet_shape(rows, tet_vertices, points, centers, vertex_kind, surface_kind):
         else:
             s = area2 / np.sqrt(u2 * v2)
         sin_min[k] = s
-    return rf2, dist, sin_min, off
+    return rf2, dist, sin_min, off, verts
 
 
 @njit(cache=True)
@@ -462,3 +467,116 @@ def fan_problems(faces, patch, n_vertices):
                 n_groups += 1
             a = b
     return group
+
+
+@njit(cache=True)
+def collect_bad_facets(restricted, f_bad, f_stuck, tet_alive, tet_neighbors, n_tets):
+    """Bad restricted facets of live tets, each once (as ``(t, i)`` with ``t`` the smaller id)."""
+    count = 0
+    for t in range(n_tets):
+        if not tet_alive[t]:
+            continue
+        for i in range(4):
+            if restricted[t, i] and f_bad[t, i] > 0.0 and not f_stuck[t, i] and t < tet_neighbors[t, i]:
+                count += 1
+    ts = np.empty(count, np.int64)
+    fs = np.empty(count, np.int64)
+    k = 0
+    for t in range(n_tets):
+        if not tet_alive[t]:
+            continue
+        for i in range(4):
+            if restricted[t, i] and f_bad[t, i] > 0.0 and not f_stuck[t, i] and t < tet_neighbors[t, i]:
+                ts[k] = t
+                fs[k] = i
+                k += 1
+    return ts, fs
+
+
+@njit(cache=True)
+def collect_bad_cells(c_bad, c_stuck, tet_alive, n_tets):
+    """Ids of live tets with a positive badness that are not given up."""
+    count = 0
+    for t in range(n_tets):
+        if tet_alive[t] and c_bad[t] > 0.0 and not c_stuck[t]:
+            count += 1
+    out = np.empty(count, np.int64)
+    k = 0
+    for t in range(n_tets):
+        if tet_alive[t] and c_bad[t] > 0.0 and not c_stuck[t]:
+            out[k] = t
+            k += 1
+    return out
+
+
+@njit(cache=True)
+def collect_restricted_faces(restricted, tet_alive, tet_vertices, tet_neighbors, labels, n_tets):
+    """All restricted facets once, seen from their finite side.
+
+    Returns
+    -------
+    faces : (F, 3) int64 vertex ids (from the finite tet, ``FACE_VERTICES`` order)
+    pairs : (F, 2) int64 sorted label pairs
+    fin, fi : (F,) int64 the finite tet and the facet's local index in it
+    """
+    count = 0
+    for t in range(n_tets):
+        if not tet_alive[t]:
+            continue
+        for i in range(4):
+            if restricted[t, i] and t < tet_neighbors[t, i]:
+                count += 1
+    faces = np.empty((count, 3), np.int64)
+    pairs = np.empty((count, 2), np.int64)
+    fin = np.empty(count, np.int64)
+    fi = np.empty(count, np.int64)
+    k = 0
+    for t in range(n_tets):
+        if not tet_alive[t]:
+            continue
+        for i in range(4):
+            n = tet_neighbors[t, i]
+            if not (restricted[t, i] and t < n):
+                continue
+            f = t
+            li = i
+            if tet_vertices[t, 0] < 0 or tet_vertices[t, 1] < 0 or tet_vertices[t, 2] < 0 or tet_vertices[t, 3] < 0:
+                f = n
+                li = _mirror_index(tet_neighbors, n, t)
+            for c in range(3):
+                faces[k, c] = tet_vertices[f, FACE_VERTICES[li, c]]
+            a = labels[t]
+            b = labels[n]
+            if a > b:
+                a, b = b, a
+            pairs[k, 0] = a
+            pairs[k, 1] = b
+            fin[k] = f
+            fi[k] = li
+            k += 1
+    return faces, pairs, fin, fi
+
+
+@njit(cache=True)
+def largest_incident_tets(tet_vertices, tet_alive, r2, wanted, n_tets):
+    """For every vertex with ``wanted[v]``, the live finite tet around it of largest circumradius.
+
+    Returns
+    -------
+    (V,) int64 tet id per vertex id (-1 where not wanted or none found)
+    """
+    best = np.full(wanted.shape[0], -1, np.int64)
+    for t in range(n_tets):
+        if not tet_alive[t]:
+            continue
+        finite = True
+        for c in range(4):
+            if tet_vertices[t, c] < 0:
+                finite = False
+        if not finite:
+            continue
+        for c in range(4):
+            v = tet_vertices[t, c]
+            if wanted[v] and (best[v] < 0 or r2[t] > r2[best[v]]):
+                best[v] = t
+    return best

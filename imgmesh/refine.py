@@ -80,6 +80,7 @@ class _Refiner:
         self.tri = Triangulation(capacity=4096)
         self.cap = 0
         self.kind = np.zeros(0, np.int8)
+        self.covered = np.zeros(0, np.bool_)  # vertex of some restricted facet, ever
         self._visit_stamp = 0
         self._round_stamp = 0
 
@@ -146,6 +147,9 @@ class _Refiner:
             grown = np.full(max(n_after, 2 * len(self.kind)), KIND_INTERIOR, np.int8)
             grown[: len(self.kind)] = self.kind
             self.kind = grown
+            covered = np.zeros(len(grown), np.bool_)
+            covered[: len(self.covered)] = self.covered
+            self.covered = covered
         status = np.asarray(self.tri.vertex_status)[ids]
         duplicate = (status == 2) | (ids < n_before)
         fresh = ~duplicate
@@ -218,7 +222,7 @@ class _Refiner:
         t0 = time.perf_counter()
         ok = np.isfinite(centers).all(axis=1)
         t_side, i_side, n_side, j_side = rows[:, 0], rows[:, 1], rows[:, 2], rows[:, 3]
-        rf2, dist, sin_min, off = K.facet_shape(rows, tv, points, np.where(ok[:, None], centers, 0.0),
+        rf2, dist, sin_min, off, fverts = K.facet_shape(rows, tv, points, np.where(ok[:, None], centers, 0.0),
                                                 self.kind, KIND_SURFACE)
         la = self.label[t_side]
         lb = self.label[n_side]
@@ -234,6 +238,7 @@ class _Refiner:
         badness = np.where(off, 1e6 + rf, badness)
         refinable = rf >= self.criteria.min_size
         bad = (badness > 1.0) & refinable & ok
+        self.covered[fverts[ok].ravel()] = True
         fbad = np.where(bad, badness, 0.0)
         for tt, ii in ((t_side, i_side), (n_side, j_side)):
             self.restricted[tt, ii] = ok
@@ -252,13 +257,8 @@ class _Refiner:
     # ---------------------------------------------------------------- selection
     def _facet_candidates(self):
         """Bad restricted facets, once each: ``(t, i)`` with ``t`` the smaller tet id."""
-        cap = self.cap
-        alive = self.tri.tet_alive[:cap]
-        nbr = self.tri.tet_neighbors[:cap]
-        mask = self.restricted[:cap] & (self.f_bad[:cap] > 0) & ~self.f_stuck[:cap] & alive[:, None]
-        mask &= np.arange(cap)[:, None] < nbr
-        t, i = np.nonzero(mask)
-        return t.astype(np.int64), i.astype(np.int64)
+        return K.collect_bad_facets(self.restricted, self.f_bad, self.f_stuck, self.tri.tet_alive,
+                                    self.tri.tet_neighbors, self.cap)
 
     def _select(self, points, start, badness, *, encroachment: bool):
         order = np.lexsort((np.arange(len(badness)), -badness)).astype(np.int64)
@@ -300,32 +300,19 @@ class _Refiner:
         todo = ~self.seed_done
         if not todo.any():
             return np.zeros(0, np.int64)
-        faces = self._restricted_faces()[0]
-        covered = np.zeros(self.tri.n_vertices, np.bool_)
-        covered[faces.ravel()] = True
-        self.seed_done |= covered[self.seed_ids]
+        self.seed_done |= self.covered[self.seed_ids]
         pending = self.seed_ids[~self.seed_done]
         if len(pending) == 0:
             return np.zeros(0, np.int64)
-        cap = self.cap
-        tv = self.tri.tet_vertices[:cap]
-        alive = self.tri.tet_alive[:cap] & (tv >= 0).all(axis=1)
         want = np.zeros(self.tri.n_vertices, np.bool_)
         want[pending] = True
-        tet_ids, corner = np.nonzero(alive[:, None] & want[np.where(tv >= 0, tv, 0)] & (tv >= 0))
-        if len(tet_ids) == 0:
-            self.seed_done[:] = True
-            return np.zeros(0, np.int64)
-        vert = tv[tet_ids, corner]
-        r2 = self.r2[tet_ids]
-        order = np.lexsort((-r2, vert))
-        first = np.r_[True, vert[order][1:] != vert[order][:-1]]
-        best_tet = tet_ids[order[first]]
-        best_vert = vert[order[first]]
-        small = self.r2[best_tet] < self.criteria.min_size ** 2
+        best = K.largest_incident_tets(self.tri.tet_vertices, self.tri.tet_alive, self.r2, want, self.cap)
+        best_tet = best[pending]
+        none = best_tet < 0
+        small = none.copy()
+        small[~none] = self.r2[best_tet[~none]] < self.criteria.min_size ** 2
         if small.any():
-            lost = np.isin(self.seed_ids, best_vert[small])
-            self.seed_done |= lost
+            self.seed_done[np.isin(self.seed_ids, pending[small])] = True
             logger.info("%d seeds left uncovered: their tets are below min_size", int(small.sum()))
         return np.unique(best_tet[~small]).astype(np.int64)
 
@@ -362,26 +349,12 @@ class _Refiner:
 
     # ----------------------------------------------------------------- topology
     def _restricted_faces(self):
-        """Current interface faces: (F, 3) vertex ids, (F, 2) sorted label pairs, (F,) t, (F,) i."""
-        cap = self.cap
-        alive = self.tri.tet_alive[:cap]
-        nbr = self.tri.tet_neighbors[:cap]
-        mask = self.restricted[:cap] & alive[:, None] & (np.arange(cap)[:, None] < nbr)
-        t, i = np.nonzero(mask)
-        t = t.astype(np.int64)
-        i = i.astype(np.int64)
-        fin = self._finite_side(t, i)
-        fi = np.where(fin == t, i, 0)
-        swap = fin != t
-        if swap.any():
-            n = nbr[t[swap], i[swap]]
-            fi[swap] = [int(np.flatnonzero(nbr[nn] == tt)[0]) for nn, tt in zip(n, t[swap])]
-        tv = self.tri.tet_vertices
-        faces = tv[fin[:, None], K.FACE_VERTICES[fi]]
-        la = self.label[t]
-        lb = self.label[nbr[t, i]]
-        pairs = np.sort(np.stack([la, lb], axis=1), axis=1)
-        return faces, pairs, t, i, fin, fi
+        """Current interface faces: (F, 3) vertex ids, (F, 2) sorted label pairs, and each face
+        as ``(t, i)`` (one side) and ``(fin, fi)`` (its finite side)."""
+        faces, pairs, fin, fi = K.collect_restricted_faces(self.restricted, self.tri.tet_alive,
+                                                           self.tri.tet_vertices, self.tri.tet_neighbors,
+                                                           self.label, self.cap)
+        return faces, pairs, fin, fi, fin, fi
 
     def _manifold_candidates(self):
         faces, pairs, t, i, _, _ = self._restricted_faces()
@@ -466,7 +439,7 @@ class _Refiner:
                 self._report(stage, bad_facets=0, uncovered_seeds=len(uncovered), inserted=n)
                 continue
             cap = self.cap
-            cells = np.flatnonzero((self.c_bad[:cap] > 0) & ~self.c_stuck[:cap] & self.tri.tet_alive[:cap])
+            cells = K.collect_bad_cells(self.c_bad, self.c_stuck, self.tri.tet_alive, cap)
             if len(cells):
                 stage = "cells"
                 n = self._refine_cells(cells.astype(np.int64))
@@ -543,13 +516,11 @@ class _Refiner:
         return Mesh(points, tets, tet_labels, faces, pairs, vertex_dim, info=info)
 
 
-def _edge_table(faces, pairs):
-    """Edges of every face with their patch: (3F, 2) sorted vertex pairs and the face index."""
-    f = len(faces)
-    edges = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
-    edges = np.sort(edges, axis=1)
-    owner = np.tile(np.arange(f), 3)
-    return edges, owner
+def _patch_ids(pairs) -> np.ndarray:
+    """Dense patch index of each face from its (F, 2) label pair."""
+    pairs = np.asarray(pairs, np.int64)
+    key = pairs[:, 0] * (int(pairs[:, 1].max()) + 1 if len(pairs) else 1) + pairs[:, 1]
+    return np.unique(key, return_inverse=True)[1].reshape(-1).astype(np.int64)
 
 
 def _non_manifold_faces(faces, pairs) -> np.ndarray:
@@ -559,27 +530,28 @@ def _non_manifold_faces(faces, pairs) -> np.ndarray:
     whose faces around the vertex do not form a single edge-connected fan.
     """
     faces = np.asarray(faces, np.int64)
-    pairs = np.asarray(pairs, np.int64)
     f = len(faces)
     group = np.full(f, -1, np.int64)
-    _, patch = np.unique(pairs, axis=0, return_inverse=True)
-    patch = patch.reshape(-1)
-    edges, owner = _edge_table(faces, pairs)
-    key = np.stack([edges[:, 0], edges[:, 1], patch[owner]], axis=1)
-    _, inv, counts = np.unique(key, axis=0, return_inverse=True, return_counts=True)
-    inv = inv.reshape(-1)
+    if f == 0:
+        return group
+    patch = _patch_ids(pairs)
+    n_patch = int(patch.max()) + 1
+    nv = int(faces.max()) + 1
+    edges = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    lo = edges.min(axis=1)
+    hi = edges.max(axis=1)
+    owner = np.tile(np.arange(f), 3)
+    key = (lo * nv + hi) * n_patch + patch[owner]
+    _, inv, counts = np.unique(key, return_inverse=True, return_counts=True)
     bad_edge = counts[inv] > 2
     next_group = 0
     if bad_edge.any():
-        ids = inv[bad_edge]
-        uniq, g = np.unique(ids, return_inverse=True)
+        uniq, g = np.unique(inv[bad_edge], return_inverse=True)
         group[owner[bad_edge]] = g
         next_group = len(uniq)
-    # vertex fans: faces around (vertex, patch) connected through edges at that vertex
-    nv = int(faces.max()) + 1
-    bad_vertex_groups = K.fan_problems(faces, patch.astype(np.int64), nv)
-    sel = bad_vertex_groups >= 0
-    group[sel & (group < 0)] = bad_vertex_groups[sel & (group < 0)] + next_group
+    fans = K.fan_problems(faces, patch, nv)
+    sel = (fans >= 0) & (group < 0)
+    group[sel] = fans[sel] + next_group
     return group
 
 
