@@ -79,7 +79,7 @@ def new_meta():
     return meta
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def tet_stamp(meta, mark):
     """A fresh stamp: returns ``(stamp, local)``; ``local`` (for ``mark``) stays in int32."""
     stamp = meta[M_STAMP] + 2
@@ -185,7 +185,7 @@ def any_alive(alive, meta):
 # --------------------------------------------------------------------------------------------
 # point location: stochastic visibility walk
 # --------------------------------------------------------------------------------------------
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def locate(pts, tv, tn, alive, meta, px, py, pz, hint):
     """A live tetrahedron whose closure contains ``p``; an infinite one (whose hull face sees
     ``p`` strictly) when ``p`` is outside the convex hull.  ``-1`` if there is no tetrahedron."""
@@ -246,7 +246,7 @@ def locate(pts, tv, tn, alive, meta, px, py, pz, hint):
 # --------------------------------------------------------------------------------------------
 # cavity search (no mutation of the triangulation)
 # --------------------------------------------------------------------------------------------
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def find_cavity(pts, wts, rank, tv, tn, alive, mark, meta, cav, bnd, px, py, pz, pw, pid, t):
     """Breadth-first conflict search from ``t`` (which must be in conflict).
 
@@ -301,7 +301,7 @@ def find_cavity(pts, wts, rank, tv, tn, alive, mark, meta, cav, bnd, px, py, pz,
     return ncav, nb
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _classify(pts, wts, rank, vstat, tv, tn, alive, meta, px, py, pz, pw, pid, hint):
     """Locate ``p`` and classify it: returns ``(status, t)`` with status ``R_INSERTED`` (``t`` in
     conflict), ``R_DUPLICATE`` (``t`` = the existing vertex) or ``R_HIDDEN``."""
@@ -364,7 +364,7 @@ def _edge_hash(key, mask):
     return ((key * 0x9E3779B1) ^ (key >> 29)) & mask
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def fill_cavity(tv, tn, alive, meta, vstat, vtet, vmark, cav, ncav, bnd, nb, newt,
                 hkey, hval, hstamp, v):
     """Bowyer-Watson: replace the cavity ``cav[:ncav]`` (boundary ``bnd[:nb]``) by the cone from

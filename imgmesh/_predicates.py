@@ -17,7 +17,11 @@ Three predicates are provided, each in three stages:
    every intermediate value of the double evaluation is an integer of magnitude at most the
    permanent, hence exactly representable, so the filtered value *is* exact.  This makes integer
    lattices, which are cospherical everywhere, as fast as generic input.
-3. **Exact stage** by floating-point expansion arithmetic (J. R. Shewchuk, *Adaptive Precision
+3. **Double-double stage**: the determinant of the exact differences
+   (Two-Diff) in double-double arithmetic, with a rigorous forward bound ``128 u^2 permanent``
+   derived from per-operation bounds (see ``_power_test_dd``).  It decides nearly-cospherical
+   input such as rounded points on a sphere at a fraction of the cost of expansions.
+4. **Exact stage** by floating-point expansion arithmetic (J. R. Shewchuk, *Adaptive Precision
    Floating-Point Arithmetic and Fast Robust Geometric Predicates*, 1997): every difference is
    formed exactly as a two-component expansion (Two-Diff), products by Scale-Expansion, sums by
    Fast-Expansion-Sum, all with zero elimination.  Zero elimination keeps expansions of exactly
@@ -65,6 +69,9 @@ _O3D_BOUND = 12.0 * _EPS
 _POW_BOUND = 20.0 * _EPS
 _O2D_BOUND = 8.0 * _EPS
 _INT_LIMIT = 2.0**53
+_DD_BOUND = 128.0 * 2.0**-106
+_DD_BOUND_O3D = 64.0 * 2.0**-106
+_DD_MIN_PERM = 1e-200  # keep double-double tails clear of underflow
 
 
 # --------------------------------------------------------------------------------------------
@@ -94,6 +101,61 @@ def _two_product(a, b):
     err = err - alo * bhi
     err = err - ahi * blo
     return x, alo * blo - err
+
+
+@njit(cache=True, inline="always")
+def _dd_add(xh, xl, yh, yl):
+    """Double-double sum.  Inputs normalized (``|xl| <= u |xh|``); the result is normalized and
+    its absolute error is at most ``3 u^2 (|x| + |y|)`` (u = 2**-53)."""
+    s, e = _two_sum(xh, yh)
+    e = e + (xl + yl)
+    return _two_sum(s, e)
+
+
+@njit(cache=True, inline="always")
+def _dd_mul(xh, xl, yh, yl):
+    """Double-double product.  Inputs normalized; the result is normalized and its absolute
+    error is at most ``8 u^2 |x| |y|`` (dropped ``xl*yl``, three roundings in the cross terms)."""
+    p, e = _two_product(xh, yh)
+    e = e + (xh * yl + xl * yh)
+    return _two_sum(p, e)
+
+
+@njit(cache=True, inline="always")
+def _dd_minor2(ah, al, bh, bl, ch, cl, dh, dl):
+    """``a * d - b * c`` in double-double."""
+    ph, pl = _dd_mul(ah, al, dh, dl)
+    qh, ql = _dd_mul(bh, bl, ch, cl)
+    return _dd_add(ph, pl, -qh, -ql)
+
+
+@njit(cache=True, inline="always")
+def _dd_minor3(x0h, x0l, x1h, x1l, x2h, x2l, m12h, m12l, m02h, m02l, m01h, m01l):
+    """``x0 * m12 - x1 * m02 + x2 * m01`` in double-double."""
+    ah, al = _dd_mul(x0h, x0l, m12h, m12l)
+    bh, bl = _dd_mul(x1h, x1l, m02h, m02l)
+    ch, cl = _dd_mul(x2h, x2l, m01h, m01l)
+    sh, sl = _dd_add(ah, al, -bh, -bl)
+    return _dd_add(sh, sl, ch, cl)
+
+
+@njit(cache=True, inline="always")
+def _dd_lift(xh, xl, yh, yl, zh, zl, wh, wl):
+    """``x^2 + y^2 + z^2 - w`` in double-double."""
+    ah, al = _dd_mul(xh, xl, xh, xl)
+    bh, bl = _dd_mul(yh, yl, yh, yl)
+    ch, cl = _dd_mul(zh, zl, zh, zl)
+    sh, sl = _dd_add(ah, al, bh, bl)
+    sh, sl = _dd_add(sh, sl, ch, cl)
+    return _dd_add(sh, sl, -wh, -wl)
+
+
+@njit(cache=True, inline="always")
+def _two_diff(a, b):
+    x = a - b
+    bv = a - x
+    av = x + bv
+    return x, (a - av) + (bv - b)
 
 
 @njit(cache=True)
@@ -272,7 +334,40 @@ def _orient3d_slow(ax, ay, az, bx, by, bz, cx, cy, cz, dx, dy, dz, det, perm):
         if det < 0.0:
             return -1
         return 0
+    if perm > _DD_MIN_PERM:
+        s = _orient3d_dd(ax, ay, az, bx, by, bz, cx, cy, cz, dx, dy, dz, perm)
+        if s != 0:
+            return s
     return orient3d_exact(ax, ay, az, bx, by, bz, cx, cy, cz, dx, dy, dz)
+
+
+@njit(cache=True)
+def _orient3d_dd(ax, ay, az, bx, by, bz, cx, cy, cz, dx, dy, dz, perm):
+    """Double-double orient3d with a rigorous bound; 0 if undecided.
+
+    Exact differences, then 2x2 minors (error constant 11), products (19) and two sums (25),
+    see ``_power_test_dd``; we use ``64 u^2 perm``.
+    """
+    uxh, uxl = _two_diff(bx, ax)
+    uyh, uyl = _two_diff(by, ay)
+    uzh, uzl = _two_diff(bz, az)
+    vxh, vxl = _two_diff(cx, ax)
+    vyh, vyl = _two_diff(cy, ay)
+    vzh, vzl = _two_diff(cz, az)
+    wxh, wxl = _two_diff(dx, ax)
+    wyh, wyl = _two_diff(dy, ay)
+    wzh, wzl = _two_diff(dz, az)
+    m1h, m1l = _dd_minor2(vyh, vyl, vzh, vzl, wyh, wyl, wzh, wzl)
+    m2h, m2l = _dd_minor2(vxh, vxl, vzh, vzl, wxh, wxl, wzh, wzl)
+    m3h, m3l = _dd_minor2(vxh, vxl, vyh, vyl, wxh, wxl, wyh, wyl)
+    rh, rl = _dd_minor3(uxh, uxl, uyh, uyl, uzh, uzl, m1h, m1l, m2h, m2l, m3h, m3l)
+    det = rh + rl
+    bound = _DD_BOUND_O3D * perm
+    if det > bound:
+        return 1
+    if -det > bound:
+        return -1
+    return 0
 
 
 @njit(cache=True, inline="always")
@@ -364,7 +459,8 @@ def power_test_exact(ax, ay, az, aw, bx, by, bz, bw, cx, cy, cz, cw, dx, dy, dz,
 @njit(cache=True)
 def _power_test_slow(ax, ay, az, aw, bx, by, bz, bw, cx, cy, cz, cw, dx, dy, dz, dw,
                      ex, ey, ez, ew, det, perm):
-    """Integer stage, then the exact stage, when the filter cannot decide."""
+    """Integer stage, double-double stage, then the exact stage, when the filter cannot
+    decide."""
     if perm < _INT_LIMIT and (
         _is_int(ax) and _is_int(ay) and _is_int(az) and _is_int(aw)
         and _is_int(bx) and _is_int(by) and _is_int(bz) and _is_int(bw)
@@ -377,8 +473,69 @@ def _power_test_slow(ax, ay, az, aw, bx, by, bz, bw, cx, cy, cz, cw, dx, dy, dz,
         if det < 0.0:
             return 1
         return 0
+    if perm > _DD_MIN_PERM:
+        s = _power_test_dd(ax, ay, az, aw, bx, by, bz, bw, cx, cy, cz, cw, dx, dy, dz, dw,
+                           ex, ey, ez, ew, perm)
+        if s != 0:
+            return s
     return power_test_exact(ax, ay, az, aw, bx, by, bz, bw, cx, cy, cz, cw, dx, dy, dz, dw,
                             ex, ey, ez, ew)
+
+
+@njit(cache=True)
+def _power_test_dd(ax, ay, az, aw, bx, by, bz, bw, cx, cy, cz, cw, dx, dy, dz, dw,
+                   ex, ey, ez, ew, perm):
+    """Double-double evaluation of the power test with a rigorous bound; 0 if undecided.
+
+    The differences are exact double-doubles (Two-Diff).  With the per-operation bounds of
+    ``_dd_add`` / ``_dd_mul`` a node's error is at most ``c u^2 perm(node)`` with ``c`` growing
+    by 3 per sum and by ``c_x + c_y + 8`` per product; along this expression tree ``c <= 56``.
+    We use ``128 u^2 perm`` (also covering the rounding of the computed permanent).
+    """
+    xah, xal = _two_diff(ax, ex)
+    yah, yal = _two_diff(ay, ey)
+    zah, zal = _two_diff(az, ez)
+    xbh, xbl = _two_diff(bx, ex)
+    ybh, ybl = _two_diff(by, ey)
+    zbh, zbl = _two_diff(bz, ez)
+    xch, xcl = _two_diff(cx, ex)
+    ych, ycl = _two_diff(cy, ey)
+    zch, zcl = _two_diff(cz, ez)
+    xdh, xdl = _two_diff(dx, ex)
+    ydh, ydl = _two_diff(dy, ey)
+    zdh, zdl = _two_diff(dz, ez)
+    wah, wal = _two_diff(aw, ew)
+    wbh, wbl = _two_diff(bw, ew)
+    wch, wcl = _two_diff(cw, ew)
+    wdh, wdl = _two_diff(dw, ew)
+    lah, lal = _dd_lift(xah, xal, yah, yal, zah, zal, wah, wal)
+    lbh, lbl = _dd_lift(xbh, xbl, ybh, ybl, zbh, zbl, wbh, wbl)
+    lch, lcl = _dd_lift(xch, xcl, ych, ycl, zch, zcl, wch, wcl)
+    ldh, ldl = _dd_lift(xdh, xdl, ydh, ydl, zdh, zdl, wdh, wdl)
+    abh, abl = _dd_minor2(yah, yal, zah, zal, ybh, ybl, zbh, zbl)
+    ach, acl = _dd_minor2(yah, yal, zah, zal, ych, ycl, zch, zcl)
+    adh, adl = _dd_minor2(yah, yal, zah, zal, ydh, ydl, zdh, zdl)
+    bch, bcl = _dd_minor2(ybh, ybl, zbh, zbl, ych, ycl, zch, zcl)
+    bdh, bdl = _dd_minor2(ybh, ybl, zbh, zbl, ydh, ydl, zdh, zdl)
+    cdh, cdl = _dd_minor2(ych, ycl, zch, zcl, ydh, ydl, zdh, zdl)
+    m1h, m1l = _dd_minor3(xbh, xbl, xch, xcl, xdh, xdl, cdh, cdl, bdh, bdl, bch, bcl)  # bcd
+    m2h, m2l = _dd_minor3(xah, xal, xch, xcl, xdh, xdl, cdh, cdl, adh, adl, ach, acl)  # acd
+    m3h, m3l = _dd_minor3(xah, xal, xbh, xbl, xdh, xdl, bdh, bdl, adh, adl, abh, abl)  # abd
+    m4h, m4l = _dd_minor3(xah, xal, xbh, xbl, xch, xcl, bch, bcl, ach, acl, abh, abl)  # abc
+    p1h, p1l = _dd_mul(lbh, lbl, m2h, m2l)
+    p2h, p2l = _dd_mul(ldh, ldl, m4h, m4l)
+    n1h, n1l = _dd_mul(lah, lal, m1h, m1l)
+    n2h, n2l = _dd_mul(lch, lcl, m3h, m3l)
+    ph, pl = _dd_add(p1h, p1l, p2h, p2l)
+    nh, nl = _dd_add(n1h, n1l, n2h, n2l)
+    dh, dl = _dd_add(ph, pl, -nh, -nl)
+    det = dh + dl
+    bound = _DD_BOUND * perm
+    if det > bound:
+        return -1
+    if -det > bound:
+        return 1
+    return 0
 
 
 @njit(cache=True, inline="always")

@@ -232,3 +232,30 @@ def test_power_near_degenerate_scaled(scale):
         if ref_orient3d(*pts[:4]) <= 0:
             continue
         assert power_test(*_args(pts, wts)) == ref_power(pts, wts)
+
+
+def test_double_double_stage_on_sphere_points():
+    """The double-double stage decides rounded cospherical points; when it decides, it is
+    right (checked against fractions), and it defers on exact ties."""
+    from imgmesh._predicates import _power_test_dd
+
+    rng = np.random.default_rng(5)
+    decided = 0
+    for it in range(400):
+        v = rng.normal(size=(5, 3))
+        pts = v / np.linalg.norm(v, axis=1)[:, None] * (10.0 ** rng.integers(-3, 4))
+        wts = np.zeros(5) if it % 2 else rng.normal(size=5) * 1e-17
+        if ref_orient3d(*pts[:4]) <= 0:
+            pts[[0, 1]] = pts[[1, 0]]
+            wts[[0, 1]] = wts[[1, 0]]
+        args = _args(pts, wts)
+        perm = 1.0 + float(np.abs(pts).max()) ** 5 * 200.0
+        s = _power_test_dd(*args, perm)
+        ref = ref_power(pts, wts)
+        if s != 0:
+            decided += 1
+            assert s == ref
+        assert power_test(*args) == ref
+    assert decided > 300
+    cube = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 1, 0]], dtype=float) * 0.1
+    assert _power_test_dd(*_args(cube, np.zeros(5)), 1.0) in (0, ref_power(cube, np.zeros(5)))
