@@ -33,7 +33,8 @@ from . import _refine as K
 from .criteria import Criteria
 from .delaunay import Triangulation
 from .mesh import Mesh
-from .quality import vertex_dim as vertex_dim_of
+from .quality import interface_faces, vertex_dim as vertex_dim_of
+from .topology import repair_manifold
 
 logger = logging.getLogger(__name__)
 
@@ -482,26 +483,20 @@ class _Refiner:
         keep = np.flatnonzero(finite & (self.label[:cap] != 0))
         tets = tv[keep].astype(np.int64)
         tet_labels = self.label[keep]
-        faces, pairs, t, i, fin, fi = self._restricted_faces()
-        faces = faces.astype(np.int64)
-        # orient each face so that its normal points from label pairs[:, 0] to pairs[:, 1]
-        pts = tri.points
-        if len(faces):
-            p0, p1, p2 = pts[faces[:, 0]], pts[faces[:, 1]], pts[faces[:, 2]]
-            normal = np.cross(p1 - p0, p2 - p0)
-            opp = pts[tv[fin, fi]]
-            into_fin = np.einsum("ij,ij->i", normal, opp - p0) > 0
-            fin_is_low = self.label[fin] == pairs[:, 0]
-            flip = into_fin == fin_is_low
-            faces[flip] = faces[flip][:, [0, 2, 1]]
-        used = np.unique(tets)
-        remap = np.full(tri.n_vertices, -1, np.int64)
-        remap[used] = np.arange(len(used))
-        points = pts[used]
-        tets = remap[tets]
-        faces = remap[faces] if len(faces) else np.zeros((0, 3), np.int64)
-        if len(faces) and (faces < 0).any():
-            raise RuntimeError("an interface face has a vertex that belongs to no labelled tet")
+        points, tets = _compact(tri.points[: tri.n_vertices], tets)
+        repair = None
+        if self.facet_topology == "manifold":
+            t0 = time.perf_counter()
+            tet_labels, repair = repair_manifold(points, tets, tet_labels)
+            self._tick("manifold_repair", t0)
+            self.stats.seconds["manifold_repair"] = self._timers["manifold_repair"]
+            if repair["relabelled_tets"]:
+                kept = tet_labels != 0
+                points, tets = _compact(points, tets[kept])
+                tet_labels = tet_labels[kept]
+        # the interface faces of the labelled tets are exactly the restricted facets (plus any
+        # change made by the repair), oriented from the smaller label to the larger
+        faces, pairs = interface_faces(tets, tet_labels)
         vertex_dim = vertex_dim_of(tets, tet_labels, len(points))
         info = {
             "rounds": self.stats.rounds,
@@ -512,8 +507,17 @@ class _Refiner:
             "complete": self.stats.complete,
             "stop_reason": self.stats.stop_reason,
             "seconds": self.stats.seconds,
+            "manifold_repair": repair,
         }
         return Mesh(points, tets, tet_labels, faces, pairs, vertex_dim, info=info)
+
+
+def _compact(points, tets):
+    """Keep only the vertices that tets use, renumbered contiguously in their old order."""
+    used = np.unique(tets)
+    remap = np.full(len(points), -1, np.int64)
+    remap[used] = np.arange(len(used))
+    return points[used], remap[tets]
 
 
 def _patch_ids(pairs) -> np.ndarray:
