@@ -81,7 +81,6 @@ class _Refiner:
         self.tri = Triangulation(capacity=4096)
         self.cap = 0
         self.kind = np.zeros(0, np.int8)
-        self.covered = np.zeros(0, np.bool_)  # vertex of some restricted facet, ever
         self._visit_stamp = 0
         self._round_stamp = 0
 
@@ -148,9 +147,6 @@ class _Refiner:
             grown = np.full(max(n_after, 2 * len(self.kind)), KIND_INTERIOR, np.int8)
             grown[: len(self.kind)] = self.kind
             self.kind = grown
-            covered = np.zeros(len(grown), np.bool_)
-            covered[: len(self.covered)] = self.covered
-            self.covered = covered
         status = np.asarray(self.tri.vertex_status)[ids]
         duplicate = (status == 2) | (ids < n_before)
         fresh = ~duplicate
@@ -239,7 +235,6 @@ class _Refiner:
         badness = np.where(off, 1e6 + rf, badness)
         refinable = rf >= self.criteria.min_size
         bad = (badness > 1.0) & refinable & ok
-        self.covered[fverts[ok].ravel()] = True
         fbad = np.where(bad, badness, 0.0)
         for tt, ii in ((t_side, i_side), (n_side, j_side)):
             self.restricted[tt, ii] = ok
@@ -301,10 +296,19 @@ class _Refiner:
         todo = ~self.seed_done
         if not todo.any():
             return np.zeros(0, np.int64)
-        self.seed_done |= self.covered[self.seed_ids]
-        pending = self.seed_ids[~self.seed_done]
+        # a seed is covered while it is a vertex of a restricted facet of its own label pair;
+        # this is checked on the current triangulation every time, because later insertions
+        # can remove the few tets that made a small component visible
+        faces, pairs = self._restricted_faces()[:2]
+        top = int(max(self.seed_pairs.max(initial=0), pairs.max(initial=0))) + 1
+        face_keys = (faces.astype(np.int64) * top * top
+                     + (pairs[:, 0] * top + pairs[:, 1])[:, None]).ravel()
+        seed_keys = self.seed_ids * top * top + self.seed_pairs[:, 0] * top + self.seed_pairs[:, 1]
+        covered = np.isin(seed_keys, face_keys)
+        pending = self.seed_ids[todo & ~covered]
         if len(pending) == 0:
             return np.zeros(0, np.int64)
+        pending = np.unique(pending)
         want = np.zeros(self.tri.n_vertices, np.bool_)
         want[pending] = True
         best = K.largest_incident_tets(self.tri.tet_vertices, self.tri.tet_alive, self.r2, want, self.cap)
@@ -390,7 +394,7 @@ class _Refiner:
         corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
         self._insert(corners, KIND_FAR)
         t0 = time.perf_counter()
-        seeds, _ = self.oracle.seed_points()
+        seeds, seed_pairs = self.oracle.seed_points()
         seeds = np.asarray(seeds, dtype=np.float64).reshape(-1, 3)
         self._tick("seeds", t0)
         if len(seeds) == 0:
@@ -399,8 +403,9 @@ class _Refiner:
             raise MeshingError("the oracle returned no seed points: it has no interface to mesh")
         t0 = time.perf_counter()
         seed_ids, seed_dup = self._insert(seeds, KIND_SURFACE)
-        self.seed_ids = np.unique(seed_ids[~seed_dup])
-        self.seed_done = np.zeros(len(self.seed_ids), np.bool_)
+        self.seed_ids = seed_ids[~seed_dup]
+        self.seed_pairs = np.sort(np.asarray(seed_pairs, np.int64).reshape(-1, 2), axis=1)[~seed_dup]
+        self.seed_done = np.zeros(len(self.seed_ids), np.bool_)  # given up (below min_size)
         self._tick("insert", t0)
         self.stats.seeds = len(seeds)
         logger.info("seeded %d interface points", len(seeds))

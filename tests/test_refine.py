@@ -1,0 +1,257 @@
+"""Restricted Delaunay refinement against phantoms with known answers (issue 4)."""
+from __future__ import annotations
+
+import importlib
+
+import numpy as np
+import pytest
+from scipy import ndimage as ndi
+
+import imgmesh
+from imgmesh._refine import fan_problems
+from imgmesh.api import MeshingError
+from imgmesh.criteria import CriteriaError
+from oracles import LabeledImage, phantoms
+
+Q = importlib.import_module("imgmesh.quality")
+
+SPHERE_SIZES = {1: 10 / 8, 2: 20 / 8, 3: 30 / 8}  # facet_size = R/8 for each sphere's inside label
+
+
+@pytest.fixture(scope="module")
+def spheres():
+    ph = phantoms.nested_spheres()  # radii 10, 20, 30
+    m = imgmesh.mesh(ph, facet_angle=25, facet_size=SPHERE_SIZES, facet_distance={1: 0.1, 2: 0.2, 3: 0.3},
+                     cell_size=SPHERE_SIZES)
+    return ph, m
+
+
+def _triangle_figures(points, faces):
+    a, b, c = points[faces[:, 0]], points[faces[:, 1]], points[faces[:, 2]]
+    e = np.sort(np.stack([np.linalg.norm(b - a, axis=1), np.linalg.norm(c - a, axis=1),
+                          np.linalg.norm(c - b, axis=1)], axis=1), axis=1)
+    area = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
+    circumradius = e[:, 0] * e[:, 1] * e[:, 2] / (4 * area)
+    min_angle = np.degrees(np.arcsin(np.clip(2 * area / (e[:, 1] * e[:, 2]), 0, 1)))
+    return circumradius, min_angle, area
+
+
+def _facet_bound(pairs, sizes):
+    return np.array([min(sizes.get(int(a), np.inf), sizes.get(int(b), np.inf)) for a, b in pairs])
+
+
+def test_mesh_meets_its_criteria(spheres):
+    _, m = spheres
+    circumradius, min_angle, _ = _triangle_figures(m.points, m.faces)
+    assert np.all(circumradius <= _facet_bound(m.face_patches, SPHERE_SIZES) * 1.001)
+    assert np.all(min_angle >= 25 * 0.999)
+    cell_bound = np.array([SPHERE_SIZES[int(lab)] for lab in m.tet_labels])
+    assert np.all(Q.circumradius(m.points, m.tets) <= cell_bound * 1.001)
+    assert np.all(Q.radius_edge_ratio(m.points, m.tets) <= 3.0 * 1.001)
+    assert np.all(Q.signed_volumes(m.points, m.tets) > 0)
+
+
+def test_nested_spheres_volumes_areas_topology(spheres):
+    ph, m = spheres
+    volumes = Q.volume_by_label(m)
+    for label, exact in ph.exact_volumes().items():
+        assert abs(volumes[label] / exact - 1) < 0.01, (label, volumes[label], exact)
+    for pair, exact in ph.exact_areas().items():
+        faces = m.patch(*pair)
+        area = _triangle_figures(m.points, faces)[2].sum()
+        assert abs(area / exact - 1) < 0.02, (pair, area, exact)
+        assert Q.surface_betti(faces) == (1, 0, 1)
+        assert Q.is_watertight(faces)
+    assert len(Q.non_manifold_patch_edges(m.faces, m.face_patches)) == 0
+    assert Q.faces_in_more_than_two_tets(m.tets) == 0
+
+
+def test_hausdorff_distance_to_the_true_interfaces(spheres):
+    ph, m = spheres
+    on_surface = m.vertex_dim < 3
+    # facet_distance is 0.1 on the innermost interface and larger outside
+    assert ph.distance_to_interface(m.points[on_surface]).max() <= 0.1
+    samples, pairs = ph.sample_interface(3000, seed=1)
+    for pair in map(tuple, np.unique(pairs, axis=0)):
+        faces = m.patch(*pair)
+        pts = samples[(pairs == pair).all(axis=1)]
+        dist = _distance_to_triangles(pts, m.points, faces)
+        bound = {(1, 2): 0.1, (2, 3): 0.2, (0, 3): 0.3}[pair]
+        assert dist.max() <= 2 * bound, (pair, dist.max())
+
+
+def _segment_distance(p, a, b):
+    ab = b - a
+    t = np.clip(np.einsum("ij,ij->i", p - a, ab) / np.einsum("ij,ij->i", ab, ab), 0, 1)
+    return np.linalg.norm(p - (a + t[:, None] * ab), axis=1)
+
+
+def _distance_to_triangles(query, points, faces, k=16):
+    """Exact distance from each query point to the nearest of the triangles having one of its
+    ``k`` nearest mesh vertices (an upper bound of the distance to the whole surface)."""
+    from scipy.spatial import cKDTree
+
+    used = np.unique(faces)
+    _, near = cKDTree(points[used]).query(query, k=k)
+    near = used[near]
+    out = np.full(len(query), np.inf)
+    face_of_vertex = {}
+    for f, tri in enumerate(faces):
+        for v in tri:
+            face_of_vertex.setdefault(int(v), []).append(f)
+    for q in range(len(query)):
+        cand = sorted({f for v in near[q] for f in face_of_vertex[int(v)]})
+        tri = points[faces[cand]]
+        p = np.repeat(query[q][None, :], len(cand), axis=0)
+        a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
+        n = np.cross(b - a, c - a)
+        n /= np.linalg.norm(n, axis=1)[:, None]
+        d_plane = np.einsum("ij,ij->i", p - a, n)
+        proj = p - d_plane[:, None] * n
+        inside = np.ones(len(cand), bool)
+        for u, v in ((a, b), (b, c), (c, a)):
+            inside &= np.einsum("ij,ij->i", np.cross(v - u, proj - u), n) >= 0
+        d = np.where(inside, np.abs(d_plane), np.inf)
+        d = np.minimum(d, np.minimum.reduce([_segment_distance(p, a, b), _segment_distance(p, b, c),
+                                             _segment_distance(p, c, a)]))
+        out[q] = d.min()
+    return out
+
+
+def test_torus_has_genus_one():
+    ph = phantoms.torus()  # R = 20, r = 8
+    m = imgmesh.mesh(ph, facet_size=2.0, facet_distance=0.2, cell_size=3.0)
+    faces = m.patch(0, 1)
+    assert Q.surface_betti(faces) == (1, 2, 1)
+    assert Q.is_watertight(faces)
+    assert abs(Q.volume_by_label(m)[1] / ph.exact_volumes()[1] - 1) < 0.02
+
+
+def _junction_graph(m):
+    """Edges shared by faces of two or more patches."""
+    _, patch = np.unique(m.face_patches, axis=0, return_inverse=True)
+    patch = patch.reshape(-1)
+    edges = np.concatenate([m.faces[:, [0, 1]], m.faces[:, [1, 2]], m.faces[:, [2, 0]]])
+    edges = np.sort(edges, axis=1)
+    rows = np.unique(np.column_stack([edges, np.tile(patch, 3)]), axis=0)
+    e, n_patches = np.unique(rows[:, :2], axis=0, return_counts=True)
+    return e[n_patches >= 2]
+
+
+def test_three_junction_meets_along_one_closed_curve():
+    ph = phantoms.three_junction()
+    m = imgmesh.mesh(ph, facet_size=3.0, facet_distance=0.3, cell_size=4.0)
+    assert Q.faces_in_more_than_two_tets(m.tets) == 0
+    assert len(Q.non_manifold_patch_edges(m.faces, m.face_patches)) == 0
+    junction = _junction_graph(m)
+    assert len(junction) > 10
+    verts, degree = np.unique(junction, return_counts=True)
+    assert np.all(degree == 2), "junction vertices must lie on a simple curve"
+    # one connected closed curve
+    remap = {v: k for k, v in enumerate(verts)}
+    parent = list(range(len(verts)))
+
+    def find(x):
+        while parent[x] != x:
+            x = parent[x]
+        return x
+
+    for a, b in junction:
+        ra, rb = find(remap[a]), find(remap[b])
+        if ra != rb:
+            parent[rb] = ra
+    assert len({find(k) for k in range(len(verts))}) == 1
+    # each of the three patches between the three labels exists and touches the curve
+    pairs = {tuple(p) for p in np.unique(m.face_patches, axis=0)}
+    assert {(1, 2), (1, 3), (2, 3)} <= pairs
+    fans = fan_problems(m.faces.astype(np.int64), np.unique(m.face_patches, axis=0, return_inverse=True)[1]
+                        .reshape(-1).astype(np.int64), m.n_points)
+    assert np.all(fans < 0)
+
+
+def _blob_volume(seed=3):
+    rng = np.random.default_rng(seed)
+    vol = np.zeros((40, 40, 40), np.int32)
+    vol[4:36, 4:36, 4:36] = 1  # a background tissue
+    for k in range(24):
+        size = rng.integers(2, 4, size=3)
+        corner = rng.integers(6, 34 - 4, size=3)
+        vol[corner[0]:corner[0] + size[0], corner[1]:corner[1] + size[1], corner[2]:corner[2] + size[2]] = \
+            2 + k % 3
+    return vol
+
+
+def _missing_components(image, m, min_voxels=8):
+    arr = np.asarray(image.array)
+    centroids = m.points[m.tets].mean(axis=1)
+    from scipy.spatial import cKDTree
+
+    missing = []
+    total = 0
+    for lab in image.label_values:
+        comp, n = ndi.label(arr == lab, structure=np.ones((3, 3, 3)))
+        mine = centroids[m.tet_labels == lab]
+        tree = cKDTree(mine) if len(mine) else None
+        for k in range(1, n + 1):
+            ijk = np.argwhere(comp == k)
+            if len(ijk) < min_voxels:
+                continue
+            total += 1
+            xyz = ijk @ image.affine[:3, :3].T + image.affine[:3, 3]
+            if tree is None or not np.isfinite(tree.query(xyz, distance_upper_bound=1.5)[0]).any():
+                missing.append((int(lab), len(ijk)))
+    return total, missing
+
+
+def test_every_component_of_eight_voxels_or_more_is_meshed():
+    image = LabeledImage(_blob_volume(), spacing=1.0)
+    m = imgmesh.mesh(image, facet_size=3.0, facet_distance=0.5, cell_size=3.0)
+    total, missing = _missing_components(image, m)
+    assert total >= 20
+    assert missing == []
+
+
+def test_same_seed_gives_identical_arrays():
+    ph = phantoms.nested_spheres(radii=(5.0, 10.0, 15.0))
+    a = imgmesh.mesh(ph, facet_size=2.0, facet_distance=0.5, cell_size=3.0, seed=7)
+    b = imgmesh.mesh(ph, facet_size=2.0, facet_distance=0.5, cell_size=3.0, seed=7)
+    for name in ("points", "tets", "tet_labels", "faces", "face_patches", "vertex_dim"):
+        assert np.array_equal(getattr(a, name), getattr(b, name)), name
+
+
+def test_progress_time_limit_and_label_selection():
+    ph = phantoms.nested_spheres(radii=(5.0, 10.0, 15.0))
+    seen = []
+    m = imgmesh.mesh(ph, facet_size=2.0, facet_distance=0.5, cell_size=3.0, progress=seen.append)
+    assert seen and seen[-1]["stage"] == "done" and {"vertices", "round"} <= set(seen[0])
+    assert m.info["complete"]
+    only = imgmesh.mesh(ph, labels=[1, 2], facet_size=2.0, facet_distance=0.5, cell_size=3.0)
+    assert set(np.unique(only.tet_labels)) == {1, 2}
+    assert set(map(tuple, np.unique(only.face_patches, axis=0))) == {(0, 2), (1, 2)}
+    cut = imgmesh.mesh(ph, facet_size=0.5, facet_distance=0.05, cell_size=0.5, time_limit=0.5)
+    assert not cut.info["complete"] and "time limit" in cut.info["stop_reason"]
+
+
+@pytest.mark.parametrize(
+    "kwargs, error",
+    [
+        ({"optimize": ("exude",)}, MeshingError),
+        ({"facet_angle": 35}, CriteriaError),
+        ({"cell_radius_edge_ratio": 1.5}, CriteriaError),
+        ({"facet_size": -1.0}, CriteriaError),
+        ({"cell_size": {7: 2.0}}, CriteriaError),
+        ({"labels": [9]}, MeshingError),
+        ({"facet_topology": "weird"}, MeshingError),
+        ({"relative_error": 2.0}, MeshingError),
+        ({"time_limit": -1}, MeshingError),
+    ],
+)
+def test_bad_options_raise_before_work(kwargs, error):
+    ph = phantoms.nested_spheres(radii=(5.0, 10.0, 15.0))
+    with pytest.raises(error):
+        imgmesh.mesh(ph, **kwargs)
+
+
+def test_non_oracle_is_a_type_error():
+    with pytest.raises(TypeError, match="not a label oracle"):
+        imgmesh.mesh(np.zeros((4, 4, 4)))
