@@ -1,0 +1,309 @@
+"""imgmesh against CGAL Mesh_3 (through pygalmesh) on a labelled image, side by side.
+
+Usage::
+
+    python benchmarks/mesh_image.py [--case 2mm|1mm] [--image PATH] [--cgal-python PYTHON]
+                                    [--no-warm] [--fresh-numba-cache] [--keep DIR] [--json]
+
+Each mesher runs in its own subprocess (pygalmesh usually lives in another virtual
+environment, see ``benchmarks/README.md``), times its meshing call only (reading the image and
+writing the result excluded), records its peak resident memory (``resource.getrusage``) and
+writes a ``.vtu``. This script then measures both files with the same code:
+:func:`imgmesh.quality.quality` with the label image as oracle (per-label volume against voxel
+volume, non-manifold interface patch edges, image components of >= 8 voxels, 26-connected, that
+no tet of their label reaches, dihedral angles), i.e. the definitions of
+``../shared/tools/meshcheck.py``.
+
+Criteria (CGAL's names) of the presets:
+
+- ``2mm``: ``sample_volumes/mni_head_labels_2mm.nii.gz``, facet_angle 30, facet_size 4,
+  facet_distance 1, cell_radius_edge_ratio 3, cell_size 4;
+- ``1mm``: ``sample_volumes/mni_head_labels_1mm.nii.gz``, facet_angle 30, facet_size 2,
+  facet_distance 0.5, cell_radius_edge_ratio 3, cell_size 3.
+
+CGAL runs with ``perturb=False, exude=False, seed=0`` (refinement only, like ours until the
+optimizers exist). Ours runs twice in one process: the first call includes loading (or, with
+``--fresh-numba-cache``, compiling) the numba kernels, the second is warm; the warm time is the
+one compared with CGAL.
+
+``--cgal-python`` names the interpreter that has pygalmesh; by default the current one is used
+if it can import pygalmesh, otherwise CGAL is skipped with a message.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+# benchmarks/oracles.py would shadow the oracles package: keep this directory off the path
+sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
+sys.path.insert(0, str(ROOT))
+
+CASES = {
+    "2mm": {"image": "sample_volumes/mni_head_labels_2mm.nii.gz",
+            "criteria": {"facet_angle": 30.0, "facet_size": 4.0, "facet_distance": 1.0,
+                         "cell_radius_edge_ratio": 3.0, "cell_size": 4.0}},
+    "1mm": {"image": "sample_volumes/mni_head_labels_1mm.nii.gz",
+            "criteria": {"facet_angle": 30.0, "facet_size": 2.0, "facet_distance": 0.5,
+                         "cell_radius_edge_ratio": 3.0, "cell_size": 3.0}},
+}
+
+
+# ---------------------------------------------------------------------------------------------
+# Workers (run in their own process; print one JSON line on stdout)
+
+
+def _peak_rss_mb() -> float:
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # kB on Linux
+
+
+def worker_ours(image_path: str, out: str, criteria: dict, runs: int) -> dict:
+    t0 = time.perf_counter()
+    import imgmesh
+    from oracles import LabeledImage
+
+    import_seconds = time.perf_counter() - t0
+    image = LabeledImage.from_file(image_path)
+    times, cpu, meshes = [], [], []
+    for _ in range(runs):
+        t0, c0 = time.perf_counter(), time.process_time()
+        mesh = imgmesh.mesh(image, seed=0, **criteria)
+        times.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
+        meshes.append(mesh)
+    identical = None
+    if runs > 1:
+        import numpy as np
+
+        identical = all(np.array_equal(meshes[0].points, m.points) and np.array_equal(meshes[0].tets, m.tets)
+                        and np.array_equal(meshes[0].tet_labels, m.tet_labels) for m in meshes[1:])
+    mesh = meshes[-1]
+    mesh.write(out)
+    return {"seconds": times[-1], "seconds_first_call": times[0], "seconds_all_calls": times,
+            "cpu_seconds": cpu[-1], "cpu_seconds_first_call": cpu[0],
+            "import_seconds": import_seconds, "runs_identical": identical,
+            "complete": bool(mesh.info.get("complete", True)), "peak_rss_mb": _peak_rss_mb()}
+
+
+def worker_cgal(image_path: str, out: str, criteria: dict) -> dict:
+    import meshio
+    import nibabel as nib
+    import numpy as np
+    import pygalmesh
+
+    img = nib.load(image_path)
+    array = np.asarray(img.dataobj)
+    values = np.unique(array)
+    values = values[values != 0]
+    if len(values) > 255:
+        raise ValueError(f"{image_path}: {len(values)} labels do not fit in uint8")
+    # Labels renumbered 1..n in increasing order (CGAL reports them back as medit:ref).
+    vol = np.zeros(array.shape, np.uint8)
+    for k, v in enumerate(values, start=1):
+        vol[array == v] = k
+    spacing = tuple(float(s) for s in img.header.get_zooms()[:3])
+    t0, c0 = time.perf_counter(), time.process_time()
+    mesh = pygalmesh.generate_from_array(
+        vol, spacing,
+        min_facet_angle=criteria["facet_angle"],
+        max_radius_surface_delaunay_ball=criteria["facet_size"],
+        max_facet_distance=criteria["facet_distance"],
+        max_circumradius_edge_ratio=criteria["cell_radius_edge_ratio"],
+        max_cell_circumradius={"default": criteria["cell_size"]},
+        perturb=False, exude=False, seed=0, verbose=False)
+    seconds, cpu = time.perf_counter() - t0, time.process_time() - c0
+    tets = np.concatenate([b.data for b in mesh.cells if b.type == "tetra"])
+    refs = np.concatenate([mesh.cell_data["medit:ref"][i] for i, b in enumerate(mesh.cells) if b.type == "tetra"])
+    labels = values[refs.astype(np.int64) - 1].astype(np.int32)
+    # CGAL works in voxel-index coordinates scaled by the spacing (voxel centre i at i * spacing);
+    # map to the image's world coordinates.
+    index = mesh.points / np.asarray(spacing)
+    points = index @ img.affine[:3, :3].T + img.affine[:3, 3]
+    meshio.Mesh(points, [("tetra", tets)], cell_data={"label": [labels]}).write(out)
+    return {"seconds": seconds, "cpu_seconds": cpu, "peak_rss_mb": _peak_rss_mb(),
+            "pygalmesh_version": getattr(pygalmesh, "__version__", "?")}
+
+
+# ---------------------------------------------------------------------------------------------
+# Driver
+
+
+def _run_worker(python: str, kind: str, image: Path, out: Path, criteria: dict, extra=(), env=None) -> dict:
+    cmd = [python, os.fspath(Path(__file__).resolve()), "--worker", kind, "--image", os.fspath(image),
+           "--out", os.fspath(out), "--criteria", json.dumps(criteria), *extra]
+    result = subprocess.run(cmd, capture_output=True, text=True, env=env)
+    if result.returncode != 0:
+        raise RuntimeError(f"{kind} worker failed ({result.returncode}):\n{result.stderr[-3000:]}")
+    return json.loads(result.stdout.strip().splitlines()[-1])
+
+
+def _cgal_python(requested: str | None) -> tuple[str | None, str]:
+    python = requested or sys.executable
+    probe = subprocess.run([python, "-c", "import pygalmesh, meshio, nibabel; print(pygalmesh.__version__)"],
+                           capture_output=True, text=True)
+    if probe.returncode != 0:
+        why = (probe.stderr.strip().splitlines() or ["?"])[-1]
+        return None, f"CGAL skipped: {python} cannot import pygalmesh, meshio and nibabel ({why}); " \
+                     f"install them in a separate venv (benchmarks/README.md) and pass --cgal-python"
+    return python, probe.stdout.strip()
+
+
+def measure(path: Path, image) -> dict:
+    """The same figures for any mesh file written by a worker."""
+    import meshio
+    import numpy as np
+
+    from imgmesh.io import mesh_from_tets
+    from imgmesh.quality import quality
+
+    m = meshio.read(path)
+    tets = np.concatenate([b.data for b in m.cells if b.type == "tetra"])
+    labels = np.concatenate([m.cell_data["label"][i] for i, b in enumerate(m.cells) if b.type == "tetra"])
+    mesh = mesh_from_tets(m.points, tets, labels)
+    q = quality(mesh, image)
+    voxel = q["voxel_volume_by_label"]
+    errors = {lab: (q["volume_by_label"].get(lab, 0.0) - ref) / ref for lab, ref in voxel.items()}
+    return {
+        "vertices": q["vertices"], "tets": q["tets"],
+        "volume_by_label": q["volume_by_label"], "voxel_volume_by_label": voxel,
+        "volume_error_by_label": errors,
+        "worst_volume_error": max(abs(e) for e in errors.values()),
+        "non_manifold_patch_edges": q["non_manifold_patch_edges"],
+        "faces_in_more_than_two_tets": q["faces_in_more_than_two_tets"],
+        "components": q["components_of_8_voxels_or_more"],
+        "missing_components": q["missing_components"],
+        "min_dihedral": q["min_dihedral"],
+        "tets_under_5_degrees": q["tets_under_5_degrees"],
+        "tets_under_10_degrees": q["tets_under_10_degrees"],
+        "inverted_or_flat_tets": q["inverted_or_flat_tets"],
+    }
+
+
+def _fmt(value, spec):
+    return "-" if value is None else format(value, spec)
+
+
+def table(results: dict) -> str:
+    names = list(results)
+    rows = []
+
+    def row(title, fn, spec):
+        rows.append([title] + [_fmt(fn(results[n]), spec) if results[n] else "-" for n in names])
+
+    row("time, wall (s)", lambda r: r["run"]["seconds"], ".1f")
+    row("time, CPU (s)", lambda r: r["run"]["cpu_seconds"], ".1f")
+    if "ours" in results and results["ours"]:
+        first = results["ours"]["run"]
+        rows.append(["  ours, first call in a fresh process (wall / CPU s)",
+                     f"{first['seconds_first_call']:.1f} / {first['cpu_seconds_first_call']:.1f}"]
+                    + ["" for _ in names[1:]])
+    row("peak memory (MB)", lambda r: r["run"]["peak_rss_mb"], ".0f")
+    row("vertices", lambda r: r["vertices"], ",d")
+    row("tets", lambda r: r["tets"], ",d")
+    labels = sorted({lab for r in results.values() if r for lab in r["voxel_volume_by_label"]})
+    for lab in labels:
+        row(f"label {lab} volume vs voxels (%)", lambda r, lab=lab: 100 * r["volume_error_by_label"][lab], "+.2f")
+    row("worst |volume error| (%)", lambda r: 100 * r["worst_volume_error"], ".2f")
+    row("non-manifold patch edges", lambda r: r["non_manifold_patch_edges"], "d")
+    row("faces in > 2 tets", lambda r: r["faces_in_more_than_two_tets"], "d")
+    row("missing components (>= 8 voxels)",
+        lambda r: f"{len(r['missing_components'])} of {r['components']}", "s")
+    row("min dihedral (deg)", lambda r: r["min_dihedral"], ".2f")
+    row("tets under 5 / 10 deg", lambda r: f"{r['tets_under_5_degrees']} / {r['tets_under_10_degrees']}", "s")
+    widths = [max(len(r[i]) for r in rows + [["", *names]]) for i in range(len(names) + 1)]
+    lines = ["  ".join(h.ljust(widths[0]) if i == 0 else h.rjust(widths[i]) for i, h in enumerate(["", *names]))]
+    for r in rows:
+        lines.append("  ".join(c.ljust(widths[0]) if i == 0 else c.rjust(widths[i]) for i, c in enumerate(r)))
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--case", choices=sorted(CASES), default="2mm")
+    parser.add_argument("--image", help="label image (default: the case's sample head)")
+    parser.add_argument("--cgal-python", help="python interpreter with pygalmesh (default: this one, if it has it)")
+    parser.add_argument("--no-cgal", action="store_true", help="run ours only")
+    parser.add_argument("--no-warm", action="store_true", help="run ours once (the time then includes numba loading)")
+    parser.add_argument("--fresh-numba-cache", action="store_true",
+                        help="run ours with an empty NUMBA_CACHE_DIR, so the first call includes full compilation")
+    parser.add_argument("--keep", metavar="DIR", help="keep the two .vtu files in DIR")
+    parser.add_argument("--json", action="store_true", help="print the figures as JSON")
+    parser.add_argument("--worker", choices=("ours", "cgal"), help=argparse.SUPPRESS)
+    parser.add_argument("--out", help=argparse.SUPPRESS)
+    parser.add_argument("--criteria", help=argparse.SUPPRESS)
+    parser.add_argument("--runs", type=int, default=2, help=argparse.SUPPRESS)
+    args = parser.parse_args(argv)
+
+    if args.worker:
+        criteria = json.loads(args.criteria)
+        if args.worker == "ours":
+            out = worker_ours(args.image, args.out, criteria, args.runs)
+        else:
+            out = worker_cgal(args.image, args.out, criteria)
+        print(json.dumps(out))
+        return 0
+
+    case = CASES[args.case]
+    image_path = Path(args.image) if args.image else ROOT / case["image"]
+    if not image_path.is_file():
+        parser.error(f"--image {image_path}: no such file")
+    criteria = case["criteria"]
+    from oracles import LabeledImage
+
+    image = LabeledImage.from_file(image_path)
+    log = sys.stderr
+    print(f"{image_path.name}: {' '.join(f'{k}={v:g}' for k, v in criteria.items())}", file=log)
+
+    cgal_python, cgal_note = (None, "CGAL skipped (--no-cgal)") if args.no_cgal else _cgal_python(args.cgal_python)
+    results: dict = {"ours": None, "CGAL": None}
+    with tempfile.TemporaryDirectory() as tmp:
+        outdir = Path(args.keep) if args.keep else Path(tmp)
+        outdir.mkdir(parents=True, exist_ok=True)
+        env = dict(os.environ)
+        if args.fresh_numba_cache:
+            env["NUMBA_CACHE_DIR"] = os.path.join(tmp, "numba_cache")
+        print("running ours ...", file=log, flush=True)
+        run = _run_worker(sys.executable, "ours", image_path, outdir / "ours.vtu", criteria,
+                          extra=["--runs", "1" if args.no_warm else "2"], env=env)
+        results["ours"] = {"run": run, **measure(outdir / "ours.vtu", image)}
+        if cgal_python:
+            print(f"running CGAL (pygalmesh {cgal_note}) ...", file=log, flush=True)
+            run = _run_worker(cgal_python, "cgal", image_path, outdir / "cgal.vtu", criteria)
+            results["CGAL"] = {"run": run, **measure(outdir / "cgal.vtu", image)}
+        else:
+            print(cgal_note, file=log)
+
+    ours, cgal = results["ours"], results["CGAL"]
+    ratios = None
+    if cgal:
+        ratios = {"time": ours["run"]["seconds"] / cgal["run"]["seconds"],
+                  "cpu_time": ours["run"]["cpu_seconds"] / cgal["run"]["cpu_seconds"],
+                  "vertices": ours["vertices"] / cgal["vertices"]}
+    if args.json:
+        print(json.dumps({"image": os.fspath(image_path), "criteria": criteria, "results": results,
+                          "ours_over_cgal": ratios, "cgal": cgal_note}, indent=1))
+        return 0
+    print(table({k: v for k, v in results.items() if v is not None or k == "CGAL"}))
+    run = ours["run"]
+    print(f"ours: first call {run['seconds_first_call']:.1f} s wall"
+          + ("" if len(run["seconds_all_calls"]) < 2 else f", warm call {run['seconds']:.1f} s, identical "
+             f"arrays: {run['runs_identical']}") + (", fresh numba cache" if args.fresh_numba_cache else "")
+          + ("" if run["complete"] else "; stopped before meeting all criteria"))
+    if ratios:
+        print(f"ours / CGAL: time {ratios['time']:.2f} (CPU {ratios['cpu_time']:.2f}), "
+              f"vertices {ratios['vertices']:.2f}")
+    else:
+        print(cgal_note)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
