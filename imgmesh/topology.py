@@ -5,18 +5,33 @@ partition itself is one at the sampling scale. Segmented images are not everywhe
 of one label touching along an edge with another label in the other two voxels (a checkerboard
 configuration) form a non-manifold crossing of the *partition*, at every scale, and refining
 around it only produces smaller and smaller faces until ``min_size`` stops it. Such places are
-resolved here, after refinement, by relabelling the smallest piece of the star:
+resolved here, after refinement, by relabelling a few tets. Only labels change: no vertex is
+moved, so the mesh stays a valid triangulation; tets relabelled 0 fall outside the mesh.
 
-- around a *non-manifold patch edge* (an edge in more than two faces of one patch), the tets
-  containing the edge form runs of equal labels; the smallest-volume run of one of the patch's
-  two labels that has several runs is given the label of its neighbours;
-- around a *non-manifold vertex* (the patch's faces around it form several fans), the tets of the
-  star are grouped into face-connected components of equal label; the smallest component of one
-  of the patch's labels that has several components is given the label of its neighbours.
+The measure of what is wrong is the *defect* of each vertex ``v``, read off its star alone
+(:mod:`imgmesh._topology`): for each patch (label pair), the number of fans its faces form
+around ``v`` minus one, plus the number of the patch's non-manifold edges at ``v`` (edges in
+more than two faces of the patch). The total defect is zero exactly when there is no
+non-manifold patch edge and no non-fan (vertex, patch) place left.
 
-Relabelling to 0 removes tets (they fall outside the mesh). The pass repeats until no place is
-left or a pass changes nothing; the number of relabelled tets and their volume are reported.
-Only labels change: no vertex is moved, so the mesh stays a valid triangulation.
+The repair is a greedy descent on the total defect. For a vertex with a defect, the candidate
+moves are: relabelling one face-connected piece of equal label of its star, or one run of equal
+label around one of its non-manifold edges, to a label the piece borders; and relabelling the
+tets on a shortest path through the star that joins two pieces of one label to that label (a
+bridge, for pieces neither of which may be relabelled). Relabelling tets changes the defect of
+their vertices only, so each move is evaluated exactly and locally; the move kept is the one of
+least relabelled volume per unit of defect removed among those that *strictly* lower the total
+defect. A move that fixes one place by creating a problem at a neighbouring one therefore is
+never taken unless it is a net gain, which is what makes the repair terminate (the total defect
+is a non-negative integer) instead of oscillating. The outside (label 0) is a target only when
+no tissue label is an improving one, and pieces of label 0 are never relabelled: the mesh
+cannot grow.
+
+No connected component is lost: each face-connected component of one label of the input keeps
+at least one of its tets with its label (a move that would relabel the last ones is not
+considered), so a small tissue blob can be joined to a neighbour of its label by a bridge but
+never deleted. After the first pass, only vertices whose star a move changed are examined
+again; the final figures come from a full check of every vertex.
 """
 from __future__ import annotations
 
@@ -24,123 +39,54 @@ import logging
 
 import numpy as np
 
-from . import _refine as K
-from .quality import interface_faces
+from . import _topology as K
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["repair_manifold"]
+__all__ = ["repair_manifold", "manifold_defects"]
+
+# volume per unit of defect removed: fewer relabelled tets than the smallest piece first
+_SCORE_MODE = 1
 
 
-def _star_table(tets: np.ndarray, n_points: int):
-    """CSR table of the tets around each vertex."""
-    flat = tets.ravel()
-    order = np.argsort(flat, kind="stable")
-    tet_of = (order // 4).astype(np.int64)
-    start = np.searchsorted(flat[order], np.arange(n_points + 1))
-    return start, tet_of
+def _prepare(points, tets, labels):
+    points = np.asarray(points, np.float64)
+    tets = np.ascontiguousarray(tets, dtype=np.int64)
+    labels = np.asarray(labels)
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise ValueError(f"points must have shape (N, 3), got {points.shape}")
+    if tets.ndim != 2 or tets.shape[1] != 4:
+        raise ValueError(f"tets must have shape (M, 4), got {tets.shape}")
+    if labels.shape != (len(tets),):
+        raise ValueError(f"labels must have shape ({len(tets)},), got {labels.shape}")
+    if len(tets) and (tets.min() < 0 or tets.max() >= len(points)):
+        raise ValueError("tets refer to vertices outside points")
+    if len(labels) and labels.min() < 0:
+        raise ValueError("labels must be non-negative")
+    return points, tets, np.ascontiguousarray(labels, dtype=np.int32)
 
 
-def _face_adjacent(tets: np.ndarray, ids: np.ndarray):
-    """Pairs (p, q) of positions in ``ids`` whose tets share a face (three vertices)."""
-    sub = tets[ids]
-    pairs = []
-    for p in range(len(ids)):
-        shared = (sub[p][None, :, None] == sub[:, None, :]).any(axis=2).sum(axis=1)
-        for q in np.flatnonzero(shared == 3):
-            if q > p:
-                pairs.append((p, q))
-    return pairs
+def manifold_defects(points, tets, labels) -> dict:
+    """Count the non-manifold places of the interface patches of a labelled tet mesh.
 
+    Parameters
+    ----------
+    points : (N, 3) float64
+    tets : (M, 4) int array
+    labels : (M,) int array, non-negative; 0 is the outside
 
-def _components(n: int, pairs, same):
-    parent = list(range(n))
-
-    def find(x):
-        while parent[x] != x:
-            parent[x] = parent[parent[x]]
-            x = parent[x]
-        return x
-
-    for p, q in pairs:
-        if same[p] == same[q]:
-            rp, rq = find(p), find(q)
-            if rp != rq:
-                parent[rq] = rp
-    return np.array([find(x) for x in range(n)])
-
-
-def _relabel_smallest(tets, labels, volumes, ids, patch) -> bool:
-    """Relabel the smallest piece of ``ids`` (a star) of one of ``patch``'s labels that has
-    several face-connected pieces. Returns whether a label changed."""
-    lab = labels[ids]
-    pairs = _face_adjacent(tets, ids)
-    comp = _components(len(ids), pairs, lab)
-    best = None
-    for side in patch:
-        if side == 0:
-            continue  # the outside cannot be relabelled
-        roots = np.unique(comp[lab == side])
-        if len(roots) < 2:
-            continue
-        for root in roots:
-            members = np.flatnonzero(comp == root)
-            vol = float(volumes[ids[members]].sum())
-            if best is None or vol < best[0]:
-                best = (vol, members)
-    if best is None:
-        return False
-    members = best[1]
-    inside = np.zeros(len(ids), bool)
-    inside[members] = True
-    votes: dict[int, int] = {}
-    for p, q in pairs:
-        if inside[p] != inside[q]:
-            other = q if inside[p] else p
-            votes[int(lab[other])] = votes.get(int(lab[other]), 0) + 1
-    if not votes:
-        # the piece touches the rest of the star only through the outside
-        new = 0
-    else:
-        new = max(sorted(votes), key=lambda k: votes[k])
-    labels[ids[members]] = new
-    return True
-
-
-def _problems(tets, labels, n_points):
-    keep = labels != 0
-    faces, patches = interface_faces(tets[keep], labels[keep])
-    if len(faces) == 0:
-        return [], [], faces, patches
-    faces = faces.astype(np.int64)
-    key_pairs = patches.astype(np.int64)
-    top = int(key_pairs.max()) + 1
-    patch_key = key_pairs[:, 0] * top + key_pairs[:, 1]
-    uniq, patch = np.unique(patch_key, return_inverse=True)
-    patch = patch.reshape(-1).astype(np.int64)
-    edges = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
-    lo, hi = edges.min(axis=1), edges.max(axis=1)
-    owner = np.tile(np.arange(len(faces)), 3)
-    key = (lo * n_points + hi) * len(uniq) + patch[owner]
-    u, first, counts = np.unique(key, return_index=True, return_counts=True)
-    bad_edges = [(int(lo[k]), int(hi[k]), tuple(int(x) for x in key_pairs[owner[k]]))
-                 for k in first[counts > 2]]
-    fan = K.fan_problems(faces, patch, n_points)
-    bad_vertices = []
-    if (fan >= 0).any():
-        seen = set()
-        for f in np.flatnonzero(fan >= 0):
-            g = int(fan[f])
-            if g in seen:
-                continue
-            seen.add(g)
-            members = np.flatnonzero(fan == g)
-            common = set(faces[members[0]].tolist())
-            for m in members[1:]:
-                common &= set(faces[m].tolist())
-            if len(common) == 1:
-                bad_vertices.append((common.pop(), tuple(int(x) for x in key_pairs[f])))
-    return bad_edges, bad_vertices, faces, patches
+    Returns
+    -------
+    dict
+        ``non_manifold_edges``: patch edges in more than two faces of their patch (as
+        :func:`imgmesh.quality.non_manifold_patch_edges` counts them); ``non_fan_vertices``:
+        (vertex, patch) places whose faces do not form one edge-connected fan.
+    """
+    points, tets, labels = _prepare(points, tets, labels)
+    start, tet_of = K.star_table(tets, len(points))
+    neigh = K.face_neighbours(tets)
+    d = K.vertex_defects(tets, neigh, labels, start, tet_of)
+    return {"non_manifold_edges": int(d[:, 3].sum()), "non_fan_vertices": int(d[:, 1].sum())}
 
 
 def repair_manifold(points, tets, labels, *, max_passes: int = 20):
@@ -150,55 +96,48 @@ def repair_manifold(points, tets, labels, *, max_passes: int = 20):
     ----------
     points : (N, 3) float64
     tets : (M, 4) int array, positively oriented
-    labels : (M,) int array
+    labels : (M,) int array, non-negative; 0 is the outside
+    max_passes : int
+        Passes over the vertices with a defect; the first examines all of them, each later one
+        those whose star the previous pass changed.
 
     Returns
     -------
     labels : (M,) int32
         The repaired labels (a copy); tets relabelled 0 should be dropped by the caller.
     report : dict
-        ``relabelled_tets``, ``relabelled_volume``, ``passes``, ``remaining_edges``,
-        ``remaining_vertices``.
+        ``relabelled_tets``, ``relabelled_volume``, ``passes``, ``remaining_edges`` (non-manifold
+        patch edges left), ``remaining_vertices`` (non-fan (vertex, patch) places left).
     """
-    points = np.asarray(points, np.float64)
-    tets = np.asarray(tets, np.int64)
-    new = np.asarray(labels, np.int32).copy()
+    if isinstance(max_passes, bool) or not isinstance(max_passes, (int, np.integer)) or max_passes < 0:
+        raise ValueError(f"max_passes must be a non-negative integer, got {max_passes!r}")
+    points, tets, orig = _prepare(points, tets, labels)
+    new = orig.copy()
+    if len(tets) == 0:
+        return new, {"relabelled_tets": 0, "relabelled_volume": 0.0, "passes": 0,
+                     "remaining_edges": 0, "remaining_vertices": 0}
     P = points[tets]
     volumes = np.abs(np.einsum("ij,ij->i", P[:, 1] - P[:, 0],
                                np.cross(P[:, 2] - P[:, 0], P[:, 3] - P[:, 0]))) / 6.0
-    start, tet_of = _star_table(tets, len(points))
-    passes = 0
-    bad_edges, bad_vertices = [], []
-    for passes in range(1, max_passes + 1):
-        bad_edges, bad_vertices, _, _ = _problems(tets, new, len(points))
-        if not bad_edges and not bad_vertices:
-            passes -= 1
-            break
-        changed = False
-        for u, v, patch in bad_edges:
-            su = tet_of[start[u]:start[u + 1]]
-            sv = tet_of[start[v]:start[v + 1]]
-            ids = np.intersect1d(su, sv)
-            changed |= _relabel_smallest(tets, new, volumes, ids, patch)
-        for v, patch in bad_vertices:
-            ids = tet_of[start[v]:start[v + 1]]
-            changed |= _relabel_smallest(tets, new, volumes, ids, patch)
-        if not changed:
-            break
-    else:
-        bad_edges, bad_vertices, _, _ = _problems(tets, new, len(points))
-    moved = new != np.asarray(labels)
+    start, tet_of = K.star_table(tets, len(points))
+    neigh = K.face_neighbours(tets)
+    comp, n_comp = K.label_components(neigh, orig)
+    passes, moves, stuck = K.repair(tets, neigh, new, start, tet_of, volumes, orig, comp, n_comp,
+                                    int(max_passes), _SCORE_MODE)
+    # the final figures come from every vertex, not only from those the repair looked at
+    d = K.vertex_defects(tets, neigh, new, start, tet_of)
+    moved = new != orig
     report = {
         "relabelled_tets": int(moved.sum()),
         "relabelled_volume": float(volumes[moved].sum()),
         "passes": int(passes),
-        "remaining_edges": len(bad_edges),
-        "remaining_vertices": len(bad_vertices),
+        "remaining_edges": int(d[:, 3].sum()),
+        "remaining_vertices": int(d[:, 1].sum()),
     }
     if moved.any():
-        logger.info("manifold repair relabelled %d tets (%.3g volume units) in %d passes",
-                    report["relabelled_tets"], report["relabelled_volume"], passes)
-    if bad_edges or bad_vertices:
-        logger.warning("manifold repair left %d non-manifold edges and %d vertices",
-                       len(bad_edges), len(bad_vertices))
+        logger.info("manifold repair relabelled %d tets (%.3g volume units) in %d moves, %d passes",
+                    report["relabelled_tets"], report["relabelled_volume"], moves, passes)
+    if report["remaining_edges"] or report["remaining_vertices"]:
+        logger.warning("manifold repair left %d non-manifold edges and %d non-fan vertices",
+                       report["remaining_edges"], report["remaining_vertices"])
     return new, report

@@ -1,0 +1,678 @@
+"""Numba kernels of the manifold repair (:mod:`imgmesh.topology`).
+
+The mesh is fixed (``tets`` never change); only ``labels`` do. Label 0 is the outside: a face
+with no neighbour tet, or whose neighbour has label 0, borders the outside. Face ``j`` of a tet
+is the face opposite its local vertex ``j``.
+
+The *defect* of a vertex ``v`` is read off its star alone. Every interface face containing ``v``
+is an edge of the link of ``v`` (the two face vertices other than ``v``); for each patch (label
+pair) those link edges form a graph whose connected components are the patch's fans around
+``v``, and whose vertices of degree > 2 are the patch's non-manifold edges ``(v, w)``. The
+defect is ``sum(fans - 1) + (number of non-manifold patch edges at v)``; the sum of the
+defects over all vertices is zero exactly when every patch is an edge-manifold surface whose
+faces form a single fan around each vertex. Relabelling a set ``S`` of tets changes the defect
+of the vertices of ``S`` only, which makes the repair local.
+"""
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+_MASK32 = np.int64(0xFFFFFFFF)
+
+
+@njit(cache=True)
+def star_table(tets, n_points):
+    """CSR table of the tets around each vertex (counting sort).
+
+    Parameters
+    ----------
+    tets : (M, 4) int64
+    n_points : int
+
+    Returns
+    -------
+    start : (N + 1,) int64
+    tet_of : (4 M,) int64
+        ``tet_of[start[v]:start[v + 1]]`` are the tets containing ``v``, in increasing order.
+    """
+    m = tets.shape[0]
+    start = np.zeros(n_points + 1, np.int64)
+    for t in range(m):
+        for j in range(4):
+            start[tets[t, j] + 1] += 1
+    for v in range(n_points):
+        start[v + 1] += start[v]
+    fill = start[:-1].copy()
+    tet_of = np.empty(4 * m, np.int64)
+    for t in range(m):
+        for j in range(4):
+            v = tets[t, j]
+            tet_of[fill[v]] = t
+            fill[v] += 1
+    return start, tet_of
+
+
+@njit(cache=True)
+def _face_slot(tets, t, j, mask):
+    a = tets[t, (j + 1) % 4]
+    b = tets[t, (j + 2) % 4]
+    c = tets[t, (j + 3) % 4]
+    lo = min(a, min(b, c))
+    hi = max(a, max(b, c))
+    mid = a + b + c - lo - hi
+    h = (lo * np.int64(73856093)) ^ (mid * np.int64(19349663)) ^ (hi * np.int64(83492791))
+    return (h * np.int64(0x9E3779B97F4A7C15)) & mask, lo, mid, hi
+
+
+@njit(cache=True)
+def face_neighbours(tets):
+    """Tet across each face, or -1 on the boundary (open-addressing hash of the faces).
+
+    Parameters
+    ----------
+    tets : (M, 4) int64
+
+    Returns
+    -------
+    (M, 4) int64: ``neigh[t, j]`` shares with ``t`` the face opposite local vertex ``j``.
+    If a face lies in more than two tets (an invalid mesh), the later ones stay unmatched.
+    """
+    m = tets.shape[0]
+    neigh = np.full((m, 4), -1, np.int64)
+    size = 1
+    while size < 8 * m:
+        size *= 2
+    mask = np.int64(size - 1)
+    table = np.full(size, -1, np.int64)
+    for t in range(m):
+        for j in range(4):
+            s, lo, mid, hi = _face_slot(tets, t, j, mask)
+            while True:
+                e = table[s]
+                if e < 0:
+                    table[s] = 4 * t + j
+                    break
+                u = e // 4
+                i = e % 4
+                if neigh[u, i] < 0:
+                    _, lo2, mid2, hi2 = _face_slot(tets, u, i, mask)
+                    if lo2 == lo and mid2 == mid and hi2 == hi:
+                        neigh[u, i] = t
+                        neigh[t, j] = u
+                        break
+                s = (s + 1) & mask
+    return neigh
+
+
+@njit(cache=True)
+def _find(parent, x):
+    while parent[x] != x:
+        parent[x] = parent[parent[x]]
+        x = parent[x]
+    return x
+
+
+@njit(cache=True)
+def label_components(neigh, labels):
+    """Face-connected components of equal non-zero label.
+
+    Returns
+    -------
+    comp : (M,) int64
+        Component id of each tet (dense, from 0), -1 for label 0.
+    n_comp : int
+    """
+    m = labels.shape[0]
+    parent = np.arange(m)
+    for t in range(m):
+        if labels[t] == 0:
+            continue
+        for j in range(4):
+            n = neigh[t, j]
+            if n > t and labels[n] == labels[t]:
+                rt = _find(parent, t)
+                rn = _find(parent, n)
+                if rt != rn:
+                    parent[rn] = rt
+    comp = np.full(m, -1, np.int64)
+    n_comp = 0
+    for t in range(m):
+        if labels[t] == 0:
+            continue
+        r = _find(parent, t)
+        if comp[r] < 0:
+            comp[r] = n_comp
+            n_comp += 1
+        comp[t] = comp[r]
+    return comp, n_comp
+
+
+@njit(cache=True)
+def _patch_key(a, b):
+    lo = min(a, b)
+    hi = max(a, b)
+    return (np.int64(lo) << 32) | (np.int64(hi) & _MASK32)
+
+
+@njit(cache=True)
+def _vertex_defect(v, tets, neigh, labels, start, tet_of, work):
+    """Defect of vertex ``v`` (see the module notes).
+
+    ``work`` is an (8, K) int64 buffer from :func:`_work`, K >= 3 * (star size) + 3; the other
+    ends ``w`` of the non-manifold patch edges ``(v, w)`` are left in ``work[7, :bad_edges]``.
+
+    Returns
+    -------
+    (extra_fans, bad_places, bad_edges, bad_edges_up):
+        ``sum(fans - 1)`` over patches, the number of patches with several fans, the number of
+        non-manifold patch edges at ``v``, and of those whose other end is larger than ``v``.
+    """
+    ea = work[0]
+    eb = work[1]
+    ek = work[2]
+    order = work[3]
+    lv = work[4]
+    parent = work[5]
+    deg = work[6]
+    badw = work[7]
+    ne = 0
+    for s in range(start[v], start[v + 1]):
+        t = tet_of[s]
+        lt = labels[t]
+        for j in range(4):
+            x = tets[t, j]
+            if x == v:
+                continue
+            n = neigh[t, j]
+            ln = labels[n] if n >= 0 else 0
+            if ln == lt or (n >= 0 and n < t):
+                continue
+            a = -1
+            b = -1
+            for i in range(4):
+                y = tets[t, i]
+                if y != v and y != x:
+                    if a < 0:
+                        a = y
+                    else:
+                        b = y
+            ea[ne] = a
+            eb[ne] = b
+            ek[ne] = _patch_key(lt, ln)
+            ne += 1
+    for i in range(ne):
+        order[i] = i
+    for i in range(1, ne):
+        x = order[i]
+        k = i - 1
+        while k >= 0 and ek[order[k]] > ek[x]:
+            order[k + 1] = order[k]
+            k -= 1
+        order[k + 1] = x
+    extra = 0
+    places = 0
+    bad = 0
+    bad_up = 0
+    i = 0
+    while i < ne:
+        k = i
+        while k < ne and ek[order[k]] == ek[order[i]]:
+            k += 1
+        nl = 0
+        for q in range(i, k):
+            e = order[q]
+            for end in range(2):
+                w = ea[e] if end == 0 else eb[e]
+                found = -1
+                for r in range(nl):
+                    if lv[r] == w:
+                        found = r
+                        break
+                if found < 0:
+                    lv[nl] = w
+                    parent[nl] = nl
+                    deg[nl] = 0
+                    found = nl
+                    nl += 1
+                deg[found] += 1
+                if end == 0:
+                    ra = found
+                else:
+                    rb = found
+            ra = _find(parent, ra)
+            rb = _find(parent, rb)
+            if ra != rb:
+                parent[rb] = ra
+        fans = 0
+        for r in range(nl):
+            if parent[r] == r:
+                fans += 1
+            if deg[r] > 2:
+                badw[bad] = lv[r]
+                bad += 1
+                if lv[r] > v:
+                    bad_up += 1
+        if fans > 1:
+            extra += fans - 1
+            places += 1
+        i = k
+    return extra, places, bad, bad_up
+
+
+@njit(cache=True)
+def _largest_star(start):
+    big = 0
+    for v in range(start.shape[0] - 1):
+        big = max(big, start[v + 1] - start[v])
+    return big
+
+
+@njit(cache=True)
+def _work(start):
+    return np.empty((8, 3 * _largest_star(start) + 3), np.int64)
+
+
+@njit(cache=True)
+def vertex_defects(tets, neigh, labels, start, tet_of):
+    """Defect figures of every vertex.
+
+    Returns
+    -------
+    (N, 4) int64: per vertex ``(extra_fans, bad_places, bad_edges, bad_edges_up)`` as in the
+    module notes; ``[:, 1].sum()`` is the number of non-fan (vertex, patch) places and
+    ``[:, 3].sum()`` the number of non-manifold patch edges.
+    """
+    n = start.shape[0] - 1
+    out = np.zeros((n, 4), np.int64)
+    work = _work(start)
+    for v in range(n):
+        r = _vertex_defect(v, tets, neigh, labels, start, tet_of, work)
+        out[v, 0] = r[0]
+        out[v, 1] = r[1]
+        out[v, 2] = r[2]
+        out[v, 3] = r[3]
+    return out
+
+
+@njit(cache=True)
+def _defect_sum(verts, nv, tets, neigh, labels, start, tet_of, work):
+    total = 0
+    for q in range(nv):
+        r = _vertex_defect(verts[q], tets, neigh, labels, start, tet_of, work)
+        total += r[0] + r[2]
+    return total
+
+
+@njit(cache=True)
+def _piece_vertices(piece, n_piece, tets, vmark, verts):
+    """Distinct vertices of the tets ``piece[:n_piece]`` into ``verts``; returns their number."""
+    nv = 0
+    for q in range(n_piece):
+        t = piece[q]
+        for j in range(4):
+            u = tets[t, j]
+            if not vmark[u]:
+                vmark[u] = True
+                verts[nv] = u
+                nv += 1
+    for q in range(nv):
+        vmark[verts[q]] = False
+    return nv
+
+
+@njit(cache=True)
+def _protected(piece, n_piece, labels, orig, comp, comp_left):
+    """Whether relabelling ``piece`` would take the last tet of an original component that
+    still carries its original label."""
+    hit = False
+    for q in range(n_piece):
+        t = piece[q]
+        if labels[t] == orig[t] and comp[t] >= 0:
+            comp_left[comp[t]] -= 1
+            if comp_left[comp[t]] == 0:
+                hit = True
+    for q in range(n_piece):
+        t = piece[q]
+        if labels[t] == orig[t] and comp[t] >= 0:
+            comp_left[comp[t]] += 1
+    return hit
+
+
+@njit(cache=True)
+def _consider(piece, n_piece, target, tets, neigh, labels, start, tet_of, work, phi, volumes,
+              orig, comp, comp_left, vmark, pmark, verts, saved, best, best_piece, score_mode):
+    """Evaluate relabelling the tets ``piece[:n_piece]`` to ``target``, or (``target`` < 0; the
+    piece then has one label) to each label the piece borders, the outside only when no other
+    label improves. Keeps the best move that lowers the total defect in ``best`` (score,
+    target, size, delta as float64; empty when ``best[1] < 0``) and ``best_piece``.
+
+    The score is the relabelled volume (``score_mode`` 0) or the volume per unit of defect
+    removed (1); ties go to the larger decrease.
+    """
+    if n_piece == 0 or _protected(piece, n_piece, labels, orig, comp, comp_left):
+        return
+    vol = 0.0
+    for q in range(n_piece):
+        t = piece[q]
+        if labels[t] == 0:
+            return
+        vol += volumes[t]
+        saved[q] = labels[t]
+    if target >= 0:
+        tg = np.full(1, target, np.int64)
+    else:
+        a = labels[piece[0]]
+        for q in range(n_piece):
+            pmark[piece[q]] = True
+        buf = np.empty(4 * n_piece, np.int64)
+        nt = 0
+        for q in range(n_piece):
+            t = piece[q]
+            for j in range(4):
+                n = neigh[t, j]
+                if n >= 0 and pmark[n]:
+                    continue
+                c = labels[n] if n >= 0 else 0
+                if c == a:
+                    continue
+                dup = False
+                for r in range(nt):
+                    if buf[r] == c:
+                        dup = True
+                        break
+                if not dup:
+                    buf[nt] = c
+                    nt += 1
+        for q in range(n_piece):
+            pmark[piece[q]] = False
+        tg = buf[:nt]
+    nv = _piece_vertices(piece, n_piece, tets, vmark, verts)
+    before = 0
+    for q in range(nv):
+        before += phi[verts[q]]
+    for zero_pass in range(2):
+        improved = False
+        for r in range(tg.shape[0]):
+            c = tg[r]
+            if (c == 0) != (zero_pass == 1):
+                continue
+            for q in range(n_piece):
+                labels[piece[q]] = c
+            after = _defect_sum(verts, nv, tets, neigh, labels, start, tet_of, work)
+            for q in range(n_piece):
+                labels[piece[q]] = saved[q]
+            delta = after - before
+            if delta >= 0:
+                continue
+            improved = True
+            score = vol if score_mode == 0 else vol / (-delta)
+            if best[1] < -0.5 or score < best[0] or (score == best[0] and delta < best[3]):
+                best[0] = score
+                best[1] = c
+                best[2] = n_piece
+                best[3] = delta
+                for q in range(n_piece):
+                    best_piece[q] = piece[q]
+        if improved:
+            break
+
+
+@njit(cache=True)
+def _best_move(v, tets, neigh, labels, start, tet_of, work, phi, volumes, orig, comp,
+               comp_left, vmark, tmark, pmark, verts, piece, saved, best_piece, best,
+               score_mode):
+    """Find the best move at ``v`` (see :mod:`imgmesh.topology`): a run of equal label around
+    a non-manifold edge at ``v``, a face-connected piece of equal label of the star, or a
+    bridge joining two pieces of one label. Returns the target label, -1 when no move lowers
+    the total defect; the move's tets are ``best_piece[:best[2]]``."""
+    s0 = start[v]
+    k = start[v + 1] - s0
+    best[0] = 0.0
+    best[1] = -1.0
+    best[2] = 0.0
+    best[3] = 0.0
+    r = _vertex_defect(v, tets, neigh, labels, start, tet_of, work)
+    nbad = r[2]
+    bad = work[7, :nbad].copy()
+    star = tet_of[s0:s0 + k]
+    for q in range(k):
+        tmark[star[q]] = q
+    local = np.empty(k, np.int64)
+    inside = np.empty(k, np.bool_)
+    roots = np.empty(k, np.int64)
+    # e < nbad: the runs of equal label around the non-manifold edge (v, bad[e]);
+    # e == nbad: the face-connected pieces of equal label of the whole star
+    for e in range(nbad + 1):
+        w = bad[e] if e < nbad else -1
+        for q in range(k):
+            local[q] = q
+            inside[q] = w < 0
+            if not inside[q]:
+                for j in range(4):
+                    if tets[star[q], j] == w:
+                        inside[q] = True
+        for q in range(k):
+            if not inside[q]:
+                continue
+            t = star[q]
+            for j in range(4):
+                x = tets[t, j]
+                if x == v or x == w:
+                    continue
+                n = neigh[t, j]
+                if n < 0 or labels[n] != labels[t]:
+                    continue
+                qn = tmark[n]
+                if not inside[qn]:
+                    continue
+                ra = _find(local, q)
+                rb = _find(local, qn)
+                if ra != rb:
+                    local[rb] = ra
+        for q in range(k):
+            roots[q] = _find(local, q) if inside[q] else -1
+        for q in range(k):
+            if roots[q] != q:
+                continue
+            n_piece = 0
+            for x in range(k):
+                if roots[x] == q:
+                    piece[n_piece] = star[x]
+                    n_piece += 1
+            _consider(piece, n_piece, -1, tets, neigh, labels, start, tet_of, work, phi,
+                      volumes, orig, comp, comp_left, vmark, pmark, verts, saved, best,
+                      best_piece, score_mode)
+    # bridges: from each piece, the shortest path through tets of other (non-zero) labels to
+    # another piece of its label; the path's tets take the piece's label
+    prev = np.empty(k, np.int64)
+    queue = np.empty(k, np.int64)
+    for q in range(k):
+        if roots[q] != q:
+            continue
+        a = labels[star[q]]
+        if a == 0:
+            continue
+        several = False
+        for x in range(k):
+            if roots[x] == x and x != q and labels[star[x]] == a:
+                several = True
+        if not several:
+            continue
+        head = 0
+        tail = 0
+        for x in range(k):
+            prev[x] = -2
+            if roots[x] == q:
+                prev[x] = -1
+                queue[tail] = x
+                tail += 1
+        end = -1
+        while head < tail and end < 0:
+            x = queue[head]
+            head += 1
+            t = star[x]
+            for j in range(4):
+                if tets[t, j] == v:
+                    continue
+                n = neigh[t, j]
+                if n < 0:
+                    continue
+                qn = tmark[n]
+                if prev[qn] != -2 or labels[n] == 0:
+                    continue
+                if labels[n] == a:
+                    if roots[qn] != q and roots[x] != q:
+                        end = x
+                        break
+                    continue
+                prev[qn] = x
+                queue[tail] = qn
+                tail += 1
+        if end < 0:
+            continue
+        n_piece = 0
+        x = end
+        while prev[x] >= 0 or roots[x] != q:
+            piece[n_piece] = star[x]
+            n_piece += 1
+            x = prev[x]
+        _consider(piece, n_piece, a, tets, neigh, labels, start, tet_of, work, phi, volumes,
+                  orig, comp, comp_left, vmark, pmark, verts, saved, best, best_piece,
+                  score_mode)
+    for q in range(k):
+        tmark[star[q]] = -1
+    return int(best[1])
+
+
+@njit(cache=True)
+def _best_nearby(v, tets, neigh, labels, start, tet_of, work, phi, volumes, orig, comp,
+                 comp_left, vmark, tmark, pmark, verts, piece, saved, best_piece, best,
+                 near_piece, near_best, score_mode):
+    """The best move of :func:`_best_move` over the vertices of the star of ``v`` other than
+    ``v``; same return convention."""
+    s0 = start[v]
+    k = start[v + 1] - s0
+    ring = np.empty(4 * k, np.int64)
+    nr = _piece_vertices(tet_of[s0:s0 + k], k, tets, vmark, ring)
+    near_best[1] = -1.0
+    for q in range(nr):
+        w = ring[q]
+        if w == v:
+            continue
+        c = _best_move(w, tets, neigh, labels, start, tet_of, work, phi, volumes, orig, comp,
+                       comp_left, vmark, tmark, pmark, verts, piece, saved, best_piece, best,
+                       score_mode)
+        if c >= 0 and (near_best[1] < -0.5 or best[0] < near_best[0]
+                       or (best[0] == near_best[0] and best[3] < near_best[3])):
+            for x in range(4):
+                near_best[x] = best[x]
+            for x in range(int(best[2])):
+                near_piece[x] = best_piece[x]
+    for x in range(4):
+        best[x] = near_best[x]
+    for x in range(int(best[2])):
+        best_piece[x] = near_piece[x]
+    return int(best[1])
+
+
+@njit(cache=True)
+def repair(tets, neigh, labels, start, tet_of, volumes, orig, comp, n_comp, max_passes,
+           score_mode):
+    """Greedy local repair: relabel star pieces while the total defect strictly decreases.
+
+    Parameters
+    ----------
+    tets : (M, 4) int64
+    neigh : (M, 4) int64 from :func:`face_neighbours`
+    labels : (M,) int32, modified in place
+    start, tet_of : from :func:`star_table`
+    volumes : (M,) float64
+    orig : (M,) int32 the labels before repair
+    comp : (M,) int64, n_comp : from :func:`label_components` of ``orig``
+    max_passes : int
+        Passes over the queue of vertices with a defect (each pass examines the vertices
+        whose star the previous pass changed).
+    score_mode : int
+        0: prefer the smallest piece; 1: the smallest volume per unit of defect removed.
+
+    Returns
+    -------
+    (passes, moves, stuck): passes run, relabellings done, vertices left with a defect and
+    no improving move in the last pass.
+    """
+    n = start.shape[0] - 1
+    m = tets.shape[0]
+    work = _work(start)
+    big = _largest_star(start)
+    phi = np.zeros(n, np.int64)
+    for v in range(n):
+        r = _vertex_defect(v, tets, neigh, labels, start, tet_of, work)
+        phi[v] = r[0] + r[2]
+    comp_left = np.zeros(max(n_comp, 1), np.int64)
+    for t in range(m):
+        if comp[t] >= 0:
+            comp_left[comp[t]] += 1
+    vmark = np.zeros(n, np.bool_)
+    tmark = np.full(m, -1, np.int64)
+    queued = np.zeros(n, np.bool_)
+    verts = np.empty(4 * big + 4, np.int64)
+    piece = np.empty(big + 1, np.int64)
+    best_piece = np.empty(big + 1, np.int64)
+    saved = np.empty(big + 1, np.int32)
+    pmark = np.zeros(m, np.bool_)
+    near_piece = np.empty(big + 1, np.int64)
+    near_best = np.zeros(4, np.float64)
+    best = np.zeros(4, np.float64)
+    cur = np.empty(n, np.int64)
+    nxt = np.empty(n, np.int64)
+    ncur = 0
+    for v in range(n):
+        if phi[v] > 0:
+            cur[ncur] = v
+            ncur += 1
+    passes = 0
+    moves = 0
+    stuck = 0
+    while ncur > 0 and passes < max_passes:
+        passes += 1
+        nnext = 0
+        stuck = 0
+        for q in range(ncur):
+            queued[cur[q]] = False
+        for q in range(ncur):
+            v = cur[q]
+            while phi[v] > 0:
+                c = _best_move(v, tets, neigh, labels, start, tet_of, work, phi, volumes, orig,
+                               comp, comp_left, vmark, tmark, pmark, verts, piece, saved,
+                               best_piece, best, score_mode)
+                if c < 0:
+                    # no move in the star of v helps: try the moves at its neighbours, whose
+                    # stars overlap the star of v
+                    c = _best_nearby(v, tets, neigh, labels, start, tet_of, work, phi, volumes,
+                                     orig, comp, comp_left, vmark, tmark, pmark, verts, piece,
+                                     saved, best_piece, best, near_piece, near_best, score_mode)
+                if c < 0:
+                    stuck += 1
+                    break
+                np_ = int(best[2])
+                for x in range(np_):
+                    t = best_piece[x]
+                    if labels[t] == orig[t] and comp[t] >= 0:
+                        comp_left[comp[t]] -= 1
+                    labels[t] = c
+                    if labels[t] == orig[t] and comp[t] >= 0:
+                        comp_left[comp[t]] += 1
+                moves += 1
+                nv = _piece_vertices(best_piece, np_, tets, vmark, verts)
+                for x in range(nv):
+                    u = verts[x]
+                    r = _vertex_defect(u, tets, neigh, labels, start, tet_of, work)
+                    phi[u] = r[0] + r[2]
+                    if u != v and phi[u] > 0 and not queued[u]:
+                        queued[u] = True
+                        nxt[nnext] = u
+                        nnext += 1
+        cur, nxt = nxt, cur
+        ncur = nnext
+    return passes, moves, stuck
