@@ -1,8 +1,9 @@
-"""Numba kernels of the incremental regular triangulation (insertion, location, queries).
+"""Numba kernels of the incremental regular triangulation: location, conflicts, insertion.
 
 State is a set of plain arrays so that other compiled code can call these kernels directly:
 
-``pts (V, 3) f8, wts (V,) f8, rank (V,) i8, vstat (V,) i1, vtet (V,) i4, vmark (V,) i8`` -- vertices;
+``pts (V, 3) f8, wts (V,) f8, rank (V,) i8, vstat (V,) i1, vtet (V,) i4, vmark (V,) i8`` --
+vertices;
 ``tv (T, 4) i4, tn (T, 4) i4, alive (T,) bool, mark (T,) i4`` -- tetrahedra;
 ``meta (16,) i8`` -- scalars (see the ``M_*`` constants);
 ``rank[v]`` orders the symbolic perturbation (the final vertex id; it differs from ``v`` only
@@ -630,127 +631,3 @@ def make_simplex(pts, vstat, vtet, tv, tn, alive, meta, a, b, c, d):
         vstat[u] = V_IN
     meta[M_LAST] = t0
     meta[M_NALIVE] = 5
-
-
-# --------------------------------------------------------------------------------------------
-# queries
-# --------------------------------------------------------------------------------------------
-@njit(cache=True)
-def incident_tets(tv, tn, mark, meta, vtet, v, out):
-    """Tetrahedra incident to vertex ``v`` (finite and infinite) into ``out``; returns the count,
-    or ``-1`` if ``out`` is too small."""
-    t0 = vtet[v]
-    if t0 < 0:
-        return 0
-    stamp, ls = tet_stamp(meta, mark)
-    out[0] = t0
-    mark[t0] = ls
-    n = 1
-    i = 0
-    while i < n:
-        t = out[i]
-        i += 1
-        for j in range(4):
-            if tv[t, j] == v:
-                continue
-            s = tn[t, j]
-            if mark[s] == ls:
-                continue
-            mark[s] = ls
-            if n >= out.shape[0]:
-                return -1
-            out[n] = s
-            n += 1
-    return n
-
-
-@njit(cache=True)
-def relabel_tets(tv, meta, base, rank):
-    """Replace every vertex id ``v >= base`` of the used tets by ``rank[v]``."""
-    for t in range(meta[M_USED]):
-        for i in range(4):
-            v = tv[t, i]
-            if v >= base:
-                tv[t, i] = rank[v]
-
-
-@njit(cache=True)
-def finite_mask(tv, alive, used):
-    m = np.zeros(used, dtype=np.bool_)
-    for t in range(used):
-        if alive[t] and tv[t, 0] >= 0 and tv[t, 1] >= 0 and tv[t, 2] >= 0 and tv[t, 3] >= 0:
-            m[t] = True
-    return m
-
-
-@njit(cache=True)
-def check_kernel(pts, wts, rank, vstat, vtet, tv, tn, alive, meta, nv):
-    """Validity check.  Returns ``(code, tet, face)``; code 0 means valid.
-
-    1 dead neighbour, 2 asymmetric adjacency, 3 mismatched shared face, 4 non-positive finite
-    tet, 5 non-positive infinite tet (hull not convex-oriented), 6 face not locally regular,
-    7 vertex_tet wrong, 8 live-count mismatch, 9 duplicate vertex in a tet.
-    """
-    used = meta[M_USED]
-    nalive = 0
-    for t in range(used):
-        if not alive[t]:
-            continue
-        nalive += 1
-        for i in range(4):
-            for k in range(i + 1, 4):
-                if tv[t, i] == tv[t, k]:
-                    return 9, t, i
-        k = inf_index(tv, t)
-        if k < 0:
-            a, b, c, d = tv[t, 0], tv[t, 1], tv[t, 2], tv[t, 3]
-            if orient3d(pts[a, 0], pts[a, 1], pts[a, 2], pts[b, 0], pts[b, 1], pts[b, 2],
-                        pts[c, 0], pts[c, 1], pts[c, 2], pts[d, 0], pts[d, 1], pts[d, 2]) <= 0:
-                return 4, t, -1
-        for i in range(4):
-            s = tn[t, i]
-            if s < 0 or s >= used or not alive[s]:
-                return 1, t, i
-            back = -1
-            for j in range(4):
-                if tn[s, j] == t:
-                    back = j
-            if back < 0:
-                return 2, t, i
-            # the shared face must have the same vertices
-            for m in range(4):
-                if m == i:
-                    continue
-                found = False
-                for l in range(4):
-                    if l != back and tv[s, l] == tv[t, m]:
-                        found = True
-                if not found:
-                    return 3, t, i
-            q = tv[s, back]
-            if q < 0:
-                continue
-            if k >= 0 and i == k:
-                # the finite tet behind the hull face lies on the inner side
-                if orient_sub(pts, tv, t, k, pts[q, 0], pts[q, 1], pts[q, 2]) >= 0:
-                    return 5, t, i
-                continue
-            if in_conflict(pts, wts, rank, tv, tn, t, pts[q, 0], pts[q, 1], pts[q, 2], wts[q],
-                           rank[q]):
-                if k >= 0:
-                    return 5, t, i
-                return 6, t, i
-    if nalive != meta[M_NALIVE]:
-        return 8, -1, -1
-    for v in range(nv):
-        if vstat[v] == V_IN:
-            t = vtet[v]
-            if t < 0 or t >= used or not alive[t]:
-                return 7, v, -1
-            ok = False
-            for i in range(4):
-                if tv[t, i] == v:
-                    ok = True
-            if not ok:
-                return 7, v, -1
-    return 0, -1, -1

@@ -53,6 +53,22 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from ._expansion import (
+    dd_add,
+    dd_mul,
+    dd_minor2,
+    dd_minor3,
+    dd_lift,
+    two_diff,
+    diff_expansion,
+    exp_sum,
+    exp_mul,
+    exp_neg,
+    exp_sign,
+    exp_minor2,
+    exp_minor3,
+)
+
 __all__ = [
     "orient3d",
     "orient3d_exact",
@@ -64,7 +80,6 @@ __all__ = [
 ]
 
 _EPS = 2.0**-53
-_SPLITTER = 134217729.0  # 2**27 + 1
 _O3D_BOUND = 12.0 * _EPS
 _POW_BOUND = 20.0 * _EPS
 _O2D_BOUND = 8.0 * _EPS
@@ -72,203 +87,6 @@ _INT_LIMIT = 2.0**53
 _DD_BOUND = 128.0 * 2.0**-106
 _DD_BOUND_O3D = 64.0 * 2.0**-106
 _DD_MIN_PERM = 1e-200  # keep double-double tails clear of underflow
-
-
-# --------------------------------------------------------------------------------------------
-# Error-free transformations and expansion arithmetic (Shewchuk 1997, sections 2.4-2.8)
-# --------------------------------------------------------------------------------------------
-@njit(cache=True)
-def _two_sum(a, b):
-    x = a + b
-    bv = x - a
-    av = x - bv
-    return x, (a - av) + (b - bv)
-
-
-@njit(cache=True)
-def _split(a):
-    c = _SPLITTER * a
-    hi = c - (c - a)
-    return hi, a - hi
-
-
-@njit(cache=True)
-def _two_product(a, b):
-    x = a * b
-    ahi, alo = _split(a)
-    bhi, blo = _split(b)
-    err = x - ahi * bhi
-    err = err - alo * bhi
-    err = err - ahi * blo
-    return x, alo * blo - err
-
-
-@njit(cache=True, inline="always")
-def _dd_add(xh, xl, yh, yl):
-    """Double-double sum.  Inputs normalized (``|xl| <= u |xh|``); the result is normalized and
-    its absolute error is at most ``3 u^2 (|x| + |y|)`` (u = 2**-53)."""
-    s, e = _two_sum(xh, yh)
-    e = e + (xl + yl)
-    return _two_sum(s, e)
-
-
-@njit(cache=True, inline="always")
-def _dd_mul(xh, xl, yh, yl):
-    """Double-double product.  Inputs normalized; the result is normalized and its absolute
-    error is at most ``8 u^2 |x| |y|`` (dropped ``xl*yl``, three roundings in the cross terms)."""
-    p, e = _two_product(xh, yh)
-    e = e + (xh * yl + xl * yh)
-    return _two_sum(p, e)
-
-
-@njit(cache=True, inline="always")
-def _dd_minor2(ah, al, bh, bl, ch, cl, dh, dl):
-    """``a * d - b * c`` in double-double."""
-    ph, pl = _dd_mul(ah, al, dh, dl)
-    qh, ql = _dd_mul(bh, bl, ch, cl)
-    return _dd_add(ph, pl, -qh, -ql)
-
-
-@njit(cache=True, inline="always")
-def _dd_minor3(x0h, x0l, x1h, x1l, x2h, x2l, m12h, m12l, m02h, m02l, m01h, m01l):
-    """``x0 * m12 - x1 * m02 + x2 * m01`` in double-double."""
-    ah, al = _dd_mul(x0h, x0l, m12h, m12l)
-    bh, bl = _dd_mul(x1h, x1l, m02h, m02l)
-    ch, cl = _dd_mul(x2h, x2l, m01h, m01l)
-    sh, sl = _dd_add(ah, al, -bh, -bl)
-    return _dd_add(sh, sl, ch, cl)
-
-
-@njit(cache=True, inline="always")
-def _dd_lift(xh, xl, yh, yl, zh, zl, wh, wl):
-    """``x^2 + y^2 + z^2 - w`` in double-double."""
-    ah, al = _dd_mul(xh, xl, xh, xl)
-    bh, bl = _dd_mul(yh, yl, yh, yl)
-    ch, cl = _dd_mul(zh, zl, zh, zl)
-    sh, sl = _dd_add(ah, al, bh, bl)
-    sh, sl = _dd_add(sh, sl, ch, cl)
-    return _dd_add(sh, sl, -wh, -wl)
-
-
-@njit(cache=True, inline="always")
-def _two_diff(a, b):
-    x = a - b
-    bv = a - x
-    av = x + bv
-    return x, (a - av) + (bv - b)
-
-
-@njit(cache=True)
-def _diff_expansion(a, b):
-    """Exact ``a - b`` as a zero-eliminated expansion (increasing magnitude)."""
-    x = a - b
-    bv = a - x
-    av = x + bv
-    y = (a - av) + (bv - b)
-    if y != 0.0:
-        out = np.empty(2)
-        out[0] = y
-        out[1] = x
-        return out
-    out = np.empty(1)
-    out[0] = x
-    return out
-
-
-@njit(cache=True)
-def _exp_sum(e, f):
-    """Exact ``e + f`` of two nonoverlapping expansions (Fast-Expansion-Sum, zero elimination)."""
-    ne = e.shape[0]
-    nf = f.shape[0]
-    h = np.empty(ne + nf)
-    i = 0
-    j = 0
-    # Take the components in order of increasing magnitude (a merge).
-    if j >= nf or (i < ne and abs(e[i]) <= abs(f[j])):
-        q = e[i]
-        i += 1
-    else:
-        q = f[j]
-        j += 1
-    n = 0
-    while i < ne or j < nf:
-        if j >= nf or (i < ne and abs(e[i]) <= abs(f[j])):
-            g = e[i]
-            i += 1
-        else:
-            g = f[j]
-            j += 1
-        q, err = _two_sum(q, g)
-        if err != 0.0:
-            h[n] = err
-            n += 1
-    if q != 0.0 or n == 0:
-        h[n] = q
-        n += 1
-    return h[:n]
-
-
-@njit(cache=True)
-def _exp_scale(e, b):
-    """Exact ``e * b`` for an expansion ``e`` and a double ``b`` (Scale-Expansion, zero elim.)."""
-    ne = e.shape[0]
-    h = np.empty(2 * ne)
-    n = 0
-    q, low = _two_product(e[0], b)
-    if low != 0.0:
-        h[n] = low
-        n += 1
-    for i in range(1, ne):
-        hi, lo = _two_product(e[i], b)
-        q, err = _two_sum(q, lo)
-        if err != 0.0:
-            h[n] = err
-            n += 1
-        q, err = _two_sum(hi, q)
-        if err != 0.0:
-            h[n] = err
-            n += 1
-    if q != 0.0 or n == 0:
-        h[n] = q
-        n += 1
-    return h[:n]
-
-
-@njit(cache=True)
-def _exp_mul(e, f):
-    """Exact product of two expansions: sum of ``e * f_j`` over the components of ``f``."""
-    acc = _exp_scale(e, f[0])
-    for j in range(1, f.shape[0]):
-        acc = _exp_sum(acc, _exp_scale(e, f[j]))
-    return acc
-
-
-@njit(cache=True)
-def _exp_neg(e):
-    return -e
-
-
-@njit(cache=True)
-def _exp_sign(e):
-    top = e[e.shape[0] - 1]
-    if top > 0.0:
-        return 1
-    if top < 0.0:
-        return -1
-    return 0
-
-
-@njit(cache=True)
-def _exp_minor2(a, b, c, d):
-    """Exact ``a * d - b * c`` for expansions."""
-    return _exp_sum(_exp_mul(a, d), _exp_neg(_exp_mul(b, c)))
-
-
-@njit(cache=True)
-def _exp_minor3(x0, x1, x2, m12, m02, m01):
-    """Exact ``x0 * m12 - x1 * m02 + x2 * m01``."""
-    s = _exp_sum(_exp_mul(x0, m12), _exp_neg(_exp_mul(x1, m02)))
-    return _exp_sum(s, _exp_mul(x2, m01))
 
 
 @njit(cache=True)
@@ -293,11 +111,11 @@ def orient2d_exact(ax, ay, bx, by, cx, cy):
         return 1
     if -det > bound:
         return -1
-    eux = _diff_expansion(bx, ax)
-    euy = _diff_expansion(by, ay)
-    evx = _diff_expansion(cx, ax)
-    evy = _diff_expansion(cy, ay)
-    return _exp_sign(_exp_minor2(eux, euy, evx, evy))
+    eux = diff_expansion(bx, ax)
+    euy = diff_expansion(by, ay)
+    evx = diff_expansion(cx, ax)
+    evy = diff_expansion(cy, ay)
+    return exp_sign(exp_minor2(eux, euy, evx, evy))
 
 
 # --------------------------------------------------------------------------------------------
@@ -306,19 +124,19 @@ def orient2d_exact(ax, ay, bx, by, cx, cy):
 @njit(cache=True)
 def orient3d_exact(ax, ay, az, bx, by, bz, cx, cy, cz, dx, dy, dz):
     """Sign of ``det[b - a, c - a, d - a]`` by expansion arithmetic only (no filter)."""
-    ux = _diff_expansion(bx, ax)
-    uy = _diff_expansion(by, ay)
-    uz = _diff_expansion(bz, az)
-    vx = _diff_expansion(cx, ax)
-    vy = _diff_expansion(cy, ay)
-    vz = _diff_expansion(cz, az)
-    wx = _diff_expansion(dx, ax)
-    wy = _diff_expansion(dy, ay)
-    wz = _diff_expansion(dz, az)
-    m_yz = _exp_minor2(vy, vz, wy, wz)  # vy*wz - vz*wy
-    m_xz = _exp_minor2(vx, vz, wx, wz)  # vx*wz - vz*wx
-    m_xy = _exp_minor2(vx, vy, wx, wy)  # vx*wy - vy*wx
-    return _exp_sign(_exp_minor3(ux, uy, uz, m_yz, m_xz, m_xy))
+    ux = diff_expansion(bx, ax)
+    uy = diff_expansion(by, ay)
+    uz = diff_expansion(bz, az)
+    vx = diff_expansion(cx, ax)
+    vy = diff_expansion(cy, ay)
+    vz = diff_expansion(cz, az)
+    wx = diff_expansion(dx, ax)
+    wy = diff_expansion(dy, ay)
+    wz = diff_expansion(dz, az)
+    m_yz = exp_minor2(vy, vz, wy, wz)  # vy*wz - vz*wy
+    m_xz = exp_minor2(vx, vz, wx, wz)  # vx*wz - vz*wx
+    m_xy = exp_minor2(vx, vy, wx, wy)  # vx*wy - vy*wx
+    return exp_sign(exp_minor3(ux, uy, uz, m_yz, m_xz, m_xy))
 
 
 @njit(cache=True)
@@ -348,19 +166,19 @@ def _orient3d_dd(ax, ay, az, bx, by, bz, cx, cy, cz, dx, dy, dz, perm):
     Exact differences, then 2x2 minors (error constant 11), products (19) and two sums (25),
     see ``_power_test_dd``; we use ``64 u^2 perm``.
     """
-    uxh, uxl = _two_diff(bx, ax)
-    uyh, uyl = _two_diff(by, ay)
-    uzh, uzl = _two_diff(bz, az)
-    vxh, vxl = _two_diff(cx, ax)
-    vyh, vyl = _two_diff(cy, ay)
-    vzh, vzl = _two_diff(cz, az)
-    wxh, wxl = _two_diff(dx, ax)
-    wyh, wyl = _two_diff(dy, ay)
-    wzh, wzl = _two_diff(dz, az)
-    m1h, m1l = _dd_minor2(vyh, vyl, vzh, vzl, wyh, wyl, wzh, wzl)
-    m2h, m2l = _dd_minor2(vxh, vxl, vzh, vzl, wxh, wxl, wzh, wzl)
-    m3h, m3l = _dd_minor2(vxh, vxl, vyh, vyl, wxh, wxl, wyh, wyl)
-    rh, rl = _dd_minor3(uxh, uxl, uyh, uyl, uzh, uzl, m1h, m1l, m2h, m2l, m3h, m3l)
+    uxh, uxl = two_diff(bx, ax)
+    uyh, uyl = two_diff(by, ay)
+    uzh, uzl = two_diff(bz, az)
+    vxh, vxl = two_diff(cx, ax)
+    vyh, vyl = two_diff(cy, ay)
+    vzh, vzl = two_diff(cz, az)
+    wxh, wxl = two_diff(dx, ax)
+    wyh, wyl = two_diff(dy, ay)
+    wzh, wzl = two_diff(dz, az)
+    m1h, m1l = dd_minor2(vyh, vyl, vzh, vzl, wyh, wyl, wzh, wzl)
+    m2h, m2l = dd_minor2(vxh, vxl, vzh, vzl, wxh, wxl, wzh, wzl)
+    m3h, m3l = dd_minor2(vxh, vxl, vyh, vyl, wxh, wxl, wyh, wyl)
+    rh, rl = dd_minor3(uxh, uxl, uyh, uyl, uzh, uzl, m1h, m1l, m2h, m2l, m3h, m3l)
     det = rh + rl
     bound = _DD_BOUND_O3D * perm
     if det > bound:
@@ -412,48 +230,48 @@ def orient3d(ax, ay, az, bx, by, bz, cx, cy, cz, dx, dy, dz):
 def power_test_exact(ax, ay, az, aw, bx, by, bz, bw, cx, cy, cz, cw, dx, dy, dz, dw,
                      ex, ey, ez, ew):
     """Unperturbed power test by expansion arithmetic only (no filter); see module docstring."""
-    xa = _diff_expansion(ax, ex)
-    ya = _diff_expansion(ay, ey)
-    za = _diff_expansion(az, ez)
-    xb = _diff_expansion(bx, ex)
-    yb = _diff_expansion(by, ey)
-    zb = _diff_expansion(bz, ez)
-    xc = _diff_expansion(cx, ex)
-    yc = _diff_expansion(cy, ey)
-    zc = _diff_expansion(cz, ez)
-    xd = _diff_expansion(dx, ex)
-    yd = _diff_expansion(dy, ey)
-    zd = _diff_expansion(dz, ez)
-    la = _exp_sum(
-        _exp_sum(_exp_sum(_exp_mul(xa, xa), _exp_mul(ya, ya)), _exp_mul(za, za)),
-        _exp_neg(_diff_expansion(aw, ew)),
+    xa = diff_expansion(ax, ex)
+    ya = diff_expansion(ay, ey)
+    za = diff_expansion(az, ez)
+    xb = diff_expansion(bx, ex)
+    yb = diff_expansion(by, ey)
+    zb = diff_expansion(bz, ez)
+    xc = diff_expansion(cx, ex)
+    yc = diff_expansion(cy, ey)
+    zc = diff_expansion(cz, ez)
+    xd = diff_expansion(dx, ex)
+    yd = diff_expansion(dy, ey)
+    zd = diff_expansion(dz, ez)
+    la = exp_sum(
+        exp_sum(exp_sum(exp_mul(xa, xa), exp_mul(ya, ya)), exp_mul(za, za)),
+        exp_neg(diff_expansion(aw, ew)),
     )
-    lb = _exp_sum(
-        _exp_sum(_exp_sum(_exp_mul(xb, xb), _exp_mul(yb, yb)), _exp_mul(zb, zb)),
-        _exp_neg(_diff_expansion(bw, ew)),
+    lb = exp_sum(
+        exp_sum(exp_sum(exp_mul(xb, xb), exp_mul(yb, yb)), exp_mul(zb, zb)),
+        exp_neg(diff_expansion(bw, ew)),
     )
-    lc = _exp_sum(
-        _exp_sum(_exp_sum(_exp_mul(xc, xc), _exp_mul(yc, yc)), _exp_mul(zc, zc)),
-        _exp_neg(_diff_expansion(cw, ew)),
+    lc = exp_sum(
+        exp_sum(exp_sum(exp_mul(xc, xc), exp_mul(yc, yc)), exp_mul(zc, zc)),
+        exp_neg(diff_expansion(cw, ew)),
     )
-    ld = _exp_sum(
-        _exp_sum(_exp_sum(_exp_mul(xd, xd), _exp_mul(yd, yd)), _exp_mul(zd, zd)),
-        _exp_neg(_diff_expansion(dw, ew)),
+    ld = exp_sum(
+        exp_sum(exp_sum(exp_mul(xd, xd), exp_mul(yd, yd)), exp_mul(zd, zd)),
+        exp_neg(diff_expansion(dw, ew)),
     )
-    ab = _exp_minor2(ya, za, yb, zb)
-    ac = _exp_minor2(ya, za, yc, zc)
-    ad = _exp_minor2(ya, za, yd, zd)
-    bc = _exp_minor2(yb, zb, yc, zc)
-    bd = _exp_minor2(yb, zb, yd, zd)
-    cd = _exp_minor2(yc, zc, yd, zd)
-    m_bcd = _exp_minor3(xb, xc, xd, cd, bd, bc)
-    m_acd = _exp_minor3(xa, xc, xd, cd, ad, ac)
-    m_abd = _exp_minor3(xa, xb, xd, bd, ad, ab)
-    m_abc = _exp_minor3(xa, xb, xc, bc, ac, ab)
+    ab = exp_minor2(ya, za, yb, zb)
+    ac = exp_minor2(ya, za, yc, zc)
+    ad = exp_minor2(ya, za, yd, zd)
+    bc = exp_minor2(yb, zb, yc, zc)
+    bd = exp_minor2(yb, zb, yd, zd)
+    cd = exp_minor2(yc, zc, yd, zd)
+    m_bcd = exp_minor3(xb, xc, xd, cd, bd, bc)
+    m_acd = exp_minor3(xa, xc, xd, cd, ad, ac)
+    m_abd = exp_minor3(xa, xb, xd, bd, ad, ab)
+    m_abc = exp_minor3(xa, xb, xc, bc, ac, ab)
     # P = lb*M(acd) + ld*M(abc) - la*M(bcd) - lc*M(abd); the test is -sign(P).
-    pos = _exp_sum(_exp_mul(lb, m_acd), _exp_mul(ld, m_abc))
-    neg = _exp_sum(_exp_mul(la, m_bcd), _exp_mul(lc, m_abd))
-    return -_exp_sign(_exp_sum(pos, _exp_neg(neg)))
+    pos = exp_sum(exp_mul(lb, m_acd), exp_mul(ld, m_abc))
+    neg = exp_sum(exp_mul(la, m_bcd), exp_mul(lc, m_abd))
+    return -exp_sign(exp_sum(pos, exp_neg(neg)))
 
 
 @njit(cache=True)
@@ -488,47 +306,47 @@ def _power_test_dd(ax, ay, az, aw, bx, by, bz, bw, cx, cy, cz, cw, dx, dy, dz, d
     """Double-double evaluation of the power test with a rigorous bound; 0 if undecided.
 
     The differences are exact double-doubles (Two-Diff).  With the per-operation bounds of
-    ``_dd_add`` / ``_dd_mul`` a node's error is at most ``c u^2 perm(node)`` with ``c`` growing
+    ``dd_add`` / ``dd_mul`` a node's error is at most ``c u^2 perm(node)`` with ``c`` growing
     by 3 per sum and by ``c_x + c_y + 8`` per product; along this expression tree ``c <= 56``.
     We use ``128 u^2 perm`` (also covering the rounding of the computed permanent).
     """
-    xah, xal = _two_diff(ax, ex)
-    yah, yal = _two_diff(ay, ey)
-    zah, zal = _two_diff(az, ez)
-    xbh, xbl = _two_diff(bx, ex)
-    ybh, ybl = _two_diff(by, ey)
-    zbh, zbl = _two_diff(bz, ez)
-    xch, xcl = _two_diff(cx, ex)
-    ych, ycl = _two_diff(cy, ey)
-    zch, zcl = _two_diff(cz, ez)
-    xdh, xdl = _two_diff(dx, ex)
-    ydh, ydl = _two_diff(dy, ey)
-    zdh, zdl = _two_diff(dz, ez)
-    wah, wal = _two_diff(aw, ew)
-    wbh, wbl = _two_diff(bw, ew)
-    wch, wcl = _two_diff(cw, ew)
-    wdh, wdl = _two_diff(dw, ew)
-    lah, lal = _dd_lift(xah, xal, yah, yal, zah, zal, wah, wal)
-    lbh, lbl = _dd_lift(xbh, xbl, ybh, ybl, zbh, zbl, wbh, wbl)
-    lch, lcl = _dd_lift(xch, xcl, ych, ycl, zch, zcl, wch, wcl)
-    ldh, ldl = _dd_lift(xdh, xdl, ydh, ydl, zdh, zdl, wdh, wdl)
-    abh, abl = _dd_minor2(yah, yal, zah, zal, ybh, ybl, zbh, zbl)
-    ach, acl = _dd_minor2(yah, yal, zah, zal, ych, ycl, zch, zcl)
-    adh, adl = _dd_minor2(yah, yal, zah, zal, ydh, ydl, zdh, zdl)
-    bch, bcl = _dd_minor2(ybh, ybl, zbh, zbl, ych, ycl, zch, zcl)
-    bdh, bdl = _dd_minor2(ybh, ybl, zbh, zbl, ydh, ydl, zdh, zdl)
-    cdh, cdl = _dd_minor2(ych, ycl, zch, zcl, ydh, ydl, zdh, zdl)
-    m1h, m1l = _dd_minor3(xbh, xbl, xch, xcl, xdh, xdl, cdh, cdl, bdh, bdl, bch, bcl)  # bcd
-    m2h, m2l = _dd_minor3(xah, xal, xch, xcl, xdh, xdl, cdh, cdl, adh, adl, ach, acl)  # acd
-    m3h, m3l = _dd_minor3(xah, xal, xbh, xbl, xdh, xdl, bdh, bdl, adh, adl, abh, abl)  # abd
-    m4h, m4l = _dd_minor3(xah, xal, xbh, xbl, xch, xcl, bch, bcl, ach, acl, abh, abl)  # abc
-    p1h, p1l = _dd_mul(lbh, lbl, m2h, m2l)
-    p2h, p2l = _dd_mul(ldh, ldl, m4h, m4l)
-    n1h, n1l = _dd_mul(lah, lal, m1h, m1l)
-    n2h, n2l = _dd_mul(lch, lcl, m3h, m3l)
-    ph, pl = _dd_add(p1h, p1l, p2h, p2l)
-    nh, nl = _dd_add(n1h, n1l, n2h, n2l)
-    dh, dl = _dd_add(ph, pl, -nh, -nl)
+    xah, xal = two_diff(ax, ex)
+    yah, yal = two_diff(ay, ey)
+    zah, zal = two_diff(az, ez)
+    xbh, xbl = two_diff(bx, ex)
+    ybh, ybl = two_diff(by, ey)
+    zbh, zbl = two_diff(bz, ez)
+    xch, xcl = two_diff(cx, ex)
+    ych, ycl = two_diff(cy, ey)
+    zch, zcl = two_diff(cz, ez)
+    xdh, xdl = two_diff(dx, ex)
+    ydh, ydl = two_diff(dy, ey)
+    zdh, zdl = two_diff(dz, ez)
+    wah, wal = two_diff(aw, ew)
+    wbh, wbl = two_diff(bw, ew)
+    wch, wcl = two_diff(cw, ew)
+    wdh, wdl = two_diff(dw, ew)
+    lah, lal = dd_lift(xah, xal, yah, yal, zah, zal, wah, wal)
+    lbh, lbl = dd_lift(xbh, xbl, ybh, ybl, zbh, zbl, wbh, wbl)
+    lch, lcl = dd_lift(xch, xcl, ych, ycl, zch, zcl, wch, wcl)
+    ldh, ldl = dd_lift(xdh, xdl, ydh, ydl, zdh, zdl, wdh, wdl)
+    abh, abl = dd_minor2(yah, yal, zah, zal, ybh, ybl, zbh, zbl)
+    ach, acl = dd_minor2(yah, yal, zah, zal, ych, ycl, zch, zcl)
+    adh, adl = dd_minor2(yah, yal, zah, zal, ydh, ydl, zdh, zdl)
+    bch, bcl = dd_minor2(ybh, ybl, zbh, zbl, ych, ycl, zch, zcl)
+    bdh, bdl = dd_minor2(ybh, ybl, zbh, zbl, ydh, ydl, zdh, zdl)
+    cdh, cdl = dd_minor2(ych, ycl, zch, zcl, ydh, ydl, zdh, zdl)
+    m1h, m1l = dd_minor3(xbh, xbl, xch, xcl, xdh, xdl, cdh, cdl, bdh, bdl, bch, bcl)  # bcd
+    m2h, m2l = dd_minor3(xah, xal, xch, xcl, xdh, xdl, cdh, cdl, adh, adl, ach, acl)  # acd
+    m3h, m3l = dd_minor3(xah, xal, xbh, xbl, xdh, xdl, bdh, bdl, adh, adl, abh, abl)  # abd
+    m4h, m4l = dd_minor3(xah, xal, xbh, xbl, xch, xcl, bch, bcl, ach, acl, abh, abl)  # abc
+    p1h, p1l = dd_mul(lbh, lbl, m2h, m2l)
+    p2h, p2l = dd_mul(ldh, ldl, m4h, m4l)
+    n1h, n1l = dd_mul(lah, lal, m1h, m1l)
+    n2h, n2l = dd_mul(lch, lcl, m3h, m3l)
+    ph, pl = dd_add(p1h, p1l, p2h, p2l)
+    nh, nl = dd_add(n1h, n1l, n2h, n2l)
+    dh, dl = dd_add(ph, pl, -nh, -nl)
     det = dh + dl
     bound = _DD_BOUND * perm
     if det > bound:

@@ -28,6 +28,7 @@ from typing import NamedTuple
 import numpy as np
 
 from . import _delaunay as _k
+from . import _delaunay_query as _q
 from . import _delaunay_remove as _r
 
 from ._delaunay_sort import brio_order
@@ -178,9 +179,9 @@ class Triangulation:
 
     @property
     def _state(self):
-        return (self._pts, self._wts, self._rank, self._vstat, self._vtet, self._vmark, self._tv, self._tn,
-                self._alive, self._mark, self._meta, self._cav, self._bnd, self._newt,
-                self._hkey, self._hval, self._hstamp)
+        return (self._pts, self._wts, self._rank, self._vstat, self._vtet, self._vmark,
+                self._tv, self._tn, self._alive, self._mark, self._meta, self._cav, self._bnd,
+                self._newt, self._hkey, self._hval, self._hstamp)
 
     # ---------------------------------------------------------------- read-only state
     @property
@@ -295,7 +296,7 @@ class Triangulation:
         res = self._insert_ids(seq)
         # relabel internal id base + j -> final id base + order[j]
         rank = self._rank
-        _k.relabel_tets(self._tv, self._meta, base, rank)
+        _q.relabel_tets(self._tv, self._meta, base, rank)
         for arr in (self._pts, self._wts, self._vstat, self._vtet, self._vmark):
             arr[base + order] = arr[sl].copy()
         self._pending = [int(rank[u]) for u in self._pending]
@@ -431,8 +432,9 @@ class Triangulation:
     def _remove_in(self, v: int) -> None:
         box = np.empty(6)
         while True:
-            code = _r.remove_vertex(self._pts, self._wts, self._rank, self._vstat, self._vtet, self._vmark,
-                                    self._tv, self._tn, self._alive, self._mark, self._meta,
+            code = _r.remove_vertex(self._pts, self._wts, self._rank, self._vstat, self._vtet,
+                                    self._vmark, self._tv, self._tn, self._alive, self._mark,
+                                    self._meta,
                                     self._cav, self._newt, v, box)
             if code == _r.RM_OK:
                 break
@@ -539,8 +541,9 @@ class Triangulation:
         if self._meta[_k.M_NALIVE] == 0:
             return _EMPTY
         while True:
-            n = _k.conflict_region(self._pts, self._wts, self._rank, self._vstat, self._tv, self._tn,
-                                   self._alive, self._mark, self._meta, self._cav, self._bnd,
+            n = _k.conflict_region(self._pts, self._wts, self._rank, self._vstat, self._tv,
+                                   self._tn, self._alive, self._mark, self._meta, self._cav,
+                                   self._bnd,
                                    float(point[0]), float(point[1]), float(point[2]),
                                    float(weight), self._nv, int(hint))
             if n >= 0:
@@ -550,7 +553,7 @@ class Triangulation:
     def finite_tet_ids(self) -> np.ndarray:
         """(M,) int32 ids of the live finite tets."""
         used = int(self._meta[_k.M_USED])
-        return np.flatnonzero(_k.finite_mask(self._tv, self._alive, used)).astype(np.int32)
+        return np.flatnonzero(_q.finite_mask(self._tv, self._alive, used)).astype(np.int32)
 
     def finite_tets(self) -> np.ndarray:
         """(M, 4) int32 vertex ids of the live finite tets, positively oriented."""
@@ -567,7 +570,7 @@ class Triangulation:
         v = self._check_vertex(vertex)
         buf = np.empty(256, dtype=np.int32)
         while True:
-            n = _k.incident_tets(self._tv, self._tn, self._mark, self._meta, self._vtet, v, buf)
+            n = _q.incident_tets(self._tv, self._tn, self._mark, self._meta, self._vtet, v, buf)
             if n >= 0:
                 return buf[:n].copy()
             buf = np.empty(2 * buf.shape[0], dtype=np.int32)
@@ -627,8 +630,8 @@ class Triangulation:
         """
         if self._meta[_k.M_NALIVE] == 0:
             return
-        code, t, f = _k.check_kernel(self._pts, self._wts, self._rank, self._vstat, self._vtet, self._tv,
-                                     self._tn, self._alive, self._meta, self._nv)
+        code, t, f = _q.check_kernel(self._pts, self._wts, self._rank, self._vstat, self._vtet,
+                                     self._tv, self._tn, self._alive, self._meta, self._nv)
         if code != 0:
             what = {1: "dead or invalid neighbour", 2: "asymmetric adjacency",
                     3: "shared face mismatch", 4: "non-positive finite tet",

@@ -1,0 +1,212 @@
+"""Error-free transformations, floating-point expansions and double-double arithmetic.
+
+Building blocks of the exact predicates in :mod:`imgmesh._predicates`, written from the
+descriptions in J. R. Shewchuk, *Adaptive Precision Floating-Point Arithmetic and Fast Robust
+Geometric Predicates* (1997): Two-Sum, Dekker's Split and Two-Product, Fast-Expansion-Sum and
+Scale-Expansion with zero elimination; and double-double sums and products with the error bounds
+stated in their docstrings (``u = 2**-53``).  Nothing here may be compiled with fast-math: every
+algorithm relies on IEEE round-to-nearest double arithmetic.
+"""
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+_SPLITTER = 134217729.0  # 2**27 + 1
+
+
+# --------------------------------------------------------------------------------------------
+# Error-free transformations and expansion arithmetic (Shewchuk 1997, sections 2.4-2.8)
+# --------------------------------------------------------------------------------------------
+@njit(cache=True)
+def two_sum(a, b):
+    x = a + b
+    bv = x - a
+    av = x - bv
+    return x, (a - av) + (b - bv)
+
+
+@njit(cache=True)
+def split(a):
+    c = _SPLITTER * a
+    hi = c - (c - a)
+    return hi, a - hi
+
+
+@njit(cache=True)
+def two_product(a, b):
+    x = a * b
+    ahi, alo = split(a)
+    bhi, blo = split(b)
+    err = x - ahi * bhi
+    err = err - alo * bhi
+    err = err - ahi * blo
+    return x, alo * blo - err
+
+
+@njit(cache=True, inline="always")
+def dd_add(xh, xl, yh, yl):
+    """Double-double sum.  Inputs normalized (``|xl| <= u |xh|``); the result is normalized and
+    its absolute error is at most ``3 u^2 (|x| + |y|)`` (u = 2**-53)."""
+    s, e = two_sum(xh, yh)
+    e = e + (xl + yl)
+    return two_sum(s, e)
+
+
+@njit(cache=True, inline="always")
+def dd_mul(xh, xl, yh, yl):
+    """Double-double product.  Inputs normalized; the result is normalized and its absolute
+    error is at most ``8 u^2 |x| |y|`` (dropped ``xl*yl``, three roundings in the cross terms)."""
+    p, e = two_product(xh, yh)
+    e = e + (xh * yl + xl * yh)
+    return two_sum(p, e)
+
+
+@njit(cache=True, inline="always")
+def dd_minor2(ah, al, bh, bl, ch, cl, dh, dl):
+    """``a * d - b * c`` in double-double."""
+    ph, pl = dd_mul(ah, al, dh, dl)
+    qh, ql = dd_mul(bh, bl, ch, cl)
+    return dd_add(ph, pl, -qh, -ql)
+
+
+@njit(cache=True, inline="always")
+def dd_minor3(x0h, x0l, x1h, x1l, x2h, x2l, m12h, m12l, m02h, m02l, m01h, m01l):
+    """``x0 * m12 - x1 * m02 + x2 * m01`` in double-double."""
+    ah, al = dd_mul(x0h, x0l, m12h, m12l)
+    bh, bl = dd_mul(x1h, x1l, m02h, m02l)
+    ch, cl = dd_mul(x2h, x2l, m01h, m01l)
+    sh, sl = dd_add(ah, al, -bh, -bl)
+    return dd_add(sh, sl, ch, cl)
+
+
+@njit(cache=True, inline="always")
+def dd_lift(xh, xl, yh, yl, zh, zl, wh, wl):
+    """``x^2 + y^2 + z^2 - w`` in double-double."""
+    ah, al = dd_mul(xh, xl, xh, xl)
+    bh, bl = dd_mul(yh, yl, yh, yl)
+    ch, cl = dd_mul(zh, zl, zh, zl)
+    sh, sl = dd_add(ah, al, bh, bl)
+    sh, sl = dd_add(sh, sl, ch, cl)
+    return dd_add(sh, sl, -wh, -wl)
+
+
+@njit(cache=True, inline="always")
+def two_diff(a, b):
+    x = a - b
+    bv = a - x
+    av = x + bv
+    return x, (a - av) + (bv - b)
+
+
+@njit(cache=True)
+def diff_expansion(a, b):
+    """Exact ``a - b`` as a zero-eliminated expansion (increasing magnitude)."""
+    x = a - b
+    bv = a - x
+    av = x + bv
+    y = (a - av) + (bv - b)
+    if y != 0.0:
+        out = np.empty(2)
+        out[0] = y
+        out[1] = x
+        return out
+    out = np.empty(1)
+    out[0] = x
+    return out
+
+
+@njit(cache=True)
+def exp_sum(e, f):
+    """Exact ``e + f`` of two nonoverlapping expansions (Fast-Expansion-Sum, zero elimination)."""
+    ne = e.shape[0]
+    nf = f.shape[0]
+    h = np.empty(ne + nf)
+    i = 0
+    j = 0
+    # Take the components in order of increasing magnitude (a merge).
+    if j >= nf or (i < ne and abs(e[i]) <= abs(f[j])):
+        q = e[i]
+        i += 1
+    else:
+        q = f[j]
+        j += 1
+    n = 0
+    while i < ne or j < nf:
+        if j >= nf or (i < ne and abs(e[i]) <= abs(f[j])):
+            g = e[i]
+            i += 1
+        else:
+            g = f[j]
+            j += 1
+        q, err = two_sum(q, g)
+        if err != 0.0:
+            h[n] = err
+            n += 1
+    if q != 0.0 or n == 0:
+        h[n] = q
+        n += 1
+    return h[:n]
+
+
+@njit(cache=True)
+def exp_scale(e, b):
+    """Exact ``e * b`` for an expansion ``e`` and a double ``b`` (Scale-Expansion, zero elim.)."""
+    ne = e.shape[0]
+    h = np.empty(2 * ne)
+    n = 0
+    q, low = two_product(e[0], b)
+    if low != 0.0:
+        h[n] = low
+        n += 1
+    for i in range(1, ne):
+        hi, lo = two_product(e[i], b)
+        q, err = two_sum(q, lo)
+        if err != 0.0:
+            h[n] = err
+            n += 1
+        q, err = two_sum(hi, q)
+        if err != 0.0:
+            h[n] = err
+            n += 1
+    if q != 0.0 or n == 0:
+        h[n] = q
+        n += 1
+    return h[:n]
+
+
+@njit(cache=True)
+def exp_mul(e, f):
+    """Exact product of two expansions: sum of ``e * f_j`` over the components of ``f``."""
+    acc = exp_scale(e, f[0])
+    for j in range(1, f.shape[0]):
+        acc = exp_sum(acc, exp_scale(e, f[j]))
+    return acc
+
+
+@njit(cache=True)
+def exp_neg(e):
+    return -e
+
+
+@njit(cache=True)
+def exp_sign(e):
+    top = e[e.shape[0] - 1]
+    if top > 0.0:
+        return 1
+    if top < 0.0:
+        return -1
+    return 0
+
+
+@njit(cache=True)
+def exp_minor2(a, b, c, d):
+    """Exact ``a * d - b * c`` for expansions."""
+    return exp_sum(exp_mul(a, d), exp_neg(exp_mul(b, c)))
+
+
+@njit(cache=True)
+def exp_minor3(x0, x1, x2, m12, m02, m01):
+    """Exact ``x0 * m12 - x1 * m02 + x2 * m01``."""
+    s = exp_sum(exp_mul(x0, m12), exp_neg(exp_mul(x1, m02)))
+    return exp_sum(s, exp_mul(x2, m01))
