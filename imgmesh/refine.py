@@ -77,6 +77,8 @@ class _Refiner:
         self.hi = np.asarray(hi, dtype=np.float64).copy()
         self.diag = float(np.linalg.norm(self.hi - self.lo))
         self.sin_bound = math.sin(math.radians(criteria.facet_angle))
+        self.manifold_floor = max(criteria.min_size, 0.5 * float(oracle.resolution))
+        self.stage_rounds: dict[str, int] = {}
         self._timers: dict[str, float] = {}
         self.tri = Triangulation(capacity=4096)
         self.cap = 0
@@ -296,30 +298,39 @@ class _Refiner:
         todo = ~self.seed_done
         if not todo.any():
             return np.zeros(0, np.int64)
-        # a seed is covered while it is a vertex of a restricted facet of its own label pair;
-        # this is checked on the current triangulation every time, because later insertions
-        # can remove the few tets that made a small component visible
+        # a seed is covered while, for each non-zero label of its pair, it is a vertex of a
+        # restricted facet with that label on one side (so a tet of that label touches it). This
+        # is checked on the current triangulation every time, because later insertions can
+        # remove the few tets that made a small component visible.
         faces, pairs = self._restricted_faces()[:2]
         top = int(max(self.seed_pairs.max(initial=0), pairs.max(initial=0))) + 1
-        face_keys = (faces.astype(np.int64) * top * top
-                     + (pairs[:, 0] * top + pairs[:, 1])[:, None]).ravel()
-        seed_keys = self.seed_ids * top * top + self.seed_pairs[:, 0] * top + self.seed_pairs[:, 1]
-        covered = np.isin(seed_keys, face_keys)
-        pending = self.seed_ids[todo & ~covered]
-        if len(pending) == 0:
+        fv = faces.astype(np.int64).ravel()
+        vertex_label = np.concatenate([fv * top + np.repeat(pairs[:, 0], 3), fv * top + np.repeat(pairs[:, 1], 3)])
+        has = [np.isin(self.seed_ids * top + self.seed_pairs[:, c], vertex_label) | (self.seed_pairs[:, c] == 0)
+               for c in (0, 1)]
+        covered = has[0] & has[1]
+        pending_mask = todo & ~covered
+        if not pending_mask.any():
             return np.zeros(0, np.int64)
-        pending = np.unique(pending)
+        pending = np.unique(self.seed_ids[pending_mask])
         want = np.zeros(self.tri.n_vertices, np.bool_)
         want[pending] = True
         best = K.largest_incident_tets(self.tri.tet_vertices, self.tri.tet_alive, self.r2, want, self.cap)
         best_tet = best[pending]
-        none = best_tet < 0
-        small = none.copy()
-        small[~none] = self.r2[best_tet[~none]] < self.criteria.min_size ** 2
-        if small.any():
-            self.seed_done[np.isin(self.seed_ids, pending[small])] = True
-            logger.info("%d seeds left uncovered: their tets are below min_size", int(small.sum()))
-        return np.unique(best_tet[~small]).astype(np.int64)
+        radius = np.full(len(pending), 0.0)
+        radius[best_tet >= 0] = np.sqrt(self.r2[best_tet[best_tet >= 0]])
+        # a seed still uncovered after several attempts at a small scale lies where the labeling
+        # hides its pair (or below what min_size lets us resolve): give it up
+        near = radius < 8 * self.criteria.min_size
+        at = np.isin(self.seed_ids, pending[near]) & pending_mask
+        self.seed_attempts[at] += 1
+        hopeless = (best_tet < 0) | (radius < self.criteria.min_size)
+        hopeless |= np.isin(pending, self.seed_ids[self.seed_attempts > self.max_seed_attempts])
+        if hopeless.any():
+            self.seed_done[np.isin(self.seed_ids, pending[hopeless])] = True
+            logger.info("%d seeds left uncovered: the labeling hides their pair at the smallest size",
+                        int(hopeless.sum()))
+        return np.unique(best_tet[~hopeless]).astype(np.int64)
 
     def _refine_cells(self, cells, *, allow_encroachment: bool = True, kind: int = KIND_INTERIOR) -> int:
         points = self.cc[cells]
@@ -366,7 +377,9 @@ class _Refiner:
         if len(faces) == 0:
             return np.zeros(0, np.int64), np.zeros(0, np.int64), 0
         bad_faces = _non_manifold_faces(faces, pairs)
-        refinable = self.f_refinable[t, i] & ~self.f_stuck[t, i]
+        # below about a voxel a non-manifold place is a property of the labeling itself (a
+        # checkerboard of voxels), which refinement cannot change: the repair handles those
+        refinable = self.f_refinable[t, i] & ~self.f_stuck[t, i] & (self.f_r2[t, i] >= self.manifold_floor ** 2)
         n_problems = int(bad_faces.max() + 1) if len(bad_faces) and bad_faces.max() >= 0 else 0
         # bad_faces[k] = problem group id or -1; keep the largest refinable face per group
         sel = (bad_faces >= 0) & refinable
@@ -381,6 +394,7 @@ class _Refiner:
 
     # --------------------------------------------------------------------- main
     def _report(self, stage, **extra):
+        self.stage_rounds[stage] = self.stage_rounds.get(stage, 0) + 1
         if self.progress is not None:
             info = {"stage": stage, "round": self.stats.rounds, "vertices": int(self.tri.n_vertices)}
             info.update(extra)
@@ -405,7 +419,9 @@ class _Refiner:
         seed_ids, seed_dup = self._insert(seeds, KIND_SURFACE)
         self.seed_ids = seed_ids[~seed_dup]
         self.seed_pairs = np.sort(np.asarray(seed_pairs, np.int64).reshape(-1, 2), axis=1)[~seed_dup]
-        self.seed_done = np.zeros(len(self.seed_ids), np.bool_)  # given up (below min_size)
+        self.seed_done = np.zeros(len(self.seed_ids), np.bool_)  # given up
+        self.seed_attempts = np.zeros(len(self.seed_ids), np.int64)
+        self.max_seed_attempts = 6
         self._tick("insert", t0)
         self.stats.seeds = len(seeds)
         logger.info("seeded %d interface points", len(seeds))
@@ -436,14 +452,6 @@ class _Refiner:
                 if n == 0:
                     self.f_stuck[ft, fi] = True
                 continue
-            uncovered = self._seed_candidates()
-            if len(uncovered):
-                stage = "seeds"
-                n = self._refine_cells(uncovered, allow_encroachment=False, kind=KIND_INTERIOR)
-                self.stats.cell_insertions += n
-                self._tick("seed_coverage", t0)
-                self._report(stage, bad_facets=0, uncovered_seeds=len(uncovered), inserted=n)
-                continue
             cap = self.cap
             cells = K.collect_bad_cells(self.c_bad, self.c_stuck, self.tri.tet_alive, cap)
             if len(cells):
@@ -452,6 +460,14 @@ class _Refiner:
                 self.stats.cell_insertions += n
                 self._tick("refine_cells", t0)
                 self._report(stage, bad_facets=0, bad_cells=len(cells), inserted=n)
+                continue
+            uncovered = self._seed_candidates()
+            if len(uncovered):
+                stage = "seeds"
+                n = self._refine_cells(uncovered, allow_encroachment=False, kind=KIND_INTERIOR)
+                self.stats.cell_insertions += n
+                self._tick("seed_coverage", t0)
+                self._report(stage, bad_facets=0, uncovered_seeds=len(uncovered), inserted=n)
                 continue
             if self.facet_topology == "manifold":
                 mt, mi, n_problems = self._manifold_candidates()
@@ -468,7 +484,8 @@ class _Refiner:
                     continue
                 if n_problems:
                     self.stats.stop_reason = (
-                        f"{n_problems} non-manifold places left whose faces are below min_size"
+                        f"{n_problems} non-manifold places left below the refinement floor "
+                        f"({self.manifold_floor:.3g}); the manifold repair resolves them"
                     )
                     logger.warning("refinement finished with %s", self.stats.stop_reason)
             break
@@ -513,6 +530,7 @@ class _Refiner:
             "stop_reason": self.stats.stop_reason,
             "seconds": self.stats.seconds,
             "manifold_repair": repair,
+            "rounds_by_stage": dict(self.stage_rounds),
         }
         return Mesh(points, tets, tet_labels, faces, pairs, vertex_dim, info=info)
 
