@@ -452,3 +452,120 @@ def test_tet_slice_cross_sections():
                    for p in polygons)
         assert area == pytest.approx(1.0)
     assert tet_slice(corner, np.array([[0, 1, 2, 3]]), axis=0, position=2.0)[0] == []
+
+
+# --------------------------------------------------------------------------------------------
+# End to end on the 2 mm sample head, coarse criteria (a few seconds of meshing)
+
+COARSE = ("--facet-size", "12", "--cell-size", "12", "--facet-distance", "4")
+needs_head = pytest.mark.skipif(not HEAD_2MM.is_file() or not _mesher_available(),
+                                reason="sample head volume or imgmesh.api not available")
+
+
+@pytest.fixture(scope="module")
+def head_run(tmp_path_factory):
+    """``imgmesh mesh`` on the head into .msh with --surfaces, then ``convert`` to .vtu and .mesh."""
+    tmp = tmp_path_factory.mktemp("head")
+    msh = tmp / "head.msh"
+    result = run("mesh", HEAD_2MM, msh, *COARSE, "--json", "--quiet", "--surfaces", tmp / "surfaces")
+    assert result.returncode == 0, result.stderr
+    summary = json.loads(result.stdout)
+    files = {".msh": msh}
+    for ext in (".vtu", ".mesh"):
+        files[ext] = tmp / f"head{ext}"
+        converted = run("convert", msh, files[ext], "--quiet")
+        assert converted.returncode == 0, converted.stderr
+    return types.SimpleNamespace(summary=summary, files=files, surfaces=tmp / "surfaces")
+
+
+def _meshio_tets_and_labels(path):
+    import meshio
+
+    m = meshio.read(path)
+    key = {".vtu": "label", ".mesh": "medit:ref", ".msh": "gmsh:physical"}[path.suffix]
+    blocks = [i for i, b in enumerate(m.cells) if b.type == "tetra"]
+    tets = np.concatenate([m.cells[i].data for i in blocks])
+    labels = np.concatenate([np.asarray(m.cell_data[key][i]).ravel() for i in blocks])
+    return m, tets, labels
+
+
+@pytest.mark.slow
+@needs_head
+def test_head_every_format_read_back_by_meshio(head_run):
+    from imgmesh.quality import signed_volumes
+
+    summary = head_run.summary
+    image_labels = sorted(int(v) for v in np.unique(np.asarray(nib.load(HEAD_2MM).dataobj)) if v != 0)
+    assert [row["label"] for row in summary["labels"]] == image_labels
+    volumes = {row["label"]: row["volume"] for row in summary["labels"]}
+    per_label_tets = None
+    for ext, path in head_run.files.items():
+        m, tets, labels = _meshio_tets_and_labels(path)
+        assert len(m.points) == summary["vertices"], ext
+        assert len(tets) == summary["tets"], ext
+        assert sorted(np.unique(labels).tolist()) == image_labels, ext
+        counts = {int(v): int(c) for v, c in zip(*np.unique(labels, return_counts=True))}
+        per_label_tets = per_label_tets or counts
+        assert counts == per_label_tets, ext
+        vol = np.abs(signed_volumes(m.points, tets))
+        for lab in image_labels:
+            assert vol[labels == lab].sum() == pytest.approx(volumes[lab], rel=1e-6), (ext, lab)
+    # Gmsh: a named physical volume per label and a physical surface per interface patch.
+    import meshio
+
+    names = meshio.read(head_run.files[".msh"]).field_data
+    assert {f"label_{lab}" for lab in image_labels} <= set(names)
+    patches = {name for name in names if name.startswith("interface_")}
+    stls = {p.stem for p in head_run.surfaces.iterdir()}
+    assert patches == stls and len(stls) >= len(image_labels)
+
+
+def _edge_counts(faces: np.ndarray) -> np.ndarray:
+    edges = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
+    return np.unique(edges, axis=0, return_counts=True)[1]
+
+
+@pytest.mark.slow
+@needs_head
+def test_head_surfaces_match_the_mesh_and_close_up(head_run):
+    import trimesh
+
+    from imgmesh.quality import quality
+
+    mesh = imgmesh.read(head_run.files[".msh"])
+    figures = quality(mesh)
+    rows = {tuple(row["patch"]): row for row in figures["patches"]}
+    surfaces = {}
+    for (a, b), row in rows.items():
+        stl = trimesh.load(head_run.surfaces / f"interface_{a}_{b}.stl")
+        assert len(stl.faces) == row["triangles"], (a, b)
+        assert stl.is_watertight == row["watertight"], (a, b)
+        surfaces[a, b] = stl
+    # Around every label, its patches together close up: every edge in an even number of the
+    # triangles (the boundary of a region), and exactly two wherever the mesh says so.
+    for lab, boundary in figures["label_boundaries"].items():
+        union = trimesh.util.concatenate([s for pair, s in surfaces.items() if lab in pair])
+        union.merge_vertices()
+        counts = _edge_counts(np.asarray(union.faces))
+        assert np.all(counts % 2 == 0), lab
+        assert union.is_watertight == boundary["watertight"] == bool(np.all(counts == 2)), lab
+
+
+@pytest.mark.slow
+@needs_head
+def test_head_single_tissue_surface_is_watertight(tmp_path):
+    """Only the skull (label 2): its one interface is a closed surface, watertight in the STL."""
+    import trimesh
+
+    result = run("mesh", HEAD_2MM, tmp_path / "skull.vtu", *COARSE, "--labels", "2", "--quiet",
+                 "--surfaces", tmp_path / "s")
+    assert result.returncode == 0, result.stderr
+    assert os.listdir(tmp_path / "s") == ["interface_0_2.stl"]
+    stl = trimesh.load(tmp_path / "s" / "interface_0_2.stl")
+    assert stl.is_watertight and stl.is_winding_consistent
+    mesh = read_mesh(tmp_path / "skull.vtu")
+    assert len(stl.faces) == len(mesh.faces)
+    b0, b1, b2 = imgmesh.quality.surface_betti(mesh.faces)
+    assert stl.euler_number == b0 - b1 + b2
+    # The skull is a closed shell around the brain: the enclosed volume matches its tets'.
+    assert abs(stl.volume) == pytest.approx(imgmesh.quality.volume_by_label(mesh)[2], rel=1e-6)
