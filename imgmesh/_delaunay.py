@@ -286,7 +286,44 @@ def find_cavity(pts, wts, rank, tv, tn, alive, mark, meta, cav, bnd, px, py, pz,
                         r = sos_ids(pts, rank, va, vb, vc, vd, px, py, pz, pid)
                     conflict = r > 0
                 else:
-                    conflict = _inf_conflict(pts, wts, rank, tv, tn, n, px, py, pz, pw, pid)
+                    # infinite tet: p beyond its hull face, or on the hull plane and in
+                    # conflict with the finite tet across it (written out: see locate)
+                    if va < 0:
+                        k = 0
+                        o = orient3d(px, py, pz, pts[vb, 0], pts[vb, 1], pts[vb, 2],
+                                     pts[vc, 0], pts[vc, 1], pts[vc, 2],
+                                     pts[vd, 0], pts[vd, 1], pts[vd, 2])
+                    elif vb < 0:
+                        k = 1
+                        o = orient3d(pts[va, 0], pts[va, 1], pts[va, 2], px, py, pz,
+                                     pts[vc, 0], pts[vc, 1], pts[vc, 2],
+                                     pts[vd, 0], pts[vd, 1], pts[vd, 2])
+                    elif vc < 0:
+                        k = 2
+                        o = orient3d(pts[va, 0], pts[va, 1], pts[va, 2],
+                                     pts[vb, 0], pts[vb, 1], pts[vb, 2], px, py, pz,
+                                     pts[vd, 0], pts[vd, 1], pts[vd, 2])
+                    else:
+                        k = 3
+                        o = orient3d(pts[va, 0], pts[va, 1], pts[va, 2],
+                                     pts[vb, 0], pts[vb, 1], pts[vb, 2],
+                                     pts[vc, 0], pts[vc, 1], pts[vc, 2], px, py, pz)
+                    if o != 0:
+                        conflict = o > 0
+                    else:
+                        m = tn[n, k]
+                        ma = tv[m, 0]
+                        mb = tv[m, 1]
+                        mc = tv[m, 2]
+                        md = tv[m, 3]
+                        r = power_test(pts[ma, 0], pts[ma, 1], pts[ma, 2], wts[ma],
+                                       pts[mb, 0], pts[mb, 1], pts[mb, 2], wts[mb],
+                                       pts[mc, 0], pts[mc, 1], pts[mc, 2], wts[mc],
+                                       pts[md, 0], pts[md, 1], pts[md, 2], wts[md],
+                                       px, py, pz, pw)
+                        if r == 0:
+                            r = sos_ids(pts, rank, ma, mb, mc, md, px, py, pz, pid)
+                        conflict = r > 0
             if not conflict:
                 mark[n] = ls + 1
                 if nb >= wb:
