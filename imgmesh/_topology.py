@@ -296,7 +296,8 @@ def vertex_defects(tets, neigh, labels, start, tet_of):
 
 
 @njit(cache=True)
-def _defect_sum(verts, nv, tets, neigh, labels, start, tet_of, work):
+def _defect_sum(verts, nv, mesh, labels, work):
+    tets, neigh, start, tet_of = mesh[0], mesh[1], mesh[2], mesh[3]
     total = 0
     for q in range(nv):
         r = _vertex_defect(verts[q], tets, neigh, labels, start, tet_of, work)
@@ -323,8 +324,8 @@ def _piece_vertices(piece, n_piece, tets, vmark, verts):
 
 @njit(cache=True)
 def _protected(piece, n_piece, labels, orig, comp, comp_left):
-    """Whether relabelling ``piece`` would take the last tet of an original component that
-    still carries its original label."""
+    """Whether relabelling ``piece`` would take the last tets of an input component that
+    still carry its label."""
     hit = False
     for q in range(n_piece):
         t = piece[q]
@@ -339,17 +340,36 @@ def _protected(piece, n_piece, labels, orig, comp, comp_left):
     return hit
 
 
+# A move is kept as (score, target, size, delta) in a float64 row, target < 0 for none, and
+# its tets in a row of an int64 array.
+# mesh = (tets, neigh, start, tet_of, volumes, orig, comp): fixed arrays
+# state = (labels, phi, comp_left): labels, defect per vertex, tets left per input component
+# scratch = (work, vmark, tmark, pmark, verts, piece, saved): buffers, marks all clear between
+#   calls (vmark, pmark False; tmark -1)
+# sel = (best, best_piece, pool, pool_tets): the best improving move, and the best few
+#   non-improving ones (when collecting them) as first steps of a compound move
+POOL_DELTA = 2
+
+
 @njit(cache=True)
-def _consider(piece, n_piece, target, tets, neigh, labels, start, tet_of, work, phi, volumes,
-              orig, comp, comp_left, vmark, pmark, verts, saved, best, best_piece, score_mode):
+def _better(score, delta, row):
+    return row[1] < -0.5 or score < row[0] or (score == row[0] and delta < row[3])
+
+
+@njit(cache=True)
+def _consider(piece, n_piece, target, mesh, state, scratch, sel, score_mode, collect):
     """Evaluate relabelling the tets ``piece[:n_piece]`` to ``target``, or (``target`` < 0; the
     piece then has one label) to each label the piece borders, the outside only when no other
-    label improves. Keeps the best move that lowers the total defect in ``best`` (score,
-    target, size, delta as float64; empty when ``best[1] < 0``) and ``best_piece``.
+    label improves. Keeps the best move that lowers the total defect in ``sel``; with
+    ``collect``, also the best few that raise it by at most ``POOL_DELTA``.
 
     The score is the relabelled volume (``score_mode`` 0) or the volume per unit of defect
     removed (1); ties go to the larger decrease.
     """
+    tets, neigh, volumes, orig, comp = mesh[0], mesh[1], mesh[4], mesh[5], mesh[6]
+    labels, phi, comp_left = state
+    work, vmark, pmark, verts, saved = scratch[0], scratch[1], scratch[3], scratch[4], scratch[6]
+    best, best_piece, pool, pool_tets = sel
     if n_piece == 0 or _protected(piece, n_piece, labels, orig, comp, comp_left):
         return
     vol = 0.0
@@ -399,15 +419,33 @@ def _consider(piece, n_piece, target, tets, neigh, labels, start, tet_of, work, 
                 continue
             for q in range(n_piece):
                 labels[piece[q]] = c
-            after = _defect_sum(verts, nv, tets, neigh, labels, start, tet_of, work)
+            after = _defect_sum(verts, nv, mesh, labels, work)
             for q in range(n_piece):
                 labels[piece[q]] = saved[q]
             delta = after - before
             if delta >= 0:
+                if collect and delta <= POOL_DELTA:
+                    worst = 0
+                    for s in range(pool.shape[0]):
+                        if pool[s, 1] < -0.5:
+                            worst = s
+                            break
+                        if (pool[s, 3] > pool[worst, 3]
+                                or (pool[s, 3] == pool[worst, 3] and pool[s, 0] > pool[worst, 0])):
+                            worst = s
+                    row = pool[worst]
+                    if (row[1] < -0.5 or delta < row[3]
+                            or (delta == row[3] and vol < row[0])):
+                        row[0] = vol
+                        row[1] = c
+                        row[2] = n_piece
+                        row[3] = delta
+                        for q in range(n_piece):
+                            pool_tets[worst, q] = piece[q]
                 continue
             improved = True
             score = vol if score_mode == 0 else vol / (-delta)
-            if best[1] < -0.5 or score < best[0] or (score == best[0] and delta < best[3]):
+            if _better(score, delta, best):
                 best[0] = score
                 best[1] = c
                 best[2] = n_piece
@@ -419,13 +457,15 @@ def _consider(piece, n_piece, target, tets, neigh, labels, start, tet_of, work, 
 
 
 @njit(cache=True)
-def _best_move(v, tets, neigh, labels, start, tet_of, work, phi, volumes, orig, comp,
-               comp_left, vmark, tmark, pmark, verts, piece, saved, best_piece, best,
-               score_mode):
+def _best_move(v, mesh, state, scratch, sel, score_mode, collect):
     """Find the best move at ``v`` (see :mod:`imgmesh.topology`): a run of equal label around
     a non-manifold edge at ``v``, a face-connected piece of equal label of the star, or a
     bridge joining two pieces of one label. Returns the target label, -1 when no move lowers
-    the total defect; the move's tets are ``best_piece[:best[2]]``."""
+    the total defect; the move is ``sel[0]`` and its tets ``sel[1][:sel[0][2]]``."""
+    tets, neigh, start, tet_of = mesh[0], mesh[1], mesh[2], mesh[3]
+    labels = state[0]
+    work, tmark, piece = scratch[0], scratch[2], scratch[5]
+    best = sel[0]
     s0 = start[v]
     k = start[v + 1] - s0
     best[0] = 0.0
@@ -480,9 +520,7 @@ def _best_move(v, tets, neigh, labels, start, tet_of, work, phi, volumes, orig, 
                 if roots[x] == q:
                     piece[n_piece] = star[x]
                     n_piece += 1
-            _consider(piece, n_piece, -1, tets, neigh, labels, start, tet_of, work, phi,
-                      volumes, orig, comp, comp_left, vmark, pmark, verts, saved, best,
-                      best_piece, score_mode)
+            _consider(piece, n_piece, -1, mesh, state, scratch, sel, score_mode, collect)
     # bridges: from each piece, the shortest path through tets of other (non-zero) labels to
     # another piece of its label; the path's tets take the piece's label
     prev = np.empty(k, np.int64)
@@ -533,38 +571,29 @@ def _best_move(v, tets, neigh, labels, start, tet_of, work, phi, volumes, orig, 
             continue
         n_piece = 0
         x = end
-        while prev[x] >= 0 or roots[x] != q:
+        while roots[x] != q:
             piece[n_piece] = star[x]
             n_piece += 1
             x = prev[x]
-        _consider(piece, n_piece, a, tets, neigh, labels, start, tet_of, work, phi, volumes,
-                  orig, comp, comp_left, vmark, pmark, verts, saved, best, best_piece,
-                  score_mode)
+        _consider(piece, n_piece, a, mesh, state, scratch, sel, score_mode, collect)
     for q in range(k):
         tmark[star[q]] = -1
     return int(best[1])
 
 
 @njit(cache=True)
-def _best_nearby(v, tets, neigh, labels, start, tet_of, work, phi, volumes, orig, comp,
-                 comp_left, vmark, tmark, pmark, verts, piece, saved, best_piece, best,
-                 near_piece, near_best, score_mode):
-    """The best move of :func:`_best_move` over the vertices of the star of ``v`` other than
-    ``v``; same return convention."""
-    s0 = start[v]
-    k = start[v + 1] - s0
-    ring = np.empty(4 * k, np.int64)
-    nr = _piece_vertices(tet_of[s0:s0 + k], k, tets, vmark, ring)
+def _best_among(verts, nv, skip, mesh, state, scratch, sel, near, score_mode):
+    """The best move of :func:`_best_move` over the vertices ``verts[:nv]`` other than
+    ``skip``; same return convention."""
+    best, best_piece = sel[0], sel[1]
+    near_best, near_piece = near
     near_best[1] = -1.0
-    for q in range(nr):
-        w = ring[q]
-        if w == v:
+    for q in range(nv):
+        w = verts[q]
+        if w == skip:
             continue
-        c = _best_move(w, tets, neigh, labels, start, tet_of, work, phi, volumes, orig, comp,
-                       comp_left, vmark, tmark, pmark, verts, piece, saved, best_piece, best,
-                       score_mode)
-        if c >= 0 and (near_best[1] < -0.5 or best[0] < near_best[0]
-                       or (best[0] == near_best[0] and best[3] < near_best[3])):
+        c = _best_move(w, mesh, state, scratch, sel, score_mode, False)
+        if c >= 0 and _better(best[0], best[3], near_best):
             for x in range(4):
                 near_best[x] = best[x]
             for x in range(int(best[2])):
@@ -577,9 +606,88 @@ def _best_nearby(v, tets, neigh, labels, start, tet_of, work, phi, volumes, orig
 
 
 @njit(cache=True)
+def _apply(piece, n_piece, c, v, mesh, state, scratch, queue, log):
+    """Relabel ``piece[:n_piece]`` to ``c``, update the defects and component counts, queue the
+    vertices (other than ``v``) left with a defect, and append the old labels to ``log``
+    (``log = (tets, old labels, [count])``, skipped when its count is negative)."""
+    tets, neigh, start, tet_of, orig, comp = (mesh[0], mesh[1], mesh[2], mesh[3], mesh[5],
+                                              mesh[6])
+    labels, phi, comp_left = state
+    work, vmark, verts = scratch[0], scratch[1], scratch[4]
+    nxt, counter, queued = queue
+    log_t, log_old, log_n = log
+    for x in range(n_piece):
+        t = piece[x]
+        if log_n[0] >= 0:
+            log_t[log_n[0]] = t
+            log_old[log_n[0]] = labels[t]
+            log_n[0] += 1
+        if labels[t] == orig[t] and comp[t] >= 0:
+            comp_left[comp[t]] -= 1
+        labels[t] = c
+        if labels[t] == orig[t] and comp[t] >= 0:
+            comp_left[comp[t]] += 1
+    nv = _piece_vertices(piece, n_piece, tets, vmark, verts)
+    for x in range(nv):
+        u = verts[x]
+        r = _vertex_defect(u, tets, neigh, labels, start, tet_of, work)
+        phi[u] = r[0] + r[2]
+        if u != v and phi[u] > 0 and not queued[u]:
+            queued[u] = True
+            nxt[counter[0]] = u
+            counter[0] += 1
+
+
+@njit(cache=True)
+def _compound(v, mesh, state, scratch, sel, near, queue, log, score_mode, depth):
+    """Try the best few moves at ``v`` that do not lower the total defect, each followed by
+    up to ``depth`` improving moves around the tets changed so far; keep the first sequence
+    whose net change lowers the total defect, undo the others. Returns whether one was kept."""
+    tets = mesh[0]
+    vmark = scratch[1]
+    best, best_piece, pool, pool_tets = sel
+    log_t, log_old, log_n = log
+    for s in range(pool.shape[0]):
+        pool[s, 1] = -1.0
+    _best_move(v, mesh, state, scratch, sel, score_mode, True)
+    order = np.argsort(pool[:, 3] * 1e30 + pool[:, 0])
+    ring = np.empty(4 * log_t.shape[0], np.int64)
+    single = np.empty(1, np.int64)
+    for s in order:
+        if pool[s, 1] < -0.5:
+            continue
+        log_n[0] = 0
+        total = pool[s, 3]
+        _apply(pool_tets[s], int(pool[s, 2]), int(pool[s, 1]), -1, mesh, state, scratch, queue,
+               log)
+        for _ in range(depth):
+            if log_n[0] + pool_tets.shape[1] > log_t.shape[0]:
+                break
+            nr = _piece_vertices(log_t, log_n[0], tets, vmark, ring)
+            c = _best_among(ring, nr, -1, mesh, state, scratch, sel, near, score_mode)
+            if c < 0:
+                break
+            total += best[3]
+            _apply(best_piece, int(best[2]), c, -1, mesh, state, scratch, queue, log)
+            if total < 0:
+                break
+        if total < 0:
+            log_n[0] = -1
+            return True
+        # undo, last change first
+        n_log = log_n[0]
+        log_n[0] = -1
+        for x in range(n_log - 1, -1, -1):
+            single[0] = log_t[x]
+            _apply(single, 1, log_old[x], -1, mesh, state, scratch, queue, log)
+    log_n[0] = -1
+    return False
+
+
+@njit(cache=True)
 def repair(tets, neigh, labels, start, tet_of, volumes, orig, comp, n_comp, max_passes,
-           score_mode):
-    """Greedy local repair: relabel star pieces while the total defect strictly decreases.
+           score_mode, depth):
+    """Greedy local repair: relabel tets while the total defect strictly decreases.
 
     Parameters
     ----------
@@ -595,11 +703,14 @@ def repair(tets, neigh, labels, start, tet_of, volumes, orig, comp, n_comp, max_
         whose star the previous pass changed).
     score_mode : int
         0: prefer the smallest piece; 1: the smallest volume per unit of defect removed.
+    depth : int
+        Improving moves allowed after a non-improving first one in a compound move (0: none).
 
     Returns
     -------
-    (passes, moves, stuck): passes run, relabellings done, vertices left with a defect and
-    no improving move in the last pass.
+    (passes, moves, stuck, restored): passes run, moves kept (a compound one counts once),
+    vertices left with a defect and no move in the last pass, relabelled tets given their
+    input label back at the end.
     """
     n = start.shape[0] - 1
     m = tets.shape[0]
@@ -613,17 +724,18 @@ def repair(tets, neigh, labels, start, tet_of, volumes, orig, comp, n_comp, max_
     for t in range(m):
         if comp[t] >= 0:
             comp_left[comp[t]] += 1
-    vmark = np.zeros(n, np.bool_)
-    tmark = np.full(m, -1, np.int64)
+    mesh = (tets, neigh, start, tet_of, volumes, orig, comp)
+    state = (labels, phi, comp_left)
+    scratch = (work, np.zeros(n, np.bool_), np.full(m, -1, np.int64), np.zeros(m, np.bool_),
+               np.empty(4 * (depth + 1) * (big + 1), np.int64), np.empty(big + 1, np.int64),
+               np.empty(big + 1, np.int32))
+    sel = (np.zeros(4, np.float64), np.empty(big + 1, np.int64), np.zeros((8, 4), np.float64),
+           np.empty((8, big + 1), np.int64))
+    near = (np.zeros(4, np.float64), np.empty(big + 1, np.int64))
+    log = (np.empty((depth + 1) * (big + 1), np.int64),
+           np.empty((depth + 1) * (big + 1), np.int32), np.full(1, -1, np.int64))
     queued = np.zeros(n, np.bool_)
-    verts = np.empty(4 * big + 4, np.int64)
-    piece = np.empty(big + 1, np.int64)
-    best_piece = np.empty(big + 1, np.int64)
-    saved = np.empty(big + 1, np.int32)
-    pmark = np.zeros(m, np.bool_)
-    near_piece = np.empty(big + 1, np.int64)
-    near_best = np.zeros(4, np.float64)
-    best = np.zeros(4, np.float64)
+    counter = np.zeros(1, np.int64)
     cur = np.empty(n, np.int64)
     nxt = np.empty(n, np.int64)
     ncur = 0
@@ -631,48 +743,68 @@ def repair(tets, neigh, labels, start, tet_of, volumes, orig, comp, n_comp, max_
         if phi[v] > 0:
             cur[ncur] = v
             ncur += 1
+    best, best_piece = sel[0], sel[1]
+    verts = scratch[4]
+    vmark = scratch[1]
     passes = 0
     moves = 0
     stuck = 0
     while ncur > 0 and passes < max_passes:
         passes += 1
-        nnext = 0
+        counter[0] = 0
         stuck = 0
         for q in range(ncur):
             queued[cur[q]] = False
+        queue = (nxt, counter, queued)
         for q in range(ncur):
             v = cur[q]
             while phi[v] > 0:
-                c = _best_move(v, tets, neigh, labels, start, tet_of, work, phi, volumes, orig,
-                               comp, comp_left, vmark, tmark, pmark, verts, piece, saved,
-                               best_piece, best, score_mode)
+                c = _best_move(v, mesh, state, scratch, sel, score_mode, False)
                 if c < 0:
-                    # no move in the star of v helps: try the moves at its neighbours, whose
-                    # stars overlap the star of v
-                    c = _best_nearby(v, tets, neigh, labels, start, tet_of, work, phi, volumes,
-                                     orig, comp, comp_left, vmark, tmark, pmark, verts, piece,
-                                     saved, best_piece, best, near_piece, near_best, score_mode)
+                    # no move in the star of v helps: try the moves at the other vertices of
+                    # its star, whose stars overlap it
+                    s0 = start[v]
+                    nr = _piece_vertices(tet_of[s0:start[v + 1]], start[v + 1] - s0, tets,
+                                         vmark, verts)
+                    ring = verts[:nr].copy()
+                    c = _best_among(ring, nr, v, mesh, state, scratch, sel, near, score_mode)
                 if c < 0:
+                    if depth > 0 and _compound(v, mesh, state, scratch, sel, near, queue, log,
+                                               score_mode, depth):
+                        moves += 1
+                        continue
                     stuck += 1
                     break
-                np_ = int(best[2])
-                for x in range(np_):
-                    t = best_piece[x]
-                    if labels[t] == orig[t] and comp[t] >= 0:
-                        comp_left[comp[t]] -= 1
-                    labels[t] = c
-                    if labels[t] == orig[t] and comp[t] >= 0:
-                        comp_left[comp[t]] += 1
+                _apply(best_piece, int(best[2]), c, v, mesh, state, scratch, queue, log)
                 moves += 1
-                nv = _piece_vertices(best_piece, np_, tets, vmark, verts)
-                for x in range(nv):
-                    u = verts[x]
-                    r = _vertex_defect(u, tets, neigh, labels, start, tet_of, work)
-                    phi[u] = r[0] + r[2]
-                    if u != v and phi[u] > 0 and not queued[u]:
-                        queued[u] = True
-                        nxt[nnext] = u
-                        nnext += 1
         cur, nxt = nxt, cur
-        ncur = nnext
-    return passes, moves, stuck
+        ncur = counter[0]
+    # Moves relabel whole pieces where part of one may have done: give tets back their input
+    # label wherever that does not raise the total defect. A tet given back is never changed
+    # again, so the sweeps end.
+    single = np.empty(1, np.int64)
+    counter[0] = 0
+    queue = (nxt, counter, queued)
+    restored = 0
+    again = True
+    while again:
+        again = False
+        for t in range(m):
+            if labels[t] == orig[t]:
+                continue
+            single[0] = t
+            nv = _piece_vertices(single, 1, tets, vmark, verts)
+            before = 0
+            for x in range(nv):
+                before += phi[verts[x]]
+            now = labels[t]
+            labels[t] = orig[t]
+            after = _defect_sum(verts, nv, mesh, labels, work)
+            labels[t] = now
+            if after <= before:
+                _apply(single, 1, orig[t], -1, mesh, state, scratch, queue, log)
+                restored += 1
+                again = True
+    for q in range(counter[0]):
+        queued[nxt[q]] = False
+    return passes, moves, stuck, restored

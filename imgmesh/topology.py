@@ -21,11 +21,17 @@ tets on a shortest path through the star that joins two pieces of one label to t
 bridge, for pieces neither of which may be relabelled). Relabelling tets changes the defect of
 their vertices only, so each move is evaluated exactly and locally; the move kept is the one of
 least relabelled volume per unit of defect removed among those that *strictly* lower the total
-defect. A move that fixes one place by creating a problem at a neighbouring one therefore is
+defect. A move that fixes one place by creating a problem at a neighbouring one is therefore
 never taken unless it is a net gain, which is what makes the repair terminate (the total defect
-is a non-negative integer) instead of oscillating. The outside (label 0) is a target only when
-no tissue label is an improving one, and pieces of label 0 are never relabelled: the mesh
-cannot grow.
+is a non-negative integer) instead of oscillating between neighbouring places.
+
+When no move at a vertex helps, the moves at the other vertices of its star are tried, then
+*compound* moves: one of the few best moves that raise the total defect by at most 2, followed
+by up to four improving moves around the tets changed so far, kept only if the net change
+lowers the total defect (undone otherwise). Finally, relabelled tets get their input label back
+wherever that does not raise the total defect (pieces are relabelled whole where part of one
+could have done). The outside (label 0) is a target only when no tissue label is an improving
+one, and pieces of label 0 are never relabelled: the mesh cannot grow.
 
 No connected component is lost: each face-connected component of one label of the input keeps
 at least one of its tets with its label (a move that would relabel the last ones is not
@@ -45,8 +51,11 @@ logger = logging.getLogger(__name__)
 
 __all__ = ["repair_manifold", "manifold_defects"]
 
-# volume per unit of defect removed: fewer relabelled tets than the smallest piece first
+# Moves are ranked by relabelled volume per unit of defect removed (on the 2 mm head this
+# relabels about 15 % less volume than ranking by volume alone).
 _SCORE_MODE = 1
+# Improving moves allowed after a non-improving first one in a compound move.
+_COMPOUND_DEPTH = 4
 
 
 def _prepare(points, tets, labels):
@@ -122,8 +131,9 @@ def repair_manifold(points, tets, labels, *, max_passes: int = 20):
     start, tet_of = K.star_table(tets, len(points))
     neigh = K.face_neighbours(tets)
     comp, n_comp = K.label_components(neigh, orig)
-    passes, moves, stuck = K.repair(tets, neigh, new, start, tet_of, volumes, orig, comp, n_comp,
-                                    int(max_passes), _SCORE_MODE)
+    passes, moves, stuck, restored = K.repair(tets, neigh, new, start, tet_of, volumes, orig,
+                                              comp, n_comp, int(max_passes), _SCORE_MODE,
+                                              _COMPOUND_DEPTH)
     # the final figures come from every vertex, not only from those the repair looked at
     d = K.vertex_defects(tets, neigh, new, start, tet_of)
     moved = new != orig
@@ -135,8 +145,9 @@ def repair_manifold(points, tets, labels, *, max_passes: int = 20):
         "remaining_vertices": int(d[:, 1].sum()),
     }
     if moved.any():
-        logger.info("manifold repair relabelled %d tets (%.3g volume units) in %d moves, %d passes",
-                    report["relabelled_tets"], report["relabelled_volume"], moves, passes)
+        logger.info("manifold repair relabelled %d tets (%.3g volume units) in %d moves, %d "
+                    "passes (%d tets given back)", report["relabelled_tets"],
+                    report["relabelled_volume"], moves, passes, restored)
     if report["remaining_edges"] or report["remaining_vertices"]:
         logger.warning("manifold repair left %d non-manifold edges and %d non-fan vertices",
                        report["remaining_edges"], report["remaining_vertices"])
