@@ -470,30 +470,6 @@ def fan_problems(faces, patch, n_vertices):
 
 
 @njit(cache=True)
-def collect_bad_facets(restricted, f_bad, f_stuck, tet_alive, tet_neighbors, n_tets):
-    """Bad restricted facets of live tets, each once (as ``(t, i)`` with ``t`` the smaller id)."""
-    count = 0
-    for t in range(n_tets):
-        if not tet_alive[t]:
-            continue
-        for i in range(4):
-            if restricted[t, i] and f_bad[t, i] > 0.0 and not f_stuck[t, i] and t < tet_neighbors[t, i]:
-                count += 1
-    ts = np.empty(count, np.int64)
-    fs = np.empty(count, np.int64)
-    k = 0
-    for t in range(n_tets):
-        if not tet_alive[t]:
-            continue
-        for i in range(4):
-            if restricted[t, i] and f_bad[t, i] > 0.0 and not f_stuck[t, i] and t < tet_neighbors[t, i]:
-                ts[k] = t
-                fs[k] = i
-                k += 1
-    return ts, fs
-
-
-@njit(cache=True)
 def collect_bad_cells(c_bad, c_stuck, tet_alive, n_tets):
     """Ids of live tets with a positive badness that are not given up."""
     count = 0

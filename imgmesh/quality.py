@@ -234,6 +234,21 @@ def _group_rows(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     if len(rows) == 0:
         empty = np.zeros(0, np.int64)
         return empty, empty, empty
+    cols = rows.shape[1]
+    top = int(rows.max()) + 1 if rows.size else 1
+    bits = max(1, top - 1).bit_length()
+    if rows.min() >= 0 and bits * cols <= 63:
+        # pack the row into one int64 key: one argsort instead of a lexsort over columns
+        key = np.zeros(len(rows), np.int64)
+        for c in range(cols):
+            key = (key << bits) | rows[:, c].astype(np.int64)
+        order = np.argsort(key, kind="stable")
+        srt_key = key[order]
+        new = np.ones(len(rows), bool)
+        new[1:] = srt_key[1:] != srt_key[:-1]
+        starts = np.flatnonzero(new)
+        counts = np.diff(np.append(starts, len(rows)))
+        return order, starts, counts
     order = np.lexsort(rows.T[::-1])
     srt = rows[order]
     new = np.ones(len(rows), bool)

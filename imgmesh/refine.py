@@ -79,6 +79,7 @@ class _Refiner:
         self.sin_bound = math.sin(math.radians(criteria.facet_angle))
         self.manifold_floor = max(criteria.min_size, 0.5 * float(oracle.resolution))
         self.stage_rounds: dict[str, int] = {}
+        self.pending_facets: list[np.ndarray] = []  # keys t * 4 + i of facets found bad
         self._timers: dict[str, float] = {}
         self.tri = Triangulation(capacity=4096)
         self.cap = 0
@@ -238,6 +239,11 @@ class _Refiner:
         refinable = rf >= self.criteria.min_size
         bad = (badness > 1.0) & refinable & ok
         fbad = np.where(bad, badness, 0.0)
+        # remember the bad ones (by their smaller tet id) for the next candidate collection
+        low = t_side < n_side
+        bt = np.where(low, t_side, n_side)[bad]
+        bi = np.where(low, i_side, j_side)[bad]
+        self.pending_facets.append(bt * 4 + bi)
         for tt, ii in ((t_side, i_side), (n_side, j_side)):
             self.restricted[tt, ii] = ok
             self.f_center[tt, ii] = centers
@@ -254,9 +260,17 @@ class _Refiner:
 
     # ---------------------------------------------------------------- selection
     def _facet_candidates(self):
-        """Bad restricted facets, once each: ``(t, i)`` with ``t`` the smaller tet id."""
-        return K.collect_bad_facets(self.restricted, self.f_bad, self.f_stuck, self.tri.tet_alive,
-                                    self.tri.tet_neighbors, self.cap)
+        """Bad restricted facets, once each: ``(t, i)`` with ``t`` the smaller tet id.
+
+        Only facets re-evaluated since the last call can have become bad, so the candidates are
+        the previous ones plus those, filtered by what is still true now.
+        """
+        keys = np.unique(np.concatenate(self.pending_facets)) if self.pending_facets else np.zeros(0, np.int64)
+        t, i = keys // 4, keys % 4
+        valid = (self.tri.tet_alive[t] & self.restricted[t, i] & (self.f_bad[t, i] > 0)
+                 & ~self.f_stuck[t, i] & (t < self.tri.tet_neighbors[t, i]))
+        self.pending_facets = [keys[valid]]
+        return t[valid], i[valid]
 
     def _select(self, points, start, badness, *, encroachment: bool):
         order = np.lexsort((np.arange(len(badness)), -badness)).astype(np.int64)
