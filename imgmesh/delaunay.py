@@ -19,6 +19,29 @@ Conventions
 * Rows of dead tets (``tet_alive[t] == False``) are garbage, except that the vertex rows of the
   tets deleted by the last :meth:`Triangulation.insert` stay readable until the next mutation:
   a single insertion never reuses the ids it deletes.
+* Vertex ids never change.  A batch (:meth:`Triangulation.from_points`,
+  :meth:`Triangulation.insert_points`) gives vertex ``base + i`` to ``points[i]``.  Status
+  (``vertex_status``): 0 vertex, 1 hidden (its weighted point lies above the lower hull), 2
+  duplicate (a batch point equal to an earlier vertex; its slot is kept so that ids match the
+  input), 3 removed, 4 pending (fewer than four affinely independent points so far).
+
+Performance notes
+-----------------
+* Pass ``hint`` (any live tet near the point, e.g. the tet whose circumcentre is inserted) to
+  :meth:`Triangulation.insert`, :meth:`~Triangulation.locate` and
+  :meth:`~Triangulation.conflict_region`; without it the walk starts from the last created tet.
+* The kernels in :mod:`imgmesh._delaunay` take the state arrays directly (see
+  ``Triangulation._state``) so that compiled code can insert without Python round trips; they
+  return ``R_NEED_TETS`` / ``R_NEED_WORK`` with the triangulation unchanged when arrays must grow.
+
+Example
+-------
+>>> import numpy as np
+>>> from imgmesh.delaunay import Triangulation
+>>> tri = Triangulation.from_points(np.random.default_rng(0).random((100, 3)))
+>>> res = tri.insert([0.5, 0.5, 0.5])
+>>> res.status, bool(np.all(tri.tet_alive[res.created]))
+('inserted', True)
 """
 from __future__ import annotations
 

@@ -118,9 +118,12 @@ def test_orient3d_against_fractions():
 
 
 def test_orient3d_convention():
-    assert orient3d(0, 0, 0, 1, 0, 0, 0, 1, 0, 0, 0, 1) == 1
-    assert orient3d(0, 0, 0, 0, 1, 0, 1, 0, 0, 0, 0, 1) == -1
-    assert orient3d(0, 0, 0, 1, 0, 0, 2, 0, 0, 0, 0, 1) == 0
+    def o(*c):
+        return orient3d(*[float(x) for x in c])
+
+    assert o(0, 0, 0, 1, 0, 0, 0, 1, 0, 0, 0, 1) == 1
+    assert o(0, 0, 0, 0, 1, 0, 1, 0, 0, 0, 0, 1) == -1
+    assert o(0, 0, 0, 1, 0, 0, 2, 0, 0, 0, 0, 1) == 0
 
 
 def test_orient3d_tiny_perturbation():
@@ -153,7 +156,7 @@ def test_power_against_fractions():
 
 
 def test_insphere_convention():
-    t = [0, 0, 0, 1, 0, 0, 0, 1, 0, 0, 0, 1]
+    t = [0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]
     assert insphere(*t, 0.25, 0.25, 0.25) == 1
     assert insphere(*t, 2.0, 2.0, 2.0) == -1
     assert insphere(*t, 1.0, 1.0, 0.0) == 0  # cube corner: cospherical
