@@ -5,7 +5,17 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from ._delaunay import M_NALIVE, M_USED, V_IN, in_conflict, inf_index, orient_sub, tet_stamp
+from ._delaunay import (
+    M_NALIVE,
+    M_USED,
+    V_HIDDEN,
+    V_IN,
+    in_conflict,
+    inf_index,
+    locate,
+    orient_sub,
+    tet_stamp,
+)
 from ._predicates import orient3d
 
 
@@ -129,3 +139,17 @@ def check_kernel(pts, wts, rank, vstat, vtet, tv, tn, alive, meta, nv):
             if not ok:
                 return 7, v, -1
     return 0, -1, -1
+
+
+@njit(cache=True)
+def check_hidden(pts, wts, rank, vstat, tv, tn, alive, meta, nv):
+    """First hidden vertex that is in conflict with the tet containing it (it should be a
+    vertex), or -1."""
+    for v in range(nv):
+        if vstat[v] != V_HIDDEN:
+            continue
+        t = locate(pts, tv, tn, alive, meta, pts[v, 0], pts[v, 1], pts[v, 2], -1)
+        if in_conflict(pts, wts, rank, tv, tn, t, pts[v, 0], pts[v, 1], pts[v, 2], wts[v],
+                       rank[v]):
+            return v
+    return -1

@@ -644,7 +644,7 @@ class Triangulation:
 
     # ---------------------------------------------------------------- validation
     def check(self) -> None:
-        """Check topology, orientation, local regularity and vertex bookkeeping.
+        """Check topology, orientation, local regularity, hidden points and vertex bookkeeping.
 
         Raises
         ------
@@ -662,6 +662,16 @@ class Triangulation:
                     6: "face not locally regular", 7: "vertex_tet inconsistent",
                     8: "live tet count mismatch", 9: "repeated vertex in a tet"}[int(code)]
             raise TriangulationError(f"invalid triangulation: {what} (tet/vertex {t}, face {f})")
+        if self._meta[_k.M_NHIDDEN] > 0:
+            v = _q.check_hidden(self._pts, self._wts, self._rank, self._vstat, self._tv,
+                                self._tn, self._alive, self._meta, self._nv)
+            if v >= 0:
+                raise TriangulationError(f"invalid triangulation: hidden vertex {v} is not "
+                                         "hidden by its containing tet")
+        n_hidden = int(np.count_nonzero(self._vstat[: self._nv] == _k.V_HIDDEN))
+        if n_hidden != self._meta[_k.M_NHIDDEN]:
+            raise TriangulationError(f"invalid triangulation: {n_hidden} hidden vertices, "
+                                     f"counter says {int(self._meta[_k.M_NHIDDEN])}")
 
 
 def delaunay(points, weights=None) -> np.ndarray:
