@@ -46,6 +46,7 @@ Example
 from __future__ import annotations
 
 import logging
+import math
 from typing import NamedTuple
 
 import numpy as np
@@ -140,6 +141,7 @@ class Triangulation:
         self._meta = _k.new_meta()
         self._alloc_work(1024)
         self._pending: list[int] = []
+        self._state_cache = None
 
     # ---------------------------------------------------------------- storage management
     def _alloc_vertices(self, cap: int) -> None:
@@ -202,9 +204,15 @@ class Triangulation:
 
     @property
     def _state(self):
-        return (self._pts, self._wts, self._rank, self._vstat, self._vtet, self._vmark,
-                self._tv, self._tn, self._alive, self._mark, self._meta, self._cav, self._bnd,
-                self._newt, self._hkey, self._hval, self._hstamp)
+        """The state arrays in kernel argument order (cached: arrays are replaced in groups
+        by the ``_alloc_*`` methods, so checking one array of each group suffices)."""
+        c = self._state_cache
+        if c is None or c[0] is not self._pts or c[1] is not self._tv or c[2] is not self._cav:
+            state = (self._pts, self._wts, self._rank, self._vstat, self._vtet, self._vmark,
+                     self._tv, self._tn, self._alive, self._mark, self._meta, self._cav,
+                     self._bnd, self._newt, self._hkey, self._hval, self._hstamp)
+            c = self._state_cache = (self._pts, self._tv, self._cav, state)
+        return c[3]
 
     # ---------------------------------------------------------------- read-only state
     @property
@@ -382,7 +390,8 @@ class Triangulation:
         pts[v, 1] = y
         pts[v, 2] = z
         self._wts[v] = weight
-        if not (np.isfinite(x) and np.isfinite(y) and np.isfinite(z) and np.isfinite(weight)):
+        if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)
+                and math.isfinite(weight)):
             raise ValueError(f"point and weight must be finite, got {point!r}, {weight!r}")
         self._nv = v + 1
         if self._meta[_k.M_NALIVE] == 0:
