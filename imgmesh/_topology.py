@@ -61,8 +61,10 @@ def _face_slot(tets, t, j, mask):
     lo = min(a, min(b, c))
     hi = max(a, max(b, c))
     mid = a + b + c - lo - hi
+    # no product overflows for fewer than 1e11 vertices
     h = (lo * np.int64(73856093)) ^ (mid * np.int64(19349663)) ^ (hi * np.int64(83492791))
-    return (h * np.int64(0x9E3779B97F4A7C15)) & mask, lo, mid, hi
+    h ^= h >> 17
+    return h & mask, lo, mid, hi
 
 
 @njit(cache=True)

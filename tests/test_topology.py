@@ -1,0 +1,378 @@
+"""Manifold repair (imgmesh.topology, kernels in imgmesh._topology): hand-built non-manifold
+configurations on Kuhn-triangulated cube lattices, and plain-numpy references for the kernels."""
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pytest
+
+from imgmesh import _refine as KR
+from imgmesh import _topology as K
+from imgmesh.quality import interface_faces, non_manifold_patch_edges
+from imgmesh.topology import manifold_defects, repair_manifold
+
+
+# ----------------------------------------------------------------------------- meshes
+def kuhn(shape, label_of_cube):
+    """Kuhn triangulation of a grid of unit cubes (6 positively oriented tets per cube,
+    conforming across cubes); ``label_of_cube(i, j, k)`` labels each cube, ``None`` leaves it
+    out of the mesh. Returns points (N, 3), tets (M, 4), labels (M,), cube (M, 3)."""
+    nx, ny, nz = shape
+    grid = np.stack(np.meshgrid(np.arange(nx + 1), np.arange(ny + 1), np.arange(nz + 1),
+                                indexing="ij"), -1)
+    points = grid.reshape(-1, 3).astype(float)
+
+    def vid(p):
+        return (p[0] * (ny + 1) + p[1]) * (nz + 1) + p[2]
+
+    tets, labels, cubes = [], [], []
+    for i, j, k in itertools.product(range(nx), range(ny), range(nz)):
+        lab = label_of_cube(i, j, k)
+        if lab is None:
+            continue
+        for perm in itertools.permutations(range(3)):
+            p = np.array([i, j, k])
+            path = [vid(p)]
+            for axis in perm:
+                p = p.copy()
+                p[axis] += 1
+                path.append(vid(p))
+            tets.append(path)
+            labels.append(lab)
+            cubes.append((i, j, k))
+    tets = np.array(tets, np.int64)
+    P = points[tets]
+    vol = np.einsum("ij,ij->i", P[:, 1] - P[:, 0], np.cross(P[:, 2] - P[:, 0], P[:, 3] - P[:, 0]))
+    tets[vol < 0] = tets[vol < 0][:, [1, 0, 2, 3]]
+    return points, tets, np.array(labels, np.int32), np.array(cubes)
+
+
+def checkerboard_edge(i, j, k):
+    """Background 1; two cubes of label 2 touching along one edge (the vertical edge at
+    x = y = 2), each a component of its own."""
+    if (i, j) in ((1, 1), (2, 2)) and k in (1, 2):
+        return 2
+    return 1
+
+
+def hourglass_vertex(i, j, k):
+    """Background 1; two cubes of label 2 touching at the single vertex (2, 2, 2)."""
+    if (i, j, k) in ((1, 1, 1), (2, 2, 2)):
+        return 2
+    return 1
+
+
+def three_labels_edge(i, j, k):
+    """Label 2 and label 3 each in two diagonal cubes around the edge x = y = 2 (a
+    checkerboard of two tissues), in background 1; the label-2 cubes are joined elsewhere."""
+    if k in (1, 2):
+        if (i, j) in ((1, 1), (2, 2)):
+            return 2
+        if (i, j) in ((1, 2), (2, 1)):
+            return 3
+    if k == 3 and (i, j) in ((1, 1), (1, 2), (2, 2)):
+        return 2
+    return 1
+
+
+# ------------------------------------------------------------------- independent checks
+def quality_counts(tets, labels, n_points):
+    """(non-manifold patch edges, non-fan (vertex, patch) places) from imgmesh.quality and the
+    refinement's fan check, on the tets of non-zero label."""
+    keep = labels != 0
+    faces, patches = interface_faces(tets[keep], labels[keep])
+    if len(faces) == 0:
+        return 0, 0
+    edges = len(non_manifold_patch_edges(faces, patches))
+    faces = faces.astype(np.int64)
+    key = patches[:, 0].astype(np.int64) * (int(patches.max()) + 1) + patches[:, 1]
+    patch = np.unique(key, return_inverse=True)[1].reshape(-1).astype(np.int64)
+    # count (vertex, patch) places directly, by union-find over the faces of each place
+    places = 0
+    for p in np.unique(patch):
+        fp = faces[patch == p]
+        for v in np.unique(fp):
+            around = fp[(fp == v).any(axis=1)]
+            links = [tuple(int(x) for x in f if x != v) for f in around]
+            parent = {x: x for link in links for x in link}
+
+            def find(x):
+                while parent[x] != x:
+                    x = parent[x]
+                return x
+
+            for a, b in links:
+                parent[find(a)] = find(b)
+            if len({find(x) for x in parent}) > 1:
+                places += 1
+    # the refinement's own fan check flags at least one face per such place
+    fans = KR.fan_problems(faces, patch, n_points)
+    assert (places > 0) == bool((fans >= 0).any())
+    return edges, places
+
+
+def components(tets, labels):
+    """Reference: face-connected components of equal non-zero label, by BFS over a dict of
+    faces. Returns a list of sets of tet ids."""
+    owner = {}
+    for t, tet in enumerate(tets):
+        for j in range(4):
+            owner.setdefault(tuple(sorted(np.delete(tet, j).tolist())), []).append(t)
+    adj = {t: [] for t in range(len(tets))}
+    for ts in owner.values():
+        if len(ts) == 2:
+            adj[ts[0]].append(ts[1])
+            adj[ts[1]].append(ts[0])
+    seen, out = set(), []
+    for t in range(len(tets)):
+        if t in seen or labels[t] == 0:
+            continue
+        comp, stack = {t}, [t]
+        seen.add(t)
+        while stack:
+            x = stack.pop()
+            for y in adj[x]:
+                if y not in seen and labels[y] == labels[t]:
+                    seen.add(y)
+                    comp.add(y)
+                    stack.append(y)
+        out.append(comp)
+    return out
+
+
+def assert_repaired(points, tets, labels, new, report, *, clean=True):
+    assert new.shape == labels.shape and new.dtype == np.int32
+    assert set(np.unique(new)) <= set(np.unique(labels)) | {0}
+    moved = new != labels
+    assert report["relabelled_tets"] == int(moved.sum())
+    edges, places = quality_counts(tets, new, len(points))
+    assert report["remaining_edges"] == edges
+    assert report["remaining_vertices"] == places
+    if clean:
+        assert edges == 0 and places == 0
+    # no component of the input loses all of its tets with its label
+    for comp in components(tets, labels):
+        ids = np.fromiter(comp, np.int64)
+        assert (new[ids] == labels[ids]).any()
+
+
+# --------------------------------------------------------------------------- repairs
+@pytest.mark.parametrize("rule", [checkerboard_edge, hourglass_vertex, three_labels_edge])
+def test_repair_hand_built(rule):
+    points, tets, labels, _ = kuhn((4, 4, 4), rule)
+    edges, places = quality_counts(tets, labels, len(points))
+    assert edges + places > 0
+    assert manifold_defects(points, tets, labels) == {"non_manifold_edges": edges,
+                                                      "non_fan_vertices": places}
+    new, report = repair_manifold(points, tets, labels)
+    assert_repaired(points, tets, labels, new, report)
+    assert 0 < report["relabelled_tets"] <= 12
+    assert report["relabelled_volume"] == pytest.approx(report["relabelled_tets"] / 6)
+    assert manifold_defects(points, tets, new) == {"non_manifold_edges": 0,
+                                                   "non_fan_vertices": 0}
+
+
+def test_lone_components_survive():
+    # both label-2 cubes of the checkerboard are whole components: the repair may join them
+    # (relabel background tets to 2) but must not delete either
+    points, tets, labels, cube = kuhn((4, 4, 4), checkerboard_edge)
+    new, report = repair_manifold(points, tets, labels)
+    assert_repaired(points, tets, labels, new, report)
+    for c in ((1, 1, 1), (2, 2, 1), (1, 1, 2), (2, 2, 2)):
+        ids = np.flatnonzero((cube == c).all(axis=1))
+        assert (new[ids] == 2).any()
+    # a single-tet component touching its label elsewhere by an edge only stays too
+    points, tets, labels, cube = kuhn((4, 4, 4), lambda i, j, k: 1)
+    inner = np.flatnonzero((cube == (1, 1, 1)).all(axis=1))
+    labels[inner] = 2  # cube (1, 1, 1) is label 2
+    far = np.flatnonzero((cube == (2, 2, 1)).all(axis=1))  # shares the edge x = y = 2
+    edge = np.array([(2 * 5 + 2) * 5 + 1, (2 * 5 + 2) * 5 + 2])
+    lone = far[np.isin(tets[far], edge).sum(axis=1) == 2][0]
+    labels[lone] = 2
+    assert quality_counts(tets, labels, len(points))[0] > 0
+    new, report = repair_manifold(points, tets, labels)
+    assert_repaired(points, tets, labels, new, report)
+    assert new[lone] == 2
+
+
+def test_boundary_piece_goes_outside():
+    # cubes A (0,0,0) and B (1,0,0) share a face; cube C (1,1,1) touches B along an edge only:
+    # the boundary patch (0, 1) is non-manifold there. Only the outside borders the tets around
+    # that edge, so the repair removes some (relabels them 0); C, a whole component, keeps
+    # tets of its label.
+    points, tets, labels, cube = kuhn((2, 2, 2), lambda i, j, k: 1 if (i, j, k) in
+                                      ((0, 0, 0), (1, 0, 0), (1, 1, 1)) else None)
+    assert quality_counts(tets, labels, len(points))[0] == 1
+    new, report = repair_manifold(points, tets, labels)
+    assert_repaired(points, tets, labels, new, report)
+    assert (new == 0).any()
+    c = (cube == (1, 1, 1)).all(axis=1)
+    assert (new[c] == 1).any()
+    # what was removed touches the shared edge
+    edge = [(1 * 3 + 1) * 3 + 1, (2 * 3 + 1) * 3 + 1]
+    assert np.isin(tets[new == 0], edge).any(axis=1).all()
+
+
+def test_unfixable_is_reported():
+    # two single tets sharing an edge and nothing else: each is a whole component and the mesh
+    # cannot grow, so the place stays and is reported
+    points = np.array([[0, 0, 0], [0, 0, 1], [1, 0, 0.5], [0, 1, 0.5], [-1, 0, 0.5],
+                       [0, -1, 0.5]], float)
+    tets = np.array([[0, 1, 2, 3], [0, 1, 4, 5]])
+    P = points[tets]
+    vol = np.einsum("ij,ij->i", P[:, 1] - P[:, 0], np.cross(P[:, 2] - P[:, 0], P[:, 3] - P[:, 0]))
+    tets[vol < 0] = tets[vol < 0][:, [1, 0, 2, 3]]
+    labels = np.array([1, 1], np.int32)
+    new, report = repair_manifold(points, tets, labels)
+    assert_repaired(points, tets, labels, new, report, clean=False)
+    assert report["remaining_edges"] == 1
+    assert report["relabelled_tets"] == 0
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_random_cube_labels(seed):
+    rng = np.random.default_rng(seed)
+    cube_labels = rng.integers(1, 4, size=(5, 5, 5))
+    cube_labels[rng.random((5, 5, 5)) < 0.15] = 0
+    points, tets, labels, _ = kuhn((5, 5, 5), lambda i, j, k: int(cube_labels[i, j, k]))
+    assert sum(quality_counts(tets, labels, len(points))) > 0
+    new, report = repair_manifold(points, tets, labels)
+    assert_repaired(points, tets, labels, new, report)
+    assert (new[labels == 0] == 0).all()  # the outside is never relabelled
+
+
+def test_no_problem_no_change():
+    points, tets, labels, _ = kuhn((3, 3, 3), lambda i, j, k: 2 if (i, j, k) == (1, 1, 1) else 1)
+    new, report = repair_manifold(points, tets, labels)
+    assert (new == labels).all()
+    assert report == {"relabelled_tets": 0, "relabelled_volume": 0.0, "passes": 0,
+                      "remaining_edges": 0, "remaining_vertices": 0}
+
+
+def test_validation():
+    points, tets, labels, _ = kuhn((1, 1, 1), lambda i, j, k: 1)
+    with pytest.raises(ValueError, match="max_passes"):
+        repair_manifold(points, tets, labels, max_passes=-1)
+    with pytest.raises(ValueError, match="labels"):
+        repair_manifold(points, tets, labels[:-1])
+    with pytest.raises(ValueError, match="tets"):
+        repair_manifold(points, tets + 100, labels)
+    with pytest.raises(ValueError, match="points"):
+        repair_manifold(points[:, :2], tets, labels)
+
+
+# ------------------------------------------------------------- kernels vs plain numpy
+def random_mesh(seed):
+    rng = np.random.default_rng(seed)
+    cube_labels = rng.integers(0, 4, size=(4, 3, 3))
+    points, tets, _, _ = kuhn((4, 3, 3), lambda i, j, k: None if cube_labels[i, j, k] == 0
+                              and (i + j + k) % 2 else 1)
+    labels = rng.integers(0, 4, size=len(tets)).astype(np.int32)
+    return points, tets, labels
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_star_table_reference(seed):
+    points, tets, _ = random_mesh(seed)
+    start, tet_of = K.star_table(tets, len(points))
+    for v in range(len(points)):
+        ref = np.flatnonzero((tets == v).any(axis=1))
+        assert np.array_equal(tet_of[start[v]:start[v + 1]], ref)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_face_neighbours_reference(seed):
+    points, tets, _ = random_mesh(seed)
+    neigh = K.face_neighbours(tets)
+    owner = {}
+    for t, tet in enumerate(tets):
+        for j in range(4):
+            owner.setdefault(tuple(sorted(np.delete(tet, j).tolist())), []).append((t, j))
+    ref = np.full((len(tets), 4), -1)
+    for ts in owner.values():
+        assert len(ts) <= 2
+        if len(ts) == 2:
+            (a, i), (b, j) = ts
+            ref[a, i], ref[b, j] = b, a
+    assert np.array_equal(neigh, ref)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_label_components_reference(seed):
+    points, tets, labels = random_mesh(seed)
+    neigh = K.face_neighbours(tets)
+    comp, n_comp = K.label_components(neigh, labels)
+    ref = components(tets, labels)
+    assert n_comp == len(ref)
+    assert (comp[labels == 0] == -1).all()
+    for c in ref:
+        ids = np.fromiter(c, np.int64)
+        assert len(np.unique(comp[ids])) == 1
+        assert (comp == comp[ids[0]]).sum() == len(ids)
+
+
+def reference_defects(tets, labels, n_points):
+    """Per vertex (extra fans, non-fan places, non-manifold edges at v, of those with the
+    other end > v), from imgmesh.quality's interface faces."""
+    out = np.zeros((n_points, 4), np.int64)
+    keep = labels != 0
+    faces, patches = interface_faces(tets[keep], labels[keep])
+    for pair in np.unique(patches, axis=0):
+        fp = faces[(patches == pair).all(axis=1)].astype(np.int64)
+        for v in np.unique(fp):
+            links = [tuple(int(x) for x in f if x != v) for f in fp[(fp == v).any(axis=1)]]
+            nodes = sorted({x for link in links for x in link})
+            parent = {x: x for x in nodes}
+
+            def find(x):
+                while parent[x] != x:
+                    x = parent[x]
+                return x
+
+            for a, b in links:
+                parent[find(a)] = find(b)
+            fans = len({find(x) for x in nodes})
+            deg = {x: sum(x in link for link in links) for x in nodes}
+            out[v, 0] += fans - 1
+            out[v, 1] += fans > 1
+            out[v, 2] += sum(d > 2 for d in deg.values())
+            out[v, 3] += sum(d > 2 and x > v for x, d in deg.items())
+    return out
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_vertex_defects_reference(seed):
+    points, tets, labels = random_mesh(seed)
+    start, tet_of = K.star_table(tets, len(points))
+    neigh = K.face_neighbours(tets)
+    got = K.vertex_defects(tets, neigh, labels, start, tet_of)
+    assert np.array_equal(got, reference_defects(tets, labels, len(points)))
+    assert got[:, 3].sum() == quality_counts(tets, labels, len(points))[0]
+
+
+def test_repair_kernel_reference():
+    """The kernel's descent against its definition: the total defect (reference) never rises,
+    only non-zero labels change, every input component keeps a tet, the give-back sweep leaves
+    no relabelled tet whose input label could be restored without raising the defect."""
+    points, tets, labels = random_mesh(7)
+    start, tet_of = K.star_table(tets, len(points))
+    neigh = K.face_neighbours(tets)
+    comp, n_comp = K.label_components(neigh, labels)
+    P = points[tets]
+    volumes = np.abs(np.einsum("ij,ij->i", P[:, 1] - P[:, 0],
+                               np.cross(P[:, 2] - P[:, 0], P[:, 3] - P[:, 0]))) / 6.0
+    new = labels.copy()
+    K.repair(tets, neigh, new, start, tet_of, volumes, labels, comp, n_comp, 20, 1, 4)
+    total = reference_defects(tets, new, len(points))
+    assert total[:, 0].sum() + total[:, 2].sum() < (
+        lambda d: d[:, 0].sum() + d[:, 2].sum())(reference_defects(tets, labels, len(points)))
+    assert (new[labels == 0] == 0).all()
+    for t in np.flatnonzero(new != labels):
+        trial = new.copy()
+        trial[t] = labels[t]
+        d = reference_defects(tets, trial, len(points))
+        assert d[:, 0].sum() + d[:, 2].sum() > total[:, 0].sum() + total[:, 2].sum()
+    for c in components(tets, labels):
+        ids = np.fromiter(c, np.int64)
+        assert (new[ids] == labels[ids]).any()
