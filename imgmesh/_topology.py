@@ -276,6 +276,43 @@ def _work(start):
 
 
 @njit(cache=True)
+def tet_volumes(points, tets):
+    """Unsigned volume of each tet, (M,) float64."""
+    m = tets.shape[0]
+    out = np.empty(m, np.float64)
+    for t in range(m):
+        a = tets[t, 0]
+        ux = points[tets[t, 1], 0] - points[a, 0]
+        uy = points[tets[t, 1], 1] - points[a, 1]
+        uz = points[tets[t, 1], 2] - points[a, 2]
+        vx = points[tets[t, 2], 0] - points[a, 0]
+        vy = points[tets[t, 2], 1] - points[a, 1]
+        vz = points[tets[t, 2], 2] - points[a, 2]
+        wx = points[tets[t, 3], 0] - points[a, 0]
+        wy = points[tets[t, 3], 1] - points[a, 1]
+        wz = points[tets[t, 3], 2] - points[a, 2]
+        out[t] = abs(ux * (vy * wz - vz * wy) - uy * (vx * wz - vz * wx)
+                     + uz * (vx * wy - vy * wx)) / 6.0
+    return out
+
+
+@njit(cache=True)
+def _on_interface(tets, neigh, labels, n_points):
+    """Vertices of at least one interface face (the only ones that can have a defect)."""
+    mark = np.zeros(n_points, np.bool_)
+    for t in range(tets.shape[0]):
+        lt = labels[t]
+        for j in range(4):
+            n = neigh[t, j]
+            ln = labels[n] if n >= 0 else 0
+            if ln != lt:
+                for i in range(4):
+                    if i != j:
+                        mark[tets[t, i]] = True
+    return mark
+
+
+@njit(cache=True)
 def vertex_defects(tets, neigh, labels, start, tet_of):
     """Defect figures of every vertex.
 
@@ -288,7 +325,10 @@ def vertex_defects(tets, neigh, labels, start, tet_of):
     n = start.shape[0] - 1
     out = np.zeros((n, 4), np.int64)
     work = _work(start)
+    mark = _on_interface(tets, neigh, labels, n)
     for v in range(n):
+        if not mark[v]:
+            continue
         r = _vertex_defect(v, tets, neigh, labels, start, tet_of, work)
         out[v, 0] = r[0]
         out[v, 1] = r[1]
@@ -719,9 +759,11 @@ def repair(tets, neigh, labels, start, tet_of, volumes, orig, comp, n_comp, max_
     work = _work(start)
     big = _largest_star(start)
     phi = np.zeros(n, np.int64)
+    mark = _on_interface(tets, neigh, labels, n)
     for v in range(n):
-        r = _vertex_defect(v, tets, neigh, labels, start, tet_of, work)
-        phi[v] = r[0] + r[2]
+        if mark[v]:
+            r = _vertex_defect(v, tets, neigh, labels, start, tet_of, work)
+            phi[v] = r[0] + r[2]
     comp_left = np.zeros(max(n_comp, 1), np.int64)
     for t in range(m):
         if comp[t] >= 0:

@@ -125,9 +125,7 @@ def repair_manifold(points, tets, labels, *, max_passes: int = 20):
     if len(tets) == 0:
         return new, {"relabelled_tets": 0, "relabelled_volume": 0.0, "passes": 0,
                      "remaining_edges": 0, "remaining_vertices": 0}
-    P = points[tets]
-    volumes = np.abs(np.einsum("ij,ij->i", P[:, 1] - P[:, 0],
-                               np.cross(P[:, 2] - P[:, 0], P[:, 3] - P[:, 0]))) / 6.0
+    volumes = K.tet_volumes(points, tets)
     start, tet_of = K.star_table(tets, len(points))
     neigh = K.face_neighbours(tets)
     comp, n_comp = K.label_components(neigh, orig)
