@@ -22,6 +22,7 @@ from ._delaunay import (
     M_LAST,
     M_NALIVE,
     M_NHIDDEN,
+    M_NNEW,
     M_WEIGHTED,
     R_NEED_TETS,
     R_NEED_WORK,
@@ -135,7 +136,7 @@ def remove_vertex(pts, wts, rank, vstat, vtet, vmark, tv, tn, alive, mark, meta,
     """Remove vertex ``v``.  Returns a code: ``RM_OK``, ``R_NEED_TETS`` / ``R_NEED_WORK`` (grow
     and retry; nothing changed), ``RM_DEGENERATE`` (rebuild; nothing changed) or
     ``RM_NOT_VERTEX``.  On success ``box[:6]`` is the bounding box of the old star (where hidden
-    points may reappear) and ``newt[:meta[7]]`` the new tets."""
+    points may reappear) and ``newt[:meta[M_NNEW]]`` the new tets."""
     if vstat[v] != V_IN:
         return RM_NOT_VERTEX
     # 1. star of v
@@ -333,7 +334,7 @@ def remove_vertex(pts, wts, rank, vstat, vtet, vmark, tv, tn, alive, mark, meta,
     vtet[v] = -1
     meta[M_NALIVE] += nq - ns
     meta[M_LAST] = newt[0]
-    meta[7] = nq
+    meta[M_NNEW] = nq
     return RM_OK
 
 

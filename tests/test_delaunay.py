@@ -229,3 +229,32 @@ def test_hypothesis_degenerate_sets(points, weighted, rnd):
         from scipy.spatial import ConvexHull
         P, _ = to_exact(tri.points)
         assert abs(sum(orient(P, T)) / 6.0 - ConvexHull(pts).volume) < 1e-9
+
+
+def test_hilbert_order_and_brio():
+    from imgmesh._delaunay_sort import brio_order, hilbert_keys
+
+    g = _lattice(8)
+    keys = hilbert_keys(g, np.zeros(3), np.full(3, 7.0))
+    order = np.argsort(keys)
+    steps = np.abs(np.diff(g[order], axis=0)).sum(axis=1)
+    assert np.all(steps == 1), "consecutive Hilbert cells must be face neighbours"
+    pts = np.random.default_rng(9).random((5000, 3))
+    o = brio_order(pts, seed=3)
+    assert np.array_equal(np.sort(o), np.arange(5000))
+    assert np.array_equal(o, brio_order(pts, seed=3))
+
+
+def test_stamp_wraparound():
+    """The int32 tet marks are re-based when the stamp counter gets large."""
+    from imgmesh import _delaunay as K
+
+    rng = np.random.default_rng(10)
+    tri = Triangulation.from_points(rng.random((200, 3)))
+    tri._meta[K.M_STAMP] = tri._meta[K.M_MARKBASE] + 2_000_000_000 - 6
+    for p in rng.random((20, 3)):
+        tri.insert(p)
+    tri.remove(5)
+    tri.check()
+    assert tri._meta[K.M_STAMP] - tri._meta[K.M_MARKBASE] < 1000
+    check_triangulation(tri, tri.points)
