@@ -26,8 +26,10 @@ optimizers exist). Ours runs twice in one process: the first call includes loadi
 ``--fresh-numba-cache``, compiling) the numba kernels, the second is warm; the warm time is the
 one compared with CGAL.
 
-``--cgal-python`` names the interpreter that has pygalmesh; by default the current one is used
-if it can import pygalmesh, otherwise CGAL is skipped with a message.
+``--cgal-python`` (or ``$IMGMESH_CGAL_PYTHON``) names the interpreter that has pygalmesh; by
+default the current one is used if it can import pygalmesh, otherwise CGAL is skipped with a
+message. Times are wall clock and process CPU time of the meshing call alone; on a shared machine
+the CPU times are the fairer comparison (both meshers are single-threaded).
 """
 from __future__ import annotations
 
@@ -146,7 +148,7 @@ def _run_worker(python: str, kind: str, image: Path, out: Path, criteria: dict, 
 
 
 def _cgal_python(requested: str | None) -> tuple[str | None, str]:
-    python = requested or sys.executable
+    python = requested or os.environ.get("IMGMESH_CGAL_PYTHON") or sys.executable
     probe = subprocess.run([python, "-c", "import pygalmesh, meshio, nibabel; print(pygalmesh.__version__)"],
                            capture_output=True, text=True)
     if probe.returncode != 0:
@@ -229,7 +231,7 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--case", choices=sorted(CASES), default="2mm")
     parser.add_argument("--image", help="label image (default: the case's sample head)")
-    parser.add_argument("--cgal-python", help="python interpreter with pygalmesh (default: this one, if it has it)")
+    parser.add_argument("--cgal-python", help="python interpreter with pygalmesh (default: $IMGMESH_CGAL_PYTHON, else this one if it has it)")
     parser.add_argument("--no-cgal", action="store_true", help="run ours only")
     parser.add_argument("--no-warm", action="store_true", help="run ours once (the time then includes numba loading)")
     parser.add_argument("--fresh-numba-cache", action="store_true",
