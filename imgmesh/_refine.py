@@ -534,25 +534,34 @@ def collect_restricted_faces(restricted, tet_alive, tet_vertices, tet_neighbors,
 
 
 @njit(cache=True)
-def largest_incident_tets(tet_vertices, tet_alive, r2, wanted, n_tets):
-    """For every vertex with ``wanted[v]``, the live finite tet around it of largest circumradius.
+def incident_finite_tets(tet_vertices, tet_alive, wanted, n_tets):
+    """All ``(vertex, tet)`` pairs of live finite tets around the vertices with ``wanted[v]``.
 
     Returns
     -------
-    (V,) int64 tet id per vertex id (-1 where not wanted or none found)
+    vertices, tets : (K,) int64 arrays
     """
-    best = np.full(wanted.shape[0], -1, np.int64)
+    count = 0
     for t in range(n_tets):
         if not tet_alive[t]:
             continue
-        finite = True
+        if tet_vertices[t, 0] < 0 or tet_vertices[t, 1] < 0 or tet_vertices[t, 2] < 0 or tet_vertices[t, 3] < 0:
+            continue
         for c in range(4):
-            if tet_vertices[t, c] < 0:
-                finite = False
-        if not finite:
+            if wanted[tet_vertices[t, c]]:
+                count += 1
+    vs = np.empty(count, np.int64)
+    ts = np.empty(count, np.int64)
+    k = 0
+    for t in range(n_tets):
+        if not tet_alive[t]:
+            continue
+        if tet_vertices[t, 0] < 0 or tet_vertices[t, 1] < 0 or tet_vertices[t, 2] < 0 or tet_vertices[t, 3] < 0:
             continue
         for c in range(4):
             v = tet_vertices[t, c]
-            if wanted[v] and (best[v] < 0 or r2[t] > r2[best[v]]):
-                best[v] = t
-    return best
+            if wanted[v]:
+                vs[k] = v
+                ts[k] = t
+                k += 1
+    return vs, ts

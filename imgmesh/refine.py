@@ -77,7 +77,7 @@ class _Refiner:
         self.hi = np.asarray(hi, dtype=np.float64).copy()
         self.diag = float(np.linalg.norm(self.hi - self.lo))
         self.sin_bound = math.sin(math.radians(criteria.facet_angle))
-        self.manifold_floor = max(criteria.min_size, 0.5 * float(oracle.resolution))
+        self.manifold_floor = max(criteria.min_size, 1.0 * float(oracle.resolution))
         self.stage_rounds: dict[str, int] = {}
         self.pending_facets: list[np.ndarray] = []  # keys t * 4 + i of facets found bad
         self._timers: dict[str, float] = {}
@@ -329,22 +329,30 @@ class _Refiner:
         pending = np.unique(self.seed_ids[pending_mask])
         want = np.zeros(self.tri.n_vertices, np.bool_)
         want[pending] = True
-        best = K.largest_incident_tets(self.tri.tet_vertices, self.tri.tet_alive, self.r2, want, self.cap)
-        best_tet = best[pending]
-        radius = np.full(len(pending), 0.0)
-        radius[best_tet >= 0] = np.sqrt(self.r2[best_tet[best_tet >= 0]])
-        # a seed still uncovered after several attempts at a small scale lies where the labeling
-        # hides its pair (or below what min_size lets us resolve): give it up
-        near = radius < 8 * self.criteria.min_size
-        at = np.isin(self.seed_ids, pending[near]) & pending_mask
-        self.seed_attempts[at] += 1
-        hopeless = (best_tet < 0) | (radius < self.criteria.min_size)
-        hopeless |= np.isin(pending, self.seed_ids[self.seed_attempts > self.max_seed_attempts])
+        verts, tets = K.incident_finite_tets(self.tri.tet_vertices, self.tri.tet_alive, want, self.cap)
+        radius = np.sqrt(self.r2[tets])
+        # the largest radius around each pending seed
+        order = np.lexsort((-radius, verts))
+        first = np.r_[True, verts[order][1:] != verts[order][:-1]]
+        seed_v = verts[order][first]
+        seed_r = radius[order][first]
+        largest = np.zeros(self.tri.n_vertices)
+        largest[seed_v] = seed_r
+        # the seed's pair exists at the seed by construction (it was found by bisection on the
+        # oracle), so only the resolution floor can hide it: give up below min_size, or after
+        # many attempts as a safeguard against a labeling that keeps changing under refinement
+        self.seed_attempts[pending_mask] += 1
+        too_small = np.isin(self.seed_ids, seed_v[seed_r < self.criteria.min_size])
+        no_tets = ~np.isin(self.seed_ids, seed_v)
+        hopeless = pending_mask & (too_small | no_tets | (self.seed_attempts > self.max_seed_attempts))
         if hopeless.any():
-            self.seed_done[np.isin(self.seed_ids, pending[hopeless])] = True
-            logger.info("%d seeds left uncovered: the labeling hides their pair at the smallest size",
-                        int(hopeless.sum()))
-        return np.unique(best_tet[~hopeless]).astype(np.int64)
+            self.seed_done |= hopeless
+            logger.info("%d seeds left uncovered at the resolution floor", int(hopeless.sum()))
+        live = np.zeros(self.tri.n_vertices, np.bool_)
+        live[self.seed_ids[pending_mask & ~hopeless]] = True
+        # shrink the seed's Voronoi cell: refine the tets around it nearly as large as the largest
+        pick = live[verts] & (radius >= 0.9 * largest[verts]) & (radius >= self.criteria.min_size)
+        return np.unique(tets[pick]).astype(np.int64)
 
     def _refine_cells(self, cells, *, allow_encroachment: bool = True, kind: int = KIND_INTERIOR) -> int:
         points = self.cc[cells]
@@ -435,7 +443,7 @@ class _Refiner:
         self.seed_pairs = np.sort(np.asarray(seed_pairs, np.int64).reshape(-1, 2), axis=1)[~seed_dup]
         self.seed_done = np.zeros(len(self.seed_ids), np.bool_)  # given up
         self.seed_attempts = np.zeros(len(self.seed_ids), np.int64)
-        self.max_seed_attempts = 6
+        self.max_seed_attempts = 40
         self._tick("insert", t0)
         self.stats.seeds = len(seeds)
         logger.info("seeded %d interface points", len(seeds))
