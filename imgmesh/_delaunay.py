@@ -31,7 +31,13 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from ._predicates import orient2d_exact, orient3d, power_test, sos_perturbation
+from ._predicates import (
+    orient2d_exact,
+    orient3d,
+    orient3d_filter,
+    power_test,
+    sos_perturbation,
+)
 
 INF = -1
 
@@ -217,25 +223,50 @@ def locate(pts, tv, tn, alive, meta, px, py, pz, hint):
         bx, by, bz = pts[b, 0], pts[b, 1], pts[b, 2]
         cx, cy, cz = pts[c, 0], pts[c, 1], pts[c, 2]
         dx, dy, dz = pts[d, 0], pts[d, 1], pts[d, 2]
+        # Cross a face that the filter certifies; only if there is none, settle the
+        # uncertain faces exactly (on lattices p often lies on face planes).
         moved = False
+        n_unsure = 0
+        unsure = 0
         for s in range(4):
             f = (r + s) & 3
             n = tn[t, f]
             if n == prev:
                 continue
             if f == 0:
-                o = orient3d(px, py, pz, bx, by, bz, cx, cy, cz, dx, dy, dz)
+                o = orient3d_filter(px, py, pz, bx, by, bz, cx, cy, cz, dx, dy, dz)
             elif f == 1:
-                o = orient3d(ax, ay, az, px, py, pz, cx, cy, cz, dx, dy, dz)
+                o = orient3d_filter(ax, ay, az, px, py, pz, cx, cy, cz, dx, dy, dz)
             elif f == 2:
-                o = orient3d(ax, ay, az, bx, by, bz, px, py, pz, dx, dy, dz)
+                o = orient3d_filter(ax, ay, az, bx, by, bz, px, py, pz, dx, dy, dz)
             else:
-                o = orient3d(ax, ay, az, bx, by, bz, cx, cy, cz, px, py, pz)
-            if o < 0:
+                o = orient3d_filter(ax, ay, az, bx, by, bz, cx, cy, cz, px, py, pz)
+            if o == -1:
                 prev = t
                 t = n
                 moved = True
                 break
+            if o == 2:
+                unsure |= 1 << f
+                n_unsure += 1
+        if not moved and n_unsure > 0:
+            for s in range(4):
+                f = (r + s) & 3
+                if not (unsure >> f) & 1:
+                    continue
+                if f == 0:
+                    o = orient3d(px, py, pz, bx, by, bz, cx, cy, cz, dx, dy, dz)
+                elif f == 1:
+                    o = orient3d(ax, ay, az, px, py, pz, cx, cy, cz, dx, dy, dz)
+                elif f == 2:
+                    o = orient3d(ax, ay, az, bx, by, bz, px, py, pz, dx, dy, dz)
+                else:
+                    o = orient3d(ax, ay, az, bx, by, bz, cx, cy, cz, px, py, pz)
+                if o < 0:
+                    prev = t
+                    t = tn[t, f]
+                    moved = True
+                    break
         if not moved:
             break
         if tv[t, 0] < 0 or tv[t, 1] < 0 or tv[t, 2] < 0 or tv[t, 3] < 0:

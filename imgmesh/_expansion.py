@@ -210,3 +210,143 @@ def exp_minor3(x0, x1, x2, m12, m02, m01):
     """Exact ``x0 * m12 - x1 * m02 + x2 * m01``."""
     s = exp_sum(exp_mul(x0, m12), exp_neg(exp_mul(x1, m02)))
     return exp_sum(s, exp_mul(x2, m01))
+
+
+# --------------------------------------------------------------------------------------------
+# The same expansion algorithms on one preallocated workspace (no allocation per operation).
+# An expansion is a (start, length) slice of ``ws``; each operation writes its result at
+# ``top`` and returns ``(start, length, new_top)``, or length -1 when ``ws`` is too small.
+# --------------------------------------------------------------------------------------------
+@njit(cache=True)
+def w_diff(ws, top, a, b):
+    if top + 2 > ws.shape[0]:
+        return top, -1, top
+    x, y = two_diff(a, b)
+    if y != 0.0:
+        ws[top] = y
+        ws[top + 1] = x
+        return top, 2, top + 2
+    ws[top] = x
+    return top, 1, top + 1
+
+
+@njit(cache=True)
+def w_sum(ws, eo, ne, fo, nf, top):
+    """Fast-Expansion-Sum with zero elimination of ``ws[eo:eo+ne]`` and ``ws[fo:fo+nf]``."""
+    if ne < 0 or nf < 0 or top + ne + nf > ws.shape[0]:
+        return top, -1, top
+    i = 0
+    j = 0
+    if abs(ws[eo]) <= abs(ws[fo]):
+        q = ws[eo]
+        i = 1
+    else:
+        q = ws[fo]
+        j = 1
+    n = 0
+    while i < ne or j < nf:
+        if j >= nf or (i < ne and abs(ws[eo + i]) <= abs(ws[fo + j])):
+            g = ws[eo + i]
+            i += 1
+        else:
+            g = ws[fo + j]
+            j += 1
+        q, err = two_sum(q, g)
+        if err != 0.0:
+            ws[top + n] = err
+            n += 1
+    if q != 0.0 or n == 0:
+        ws[top + n] = q
+        n += 1
+    return top, n, top + n
+
+
+@njit(cache=True)
+def w_scale(ws, eo, ne, b, top):
+    """Scale-Expansion with zero elimination of ``ws[eo:eo+ne]`` by ``b``."""
+    if ne < 0 or top + 2 * ne > ws.shape[0]:
+        return top, -1, top
+    n = 0
+    q, low = two_product(ws[eo], b)
+    if low != 0.0:
+        ws[top + n] = low
+        n += 1
+    for i in range(1, ne):
+        hi, lo = two_product(ws[eo + i], b)
+        q, err = two_sum(q, lo)
+        if err != 0.0:
+            ws[top + n] = err
+            n += 1
+        q, err = two_sum(hi, q)
+        if err != 0.0:
+            ws[top + n] = err
+            n += 1
+    if q != 0.0 or n == 0:
+        ws[top + n] = q
+        n += 1
+    return top, n, top + n
+
+
+@njit(cache=True)
+def w_mul(ws, eo, ne, fo, nf, top):
+    """Product of two expansions (sum of ``e * f_j``); uses ``ws`` beyond the result as
+    scratch."""
+    # acc <= 2 ne nf, scaled <= 2 ne, their sum <= 2 ne nf + 2 ne
+    if ne < 0 or nf < 0 or top + 4 * ne * nf + 4 * ne + 8 > ws.shape[0]:
+        return top, -1, top
+    ao, na, t = w_scale(ws, eo, ne, ws[fo], top)
+    for j in range(1, nf):
+        so, ns, t2 = w_scale(ws, eo, ne, ws[fo + j], ao + na)
+        ro, nr, t3 = w_sum(ws, ao, na, so, ns, t2)
+        if ns < 0 or nr < 0:
+            return top, -1, top
+        for k in range(nr):
+            ws[ao + k] = ws[ro + k]
+        na = nr
+    return ao, na, ao + na
+
+
+@njit(cache=True)
+def w_neg(ws, o, n):
+    for i in range(o, o + n):
+        ws[i] = -ws[i]
+
+
+@njit(cache=True)
+def w_minor2(ws, ao, na, bo, nb, co, nc, do, nd, top):
+    """``a * d - b * c``."""
+    po, npp, t = w_mul(ws, ao, na, do, nd, top)
+    qo, nq, t = w_mul(ws, bo, nb, co, nc, t)
+    if npp < 0 or nq < 0:
+        return top, -1, top
+    w_neg(ws, qo, nq)
+    return w_sum(ws, po, npp, qo, nq, t)
+
+
+@njit(cache=True)
+def w_minor3(ws, x0o, n0, x1o, n1, x2o, n2, m12o, m12n, m02o, m02n, m01o, m01n, top):
+    """``x0 * m12 - x1 * m02 + x2 * m01``."""
+    ao, na, t = w_mul(ws, x0o, n0, m12o, m12n, top)
+    bo, nb, t = w_mul(ws, x1o, n1, m02o, m02n, t)
+    co, nc, t = w_mul(ws, x2o, n2, m01o, m01n, t)
+    if na < 0 or nb < 0 or nc < 0:
+        return top, -1, top
+    w_neg(ws, bo, nb)
+    so, ns, t = w_sum(ws, ao, na, bo, nb, t)
+    return w_sum(ws, so, ns, co, nc, t)
+
+
+@njit(cache=True)
+def w_lift(ws, xo, nx, yo, ny, zo, nz, wo, nw, top):
+    """``x^2 + y^2 + z^2 - w``."""
+    ao, na, t = w_mul(ws, xo, nx, xo, nx, top)
+    bo, nb, t = w_mul(ws, yo, ny, yo, ny, t)
+    co, nc, t = w_mul(ws, zo, nz, zo, nz, t)
+    so, ns, t = w_sum(ws, ao, na, bo, nb, t)
+    so, ns, t = w_sum(ws, so, ns, co, nc, t)
+    if ns < 0 or nw < 0:
+        return top, -1, top
+    w_neg(ws, wo, nw)
+    ro, nr, t = w_sum(ws, so, ns, wo, nw, t)
+    w_neg(ws, wo, nw)
+    return ro, nr, t

@@ -54,6 +54,13 @@ import numpy as np
 from numba import njit
 
 from ._expansion import (
+    w_diff,
+    w_lift,
+    w_minor2,
+    w_minor3,
+    w_mul,
+    w_neg,
+    w_sum,
     dd_add,
     dd_mul,
     dd_minor2,
@@ -86,6 +93,8 @@ _O2D_BOUND = 8.0 * _EPS
 _INT_LIMIT = 2.0**53
 _DD_BOUND = 128.0 * 2.0**-106
 _DD_BOUND_O3D = 64.0 * 2.0**-106
+_WS_ORIENT = 512  # doubles of workspace for the exact stages (larger cases allocate)
+_WS_POWER = 2048
 _DD_MIN_PERM = 1e-200  # keep double-double tails clear of underflow
 
 
@@ -156,6 +165,9 @@ def _orient3d_slow(ax, ay, az, bx, by, bz, cx, cy, cz, dx, dy, dz, det, perm):
         s = _orient3d_dd(ax, ay, az, bx, by, bz, cx, cy, cz, dx, dy, dz, perm)
         if s != 0:
             return s
+    r = _orient3d_ws(np.empty(_WS_ORIENT), ax, ay, az, bx, by, bz, cx, cy, cz, dx, dy, dz)
+    if r != 2:
+        return r
     return orient3d_exact(ax, ay, az, bx, by, bz, cx, cy, cz, dx, dy, dz)
 
 
@@ -221,6 +233,39 @@ def orient3d(ax, ay, az, bx, by, bz, cx, cy, cz, dx, dy, dz):
     if -det > bound:
         return -1
     return _orient3d_slow(ax, ay, az, bx, by, bz, cx, cy, cz, dx, dy, dz, det, perm)
+
+
+@njit(cache=True, inline="always")
+def orient3d_filter(ax, ay, az, bx, by, bz, cx, cy, cz, dx, dy, dz):
+    """The floating-point filter of :func:`orient3d` alone: +1 / -1 when it is certain,
+    2 when the sign needs the exact stages."""
+    ux = bx - ax
+    uy = by - ay
+    uz = bz - az
+    vx = cx - ax
+    vy = cy - ay
+    vz = cz - az
+    wx = dx - ax
+    wy = dy - ay
+    wz = dz - az
+    p1 = vy * wz
+    p2 = vz * wy
+    p3 = vx * wz
+    p4 = vz * wx
+    p5 = vx * wy
+    p6 = vy * wx
+    det = ux * (p1 - p2) - uy * (p3 - p4) + uz * (p5 - p6)
+    perm = (
+        abs(ux) * (abs(p1) + abs(p2))
+        + abs(uy) * (abs(p3) + abs(p4))
+        + abs(uz) * (abs(p5) + abs(p6))
+    )
+    bound = _O3D_BOUND * perm
+    if det > bound:
+        return 1
+    if -det > bound:
+        return -1
+    return 2
 
 
 # --------------------------------------------------------------------------------------------
@@ -296,6 +341,14 @@ def _power_test_slow(ax, ay, az, aw, bx, by, bz, bw, cx, cy, cz, cw, dx, dy, dz,
                            ex, ey, ez, ew, perm)
         if s != 0:
             return s
+    r = _power_test_ws(np.empty(_WS_POWER), ax, ay, az, aw, bx, by, bz, bw, cx, cy, cz, cw,
+                       dx, dy, dz, dw, ex, ey, ez, ew)
+    if r != 2:
+        return r
+    r = _power_test_ws(np.empty(16 * _WS_POWER), ax, ay, az, aw, bx, by, bz, bw, cx, cy, cz,
+                       cw, dx, dy, dz, dw, ex, ey, ez, ew)
+    if r != 2:
+        return r
     return power_test_exact(ax, ay, az, aw, bx, by, bz, bw, cx, cy, cz, cw, dx, dy, dz, dw,
                             ex, ey, ez, ew)
 
@@ -509,3 +562,83 @@ def power_test_sos(ax, ay, az, aw, ia, bx, by, bz, bw, ib, cx, cy, cz, cw, ic,
         return s
     return sos_perturbation(ax, ay, az, ia, bx, by, bz, ib, cx, cy, cz, ic, dx, dy, dz, id_,
                             ex, ey, ez, ie)
+
+
+@njit(cache=True)
+def _orient3d_ws(ws, ax, ay, az, bx, by, bz, cx, cy, cz, dx, dy, dz):
+    """orient3d by expansions in the workspace ``ws``; 2 if ``ws`` is too small."""
+    t = 0
+    uxo, uxn, t = w_diff(ws, t, bx, ax)
+    uyo, uyn, t = w_diff(ws, t, by, ay)
+    uzo, uzn, t = w_diff(ws, t, bz, az)
+    vxo, vxn, t = w_diff(ws, t, cx, ax)
+    vyo, vyn, t = w_diff(ws, t, cy, ay)
+    vzo, vzn, t = w_diff(ws, t, cz, az)
+    wxo, wxn, t = w_diff(ws, t, dx, ax)
+    wyo, wyn, t = w_diff(ws, t, dy, ay)
+    wzo, wzn, t = w_diff(ws, t, dz, az)
+    m1o, m1n, t = w_minor2(ws, vyo, vyn, vzo, vzn, wyo, wyn, wzo, wzn, t)
+    m2o, m2n, t = w_minor2(ws, vxo, vxn, vzo, vzn, wxo, wxn, wzo, wzn, t)
+    m3o, m3n, t = w_minor2(ws, vxo, vxn, vyo, vyn, wxo, wxn, wyo, wyn, t)
+    ro, rn, t = w_minor3(ws, uxo, uxn, uyo, uyn, uzo, uzn, m1o, m1n, m2o, m2n, m3o, m3n, t)
+    if rn < 0:
+        return 2
+    top = ws[ro + rn - 1]
+    return 1 if top > 0.0 else (-1 if top < 0.0 else 0)
+
+
+@njit(cache=True)
+def _power_test_ws(ws, ax, ay, az, aw, bx, by, bz, bw, cx, cy, cz, cw, dx, dy, dz, dw,
+                   ex, ey, ez, ew):
+    """Unperturbed power test by expansions in the workspace ``ws``; 2 if ``ws`` is too
+    small."""
+    t = 0
+    xao, xan, t = w_diff(ws, t, ax, ex)
+    yao, yan, t = w_diff(ws, t, ay, ey)
+    zao, zan, t = w_diff(ws, t, az, ez)
+    xbo, xbn, t = w_diff(ws, t, bx, ex)
+    ybo, ybn, t = w_diff(ws, t, by, ey)
+    zbo, zbn, t = w_diff(ws, t, bz, ez)
+    xco, xcn, t = w_diff(ws, t, cx, ex)
+    yco, ycn, t = w_diff(ws, t, cy, ey)
+    zco, zcn, t = w_diff(ws, t, cz, ez)
+    xdo, xdn, t = w_diff(ws, t, dx, ex)
+    ydo, ydn, t = w_diff(ws, t, dy, ey)
+    zdo, zdn, t = w_diff(ws, t, dz, ez)
+    wao, wan, t = w_diff(ws, t, aw, ew)
+    wbo, wbn, t = w_diff(ws, t, bw, ew)
+    wco, wcn, t = w_diff(ws, t, cw, ew)
+    wdo, wdn, t = w_diff(ws, t, dw, ew)
+    lao, lan, t = w_lift(ws, xao, xan, yao, yan, zao, zan, wao, wan, t)
+    lbo, lbn, t = w_lift(ws, xbo, xbn, ybo, ybn, zbo, zbn, wbo, wbn, t)
+    lco, lcn, t = w_lift(ws, xco, xcn, yco, ycn, zco, zcn, wco, wcn, t)
+    ldo, ldn, t = w_lift(ws, xdo, xdn, ydo, ydn, zdo, zdn, wdo, wdn, t)
+    abo, abn, t = w_minor2(ws, yao, yan, zao, zan, ybo, ybn, zbo, zbn, t)
+    aco, acn, t = w_minor2(ws, yao, yan, zao, zan, yco, ycn, zco, zcn, t)
+    ado, adn, t = w_minor2(ws, yao, yan, zao, zan, ydo, ydn, zdo, zdn, t)
+    bco, bcn, t = w_minor2(ws, ybo, ybn, zbo, zbn, yco, ycn, zco, zcn, t)
+    bdo, bdn, t = w_minor2(ws, ybo, ybn, zbo, zbn, ydo, ydn, zdo, zdn, t)
+    cdo, cdn, t = w_minor2(ws, yco, ycn, zco, zcn, ydo, ydn, zdo, zdn, t)
+    m1o, m1n, t = w_minor3(ws, xbo, xbn, xco, xcn, xdo, xdn, cdo, cdn, bdo, bdn, bco, bcn, t)
+    m2o, m2n, t = w_minor3(ws, xao, xan, xco, xcn, xdo, xdn, cdo, cdn, ado, adn, aco, acn, t)
+    m3o, m3n, t = w_minor3(ws, xao, xan, xbo, xbn, xdo, xdn, bdo, bdn, ado, adn, abo, abn, t)
+    m4o, m4n, t = w_minor3(ws, xao, xan, xbo, xbn, xco, xcn, bco, bcn, aco, acn, abo, abn, t)
+    if min(lan, lbn, lcn, ldn, m1n, m2n, m3n, m4n) < 0:
+        return 2
+    # P = lb*M(acd) + ld*M(abc) - la*M(bcd) - lc*M(abd); the test is -sign(P).
+    p1o, p1n, t = w_mul(ws, lbo, lbn, m2o, m2n, t)
+    p2o, p2n, t = w_mul(ws, ldo, ldn, m4o, m4n, t)
+    n1o, n1n, t = w_mul(ws, lao, lan, m1o, m1n, t)
+    n2o, n2n, t = w_mul(ws, lco, lcn, m3o, m3n, t)
+    if min(p1n, p2n, n1n, n2n) < 0:
+        return 2
+    po, pn, t = w_sum(ws, p1o, p1n, p2o, p2n, t)
+    no, nn, t = w_sum(ws, n1o, n1n, n2o, n2n, t)
+    if pn < 0 or nn < 0:
+        return 2
+    w_neg(ws, no, nn)
+    ro, rn, t = w_sum(ws, po, pn, no, nn, t)
+    if rn < 0:
+        return 2
+    top = ws[ro + rn - 1]
+    return -1 if top > 0.0 else (1 if top < 0.0 else 0)
