@@ -285,11 +285,12 @@ def facet_shape(rows, tet_vertices, points, centers, vertex_kind, surface_kind):
 @njit(cache=True)
 def select_independent(cand_points, cand_tet, cand_facet, order, use_encroachment,
                        tet_vertices, tet_neighbors, cc, r2, restricted, f_center, f_r2,
-                       f_refinable, visit, claim, stack, round_stamp, visit_stamp0):
+                       f_refinable, visit, claim, stack, round_stamp, visit_stamp0, claim_limit):
     """Choose candidates whose conflict regions are pairwise disjoint, worst first.
 
     The conflict region of a point is found by a breadth-first walk from ``cand_tet`` over
-    finite tets whose circumball contains it. With ``use_encroachment`` (cell candidates,
+    finite tets whose circumball contains it; an accepted point claims the first
+    ``claim_limit`` tets of its walk, and a candidate whose walk meets a claimed tet waits. With ``use_encroachment`` (cell candidates,
     Rule 2), a candidate inside the surface Delaunay ball of a restricted facet met on the way
     is replaced by that facet's ball centre, or dropped when the facet is too small to refine.
 
@@ -371,7 +372,11 @@ def select_independent(cand_points, cand_tet, cand_facet, order, use_encroachmen
         if not ok:
             continue
         # claim the conflict region (the visit list of the last walk)
-        for h in range(top):
+        # claim the first tets of the walk, the point's own neighbourhood (breadth-first from the
+        # tet it refines): a later candidate whose conflict region reaches them is too close to
+        # this one and waits for the next round. Claiming the whole conflict region would also
+        # hold back far-apart points whose large cavities merely touch, costing rounds.
+        for h in range(min(top, claim_limit)):
             claim[stack[h]] = round_stamp
         accepted[k] = True
         out_points[k, 0] = px

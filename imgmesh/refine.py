@@ -45,6 +45,11 @@ KIND_INTERIOR = 3  # tet circumcentres
 
 __all__ = ["RefinementStats", "refine"]
 
+# Tets of its conflict region that an accepted point claims within a round (see
+# _refine.select_independent). Measured on the 2 mm head: 16 gives the same vertex count as
+# claiming the whole region in 457 rather than 527 rounds (CPU 8.2 s rather than 9.5 s).
+CLAIM_LIMIT = 16
+
 
 @dataclass
 class RefinementStats:
@@ -280,7 +285,7 @@ class _Refiner:
             np.zeros((len(points), 2), np.int64), order, encroachment,
             self.tri.tet_vertices, self.tri.tet_neighbors, self.cc, self.r2, self.restricted,
             self.f_center, self.f_r2, self.f_refinable, self.visit, self.claim, self.stack,
-            self._round_stamp, self._visit_stamp)
+            self._round_stamp, self._visit_stamp, CLAIM_LIMIT)
         self._visit_stamp = int(vs)
         return accepted, out_points, out_facet
 
