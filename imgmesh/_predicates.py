@@ -50,6 +50,8 @@ non-zero ``O_k`` in decreasing index order.  It is never zero when ``(a, b, c, d
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numba import njit
 
@@ -96,6 +98,17 @@ _DD_BOUND_O3D = 64.0 * 2.0**-106
 _WS_ORIENT = 512  # doubles of workspace for the exact stages (larger cases allocate)
 _WS_POWER = 2048
 _DD_MIN_PERM = 1e-200  # keep double-double tails clear of underflow
+
+
+@njit(cache=True, inline="always")
+def _lowbit(x):
+    """Value of the least significant set bit of ``x`` (``inf`` for zero): every double is an
+    integer multiple of it."""
+    if x == 0.0:
+        return np.inf
+    m, e = math.frexp(x)
+    mi = np.int64(abs(m) * 9007199254740992.0)  # exact: |m| in [0.5, 1), times 2**53
+    return math.ldexp(float(mi & -mi), e - 53)
 
 
 @njit(cache=True)
@@ -163,7 +176,7 @@ def _orient3d_slow(ax, ay, az, bx, by, bz, cx, cy, cz, dx, dy, dz, det, perm):
         return 0
     if perm > _DD_MIN_PERM:
         s = _orient3d_dd(ax, ay, az, bx, by, bz, cx, cy, cz, dx, dy, dz, perm)
-        if s != 0:
+        if s != 2:
             return s
     r = _orient3d_ws(np.empty(_WS_ORIENT), ax, ay, az, bx, by, bz, cx, cy, cz, dx, dy, dz)
     if r != 2:
@@ -173,7 +186,7 @@ def _orient3d_slow(ax, ay, az, bx, by, bz, cx, cy, cz, dx, dy, dz, det, perm):
 
 @njit(cache=True)
 def _orient3d_dd(ax, ay, az, bx, by, bz, cx, cy, cz, dx, dy, dz, perm):
-    """Double-double orient3d with a rigorous bound; 0 if undecided.
+    """Double-double orient3d with a rigorous bound; 2 if undecided, 0 only when certified.
 
     Exact differences, then 2x2 minors (error constant 11), products (19) and two sums (25),
     see ``_power_test_dd``; we use ``64 u^2 perm``.
@@ -197,7 +210,15 @@ def _orient3d_dd(ax, ay, az, bx, by, bz, cx, cy, cz, dx, dy, dz, perm):
         return 1
     if -det > bound:
         return -1
-    return 0
+    # Quantum certificate: with exact (one-double) differences, all multiples of q, the
+    # determinant is a multiple of q**3; if that exceeds the error bound it must be zero.
+    if (uxl == 0.0 and uyl == 0.0 and uzl == 0.0 and vxl == 0.0 and vyl == 0.0
+            and vzl == 0.0 and wxl == 0.0 and wyl == 0.0 and wzl == 0.0):
+        q = min(_lowbit(uxh), _lowbit(uyh), _lowbit(uzh), _lowbit(vxh), _lowbit(vyh),
+                _lowbit(vzh), _lowbit(wxh), _lowbit(wyh), _lowbit(wzh))
+        if q < np.inf and 2.0 * bound < q * q * q:
+            return 0
+    return 2
 
 
 @njit(cache=True, inline="always")
@@ -339,7 +360,7 @@ def _power_test_slow(ax, ay, az, aw, bx, by, bz, bw, cx, cy, cz, cw, dx, dy, dz,
     if perm > _DD_MIN_PERM:
         s = _power_test_dd(ax, ay, az, aw, bx, by, bz, bw, cx, cy, cz, cw, dx, dy, dz, dw,
                            ex, ey, ez, ew, perm)
-        if s != 0:
+        if s != 2:
             return s
     r = _power_test_ws(np.empty(_WS_POWER), ax, ay, az, aw, bx, by, bz, bw, cx, cy, cz, cw,
                        dx, dy, dz, dw, ex, ey, ez, ew)
@@ -356,7 +377,8 @@ def _power_test_slow(ax, ay, az, aw, bx, by, bz, bw, cx, cy, cz, cw, dx, dy, dz,
 @njit(cache=True)
 def _power_test_dd(ax, ay, az, aw, bx, by, bz, bw, cx, cy, cz, cw, dx, dy, dz, dw,
                    ex, ey, ez, ew, perm):
-    """Double-double evaluation of the power test with a rigorous bound; 0 if undecided.
+    """Double-double evaluation of the power test with a rigorous bound; 2 if undecided, 0
+    only when certified exactly zero.
 
     The differences are exact double-doubles (Two-Diff).  With the per-operation bounds of
     ``dd_add`` / ``dd_mul`` a node's error is at most ``c u^2 perm(node)`` with ``c`` growing
@@ -406,7 +428,20 @@ def _power_test_dd(ax, ay, az, aw, bx, by, bz, bw, cx, cy, cz, cw, dx, dy, dz, d
         return -1
     if -det > bound:
         return 1
-    return 0
+    # Quantum certificate (see _orient3d_dd): coordinate differences multiples of q, weight
+    # differences multiples of qw, so P is a multiple of min(q**2, qw) * q**3.
+    if (xal == 0.0 and yal == 0.0 and zal == 0.0 and xbl == 0.0 and ybl == 0.0 and zbl == 0.0
+            and xcl == 0.0 and ycl == 0.0 and zcl == 0.0 and xdl == 0.0 and ydl == 0.0
+            and zdl == 0.0 and wal == 0.0 and wbl == 0.0 and wcl == 0.0 and wdl == 0.0):
+        q = min(_lowbit(xah), _lowbit(yah), _lowbit(zah), _lowbit(xbh), _lowbit(ybh),
+                _lowbit(zbh), _lowbit(xch), _lowbit(ych), _lowbit(zch), _lowbit(xdh),
+                _lowbit(ydh), _lowbit(zdh))
+        qw = min(_lowbit(wah), _lowbit(wbh), _lowbit(wch), _lowbit(wdh))
+        if q < np.inf:
+            quantum = min(q * q, qw) * q * q * q
+            if 2.0 * bound < quantum:
+                return 0
+    return 2
 
 
 @njit(cache=True, inline="always")

@@ -255,10 +255,14 @@ def test_double_double_stage_on_sphere_points():
         perm = 1.0 + float(np.abs(pts).max()) ** 5 * 200.0
         s = _power_test_dd(*args, perm)
         ref = ref_power(pts, wts)
-        if s != 0:
+        if s != 2:
             decided += 1
             assert s == ref
         assert power_test(*args) == ref
     assert decided > 300
     cube = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 1, 0]], dtype=float) * 0.1
-    assert _power_test_dd(*_args(cube, np.zeros(5)), 1.0) in (0, ref_power(cube, np.zeros(5)))
+    # exactly cospherical binary fractions: certified zero by the quantum argument
+    assert ref_power(cube, np.zeros(5)) == 0
+    assert _power_test_dd(*_args(cube * 5.0, np.zeros(5)), 1.0) == 0
+    odd = cube * 0.8 - 120.3  # exact ties, but differences too fine-grained to certify
+    assert _power_test_dd(*_args(odd, np.zeros(5)), 1e8) in (2, ref_power(odd, np.zeros(5)))
