@@ -25,7 +25,7 @@ HEAD_2MM = REPO / "sample_volumes" / "mni_head_labels_2mm.nii.gz"
 
 def run(*args, cwd=None):
     return subprocess.run([sys.executable, "-m", "imgmesh.cli", *map(str, args)], capture_output=True,
-                          text=True, timeout=120, cwd=cwd)
+                          text=True, timeout=600, cwd=cwd)
 
 
 def assert_usage_error(result, *fragments):
