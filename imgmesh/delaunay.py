@@ -64,6 +64,7 @@ logger = logging.getLogger(__name__)
 INFINITE = -1
 
 _EMPTY = np.zeros(0, dtype=np.int32)
+_EMPTY.setflags(write=False)
 
 
 class TriangulationError(ValueError):
@@ -380,8 +381,11 @@ class Triangulation:
         InsertResult
             Duplicates (a point equal to an existing vertex, whatever its weight) consume no id.
         """
+        if len(point) != 3:
+            raise ValueError(f"point must have 3 coordinates, got {point!r}")
         x, y, z = float(point[0]), float(point[1]), float(point[2])
         weight = float(weight)
+        hint = int(hint)
         v = self._nv
         if v >= self._pts.shape[0]:
             self._reserve_vertices(1)
@@ -559,6 +563,8 @@ class Triangulation:
     def locate(self, point, *, hint: int = -1) -> int:
         """Id of a live tet whose closure contains ``point`` (an infinite tet whose hull face
         sees the point if it is outside the hull); -1 if there are no tets yet."""
+        if len(point) != 3:
+            raise ValueError(f"point must have 3 coordinates, got {point!r}")
         return int(_k.locate(self._pts, self._tv, self._tn, self._alive, self._meta,
                              float(point[0]), float(point[1]), float(point[2]), int(hint)))
 
@@ -570,6 +576,8 @@ class Triangulation:
         (D,) int32 array
             Empty for a duplicate or hidden point (or before the first tet exists).
         """
+        if len(point) != 3:
+            raise ValueError(f"point must have 3 coordinates, got {point!r}")
         if self._meta[_k.M_NALIVE] == 0:
             return _EMPTY
         while True:

@@ -258,3 +258,16 @@ def test_stamp_wraparound():
     tri.check()
     assert tri._meta[K.M_STAMP] - tri._meta[K.M_MARKBASE] < 1000
     check_triangulation(tri, tri.points)
+
+
+def test_insert_validation():
+    tri = Triangulation.from_points(np.random.default_rng(11).random((50, 3)))
+    with pytest.raises(ValueError):
+        tri.insert([0.1, 0.2])
+    with pytest.raises(ValueError):
+        tri.insert([0.1, 0.2, np.inf])
+    with pytest.raises(ValueError):
+        tri.locate([0.1, 0.2])
+    n = tri.n_vertices
+    assert tri.insert([0.3, 0.3, 0.3], hint=np.int64(tri.finite_tet_ids()[0])).vertex == n
+    tri.check()
