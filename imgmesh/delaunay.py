@@ -295,6 +295,9 @@ class Triangulation:
     def insert_points(self, points, weights=None, *, seed: int = 0) -> np.ndarray:
         """Insert a batch of points (BRIO + Hilbert order).
 
+        The batch is inserted in spatial order and relabelled afterwards, which costs a pass
+        over all tets: for a handful of points call :meth:`insert` instead.
+
         Returns
         -------
         (N,) int32 array
