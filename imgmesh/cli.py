@@ -225,10 +225,14 @@ class _Progress:
 
     def __init__(self, enabled: bool):
         self.bar = None
+        self._last = 0.0
+        # a terminal gets a live bar; a log file or pipe gets a line every few seconds
+        self._interval = 0.1 if sys.stderr.isatty() else 5.0
         if enabled:
             from tqdm import tqdm
 
             self.bar = tqdm(total=None, unit=" vertices", file=sys.stderr, dynamic_ncols=True,
+                            mininterval=self._interval,
                             bar_format="{desc}: {n_fmt}{unit} [{elapsed}{postfix}]")
 
     def __call__(self, info: dict) -> None:
@@ -240,7 +244,10 @@ class _Progress:
             self.bar.n = int(vertices)
         postfix = {k: info[k] for k in ("bad_facets", "bad_cells") if k in info}
         self.bar.set_postfix(postfix, refresh=False)
-        self.bar.refresh()
+        now = time.monotonic()
+        if now - self._last >= self._interval or info.get("stage") == "done":
+            self._last = now
+            self.bar.refresh()
 
     def close(self) -> None:
         if self.bar is not None:

@@ -514,7 +514,7 @@ class _Refiner:
                         f"{n_problems} non-manifold places left below the refinement floor "
                         f"({self.manifold_floor:.3g}); the manifold repair resolves them"
                     )
-                    logger.warning("refinement finished with %s", self.stats.stop_reason)
+                    logger.info("refinement finished with %s", self.stats.stop_reason)
             break
         self.stats.seconds = dict(self._timers)
         self.stats.seconds["total"] = time.perf_counter() - start_time
