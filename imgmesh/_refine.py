@@ -12,6 +12,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from ._topology import star_table
+
 # Local vertex indices of the face opposite local vertex i. Kernels that need a face's
 # orientation compute it from the opposite vertex, so the order here carries no convention.
 FACE_VERTICES = np.array([[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]], dtype=np.int64)
@@ -402,19 +404,7 @@ def fan_problems(faces, patch, n_vertices):
     """
     f = faces.shape[0]
     group = np.full(f, -1, np.int64)
-    deg = np.zeros(n_vertices + 1, np.int64)
-    for k in range(f):
-        for c in range(3):
-            deg[faces[k, c] + 1] += 1
-    for v in range(n_vertices):
-        deg[v + 1] += deg[v]
-    fill = deg[:-1].copy()
-    inc = np.empty(3 * f, np.int64)
-    for k in range(f):
-        for c in range(3):
-            v = faces[k, c]
-            inc[fill[v]] = k
-            fill[v] += 1
+    deg, inc = star_table(faces, n_vertices)
     n_groups = 0
     parent = np.empty(64, np.int64)
     for v in range(n_vertices):

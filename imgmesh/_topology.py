@@ -23,30 +23,32 @@ _MASK32 = np.int64(0xFFFFFFFF)
 
 @njit(cache=True)
 def star_table(tets, n_points):
-    """CSR table of the tets around each vertex (counting sort).
+    """CSR table of the cells around each vertex (counting sort).
 
     Parameters
     ----------
-    tets : (M, 4) int64
+    tets : (M, k) int64
+        Cells of ``k`` vertices each (tets, or triangles for surface stars).
     n_points : int
 
     Returns
     -------
     start : (N + 1,) int64
-    tet_of : (4 M,) int64
-        ``tet_of[start[v]:start[v + 1]]`` are the tets containing ``v``, in increasing order.
+    tet_of : (k M,) int64
+        ``tet_of[start[v]:start[v + 1]]`` are the cells containing ``v``, in increasing order.
     """
     m = tets.shape[0]
+    k = tets.shape[1]
     start = np.zeros(n_points + 1, np.int64)
     for t in range(m):
-        for j in range(4):
+        for j in range(k):
             start[tets[t, j] + 1] += 1
     for v in range(n_points):
         start[v + 1] += start[v]
     fill = start[:-1].copy()
-    tet_of = np.empty(4 * m, np.int64)
+    tet_of = np.empty(k * m, np.int64)
     for t in range(m):
-        for j in range(4):
+        for j in range(k):
             v = tets[t, j]
             tet_of[fill[v]] = t
             fill[v] += 1
