@@ -29,15 +29,14 @@ from ._delaunay import (
     V_HIDDEN,
     V_IN,
     V_REMOVED,
-    _release,
-    _alloc,
-    find_simplex,
+    alloc_tet,
     free_slots,
     insert_many,
-    make_simplex,
     new_meta,
+    release_tet,
     tet_stamp,
 )
+from ._delaunay_init import find_simplex, make_simplex
 
 RM_OK = 0
 RM_DEGENERATE = 3  # caller must rebuild from scratch
@@ -295,7 +294,7 @@ def remove_vertex(pts, wts, rank, vstat, vtet, vmark, tv, tn, alive, mark, meta,
     smap = np.full(sused, -1, dtype=np.int64)
     for a in range(nq):
         tt = queue[a]
-        nt = _alloc(tn, alive, meta)
+        nt = alloc_tet(tn, alive, meta)
         smap[tt] = nt
         newt[a] = nt
         for j in range(4):
@@ -329,7 +328,7 @@ def remove_vertex(pts, wts, rank, vstat, vtet, vmark, tv, tn, alive, mark, meta,
             box[d] = min(box[d], lp[a, d])
             box[3 + d] = max(box[3 + d], lp[a, d])
     for q in range(ns):
-        _release(tn, alive, meta, cav[q])
+        release_tet(tn, alive, meta, cav[q])
     vstat[v] = V_REMOVED
     vtet[v] = -1
     meta[M_NALIVE] += nq - ns

@@ -52,6 +52,7 @@ from typing import NamedTuple
 import numpy as np
 
 from . import _delaunay as _k
+from . import _delaunay_init as _i
 from . import _delaunay_query as _q
 from . import _delaunay_remove as _r
 
@@ -344,12 +345,12 @@ class Triangulation:
     def _start(self, cand: np.ndarray) -> np.ndarray:
         """Build the first tet from the first four affinely independent vertices of ``cand``;
         returns the vertices still to insert (all of ``cand`` stay pending if degenerate)."""
-        sel = _k.find_simplex(self._pts, cand)
+        sel = _i.find_simplex(self._pts, cand)
         if sel[3] < 0:
             self._pending = [int(u) for u in cand]
             return cand[:0]
         first = cand[sel]
-        _k.make_simplex(self._pts, self._vstat, self._vtet, self._tv, self._tn, self._alive,
+        _i.make_simplex(self._pts, self._vstat, self._vtet, self._tv, self._tn, self._alive,
                         self._meta, *[int(u) for u in first])
         if np.any(self._wts[first] != 0.0):
             self._meta[_k.M_WEIGHTED] = 1
