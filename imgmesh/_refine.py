@@ -327,11 +327,15 @@ def select_independent(cand_points, cand_tet, cand_facet, order, use_encroachmen
             enc_i = -1
             enc_r2 = -1.0
             clash = False
-            while head < top:
+            # without the encroachment test only the neighbourhood that claims matter is walked
+            walk_limit = claim_limit if (replaced or not use_encroachment) else stack.shape[0]
+            while head < top and head < walk_limit:
                 t = stack[head]
                 head += 1
                 if claim[t] == round_stamp:
                     clash = True
+                    if walk_limit == claim_limit:
+                        break
                 if use_encroachment and not replaced:
                     for i in range(4):
                         if restricted[t, i]:

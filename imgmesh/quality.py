@@ -468,7 +468,7 @@ def is_watertight(faces) -> bool:
     return bool(np.all(counts == 2))
 
 
-def vertex_dim(tets, tet_labels, n_points: int) -> np.ndarray:
+def vertex_dim(tets, tet_labels, n_points: int, *, interfaces=None) -> np.ndarray:
     """Dimension of the feature each vertex lies on, from the interfaces of a labelled mesh.
 
     Parameters
@@ -477,6 +477,8 @@ def vertex_dim(tets, tet_labels, n_points: int) -> np.ndarray:
     tet_labels : (M,) int array
     n_points : int
         Number of vertices (ids ``0..n_points - 1``).
+    interfaces : tuple of (F, 3) and (F, 2) arrays, optional
+        ``interface_faces(tets, tet_labels)`` when the caller already has it.
 
     Returns
     -------
@@ -493,7 +495,7 @@ def vertex_dim(tets, tet_labels, n_points: int) -> np.ndarray:
           curve ends, where two curves with different patches touch, or where patches touch at an
           isolated point.
     """
-    faces, patches = interface_faces(tets, tet_labels)
+    faces, patches = interface_faces(tets, tet_labels) if interfaces is None else interfaces
     n_points = int(n_points)
     dim = np.full(n_points, 3, np.int8)
     if len(faces) == 0:

@@ -546,7 +546,7 @@ class _Refiner:
         # the interface faces of the labelled tets are exactly the restricted facets (plus any
         # change made by the repair), oriented from the smaller label to the larger
         faces, pairs = interface_faces(tets, tet_labels)
-        vertex_dim = vertex_dim_of(tets, tet_labels, len(points))
+        vertex_dim = vertex_dim_of(tets, tet_labels, len(points), interfaces=(faces, pairs))
         info = {
             "rounds": self.stats.rounds,
             "seeds": self.stats.seeds,
