@@ -13,7 +13,7 @@ from .mesh import Mesh
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["MeshingError", "mesh", "default_sizes"]
+__all__ = ["CriteriaError", "MeshingError", "mesh", "default_sizes"]
 
 _OPTIMIZERS: tuple[str, ...] = ()  # none yet; perturbation/exudation/ODT/Lloyd come later
 _TOPOLOGIES = ("manifold", "any")
@@ -268,6 +268,3 @@ def mesh(
     result.info["seconds_total"] = time.perf_counter() - t_start
     return result
 
-
-# CriteriaError is part of the public error surface of mesh()
-__all__.append("CriteriaError")

@@ -139,6 +139,7 @@ def check_triangulation(tri, points, weights=None, *, hull_volume6=None):
         assert all(v >= 0 for v in orient(P, tets)), "hull not locally convex"
     # every point is a vertex, a duplicate of one, or hidden
     status = tri.vertex_status
+    assert tri.n_vertices >= len(pts), "fewer vertex ids than input points"
     used = np.zeros(tri.n_vertices, dtype=bool)
     used[T.ravel()] = True
     assert np.all(used[status == 0]) and not np.any(used[status != 0])
