@@ -34,7 +34,7 @@ from .criteria import Criteria
 from .delaunay import Triangulation
 from .mesh import Mesh
 from .quality import interface_faces, vertex_dim as vertex_dim_of
-from .topology import repair_manifold
+from .topology import non_manifold_faces, repair_manifold
 
 logger = logging.getLogger(__name__)
 
@@ -403,7 +403,7 @@ class _Refiner:
         faces, pairs, t, i, _, _ = self._restricted_faces()
         if len(faces) == 0:
             return np.zeros(0, np.int64), np.zeros(0, np.int64), 0
-        bad_faces = _non_manifold_faces(faces, pairs)
+        bad_faces = non_manifold_faces(faces, pairs)
         # below about a voxel a non-manifold place is a property of the labeling itself (a
         # checkerboard of voxels), which refinement cannot change: the repair handles those
         refinable = self.f_refinable[t, i] & ~self.f_stuck[t, i] & (self.f_r2[t, i] >= self.manifold_floor ** 2)
@@ -568,45 +568,6 @@ def _compact(points, tets):
     remap = np.full(len(points), -1, np.int64)
     remap[used] = np.arange(len(used))
     return points[used], remap[tets]
-
-
-def _patch_ids(pairs) -> np.ndarray:
-    """Dense patch index of each face from its (F, 2) label pair."""
-    pairs = np.asarray(pairs, np.int64)
-    key = pairs[:, 0] * (int(pairs[:, 1].max()) + 1 if len(pairs) else 1) + pairs[:, 1]
-    return np.unique(key, return_inverse=True)[1].reshape(-1).astype(np.int64)
-
-
-def _non_manifold_faces(faces, pairs) -> np.ndarray:
-    """Group id of a non-manifold place for each face touching one, else -1.
-
-    A place is a patch edge used by more than two faces of its patch, or a (vertex, patch)
-    whose faces around the vertex do not form a single edge-connected fan.
-    """
-    faces = np.asarray(faces, np.int64)
-    f = len(faces)
-    group = np.full(f, -1, np.int64)
-    if f == 0:
-        return group
-    patch = _patch_ids(pairs)
-    n_patch = int(patch.max()) + 1
-    nv = int(faces.max()) + 1
-    edges = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
-    lo = edges.min(axis=1)
-    hi = edges.max(axis=1)
-    owner = np.tile(np.arange(f), 3)
-    key = (lo * nv + hi) * n_patch + patch[owner]
-    _, inv, counts = np.unique(key, return_inverse=True, return_counts=True)
-    bad_edge = counts[inv] > 2
-    next_group = 0
-    if bad_edge.any():
-        uniq, g = np.unique(inv[bad_edge], return_inverse=True)
-        group[owner[bad_edge]] = g
-        next_group = len(uniq)
-    fans = K.fan_problems(faces, patch, nv)
-    sel = (fans >= 0) & (group < 0)
-    group[sel] = fans[sel] + next_group
-    return group
 
 
 def refine(oracle, criteria: Criteria, *, relative_error: float = 1e-3, facet_topology: str = "manifold",

@@ -46,10 +46,11 @@ import logging
 import numpy as np
 
 from . import _topology as K
+from ._refine import fan_problems
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["repair_manifold", "manifold_defects"]
+__all__ = ["non_manifold_faces", "repair_manifold", "manifold_defects"]
 
 # Moves are ranked by relabelled volume per unit of defect removed (on the 2 mm head this
 # relabels about 15 % less volume than ranking by volume alone).
@@ -150,3 +151,44 @@ def repair_manifold(points, tets, labels, *, max_passes: int = 20):
         logger.warning("manifold repair left %d non-manifold edges and %d non-fan vertices",
                        report["remaining_edges"], report["remaining_vertices"])
     return new, report
+
+
+def _patch_ids(pairs) -> np.ndarray:
+    """Dense patch index of each face from its (F, 2) label pair."""
+    pairs = np.asarray(pairs, np.int64)
+    key = pairs[:, 0] * (int(pairs[:, 1].max()) + 1 if len(pairs) else 1) + pairs[:, 1]
+    return np.unique(key, return_inverse=True)[1].reshape(-1).astype(np.int64)
+
+
+def non_manifold_faces(faces, pairs) -> np.ndarray:
+    """Group id of a non-manifold place for each interface face touching one, else -1.
+
+    Used by refinement to find the faces to refine around non-manifold places.
+
+    A place is a patch edge used by more than two faces of its patch, or a (vertex, patch)
+    whose faces around the vertex do not form a single edge-connected fan.
+    """
+    faces = np.asarray(faces, np.int64)
+    f = len(faces)
+    group = np.full(f, -1, np.int64)
+    if f == 0:
+        return group
+    patch = _patch_ids(pairs)
+    n_patch = int(patch.max()) + 1
+    nv = int(faces.max()) + 1
+    edges = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    lo = edges.min(axis=1)
+    hi = edges.max(axis=1)
+    owner = np.tile(np.arange(f), 3)
+    key = (lo * nv + hi) * n_patch + patch[owner]
+    _, inv, counts = np.unique(key, return_inverse=True, return_counts=True)
+    bad_edge = counts[inv] > 2
+    next_group = 0
+    if bad_edge.any():
+        uniq, g = np.unique(inv[bad_edge], return_inverse=True)
+        group[owner[bad_edge]] = g
+        next_group = len(uniq)
+    fans = fan_problems(faces, patch, nv)
+    sel = (fans >= 0) & (group < 0)
+    group[sel] = fans[sel] + next_group
+    return group
