@@ -163,8 +163,11 @@ def mesh(
     cell_size : same forms as facet_size, optional
         Upper bound on the circumradius of tets.
     facet_topology : {"manifold", "any"}
-        "manifold" refines until every interface patch is a 2-manifold (each patch edge in two
-        of the patch's faces except on junction curves, vertex links single fans).
+        "manifold" makes every interface patch a 2-manifold (each patch edge in two of the
+        patch's faces except on junction curves, vertex links single fans): refinement around
+        non-manifold places down to one voxel, then :func:`imgmesh.topology.repair_manifold`
+        for what the labeling itself makes non-manifold (reported in ``mesh.info``). "any"
+        skips both.
     min_size : float, optional
         Elements smaller than this (ball radius) are not refined further.
     relative_error : float, default 1e-3

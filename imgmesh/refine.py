@@ -11,14 +11,21 @@ face, and its surface Delaunay ball is centred where its dual Voronoi edge cross
 - Rule 2, once no facet is bad: circumcentres of bad tets of non-background labels (radius-edge
   ratio, size), unless the circumcentre falls inside the surface ball of a restricted facet, in
   which case that facet's centre is inserted instead;
+- once no tet is bad either, *seed coverage*: a seed (``oracle.seed_points()``) that is no
+  longer a vertex of restricted facets carrying both labels of its pair gets the circumcentres
+  of the largest tets around it inserted, so that small components are never lost (down to
+  ``min_size``);
 - then, with ``facet_topology="manifold"``, surface-ball centres of the largest facets around
-  non-manifold patch edges and vertices whose link in a patch is not a single fan.
+  non-manifold patch edges and vertices whose link in a patch is not a single fan, down to one
+  voxel (``oracle.resolution``); what remains below is a property of the labeling itself and is
+  resolved after refinement by :func:`imgmesh.topology.repair_manifold`.
 
 Work proceeds in *rounds*. Each round re-evaluates only the tets that changed, collects all bad
-elements of the current rule, orders them worst first and keeps those whose conflict regions are
-pairwise disjoint (the others wait for the next round), then inserts them in one batch. This is
-the sequential algorithm's order up to the independence of far-apart insertions, keeps every
-step vectorised, and is deterministic.
+elements of the current rule, orders them worst first and keeps a candidate unless its conflict
+walk meets the neighbourhood (the first ``CLAIM_LIMIT`` tets of the walk) of a candidate already
+kept; the others wait for the next round. The kept points are inserted in one batch. This is the
+sequential algorithm's order up to the independence of far-apart insertions, keeps every step
+vectorised, and is deterministic.
 """
 from __future__ import annotations
 
