@@ -16,6 +16,8 @@ import pytest
 from imgmesh import quality as q
 from imgmesh.io import mesh_from_tets, write_mesh
 
+from _lattice import kuhn
+
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 MESHCHECK = SHARED / "tools" / "meshcheck.py"
 
@@ -27,28 +29,8 @@ ONE = np.array([[0, 1, 2, 3]])
 def kuhn_mesh(shape, label_of_cube):
     """Kuhn triangulation of a grid of unit cubes (6 tets per cube, conforming across cubes);
     ``label_of_cube(i, j, k)`` labels each cube (0 leaves it out)."""
-    nx, ny, nz = shape
-    grid = np.stack(np.meshgrid(np.arange(nx + 1), np.arange(ny + 1), np.arange(nz + 1), indexing="ij"), -1)
-    points = grid.reshape(-1, 3).astype(float)
-
-    def vid(p):
-        return (p[0] * (ny + 1) + p[1]) * (nz + 1) + p[2]
-
-    tets, labels = [], []
-    for i, j, k in itertools.product(range(nx), range(ny), range(nz)):
-        lab = label_of_cube(i, j, k)
-        if lab == 0:
-            continue
-        for perm in itertools.permutations(range(3)):
-            p = np.array([i, j, k])
-            path = [vid(p)]
-            for axis in perm:
-                p = p.copy()
-                p[axis] += 1
-                path.append(vid(p))
-            tets.append(path)
-            labels.append(lab)
-    return mesh_from_tets(points, np.array(tets), np.array(labels))
+    points, tets, labels, _ = kuhn(shape, lambda i, j, k: label_of_cube(i, j, k) or None)
+    return mesh_from_tets(points, tets, labels)
 
 
 def lattice_mesh(n=9, seed=0):
