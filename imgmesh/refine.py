@@ -400,14 +400,12 @@ class _Refiner:
     # ----------------------------------------------------------------- topology
     def _restricted_faces(self):
         """Current interface faces: (F, 3) vertex ids, (F, 2) sorted label pairs, and each face
-        as ``(t, i)`` (one side) and ``(fin, fi)`` (its finite side)."""
-        faces, pairs, fin, fi = K.collect_restricted_faces(self.restricted, self.tri.tet_alive,
-                                                           self.tri.tet_vertices, self.tri.tet_neighbors,
-                                                           self.label, self.cap)
-        return faces, pairs, fin, fi, fin, fi
+        as facet ``fi`` of its finite tet ``fin`` (facet records are kept on both sides)."""
+        return K.collect_restricted_faces(self.restricted, self.tri.tet_alive, self.tri.tet_vertices,
+                                          self.tri.tet_neighbors, self.label, self.cap)
 
     def _manifold_candidates(self):
-        faces, pairs, t, i, _, _ = self._restricted_faces()
+        faces, pairs, t, i = self._restricted_faces()
         if len(faces) == 0:
             return np.zeros(0, np.int64), np.zeros(0, np.int64), 0
         bad_faces = non_manifold_faces(faces, pairs)
@@ -560,6 +558,7 @@ class _Refiner:
             "facet_insertions": self.stats.facet_insertions,
             "cell_insertions": self.stats.cell_insertions,
             "manifold_insertions": self.stats.manifold_insertions,
+            "duplicates": self.stats.duplicates,
             "complete": self.stats.complete,
             "stop_reason": self.stats.stop_reason,
             "seconds": self.stats.seconds,
