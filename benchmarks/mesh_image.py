@@ -6,8 +6,9 @@ Usage::
                                     [--no-warm] [--fresh-numba-cache] [--keep DIR] [--json]
 
 Each mesher runs in its own subprocess (pygalmesh usually lives in another virtual
-environment, see ``benchmarks/README.md``), times its meshing call only (reading the image and
-writing the result excluded), records its peak resident memory (``resource.getrusage``) and
+environment, see ``benchmarks/README.md``), times its meshing call only (reading the image file and
+writing the result excluded; for ours the oracle's construction, i.e. its volume calibration, is
+included), records its peak resident memory (``resource.getrusage``) and
 writes a ``.vtu``. This script then measures both files with the same code:
 :func:`imgmesh.quality.quality` with the label image as oracle (per-label volume against voxel
 volume, non-manifold interface patch edges, image components of >= 8 voxels, 26-connected, that
@@ -72,11 +73,15 @@ def worker_ours(image_path: str, out: str, criteria: dict, runs: int) -> dict:
     import imgmesh
     from oracles import LabeledImage
 
+    from oracles.io import read_labels
+
     import_seconds = time.perf_counter() - t0
-    image = LabeledImage.from_file(image_path)
+    array, affine = read_labels(image_path)
     times, cpu, meshes = [], [], []
     for _ in range(runs):
         t0, c0 = time.perf_counter(), time.process_time()
+        # the oracle is built inside the timed block: its volume calibration is part of the job
+        image = LabeledImage(array, affine)
         mesh = imgmesh.mesh(image, seed=0, **criteria)
         times.append(time.perf_counter() - t0)
         cpu.append(time.process_time() - c0)

@@ -9,6 +9,8 @@ Facet ``i`` of a tet is the face opposite its local vertex ``i``.
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numba import njit
 
@@ -564,3 +566,74 @@ def incident_finite_tets(tet_vertices, tet_alive, wanted, n_tets):
                 ts[k] = t
                 k += 1
     return vs, ts
+
+
+@njit(cache=True)
+def _face_fits(points, a, b, c, max_r, sin_bound):
+    """True when triangle ``abc`` has circumradius <= ``max_r`` and smallest angle's sine >=
+    ``sin_bound`` (the facet criteria a restricted facet is refined to)."""
+    ux, uy, uz = points[b, 0] - points[a, 0], points[b, 1] - points[a, 1], points[b, 2] - points[a, 2]
+    vx, vy, vz = points[c, 0] - points[a, 0], points[c, 1] - points[a, 1], points[c, 2] - points[a, 2]
+    wx, wy, wz = points[c, 0] - points[b, 0], points[c, 1] - points[b, 1], points[c, 2] - points[b, 2]
+    la = math.sqrt(wx * wx + wy * wy + wz * wz)
+    lb = math.sqrt(vx * vx + vy * vy + vz * vz)
+    lc = math.sqrt(ux * ux + uy * uy + uz * uz)
+    nx, ny, nz = uy * vz - uz * vy, uz * vx - ux * vz, ux * vy - uy * vx
+    area2 = math.sqrt(nx * nx + ny * ny + nz * nz)  # twice the area
+    if area2 <= 0.0:
+        return False
+    r = la * lb * lc / (2.0 * area2)
+    if r > max_r:
+        return False
+    shortest = min(la, min(lb, lc))
+    return shortest / (2.0 * r) >= sin_bound
+
+
+@njit(cache=True)
+def relabel_by_centroid(order, new_label, max_r, tet_vertices, tet_neighbors, points, label, sin_bound,
+                        touching, n_labels):
+    """Volume-faithful relabelling of tets (see :mod:`imgmesh.refine`, ``labeling="volume"``).
+
+    Tets ``order[k]`` are visited in that order; tet ``t = order[k]`` takes ``new_label[k]``
+    unless one of its faces that would be an interface afterwards (a new interface, or one
+    whose label pair changes) fails the facet criteria (circumradius above ``max_r[k, i]`` for face ``i``, or smallest angle with
+    sine below ``sin_bound``); a face on the infinite vertex never qualifies. A tet is also left
+    alone unless each of its four vertices already touches a tet of the new label: the sorted
+    keys ``touching`` hold ``vertex * n_labels + label`` for the labels before relabelling,
+    so that relabelling fills layers but never makes two labels meet where they did not (no
+    new junction, no label breaking through another). ``label`` is updated in place; returns
+    the number of tets relabelled.
+    """
+    changed = 0
+    for k in range(order.shape[0]):
+        t = order[k]
+        new = new_label[k]
+        old = label[t]
+        if new == old:
+            continue
+        ok = True
+        for j in range(4):
+            v = tet_vertices[t, j]
+            key = v * n_labels + new
+            pos = np.searchsorted(touching, key)
+            if v < 0 or pos >= touching.shape[0] or touching[pos] != key:
+                ok = False
+                break
+        if not ok:
+            continue
+        for i in range(4):
+            n = tet_neighbors[t, i]
+            ln = label[n] if n >= 0 else 0
+            if ln != new:
+                # an interface after the change (a new one, or one whose label pair changes):
+                # it must meet the facet criteria of its new pair
+                a = tet_vertices[t, FACE_VERTICES[i, 0]]
+                b = tet_vertices[t, FACE_VERTICES[i, 1]]
+                c = tet_vertices[t, FACE_VERTICES[i, 2]]
+                if a < 0 or b < 0 or c < 0 or not _face_fits(points, a, b, c, max_r[k, i], sin_bound):
+                    ok = False
+                    break
+        if ok:
+            label[t] = new
+            changed += 1
+    return changed

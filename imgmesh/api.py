@@ -17,6 +17,7 @@ __all__ = ["CriteriaError", "MeshingError", "mesh", "default_sizes"]
 
 _OPTIMIZERS: tuple[str, ...] = ()  # none yet; perturbation/exudation/ODT/Lloyd come later
 _TOPOLOGIES = ("manifold", "any")
+_LABELINGS = ("volume", "circumcenter")
 _ORACLE_MEMBERS = ("bbox", "resolution", "label_values", "labels", "intersect", "seed_points")
 
 
@@ -130,6 +131,7 @@ def mesh(
     cell_radius_edge_ratio: float = 3.0,
     cell_size=None,
     facet_topology: str = "manifold",
+    labeling: str = "volume",
     min_size: float | None = None,
     relative_error: float = 1e-3,
     labels=None,
@@ -168,6 +170,14 @@ def mesh(
         non-manifold places down to one voxel, then :func:`imgmesh.topology.repair_manifold`
         for what the labeling itself makes non-manifold (reported in ``mesh.info``). "any"
         skips both.
+    labeling : {"volume", "circumcenter"}
+        How the refined tets get their labels. "circumcenter" is Del|P(E) as refined: each
+        tet has the oracle's label at its circumcentre. "volume" (default) then gives a tet the
+        label at its centroid where the two differ, largest tets first, whenever every
+        interface face this makes (or changes) still meets facet_size and facet_angle: tets
+        that span a layer thinner than the sampling have circumcentres outside it, and
+        circumcentre labels lose such layers (-4.2% of the CSF of the 2 mm sample head,
+        -1.6% with "volume"). The relabelled count is ``mesh.info["volume_relabelled"]``.
     min_size : float, optional
         Elements smaller than this (ball radius) are not refined further.
     relative_error : float, default 1e-3
@@ -205,6 +215,8 @@ def mesh(
     _check_oracle(oracle)
     if facet_topology not in _TOPOLOGIES:
         raise MeshingError(f"facet_topology must be one of {_TOPOLOGIES}, got {facet_topology!r}")
+    if labeling not in _LABELINGS:
+        raise MeshingError(f"labeling must be one of {_LABELINGS}, got {labeling!r}")
     opt = (optimize,) if isinstance(optimize, str) else tuple(optimize or ())
     if opt:
         raise MeshingError(
@@ -258,12 +270,13 @@ def mesh(
 
     logger.info("meshing %s with %s", type(oracle).__name__, used)
     remaining = None if time_limit is None else float(time_limit) - (time.perf_counter() - t_start)
-    result = refine(oracle, criteria, relative_error=rel, facet_topology=facet_topology,
+    result = refine(oracle, criteria, relative_error=rel, facet_topology=facet_topology, labeling=labeling,
                     progress=progress, time_limit=remaining, max_vertices=max_vertices)
     result.info["criteria"] = {
         "facet_angle": facet_angle,
         "cell_radius_edge_ratio": cell_radius_edge_ratio,
         "facet_topology": facet_topology,
+        "labeling": labeling,
         "relative_error": rel,
         "seed": int(seed),
         **{k: (v if isinstance(v, (int, float, dict)) else repr(v)) for k, v in used.items()},

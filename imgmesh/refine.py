@@ -75,11 +75,12 @@ class RefinementStats:
 
 class _Refiner:
     def __init__(self, oracle, criteria: Criteria, *, relative_error: float, facet_topology: str,
-                 progress, time_limit, max_vertices):
+                 progress, time_limit, max_vertices, labeling: str = "volume"):
         self.oracle = oracle
         self.criteria = criteria
         self.relative_error = float(relative_error)
         self.facet_topology = facet_topology
+        self.labeling = labeling
         self.progress = progress
         self.time_limit = time_limit
         self.max_vertices = max_vertices
@@ -527,6 +528,52 @@ class _Refiner:
         return self._extract()
 
     # ------------------------------------------------------------------ output
+    def _volume_relabel(self, finite, label) -> int:
+        """``labeling="volume"``: give tets their centroid label where it differs from the
+        circumcentre label, largest first, while every interface face this makes or changes
+        meets facet_size and facet_angle and every vertex of the tet already touches the new
+        label (:func:`imgmesh._refine.relabel_by_centroid`).
+        Corner tets of the enlarged box stay as they are. ``label`` is changed in place;
+        returns the number of tets relabelled."""
+        tri = self.tri
+        cap = self.cap
+        tv = tri.tet_vertices[:cap]
+        ids = np.flatnonzero(finite)
+        ids = ids[~(self.kind[tv[ids]] == KIND_FAR).any(axis=1)]
+        if len(ids) == 0:
+            return 0
+        corners = tri.points[tv[ids]]
+        centroid_label = np.asarray(self.oracle.labels(corners.mean(axis=1)), np.int32)
+        differ = centroid_label != label[ids]
+        cand, new, corners = ids[differ], centroid_label[differ], corners[differ]
+        if len(cand) == 0:
+            return 0
+        e1, e2, e3 = (corners[:, k] - corners[:, 0] for k in (1, 2, 3))
+        volume = np.abs(np.einsum("ij,ij->i", np.cross(e1, e2), e3))
+        order = np.lexsort((cand, -volume))
+        cand, new = cand[order], new[order]
+        # facet_size bound of each face: the smallest over the labels it can separate (the
+        # tet's new label, the neighbour's current and candidate labels)
+        future = label.copy()
+        future[cand] = new
+        nb = tri.tet_neighbors[cand].astype(np.int64)
+        face_pts = tri.points[tv[cand][:, K.FACE_VERTICES]].mean(axis=2)  # (C, 4, 3)
+        flat = face_pts.reshape(-1, 3)
+        sizes = [self._side_sizing(self.criteria.facet_size, flat, lab.reshape(-1))
+                 for lab in (np.repeat(new, 4), label[nb], future[nb])]
+        max_r = np.minimum(np.minimum(sizes[0], sizes[1]), sizes[2]).reshape(-1, 4) * (1.0 + 1e-9)
+        # (vertex, label) contacts of the circumcentre labels, infinite tets excluded
+        n_labels = int(max(label.max(initial=0), new.max(initial=0))) + 1
+        fin = np.flatnonzero(finite)
+        touching = np.unique((tv[fin].astype(np.int64) * n_labels + label[fin, None]).ravel())
+        work = label.astype(np.int32)
+        n = K.relabel_by_centroid(cand.astype(np.int64), new.astype(np.int32), np.ascontiguousarray(max_r),
+                                  tri.tet_vertices, tri.tet_neighbors, tri.points, work, self.sin_bound,
+                                  touching, n_labels)
+        label[:] = work
+        logger.info("volume labeling: %d of %d tets with a different centroid label relabelled", n, len(cand))
+        return int(n)
+
     def _extract(self) -> Mesh:
         self._update()
         tri = self.tri
@@ -534,9 +581,16 @@ class _Refiner:
         alive = tri.tet_alive[:cap]
         tv = tri.tet_vertices[:cap]
         finite = alive & (tv >= 0).all(axis=1)
-        keep = np.flatnonzero(finite & (self.label[:cap] != 0))
+        label = self.label[:cap].copy()
+        relabelled = 0
+        if self.labeling == "volume":
+            t0 = time.perf_counter()
+            relabelled = self._volume_relabel(finite, label)
+            self._tick("volume_relabel", t0)
+            self.stats.seconds["volume_relabel"] = self._timers["volume_relabel"]
+        keep = np.flatnonzero(finite & (label != 0))
         tets = tv[keep].astype(np.int64)
-        tet_labels = self.label[keep]
+        tet_labels = label[keep]
         points, tets = _compact(tri.points[: tri.n_vertices], tets)
         repair = None
         if self.facet_topology == "manifold":
@@ -562,6 +616,7 @@ class _Refiner:
             "complete": self.stats.complete,
             "stop_reason": self.stats.stop_reason,
             "seconds": self.stats.seconds,
+            "volume_relabelled": int(relabelled),
             "manifold_repair": repair,
             "rounds_by_stage": dict(self.stage_rounds),
         }
@@ -577,7 +632,7 @@ def _compact(points, tets):
 
 
 def refine(oracle, criteria: Criteria, *, relative_error: float = 1e-3, facet_topology: str = "manifold",
-           progress=None, time_limit=None, max_vertices=None) -> Mesh:
+           labeling: str = "volume", progress=None, time_limit=None, max_vertices=None) -> Mesh:
     """Run restricted Delaunay refinement of ``oracle`` under ``criteria``.
 
     Parameters
@@ -588,6 +643,9 @@ def refine(oracle, criteria: Criteria, *, relative_error: float = 1e-3, facet_to
         Bisection tolerance relative to ``oracle.resolution``.
     facet_topology : {"manifold", "any"}
         With "manifold", refine until every interface patch is a 2-manifold.
+    labeling : {"volume", "circumcenter"}
+        Final tet labels: circumcentre labels, or (default) those plus the volume-faithful
+        relabelling of :meth:`_Refiner._volume_relabel` (see :func:`imgmesh.mesh`).
     progress : callable, optional
         Called with a dict (``stage``, ``round``, ``vertices``, ``bad_facets``, ``bad_cells``, ...).
     time_limit : float, optional
@@ -600,4 +658,4 @@ def refine(oracle, criteria: Criteria, *, relative_error: float = 1e-3, facet_to
     Mesh
     """
     return _Refiner(oracle, criteria, relative_error=relative_error, facet_topology=facet_topology,
-                    progress=progress, time_limit=time_limit, max_vertices=max_vertices).run()
+                    labeling=labeling, progress=progress, time_limit=time_limit, max_vertices=max_vertices).run()

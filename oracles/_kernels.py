@@ -39,6 +39,14 @@ def _nearest_at(grid, v0, v1, v2):
 
 
 @njit(cache=True, inline="always")
+def _in_box(v0, v1, v2, ni, nj, nk):
+    """The image's box ``-0.5 <= v < n - 0.5`` (False for NaN). Outside it every labeling is 0;
+    the labelled-trilinear rule alone gives that only without offsets (half a voxel out, the
+    background's weight ties the voxel's and wins the tie)."""
+    return v0 >= -0.5 and v0 < ni - 0.5 and v1 >= -0.5 and v1 < nj - 0.5 and v2 >= -0.5 and v2 < nk - 0.5
+
+
+@njit(cache=True, inline="always")
 def _linear_cell(v0, v1, v2, ni, nj, nk):
     """Lower corner ``(i0, j0, k0)`` and fractions of the interpolation cell; ``ok`` is False
     when all 8 corners are outside the image (or a coordinate is NaN)."""
@@ -76,10 +84,26 @@ def _load_cell(grid, i0, j0, k0, labs):
 
 
 @njit(cache=True, inline="always")
-def _decide(labs, fx, fy, fz, ws):
+def _summed_weight(labs, ws, c):
+    """The summed weight of the corners holding ``labs[c]`` (added in corner order), or -inf
+    when that label already occurs at an earlier corner (it was counted there)."""
+    lab = labs[c]
+    for c2 in range(c):
+        if labs[c2] == lab:
+            return -np.inf
+    s = ws[c]
+    for c2 in range(c + 1, 8):
+        if labs[c2] == lab:
+            s += ws[c2]
+    return s
+
+
+@njit(cache=True, inline="always")
+def _decide(labs, fx, fy, fz, ws, bias):
     """Labelled-trilinear decision in a cell with corner labels ``labs``: each label's weight
-    is the sum of its corners' trilinear weights (added in corner order), the largest wins,
-    ties go to the smaller label."""
+    is the sum of its corners' trilinear weights (added in corner order) plus its offset
+    ``bias[label]`` (an empty ``bias`` means no offsets: the image is not volume-calibrated),
+    the largest wins, ties go to the smaller label."""
     c = 0
     for di in range(2):
         wx = fx if di == 1 else 1.0 - fx
@@ -108,25 +132,23 @@ def _decide(labs, fx, fy, fz, ws):
             break
     if l1 < 0:
         return l0
+    offsets = bias.shape[0] > 0
     if not more:
+        if offsets:
+            s0 += bias[l0]
+            s1 += bias[l1]
         if s0 > s1 or (s0 == s1 and l0 < l1):
             return l0
         return l1
     best = l0
-    bestw = -1.0
+    bestw = -np.inf
     for c in range(8):
-        lab = labs[c]
-        seen = False
-        for c2 in range(c):
-            if labs[c2] == lab:
-                seen = True
-                break
-        if seen:
+        s = _summed_weight(labs, ws, c)
+        if s == -np.inf:
             continue
-        s = ws[c]
-        for c2 in range(c + 1, 8):
-            if labs[c2] == lab:
-                s += ws[c2]
+        lab = labs[c]
+        if offsets:
+            s += bias[lab]
         if s > bestw or (s == bestw and lab < best):
             best = lab
             bestw = s
@@ -134,15 +156,18 @@ def _decide(labs, fx, fy, fz, ws):
 
 
 @njit(cache=True, inline="always")
-def _linear_at(grid, v0, v1, v2, labs, ws):
-    """Labelled trilinear: the label with the largest summed corner weight, ties to the smaller."""
+def _linear_at(grid, v0, v1, v2, labs, ws, bias):
+    """Labelled trilinear: the label with the largest summed corner weight (plus its offset),
+    ties to the smaller."""
     ni, nj, nk = grid.shape
+    if not _in_box(v0, v1, v2, ni, nj, nk):
+        return 0
     ok, i0, j0, k0, fx, fy, fz = _linear_cell(v0, v1, v2, ni, nj, nk)
     if not ok:
         return 0
     if _load_cell(grid, i0, j0, k0, labs):
         return labs[0]
-    return _decide(labs, fx, fy, fz, ws)
+    return _decide(labs, fx, fy, fz, ws, bias)
 
 
 @njit(cache=True, inline="always")
@@ -197,13 +222,14 @@ def labels_nearest(grid, minv, t, points, out):
 
 
 @njit(cache=True)
-def labels_linear(grid, minv, t, points, out):
-    """Labelled-trilinear labels of ``points (N, 3)`` into ``out (N,) int32``."""
+def labels_linear(grid, minv, t, bias, points, out):
+    """Labelled-trilinear labels of ``points (N, 3)`` into ``out (N,) int32``; ``bias`` is the
+    per-label offset table (indexed by label value)."""
     labs = np.empty(8, np.int64)
     ws = np.empty(8, np.float64)
     for n in range(points.shape[0]):
         v0, v1, v2 = _to_index(minv, t, points[n, 0], points[n, 1], points[n, 2])
-        out[n] = _linear_at(grid, v0, v1, v2, labs, ws)
+        out[n] = _linear_at(grid, v0, v1, v2, labs, ws, bias)
 
 
 @njit(cache=True)
@@ -253,7 +279,7 @@ def bisect_nearest(grid, minv, t, lo, hi, la, lb, steps):
 
 
 @njit(cache=True)
-def bisect_linear(grid, minv, t, lo, hi, la, lb, steps):
+def bisect_linear(grid, minv, t, bias, lo, hi, la, lb, steps):
     # Successive midpoints mostly fall in the same interpolation cell: its corner labels are
     # loaded once (same arithmetic as _linear_at, so the labels are identical).
     ni, nj, nk = grid.shape
@@ -263,9 +289,9 @@ def bisect_linear(grid, minv, t, lo, hi, la, lb, steps):
         a0, a1, a2 = lo[n, 0], lo[n, 1], lo[n, 2]
         b0, b1, b2 = hi[n, 0], hi[n, 1], hi[n, 2]
         v0, v1, v2 = _to_index(minv, t, a0, a1, a2)
-        lab_a = _linear_at(grid, v0, v1, v2, labs, ws)
+        lab_a = _linear_at(grid, v0, v1, v2, labs, ws, bias)
         v0, v1, v2 = _to_index(minv, t, b0, b1, b2)
-        lab_b = _linear_at(grid, v0, v1, v2, labs, ws)
+        lab_b = _linear_at(grid, v0, v1, v2, labs, ws, bias)
         la[n] = lab_a
         lb[n] = lab_b
         if lab_a == lab_b:
@@ -280,13 +306,13 @@ def bisect_linear(grid, minv, t, lo, hi, la, lb, steps):
             m2 = 0.5 * (a2 + b2)
             v0, v1, v2 = _to_index(minv, t, m0, m1, m2)
             ok, i0, j0, k0, fx, fy, fz = _linear_cell(v0, v1, v2, ni, nj, nk)
-            if not ok:
+            if not ok or not _in_box(v0, v1, v2, ni, nj, nk):
                 lm = 0
             else:
                 if i0 != ci or j0 != cj or k0 != ck:
                     uniform = _load_cell(grid, i0, j0, k0, labs)
                     ci, cj, ck = i0, j0, k0
-                lm = labs[0] if uniform else _decide(labs, fx, fy, fz, ws)
+                lm = labs[0] if uniform else _decide(labs, fx, fy, fz, ws, bias)
             if lm == lab_a:
                 a0, a1, a2 = m0, m1, m2
             else:
@@ -459,3 +485,156 @@ def interface_face_components(grid):
             ncomp += 1
         comp[f] = remap[r]
     return axis, lower, comp, ncomp
+
+
+# Volume calibration of the labelled-trilinear labeling (see LabeledImage, preserve_volumes).
+# The interpolation cells are the cubes between 8 voxel centres, lower corners -1 .. n-1 on each
+# axis (cells that stick out of the image read label 0 there). A uniform cell is all one label;
+# every other cell is sampled at one jittered point in each of its q x q x q sub-cubes (points outside the
+# image's box -0.5 <= v < n - 0.5 are skipped: they are label 0 by definition). A sample whose
+# best label leads the runner-up by at least ``margin`` cannot change label under offsets that
+# differ by less than ``margin``: it is counted at once; the others keep their three best labels
+# and weights, so that the volumes for any offsets can be recounted without the grid.
+
+
+R3_A = 0.8191725133961645  # 1 / g, 1 / g^2, 1 / g^3 with g the plastic number's 3-D analogue
+R3_B = 0.6710436067037893
+R3_C = 0.5497004779019703
+
+
+@njit(cache=True, inline="always")
+def _top3(labs, ws, out_l, out_w):
+    """The three best distinct labels of a cell sample and their summed weights (label -1,
+    weight -inf when fewer), best first, ties to the smaller label."""
+    for r in range(3):
+        out_l[r] = -1
+        out_w[r] = -np.inf
+    for c in range(8):
+        s = _summed_weight(labs, ws, c)
+        if s == -np.inf:
+            continue
+        lab = labs[c]
+        # insert (lab, s) into the sorted top three
+        r = 3
+        while r > 0 and (s > out_w[r - 1] or (s == out_w[r - 1] and lab < out_l[r - 1])):
+            r -= 1
+        if r < 3:
+            for r2 in range(2, r, -1):
+                out_l[r2] = out_l[r2 - 1]
+                out_w[r2] = out_w[r2 - 1]
+            out_l[r] = lab
+            out_w[r] = s
+
+
+@njit(cache=True)
+def linear_calibration_samples(grid, q, margin, fixed, store, out_l, out_w):
+    """Sample the mixed interpolation cells of ``grid`` for the volume calibration.
+
+    ``fixed`` (max label + 1,) float64 receives, per label, the number of samples (in units of
+    1 / q^3 cell) that no offsets smaller than ``margin`` can change, uniform cells included.
+    With ``store`` False only the number of the other samples is returned; with ``store`` True
+    their three best labels and weights are written to ``out_l (M, 3) int64`` and ``out_w (M, 3)
+    float64``. Returns that number M.
+    """
+    ni, nj, nk = grid.shape
+    labs = np.empty(8, np.int64)
+    ws = np.empty(8, np.float64)
+    tl = np.empty(3, np.int64)
+    tw = np.empty(3, np.float64)
+    q3 = q * q * q
+    m = 0
+    seq = 0
+    for i0 in range(-1, ni):
+        for j0 in range(-1, nj):
+            for k0 in range(-1, nk):
+                if _load_cell(grid, i0, j0, k0, labs):
+                    if labs[0] != 0 and not store:
+                        fixed[labs[0]] += q3
+                    continue
+                for a in range(q):
+                    for b in range(q):
+                        for c in range(q):
+                            # jittered sub-cube sample (the R3 low-discrepancy sequence): on
+                            # the regular sub-grid the summed weights take few values, and the
+                            # volumes would jump in steps of the offsets instead of varying
+                            seq += 1
+                            fx = (a + (0.5 + seq * R3_A) % 1.0) / q
+                            fy = (b + (0.5 + seq * R3_B) % 1.0) / q
+                            fz = (c + (0.5 + seq * R3_C) % 1.0) / q
+                            if (i0 + fx < -0.5 or i0 + fx >= ni - 0.5 or j0 + fy < -0.5
+                                    or j0 + fy >= nj - 0.5 or k0 + fz < -0.5 or k0 + fz >= nk - 0.5):
+                                continue
+                            cc = 0
+                            for di in range(2):
+                                wx = fx if di == 1 else 1.0 - fx
+                                for dj in range(2):
+                                    wy = fy if dj == 1 else 1.0 - fy
+                                    for dk in range(2):
+                                        wz = fz if dk == 1 else 1.0 - fz
+                                        ws[cc] = wx * wy * wz
+                                        cc += 1
+                            _top3(labs, ws, tl, tw)
+                            if tl[1] < 0 or tw[0] - tw[1] >= margin:
+                                if not store and tl[0] != 0:
+                                    fixed[tl[0]] += 1.0
+                                continue
+                            if store:
+                                for r in range(3):
+                                    out_l[m, r] = tl[r]
+                                    out_w[m, r] = tw[r]
+                            m += 1
+    return m
+
+
+@njit(cache=True, inline="always")
+def _sample_winner(out_l, out_w, bias, m):
+    """Label and weight plus offset that win stored sample ``m`` (ties to the smaller label)."""
+    best = out_l[m, 0]
+    bestw = out_w[m, 0] + bias[best]
+    for r in range(1, 3):
+        lab = out_l[m, r]
+        if lab < 0:
+            break
+        s = out_w[m, r] + bias[lab]
+        if s > bestw or (s == bestw and lab < best):
+            best = lab
+            bestw = s
+    return best, bestw
+
+
+@njit(cache=True)
+def calibration_counts(out_l, out_w, bias, counts):
+    """Add to ``counts[label]`` the number of stored samples that ``label`` wins with offsets
+    ``bias`` (same rule as ``_decide``: largest weight plus offset, ties to the smaller label);
+    returns the sum over the samples of the winning weight plus offset."""
+    total = 0.0
+    for m in range(out_l.shape[0]):
+        best, bestw = _sample_winner(out_l, out_w, bias, m)
+        counts[best] += 1.0
+        total += bestw
+    return total
+
+
+@njit(cache=True)
+def calibration_jacobian(out_l, out_w, bias, delta, index, jac):
+    """Finite-difference Jacobian of the stored samples' label counts: for each sample and
+    each label ``l`` of its three that would win if its offset alone grew by ``delta``,
+    ``jac[index[l], index[l]] += 1`` and ``jac[index[w], index[l]] -= 1`` for the current
+    winner ``w``. ``index`` maps label values to rows (-1: not calibrated, e.g. background)."""
+    for m in range(out_l.shape[0]):
+        best, bestw = _sample_winner(out_l, out_w, bias, m)
+        for r in range(3):
+            lab = out_l[m, r]
+            if lab < 0:
+                break
+            if lab == best:
+                continue
+            s = out_w[m, r] + bias[lab] + delta
+            if s > bestw or (s == bestw and lab < best):
+                il = index[lab]
+                if il < 0:
+                    continue
+                jac[il, il] += 1.0
+                iw = index[best]
+                if iw >= 0:
+                    jac[iw, il] -= 1.0

@@ -24,6 +24,13 @@ __all__ = ["LabeledImage", "INTERPOLATIONS"]
 
 INTERPOLATIONS = ("nearest", "linear", "smooth")
 
+# Volume calibration of the linear labeling (see LabeledImage, preserve_volumes).
+CALIBRATION_LIMIT = 0.1  # largest |offset|: voxel centres keep their labels while offsets differ by < 1
+CALIBRATION_SUBDIVISION = 2  # samples per mixed interpolation cell: q^3
+CALIBRATION_TOLERANCE = 2e-4  # stop once every label's sampled volume is this close (relative)
+CALIBRATION_ITERATIONS = 30
+CALIBRATION_TABLE_MAX = 1 << 20  # offsets live in a table indexed by label value
+
 
 class LabeledImage(Oracle):
     """Labeling-function oracle of a label volume.
@@ -55,6 +62,16 @@ class LabeledImage(Oracle):
     smooth : float, optional
         Gaussian sigma in voxels (per axis, in index units); giving it selects
         ``interpolation="smooth"``. ``interpolation="smooth"`` alone uses sigma 1.
+    preserve_volumes : bool, optional
+        Volume calibration of the ``linear`` labeling (the default there; ignored by
+        ``nearest``, whose volumes are exact; not available with ``smooth``). Labelled trilinear
+        interpolation thins structures one voxel thick, most of all diagonal strands (1.7% of
+        the CSF of the 2 mm sample head is lost by the labeling alone). Calibration gives every
+        label ``l`` a constant offset ``b_l`` added to its summed weight, chosen so that each
+        label's volume under the labeling equals its voxel volume; background keeps offset 0.
+        The offsets are bounded by ``CALIBRATION_LIMIT`` (0.1), so every voxel centre keeps its
+        own label; they are found from the centres of 2 x 2 x 2 sub-cubes of every mixed
+        interpolation cell (deterministic) and reported by :attr:`label_offsets`.
 
     Notes
     -----
@@ -74,6 +91,7 @@ class LabeledImage(Oracle):
         background: int = 0,
         interpolation: str = "linear",
         smooth: float | None = None,
+        preserve_volumes: bool | None = None,
     ):
         arr = as_label_array(array, "array", allow_empty=True)
         if isinstance(array, np.ndarray) and np.shares_memory(arr, array):
@@ -129,6 +147,25 @@ class LabeledImage(Oracle):
         self._smoothed = None
         if interpolation == "smooth":
             self._smoothed = _smoothed_indicators(arr, values, sigma)
+        if preserve_volumes is not None and not isinstance(preserve_volumes, (bool, np.bool_)):
+            raise OracleError(f"preserve_volumes: expected True, False or None, got {preserve_volumes!r}")
+        if preserve_volumes and interpolation == "smooth":
+            raise OracleError("preserve_volumes: volume calibration is available for interpolation='linear' only")
+        if preserve_volumes and values[-1] > CALIBRATION_TABLE_MAX:
+            raise OracleError(
+                f"preserve_volumes: labels above {CALIBRATION_TABLE_MAX} are not supported by the volume "
+                "calibration; renumber them (LabeledImage.merge) or pass preserve_volumes=False"
+            )
+        preserve = interpolation == "linear" if preserve_volumes is None else bool(preserve_volumes)
+        if preserve and interpolation == "linear" and preserve_volumes is None and values[-1] > CALIBRATION_TABLE_MAX:
+            logger.info("labels above %d: the linear labeling is not volume-calibrated", CALIBRATION_TABLE_MAX)
+            preserve = False
+        self._preserve = preserve and interpolation == "linear"
+        # offsets are a table indexed by label value (empty when there are none)
+        self._bias = np.zeros(0)
+        self._calibration = None
+        if self._preserve:
+            self._bias, self._calibration = _calibrate_linear(self._grid, values, counts)
 
     # -- construction ----------------------------------------------------------------------
 
@@ -150,6 +187,7 @@ class LabeledImage(Oracle):
             self._affine if affine is None else affine,
             interpolation=self._interpolation,
             smooth=self._sigma if self._interpolation == "smooth" else None,
+            preserve_volumes=self._preserve if self._interpolation == "linear" else None,
         )
 
     # -- geometry ----------------------------------------------------------------------------
@@ -186,6 +224,22 @@ class LabeledImage(Oracle):
     @property
     def interpolation(self) -> str:
         return self._interpolation
+
+    @property
+    def preserve_volumes(self) -> bool:
+        """True when the linear labeling is volume-calibrated (see the class docstring)."""
+        return self._preserve
+
+    @property
+    def label_offsets(self) -> dict[int, float]:
+        """Per-label offsets of the volume calibration (all 0 without it)."""
+        return {int(v): float(self._bias[v]) if v < len(self._bias) else 0.0 for v in self._label_values}
+
+    @property
+    def calibration(self) -> dict | None:
+        """Diagnostics of the volume calibration: iterations, and the labeling's relative
+        volume error per label before and after (sampled estimates); None without it."""
+        return None if self._calibration is None else dict(self._calibration)
 
     @property
     def sigma(self) -> float | None:
@@ -238,7 +292,7 @@ class LabeledImage(Oracle):
         if self._interpolation == "nearest":
             _kernels.labels_nearest(self._grid, self._minv, self._t, pts, out)
         elif self._interpolation == "linear":
-            _kernels.labels_linear(self._grid, self._minv, self._t, pts, out)
+            _kernels.labels_linear(self._grid, self._minv, self._t, self._bias, pts, out)
         else:
             _kernels.labels_smooth(self._smoothed, self._label_values, self._minv, self._t, pts, out)
         return out
@@ -255,7 +309,7 @@ class LabeledImage(Oracle):
         if self._interpolation == "nearest":
             _kernels.bisect_nearest(self._grid, self._minv, self._t, lo, hi, la, lb, steps)
         elif self._interpolation == "linear":
-            _kernels.bisect_linear(self._grid, self._minv, self._t, lo, hi, la, lb, steps)
+            _kernels.bisect_linear(self._grid, self._minv, self._t, self._bias, lo, hi, la, lb, steps)
         else:
             _kernels.bisect_smooth(self._smoothed, self._label_values, self._minv, self._t, lo, hi, la, lb, steps)
         points = 0.5 * (lo + hi)
@@ -274,8 +328,9 @@ class LabeledImage(Oracle):
         seed is the bisected crossing of this oracle's own labeling, to 1e-3 voxel.
 
         With ``nearest`` and ``linear`` interpolation every voxel centre keeps its own label
-        and the crossing lies at the face centre with exactly the voxels' label pair, so a
-        1-voxel component always gets its seed. With ``smooth`` a thin or tiny structure can
+        and the crossing lies at the face centre (moved along the segment by at most
+        ``CALIBRATION_LIMIT`` voxel by the volume calibration) with exactly the voxels' label
+        pair, so a 1-voxel component always gets its seed. With ``smooth`` a thin or tiny structure can
         disappear from the labeling: a crossing whose two voxel centres then carry the same
         smoothed label has no interface to sit on, and another crossing of the component is
         tried; a component hidden everywhere gets no seed (logged at INFO, since the mesher
@@ -442,3 +497,74 @@ def _smoothed_indicators(arr: np.ndarray, values: np.ndarray, sigma: float) -> n
         ndimage.gaussian_filter((arr == value).astype(np.float32), sigma, mode="constant", cval=0.0, output=tmp)
         out[..., m] = tmp
     return np.ascontiguousarray(out)
+
+
+def _calibrate_linear(grid: np.ndarray, values: np.ndarray, counts: np.ndarray):
+    """Per-label offsets that make the labelled-trilinear volumes equal the voxel volumes.
+
+    With offsets ``b`` the labeling is ``argmax_l (w_l(x) + b_l)``, and its volumes are the
+    gradient of the convex function ``phi(b) = integral of max_l (w_l + b_l) - sum_l b_l V_l``
+    (``V_l`` the voxel volumes; the semi-discrete transport dual): the offsets minimise
+    ``phi``. It is minimised by damped Newton steps on the sampled integral (see
+    ``oracles._kernels`` for the sampling), with the Hessian counted by finite differences
+    (:func:`_kernels.calibration_jacobian`), a backtracking line search and the bound
+    ``CALIBRATION_LIMIT``. Background keeps offset 0. Returns the offset table (indexed by
+    label value) and the diagnostics of :attr:`LabeledImage.calibration`.
+    """
+    q = CALIBRATION_SUBDIVISION
+    margin = 2.0 * CALIBRATION_LIMIT
+    size = int(values[-1]) + 1
+    fixed = np.zeros(size)
+    dummy_l = np.zeros((0, 3), np.int64)
+    dummy_w = np.zeros((0, 3))
+    n = _kernels.linear_calibration_samples(grid, q, margin, fixed, False, dummy_l, dummy_w)
+    out_l = np.empty((n, 3), np.int64)
+    out_w = np.empty((n, 3))
+    _kernels.linear_calibration_samples(grid, q, margin, np.zeros(size), True, out_l, out_w)
+    target = counts.astype(np.float64) * q ** 3  # a voxel is one cell: q^3 samples
+    index = np.full(size, -1, np.int64)
+    index[values] = np.arange(len(values))
+    delta = 0.05 * CALIBRATION_LIMIT
+
+    def evaluate(b):
+        c = fixed.copy()
+        total = _kernels.calibration_counts(out_l, out_w, b, c)
+        phi = total + float(fixed[values] @ b[values]) - float(target @ b[values])
+        return phi, c[values] - target
+
+    bias = np.zeros(size)
+    phi, grad = evaluate(bias)
+    before = grad / target
+    iterations = 0
+    while iterations < CALIBRATION_ITERATIONS and np.abs(grad / target).max() > CALIBRATION_TOLERANCE:
+        iterations += 1
+        jac = np.zeros((len(values), len(values)))
+        _kernels.calibration_jacobian(out_l, out_w, bias, delta, index, jac)
+        hess = 0.5 * (jac + jac.T) / delta
+        hess[np.diag_indices_from(hess)] += 1e-6 * max(float(np.abs(np.diag(hess)).max()), 1.0)
+        step = -np.linalg.solve(hess, grad)
+        base = bias[values].copy()
+        t = 1.0
+        while True:
+            trial = bias.copy()
+            trial[values] = np.clip(base + t * step, -CALIBRATION_LIMIT, CALIBRATION_LIMIT)
+            phi_t, grad_t = evaluate(trial)
+            if phi_t <= phi + 1e-4 * t * float(grad @ step) or t < 1e-3:
+                break
+            t *= 0.5
+        if phi_t > phi:  # no descent left at the sampling's granularity
+            break
+        bias, phi, grad = trial, phi_t, grad_t
+    rel = grad / target
+    at_limit = np.abs(bias[values]) >= CALIBRATION_LIMIT
+    if at_limit.any():
+        logger.info("volume calibration: offsets of labels %s at the bound %.2g (volume errors %s)",
+                    values[at_limit].tolist(), CALIBRATION_LIMIT, np.round(rel[at_limit], 4).tolist())
+    info = {
+        "iterations": int(iterations),
+        "samples": int(n),
+        "relative_error_before": {int(v): float(e) for v, e in zip(values, before)},
+        "relative_error_after": {int(v): float(e) for v, e in zip(values, rel)},
+    }
+    logger.debug("volume calibration: %s", info)
+    return bias, info

@@ -9,6 +9,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from scipy import ndimage
 
+from oracles.image import CALIBRATION_LIMIT
 from oracles import LabeledImage, LabelOracle, OracleError
 from oracles.base import make_affine
 
@@ -124,7 +125,8 @@ def check_seed_coverage(arr, affine, interpolation, max_per_component=8):
     # every region component has, for every label it touches, a seed within half a voxel
     padded = np.pad(arr, 1)
     seed_idx = img.world_to_index(points) + 1.0  # index in the padded volume
-    half = 0.5 * (1 + 1e-6) + 2e-3
+    # the calibration's offsets move a crossing along its segment by up to half their difference
+    half = 0.5 * (1 + 1e-6) + 2e-3 + (CALIBRATION_LIMIT if img.preserve_volumes else 0.0)
     for lab, mask in _region_components(padded):
         grown = ndimage.binary_dilation(mask) & ~mask
         for other in np.unique(padded[grown]):

@@ -50,11 +50,12 @@ def _corners(grid, v):
     return labs, wts
 
 
-def linear_ref(grid, minv, t, pts):
+def linear_ref(grid, minv, t, pts, bias=None):
+    """Labelled trilinear; ``bias`` is the per-label offset table of a calibrated image."""
     v = to_index_ref(minv, t, pts)
     n = np.array(grid.shape)
     f = np.floor(v)
-    valid = np.all((f >= -1) & (f <= n - 1), axis=1)
+    valid = np.all((f >= -1) & (f <= n - 1), axis=1) & np.all((v >= -0.5) & (v < n - 0.5), axis=1)
     out = np.zeros(len(pts), dtype=np.int32)
     labs, wts = _corners(grid, v[valid])
     sums = np.zeros_like(wts)
@@ -62,7 +63,7 @@ def linear_ref(grid, minv, t, pts):
         acc = np.zeros(len(labs))
         for c2 in range(8):
             acc = acc + np.where(labs[:, c2] == labs[:, c], wts[:, c2], 0.0)
-        sums[:, c] = acc
+        sums[:, c] = acc if bias is None else acc + bias[labs[:, c]]
     best = sums.max(axis=1, keepdims=True)
     cand = np.where(sums == best, labs, np.iinfo(np.int64).max)
     out[valid] = cand.min(axis=1)
@@ -136,11 +137,15 @@ def test_label_kernels_match_numpy_reference(labels):
     rng = np.random.default_rng(1)
     arr = _volume(rng, labels=labels)
     aff = _rotated_affine()
-    for interp in ("nearest", "linear"):
-        img = LabeledImage(arr, aff, interpolation=interp)
+    for interp, preserve in (("nearest", None), ("linear", False), ("linear", True)):
+        img = LabeledImage(arr, aff, interpolation=interp, preserve_volumes=preserve)
         pts = _query_points(img, rng)
         got = img.labels(pts)
-        ref = (nearest_ref if interp == "nearest" else linear_ref)(arr, img._minv, img._t, pts)
+        if interp == "nearest":
+            ref = nearest_ref(arr, img._minv, img._t, pts)
+        else:
+            ref = linear_ref(arr, img._minv, img._t, pts, img._bias if preserve else None)
+            assert (len(img._bias) > 0 and np.any(img._bias != 0)) == preserve
         np.testing.assert_array_equal(got, ref)
     img = LabeledImage(arr, aff, smooth=0.8)
     pts = _query_points(img, rng)
@@ -163,13 +168,13 @@ def test_labelled_trilinear_hand_cases():
     arr = np.zeros((2, 2, 2), dtype=np.int32)
     arr[0] = 1
     arr[1] = 2
-    img = LabeledImage(arr, interpolation="linear")
+    img = LabeledImage(arr, interpolation="linear", preserve_volumes=False)
     # halfway between the two slabs: tie, goes to the smaller label
     assert img.labels([[0.5, 0.5, 0.5]]).tolist() == [1]
     assert img.labels([[0.5000001, 0.5, 0.5]]).tolist() == [2]
     # one voxel of label 3 at a corner: its weight is 1 at its centre
     arr[1, 1, 1] = 3
-    img = LabeledImage(arr, interpolation="linear")
+    img = LabeledImage(arr, interpolation="linear", preserve_volumes=False)
     assert img.labels([[1.0, 1.0, 1.0], [0.9, 0.9, 0.9]]).tolist() == [3, 3]
     # at the cell centre: label 2 has 3/8, label 3 1/8, label 1 4/8
     assert img.labels([[0.5, 0.5, 0.5]]).tolist() == [1]
@@ -177,11 +182,14 @@ def test_labelled_trilinear_hand_cases():
     assert img.labels([[-0.5, 0.0, 0.0], [-0.49, 0.0, 0.0]]).tolist() == [0, 1]
 
 
-@pytest.mark.parametrize("interp", ["nearest", "linear", "smooth"])
+@pytest.mark.parametrize("interp", ["nearest", "linear", "linear-uncalibrated", "smooth"])
 def test_compiled_bisection_equals_generic(interp):
     rng = np.random.default_rng(3)
     arr = _volume(rng, shape=(12, 10, 9), labels=(0, 1, 2, 7))
-    img = LabeledImage(arr, _rotated_affine(), interpolation=interp)
+    if interp == "linear-uncalibrated":
+        img = LabeledImage(arr, _rotated_affine(), preserve_volumes=False)
+    else:
+        img = LabeledImage(arr, _rotated_affine(), interpolation=interp)
     lo, hi = img.bbox
     a = rng.uniform(lo, hi, (3000, 3))
     b = a + rng.normal(scale=3.0, size=a.shape)

@@ -242,6 +242,7 @@ def test_progress_time_limit_and_label_selection():
         ({"cell_size": {7: 2.0}}, CriteriaError),
         ({"labels": [9]}, MeshingError),
         ({"facet_topology": "weird"}, MeshingError),
+        ({"labeling": "centroid"}, MeshingError),
         ({"relative_error": 2.0}, MeshingError),
         ({"time_limit": -1}, MeshingError),
     ],
@@ -255,3 +256,88 @@ def test_bad_options_raise_before_work(kwargs, error):
 def test_non_oracle_is_a_type_error():
     with pytest.raises(TypeError, match="not a label oracle"):
         imgmesh.mesh(np.zeros((4, 4, 4)))
+
+
+# ------------------------------------------------------------------ volume labeling
+
+
+def relabel_ref(order, new_label, max_r, tv, tn, points, label, sin_bound, touching, n_labels):
+    """Plain-Python reference of imgmesh._refine.relabel_by_centroid."""
+    from imgmesh._refine import FACE_VERTICES
+
+    label = label.copy()
+    touching = set(int(k) for k in touching)
+    for k, t in enumerate(order):
+        new, old = int(new_label[k]), int(label[t])
+        if new == old or any(int(v) * n_labels + new not in touching for v in tv[t]):
+            continue
+        ok = True
+        for i in range(4):
+            n = tn[t, i]
+            ln = label[n] if n >= 0 else 0
+            if ln == new:
+                continue
+            tri = points[tv[t, FACE_VERTICES[i]]]
+            edges = [np.linalg.norm(tri[1] - tri[2]), np.linalg.norm(tri[0] - tri[2]), np.linalg.norm(tri[0] - tri[1])]
+            area2 = np.linalg.norm(np.cross(tri[1] - tri[0], tri[2] - tri[0]))
+            r = np.prod(edges) / (2 * area2)
+            if r > max_r[k, i] * (1 + 1e-12) or min(edges) / (2 * r) < sin_bound * (1 - 1e-12):
+                ok = False
+                break
+        if ok:
+            label[t] = new
+    return label
+
+
+def test_relabel_kernel_matches_reference():
+    from scipy.spatial import Delaunay
+
+    from imgmesh._refine import relabel_by_centroid
+
+    rng = np.random.default_rng(8)
+    for trial in range(4):
+        points = rng.uniform(0, 10, (300, 3))
+        d = Delaunay(points)
+        tv = d.simplices.astype(np.int32)
+        tn = d.neighbors.astype(np.int32)
+        label = (points[tv].mean(axis=1)[:, 0] > 5).astype(np.int32) + rng.integers(0, 2, len(tv)).astype(np.int32)
+        cand = rng.permutation(len(tv))[: len(tv) // 3].astype(np.int64)
+        new = rng.integers(0, 3, len(cand)).astype(np.int32)
+        max_r = rng.uniform(1.0, 6.0, (len(cand), 4))
+        n_labels = 3
+        touching = np.unique((tv.astype(np.int64) * n_labels + label[:, None]).ravel())
+        sin_bound = np.sin(np.radians(15.0 + 5 * trial))
+        ref = relabel_ref(cand, new, max_r, tv, tn, points, label, sin_bound, touching, n_labels)
+        work = label.copy()
+        n = relabel_by_centroid(cand, new, max_r, tv, tn, points, work, sin_bound, touching, n_labels)
+        np.testing.assert_array_equal(work, ref)
+        assert n == int((work != label).sum()) and n > 0
+
+
+@pytest.fixture(scope="module")
+def thin_shell():
+    """Label 2 is a shell 1 thick between spheres of radius 10 and 11: three times thinner than
+    the facet size, as the CSF layer of the 2 mm sample head."""
+    ph = phantoms.nested_spheres(radii=(10.0, 11.0, 16.0), resolution=0.25)
+    crit = dict(facet_angle=25, facet_size=3.0, facet_distance=0.5, cell_size=3.0)
+    return ph, {lab: imgmesh.mesh(ph, labeling=lab, **crit) for lab in ("circumcenter", "volume")}
+
+
+def test_volume_labeling_keeps_a_thin_layer(thin_shell):
+    ph, meshes = thin_shell
+    exact = ph.exact_volumes()
+    err = {lab: {k: v / exact[k] - 1 for k, v in Q.volume_by_label(m).items()} for lab, m in meshes.items()}
+    assert meshes["circumcenter"].info["volume_relabelled"] == 0
+    assert meshes["volume"].info["volume_relabelled"] > 0
+    # the shell loses volume to circumcentre labels; the volume labeling gives most of it back
+    assert err["circumcenter"][2] < -0.02
+    assert abs(err["volume"][2]) < abs(err["circumcenter"][2]) / 2, err
+    for k in (1, 3):  # the other labels: chordal error of facet_distance either way
+        assert abs(err["volume"][k]) < abs(err["circumcenter"][k]) + 0.01, err
+    m = meshes["volume"]
+    # still three closed spheres, watertight and manifold, meeting the facet criteria
+    for (a, b), row in ((tuple(r["patch"]), r) for r in Q.quality(m)["patches"]):
+        assert row["watertight"] and row["betti"] == [1, 0, 1], row
+    assert Q.quality(m)["non_manifold_patch_edges"] == 0
+    radius, angle, _ = _triangle_figures(m.points, m.faces)
+    assert radius.max() <= 3.0 * 1.001 and angle.min() >= 25 * 0.999
