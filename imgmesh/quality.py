@@ -503,13 +503,16 @@ def vertex_dim(tets, tet_labels, n_points: int, *, interfaces=None) -> np.ndarra
     if faces.max() >= n_points:
         raise ValueError(f"tets refer to vertex ids >= n_points={n_points}")
     faces = faces.astype(np.int64)
-    _, patch_id = np.unique(patches, axis=0, return_inverse=True)
+    pairs = patches.astype(np.int64)
+    span = int(pairs.max()) + 1
+    _, patch_id = np.unique(pairs[:, 0] * span + pairs[:, 1], return_inverse=True)
     patch_id = patch_id.ravel().astype(np.int64)
+    n_patches = int(patch_id.max()) + 1
     on_surface = np.zeros(n_points, bool)
     on_surface[faces.ravel()] = True
-    # Distinct patches around each vertex.
-    vp = np.unique(np.stack([faces.ravel(), np.repeat(patch_id, 3)], axis=1), axis=0)
-    patches_at_vertex = np.bincount(vp[:, 0], minlength=n_points)
+    # Distinct patches around each vertex (one int64 key per (vertex, patch)).
+    vp = np.unique(faces.ravel() * n_patches + np.repeat(patch_id, 3))
+    patches_at_vertex = np.bincount(vp // n_patches, minlength=n_points)
 
     edges = np.sort(_face_edges(faces), axis=1)
     edge_patch = np.tile(patch_id, 3)
@@ -517,8 +520,8 @@ def vertex_dim(tets, tet_labels, n_points: int, *, interfaces=None) -> np.ndarra
     n_edges = len(starts)
     edge_of_row = np.empty(len(edges), np.int64)
     edge_of_row[order] = np.repeat(np.arange(n_edges), counts)
-    ep = np.unique(np.stack([edge_of_row, edge_patch], axis=1), axis=0)
-    patches_at_edge = np.bincount(ep[:, 0], minlength=n_edges)
+    ep = np.unique(edge_of_row * n_patches + edge_patch)
+    patches_at_edge = np.bincount(ep // n_patches, minlength=n_edges)
     junction = (counts != 2) | (patches_at_edge != 1)
     unique_edges = edges[order[starts]]
     j_edges = unique_edges[junction]
