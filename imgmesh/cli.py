@@ -302,7 +302,10 @@ def _cmd_mesh(args) -> int:
         raise UsageError(f"OUTPUT {exc}") from None
     surfaces = _output_directory(args.surfaces, "--surfaces") if args.surfaces else None
 
-    image = _load_image(input_path, **({"smooth": options["smooth"]} if options["smooth"] else {}))
+    image_options = {"smooth": options["smooth"]} if options["smooth"] else {}
+    if args.no_volume_calibration:
+        image_options["preserve_volumes"] = False
+    image = _load_image(input_path, **image_options)
     _check_labels(options["labels"], image, "--labels")
     _check_labels(options["exclude"], image, "--exclude")
     if options["sizes"]:
@@ -334,6 +337,7 @@ def _cmd_mesh(args) -> int:
                 facet_distance=options["facet_distance"],
                 cell_radius_edge_ratio=options["radius_edge"],
                 cell_size=cell_size,
+                labeling=args.labeling,
                 seed=args.seed,
                 progress=progress,
                 time_limit=options["time_limit"],
@@ -501,6 +505,11 @@ def build_parser() -> argparse.ArgumentParser:
                                                                            "(only 'none' for now)")
     mesh.add_argument("--smooth", metavar="SIGMA", help="label the image by Gaussian-smoothed indicators "
                                                         "(sigma in voxels)")
+    mesh.add_argument("--labeling", choices=("volume", "circumcenter"), default="volume",
+                      help="tet labels: circumcentre labels plus volume-faithful relabelling (default), "
+                           "or circumcentre labels only")
+    mesh.add_argument("--no-volume-calibration", action="store_true",
+                      help="do not calibrate the labelled-trilinear labeling to the voxel volumes")
     mesh.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     mesh.add_argument("--time-limit", metavar="SECONDS", help="stop refinement after this long")
     mesh.add_argument("--json", action="store_true", help="print the summary as JSON on stdout")

@@ -569,3 +569,15 @@ def test_head_single_tissue_surface_is_watertight(tmp_path):
     assert stl.euler_number == b0 - b1 + b2
     # The skull is a closed shell around the brain: the enclosed volume matches its tets'.
     assert abs(stl.volume) == pytest.approx(imgmesh.quality.volume_by_label(mesh)[2], rel=1e-6)
+
+
+def test_mesh_labeling_and_calibration_options(image_path, tmp_path, fake_api, capsys):
+    out = tmp_path / "a.vtu"
+    assert cli.main(["mesh", str(image_path), str(out), "--quiet"]) == 0
+    oracle, kwargs = fake_api.calls[-1]
+    assert kwargs["labeling"] == "volume" and oracle.preserve_volumes
+    assert cli.main(["mesh", str(image_path), str(out), "--quiet", "--labeling", "circumcenter",
+                     "--no-volume-calibration"]) == 0
+    oracle, kwargs = fake_api.calls[-1]
+    assert kwargs["labeling"] == "circumcenter" and not oracle.preserve_volumes
+    assert cli.main(["mesh", str(image_path), str(out), "--labeling", "centroid"]) == 2
