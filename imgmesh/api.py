@@ -145,8 +145,9 @@ def mesh(
     """Mesh the partition described by ``oracle`` into labelled tetrahedra.
 
     Restricted Delaunay refinement (Rule 1 on interface faces, Rule 2 on tets), tets labelled
-    by the oracle at their circumcentres, so that every interface and junction is watertight
-    and consistent by construction. See :mod:`imgmesh.refine`.
+    by the oracle at their circumcentres (then, by default, the volume-faithful relabelling
+    of ``labeling``), so that every interface and junction is watertight and consistent by
+    construction. See :mod:`imgmesh.refine`.
 
     Parameters
     ----------
