@@ -590,16 +590,28 @@ def _face_fits(points, a, b, c, max_r, sin_bound):
 
 
 @njit(cache=True)
+def _touches(dense, keys, key):
+    """Key lookup in the dense boolean table ``dense`` when it is not empty, else in the
+    sorted int64 ``keys``."""
+    if dense.shape[0] > 0:
+        return dense[key]
+    pos = np.searchsorted(keys, key)
+    return pos < keys.shape[0] and keys[pos] == key
+
+
+@njit(cache=True)
 def relabel_by_centroid(order, new_label, max_r, tet_vertices, tet_neighbors, points, label, sin_bound,
-                        touching, n_labels):
+                        touching_dense, touching_keys, n_labels):
     """Volume-faithful relabelling of tets (see :mod:`imgmesh.refine`, ``labeling="volume"``).
 
     Tets ``order[k]`` are visited in that order; tet ``t = order[k]`` takes ``new_label[k]``
     unless one of its faces that would be an interface afterwards (a new interface, or one
     whose label pair changes) fails the facet criteria (circumradius above ``max_r[k, i]`` for face ``i``, or smallest angle with
     sine below ``sin_bound``); a face on the infinite vertex never qualifies. A tet is also left
-    alone unless each of its four vertices already touches a tet of the new label: the sorted
-    keys ``touching`` hold ``vertex * n_labels + label`` for the labels before relabelling,
+    alone unless each of its four vertices already touches a tet of the new label: the keys
+    ``vertex * n_labels + label`` of the labels before relabelling are either set in the dense
+    boolean table ``touching_dense`` or, when that is empty, listed in the sorted
+    ``touching_keys`` (see :func:`_touches`),
     so that relabelling fills layers but never makes two labels meet where they did not (no
     new junction, no label breaking through another). ``label`` is updated in place; returns
     the number of tets relabelled.
@@ -614,9 +626,7 @@ def relabel_by_centroid(order, new_label, max_r, tet_vertices, tet_neighbors, po
         ok = True
         for j in range(4):
             v = tet_vertices[t, j]
-            key = v * n_labels + new
-            pos = np.searchsorted(touching, key)
-            if v < 0 or pos >= touching.shape[0] or touching[pos] != key:
+            if v < 0 or not _touches(touching_dense, touching_keys, v * n_labels + new):
                 ok = False
                 break
         if not ok:

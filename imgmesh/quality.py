@@ -282,7 +282,7 @@ def faces_in_more_than_two_tets(tets) -> int:
     return int((counts > 2).sum())
 
 
-def interface_faces(tets, tet_labels) -> tuple[np.ndarray, np.ndarray]:
+def interface_faces(tets, tet_labels, *, neighbours=None) -> tuple[np.ndarray, np.ndarray]:
     """Faces between tets of different labels, label 0 standing for the outside.
 
     Parameters
@@ -290,6 +290,10 @@ def interface_faces(tets, tet_labels) -> tuple[np.ndarray, np.ndarray]:
     tets : (M, 4) int array
         Positively oriented tets (see the module notes).
     tet_labels : (M,) int array
+    neighbours : (M, 4) int array, optional
+        The tet across the face opposite each local vertex, -1 on the boundary, for a valid
+        mesh whose caller has it (a triangulation does): the faces are then found without
+        sorting all of them. The result is the same.
 
     Returns
     -------
@@ -306,6 +310,8 @@ def interface_faces(tets, tet_labels) -> tuple[np.ndarray, np.ndarray]:
     first of its tets in sorted order, as ``../shared/tools/meshcheck.py`` does;
     :func:`faces_in_more_than_two_tets` counts them.
     """
+    if neighbours is not None:
+        return _interface_faces_from_neighbours(tets, tet_labels, neighbours)
     faces, owner, order, starts, counts = _tet_faces(tets, tet_labels)
     if len(starts) == 0:
         return np.zeros((0, 3), np.int32), np.zeros((0, 2), np.int32)
@@ -326,10 +332,35 @@ def interface_faces(tets, tet_labels) -> tuple[np.ndarray, np.ndarray]:
     flip = ~two & (label_first > 0)
     tri[flip] = tri[flip][:, ::-1]
     pairs = np.sort(np.stack([label_first, label_second], axis=1), axis=1)
-    # Sort by patch, then by the face's sorted vertex ids, for a deterministic layout.
+    return _sorted_by_patch(tri, pairs)
+
+
+def _sorted_by_patch(tri, pairs):
+    """Sort by patch, then by the face's sorted vertex ids, for a deterministic layout."""
     key = np.sort(tri, axis=1)
     sort = np.lexsort((key[:, 2], key[:, 1], key[:, 0], pairs[:, 1], pairs[:, 0]))
     return tri[sort].astype(np.int32), pairs[sort].astype(np.int32)
+
+
+def _interface_faces_from_neighbours(tets, tet_labels, neighbours):
+    """:func:`interface_faces` of a valid mesh with known face neighbours."""
+    tets = np.asarray(tets, dtype=np.int64).reshape(-1, 4)
+    labels = np.asarray(tet_labels).reshape(-1).astype(np.int64)
+    neigh = np.asarray(neighbours, dtype=np.int64)
+    if neigh.shape != tets.shape or len(labels) != len(tets):
+        raise ValueError(f"neighbours must have shape {tets.shape} and tet_labels {len(tets)} entries")
+    other = np.where(neigh >= 0, labels[np.maximum(neigh, 0)], 0)  # (M, 4)
+    # each face from the tet of its smaller label, outward; a boundary face (other label 0)
+    # from its tet, flipped when that tet's label exceeds 0
+    take = labels[:, None] < other
+    boundary = (neigh < 0) & (labels[:, None] > 0)
+    rows = take | boundary
+    t, k = np.nonzero(rows)
+    tri = tets[t[:, None], _OUTWARD_FACES[k]]
+    flip = boundary[t, k]
+    tri[flip] = tri[flip][:, ::-1]
+    pairs = np.sort(np.stack([labels[t], other[t, k]], axis=1), axis=1)
+    return _sorted_by_patch(tri, pairs)
 
 
 def _face_edges(faces: np.ndarray) -> np.ndarray:

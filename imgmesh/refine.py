@@ -65,6 +65,10 @@ __all__ = ["RefinementStats", "refine"]
 # claiming the whole region in 457 rather than 527 rounds (CPU 8.2 s rather than 9.5 s).
 CLAIM_LIMIT = 16
 
+# Largest (vertices x labels) table of vertex-label contacts kept dense in the volume
+# relabelling; above it the contacts are sorted keys (searched).
+TOUCH_TABLE_MAX = 1 << 26
+
 
 @dataclass
 class RefinementStats:
@@ -573,11 +577,17 @@ class _Refiner:
         # (vertex, label) contacts of the circumcentre labels, infinite tets excluded
         n_labels = int(max(label.max(initial=0), new.max(initial=0))) + 1
         fin = np.flatnonzero(finite)
-        touching = np.unique((tv[fin].astype(np.int64) * n_labels + label[fin, None]).ravel())
+        keys = (tv[fin].astype(np.int64) * n_labels + label[fin, None]).ravel()
+        if tri.n_vertices * n_labels <= TOUCH_TABLE_MAX:
+            dense = np.zeros(tri.n_vertices * n_labels, np.bool_)  # (vertex, label) table
+            dense[keys] = True
+            sorted_keys = np.zeros(0, np.int64)
+        else:
+            dense, sorted_keys = np.zeros(0, np.bool_), np.unique(keys)
         work = label.astype(np.int32)
         n = K.relabel_by_centroid(cand.astype(np.int64), new.astype(np.int32), np.ascontiguousarray(max_r),
                                   tri.tet_vertices, tri.tet_neighbors, tri.points, work, self.sin_bound,
-                                  touching, n_labels)
+                                  dense, sorted_keys, n_labels)
         label[:] = work
         logger.info("volume labeling: %d of %d tets with a different centroid label relabelled", n, len(cand))
         return int(n)
@@ -600,19 +610,22 @@ class _Refiner:
         tets = tv[keep].astype(np.int64)
         tet_labels = label[keep]
         points, tets = _compact(tri.points[: tri.n_vertices], tets)
+        # face neighbours among the kept tets, from the triangulation (-1: outside the mesh)
+        neigh = _kept_neighbours(tri.tet_neighbors, keep, cap)
         repair = None
         if self.facet_topology == "manifold":
             t0 = time.perf_counter()
-            tet_labels, repair = repair_manifold(points, tets, tet_labels)
+            tet_labels, repair = repair_manifold(points, tets, tet_labels, neighbours=neigh)
             self._tick("manifold_repair", t0)
             self.stats.seconds["manifold_repair"] = self._timers["manifold_repair"]
             if repair["relabelled_tets"]:
                 kept = tet_labels != 0
                 points, tets = _compact(points, tets[kept])
                 tet_labels = tet_labels[kept]
+                neigh = _kept_neighbours(neigh, np.flatnonzero(kept), len(kept))
         # the interface faces of the labelled tets are exactly the restricted facets (plus any
-        # change made by the repair), oriented from the smaller label to the larger
-        faces, pairs = interface_faces(tets, tet_labels)
+        # change made by the relabelling and the repair), oriented from the smaller label to the larger
+        faces, pairs = interface_faces(tets, tet_labels, neighbours=neigh)
         vertex_dim = vertex_dim_of(tets, tet_labels, len(points), interfaces=(faces, pairs))
         info = {
             "rounds": self.stats.rounds,
@@ -631,9 +644,19 @@ class _Refiner:
         return Mesh(points, tets, tet_labels, faces, pairs, vertex_dim, info=info)
 
 
+def _kept_neighbours(neighbours, keep, n_old):
+    """Neighbour table ``(len(keep), 4)`` of the tets ``keep`` (ids into ``neighbours``,
+    ``n_old`` rows), renumbered to positions in ``keep``; -1 where the neighbour is not kept."""
+    remap = np.full(n_old + 1, -1, np.int64)  # the extra entry maps -1 to -1
+    remap[keep] = np.arange(len(keep))
+    return remap[neighbours[keep]]
+
+
 def _compact(points, tets):
     """Keep only the vertices that tets use, renumbered contiguously in their old order."""
-    used = np.unique(tets)
+    mask = np.zeros(len(points), np.bool_)
+    mask[tets.ravel()] = True
+    used = np.flatnonzero(mask)
     remap = np.full(len(points), -1, np.int64)
     remap[used] = np.arange(len(used))
     return points[used], remap[tets]

@@ -99,7 +99,7 @@ def manifold_defects(points, tets, labels) -> dict:
     return {"non_manifold_edges": int(d[:, 3].sum()), "non_fan_vertices": int(d[:, 1].sum())}
 
 
-def repair_manifold(points, tets, labels, *, max_passes: int = 20):
+def repair_manifold(points, tets, labels, *, max_passes: int = 20, neighbours=None):
     """Relabel tets until every interface patch is a 2-manifold (see the module notes).
 
     Parameters
@@ -110,6 +110,9 @@ def repair_manifold(points, tets, labels, *, max_passes: int = 20):
     max_passes : int
         Passes over the vertices with a defect; the first examines all of them, each later one
         those whose star the previous pass changed.
+    neighbours : (M, 4) int array, optional
+        The tet across the face opposite each local vertex (-1 on the boundary), when the
+        caller has it (a triangulation does); computed otherwise.
 
     Returns
     -------
@@ -128,7 +131,12 @@ def repair_manifold(points, tets, labels, *, max_passes: int = 20):
                      "remaining_edges": 0, "remaining_vertices": 0}
     volumes = K.tet_volumes(points, tets)
     start, tet_of = K.star_table(tets, len(points))
-    neigh = K.face_neighbours(tets)
+    if neighbours is None:
+        neigh = K.face_neighbours(tets)
+    else:
+        neigh = np.ascontiguousarray(neighbours, dtype=np.int64)
+        if neigh.shape != tets.shape:
+            raise ValueError(f"neighbours must have shape {tets.shape}, got {neigh.shape}")
     comp, n_comp = K.label_components(neigh, orig)
     passes, moves, stuck, restored = K.repair(tets, neigh, new, start, tet_of, volumes, orig,
                                               comp, n_comp, int(max_passes), _SCORE_MODE,

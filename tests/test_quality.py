@@ -360,3 +360,22 @@ def test_figures_agree_with_meshcheck(tmp_path):
     assert ours["min_dihedral"] == pytest.approx(180 - theirs["max_dihedral"], abs=1e-9)
     assert ours["max_dihedral"] == pytest.approx(180 - theirs["min_dihedral"], abs=1e-9)
     assert ours["missing_components"] == [[3, 8]]
+
+
+def test_interface_faces_from_neighbours_equal_the_sorted_ones():
+    from scipy.spatial import Delaunay
+
+    rng = np.random.default_rng(21)
+    points = rng.uniform(0, 1, (400, 3))
+    d = Delaunay(points)
+    tets = d.simplices.astype(np.int64)
+    vol = q.signed_volumes(points, tets)
+    tets[vol < 0] = tets[vol < 0][:, [1, 0, 2, 3]]
+    neigh = d.neighbors.astype(np.int64)
+    neigh[vol < 0] = neigh[vol < 0][:, [1, 0, 2, 3]]  # neighbour i stays opposite vertex i
+    for labels in (rng.integers(0, 4, len(tets)), np.ones(len(tets), np.int64),
+                   (points[tets].mean(axis=1)[:, 0] > 0.5).astype(np.int64) + 1):
+        want = q.interface_faces(tets, labels)
+        got = q.interface_faces(tets, labels, neighbours=neigh)
+        np.testing.assert_array_equal(got[0], want[0])
+        np.testing.assert_array_equal(got[1], want[1])

@@ -309,8 +309,15 @@ def test_relabel_kernel_matches_reference():
         sin_bound = np.sin(np.radians(15.0 + 5 * trial))
         ref = relabel_ref(cand, new, max_r, tv, tn, points, label, sin_bound, touching, n_labels)
         work = label.copy()
-        n = relabel_by_centroid(cand, new, max_r, tv, tn, points, work, sin_bound, touching, n_labels)
+        dense = np.zeros(len(points) * n_labels, np.bool_)
+        dense[touching] = True
+        n = relabel_by_centroid(cand, new, max_r, tv, tn, points, work, sin_bound, dense, np.zeros(0, np.int64),
+                                n_labels)
         np.testing.assert_array_equal(work, ref)
+        sparse = label.copy()  # the sorted-keys lookup gives the same
+        relabel_by_centroid(cand, new, max_r, tv, tn, points, sparse, sin_bound, np.zeros(0, np.bool_), touching,
+                            n_labels)
+        np.testing.assert_array_equal(sparse, ref)
         assert n == int((work != label).sum()) and n > 0
 
 
