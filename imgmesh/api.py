@@ -178,7 +178,7 @@ def mesh(
         interface face this makes (or changes) still meets facet_size and facet_angle: tets
         that span a layer thinner than the sampling have circumcentres outside it, and
         circumcentre labels lose such layers (-4.2% of the CSF of the 2 mm sample head,
-        -1.6% with "volume"). The relabelled count is ``mesh.info["volume_relabelled"]``.
+        -1.4% with "volume"). The relabelled count is ``mesh.info["volume_relabelled"]``.
     min_size : float, optional
         Elements smaller than this (ball radius) are not refined further.
     relative_error : float, default 1e-3
