@@ -29,6 +29,7 @@ CALIBRATION_LIMIT = 0.1  # largest |offset|: voxel centres keep their labels whi
 CALIBRATION_SUBDIVISION = 2  # samples per mixed interpolation cell: q^3
 CALIBRATION_TOLERANCE = 2e-4  # stop once every label's sampled volume is this close (relative)
 CALIBRATION_ITERATIONS = 30
+CALIBRATION_MAX_SAMPLES = 4_000_000  # undecided samples kept (48 bytes each) before falling back to q = 1
 CALIBRATION_TABLE_MAX = 1 << 20  # offsets live in a table indexed by label value
 
 
@@ -70,8 +71,9 @@ class LabeledImage(Oracle):
         label ``l`` a constant offset ``b_l`` added to its summed weight, chosen so that each
         label's volume under the labeling equals its voxel volume; background keeps offset 0.
         The offsets are bounded by ``CALIBRATION_LIMIT`` (0.1), so every voxel centre keeps its
-        own label; they are found from the centres of 2 x 2 x 2 sub-cubes of every mixed
-        interpolation cell (deterministic) and reported by :attr:`label_offsets`.
+        own label; they are found from one jittered point in each of the 2 x 2 x 2 sub-cubes of
+        every interpolation cell holding several labels (deterministic; one point per such cell
+        on images too large for that) and reported by :attr:`label_offsets`.
 
     Notes
     -----
@@ -511,13 +513,15 @@ def _calibrate_linear(grid: np.ndarray, values: np.ndarray, counts: np.ndarray):
     ``CALIBRATION_LIMIT``. Background keeps offset 0. Returns the offset table (indexed by
     label value) and the diagnostics of :attr:`LabeledImage.calibration`.
     """
-    q = CALIBRATION_SUBDIVISION
     margin = 2.0 * CALIBRATION_LIMIT
     size = int(values[-1]) + 1
-    fixed = np.zeros(size)
     dummy_l = np.zeros((0, 3), np.int64)
     dummy_w = np.zeros((0, 3))
-    n = _kernels.linear_calibration_samples(grid, q, margin, fixed, False, dummy_l, dummy_w)
+    for q in (CALIBRATION_SUBDIVISION, 1):
+        fixed = np.zeros(size)
+        n = _kernels.linear_calibration_samples(grid, q, margin, fixed, False, dummy_l, dummy_w)
+        if n <= CALIBRATION_MAX_SAMPLES:
+            break  # else one sample per mixed cell: memory stays bounded on large images
     out_l = np.empty((n, 3), np.int64)
     out_w = np.empty((n, 3))
     _kernels.linear_calibration_samples(grid, q, margin, np.zeros(size), True, out_l, out_w)
@@ -554,7 +558,10 @@ def _calibrate_linear(grid: np.ndarray, values: np.ndarray, counts: np.ndarray):
             t *= 0.5
         if phi_t > phi:  # no descent left at the sampling's granularity
             break
+        moved = float(np.abs(trial - bias).max())
         bias, phi, grad = trial, phi_t, grad_t
+        if moved < 1e-6:  # offsets pinned at the bound: nothing left to gain
+            break
     rel = grad / target
     at_limit = np.abs(bias[values]) >= CALIBRATION_LIMIT
     if at_limit.any():
@@ -563,6 +570,7 @@ def _calibrate_linear(grid: np.ndarray, values: np.ndarray, counts: np.ndarray):
     info = {
         "iterations": int(iterations),
         "samples": int(n),
+        "samples_per_cell": int(q) ** 3,
         "relative_error_before": {int(v): float(e) for v, e in zip(values, before)},
         "relative_error_after": {int(v): float(e) for v, e in zip(values, rel)},
     }

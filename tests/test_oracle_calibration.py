@@ -191,3 +191,17 @@ def test_calibration_options():
     # deterministic
     np.testing.assert_array_equal(LabeledImage(arr)._bias, img._bias)
     assert len(LabeledImage(arr, preserve_volumes=False)._bias) == 0
+
+
+def test_calibration_falls_back_to_one_sample_per_cell_on_large_images(monkeypatch):
+    import oracles.image as image_module
+
+    arr = _strands(16)
+    full = LabeledImage(arr).calibration
+    assert full["samples_per_cell"] == 8
+    monkeypatch.setattr(image_module, "CALIBRATION_MAX_SAMPLES", full["samples"] // 4)
+    small = LabeledImage(arr).calibration
+    assert small["samples_per_cell"] == 1 and small["samples"] < full["samples"]
+    # still calibrated: the sampled errors shrink for the labels not pinned at the bound
+    for lab in (1, 3):
+        assert abs(small["relative_error_after"][lab]) < abs(small["relative_error_before"][lab]) + 1e-12
