@@ -303,10 +303,13 @@ def select_independent(cand_points, cand_tet, cand_facet, order, use_encroachmen
     accepted : (K,) bool
     out_points : (K, 3) float64, the point to insert for each accepted candidate
     out_facet : (K, 2) int64, ``(t, i)`` of the facet whose centre replaced it, or -1
+    dropped : (K,) bool, candidates inside the ball of a facet too small to refine (they
+        cannot be inserted until that neighbourhood changes)
     visit_stamp : int, the last visit stamp used (the caller keeps it increasing)
     """
     k_total = cand_points.shape[0]
     accepted = np.zeros(k_total, np.bool_)
+    dropped = np.zeros(k_total, np.bool_)
     out_points = np.empty((k_total, 3))
     out_facet = np.full((k_total, 2), -1, np.int64)
     vs = visit_stamp0
@@ -365,6 +368,7 @@ def select_independent(cand_points, cand_tet, cand_facet, order, use_encroachmen
             if enc_t >= 0 and not replaced:
                 if not f_refinable[enc_t, enc_i]:
                     ok = False
+                    dropped[k] = True
                     break
                 replaced = True
                 px = f_center[enc_t, enc_i, 0]
@@ -390,7 +394,7 @@ def select_independent(cand_points, cand_tet, cand_facet, order, use_encroachmen
         out_points[k, 0] = px
         out_points[k, 1] = py
         out_points[k, 2] = pz
-    return accepted, out_points, out_facet, vs
+    return accepted, out_points, out_facet, dropped, vs
 
 
 @njit(cache=True)

@@ -300,14 +300,14 @@ class _Refiner:
     def _select(self, points, start, badness, *, encroachment: bool):
         order = np.lexsort((np.arange(len(badness)), -badness)).astype(np.int64)
         self._round_stamp += 1
-        accepted, out_points, out_facet, vs = K.select_independent(
+        accepted, out_points, out_facet, dropped, vs = K.select_independent(
             np.ascontiguousarray(points, dtype=np.float64), np.ascontiguousarray(start, np.int64),
             np.zeros((len(points), 2), np.int64), order, encroachment,
             self.tri.tet_vertices, self.tri.tet_neighbors, self.cc, self.r2, self.restricted,
             self.f_center, self.f_r2, self.f_refinable, self.visit, self.claim, self.stack,
             self._round_stamp, self._visit_stamp, CLAIM_LIMIT)
         self._visit_stamp = int(vs)
-        return accepted, out_points, out_facet
+        return accepted, out_points, out_facet, dropped
 
     def _finite_side(self, t, i):
         """For facets ``(t, i)``: the finite tet of the two, for starting conflict walks."""
@@ -318,7 +318,7 @@ class _Refiner:
     def _refine_facets(self, t, i) -> int:
         points = self.f_center[t, i]
         start = self._finite_side(t, i)
-        accepted, out_points, _ = self._select(points, start, self.f_bad[t, i], encroachment=False)
+        accepted, out_points, _, _ = self._select(points, start, self.f_bad[t, i], encroachment=False)
         pts = out_points[accepted]
         _, dup = self._insert(pts, KIND_SURFACE)
         if dup.any():
@@ -382,7 +382,8 @@ class _Refiner:
     def _refine_cells(self, cells, *, allow_encroachment: bool = True, kind: int = KIND_INTERIOR) -> int:
         points = self.cc[cells]
         badness = self.c_bad[cells] if allow_encroachment else self.r2[cells]
-        accepted, out_points, out_facet = self._select(points, cells, badness, encroachment=allow_encroachment)
+        accepted, out_points, out_facet, dropped = self._select(points, cells, badness,
+                                                                encroachment=allow_encroachment)
         if not allow_encroachment:
             sel = np.flatnonzero(accepted)
             _, dup = self._insert(out_points[sel], kind)
@@ -396,19 +397,10 @@ class _Refiner:
         _, dup = self._insert(out_points[sel], kinds)
         if dup.any():
             self.c_stuck[cells[sel[dup]]] = True
-        # candidates dropped because they encroach an unrefinable facet will not be retried
-        dropped = ~accepted & self._dropped_mask(cells)
+        # candidates that encroach a facet too small to refine wait until their tet changes;
+        # those rejected for a clash with an accepted point are retried next round
         self.c_stuck[cells[dropped]] = True
         return int((~dup).sum())
-
-    def _dropped_mask(self, cells):
-        # a candidate is "dropped" (never insertable) when its circumcentre lies in the surface
-        # ball of an unrefinable facet of its own tet; rejected-for-clash candidates are retried
-        t = cells
-        centers = self.f_center[t]
-        d2 = ((centers - self.cc[t][:, None, :]) ** 2).sum(axis=2)
-        inside = self.restricted[t] & (d2 < self.f_r2[t]) & ~self.f_refinable[t]
-        return inside.any(axis=1)
 
     # ----------------------------------------------------------------- topology
     def _restricted_faces(self):
