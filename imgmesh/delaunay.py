@@ -637,25 +637,11 @@ class Triangulation:
         return self._centers(self._finite_tet_array(tets), weighted=True)
 
     def _centers(self, verts: np.ndarray, *, weighted: bool) -> np.ndarray:
-        p = self._pts[verts]
-        a = p[:, 0]
-        u = p[:, 1] - a
-        v = p[:, 2] - a
-        w = p[:, 3] - a
-        ru = np.einsum("ij,ij->i", u, u)
-        rv = np.einsum("ij,ij->i", v, v)
-        rw = np.einsum("ij,ij->i", w, w)
-        if weighted:
-            wt = self._wts[verts]
-            ru = ru - (wt[:, 1] - wt[:, 0])
-            rv = rv - (wt[:, 2] - wt[:, 0])
-            rw = rw - (wt[:, 3] - wt[:, 0])
-        vw = np.cross(v, w)
-        wu = np.cross(w, u)
-        uv = np.cross(u, v)
-        den = 2.0 * np.einsum("ij,ij->i", u, vw)
-        num = ru[:, None] * vw + rv[:, None] * wu + rw[:, None] * uv
-        return a + num / den[:, None]
+        from .quality import circumcenter_offsets
+
+        pts = self._pts[: self._nv]
+        offsets, _ = circumcenter_offsets(pts, verts, self._wts[: self._nv] if weighted else None)
+        return pts[verts[:, 0]] + offsets
 
     def _check_vertex(self, vertex) -> int:
         v = int(vertex)

@@ -38,6 +38,7 @@ __all__ = [
     "radius_edge_ratio",
     "volume_by_label",
     "interface_faces",
+    "circumcenter_offsets",
     "faces_in_more_than_two_tets",
     "non_manifold_patch_edges",
     "surface_betti",
@@ -122,6 +123,38 @@ def dihedral_angles(points, tets) -> np.ndarray:
     return out
 
 
+def circumcenter_offsets(points, tets, weights=None) -> tuple[np.ndarray, np.ndarray]:
+    """Circumcentres (power centres with ``weights``) relative to each tet's first vertex.
+
+    Parameters
+    ----------
+    points : (N, 3) float array
+    tets : (M, 4) int array
+    weights : (N,) float array, optional
+        Vertex weights of a regular triangulation: the offsets are then to the power centre.
+
+    Returns
+    -------
+    offsets : (M, 3) float64 array (non-finite for flat tets)
+    det : (M,) float64 array, 12 times the signed volume (0 for flat tets)
+    """
+    points, tets = _as_points_tets(points, tets)
+    u, v, w = _corner_vectors(points, tets)
+    ru = np.einsum("ij,ij->i", u, u)
+    rv = np.einsum("ij,ij->i", v, v)
+    rw = np.einsum("ij,ij->i", w, w)
+    if weights is not None:
+        wt = np.asarray(weights, np.float64)[tets]
+        ru = ru - (wt[:, 1] - wt[:, 0])
+        rv = rv - (wt[:, 2] - wt[:, 0])
+        rw = rw - (wt[:, 3] - wt[:, 0])
+    vw = np.cross(v, w)
+    num = ru[:, None] * vw + rv[:, None] * np.cross(w, u) + rw[:, None] * np.cross(u, v)
+    det = 2.0 * np.einsum("ij,ij->i", u, vw)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return num / det[:, None], det
+
+
 def circumradius(points, tets) -> np.ndarray:
     """Radius of the circumscribed sphere of each tet (``inf`` for flat tets).
 
@@ -134,17 +167,8 @@ def circumradius(points, tets) -> np.ndarray:
     -------
     (M,) float64 array
     """
-    points, tets = _as_points_tets(points, tets)
-    u, v, w = _corner_vectors(points, tets)
-    num = (
-        np.einsum("ij,ij->i", u, u)[:, None] * np.cross(v, w)
-        + np.einsum("ij,ij->i", v, v)[:, None] * np.cross(w, u)
-        + np.einsum("ij,ij->i", w, w)[:, None] * np.cross(u, v)
-    )
-    det = 2.0 * np.einsum("ij,ij->i", u, np.cross(v, w))
-    with np.errstate(invalid="ignore", divide="ignore"):
-        radius = np.linalg.norm(num, axis=1) / np.abs(det)
-    return np.where(det == 0.0, np.inf, radius)
+    offsets, det = circumcenter_offsets(points, tets)
+    return np.where(det == 0.0, np.inf, np.linalg.norm(offsets, axis=1))
 
 
 def inradius(points, tets) -> np.ndarray:
