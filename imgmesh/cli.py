@@ -169,8 +169,17 @@ def _image_summary(path: Path, image) -> dict:
     counts = image.voxel_counts()
     components = image.components()
     labels = []
+    calibration = image.calibration
+    offsets = image.label_offsets
     for lab in (int(v) for v in image.label_values):
         sizes = np.asarray(components.get(lab, []))
+        labeling = {}
+        if calibration is not None:
+            labeling = {
+                "labeling_offset": offsets[lab],
+                "labeling_volume_error_uncalibrated": calibration["relative_error_before"][lab],
+                "labeling_volume_error": calibration["relative_error_after"][lab],
+            }
         labels.append({
             "label": lab,
             "voxels": int(counts[lab]),
@@ -178,6 +187,7 @@ def _image_summary(path: Path, image) -> dict:
             "components": int(len(sizes)),
             "largest_component": int(sizes.max()) if len(sizes) else 0,
             "single_voxel_components": int(np.sum(sizes == 1)),
+            **labeling,
         })
     lo, hi = image.bbox
     return {
@@ -190,6 +200,8 @@ def _image_summary(path: Path, image) -> dict:
         "voxel_volume_mm3": float(abs(np.linalg.det(np.asarray(image.affine)[:3, :3]))),
         "labels": labels,
         "component_connectivity": "6 (face-sharing voxels)",
+        "interpolation": image.interpolation,
+        "volume_calibrated": bool(image.preserve_volumes),
     }
 
 
@@ -213,6 +225,15 @@ def _cmd_info(args) -> int:
     for row in summary["labels"]:
         print(f"{row['label']:>8} {row['voxels']:>10} {row['volume_mm3']:>14.1f} {row['components']:>11} "
               f"{row['largest_component']:>10} {row['single_voxel_components']:>8}")
+    if summary["volume_calibrated"]:
+        print(f"labeling {summary['interpolation']}, volume-calibrated (labeling volume vs voxels, sampled)")
+        print(f"{'label':>8} {'offset':>10} {'uncalibrated':>14} {'calibrated':>11}")
+        pct = lambda x: round(100 * x, 2) + 0.0  # noqa: E731  (no "-0.00")
+        for row in summary["labels"]:
+            print(f"{row['label']:>8} {row['labeling_offset']:>+10.4f} "
+                  f"{pct(row['labeling_volume_error_uncalibrated']):>+13.2f}% {pct(row['labeling_volume_error']):>+10.2f}%")
+    else:
+        print(f"labeling {summary['interpolation']}")
     return 0
 
 

@@ -78,6 +78,11 @@ def test_info_json_matches_nibabel(image_path):
         assert row["volume_mm3"] == pytest.approx(row["voxels"] * voxel, rel=1e-6)
     assert rows[3]["components"] == 2 and rows[3]["single_voxel_components"] == 2
     assert rows[1]["components"] == 1 and rows[2]["components"] == 1
+    # the default labeling is volume-calibrated, with its figures per label
+    assert info["interpolation"] == "linear" and info["volume_calibrated"] is True
+    for row in rows.values():
+        assert abs(row["labeling_offset"]) <= 0.1
+        assert abs(row["labeling_volume_error"]) <= abs(row["labeling_volume_error_uncalibrated"]) + 1e-12
 
 
 def test_info_text(image_path):
@@ -85,6 +90,7 @@ def test_info_text(image_path):
     assert result.returncode == 0, result.stderr
     assert "shape    12 x 10 x 8 voxels" in result.stdout
     assert "spacing  1.5 x 2 x 2.5 mm" in result.stdout
+    assert "labeling linear, volume-calibrated" in result.stdout
 
 
 @pytest.mark.skipif(not HEAD_2MM.is_file(), reason="sample head volume not present")
