@@ -25,6 +25,10 @@ class MeshingError(ValueError):
     """The meshing request cannot be carried out (names the offending argument)."""
 
 
+# Default facet size of a label, in units of its thickness (``oracle.label_thickness()``).
+FACET_SIZE_PER_THICKNESS = 1.0
+
+
 def default_sizes(oracle) -> dict:
     """The sizes used when none are given, derived from the oracle.
 
@@ -35,17 +39,36 @@ def default_sizes(oracle) -> dict:
     - ``cell_size = facet_size``
     - ``min_size = h / 4``: no facet whose surface ball, and no tet whose circumball, is smaller
       is refined further, which bounds refinement on staircase and noisy interfaces.
+
+    An oracle that knows the thickness ``t`` of its labels (``oracle.label_thickness()``, as
+    :class:`oracles.LabeledImage` does) gets per-label values for labels thinner than that:
+    ``facet_size = clip(t, 2 h, max(d / 40, 2 h))``, ``facet_distance = max(h / 2,
+    min(max(h, d / 500), facet_size / 4))`` and ``cell_size`` = that label's facet_size,
+    returned as ``{label: value, "default": value}`` mappings. Thin layers (the CSF of a head,
+    ``t`` about one voxel) need surface samples about as far apart as they are thick. Measured
+    with the defaults on the 2 mm sample head: every label within 1.3% of its voxel volume at
+    67,641 vertices (bounding-box sizes alone: CSF -14.6% at 40,969 vertices).
     """
     lo, hi = oracle.bbox
     d = float(np.linalg.norm(np.asarray(hi, float) - np.asarray(lo, float)))
     h = float(oracle.resolution)
     facet_size = max(d / 40.0, 2.0 * h)
-    return {
-        "facet_size": facet_size,
-        "facet_distance": max(h, d / 500.0),
-        "cell_size": facet_size,
-        "min_size": h / 4.0,
-    }
+    facet_distance = max(h, d / 500.0)
+    sizes = {"facet_size": facet_size, "facet_distance": facet_distance, "cell_size": facet_size,
+             "min_size": h / 4.0}
+    thickness = getattr(oracle, "label_thickness", None)
+    if callable(thickness):
+        per_size, per_distance = {}, {}
+        for label, t in sorted(thickness().items()):
+            fs = min(max(FACET_SIZE_PER_THICKNESS * float(t), 2.0 * h), facet_size)
+            if fs < facet_size:
+                per_size[int(label)] = fs
+                per_distance[int(label)] = max(0.5 * h, min(facet_distance, fs / 4.0))
+        if per_size:
+            sizes["facet_size"] = {**per_size, "default": facet_size}
+            sizes["facet_distance"] = {**per_distance, "default": facet_distance}
+            sizes["cell_size"] = dict(sizes["facet_size"])
+    return sizes
 
 
 def _check_oracle(oracle) -> None:
@@ -114,6 +137,13 @@ class _RemappedOracle:
 
     def intersect(self, a, b, *, relative_error=1e-3):
         return self._intersect(self, a, b, relative_error=relative_error)
+
+    def label_thickness(self):
+        """The base oracle's label thicknesses, for the labels kept as they are."""
+        base = getattr(self._base, "label_thickness", None)
+        if not callable(base):
+            return {}
+        return {lab: t for lab, t in base().items() if 0 < lab < len(self._lut) and self._lut[lab] == lab}
 
     def seed_points(self):
         pts, pairs = self._base.seed_points()

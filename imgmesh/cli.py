@@ -346,7 +346,10 @@ def _cmd_mesh(args) -> int:
     cell_size = options["cell_size"]
     if options["sizes"]:
         default = cell_size if cell_size is not None else api.default_sizes(oracle)["cell_size"]
-        cell_size = {**options["sizes"], "default": default}
+        if isinstance(default, dict):  # per-label defaults: --sizes overrides them
+            cell_size = {**default, **options["sizes"]}
+        else:
+            cell_size = {**options["sizes"], "default": default}
     progress = _Progress(enabled=not args.quiet)
     start = time.perf_counter()
     try:

@@ -364,6 +364,30 @@ class LabeledImage(Oracle):
         """Number of voxels of each non-zero label."""
         return {int(v): int(c) for v, c in zip(self._label_values, self._counts)}
 
+    def label_thickness(self) -> dict[int, float]:
+        """Mean thickness of each non-zero label, ``2 V / A`` in world units.
+
+        ``V`` is the label's voxel volume and ``A`` the area of the voxel faces between it and
+        any other label (the outside of the image included). For a layer of thickness ``t``
+        this is ``t`` with flat faces; staircases of oblique layers make ``A`` up to about 1.7
+        times the true area, so it is about half the thickness there; for a ball of radius
+        ``R`` it is ``2 R / 3``. :func:`imgmesh.api.default_sizes` uses it to size thin labels.
+        """
+        padded = np.pad(self._array, 1)
+        top = int(self._label_values[-1]) + 1
+        area = np.zeros(top)
+        for axis in range(3):
+            lo = [slice(None)] * 3
+            hi = [slice(None)] * 3
+            lo[axis] = slice(0, -1)
+            hi[axis] = slice(1, None)
+            a, b = padded[tuple(lo)], padded[tuple(hi)]
+            differ = a != b
+            face = float(np.prod(np.delete(self._spacing, axis)))
+            area += face * (np.bincount(a[differ], minlength=top) + np.bincount(b[differ], minlength=top))
+        volumes = self.label_volumes()
+        return {v: 2.0 * volumes[v] / area[v] for v in volumes}
+
     def components(self, *, connectivity: int = 1) -> dict[int, np.ndarray]:
         """Connected components of each non-zero label.
 

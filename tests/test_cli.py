@@ -587,3 +587,11 @@ def test_mesh_labeling_and_calibration_options(image_path, tmp_path, fake_api, c
     oracle, kwargs = fake_api.calls[-1]
     assert kwargs["labeling"] == "circumcenter" and not oracle.preserve_volumes
     assert cli.main(["mesh", str(image_path), str(out), "--labeling", "centroid"]) == 2
+
+
+def test_sizes_override_per_label_default_cell_sizes(image_path, tmp_path, fake_api):
+    fake_api.default_sizes = lambda oracle: {"facet_size": {2: 3.0, "default": 5.0}, "facet_distance": 1.0,
+                                             "cell_size": {2: 3.0, "default": 5.0}}
+    assert cli.main(["mesh", str(image_path), str(tmp_path / "a.vtu"), "--quiet", "--sizes", "1=1.5,2=2"]) == 0
+    _, kwargs = fake_api.calls[-1]
+    assert kwargs["cell_size"] == {1: 1.5, 2: 2.0, "default": 5.0}

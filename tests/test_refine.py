@@ -348,3 +348,45 @@ def test_volume_labeling_keeps_a_thin_layer(thin_shell):
     assert Q.quality(m)["non_manifold_patch_edges"] == 0
     radius, angle, _ = _triangle_figures(m.points, m.faces)
     assert radius.max() <= 3.0 * 1.001 and angle.min() >= 25 * 0.999
+
+
+# ------------------------------------------------------------------ default sizes
+
+
+def test_label_thickness_of_a_slab():
+    k, n = 2, 20
+    arr = np.full((n, n, n), 2, np.uint8)
+    arr[:, :, 5:5 + k] = 1
+    spacing = (1.0, 2.0, 3.0)
+    img = LabeledImage(arr, spacing=spacing)
+    t = img.label_thickness()
+    volume = n * n * k * 6.0
+    # label 1: top and bottom faces (n x n faces of 1 x 2), sides against the outside
+    area = 2 * n * n * 2.0 + 2 * n * k * (2.0 * 3.0) + 2 * n * k * (1.0 * 3.0)
+    assert t[1] == pytest.approx(2 * volume / area, rel=1e-12)
+    assert set(t) == {1, 2} and t[2] > t[1]
+
+
+def test_default_sizes_refine_thin_labels_only():
+    arr = np.full((100, 100, 24), 2, np.uint8)
+    arr[:, :, 12:13] = 1  # a layer one voxel thick
+    arr[:3], arr[-3:] = 0, 0
+    img = LabeledImage(arr, spacing=1.0)
+    sizes = imgmesh.api.default_sizes(img)
+    lo, hi = img.bbox
+    d = float(np.linalg.norm(np.asarray(hi) - np.asarray(lo)))
+    coarse = max(d / 40, 2.0)
+    assert set(sizes["facet_size"]) == {1, "default"}
+    assert sizes["facet_size"]["default"] == pytest.approx(coarse)
+    assert sizes["facet_size"][1] == pytest.approx(2.0)  # the layer: floored at 2 voxels
+    assert sizes["facet_distance"][1] == pytest.approx(0.5) and sizes["cell_size"] == sizes["facet_size"]
+    # an oracle that cannot tell thickness keeps the bounding-box sizes
+    ph = phantoms.nested_spheres(radii=(5.0, 10.0, 15.0))
+    assert isinstance(imgmesh.api.default_sizes(ph)["facet_size"], float)
+    # label selection keeps the thickness of the labels it keeps
+    from imgmesh.api import _RemappedOracle
+
+    remapped = _RemappedOracle(img, {1: 1, 2: 0})
+    assert set(remapped.label_thickness()) == {1}
+    m = imgmesh.mesh(img, labels=[1], max_vertices=200)
+    assert m.info["criteria"]["facet_size"][1] == pytest.approx(2.0)
