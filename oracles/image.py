@@ -73,7 +73,9 @@ class LabeledImage(Oracle):
         The offsets are bounded by ``CALIBRATION_LIMIT`` (0.1), so every voxel centre keeps its
         own label; they are found from one jittered point in each of the 2 x 2 x 2 sub-cubes of
         every interpolation cell holding several labels (deterministic; one point per such cell
-        on images too large for that) and reported by :attr:`label_offsets`.
+        on images too large for that) and reported by :attr:`label_offsets` and
+        :attr:`calibration`. Label values above ``CALIBRATION_TABLE_MAX`` (2**20) are not
+        calibrated: skipped (logged) by default, an error with ``preserve_volumes=True``.
 
     Notes
     -----
