@@ -29,7 +29,7 @@ class MeshingError(ValueError):
 FACET_SIZE_PER_THICKNESS = 1.0
 
 
-def default_sizes(oracle) -> dict:
+def default_sizes(oracle, *, per_label: bool = True) -> dict:
     """The sizes used when none are given, derived from the oracle.
 
     With ``d`` the diagonal of ``oracle.bbox`` and ``h`` its resolution:
@@ -45,7 +45,8 @@ def default_sizes(oracle) -> dict:
     ``facet_size = clip(t, 2 h, max(d / 40, 2 h))``, ``facet_distance = max(h / 2,
     min(max(h, d / 500), facet_size / 4))`` and ``cell_size`` = that label's facet_size,
     returned as ``{label: value, "default": value}`` mappings. Thin layers (the CSF of a head,
-    ``t`` about one voxel) need surface samples about as far apart as they are thick. Measured
+    ``t`` about one voxel) need surface samples about as far apart as they are thick
+    (``per_label=False`` skips this). Measured
     with the defaults on the 2 mm sample head: every label within 1.3% of its voxel volume at
     67,641 vertices (bounding-box sizes alone: CSF -14.6% at 40,969 vertices).
     """
@@ -56,7 +57,7 @@ def default_sizes(oracle) -> dict:
     facet_distance = max(h, d / 500.0)
     sizes = {"facet_size": facet_size, "facet_distance": facet_distance, "cell_size": facet_size,
              "min_size": h / 4.0}
-    thickness = getattr(oracle, "label_thickness", None)
+    thickness = getattr(oracle, "label_thickness", None) if per_label else None
     if callable(thickness):
         per_size, per_distance = {}, {}
         for label, t in sorted(thickness().items()):
@@ -281,7 +282,8 @@ def mesh(
         oracle = _RemappedOracle(oracle, {int(v): (int(v) if int(v) in keep else 0) for v in values})
         values = np.asarray(oracle.label_values, np.int64)
 
-    defaults = default_sizes(oracle)
+    # the per-label defaults cost a pass over the image: only when a size is left to them
+    defaults = default_sizes(oracle, per_label=any(v is None for v in (facet_size, facet_distance, cell_size)))
     used = {
         "facet_size": facet_size if facet_size is not None else defaults["facet_size"],
         "facet_distance": facet_distance if facet_distance is not None else defaults["facet_distance"],
