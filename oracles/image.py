@@ -564,6 +564,7 @@ def _calibrate_linear(grid: np.ndarray, values: np.ndarray, counts: np.ndarray):
 
     bias = np.zeros(size)
     phi, grad = evaluate(bias)
+    phi_before = phi
     before = grad / target
     iterations = 0
     while iterations < CALIBRATION_ITERATIONS and np.abs(grad / target).max() > CALIBRATION_TOLERANCE:
@@ -597,6 +598,8 @@ def _calibrate_linear(grid: np.ndarray, values: np.ndarray, counts: np.ndarray):
         "iterations": int(iterations),
         "samples": int(n),
         "samples_per_cell": int(q) ** 3,
+        "objective_before": float(phi_before),
+        "objective_after": float(phi),
         "relative_error_before": {int(v): float(e) for v, e in zip(values, before)},
         "relative_error_after": {int(v): float(e) for v, e in zip(values, rel)},
     }

@@ -205,3 +205,28 @@ def test_calibration_falls_back_to_one_sample_per_cell_on_large_images(monkeypat
     # still calibrated: the sampled errors shrink for the labels not pinned at the bound
     for lab in (1, 3):
         assert abs(small["relative_error_after"][lab]) < abs(small["relative_error_before"][lab]) + 1e-12
+
+
+from hypothesis import HealthCheck, given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+
+@settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(seed=st.integers(0, 2**31 - 1), shape=st.tuples(st.integers(1, 9), st.integers(1, 9), st.integers(1, 9)),
+       n_labels=st.integers(1, 5), density=st.floats(0.1, 0.9))
+def test_calibration_properties_on_random_volumes(seed, shape, n_labels, density):
+    rng = np.random.default_rng(seed)
+    arr = np.where(rng.random(shape) < density, rng.integers(1, n_labels + 1, shape), 0).astype(np.uint8)
+    if not arr.any():
+        arr.flat[0] = 1
+    img = LabeledImage(arr, spacing=(1.0, 0.5, 2.0))
+    cal = img.calibration
+    # bounded offsets, background fixed, every voxel centre keeps its label
+    assert all(abs(o) <= CALIBRATION_LIMIT for o in img.label_offsets.values())
+    ijk = np.argwhere(np.ones(arr.shape, bool))
+    np.testing.assert_array_equal(img.labels(img.index_to_world(ijk)), arr[ijk[:, 0], ijk[:, 1], ijk[:, 2]])
+    # the offsets minimise a convex function whose gradient is the sampled volume error:
+    # accepted steps only ever decrease it, from zero offsets
+    assert cal["objective_after"] <= cal["objective_before"]
+    if cal["iterations"] == 0:
+        assert all(o == 0.0 for o in img.label_offsets.values())
