@@ -217,7 +217,9 @@ def mesh(
     labels, exclude : sequence of int, optional
         Mesh only these labels / all labels but these (the others become background).
     optimize : tuple of str
-        Post-refinement optimizers; none exist yet, so only ``()`` is accepted.
+        Post-refinement optimizers, default none: ``("exude",)`` runs sliver exudation
+        (:func:`imgmesh.optimize.exude`), which keeps every label's region exactly as it is;
+        perturbation, ODT and Lloyd are planned.
     seed : int
         Seed of any random choice (refinement itself is deterministic).
     progress : callable, optional
@@ -249,11 +251,14 @@ def mesh(
         raise MeshingError(f"facet_topology must be one of {_TOPOLOGIES}, got {facet_topology!r}")
     if labeling not in _LABELINGS:
         raise MeshingError(f"labeling must be one of {_LABELINGS}, got {labeling!r}")
+    from .optimize import OPTIMIZERS
+
     opt = (optimize,) if isinstance(optimize, str) else tuple(optimize or ())
-    if opt:
+    unknown = [o for o in opt if o not in OPTIMIZERS]
+    if unknown:
         raise MeshingError(
-            f"optimize={optimize!r}: no optimizer is available yet; use optimize=() "
-            "(perturbation, exudation, ODT and Lloyd are planned)"
+            f"optimize={optimize!r}: available optimizers are {OPTIMIZERS}; "
+            "perturbation, ODT and Lloyd are planned"
         )
     if not isinstance(seed, numbers.Integral):
         raise MeshingError(f"seed must be an integer, got {seed!r}")
@@ -304,7 +309,7 @@ def mesh(
     logger.info("meshing %s with %s", type(oracle).__name__, used)
     remaining = None if time_limit is None else float(time_limit) - (time.perf_counter() - t_start)
     result = refine(oracle, criteria, relative_error=rel, facet_topology=facet_topology, labeling=labeling,
-                    progress=progress, time_limit=remaining, max_vertices=max_vertices)
+                    optimize=opt, progress=progress, time_limit=remaining, max_vertices=max_vertices)
     result.info["criteria"] = {
         "facet_angle": facet_angle,
         "cell_radius_edge_ratio": cell_radius_edge_ratio,

@@ -102,14 +102,20 @@ def _size_map(text, option: str) -> dict[int, float] | None:
 
 
 def _optimizers(text: str) -> tuple[str, ...]:
+    from .optimize import OPTIMIZERS
+
     names = [t.strip().lower() for t in text.split(",") if t.strip()]
     if names == ["none"]:
         return ()
     unknown = [n for n in names if n not in PLANNED_OPTIMIZERS]
     if unknown or not names:
         raise UsageError(f"--optimize: unknown optimizer {', '.join(unknown) or text!r}; "
-                         f"use none (later: {', '.join(PLANNED_OPTIMIZERS)})")
-    raise UsageError(f"--optimize {text}: no optimizer is available yet; use --optimize none")
+                         f"use none or {', '.join(OPTIMIZERS)}")
+    missing = [n for n in names if n not in OPTIMIZERS]
+    if missing:
+        raise UsageError(f"--optimize {text}: {', '.join(missing)} not available yet; "
+                         f"available: {', '.join(OPTIMIZERS)}")
+    return tuple(names)
 
 
 def _input_file(text: str, what: str = "INPUT") -> Path:
@@ -362,6 +368,7 @@ def _cmd_mesh(args) -> int:
                 cell_radius_edge_ratio=options["radius_edge"],
                 cell_size=cell_size,
                 labeling=args.labeling,
+                optimize=options["optimize"],
                 seed=args.seed,
                 progress=progress,
                 time_limit=options["time_limit"],
@@ -525,8 +532,8 @@ def build_parser() -> argparse.ArgumentParser:
     mesh.add_argument("--sizes", metavar="L=S,...", help="per-label cell size, e.g. 4=2,5=3")
     mesh.add_argument("--labels", metavar="L,...", help="mesh only these labels")
     mesh.add_argument("--exclude", metavar="L,...", help="mesh all labels but these")
-    mesh.add_argument("--optimize", metavar="NAMES", default="none", help="optimizers after refinement "
-                                                                           "(only 'none' for now)")
+    mesh.add_argument("--optimize", metavar="NAMES", default="none", help="optimizers after refinement: none "
+                                                                           "(default) or exude")
     mesh.add_argument("--smooth", metavar="SIGMA", help="label the image by Gaussian-smoothed indicators "
                                                         "(sigma in voxels)")
     mesh.add_argument("--labeling", choices=("volume", "circumcenter"), default="volume",

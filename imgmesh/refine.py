@@ -87,12 +87,15 @@ class RefinementStats:
 
 class _Refiner:
     def __init__(self, oracle, criteria: Criteria, *, relative_error: float, facet_topology: str,
-                 progress, time_limit, max_vertices, labeling: str = "volume"):
+                 progress, time_limit, max_vertices, labeling: str = "volume", optimize=(),
+                 optimize_time_limit=None):
         self.oracle = oracle
         self.criteria = criteria
         self.relative_error = float(relative_error)
         self.facet_topology = facet_topology
         self.labeling = labeling
+        self.optimize = tuple(optimize)
+        self.optimize_time_limit = optimize_time_limit
         self.progress = progress
         self.time_limit = time_limit
         self.max_vertices = max_vertices
@@ -612,9 +615,27 @@ class _Refiner:
             self.stats.seconds["manifold_repair"] = self._timers["manifold_repair"]
             if repair["relabelled_tets"]:
                 kept = tet_labels != 0
+                label[keep] = tet_labels
+                keep = keep[kept]
                 points, tets = _compact(points, tets[kept])
                 tet_labels = tet_labels[kept]
                 neigh = _kept_neighbours(neigh, np.flatnonzero(kept), len(kept))
+        exudation = None
+        if "exude" in self.optimize:
+            from .optimize import exude
+
+            t0 = time.perf_counter()
+            label, exudation = exude(tri, label, frozen=self.kind[: tri.n_vertices] == KIND_FAR,
+                                     time_limit=self.optimize_time_limit)
+            self._tick("exude", t0)
+            self.stats.seconds["exude"] = self._timers["exude"]
+            cap = len(label)
+            tv = tri.tet_vertices[:cap]
+            finite = tri.tet_alive[:cap] & (tv >= 0).all(axis=1)
+            keep = np.flatnonzero(finite & (label != 0))
+            points, tets = _compact(tri.points[: tri.n_vertices], tv[keep].astype(np.int64))
+            tet_labels = label[keep]
+            neigh = _kept_neighbours(tri.tet_neighbors[:cap], keep, cap)
         # the interface faces of the labelled tets are exactly the restricted facets (plus any
         # change made by the relabelling and the repair), oriented from the smaller label to the larger
         faces, pairs = interface_faces(tets, tet_labels, neighbours=neigh)
@@ -630,6 +651,7 @@ class _Refiner:
             "stop_reason": self.stats.stop_reason,
             "seconds": self.stats.seconds,
             "volume_relabelled": int(relabelled),
+            "exudation": exudation,
             "manifold_repair": repair,
             "rounds_by_stage": dict(self.stage_rounds),
         }
@@ -655,7 +677,7 @@ def _compact(points, tets):
 
 
 def refine(oracle, criteria: Criteria, *, relative_error: float = 1e-3, facet_topology: str = "manifold",
-           labeling: str = "volume", progress=None, time_limit=None, max_vertices=None) -> Mesh:
+           labeling: str = "volume", optimize=(), progress=None, time_limit=None, max_vertices=None) -> Mesh:
     """Run restricted Delaunay refinement of ``oracle`` under ``criteria``.
 
     Parameters
@@ -669,6 +691,8 @@ def refine(oracle, criteria: Criteria, *, relative_error: float = 1e-3, facet_to
     labeling : {"volume", "circumcenter"}
         Final tet labels: circumcentre labels, or (default) those plus the volume-faithful
         relabelling of :meth:`_Refiner._volume_relabel` (see :func:`imgmesh.mesh`).
+    optimize : tuple of str
+        Optimizers run on the labelled triangulation at the end (:data:`imgmesh.optimize.OPTIMIZERS`).
     progress : callable, optional
         Called with a dict (``stage``, ``round``, ``vertices``, ``bad_facets``, ``bad_cells``, ...).
     time_limit : float, optional
@@ -681,4 +705,4 @@ def refine(oracle, criteria: Criteria, *, relative_error: float = 1e-3, facet_to
     Mesh
     """
     return _Refiner(oracle, criteria, relative_error=relative_error, facet_topology=facet_topology,
-                    labeling=labeling, progress=progress, time_limit=time_limit, max_vertices=max_vertices).run()
+                    labeling=labeling, optimize=optimize, progress=progress, time_limit=time_limit, max_vertices=max_vertices).run()

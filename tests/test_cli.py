@@ -138,7 +138,7 @@ BAD_MESH_OPTIONS = [
     (["--labels", "1,x"], ["--labels", "integer"]),
     (["--exclude", "-1"], ["--exclude", "positive"]),
     (["--labels", "1", "--exclude", "1"], ["leave no label"]),
-    (["--optimize", "perturb,exude"], ["--optimize", "no optimizer is available yet"]),
+    (["--optimize", "perturb,exude"], ["--optimize", "perturb not available yet"]),
     (["--optimize", "polish"], ["--optimize", "polish"]),
     (["--smooth", "0"], ["--smooth", "positive"]),
     (["--time-limit", "0"], ["--time-limit", "positive"]),

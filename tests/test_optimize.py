@@ -1,0 +1,114 @@
+"""Sliver exudation (imgmesh.optimize): kernels against references, and the labelled complex
+kept exactly."""
+from __future__ import annotations
+
+import importlib
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import imgmesh
+from imgmesh import _optimize as K
+from imgmesh.api import MeshingError
+from imgmesh.delaunay import Triangulation
+from imgmesh.optimize import _Exuder
+from oracles import LabeledImage, phantoms
+
+Q = importlib.import_module("imgmesh.quality")
+
+
+def test_min_dihedral_kernel_matches_quality():
+    rng = np.random.default_rng(3)
+    points = rng.normal(size=(60, 3))
+    tets = np.array([rng.choice(60, 4, replace=False) for _ in range(200)])
+    want = Q.dihedral_angles(points, tets).min(axis=1)
+    got = np.array([K.min_dihedral(points, *t) for t in tets])
+    np.testing.assert_allclose(got, want, atol=1e-9)
+
+
+def _labelled_triangulation(seed, n=300):
+    rng = np.random.default_rng(seed)
+    points = rng.uniform(0, 10, (n, 3))
+    tri = Triangulation.from_points(points)
+    tv = tri.tet_vertices
+    lab = np.zeros(tv.shape[0], np.int64)
+    finite = tri.tet_alive & (tv >= 0).all(axis=1)
+    centroids = points[np.where(finite[:, None], tv, 0)].mean(axis=1)
+    lab[finite] = 1 + (centroids[finite, 0] > 5) + (centroids[finite, 1] > 6)
+    return tri, lab
+
+
+def test_plans_equal_the_exact_triangulation_after_the_weight_change():
+    """The predicted star (kernel, floating point) against the star the exact triangulation
+    builds for the same weight; and every accepted plan keeps the interface faces."""
+    checked = 0
+    for seed in range(3):
+        tri, lab = _labelled_triangulation(seed)
+        ex = _Exuder(tri, lab, np.zeros(tri.n_vertices, bool))
+        for v in range(0, tri.n_vertices, 7):
+            star = tri.incident_tets(v)
+            if (tri.tet_vertices[star] < 0).any():
+                continue
+            quads = tri.tet_vertices[star].astype(np.int64)
+            others = np.setdiff1d(np.unique(quads), [v])
+            w = 0.2 * ((tri.points[others] - tri.points[v]) ** 2).sum(axis=1).min()
+            plan = ex._evaluate(v, w, star)
+            if plan is None:
+                continue
+            exact = Triangulation.from_points(tri.points.copy())
+            exact.set_weight(v, w)
+            want = sorted(tuple(sorted(q)) for q in exact.tet_vertices[exact.incident_tets(v)].tolist())
+            got = sorted(tuple(sorted(q)) for q in plan["new_quads"].tolist())
+            assert got == want
+            # interface faces inside the region are unchanged: the same set before and after
+            old = _interfaces(plan["quads"], lab[plan["ids"]])
+            new = _interfaces(plan["new_quads"], plan["new_lab"])
+            assert old == new
+            checked += 1
+    assert checked > 30
+
+
+def _interfaces(quads, labels):
+    faces = {}
+    for q, lab in zip(quads.tolist(), labels.tolist()):
+        for i in range(4):
+            f = tuple(sorted(q[:i] + q[i + 1:]))
+            faces.setdefault(f, []).append(lab)
+    return {(f, tuple(sorted(ls))) for f, ls in faces.items() if len(ls) == 2 and ls[0] != ls[1]}
+
+
+@pytest.fixture(scope="module")
+def junction_meshes():
+    image = LabeledImage.from_file(Path(__file__).resolve().parents[1] / "sample_volumes"
+                                   / "phantom_three_junction_1mm.nii.gz")
+    return {opt: imgmesh.mesh(image, optimize=opt) for opt in ((), ("exude",))}
+
+
+def test_exudation_keeps_the_labelled_complex_and_removes_slivers(junction_meshes):
+    plain, exuded = junction_meshes[()], junction_meshes[("exude",)]
+    np.testing.assert_array_equal(plain.points, exuded.points)
+    # the same interface faces with the same pairs, so every region is the same polyhedron
+    key = lambda m: sorted(zip(map(tuple, np.sort(m.faces, axis=1).tolist()), map(tuple, m.face_patches.tolist())))  # noqa: E731
+    assert key(plain) == key(exuded)
+    np.testing.assert_array_equal(plain.vertex_dim, exuded.vertex_dim)
+    for lab, vol in Q.volume_by_label(plain).items():
+        assert Q.volume_by_label(exuded)[lab] == pytest.approx(vol, rel=1e-12)
+    assert np.all(Q.signed_volumes(exuded.points, exuded.tets) > 0)
+    assert Q.faces_in_more_than_two_tets(exuded.tets) == 0
+    assert Q.quality(exuded)["non_manifold_patch_edges"] == 0
+    before = Q.dihedral_angles(plain.points, plain.tets).min(axis=1)
+    after = Q.dihedral_angles(exuded.points, exuded.tets).min(axis=1)
+    assert after.min() >= before.min()
+    assert (after < 10).sum() < 0.7 * (before < 10).sum()
+    info = exuded.info["exudation"]
+    assert info["weights_changed"] > 0 and info["slivers_after"] == int((after < 10).sum())
+    assert plain.info["exudation"] is None
+
+
+def test_optimize_options():
+    ph = phantoms.nested_spheres(radii=(5.0, 10.0, 15.0))
+    with pytest.raises(MeshingError, match="perturb"):
+        imgmesh.mesh(ph, optimize=("exude", "perturb"))
+    m = imgmesh.mesh(ph, optimize="exude", facet_size=3.0, cell_size=3.0)
+    assert m.info["exudation"]["vertices_tried"] >= 0
