@@ -22,7 +22,9 @@ Criteria (CGAL's names) of the presets:
 - ``1mm``: ``sample_volumes/mni_head_labels_1mm.nii.gz``, facet_angle 30, facet_size 2,
   facet_distance 0.5, cell_radius_edge_ratio 3, cell_size 3.
 
-CGAL runs with ``perturb=False, exude=False, seed=0`` (refinement only, like ours until the
+With ``--exude`` both then run sliver exudation (ours ``optimize=("exude",)``, CGAL
+``exude=True``; perturbation stays off in both). Otherwise CGAL runs with ``perturb=False,
+exude=False, seed=0`` (refinement only, like ours until the
 optimizers exist). Ours runs twice in one process: the first call includes loading (or, with
 ``--fresh-numba-cache``, compiling) the numba kernels, the second is warm; the warm time is the
 one compared with CGAL.
@@ -69,6 +71,8 @@ def _peak_rss_mb() -> float:
 
 
 def worker_ours(image_path: str, out: str, criteria: dict, runs: int) -> dict:
+    criteria = dict(criteria)
+    optimize = ("exude",) if criteria.pop("exude", False) else ()
     t0 = time.perf_counter()
     import imgmesh
     from oracles import LabeledImage
@@ -82,7 +86,7 @@ def worker_ours(image_path: str, out: str, criteria: dict, runs: int) -> dict:
         t0, c0 = time.perf_counter(), time.process_time()
         # the oracle is built inside the timed block: its volume calibration is part of the job
         image = LabeledImage(array, affine)
-        mesh = imgmesh.mesh(image, seed=0, **criteria)
+        mesh = imgmesh.mesh(image, seed=0, optimize=optimize, **criteria)
         times.append(time.perf_counter() - t0)
         cpu.append(time.process_time() - c0)
         meshes.append(mesh)
@@ -117,6 +121,7 @@ def worker_cgal(image_path: str, out: str, criteria: dict) -> dict:
     for k, v in enumerate(values, start=1):
         vol[array == v] = k
     spacing = tuple(float(s) for s in img.header.get_zooms()[:3])
+    exude = bool(criteria.get("exude", False))
     t0, c0 = time.perf_counter(), time.process_time()
     mesh = pygalmesh.generate_from_array(
         vol, spacing,
@@ -125,7 +130,7 @@ def worker_cgal(image_path: str, out: str, criteria: dict) -> dict:
         max_facet_distance=criteria["facet_distance"],
         max_circumradius_edge_ratio=criteria["cell_radius_edge_ratio"],
         max_cell_circumradius={"default": criteria["cell_size"]},
-        perturb=False, exude=False, seed=0, verbose=False)
+        perturb=False, exude=exude, seed=0, verbose=False)
     seconds, cpu = time.perf_counter() - t0, time.process_time() - c0
     tets = np.concatenate([b.data for b in mesh.cells if b.type == "tetra"])
     refs = np.concatenate([mesh.cell_data["medit:ref"][i] for i, b in enumerate(mesh.cells) if b.type == "tetra"])
@@ -238,6 +243,8 @@ def main(argv=None) -> int:
     parser.add_argument("--image", help="label image (default: the case's sample head)")
     parser.add_argument("--cgal-python", help="python interpreter with pygalmesh (default: $IMGMESH_CGAL_PYTHON, else this one if it has it)")
     parser.add_argument("--no-cgal", action="store_true", help="run ours only")
+    parser.add_argument("--exude", action="store_true",
+                        help="then sliver exudation in both (ours optimize=('exude',), CGAL exude=True)")
     parser.add_argument("--no-warm", action="store_true", help="run ours once (the time then includes numba loading)")
     parser.add_argument("--fresh-numba-cache", action="store_true",
                         help="run ours with an empty NUMBA_CACHE_DIR, so the first call includes full compilation")
@@ -262,7 +269,9 @@ def main(argv=None) -> int:
     image_path = Path(args.image) if args.image else ROOT / case["image"]
     if not image_path.is_file():
         parser.error(f"--image {image_path}: no such file")
-    criteria = case["criteria"]
+    criteria = dict(case["criteria"])
+    if args.exude:
+        criteria["exude"] = True
     from oracles import LabeledImage
 
     image = LabeledImage.from_file(image_path)

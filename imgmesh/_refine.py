@@ -605,7 +605,7 @@ def _touches(dense, keys, key):
 
 @njit(cache=True)
 def relabel_by_centroid(order, new_label, max_r, tet_vertices, tet_neighbors, points, label, sin_bound,
-                        touching_dense, touching_keys, n_labels):
+                        touching_dense, touching_keys, n_labels, sliver):
     """Volume-faithful relabelling of tets (see :mod:`imgmesh.refine`, ``labeling="volume"``).
 
     Tets ``order[k]`` are visited in that order; tet ``t = order[k]`` takes ``new_label[k]``
@@ -618,14 +618,16 @@ def relabel_by_centroid(order, new_label, max_r, tet_vertices, tet_neighbors, po
     ``touching_keys`` (see :func:`_touches`),
     so that relabelling fills layers but never makes two labels meet where they did not (no
     new junction, no label breaking through another). ``label`` is updated in place; returns
-    the number of tets relabelled.
+    the number of tets relabelled. Slivers (``sliver[t]``) are never relabelled, nor does a
+    relabelling give a sliver a new interface face: a sliver between two labels could no
+    longer be removed by exudation, which keeps interface faces.
     """
     changed = 0
     for k in range(order.shape[0]):
         t = order[k]
         new = new_label[k]
         old = label[t]
-        if new == old:
+        if new == old or sliver[t]:
             continue
         ok = True
         for j in range(4):
@@ -638,6 +640,9 @@ def relabel_by_centroid(order, new_label, max_r, tet_vertices, tet_neighbors, po
         for i in range(4):
             n = tet_neighbors[t, i]
             ln = label[n] if n >= 0 else 0
+            if ln == old and n >= 0 and sliver[n]:
+                ok = False  # the neighbour, a sliver, would get a new interface face
+                break
             if ln != new:
                 # an interface after the change (a new one, or one whose label pair changes):
                 # it must meet the facet criteria of its new pair

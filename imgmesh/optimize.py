@@ -40,7 +40,7 @@ OPTIMIZERS = ("exude",)
 
 # Largest weight of a vertex, as a fraction of its nearest-neighbour distance (squared): below
 # 1/2 no vertex can be hidden by a neighbour's weight; the theory's bound is smaller still.
-WEIGHT_RATIO = 0.3
+WEIGHT_RATIO = 0.45
 # Tets a weight change may replace at most (larger regions are left alone).
 REGION_BUFFER = 512
 _STATUS = {K.PLAN_OK: "ok", K.PLAN_HULL: "hull", K.PLAN_OVERFLOW: "overflow", K.PLAN_HIDDEN: "hidden",

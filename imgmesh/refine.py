@@ -48,7 +48,7 @@ from . import _refine as K
 from .criteria import Criteria
 from .delaunay import Triangulation
 from .mesh import Mesh
-from .quality import interface_faces, vertex_dim as vertex_dim_of
+from .quality import dihedral_angles, interface_faces, vertex_dim as vertex_dim_of
 from .topology import non_manifold_faces, repair_manifold
 
 logger = logging.getLogger(__name__)
@@ -68,6 +68,9 @@ CLAIM_LIMIT = 16
 # Largest (vertices x labels) table of vertex-label contacts kept dense in the volume
 # relabelling; above it the contacts are sorted keys (searched).
 TOUCH_TABLE_MAX = 1 << 26
+
+# Tets with a dihedral angle below this (degrees) count as slivers for the volume relabelling.
+SLIVER_ANGLE = 10.0
 
 
 @dataclass
@@ -579,10 +582,15 @@ class _Refiner:
             sorted_keys = np.zeros(0, np.int64)
         else:
             dense, sorted_keys = np.zeros(0, np.bool_), np.unique(keys)
+        # slivers among the candidates and their neighbours (see relabel_by_centroid)
+        near = np.unique(np.concatenate([cand, nb.ravel()]))
+        near = near[(tv[near] >= 0).all(axis=1)]
+        sliver = np.zeros(tri.tet_vertices.shape[0], np.bool_)
+        sliver[near] = np.nan_to_num(dihedral_angles(tri.points, tv[near]).min(axis=1), nan=0.0) < SLIVER_ANGLE
         work = label.astype(np.int32)
         n = K.relabel_by_centroid(cand.astype(np.int64), new.astype(np.int32), np.ascontiguousarray(max_r),
                                   tri.tet_vertices, tri.tet_neighbors, tri.points, work, self.sin_bound,
-                                  dense, sorted_keys, n_labels)
+                                  dense, sorted_keys, n_labels, sliver)
         label[:] = work
         logger.info("volume labeling: %d of %d tets with a different centroid label relabelled", n, len(cand))
         return int(n)

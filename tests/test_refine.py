@@ -261,7 +261,7 @@ def test_non_oracle_is_a_type_error():
 # ------------------------------------------------------------------ volume labeling
 
 
-def relabel_ref(order, new_label, max_r, tv, tn, points, label, sin_bound, touching, n_labels):
+def relabel_ref(order, new_label, max_r, tv, tn, points, label, sin_bound, touching, n_labels, sliver):
     """Plain-Python reference of imgmesh._refine.relabel_by_centroid."""
     from imgmesh._refine import FACE_VERTICES
 
@@ -269,12 +269,15 @@ def relabel_ref(order, new_label, max_r, tv, tn, points, label, sin_bound, touch
     touching = set(int(k) for k in touching)
     for k, t in enumerate(order):
         new, old = int(new_label[k]), int(label[t])
-        if new == old or any(int(v) * n_labels + new not in touching for v in tv[t]):
+        if new == old or sliver[t] or any(int(v) * n_labels + new not in touching for v in tv[t]):
             continue
         ok = True
         for i in range(4):
             n = tn[t, i]
             ln = label[n] if n >= 0 else 0
+            if ln == old and n >= 0 and sliver[n]:
+                ok = False
+                break
             if ln == new:
                 continue
             tri = points[tv[t, FACE_VERTICES[i]]]
@@ -307,16 +310,17 @@ def test_relabel_kernel_matches_reference():
         n_labels = 3
         touching = np.unique((tv.astype(np.int64) * n_labels + label[:, None]).ravel())
         sin_bound = np.sin(np.radians(15.0 + 5 * trial))
-        ref = relabel_ref(cand, new, max_r, tv, tn, points, label, sin_bound, touching, n_labels)
+        sliver = rng.random(len(tv)) < 0.1
+        ref = relabel_ref(cand, new, max_r, tv, tn, points, label, sin_bound, touching, n_labels, sliver)
         work = label.copy()
         dense = np.zeros(len(points) * n_labels, np.bool_)
         dense[touching] = True
         n = relabel_by_centroid(cand, new, max_r, tv, tn, points, work, sin_bound, dense, np.zeros(0, np.int64),
-                                n_labels)
+                                n_labels, sliver)
         np.testing.assert_array_equal(work, ref)
         sparse = label.copy()  # the sorted-keys lookup gives the same
         relabel_by_centroid(cand, new, max_r, tv, tn, points, sparse, sin_bound, np.zeros(0, np.bool_), touching,
-                            n_labels)
+                            n_labels, sliver)
         np.testing.assert_array_equal(sparse, ref)
         assert n == int((work != label).sum()) and n > 0
 
