@@ -47,7 +47,7 @@ def default_sizes(oracle, *, per_label: bool = True) -> dict:
     returned as ``{label: value, "default": value}`` mappings. Thin layers (the CSF of a head,
     ``t`` about one voxel) need surface samples about as far apart as they are thick
     (``per_label=False`` skips this). Measured
-    with the defaults on the 2 mm sample head: every label within 1.3% of its voxel volume at
+    with the defaults on the 2 mm sample head: every label within 1.5% of its voxel volume at
     67,641 vertices (bounding-box sizes alone: CSF -14.6% at 40,969 vertices).
     """
     lo, hi = oracle.bbox
@@ -209,7 +209,7 @@ def mesh(
         interface face this makes (or changes) still meets facet_size and facet_angle: tets
         that span a layer thinner than the sampling have circumcentres outside it, and
         circumcentre labels lose such layers (-4.2% of the CSF of the 2 mm sample head,
-        -1.4% with "volume"). The relabelled count is ``mesh.info["volume_relabelled"]``.
+        -1.5% with "volume"). The relabelled count is ``mesh.info["volume_relabelled"]``.
     min_size : float, optional
         Elements smaller than this (ball radius) are not refined further.
     relative_error : float, default 1e-3
