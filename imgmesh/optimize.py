@@ -191,7 +191,8 @@ class _Exuder:
         return False
 
 
-def exude(tri, labels, *, frozen=None, sliver_bound: float = 10.0, passes: int = 2, time_limit=None):
+def exude(tri, labels, *, frozen=None, sliver_bound: float = 10.0, passes: int = 2, time_limit=None,
+          progress=None):
     """Sliver exudation of a labelled regular triangulation, in place (see the module notes).
 
     Parameters
@@ -208,6 +209,9 @@ def exude(tri, labels, *, frozen=None, sliver_bound: float = 10.0, passes: int =
         Passes over those vertices.
     time_limit : float, optional
         Seconds after which exudation stops.
+    progress : callable, optional
+        Called with a dict (``pass``, ``done``, ``of``: vertices pumped so far in this pass and
+        its total, ``slivers``) every 1000 vertices and after each pass.
 
     Returns
     -------
@@ -247,11 +251,15 @@ def exude(tri, labels, *, frozen=None, sliver_bound: float = 10.0, passes: int =
                     seen.add(x)
                     verts.append(x)
         changed = 0
-        for x in verts:
+        for k, x in enumerate(verts):
             if time_limit is not None and time.perf_counter() - start > time_limit:
                 break
             changed += ex.pump(x)
+            if progress is not None and k % 1000 == 999:
+                progress({"pass": n_pass, "done": k + 1, "of": len(verts)})
         ids, q = mesh_quality()
+        if progress is not None:
+            progress({"pass": n_pass, "done": len(verts), "of": len(verts), "slivers": int((q < sliver_bound).sum())})
         logger.info("exudation pass %d: %d of %d vertices re-weighted; min dihedral %.3g", n_pass, changed,
                     len(verts), q.min(initial=180.0))
         if changed == 0 or (time_limit is not None and time.perf_counter() - start > time_limit):

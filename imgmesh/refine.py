@@ -634,7 +634,8 @@ class _Refiner:
 
             t0 = time.perf_counter()
             label, exudation = exude(tri, label, frozen=self.kind[: tri.n_vertices] == KIND_FAR,
-                                     time_limit=self.optimize_time_limit)
+                                     time_limit=self.optimize_time_limit,
+                                     progress=lambda info: self._report("exude", **info))
             self._tick("exude", t0)
             self.stats.seconds["exude"] = self._timers["exude"]
             cap = len(label)

@@ -110,5 +110,9 @@ def test_optimize_options():
     ph = phantoms.nested_spheres(radii=(5.0, 10.0, 15.0))
     with pytest.raises(MeshingError, match="perturb"):
         imgmesh.mesh(ph, optimize=("exude", "perturb"))
-    m = imgmesh.mesh(ph, optimize="exude", facet_size=3.0, cell_size=3.0)
+    seen = []
+    m = imgmesh.mesh(ph, optimize="exude", facet_size=3.0, cell_size=3.0, progress=seen.append)
     assert m.info["exudation"]["vertices_tried"] >= 0
+    passes = [info for info in seen if info["stage"] == "exude" and "slivers" in info]
+    assert len(passes) == m.info["exudation"]["passes"]
+    assert passes[-1]["slivers"] == m.info["exudation"]["slivers_after"]
