@@ -10,13 +10,18 @@ as it can be made. Here a weight change is kept only when
 
 - it improves the smallest dihedral angle among the mesh tets it replaces (background tets
   around the mesh do not count);
-- no vertex disappears (the weight stays below ``(0.3 d)^2``, ``d`` the distance to the nearest
-  neighbour, and this is checked);
+- no vertex disappears (checked; the weight stays below ``(0.6 d)^2``, ``d`` the distance to
+  the nearest neighbour);
 - the labelled complex is unchanged: every new tet takes the label of the old tet on the far
   side of its face opposite the vertex, and the interface faces inside the changed region are
   exactly the old ones, with the same label pairs. Each label's region is therefore exactly
   the same polyhedron: volumes, interfaces, junctions and manifoldness are untouched; only the
   tets inside each region change.
+
+The result is a regular (weighted Delaunay) triangulation: tets no longer meet the refinement's
+cell criteria exactly (on the 2 mm head 1,296 of 450,000 tets get a circumradius above
+cell_size, the largest radius-edge ratio is 3.6 rather than 3), in exchange for far fewer
+slivers.
 
 The region a weight change replaces is predicted in floating point; the exact triangulation
 then makes the change, and if it differs from the prediction (near-degenerate configurations)
@@ -38,9 +43,13 @@ __all__ = ["OPTIMIZERS", "exude"]
 
 OPTIMIZERS = ("exude",)
 
-# Largest weight of a vertex, as a fraction of its nearest-neighbour distance (squared): below
-# 1/2 no vertex can be hidden by a neighbour's weight; the theory's bound is smaller still.
-WEIGHT_RATIO = 0.45
+# Largest weight of a vertex, as a fraction of its nearest-neighbour distance (squared). The
+# theory's bound is far smaller; vertices that a larger weight would hide are refused by the
+# plan. Measured on the 2 mm head (tets under 10 degrees left / smallest dihedral angle):
+# 0.3: 3,347 / 0.19; 0.45: 1,006 / 1.85; 0.6: 411 / 4.74; 0.8: 185 / 4.74, but the larger the
+# weights the further the tets are from Delaunay: tets with circumradius above cell_size 401,
+# 1,296, 4,150 and largest radius-edge ratio 3.2, 3.6, 4.5 for 0.45, 0.6, 0.8.
+WEIGHT_RATIO = 0.6
 # Tets a weight change may replace at most (larger regions are left alone).
 REGION_BUFFER = 512
 _STATUS = {K.PLAN_OK: "ok", K.PLAN_HULL: "hull", K.PLAN_OVERFLOW: "overflow", K.PLAN_HIDDEN: "hidden",

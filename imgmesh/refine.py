@@ -541,8 +541,9 @@ class _Refiner:
     def _volume_relabel(self, finite, label) -> int:
         """``labeling="volume"``: give tets their centroid label where it differs from the
         circumcentre label, largest first, while every interface face this makes or changes
-        meets facet_size and facet_angle and every vertex of the tet already touches the new
-        label (:func:`imgmesh._refine.relabel_by_centroid`).
+        meets facet_size and facet_angle, every vertex of the tet already touches the new
+        label and a tet joining a tissue meets its cell criteria
+        (:func:`imgmesh._refine.relabel_by_centroid`).
         Corner tets of the enlarged box stay as they are. ``label`` is changed in place;
         returns the number of tets relabelled."""
         tri = self.tri
@@ -556,6 +557,17 @@ class _Refiner:
         centroid_label = np.asarray(self.oracle.labels(corners.mean(axis=1)), np.int32)
         differ = centroid_label != label[ids]
         cand, new, corners = ids[differ], centroid_label[differ], corners[differ]
+        # a tet that joins a tissue must meet that tissue's cell criteria (a background tet
+        # was never refined for them)
+        tissue = new != 0
+        if tissue.any():
+            r = np.sqrt(self.r2[cand[tissue]])
+            size = self.criteria.cell_size.evaluate(self.cc[cand[tissue]], new[tissue])
+            ratio = r / np.sqrt(self.min_edge2[cand[tissue]])
+            fits = (r <= size * (1.0 + 1e-9)) & (ratio <= self.criteria.cell_radius_edge_ratio * (1.0 + 1e-9))
+            keep = np.ones(len(cand), np.bool_)
+            keep[np.flatnonzero(tissue)[~fits]] = False
+            cand, new, corners = cand[keep], new[keep], corners[keep]
         if len(cand) == 0:
             return 0
         e1, e2, e3 = (corners[:, k] - corners[:, 0] for k in (1, 2, 3))

@@ -352,6 +352,9 @@ def test_volume_labeling_keeps_a_thin_layer(thin_shell):
     assert Q.quality(m)["non_manifold_patch_edges"] == 0
     radius, angle, _ = _triangle_figures(m.points, m.faces)
     assert radius.max() <= 3.0 * 1.001 and angle.min() >= 25 * 0.999
+    # tets that joined a tissue meet its cell criteria too
+    assert Q.circumradius(m.points, m.tets).max() <= 3.0 * 1.001
+    assert Q.radius_edge_ratio(m.points, m.tets).max() <= 3.0 * 1.001
 
 
 # ------------------------------------------------------------------ default sizes
