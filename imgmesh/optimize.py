@@ -19,7 +19,7 @@ as it can be made. Here a weight change is kept only when
   tets inside each region change.
 
 The result is a regular (weighted Delaunay) triangulation: tets no longer meet the refinement's
-cell criteria exactly (on the 2 mm head 1,296 of 450,000 tets get a circumradius above
+cell criteria exactly (on the 2 mm head 1,270 of 447,809 tets get a circumradius above
 cell_size, the largest radius-edge ratio is 3.6 rather than 3), in exchange for far fewer
 slivers.
 
