@@ -64,6 +64,15 @@ def _min_dihedral(points, quads) -> np.ndarray:
     return np.nan_to_num(dihedral_angles(points, quads).min(axis=1), nan=0.0)
 
 
+def _grown(arr: np.ndarray, size: int) -> np.ndarray:
+    """``arr`` extended with zeros to ``size`` entries (itself when long enough)."""
+    if len(arr) >= size:
+        return arr
+    out = np.zeros(size, arr.dtype)
+    out[: len(arr)] = arr
+    return out
+
+
 def _face_key(a, b, c):
     return tuple(sorted((int(a), int(b), int(c))))
 
@@ -71,7 +80,7 @@ def _face_key(a, b, c):
 class _Exuder:
     def __init__(self, tri, labels, frozen):
         self.tri = tri
-        self.lab = np.ascontiguousarray(labels, np.int64)
+        self.lab = np.array(labels, np.int64)  # a copy: the caller's labels stay as they are
         self.frozen = frozen
         self.stats = {"vertices_tried": 0, "weights_changed": 0, "reverted": 0}
         self.tmark = np.zeros(0, np.int64)
@@ -85,29 +94,20 @@ class _Exuder:
         self.n_labels = int(self.lab.max(initial=0)) + 1
 
     def _grow(self):
+        """Per-tet labels and marks follow the triangulation's capacity, vertex marks its
+        vertex count (new entries 0)."""
         cap = self.tri.tet_vertices.shape[0]
-        if cap > len(self.lab):
-            grown = np.zeros(cap, np.int64)
-            grown[: len(self.lab)] = self.lab
-            self.lab = grown
+        self.lab = _grown(self.lab, cap)
+        self.tmark = _grown(self.tmark, cap)
+        self.vmark = _grown(self.vmark, self.tri.n_vertices)
 
     # ------------------------------------------------------------------ prediction
-    def _buffers(self):
-        cap_t = self.tri.tet_vertices.shape[0]
-        if len(self.tmark) < cap_t:
-            grown = np.zeros(cap_t, np.int64)
-            grown[: len(self.tmark)] = self.tmark
-            self.tmark = grown
-        if len(self.vmark) < self.tri.n_vertices:
-            grown = np.zeros(self.tri.n_vertices, np.int64)
-            grown[: len(self.vmark)] = self.vmark
-            self.vmark = grown
 
     def _evaluate(self, v, w, star):
         """Predicted new star of (v, w) and its labels (:func:`imgmesh._optimize.plan_weight`),
         or None when it would change the labelled complex."""
         tri = self.tri
-        self._buffers()
+        self._grow()
         self.stamp += 1
         status, n, m, old_q, new_q = K.plan_weight(
             v, w, np.asarray(star, np.int64), tri.tet_vertices, tri.tet_neighbors, tri.points, tri.weights,
@@ -232,10 +232,9 @@ def exude(tri, labels, *, frozen=None, sliver_bound: float = 10.0, passes: int =
         ``sliver_bound``).
     """
     start = time.perf_counter()
-    lab = np.asarray(labels).copy()
     if frozen is None:
         frozen = np.zeros(tri.n_vertices, np.bool_)
-    ex = _Exuder(tri, lab, np.asarray(frozen, np.bool_))
+    ex = _Exuder(tri, labels, np.asarray(frozen, np.bool_))
     ex._grow()
 
     def mesh_quality():

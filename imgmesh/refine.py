@@ -219,11 +219,8 @@ class _Refiner:
         self.c_bad[changed] = 0.0
         cells = fin_ids[self.label[fin_ids] != 0]
         if len(cells):
-            r = np.sqrt(self.r2[cells])
-            ratio = r / np.sqrt(self.min_edge2[cells])
-            size = self.criteria.cell_size.evaluate(self.cc[cells], self.label[cells])
+            r, badness = self._cell_badness(cells, self.label[cells])
             has_far = (self.kind[tv[cells]] == KIND_FAR).any(axis=1)
-            badness = np.maximum(r / size, ratio / self.criteria.cell_radius_edge_ratio)
             badness = np.where(has_far, 1e6 + r, badness)
             bad = ((badness > 1.0) | has_far) & (r >= self.criteria.min_size)
             self.c_bad[cells] = np.where(bad, badness, 0.0)
@@ -283,6 +280,14 @@ class _Refiner:
             self.f_refinable[tt, ii] = refinable & ok
             self.f_stuck[tt, ii] = False
         self._tick("facets", t0)
+
+    def _cell_badness(self, ids, labels):
+        """Circumradius of tets ``ids`` and how far they are from the cell criteria of
+        ``labels``: ``max(r / cell_size, radius-edge / cell_radius_edge_ratio)`` (bad above 1)."""
+        r = np.sqrt(self.r2[ids])
+        ratio = r / np.sqrt(self.min_edge2[ids])
+        size = self.criteria.cell_size.evaluate(self.cc[ids], labels)
+        return r, np.maximum(r / size, ratio / self.criteria.cell_radius_edge_ratio)
 
     @staticmethod
     def _side_sizing(sizing, points, labels) -> np.ndarray:
@@ -561,10 +566,7 @@ class _Refiner:
         # was never refined for them)
         tissue = new != 0
         if tissue.any():
-            r = np.sqrt(self.r2[cand[tissue]])
-            size = self.criteria.cell_size.evaluate(self.cc[cand[tissue]], new[tissue])
-            ratio = r / np.sqrt(self.min_edge2[cand[tissue]])
-            fits = (r <= size * (1.0 + 1e-9)) & (ratio <= self.criteria.cell_radius_edge_ratio * (1.0 + 1e-9))
+            fits = self._cell_badness(cand[tissue], new[tissue])[1] <= 1.0 + 1e-9
             keep = np.ones(len(cand), np.bool_)
             keep[np.flatnonzero(tissue)[~fits]] = False
             cand, new, corners = cand[keep], new[keep], corners[keep]
@@ -607,6 +609,17 @@ class _Refiner:
         logger.info("volume labeling: %d of %d tets with a different centroid label relabelled", n, len(cand))
         return int(n)
 
+    def _labelled_mesh(self, label):
+        """The mesh of the live finite tets with ``label != 0`` (``label`` indexed by tet id):
+        their ids, the used points, the tets and labels renumbered, and their face neighbours
+        from the triangulation (-1: outside the mesh)."""
+        tri = self.tri
+        cap = len(label)
+        tv = tri.tet_vertices[:cap]
+        keep = np.flatnonzero(tri.tet_alive[:cap] & (tv >= 0).all(axis=1) & (label != 0))
+        points, tets = _compact(tri.points[: tri.n_vertices], tv[keep].astype(np.int64))
+        return keep, points, tets, label[keep], _kept_neighbours(tri.tet_neighbors[:cap], keep, cap)
+
     def _extract(self) -> Mesh:
         self._update()
         tri = self.tri
@@ -621,12 +634,7 @@ class _Refiner:
             relabelled = self._volume_relabel(finite, label)
             self._tick("volume_relabel", t0)
             self.stats.seconds["volume_relabel"] = self._timers["volume_relabel"]
-        keep = np.flatnonzero(finite & (label != 0))
-        tets = tv[keep].astype(np.int64)
-        tet_labels = label[keep]
-        points, tets = _compact(tri.points[: tri.n_vertices], tets)
-        # face neighbours among the kept tets, from the triangulation (-1: outside the mesh)
-        neigh = _kept_neighbours(tri.tet_neighbors, keep, cap)
+        keep, points, tets, tet_labels, neigh = self._labelled_mesh(label)
         repair = None
         if self.facet_topology == "manifold":
             t0 = time.perf_counter()
@@ -634,12 +642,8 @@ class _Refiner:
             self._tick("manifold_repair", t0)
             self.stats.seconds["manifold_repair"] = self._timers["manifold_repair"]
             if repair["relabelled_tets"]:
-                kept = tet_labels != 0
-                label[keep] = tet_labels
-                keep = keep[kept]
-                points, tets = _compact(points, tets[kept])
-                tet_labels = tet_labels[kept]
-                neigh = _kept_neighbours(neigh, np.flatnonzero(kept), len(kept))
+                label[keep] = tet_labels  # tets relabelled 0 leave the mesh
+                keep, points, tets, tet_labels, neigh = self._labelled_mesh(label)
         exudation = None
         if "exude" in self.optimize:
             from .optimize import exude
@@ -650,13 +654,7 @@ class _Refiner:
                                      progress=lambda info: self._report("exude", **info))
             self._tick("exude", t0)
             self.stats.seconds["exude"] = self._timers["exude"]
-            cap = len(label)
-            tv = tri.tet_vertices[:cap]
-            finite = tri.tet_alive[:cap] & (tv >= 0).all(axis=1)
-            keep = np.flatnonzero(finite & (label != 0))
-            points, tets = _compact(tri.points[: tri.n_vertices], tv[keep].astype(np.int64))
-            tet_labels = label[keep]
-            neigh = _kept_neighbours(tri.tet_neighbors[:cap], keep, cap)
+            keep, points, tets, tet_labels, neigh = self._labelled_mesh(label)
         # the interface faces of the labelled tets are exactly the restricted facets (plus any
         # change made by the relabelling and the repair), oriented from the smaller label to the larger
         faces, pairs = interface_faces(tets, tet_labels, neighbours=neigh)

@@ -160,11 +160,11 @@ class LabeledImage(Oracle):
                 f"preserve_volumes: labels above {CALIBRATION_TABLE_MAX} are not supported by the volume "
                 "calibration; renumber them (LabeledImage.merge) or pass preserve_volumes=False"
             )
-        preserve = interpolation == "linear" if preserve_volumes is None else bool(preserve_volumes)
-        if preserve and interpolation == "linear" and preserve_volumes is None and values[-1] > CALIBRATION_TABLE_MAX:
+        # calibrated: the linear labeling unless told not to (True with large labels raised above)
+        self._preserve = interpolation == "linear" and (preserve_volumes is None or bool(preserve_volumes))
+        if self._preserve and values[-1] > CALIBRATION_TABLE_MAX:
             logger.info("labels above %d: the linear labeling is not volume-calibrated", CALIBRATION_TABLE_MAX)
-            preserve = False
-        self._preserve = preserve and interpolation == "linear"
+            self._preserve = False
         # offsets are a table indexed by label value (empty when there are none)
         self._bias = np.zeros(0)
         self._calibration = None
