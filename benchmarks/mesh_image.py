@@ -174,7 +174,7 @@ def measure(path: Path, image) -> dict:
     import numpy as np
 
     from imgmesh.io import mesh_from_tets
-    from imgmesh.quality import quality
+    from imgmesh.metrics import quality
 
     m = meshio.read(path)
     tets = np.concatenate([b.data for b in m.cells if b.type == "tetra"])

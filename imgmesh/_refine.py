@@ -9,12 +9,9 @@ Facet ``i`` of a tet is the face opposite its local vertex ``i``.
 """
 from __future__ import annotations
 
-import math
-
 import numpy as np
 from numba import njit
 
-from ._topology import star_table
 
 # Local vertex indices of the face opposite local vertex i. Kernels that need a face's
 # orientation compute it from the opposite vertex, so the order here carries no convention.
@@ -49,63 +46,6 @@ def find_changed(tet_vertices, tet_alive, snap_vertices, snap_alive, n_tets):
                 snap_vertices[t, c] = tet_vertices[t, c]
             snap_alive[t] = True
     return out[:k]
-
-
-@njit(cache=True)
-def tet_geometry(tet_vertices, points, ids, cc, r2, min_edge2):
-    """Circumcentre, squared circumradius and squared shortest edge of tets ``ids``.
-
-    Infinite tets get ``nan`` centres and infinite radii.
-    """
-    for k in range(ids.shape[0]):
-        t = ids[k]
-        v0 = tet_vertices[t, 0]
-        v1 = tet_vertices[t, 1]
-        v2 = tet_vertices[t, 2]
-        v3 = tet_vertices[t, 3]
-        if v0 < 0 or v1 < 0 or v2 < 0 or v3 < 0:
-            cc[t, 0] = np.nan
-            cc[t, 1] = np.nan
-            cc[t, 2] = np.nan
-            r2[t] = np.inf
-            min_edge2[t] = np.inf
-            continue
-        ax, ay, az = points[v0, 0], points[v0, 1], points[v0, 2]
-        bx, by, bz = points[v1, 0] - ax, points[v1, 1] - ay, points[v1, 2] - az
-        cx, cy, cz = points[v2, 0] - ax, points[v2, 1] - ay, points[v2, 2] - az
-        dx, dy, dz = points[v3, 0] - ax, points[v3, 1] - ay, points[v3, 2] - az
-        b2 = bx * bx + by * by + bz * bz
-        c2 = cx * cx + cy * cy + cz * cz
-        d2 = dx * dx + dy * dy + dz * dz
-        # Cramer's rule on [b; c; d] x = 0.5 [b2, c2, d2].
-        det = bx * (cy * dz - cz * dy) - by * (cx * dz - cz * dx) + bz * (cx * dy - cy * dx)
-        if det == 0.0:
-            cc[t, 0] = np.nan
-            cc[t, 1] = np.nan
-            cc[t, 2] = np.nan
-            r2[t] = np.inf
-        else:
-            inv = 0.5 / det
-            x = (b2 * (cy * dz - cz * dy) - by * (c2 * dz - cz * d2) + bz * (c2 * dy - cy * d2)) * inv
-            y = (bx * (c2 * dz - cz * d2) - b2 * (cx * dz - cz * dx) + bz * (cx * d2 - c2 * dx)) * inv
-            z = (bx * (cy * d2 - c2 * dy) - by * (cx * d2 - c2 * dx) + b2 * (cx * dy - cy * dx)) * inv
-            cc[t, 0] = ax + x
-            cc[t, 1] = ay + y
-            cc[t, 2] = az + z
-            r2[t] = x * x + y * y + z * z
-        m = b2
-        if c2 < m:
-            m = c2
-        if d2 < m:
-            m = d2
-        for p, q in ((v1, v2), (v1, v3), (v2, v3)):
-            ex = points[p, 0] - points[q, 0]
-            ey = points[p, 1] - points[q, 1]
-            ez = points[p, 2] - points[q, 2]
-            e2 = ex * ex + ey * ey + ez * ez
-            if e2 < m:
-                m = e2
-        min_edge2[t] = m
 
 
 @njit(cache=True)
@@ -398,83 +338,6 @@ def select_independent(cand_points, cand_tet, cand_facet, order, use_encroachmen
 
 
 @njit(cache=True)
-def fan_problems(faces, patch, n_vertices):
-    """Flag (vertex, patch) places whose faces around the vertex are not one edge-connected fan.
-
-    Parameters
-    ----------
-    faces : (F, 3) int64 vertex ids
-    patch : (F,) int64 patch index of each face
-    n_vertices : int
-
-    Returns
-    -------
-    (F,) int64: a group id per problem place for the faces of that place, else -1
-    (a face in several problem places carries the last one).
-    """
-    f = faces.shape[0]
-    group = np.full(f, -1, np.int64)
-    deg, inc = star_table(faces, n_vertices)
-    n_groups = 0
-    parent = np.empty(64, np.int64)
-    for v in range(n_vertices):
-        s, e = deg[v], deg[v + 1]
-        m = e - s
-        if m < 2:
-            continue
-        local = inc[s:e].copy()
-        # sort the incident faces by patch (insertion sort: m is small)
-        for a in range(1, m):
-            x = local[a]
-            b = a - 1
-            while b >= 0 and patch[local[b]] > patch[x]:
-                local[b + 1] = local[b]
-                b -= 1
-            local[b + 1] = x
-        if parent.shape[0] < m:
-            parent = np.empty(2 * m, np.int64)
-        a = 0
-        while a < m:
-            b = a
-            while b < m and patch[local[b]] == patch[local[a]]:
-                b += 1
-            # faces local[a:b] share vertex v and patch; union those sharing another vertex
-            for x in range(a, b):
-                parent[x] = x
-            for x in range(a, b):
-                fx = local[x]
-                for y in range(x + 1, b):
-                    fy = local[y]
-                    shared = 0
-                    for c in range(3):
-                        u = faces[fx, c]
-                        if u == v:
-                            continue
-                        for d in range(3):
-                            if faces[fy, d] == u:
-                                shared += 1
-                    if shared > 0:
-                        rx = x
-                        while parent[rx] != rx:
-                            rx = parent[rx]
-                        ry = y
-                        while parent[ry] != ry:
-                            ry = parent[ry]
-                        if rx != ry:
-                            parent[ry] = rx
-            roots = 0
-            for x in range(a, b):
-                if parent[x] == x:
-                    roots += 1
-            if roots > 1:
-                for x in range(a, b):
-                    group[local[x]] = n_groups
-                n_groups += 1
-            a = b
-    return group
-
-
-@njit(cache=True)
 def collect_bad_cells(c_bad, c_stuck, tet_alive, n_tets):
     """Ids of live tets with a positive badness that are not given up."""
     count = 0
@@ -570,89 +433,3 @@ def incident_finite_tets(tet_vertices, tet_alive, wanted, n_tets):
                 ts[k] = t
                 k += 1
     return vs, ts
-
-
-@njit(cache=True)
-def _face_fits(points, a, b, c, max_r, sin_bound):
-    """True when triangle ``abc`` has circumradius <= ``max_r`` and smallest angle's sine >=
-    ``sin_bound`` (the facet criteria a restricted facet is refined to)."""
-    ux, uy, uz = points[b, 0] - points[a, 0], points[b, 1] - points[a, 1], points[b, 2] - points[a, 2]
-    vx, vy, vz = points[c, 0] - points[a, 0], points[c, 1] - points[a, 1], points[c, 2] - points[a, 2]
-    wx, wy, wz = points[c, 0] - points[b, 0], points[c, 1] - points[b, 1], points[c, 2] - points[b, 2]
-    la = math.sqrt(wx * wx + wy * wy + wz * wz)
-    lb = math.sqrt(vx * vx + vy * vy + vz * vz)
-    lc = math.sqrt(ux * ux + uy * uy + uz * uz)
-    nx, ny, nz = uy * vz - uz * vy, uz * vx - ux * vz, ux * vy - uy * vx
-    area2 = math.sqrt(nx * nx + ny * ny + nz * nz)  # twice the area
-    if area2 <= 0.0:
-        return False
-    r = la * lb * lc / (2.0 * area2)
-    if r > max_r:
-        return False
-    shortest = min(la, min(lb, lc))
-    return shortest / (2.0 * r) >= sin_bound
-
-
-@njit(cache=True)
-def _touches(dense, keys, key):
-    """Key lookup in the dense boolean table ``dense`` when it is not empty, else in the
-    sorted int64 ``keys``."""
-    if dense.shape[0] > 0:
-        return dense[key]
-    pos = np.searchsorted(keys, key)
-    return pos < keys.shape[0] and keys[pos] == key
-
-
-@njit(cache=True)
-def relabel_by_centroid(order, new_label, max_r, tet_vertices, tet_neighbors, points, label, sin_bound,
-                        touching_dense, touching_keys, n_labels, sliver):
-    """Volume-faithful relabelling of tets (see :mod:`imgmesh.refine`, ``labeling="volume"``).
-
-    Tets ``order[k]`` are visited in that order; tet ``t = order[k]`` takes ``new_label[k]``
-    unless one of its faces that would be an interface afterwards (a new interface, or one
-    whose label pair changes) fails the facet criteria (circumradius above ``max_r[k, i]`` for face ``i``, or smallest angle with
-    sine below ``sin_bound``); a face on the infinite vertex never qualifies. A tet is also left
-    alone unless each of its four vertices already touches a tet of the new label: the keys
-    ``vertex * n_labels + label`` of the labels before relabelling are either set in the dense
-    boolean table ``touching_dense`` or, when that is empty, listed in the sorted
-    ``touching_keys`` (see :func:`_touches`),
-    so that relabelling fills layers but never makes two labels meet where they did not (no
-    new junction, no label breaking through another). ``label`` is updated in place; returns
-    the number of tets relabelled. Slivers (``sliver[t]``) are never relabelled, nor does a
-    relabelling give a sliver a new interface face: a sliver between two labels could no
-    longer be removed by exudation, which keeps interface faces.
-    """
-    changed = 0
-    for k in range(order.shape[0]):
-        t = order[k]
-        new = new_label[k]
-        old = label[t]
-        if new == old or sliver[t]:
-            continue
-        ok = True
-        for j in range(4):
-            v = tet_vertices[t, j]
-            if v < 0 or not _touches(touching_dense, touching_keys, v * n_labels + new):
-                ok = False
-                break
-        if not ok:
-            continue
-        for i in range(4):
-            n = tet_neighbors[t, i]
-            ln = label[n] if n >= 0 else 0
-            if ln == old and n >= 0 and sliver[n]:
-                ok = False  # the neighbour, a sliver, would get a new interface face
-                break
-            if ln != new:
-                # an interface after the change (a new one, or one whose label pair changes):
-                # it must meet the facet criteria of its new pair
-                a = tet_vertices[t, FACE_VERTICES[i, 0]]
-                b = tet_vertices[t, FACE_VERTICES[i, 1]]
-                c = tet_vertices[t, FACE_VERTICES[i, 2]]
-                if a < 0 or b < 0 or c < 0 or not _face_fits(points, a, b, c, max_r[k, i], sin_bound):
-                    ok = False
-                    break
-        if ok:
-            label[t] = new
-            changed += 1
-    return changed

@@ -854,3 +854,80 @@ def repair(tets, neigh, labels, start, tet_of, volumes, orig, comp, n_comp, max_
     for q in range(counter[0]):
         queued[nxt[q]] = False
     return passes, moves, stuck, restored
+
+
+@njit(cache=True)
+def fan_problems(faces, patch, n_vertices):
+    """Flag (vertex, patch) places whose faces around the vertex are not one edge-connected fan.
+
+    Parameters
+    ----------
+    faces : (F, 3) int64 vertex ids
+    patch : (F,) int64 patch index of each face
+    n_vertices : int
+
+    Returns
+    -------
+    (F,) int64: a group id per problem place for the faces of that place, else -1
+    (a face in several problem places carries the last one).
+    """
+    f = faces.shape[0]
+    group = np.full(f, -1, np.int64)
+    deg, inc = star_table(faces, n_vertices)
+    n_groups = 0
+    parent = np.empty(64, np.int64)
+    for v in range(n_vertices):
+        s, e = deg[v], deg[v + 1]
+        m = e - s
+        if m < 2:
+            continue
+        local = inc[s:e].copy()
+        # sort the incident faces by patch (insertion sort: m is small)
+        for a in range(1, m):
+            x = local[a]
+            b = a - 1
+            while b >= 0 and patch[local[b]] > patch[x]:
+                local[b + 1] = local[b]
+                b -= 1
+            local[b + 1] = x
+        if parent.shape[0] < m:
+            parent = np.empty(2 * m, np.int64)
+        a = 0
+        while a < m:
+            b = a
+            while b < m and patch[local[b]] == patch[local[a]]:
+                b += 1
+            # faces local[a:b] share vertex v and patch; union those sharing another vertex
+            for x in range(a, b):
+                parent[x] = x
+            for x in range(a, b):
+                fx = local[x]
+                for y in range(x + 1, b):
+                    fy = local[y]
+                    shared = 0
+                    for c in range(3):
+                        u = faces[fx, c]
+                        if u == v:
+                            continue
+                        for d in range(3):
+                            if faces[fy, d] == u:
+                                shared += 1
+                    if shared > 0:
+                        rx = x
+                        while parent[rx] != rx:
+                            rx = parent[rx]
+                        ry = y
+                        while parent[ry] != ry:
+                            ry = parent[ry]
+                        if rx != ry:
+                            parent[ry] = rx
+            roots = 0
+            for x in range(a, b):
+                if parent[x] == x:
+                    roots += 1
+            if roots > 1:
+                for x in range(a, b):
+                    group[local[x]] = n_groups
+                n_groups += 1
+            a = b
+    return group

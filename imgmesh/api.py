@@ -1,28 +1,39 @@
-"""The front door: ``imgmesh.mesh(oracle, **criteria) -> Mesh``."""
+"""The front door: ``imgmesh.mesh(oracle, **criteria) -> Mesh``.
+
+It validates everything before any work starts, then runs the pipeline of DESIGN.md, one call
+per arrow: ``oracle.seed_points()`` -> :func:`imgmesh.refine.refine` (a
+:class:`~imgmesh.complex.LabelledComplex`) -> :func:`imgmesh.relabel.relabel` ->
+:func:`imgmesh.topology.repair` -> the optimizers asked for, in the order asked
+(:data:`imgmesh.optimize.OPTIMIZERS`) -> :meth:`LabelledComplex.to_mesh`.
+"""
 from __future__ import annotations
 
 import logging
 import math
+import inspect
 import numbers
 import time
 
 import numpy as np
 
-from .criteria import Criteria, CriteriaError
-from .mesh import Mesh
+from oracles.base import Oracle
+
+from .criteria import Criteria
+from .errors import MeshingError
+from .optimize import OPTIMIZERS
+from .refine import refine
+from .relabel import relabel
+from .result import Mesh
+from .topology import repair
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["CriteriaError", "MeshingError", "mesh", "default_sizes"]
+__all__ = ["mesh", "default_sizes"]
 
-_OPTIMIZERS: tuple[str, ...] = ()  # none yet; perturbation/exudation/ODT/Lloyd come later
 _TOPOLOGIES = ("manifold", "any")
 _LABELINGS = ("volume", "circumcenter")
 _ORACLE_MEMBERS = ("bbox", "resolution", "label_values", "labels", "intersect", "seed_points")
 
-
-class MeshingError(ValueError):
-    """The meshing request cannot be carried out (names the offending argument)."""
 
 
 # Default facet size of a label, in units of its thickness (``oracle.label_thickness()``).
@@ -108,8 +119,6 @@ class _RemappedOracle:
     """An oracle whose labels pass through a mapping (label -> new label, 0 = background)."""
 
     def __init__(self, base, mapping: dict[int, int]):
-        from oracles.base import Oracle
-
         self._base = base
         self._intersect = Oracle.intersect
         values = np.asarray(base.label_values, np.int64)
@@ -153,6 +162,47 @@ class _RemappedOracle:
         return np.asarray(pts)[keep], np.sort(pairs[keep], axis=1).astype(np.int32)
 
 
+def _optimizer_plan(optimize) -> list[tuple[str, object, dict]]:
+    """``optimize`` as ``[(name, pass, options)]`` in the order asked, checked before any work."""
+    if optimize is None:
+        return []
+    if isinstance(optimize, str):
+        items = [(optimize, {})]
+    elif isinstance(optimize, dict):
+        items = list(optimize.items())
+    else:
+        try:
+            items = [(name, {}) for name in optimize]
+        except TypeError:
+            raise MeshingError(f"optimize must be a name, a sequence of names or a mapping "
+                               f"{{name: options}}, got {optimize!r}") from None
+    plan, seen = [], set()
+    for name, options in items:
+        if name not in OPTIMIZERS:
+            raise MeshingError(
+                f"optimize={optimize!r}: available optimizers are {tuple(OPTIMIZERS)}; "
+                "perturbation, ODT and Lloyd are planned"
+            )
+        if name in seen:
+            raise MeshingError(f"optimize={optimize!r}: {name!r} is asked for twice")
+        seen.add(name)
+        if options is None:
+            options = {}
+        if not isinstance(options, dict):
+            raise MeshingError(f"optimize[{name!r}] must be a dict of options, got {options!r}")
+        fn = OPTIMIZERS[name]
+        allowed = [p for p, spec in inspect.signature(fn).parameters.items()
+                   if spec.kind is inspect.Parameter.KEYWORD_ONLY and p != "progress"]
+        unknown = sorted(set(options) - set(allowed))
+        if unknown:
+            raise MeshingError(f"optimize[{name!r}]: unknown option(s) {unknown}; {name} takes {allowed}")
+        tl = options.get("time_limit")
+        if tl is not None and (isinstance(tl, bool) or not isinstance(tl, numbers.Real) or not tl > 0):
+            raise MeshingError(f"optimize[{name!r}]['time_limit'] must be a positive number of seconds, got {tl!r}")
+        plan.append((name, fn, dict(options)))
+    return plan
+
+
 def mesh(
     oracle,
     *,
@@ -168,7 +218,6 @@ def mesh(
     labels=None,
     exclude=None,
     optimize=(),
-    seed: int = 0,
     progress=None,
     time_limit: float | None = None,
     max_vertices: int | None = None,
@@ -178,7 +227,9 @@ def mesh(
     Restricted Delaunay refinement (Rule 1 on interface faces, Rule 2 on tets), tets labelled
     by the oracle at their circumcentres (then, by default, the volume-faithful relabelling
     of ``labeling``), so that every interface and junction is watertight and consistent by
-    construction. See :mod:`imgmesh.refine`.
+    construction. See :mod:`imgmesh.refine`. The passes run in this order: seeds, refinement,
+    relabelling (``labeling="volume"``), manifold repair (``facet_topology="manifold"``), the
+    optimizers of ``optimize`` in the order given; each reports in ``mesh.info["passes"]``.
 
     Parameters
     ----------
@@ -199,44 +250,50 @@ def mesh(
     facet_topology : {"manifold", "any"}
         "manifold" makes every interface patch a 2-manifold (each patch edge in two of the
         patch's faces except on junction curves, vertex links single fans): refinement around
-        non-manifold places down to one voxel, then :func:`imgmesh.topology.repair_manifold`
-        for what the labeling itself makes non-manifold (reported in ``mesh.info``). "any"
-        skips both.
+        non-manifold places down to one voxel, then the manifold repair pass
+        (:func:`imgmesh.topology.repair`) for what the labeling itself makes non-manifold
+        (reported in ``mesh.info["manifold_repair"]``). "any" skips both.
     labeling : {"volume", "circumcenter"}
         How the refined tets get their labels. "circumcenter" is Del|P(E) as refined: each
-        tet has the oracle's label at its circumcentre. "volume" (default) then gives a tet the
-        label at its centroid where the two differ, largest tets first, whenever every
-        interface face this makes (or changes) still meets facet_size and facet_angle: tets
-        that span a layer thinner than the sampling have circumcentres outside it, and
-        circumcentre labels lose such layers (-4.2% of the CSF of the 2 mm sample head,
-        -1.5% with "volume"). The relabelled count is ``mesh.info["volume_relabelled"]``.
+        tet has the oracle's label at its circumcentre. "volume" (default) then runs
+        :func:`imgmesh.relabel.relabel`: a tet takes the label at its centroid where the two
+        differ, largest tets first, whenever every interface face this makes (or changes)
+        still meets facet_size and facet_angle: tets that span a layer thinner than the
+        sampling have circumcentres outside it, and circumcentre labels lose such layers
+        (-4.2% of the CSF of the 2 mm sample head, -1.5% with "volume"). The relabelled count
+        is ``mesh.info["volume_relabelled"]``.
     min_size : float, optional
         Elements smaller than this (ball radius) are not refined further.
     relative_error : float, default 1e-3
         Bisection tolerance, relative to ``oracle.resolution``.
     labels, exclude : sequence of int, optional
         Mesh only these labels / all labels but these (the others become background).
-    optimize : tuple of str
-        Post-refinement optimizers, default none: ``("exude",)`` runs sliver exudation
-        (:func:`imgmesh.optimize.exude`), which keeps every label's region exactly as it is;
-        perturbation, ODT and Lloyd are planned.
-    seed : int
-        Seed of any random choice (refinement itself is deterministic).
+    optimize : str, sequence of str or {str: dict}
+        Optimizers run after refinement, in the order given, default none: ``("exude",)`` runs
+        sliver exudation (:func:`imgmesh.optimize.exude`), which keeps every label's region
+        exactly as it is. A mapping gives each its options, e.g.
+        ``{"exude": {"time_limit": 10, "sliver_bound": 12}}``. Perturbation, ODT and Lloyd
+        are planned.
     progress : callable, optional
         ``progress(info: dict)`` after each refinement round (keys ``stage``, ``round``,
-        ``vertices``, ``bad_facets``, ``bad_cells``, ``inserted``).
+        ``vertices``, ``bad_facets``, ``bad_cells``, ``inserted``) and during each optimizer
+        (``stage`` its name, with its own keys).
     time_limit : float, optional
-        Seconds; refinement stops there and returns the mesh so far with
-        ``mesh.info["complete"] = False``.
+        Seconds for the whole run. Refinement stops there and the passes after it get what is
+        left: the relabelling and the manifold repair always run (single compiled passes that
+        keep the mesh faithful and manifold), each optimizer stops within the time left (or its
+        own ``time_limit``, whichever is less) and is skipped when none is left. A run cut
+        short has ``mesh.info["complete"] = False`` and says why in ``mesh.info["stop_reason"]``.
     max_vertices : int, optional
-        Stop once the triangulation has this many vertices.
+        Stop refinement once the triangulation has this many vertices.
 
     Defaults for sizes not given: see :func:`default_sizes`.
 
     Returns
     -------
     Mesh
-        ``mesh.info`` holds the criteria used, counts and timings.
+        ``mesh.info`` holds the criteria used, counts, timings (``seconds``) and one report per
+        pass (``passes``: ``{name: report}`` in the order run).
 
     Raises
     ------
@@ -251,18 +308,9 @@ def mesh(
         raise MeshingError(f"facet_topology must be one of {_TOPOLOGIES}, got {facet_topology!r}")
     if labeling not in _LABELINGS:
         raise MeshingError(f"labeling must be one of {_LABELINGS}, got {labeling!r}")
-    from .optimize import OPTIMIZERS
-
-    opt = (optimize,) if isinstance(optimize, str) else tuple(optimize or ())
-    unknown = [o for o in opt if o not in OPTIMIZERS]
-    if unknown:
-        raise MeshingError(
-            f"optimize={optimize!r}: available optimizers are {OPTIMIZERS}; "
-            "perturbation, ODT and Lloyd are planned"
-        )
-    if not isinstance(seed, numbers.Integral):
-        raise MeshingError(f"seed must be an integer, got {seed!r}")
-    if time_limit is not None and (not isinstance(time_limit, numbers.Real) or not time_limit > 0):
+    plan = _optimizer_plan(optimize)
+    if time_limit is not None and (isinstance(time_limit, bool) or not isinstance(time_limit, numbers.Real)
+                                   or not time_limit > 0):
         raise MeshingError(f"time_limit must be a positive number of seconds, got {time_limit!r}")
     if max_vertices is not None and (not isinstance(max_vertices, numbers.Integral) or max_vertices < 8):
         raise MeshingError(f"max_vertices must be an integer >= 8, got {max_vertices!r}")
@@ -304,21 +352,67 @@ def mesh(
         min_size=used["min_size"],
         label_values=values,
     )
-    from .refine import refine
-
     logger.info("meshing %s with %s", type(oracle).__name__, used)
-    remaining = None if time_limit is None else float(time_limit) - (time.perf_counter() - t_start)
-    result = refine(oracle, criteria, relative_error=rel, facet_topology=facet_topology, labeling=labeling,
-                    optimize=opt, progress=progress, time_limit=remaining, max_vertices=max_vertices)
-    result.info["criteria"] = {
-        "facet_angle": facet_angle,
-        "cell_radius_edge_ratio": cell_radius_edge_ratio,
-        "facet_topology": facet_topology,
-        "labeling": labeling,
-        "relative_error": rel,
-        "seed": int(seed),
-        **{k: (v if isinstance(v, (int, float, dict)) else repr(v)) for k, v in used.items()},
-    }
+    deadline = None if time_limit is None else t_start + float(time_limit)
+
+    def remaining():
+        return None if deadline is None else deadline - time.perf_counter()
+
+    t0 = time.perf_counter()
+    seeds, seed_pairs = oracle.seed_points()
+    seed_seconds = time.perf_counter() - t0
+    cx, refinement = refine(oracle, criteria, seeds, seed_pairs, relative_error=rel,
+                            facet_topology=facet_topology, progress=progress, time_limit=remaining(),
+                            max_vertices=max_vertices)
+    refinement["seconds"]["seeds"] = seed_seconds
+    passes = {"refine": refinement}
+    seconds = dict(refinement["seconds"])
+    if labeling == "volume":
+        passes["relabel"] = relabel(cx, oracle, criteria)
+        seconds["volume_relabel"] = passes["relabel"]["seconds"]
+    if facet_topology == "manifold":
+        passes["repair"] = repair(cx)
+        seconds["manifold_repair"] = passes["repair"]["seconds"]
+    for name, fn, options in plan:
+        options = dict(options)
+        left = remaining()
+        own = options.pop("time_limit", None)
+        limit = own if left is None else (left if own is None else min(own, left))
+        if limit is not None and limit <= 0:
+            report = {"complete": False, "skipped": True,
+                      "stop_reason": f"time limit of {float(time_limit):.3g} s reached before {name} started"}
+            logger.warning("%s skipped: %s", name, report["stop_reason"])
+        else:
+            def pass_progress(info, _name=name):
+                progress({"stage": _name, "vertices": int(cx.triangulation.n_vertices), **info})
+
+            report = fn(cx, time_limit=limit, progress=pass_progress if progress is not None else None,
+                        **options)
+            seconds[name] = report["seconds"]
+        passes[name] = report
+
+    unfinished = [(name, r["stop_reason"]) for name, r in passes.items() if not r.get("complete", True)]
+    info = {key: refinement[key] for key in ("rounds", "seeds", "facet_insertions", "cell_insertions",
+                                             "manifold_insertions", "duplicates", "rounds_by_stage")}
+    info.update({
+        "complete": not unfinished,
+        "stop_reason": "; ".join(reason if name == "refine" else f"{name}: {reason}" for name, reason in unfinished)
+        if unfinished else refinement["stop_reason"],
+        "seconds": seconds,
+        "volume_relabelled": passes["relabel"]["relabelled"] if "relabel" in passes else 0,
+        "manifold_repair": passes.get("repair"),
+        "exudation": passes.get("exude"),
+        "passes": passes,
+        "criteria": {
+            "facet_angle": facet_angle,
+            "cell_radius_edge_ratio": cell_radius_edge_ratio,
+            "facet_topology": facet_topology,
+            "labeling": labeling,
+            "relative_error": rel,
+            "optimize": [name for name, _, _ in plan],
+            **{k: (v if isinstance(v, (int, float, dict)) else repr(v)) for k, v in used.items()},
+        },
+    })
+    result = cx.to_mesh(info=info)
     result.info["seconds_total"] = time.perf_counter() - t_start
     return result
-

@@ -29,6 +29,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .errors import UsageError
+
 __all__ = ["main", "build_parser", "UsageError"]
 
 PHANTOMS = ("nested_spheres", "torus", "three_junction", "shepp_logan")
@@ -37,9 +39,6 @@ PLANNED_OPTIMIZERS = ("perturb", "exude", "odt", "lloyd")
 MAX_FACET_ANGLE = 30.0
 MIN_RADIUS_EDGE = 2.0
 
-
-class UsageError(Exception):
-    """A user error: reported as one line, exit code 2."""
 
 
 class _Parser(argparse.ArgumentParser):
@@ -347,7 +346,8 @@ def _cmd_mesh(args) -> int:
         oracle = oracle.exclude(options["exclude"])
 
     from . import api
-    from .quality import dihedral_angles, volume_by_label
+    from .geometry import dihedral_angles
+    from .metrics import volume_by_label
 
     cell_size = options["cell_size"]
     if options["sizes"]:

@@ -22,17 +22,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .errors import CriteriaError
+
 __all__ = [
-    "CriteriaError",
     "Sizing",
     "SizingImage",
     "Criteria",
     "make_sizing",
 ]
 
-
-class CriteriaError(ValueError):
-    """A meshing criterion has a value that cannot be used (names the criterion)."""
 
 
 def _positive_number(name: str, value) -> float:
@@ -164,6 +162,11 @@ class Sizing:
             return vals
         return np.full(n, math.inf)
 
+    def evaluate_sides(self, points: np.ndarray, labels: np.ndarray) -> np.ndarray:
+        """:meth:`evaluate` for one side of a face: ``inf`` where that side is the outside or
+        background (label 0), which constrains no face."""
+        return np.where(labels == 0, np.inf, self.evaluate(points, labels))
+
 
 def make_sizing(name: str, value, *, label_values=None) -> Sizing:
     """Normalise a user's sizing value (number, mapping, callable, SizingImage or None).
@@ -260,3 +263,31 @@ class Criteria:
             cell_size=make_sizing("cell_size", cell_size, label_values=label_values),
             min_size=_positive_number("min_size", min_size),
         )
+
+    @property
+    def sin_bound(self) -> float:
+        """``sin(facet_angle)``: an interface triangle is bad when its smallest angle's sine is below."""
+        return math.sin(math.radians(self.facet_angle))
+
+    def cell_badness(self, centres, r2, min_edge2, labels):
+        """How far tets are from the cell criteria of the labels they are judged for.
+
+        Parameters
+        ----------
+        centres : (K, 3) float64 array
+            Circumcentres (where ``cell_size`` is evaluated).
+        r2, min_edge2 : (K,) float64 arrays
+            Squared circumradius and squared shortest edge.
+        labels : (K,) int array
+
+        Returns
+        -------
+        r : (K,) float64 array
+            Circumradius.
+        badness : (K,) float64 array
+            ``max(r / cell_size, (r / shortest edge) / cell_radius_edge_ratio)``: bad above 1.
+        """
+        r = np.sqrt(r2)
+        ratio = r / np.sqrt(min_edge2)
+        size = self.cell_size.evaluate(centres, labels)
+        return r, np.maximum(r / size, ratio / self.cell_radius_edge_ratio)

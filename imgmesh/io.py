@@ -35,8 +35,9 @@ from xml.etree import ElementTree as ET
 
 import numpy as np
 
-from .mesh import Mesh
-from .quality import interface_faces, signed_volumes, vertex_dim
+from .result import Mesh
+from .errors import MeshFormatError, MeshReadError
+from .geometry import interface_faces, signed_volumes, vertex_dim
 
 logger = logging.getLogger(__name__)
 
@@ -70,12 +71,6 @@ SURFACE_FORMATS = ("stl", "ply")
 _NPZ_ARRAYS = ("points", "tets", "tet_labels", "faces", "face_patches", "vertex_dim")
 
 
-class MeshFormatError(ValueError):
-    """A mesh file name whose extension (or a format option) is not supported."""
-
-
-class MeshReadError(OSError):
-    """A mesh file that exists but cannot be read as a labelled tet mesh."""
 
 
 def mesh_format(path) -> str:
@@ -201,8 +196,8 @@ def mesh_from_tets(points, tets, tet_labels, *, info: dict | None = None) -> Mes
     """A :class:`~imgmesh.Mesh` from points, tets and labels, deriving everything else.
 
     Negatively oriented tets are flipped (two vertices swapped); interface faces and patches come
-    from :func:`imgmesh.quality.interface_faces`, vertex dimensions from
-    :func:`imgmesh.quality.vertex_dim`.
+    from :func:`imgmesh.geometry.interface_faces`, vertex dimensions from
+    :func:`imgmesh.geometry.vertex_dim`.
 
     Parameters
     ----------
@@ -527,7 +522,7 @@ def write_surfaces(mesh: Mesh, directory, *, format: str = "stl") -> list[Path]:
     """Write one triangle surface per interface patch, ``interface_A_B.stl`` (or ``.ply``).
 
     Each surface holds the patch's faces with the orientation of ``mesh.faces`` (for meshes from
-    :func:`mesh_from_tets` and :func:`read_mesh`, that of :func:`imgmesh.quality.interface_faces`:
+    :func:`mesh_from_tets` and :func:`read_mesh`, that of :func:`imgmesh.geometry.interface_faces`:
     normals from ``A`` to ``B``, so into the tissue for ``A = 0``). The files are written by
     trimesh, all or nothing.
 

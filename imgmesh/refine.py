@@ -38,25 +38,20 @@ vectorised, and is deterministic.
 from __future__ import annotations
 
 import logging
-import math
 import time
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from . import _refine as K
+from .complex import KIND_FAR, KIND_INTERIOR, KIND_SURFACE, LabelledComplex
 from .criteria import Criteria
 from .delaunay import Triangulation
-from .mesh import Mesh
-from .quality import dihedral_angles, interface_faces, vertex_dim as vertex_dim_of
-from .topology import non_manifold_faces, repair_manifold
+from .errors import MeshingError
+from .geometry import circumspheres_into
+from .topology import non_manifold_faces
 
 logger = logging.getLogger(__name__)
-
-# Kinds of triangulation vertices while refining.
-KIND_FAR = 0  # corners of the enlarged bounding box; never part of the mesh
-KIND_SURFACE = 2  # seeds and surface Delaunay ball centres: on an interface
-KIND_INTERIOR = 3  # tet circumcentres
 
 __all__ = ["RefinementStats", "refine"]
 
@@ -64,14 +59,6 @@ __all__ = ["RefinementStats", "refine"]
 # _refine.select_independent). Measured on the 2 mm head: 16 gives the same vertex count as
 # claiming the whole region in 457 rather than 527 rounds (CPU 8.2 s rather than 9.5 s).
 CLAIM_LIMIT = 16
-
-# Largest (vertices x labels) table of vertex-label contacts kept dense in the volume
-# relabelling; above it the contacts are sorted keys (searched).
-TOUCH_TABLE_MAX = 1 << 26
-
-# Tets with a dihedral angle below this (degrees) count as slivers for the volume relabelling.
-SLIVER_ANGLE = 10.0
-
 
 @dataclass
 class RefinementStats:
@@ -90,15 +77,11 @@ class RefinementStats:
 
 class _Refiner:
     def __init__(self, oracle, criteria: Criteria, *, relative_error: float, facet_topology: str,
-                 progress, time_limit, max_vertices, labeling: str = "volume", optimize=(),
-                 optimize_time_limit=None):
+                 progress, time_limit, max_vertices):
         self.oracle = oracle
         self.criteria = criteria
         self.relative_error = float(relative_error)
         self.facet_topology = facet_topology
-        self.labeling = labeling
-        self.optimize = tuple(optimize)
-        self.optimize_time_limit = optimize_time_limit
         self.progress = progress
         self.time_limit = time_limit
         self.max_vertices = max_vertices
@@ -107,7 +90,7 @@ class _Refiner:
         self.lo = np.asarray(lo, dtype=np.float64).copy()
         self.hi = np.asarray(hi, dtype=np.float64).copy()
         self.diag = float(np.linalg.norm(self.hi - self.lo))
-        self.sin_bound = math.sin(math.radians(criteria.facet_angle))
+        self.sin_bound = criteria.sin_bound
         self.manifold_floor = max(criteria.min_size, 1.0 * float(oracle.resolution))
         self.stage_rounds: dict[str, int] = {}
         self.pending_facets: list[np.ndarray] = []  # keys t * 4 + i of facets found bad
@@ -203,7 +186,7 @@ class _Refiner:
         if len(changed) == 0:
             return
         points = tri.points
-        K.tet_geometry(tv, points, changed, self.cc, self.r2, self.min_edge2)
+        circumspheres_into(tv, points, changed, self.cc, self.r2, self.min_edge2)
         finite = np.isfinite(self.cc[changed, 0])
         fin_ids = changed[finite]
         self.label[changed[~finite]] = 0
@@ -255,10 +238,10 @@ class _Refiner:
         la = self.label[t_side]
         lb = self.label[n_side]
         rf = np.sqrt(rf2)
-        fsize = np.minimum(self._side_sizing(self.criteria.facet_size, centers, la),
-                           self._side_sizing(self.criteria.facet_size, centers, lb))
-        fdist = np.minimum(self._side_sizing(self.criteria.facet_distance, centers, la),
-                           self._side_sizing(self.criteria.facet_distance, centers, lb))
+        crit = self.criteria
+        fsize = np.minimum(crit.facet_size.evaluate_sides(centers, la), crit.facet_size.evaluate_sides(centers, lb))
+        fdist = np.minimum(crit.facet_distance.evaluate_sides(centers, la),
+                           crit.facet_distance.evaluate_sides(centers, lb))
         with np.errstate(divide="ignore", invalid="ignore"):
             badness = np.maximum(rf / fsize, dist / fdist)
             if self.sin_bound > 0:
@@ -282,17 +265,8 @@ class _Refiner:
         self._tick("facets", t0)
 
     def _cell_badness(self, ids, labels):
-        """Circumradius of tets ``ids`` and how far they are from the cell criteria of
-        ``labels``: ``max(r / cell_size, radius-edge / cell_radius_edge_ratio)`` (bad above 1)."""
-        r = np.sqrt(self.r2[ids])
-        ratio = r / np.sqrt(self.min_edge2[ids])
-        size = self.criteria.cell_size.evaluate(self.cc[ids], labels)
-        return r, np.maximum(r / size, ratio / self.criteria.cell_radius_edge_ratio)
-
-    @staticmethod
-    def _side_sizing(sizing, points, labels) -> np.ndarray:
-        vals = sizing.evaluate(points, labels)
-        return np.where(labels == 0, np.inf, vals)
+        """Circumradius of tets ``ids`` and their badness for ``labels`` (:meth:`Criteria.cell_badness`)."""
+        return self.criteria.cell_badness(self.cc[ids], self.r2[ids], self.min_edge2[ids], labels)
 
     # ---------------------------------------------------------------- selection
     def _facet_candidates(self):
@@ -448,20 +422,15 @@ class _Refiner:
             info.update(extra)
             self.progress(info)
 
-    def run(self) -> Mesh:
+    def run(self, seeds, seed_pairs) -> LabelledComplex:
         start_time = time.perf_counter()
         crit = self.criteria
         margin = 0.25 * self.diag + 4 * crit.min_size
         lo, hi = self.lo - margin, self.hi + margin
         corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
         self._insert(corners, KIND_FAR)
-        t0 = time.perf_counter()
-        seeds, seed_pairs = self.oracle.seed_points()
         seeds = np.asarray(seeds, dtype=np.float64).reshape(-1, 3)
-        self._tick("seeds", t0)
         if len(seeds) == 0:
-            from .api import MeshingError
-
             raise MeshingError("the oracle returned no seed points: it has no interface to mesh")
         t0 = time.perf_counter()
         seed_ids, seed_dup = self._insert(seeds, KIND_SURFACE)
@@ -537,129 +506,15 @@ class _Refiner:
                     )
                     logger.info("refinement finished with %s", self.stats.stop_reason)
             break
+        self._update()  # the labels of the last batch's tets
         self.stats.seconds = dict(self._timers)
         self.stats.seconds["total"] = time.perf_counter() - start_time
         self._report("done", bad_facets=0, bad_cells=0)
-        return self._extract()
+        return LabelledComplex(self.tri, self.label[: self.cap].copy(), self.kind[: self.tri.n_vertices].copy())
 
-    # ------------------------------------------------------------------ output
-    def _volume_relabel(self, finite, label) -> int:
-        """``labeling="volume"``: give tets their centroid label where it differs from the
-        circumcentre label, largest first, while every interface face this makes or changes
-        meets facet_size and facet_angle, every vertex of the tet already touches the new
-        label and a tet joining a tissue meets its cell criteria
-        (:func:`imgmesh._refine.relabel_by_centroid`).
-        Corner tets of the enlarged box stay as they are. ``label`` is changed in place;
-        returns the number of tets relabelled."""
-        tri = self.tri
-        cap = self.cap
-        tv = tri.tet_vertices[:cap]
-        ids = np.flatnonzero(finite)
-        ids = ids[~(self.kind[tv[ids]] == KIND_FAR).any(axis=1)]
-        if len(ids) == 0:
-            return 0
-        corners = tri.points[tv[ids]]
-        centroid_label = np.asarray(self.oracle.labels(corners.mean(axis=1)), np.int32)
-        differ = centroid_label != label[ids]
-        cand, new, corners = ids[differ], centroid_label[differ], corners[differ]
-        # a tet that joins a tissue must meet that tissue's cell criteria (a background tet
-        # was never refined for them)
-        tissue = new != 0
-        if tissue.any():
-            fits = self._cell_badness(cand[tissue], new[tissue])[1] <= 1.0 + 1e-9
-            keep = np.ones(len(cand), np.bool_)
-            keep[np.flatnonzero(tissue)[~fits]] = False
-            cand, new, corners = cand[keep], new[keep], corners[keep]
-        if len(cand) == 0:
-            return 0
-        e1, e2, e3 = (corners[:, k] - corners[:, 0] for k in (1, 2, 3))
-        volume = np.abs(np.einsum("ij,ij->i", np.cross(e1, e2), e3))
-        order = np.lexsort((cand, -volume))
-        cand, new = cand[order], new[order]
-        # facet_size bound of each face: the smallest over the labels it can separate (the
-        # tet's new label, the neighbour's current and candidate labels)
-        future = label.copy()
-        future[cand] = new
-        nb = tri.tet_neighbors[cand].astype(np.int64)
-        face_pts = tri.points[tv[cand][:, K.FACE_VERTICES]].mean(axis=2)  # (C, 4, 3)
-        flat = face_pts.reshape(-1, 3)
-        sizes = [self._side_sizing(self.criteria.facet_size, flat, lab.reshape(-1))
-                 for lab in (np.repeat(new, 4), label[nb], future[nb])]
-        max_r = np.minimum(np.minimum(sizes[0], sizes[1]), sizes[2]).reshape(-1, 4) * (1.0 + 1e-9)
-        # (vertex, label) contacts of the circumcentre labels, infinite tets excluded
-        n_labels = int(max(label.max(initial=0), new.max(initial=0))) + 1
-        fin = np.flatnonzero(finite)
-        keys = (tv[fin].astype(np.int64) * n_labels + label[fin, None]).ravel()
-        if tri.n_vertices * n_labels <= TOUCH_TABLE_MAX:
-            dense = np.zeros(tri.n_vertices * n_labels, np.bool_)  # (vertex, label) table
-            dense[keys] = True
-            sorted_keys = np.zeros(0, np.int64)
-        else:
-            dense, sorted_keys = np.zeros(0, np.bool_), np.unique(keys)
-        # slivers among the candidates and their neighbours (see relabel_by_centroid)
-        near = np.unique(np.concatenate([cand, nb.ravel()]))
-        near = near[(tv[near] >= 0).all(axis=1)]
-        sliver = np.zeros(tri.tet_vertices.shape[0], np.bool_)
-        sliver[near] = np.nan_to_num(dihedral_angles(tri.points, tv[near]).min(axis=1), nan=0.0) < SLIVER_ANGLE
-        work = label.astype(np.int32)
-        n = K.relabel_by_centroid(cand.astype(np.int64), new.astype(np.int32), np.ascontiguousarray(max_r),
-                                  tri.tet_vertices, tri.tet_neighbors, tri.points, work, self.sin_bound,
-                                  dense, sorted_keys, n_labels, sliver)
-        label[:] = work
-        logger.info("volume labeling: %d of %d tets with a different centroid label relabelled", n, len(cand))
-        return int(n)
-
-    def _labelled_mesh(self, label):
-        """The mesh of the live finite tets with ``label != 0`` (``label`` indexed by tet id):
-        their ids, the used points, the tets and labels renumbered, and their face neighbours
-        from the triangulation (-1: outside the mesh)."""
-        tri = self.tri
-        cap = len(label)
-        tv = tri.tet_vertices[:cap]
-        keep = np.flatnonzero(tri.tet_alive[:cap] & (tv >= 0).all(axis=1) & (label != 0))
-        points, tets = _compact(tri.points[: tri.n_vertices], tv[keep].astype(np.int64))
-        return keep, points, tets, label[keep], _kept_neighbours(tri.tet_neighbors[:cap], keep, cap)
-
-    def _extract(self) -> Mesh:
-        self._update()
-        tri = self.tri
-        cap = self.cap
-        alive = tri.tet_alive[:cap]
-        tv = tri.tet_vertices[:cap]
-        finite = alive & (tv >= 0).all(axis=1)
-        label = self.label[:cap].copy()
-        relabelled = 0
-        if self.labeling == "volume":
-            t0 = time.perf_counter()
-            relabelled = self._volume_relabel(finite, label)
-            self._tick("volume_relabel", t0)
-            self.stats.seconds["volume_relabel"] = self._timers["volume_relabel"]
-        keep, points, tets, tet_labels, neigh = self._labelled_mesh(label)
-        repair = None
-        if self.facet_topology == "manifold":
-            t0 = time.perf_counter()
-            tet_labels, repair = repair_manifold(points, tets, tet_labels, neighbours=neigh)
-            self._tick("manifold_repair", t0)
-            self.stats.seconds["manifold_repair"] = self._timers["manifold_repair"]
-            if repair["relabelled_tets"]:
-                label[keep] = tet_labels  # tets relabelled 0 leave the mesh
-                keep, points, tets, tet_labels, neigh = self._labelled_mesh(label)
-        exudation = None
-        if "exude" in self.optimize:
-            from .optimize import exude
-
-            t0 = time.perf_counter()
-            label, exudation = exude(tri, label, frozen=self.kind[: tri.n_vertices] == KIND_FAR,
-                                     time_limit=self.optimize_time_limit,
-                                     progress=lambda info: self._report("exude", **info))
-            self._tick("exude", t0)
-            self.stats.seconds["exude"] = self._timers["exude"]
-            keep, points, tets, tet_labels, neigh = self._labelled_mesh(label)
-        # the interface faces of the labelled tets are exactly the restricted facets (plus any
-        # change made by the relabelling and the repair), oriented from the smaller label to the larger
-        faces, pairs = interface_faces(tets, tet_labels, neighbours=neigh)
-        vertex_dim = vertex_dim_of(tets, tet_labels, len(points), interfaces=(faces, pairs))
-        info = {
+    def report(self) -> dict:
+        """The refinement's counts, stop reason and stage timings."""
+        return {
             "rounds": self.stats.rounds,
             "seeds": self.stats.seeds,
             "facet_insertions": self.stats.facet_insertions,
@@ -668,60 +523,51 @@ class _Refiner:
             "duplicates": self.stats.duplicates,
             "complete": self.stats.complete,
             "stop_reason": self.stats.stop_reason,
-            "seconds": self.stats.seconds,
-            "volume_relabelled": int(relabelled),
-            "exudation": exudation,
-            "manifold_repair": repair,
+            "seconds": dict(self.stats.seconds),
             "rounds_by_stage": dict(self.stage_rounds),
         }
-        return Mesh(points, tets, tet_labels, faces, pairs, vertex_dim, info=info)
 
 
-def _kept_neighbours(neighbours, keep, n_old):
-    """Neighbour table ``(len(keep), 4)`` of the tets ``keep`` (ids into ``neighbours``,
-    ``n_old`` rows), renumbered to positions in ``keep``; -1 where the neighbour is not kept."""
-    remap = np.full(n_old + 1, -1, np.int64)  # the extra entry maps -1 to -1
-    remap[keep] = np.arange(len(keep))
-    return remap[neighbours[keep]]
-
-
-def _compact(points, tets):
-    """Keep only the vertices that tets use, renumbered contiguously in their old order."""
-    mask = np.zeros(len(points), np.bool_)
-    mask[tets.ravel()] = True
-    used = np.flatnonzero(mask)
-    remap = np.full(len(points), -1, np.int64)
-    remap[used] = np.arange(len(used))
-    return points[used], remap[tets]
-
-
-def refine(oracle, criteria: Criteria, *, relative_error: float = 1e-3, facet_topology: str = "manifold",
-           labeling: str = "volume", optimize=(), progress=None, time_limit=None, max_vertices=None) -> Mesh:
-    """Run restricted Delaunay refinement of ``oracle`` under ``criteria``.
+def refine(oracle, criteria: Criteria, seeds, seed_pairs, *, relative_error: float = 1e-3,
+           facet_topology: str = "manifold", progress=None, time_limit=None,
+           max_vertices=None) -> tuple[LabelledComplex, dict]:
+    """Run restricted Delaunay refinement of ``oracle`` under ``criteria`` from ``seeds``.
 
     Parameters
     ----------
     oracle : LabelOracle
     criteria : Criteria
+    seeds : (S, 3) float64 array
+        Points on the interfaces, at least one on every interface component
+        (``oracle.seed_points()``).
+    seed_pairs : (S, 2) int array
+        The label pair on the two sides of each seed.
     relative_error : float
         Bisection tolerance relative to ``oracle.resolution``.
     facet_topology : {"manifold", "any"}
-        With "manifold", refine until every interface patch is a 2-manifold.
-    labeling : {"volume", "circumcenter"}
-        Final tet labels: circumcentre labels, or (default) those plus the volume-faithful
-        relabelling of :meth:`_Refiner._volume_relabel` (see :func:`imgmesh.mesh`).
-    optimize : tuple of str
-        Optimizers run on the labelled triangulation at the end (:data:`imgmesh.optimize.OPTIMIZERS`).
+        With "manifold", refine until every interface patch is a 2-manifold (down to one voxel).
     progress : callable, optional
         Called with a dict (``stage``, ``round``, ``vertices``, ``bad_facets``, ``bad_cells``, ...).
     time_limit : float, optional
-        Seconds after which refinement stops (``mesh.info["complete"]`` is then False).
+        Seconds after which refinement stops (the report's ``complete`` is then False).
     max_vertices : int, optional
         Stop once the triangulation has this many vertices.
 
     Returns
     -------
-    Mesh
+    complex : LabelledComplex
+        Every tet labelled by the oracle at its circumcentre (Del|P(E)).
+    report : dict
+        ``rounds``, ``seeds``, ``facet_insertions``, ``cell_insertions``,
+        ``manifold_insertions``, ``duplicates``, ``complete``, ``stop_reason``, ``seconds``
+        (per stage and ``total``), ``rounds_by_stage``.
+
+    Raises
+    ------
+    MeshingError
+        ``seeds`` is empty: the oracle has no interface to mesh.
     """
-    return _Refiner(oracle, criteria, relative_error=relative_error, facet_topology=facet_topology,
-                    labeling=labeling, optimize=optimize, progress=progress, time_limit=time_limit, max_vertices=max_vertices).run()
+    refiner = _Refiner(oracle, criteria, relative_error=relative_error, facet_topology=facet_topology,
+                       progress=progress, time_limit=time_limit, max_vertices=max_vertices)
+    cx = refiner.run(seeds, seed_pairs)
+    return cx, refiner.report()

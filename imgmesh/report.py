@@ -12,7 +12,8 @@ from pathlib import Path
 import numpy as np
 
 from .io import atomic_path
-from .quality import _EDGES, dihedral_angles, quality, radius_ratio
+from .geometry import EDGES, dihedral_angles, radius_ratio
+from .metrics import quality
 
 logger = logging.getLogger(__name__)
 
@@ -114,7 +115,7 @@ def tet_slice(points, tets, *, axis: int = 2, position: float) -> tuple[list[np.
     p, d, above = points[tets[cut]], d[cut], above[cut]
     others = [a for a in range(3) if a != axis]
     crossings = np.full((len(cut), 6, 2), np.nan)
-    for k, (a, b, _, _) in enumerate(_EDGES):
+    for k, (a, b, _, _) in enumerate(EDGES):
         crosses = above[:, a] != above[:, b]
         t = np.where(crosses, d[:, a] / np.where(crosses, d[:, a] - d[:, b], 1.0), np.nan)
         xyz = p[:, a] + t[:, None] * (p[:, b] - p[:, a])
@@ -208,7 +209,7 @@ def write_report(mesh, out_dir, *, oracle=None) -> dict[str, Path]:
     out_dir : str or path-like
         Created if missing (its parent must exist).
     oracle : optional
-        Passed to :func:`imgmesh.quality.quality`; a label image is also drawn under the slice.
+        Passed to :func:`imgmesh.metrics.quality`; a label image is also drawn under the slice.
 
     Returns
     -------

@@ -42,15 +42,16 @@ again; the final figures come from a full check of every vertex.
 from __future__ import annotations
 
 import logging
+import time
 
 import numpy as np
 
 from . import _topology as K
-from ._refine import fan_problems
+from .complex import LabelledComplex
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["non_manifold_faces", "repair_manifold", "manifold_defects"]
+__all__ = ["non_manifold_faces", "repair", "repair_manifold", "manifold_defects"]
 
 # Moves are ranked by relabelled volume per unit of defect removed (on the 2 mm head this
 # relabels about 15 % less volume than ranking by volume alone).
@@ -161,6 +162,26 @@ def repair_manifold(points, tets, labels, *, max_passes: int = 20, neighbours=No
     return new, report
 
 
+def repair(complex_: LabelledComplex, *, max_passes: int = 20) -> dict:
+    """The manifold repair as a pass over a labelled complex, in place (see the module notes).
+
+    :func:`repair_manifold` on the complex's labelled tets; the tets it relabels get their new
+    label in ``complex_.tet_labels`` (those relabelled 0 leave the mesh).
+
+    Returns
+    -------
+    dict
+        The report of :func:`repair_manifold` plus ``seconds``.
+    """
+    start = time.perf_counter()
+    lt = complex_.labelled_tets()
+    new, report = repair_manifold(lt.points, lt.tets, lt.labels, max_passes=max_passes, neighbours=lt.neighbours)
+    if report["relabelled_tets"]:
+        complex_.tet_labels[lt.ids] = new
+    report["seconds"] = time.perf_counter() - start
+    return report
+
+
 def _patch_ids(pairs) -> np.ndarray:
     """Dense patch index of each face from its (F, 2) label pair."""
     pairs = np.asarray(pairs, np.int64)
@@ -196,7 +217,7 @@ def non_manifold_faces(faces, pairs) -> np.ndarray:
         uniq, g = np.unique(inv[bad_edge], return_inverse=True)
         group[owner[bad_edge]] = g
         next_group = len(uniq)
-    fans = fan_problems(faces, patch, nv)
+    fans = K.fan_problems(faces, patch, nv)
     sel = (fans >= 0) & (group < 0)
     group[sel] = fans[sel] + next_group
     return group

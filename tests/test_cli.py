@@ -255,7 +255,7 @@ def test_mesh_writes_output_summary_and_surfaces(image_path, tmp_path, fake_api,
     assert out.read_bytes().startswith(b"$MeshFormat\n2.2")
     import trimesh
 
-    from imgmesh.quality import quality
+    from imgmesh.metrics import quality
 
     patches = {f"interface_{a}_{b}.stl": row["watertight"] for row in quality(mesh)["patches"]
                for a, b in [row["patch"]]}
@@ -400,7 +400,7 @@ def test_phantom_to_every_format(tmp_path):
     import meshio
     import trimesh
 
-    from imgmesh.quality import quality
+    from imgmesh.metrics import quality
 
     image = tmp_path / "spheres.nii.gz"
     assert run("phantom", "nested_spheres", image, "--spacing", "5").returncode == 0
@@ -498,7 +498,7 @@ def _meshio_tets_and_labels(path):
 @pytest.mark.slow
 @needs_head
 def test_head_every_format_read_back_by_meshio(head_run):
-    from imgmesh.quality import signed_volumes
+    from imgmesh.metrics import signed_volumes
 
     summary = head_run.summary
     image_labels = sorted(int(v) for v in np.unique(np.asarray(nib.load(HEAD_2MM).dataobj)) if v != 0)
@@ -536,7 +536,7 @@ def _edge_counts(faces: np.ndarray) -> np.ndarray:
 def test_head_surfaces_match_the_mesh_and_close_up(head_run):
     import trimesh
 
-    from imgmesh.quality import quality
+    from imgmesh.metrics import quality
 
     mesh = imgmesh.read(head_run.files[".msh"])
     figures = quality(mesh)
@@ -571,10 +571,10 @@ def test_head_single_tissue_surface_is_watertight(tmp_path):
     assert stl.is_watertight and stl.is_winding_consistent
     mesh = read_mesh(tmp_path / "skull.vtu")
     assert len(stl.faces) == len(mesh.faces)
-    b0, b1, b2 = imgmesh.quality.surface_betti(mesh.faces)
+    b0, b1, b2 = imgmesh.metrics.surface_betti(mesh.faces)
     assert stl.euler_number == b0 - b1 + b2
     # The skull is a closed shell around the brain: the enclosed volume matches its tets'.
-    assert abs(stl.volume) == pytest.approx(imgmesh.quality.volume_by_label(mesh)[2], rel=1e-6)
+    assert abs(stl.volume) == pytest.approx(imgmesh.metrics.volume_by_label(mesh)[2], rel=1e-6)
 
 
 def test_mesh_labeling_and_calibration_options(image_path, tmp_path, fake_api, capsys):

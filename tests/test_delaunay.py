@@ -232,7 +232,7 @@ def test_hypothesis_degenerate_sets(points, weighted, rnd):
 
 
 def test_hilbert_order_and_brio():
-    from imgmesh._delaunay_sort import brio_order, hilbert_keys
+    from imgmesh.delaunay._sort import brio_order, hilbert_keys
 
     g = _lattice(8)
     keys = hilbert_keys(g, np.zeros(3), np.full(3, 7.0))
@@ -247,7 +247,7 @@ def test_hilbert_order_and_brio():
 
 def test_stamp_wraparound():
     """The int32 tet marks are re-based when the stamp counter gets large."""
-    from imgmesh import _delaunay as K
+    from imgmesh.delaunay import _insert as K
 
     rng = np.random.default_rng(10)
     tri = Triangulation.from_points(rng.random((200, 3)))

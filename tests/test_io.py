@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from imgmesh import io as mio
-from imgmesh import quality as q
+from imgmesh import metrics as q
 from imgmesh.io import MeshFormatError, MeshReadError, mesh_from_tets, read_mesh, write_mesh, write_surfaces
 
 MESH_EXTENSIONS = [".vtu", ".vtk", ".mesh", ".msh", ".inp", ".xdmf", ".npz"]

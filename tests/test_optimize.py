@@ -9,13 +9,13 @@ import numpy as np
 import pytest
 
 import imgmesh
-from imgmesh import _optimize as K
-from imgmesh.api import MeshingError
+from imgmesh.optimize import _kernels as K
+from imgmesh.errors import MeshingError
 from imgmesh.delaunay import Triangulation
-from imgmesh.optimize import _Exuder
+from imgmesh.optimize.exudation import Exuder
 from oracles import LabeledImage, phantoms
 
-Q = importlib.import_module("imgmesh.quality")
+Q = importlib.import_module("imgmesh.metrics")
 
 
 def test_min_dihedral_kernel_matches_quality():
@@ -45,7 +45,7 @@ def test_plans_equal_the_exact_triangulation_after_the_weight_change():
     checked = 0
     for seed in range(3):
         tri, lab = _labelled_triangulation(seed)
-        ex = _Exuder(tri, lab, np.zeros(tri.n_vertices, bool))
+        ex = Exuder(tri, lab, np.zeros(tri.n_vertices, bool))
         for v in range(0, tri.n_vertices, 7):
             star = tri.incident_tets(v)
             if (tri.tet_vertices[star] < 0).any():

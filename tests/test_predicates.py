@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from imgmesh._predicates import (
+from imgmesh.delaunay._predicates import (
     insphere,
     orient2d_exact,
     orient3d,
@@ -240,7 +240,7 @@ def test_power_near_degenerate_scaled(scale):
 def test_double_double_stage_on_sphere_points():
     """The double-double stage decides rounded cospherical points; when it decides, it is
     right (checked against fractions), and it defers on exact ties."""
-    from imgmesh._predicates import _power_test_dd
+    from imgmesh.delaunay._predicates import _power_test_dd
 
     rng = np.random.default_rng(5)
     decided = 0

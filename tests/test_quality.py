@@ -13,7 +13,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from imgmesh import quality as q
+from imgmesh import metrics as q
 from imgmesh.io import mesh_from_tets, write_mesh
 
 from _lattice import kuhn

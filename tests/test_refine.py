@@ -8,12 +8,12 @@ import pytest
 from scipy import ndimage as ndi
 
 import imgmesh
-from imgmesh._refine import fan_problems
-from imgmesh.api import MeshingError
-from imgmesh.criteria import CriteriaError
+from imgmesh._topology import fan_problems
+from imgmesh.errors import MeshingError
+from imgmesh.errors import CriteriaError
 from oracles import LabeledImage, phantoms
 
-Q = importlib.import_module("imgmesh.quality")
+Q = importlib.import_module("imgmesh.metrics")
 
 SPHERE_SIZES = {1: 10 / 8, 2: 20 / 8, 3: 30 / 8}  # facet_size = R/8 for each sphere's inside label
 
@@ -262,8 +262,8 @@ def test_non_oracle_is_a_type_error():
 
 
 def relabel_ref(order, new_label, max_r, tv, tn, points, label, sin_bound, touching, n_labels, sliver):
-    """Plain-Python reference of imgmesh._refine.relabel_by_centroid."""
-    from imgmesh._refine import FACE_VERTICES
+    """Plain-Python reference of imgmesh._relabel.relabel_by_centroid."""
+    from imgmesh._relabel import FACE_VERTICES
 
     label = label.copy()
     touching = set(int(k) for k in touching)
@@ -295,7 +295,7 @@ def relabel_ref(order, new_label, max_r, tv, tn, points, label, sin_bound, touch
 def test_relabel_kernel_matches_reference():
     from scipy.spatial import Delaunay
 
-    from imgmesh._refine import relabel_by_centroid
+    from imgmesh._relabel import relabel_by_centroid
 
     rng = np.random.default_rng(8)
     for trial in range(4):

@@ -6,9 +6,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from imgmesh import _refine as KR
 from imgmesh import _topology as K
-from imgmesh.quality import interface_faces, non_manifold_patch_edges
+from imgmesh.metrics import interface_faces, non_manifold_patch_edges
 from imgmesh.topology import manifold_defects, repair_manifold
 
 from _lattice import kuhn
@@ -45,7 +44,7 @@ def three_labels_edge(i, j, k):
 
 # ------------------------------------------------------------------- independent checks
 def quality_counts(tets, labels, n_points):
-    """(non-manifold patch edges, non-fan (vertex, patch) places) from imgmesh.quality and the
+    """(non-manifold patch edges, non-fan (vertex, patch) places) from imgmesh.metrics and the
     refinement's fan check, on the tets of non-zero label."""
     keep = labels != 0
     faces, patches = interface_faces(tets[keep], labels[keep])
@@ -74,7 +73,7 @@ def quality_counts(tets, labels, n_points):
             if len({find(x) for x in parent}) > 1:
                 places += 1
     # the refinement's own fan check flags at least one face per such place
-    fans = KR.fan_problems(faces, patch, n_points)
+    fans = K.fan_problems(faces, patch, n_points)
     assert (places > 0) == bool((fans >= 0).any())
     return edges, places
 
@@ -281,7 +280,7 @@ def test_label_components_reference(seed):
 
 def reference_defects(tets, labels, n_points):
     """Per vertex (extra fans, non-fan places, non-manifold edges at v, of those with the
-    other end > v), from imgmesh.quality's interface faces."""
+    other end > v), from imgmesh.metrics's interface faces."""
     out = np.zeros((n_points, 4), np.int64)
     keep = labels != 0
     faces, patches = interface_faces(tets[keep], labels[keep])

@@ -2,7 +2,7 @@
 
 ``*_ws`` variants work in one preallocated workspace and return 2 when it is too small; the
 plain variants allocate as they go and always finish.  Conventions as in
-:mod:`imgmesh._predicates`.
+:mod:`imgmesh.delaunay._predicates`.
 """
 from __future__ import annotations
 

@@ -1,11 +1,11 @@
-"""Numba kernels answering queries on the triangulation state of :mod:`imgmesh._delaunay`:
+"""Numba kernels answering queries on the triangulation state of :mod:`imgmesh.delaunay._insert`:
 incident tets, finite tets, relabelling after a batch, and the validity check."""
 from __future__ import annotations
 
 import numpy as np
 from numba import njit
 
-from ._delaunay import (
+from ._insert import (
     M_NALIVE,
     M_USED,
     V_HIDDEN,

@@ -1,11 +1,11 @@
 """Numba kernels that start a triangulation: the first affinely independent points and the
-first tet with its four infinite neighbours (state layout as in :mod:`imgmesh._delaunay`)."""
+first tet with its four infinite neighbours (state layout as in :mod:`imgmesh.delaunay._insert`)."""
 from __future__ import annotations
 
 import numpy as np
 from numba import njit
 
-from ._delaunay import INF, M_LAST, M_NALIVE, V_IN, alloc_tet
+from ._insert import INF, M_LAST, M_NALIVE, V_IN, alloc_tet
 from ._predicates import orient2d_exact, orient3d
 
 

@@ -1,6 +1,6 @@
 """Error-free transformations, floating-point expansions and double-double arithmetic.
 
-Building blocks of the exact predicates in :mod:`imgmesh._predicates`, written from the
+Building blocks of the exact predicates in :mod:`imgmesh.delaunay._predicates`, written from the
 descriptions in J. R. Shewchuk, *Adaptive Precision Floating-Point Arithmetic and Fast Robust
 Geometric Predicates* (1997): Two-Sum, Dekker's Split and Two-Product, Fast-Expansion-Sum and
 Scale-Expansion with zero elimination; and double-double sums and products with the error bounds

@@ -1,7 +1,4 @@
-"""Mesh optimization after refinement (DESIGN.md, "Optimization").
-
-Only sliver exudation exists so far (:func:`exude`); perturbation, ODT and Lloyd smoothing are
-planned.
+"""Sliver exudation: an optimizer pass over the labelled complex (:func:`exude`).
 
 Sliver exudation (Cheng, Dey, Edelsbrunner, Facello and Teng; seeds/003 §4.2) turns the Delaunay
 triangulation into a regular one: the weight of a vertex is raised, which grows its cell and
@@ -34,14 +31,13 @@ import time
 
 import numpy as np
 
-from . import _optimize as K
-from .quality import dihedral_angles
+from ..complex import LabelledComplex
+from ..geometry import dihedral_angles
+from . import _kernels as K
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["OPTIMIZERS", "exude"]
-
-OPTIMIZERS = ("exude",)
+__all__ = ["Exuder", "exude"]
 
 # Largest weight of a vertex, as a fraction of its nearest-neighbour distance (squared). The
 # theory's bound is far smaller; vertices that a larger weight would hide are refused by the
@@ -77,7 +73,10 @@ def _face_key(a, b, c):
     return tuple(sorted((int(a), int(b), int(c))))
 
 
-class _Exuder:
+class Exuder:
+    """Weight changes of single vertices of a labelled regular triangulation that keep the
+    labelled complex (:meth:`pump`); ``lab`` follows the triangulation's tet rows."""
+
     def __init__(self, tri, labels, frozen):
         self.tri = tri
         self.lab = np.array(labels, np.int64)  # a copy: the caller's labels stay as they are
@@ -200,41 +199,39 @@ class _Exuder:
         return False
 
 
-def exude(tri, labels, *, frozen=None, sliver_bound: float = 10.0, passes: int = 2, time_limit=None,
-          progress=None):
-    """Sliver exudation of a labelled regular triangulation, in place (see the module notes).
+def exude(complex_: LabelledComplex, *, sliver_bound: float = 10.0, passes: int = 2, time_limit=None,
+          progress=None) -> dict:
+    """Sliver exudation of a labelled complex, in place (see the module notes).
+
+    Vertex weights change and the tets with them; every label's region stays exactly the
+    same polyhedron. The corners of the enlarged box keep their weights.
 
     Parameters
     ----------
-    tri : imgmesh.delaunay.Triangulation
-    labels : (T,) int array
-        Label of every tet id of ``tri`` (0 for background and infinite tets).
-    frozen : (N,) bool array, optional
-        Vertices whose weight must not change (e.g. the corners of an enclosing box).
+    complex_ : LabelledComplex
     sliver_bound : float
         Vertices of mesh tets with a dihedral angle below this (degrees) are pumped, worst
         first.
     passes : int
         Passes over those vertices.
     time_limit : float, optional
-        Seconds after which exudation stops.
+        Seconds after which exudation stops (between two vertices; the report's ``complete``
+        is then False and ``stop_reason`` says so).
     progress : callable, optional
         Called with a dict (``pass``, ``done``, ``of``: vertices pumped so far in this pass and
         its total, ``slivers``) every 1000 vertices and after each pass.
 
     Returns
     -------
-    labels : (T',) int array
-        The labels of the updated tet ids (a new array when the triangulation grew).
-    stats : dict
-        ``vertices_tried``, ``weights_changed``, ``reverted``, ``passes``, ``seconds``,
+    dict
+        ``complete``, ``stop_reason``, ``vertices_tried``, ``weights_changed``, ``reverted``, ``passes``, ``seconds``,
         ``min_dihedral_before``/``after`` and ``slivers_before``/``after`` (mesh tets below
         ``sliver_bound``).
     """
     start = time.perf_counter()
-    if frozen is None:
-        frozen = np.zeros(tri.n_vertices, np.bool_)
-    ex = _Exuder(tri, labels, np.asarray(frozen, np.bool_))
+    tri = complex_.triangulation
+    labels = complex_.tet_labels
+    ex = Exuder(tri, labels, complex_.far_vertices())
     ex._grow()
 
     def mesh_quality():
@@ -247,6 +244,7 @@ def exude(tri, labels, *, frozen=None, sliver_bound: float = 10.0, passes: int =
     ids, q = mesh_quality()
     before = (float(q.min(initial=180.0)), int((q < sliver_bound).sum()))
     n_pass = 0
+    stopped = False
     for n_pass in range(1, passes + 1):
         bad = ids[q < sliver_bound]
         order = np.argsort(q[q < sliver_bound], kind="stable")
@@ -261,6 +259,7 @@ def exude(tri, labels, *, frozen=None, sliver_bound: float = 10.0, passes: int =
         changed = 0
         for k, x in enumerate(verts):
             if time_limit is not None and time.perf_counter() - start > time_limit:
+                stopped = True
                 break
             changed += ex.pump(x)
             if progress is not None and k % 1000 == 999:
@@ -270,10 +269,19 @@ def exude(tri, labels, *, frozen=None, sliver_bound: float = 10.0, passes: int =
             progress({"pass": n_pass, "done": len(verts), "of": len(verts), "slivers": int((q < sliver_bound).sum())})
         logger.info("exudation pass %d: %d of %d vertices re-weighted; min dihedral %.3g", n_pass, changed,
                     len(verts), q.min(initial=180.0))
-        if changed == 0 or (time_limit is not None and time.perf_counter() - start > time_limit):
+        if stopped or changed == 0:
             break
-    stats = dict(ex.stats)
+        if time_limit is not None and time.perf_counter() - start > time_limit and n_pass < passes:
+            stopped = True
+            break
+    stats = {"complete": not stopped,
+             "stop_reason": f"time limit of {time_limit:.3g} s reached" if stopped else ""}
+    stats.update(ex.stats)
     stats.update({"passes": n_pass, "seconds": time.perf_counter() - start,
                   "min_dihedral_before": before[0], "slivers_before": before[1],
                   "min_dihedral_after": float(q.min(initial=180.0)), "slivers_after": int((q < sliver_bound).sum())})
-    return ex.lab.astype(np.asarray(labels).dtype), stats
+    if stopped:
+        logger.warning("exudation stopped: %s", stats["stop_reason"])
+    complex_.tet_labels = ex.lab.astype(np.int32)
+    complex_.fit()
+    return stats

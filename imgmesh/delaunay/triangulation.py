@@ -2,12 +2,12 @@
 
 The triangulation of a set of weighted points ``(p_i, w_i)`` is the projection of the lower
 convex hull of the lifted points ``(p_i, |p_i|^2 - w_i)``; with all weights zero it is the
-Delaunay triangulation.  Predicates are exact (:mod:`imgmesh._predicates`) and ties are broken by
+Delaunay triangulation.  Predicates are exact (:mod:`imgmesh.delaunay._predicates`) and ties are broken by
 a symbolic perturbation of the lifted coordinates in vertex-index order, so the result is always
 a valid triangulation of the convex hull, also on lattices where every five corners of a voxel
 are cospherical.
 
-State is kept in plain arrays (see :mod:`imgmesh._delaunay`); the arrays exposed by
+State is kept in plain arrays (see :mod:`imgmesh.delaunay._insert`); the arrays exposed by
 :class:`Triangulation` are read-only views valid until the next mutation.
 
 Conventions
@@ -30,7 +30,7 @@ Performance notes
 * Pass ``hint`` (any live tet near the point, e.g. the tet whose circumcentre is inserted) to
   :meth:`Triangulation.insert`, :meth:`~Triangulation.locate` and
   :meth:`~Triangulation.conflict_region`; without it the walk starts from the last created tet.
-* The kernels in :mod:`imgmesh._delaunay` take the state arrays directly (see
+* The kernels in :mod:`imgmesh.delaunay._insert` take the state arrays directly (see
   ``Triangulation._state``) so that compiled code can insert without Python round trips; they
   return ``R_NEED_TETS`` / ``R_NEED_WORK`` with the triangulation unchanged when arrays must grow.
 
@@ -51,12 +51,14 @@ from typing import NamedTuple
 
 import numpy as np
 
-from . import _delaunay as _k
-from . import _delaunay_init as _i
-from . import _delaunay_query as _q
-from . import _delaunay_remove as _r
+from . import _insert as _k
+from . import _simplex as _i
+from . import _query as _q
+from . import _remove as _r
 
-from ._delaunay_sort import brio_order
+from ..errors import TriangulationError
+from ..geometry import circumcenter_offsets
+from ._sort import brio_order
 
 __all__ = ["INFINITE", "InsertResult", "Triangulation", "TriangulationError", "delaunay"]
 
@@ -67,9 +69,6 @@ INFINITE = -1
 _EMPTY = np.zeros(0, dtype=np.int32)
 _EMPTY.setflags(write=False)
 
-
-class TriangulationError(ValueError):
-    """Raised by :meth:`Triangulation.check` when the triangulation is invalid."""
 
 
 class InsertResult(NamedTuple):
@@ -637,7 +636,6 @@ class Triangulation:
         return self._centers(self._finite_tet_array(tets), weighted=True)
 
     def _centers(self, verts: np.ndarray, *, weighted: bool) -> np.ndarray:
-        from .quality import circumcenter_offsets
 
         pts = self._pts[: self._nv]
         offsets, _ = circumcenter_offsets(pts, verts, self._wts[: self._nv] if weighted else None)

@@ -17,7 +17,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from ._delaunay import (
+from ._insert import (
     INF,
     M_LAST,
     M_NALIVE,
@@ -36,7 +36,7 @@ from ._delaunay import (
     release_tet,
     tet_stamp,
 )
-from ._delaunay_init import find_simplex, make_simplex
+from ._simplex import find_simplex, make_simplex
 
 RM_OK = 0
 RM_DEGENERATE = 3  # caller must rebuild from scratch

@@ -1,0 +1,62 @@
+"""Numba kernels of :mod:`imgmesh.geometry`: per-tet circumspheres of triangulation rows."""
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+
+@njit(cache=True)
+def tet_geometry(tet_vertices, points, ids, cc, r2, min_edge2):
+    """Circumcentre, squared circumradius and squared shortest edge of tets ``ids``.
+
+    Infinite tets get ``nan`` centres and infinite radii.
+    """
+    for k in range(ids.shape[0]):
+        t = ids[k]
+        v0 = tet_vertices[t, 0]
+        v1 = tet_vertices[t, 1]
+        v2 = tet_vertices[t, 2]
+        v3 = tet_vertices[t, 3]
+        if v0 < 0 or v1 < 0 or v2 < 0 or v3 < 0:
+            cc[t, 0] = np.nan
+            cc[t, 1] = np.nan
+            cc[t, 2] = np.nan
+            r2[t] = np.inf
+            min_edge2[t] = np.inf
+            continue
+        ax, ay, az = points[v0, 0], points[v0, 1], points[v0, 2]
+        bx, by, bz = points[v1, 0] - ax, points[v1, 1] - ay, points[v1, 2] - az
+        cx, cy, cz = points[v2, 0] - ax, points[v2, 1] - ay, points[v2, 2] - az
+        dx, dy, dz = points[v3, 0] - ax, points[v3, 1] - ay, points[v3, 2] - az
+        b2 = bx * bx + by * by + bz * bz
+        c2 = cx * cx + cy * cy + cz * cz
+        d2 = dx * dx + dy * dy + dz * dz
+        # Cramer's rule on [b; c; d] x = 0.5 [b2, c2, d2].
+        det = bx * (cy * dz - cz * dy) - by * (cx * dz - cz * dx) + bz * (cx * dy - cy * dx)
+        if det == 0.0:
+            cc[t, 0] = np.nan
+            cc[t, 1] = np.nan
+            cc[t, 2] = np.nan
+            r2[t] = np.inf
+        else:
+            inv = 0.5 / det
+            x = (b2 * (cy * dz - cz * dy) - by * (c2 * dz - cz * d2) + bz * (c2 * dy - cy * d2)) * inv
+            y = (bx * (c2 * dz - cz * d2) - b2 * (cx * dz - cz * dx) + bz * (cx * d2 - c2 * dx)) * inv
+            z = (bx * (cy * d2 - c2 * dy) - by * (cx * d2 - c2 * dx) + b2 * (cx * dy - cy * dx)) * inv
+            cc[t, 0] = ax + x
+            cc[t, 1] = ay + y
+            cc[t, 2] = az + z
+            r2[t] = x * x + y * y + z * z
+        m = b2
+        if c2 < m:
+            m = c2
+        if d2 < m:
+            m = d2
+        for p, q in ((v1, v2), (v1, v3), (v2, v3)):
+            ex = points[p, 0] - points[q, 0]
+            ey = points[p, 1] - points[q, 1]
+            ez = points[p, 2] - points[q, 2]
+            e2 = ex * ex + ey * ey + ez * ez
+            if e2 < m:
+                m = e2
+        min_edge2[t] = m

@@ -1,0 +1,21 @@
+"""Optimizers: passes over a labelled complex after refinement (DESIGN.md, "Passes over the complex").
+
+Each optimizer is ``f(complex_, *, time_limit=None, progress=None, ...) -> report`` and leaves
+a valid :class:`imgmesh.complex.LabelledComplex`: every label's volume, every component and
+every interface check are kept. :data:`OPTIMIZERS` maps the names accepted by
+``imgmesh.mesh(optimize=...)`` and ``imgmesh mesh --optimize`` to them; they run in the order
+asked.
+
+- ``"exude"``: sliver exudation (:func:`exude`, module :mod:`imgmesh.optimize.exudation`), which
+  changes vertex weights only and keeps every label's region exactly the same polyhedron.
+
+Perturbation, ODT and Lloyd smoothing are planned.
+"""
+from __future__ import annotations
+
+from .exudation import exude
+
+__all__ = ["OPTIMIZERS", "exude"]
+
+#: Optimizer name -> pass, in the order of a run.
+OPTIMIZERS = {"exude": exude}

@@ -1,0 +1,127 @@
+"""The volume-faithful relabelling pass (``labeling="volume"``, the default).
+
+Refinement labels every tet by the oracle at its circumcentre (Del|P(E)). A tet spanning a
+layer thinner than the sampling (the CSF of a head at 2 mm) has its circumcentre outside the
+layer, so circumcentre labels lose such layers. This pass gives a tet the oracle's label at its
+*centroid* where the two differ, largest tets first (:func:`imgmesh._relabel.relabel_by_centroid`),
+when
+
+- every interface face this makes or changes meets facet_size and facet_angle;
+- each of the tet's four vertices already touches the new label (no new label contacts);
+- a tet that joins a tissue meets that tissue's cell criteria (a background tet was never
+  refined for them);
+- neither the tet nor its neighbours is a sliver that the relabelling would give a new
+  interface face (so that exudation can still remove it).
+
+The layers get their volume back without new vertices, new label contacts or faces outside the
+criteria. Corner tets of the enlarged box stay as they are. The pass changes labels only.
+"""
+from __future__ import annotations
+
+import logging
+import time
+
+import numpy as np
+
+from . import _relabel as K
+from .complex import KIND_FAR, LabelledComplex
+from .criteria import Criteria
+from .geometry import circumspheres_into, dihedral_angles
+
+logger = logging.getLogger(__name__)
+
+__all__ = ["relabel"]
+
+# Largest (vertices x labels) table of vertex-label contacts kept dense; above it the contacts
+# are sorted keys (searched).
+TOUCH_TABLE_MAX = 1 << 26
+
+# Tets with a dihedral angle below this (degrees) count as slivers.
+SLIVER_ANGLE = 10.0
+
+
+def relabel(complex_: LabelledComplex, oracle, criteria: Criteria) -> dict:
+    """Relabel the tets of ``complex_`` whose centroid lies in another label, in place.
+
+    Parameters
+    ----------
+    complex_ : LabelledComplex
+        As refinement left it (circumcentre labels).
+    oracle : LabelOracle
+        The oracle it was refined from.
+    criteria : Criteria
+        Its criteria (facet_size, facet_angle and the cell criteria bound the change).
+
+    Returns
+    -------
+    dict
+        ``relabelled`` (tets whose label changed), ``candidates`` (tets whose centroid label
+        differs and that meet the cell criteria of it), ``seconds``.
+    """
+    start = time.perf_counter()
+    tri = complex_.triangulation
+    label = complex_.tet_labels
+    finite = complex_.finite_mask()
+    tv = tri.tet_vertices[: complex_.n_rows]
+    ids = np.flatnonzero(finite)
+    ids = ids[~(complex_.vertex_kind[tv[ids]] == KIND_FAR).any(axis=1)]
+    n, n_cand = _relabel(tri, tv, ids, finite, label, oracle, criteria)
+    logger.info("volume labeling: %d of %d tets with a different centroid label relabelled", n, n_cand)
+    return {"relabelled": int(n), "candidates": int(n_cand), "seconds": time.perf_counter() - start}
+
+
+def _relabel(tri, tv, ids, finite, label, oracle, criteria) -> tuple[int, int]:
+    if len(ids) == 0:
+        return 0, 0
+    corners = tri.points[tv[ids]]
+    centroid_label = np.asarray(oracle.labels(corners.mean(axis=1)), np.int32)
+    differ = centroid_label != label[ids]
+    cand, new, corners = ids[differ], centroid_label[differ], corners[differ]
+    # a tet that joins a tissue must meet that tissue's cell criteria
+    tissue = new != 0
+    if tissue.any():
+        joining = cand[tissue]
+        cap = tv.shape[0]
+        cc, r2, me2 = np.full((cap, 3), np.nan), np.full(cap, np.inf), np.full(cap, np.inf)
+        circumspheres_into(tri.tet_vertices, tri.points, joining.astype(np.int64), cc, r2, me2)
+        fits = criteria.cell_badness(cc[joining], r2[joining], me2[joining], new[tissue])[1] <= 1.0 + 1e-9
+        keep = np.ones(len(cand), np.bool_)
+        keep[np.flatnonzero(tissue)[~fits]] = False
+        cand, new, corners = cand[keep], new[keep], corners[keep]
+    if len(cand) == 0:
+        return 0, 0
+    e1, e2, e3 = (corners[:, k] - corners[:, 0] for k in (1, 2, 3))
+    volume = np.abs(np.einsum("ij,ij->i", np.cross(e1, e2), e3))
+    order = np.lexsort((cand, -volume))
+    cand, new = cand[order], new[order]
+    # facet_size bound of each face: the smallest over the labels it can separate (the tet's
+    # new label, the neighbour's current and candidate labels)
+    future = label.copy()
+    future[cand] = new
+    nb = tri.tet_neighbors[cand].astype(np.int64)
+    face_pts = tri.points[tv[cand][:, K.FACE_VERTICES]].mean(axis=2)  # (C, 4, 3)
+    flat = face_pts.reshape(-1, 3)
+    sizes = [criteria.facet_size.evaluate_sides(flat, lab.reshape(-1))
+             for lab in (np.repeat(new, 4), label[nb], future[nb])]
+    max_r = np.minimum(np.minimum(sizes[0], sizes[1]), sizes[2]).reshape(-1, 4) * (1.0 + 1e-9)
+    # (vertex, label) contacts of the circumcentre labels, infinite tets excluded
+    n_labels = int(max(label.max(initial=0), new.max(initial=0))) + 1
+    fin = np.flatnonzero(finite)
+    keys = (tv[fin].astype(np.int64) * n_labels + label[fin, None]).ravel()
+    if tri.n_vertices * n_labels <= TOUCH_TABLE_MAX:
+        dense = np.zeros(tri.n_vertices * n_labels, np.bool_)  # (vertex, label) table
+        dense[keys] = True
+        sorted_keys = np.zeros(0, np.int64)
+    else:
+        dense, sorted_keys = np.zeros(0, np.bool_), np.unique(keys)
+    # slivers among the candidates and their neighbours (see relabel_by_centroid)
+    near = np.unique(np.concatenate([cand, nb.ravel()]))
+    near = near[(tv[near] >= 0).all(axis=1)]
+    sliver = np.zeros(tri.tet_vertices.shape[0], np.bool_)
+    sliver[near] = np.nan_to_num(dihedral_angles(tri.points, tv[near]).min(axis=1), nan=0.0) < SLIVER_ANGLE
+    work = label.astype(np.int32)
+    n = K.relabel_by_centroid(cand.astype(np.int64), new.astype(np.int32), np.ascontiguousarray(max_r),
+                              tri.tet_vertices, tri.tet_neighbors, tri.points, work, criteria.sin_bound,
+                              dense, sorted_keys, n_labels, sliver)
+    label[:] = work
+    return int(n), len(cand)
