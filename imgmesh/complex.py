@@ -139,6 +139,22 @@ class LabelledComplex:
         used = np.flatnonzero(_used_mask(self.triangulation.n_vertices, lt.ids, self.triangulation.tet_vertices))
         return used[faces].astype(np.int32), pairs
 
+    def vertex_dims(self) -> np.ndarray:
+        """(V,) int8: the dimension of the feature each triangulation vertex lies on.
+
+        0 corner, 1 junction curve, 2 surface, 3 interior (:func:`imgmesh.geometry.vertex_dim`
+        of the labelled tets), -1 for vertices no labelled tet uses (the corners of the enlarged
+        box, background-only and removed vertices). An optimizer moves interior vertices
+        freely, surface vertices within their interface, junction vertices along their curve,
+        and no corner.
+        """
+        lt = self.labelled_tets()
+        faces, pairs = interface_faces(lt.tets, lt.labels, neighbours=lt.neighbours)
+        dims = vertex_dim(lt.tets, lt.labels, len(lt.points), interfaces=(faces, pairs))
+        out = np.full(self.triangulation.n_vertices, -1, np.int8)
+        out[_used_mask(self.triangulation.n_vertices, lt.ids, self.triangulation.tet_vertices)] = dims
+        return out
+
     def to_mesh(self, *, info: dict | None = None) -> Mesh:
         """The plain-array :class:`imgmesh.Mesh` of the labelled tets.
 

@@ -18,15 +18,11 @@ face, and its surface Delaunay ball is centred where its dual Voronoi edge cross
 - then, with ``facet_topology="manifold"``, surface-ball centres of the largest facets around
   non-manifold patch edges and vertices whose link in a patch is not a single fan, down to one
   voxel (``oracle.resolution``); what remains below is a property of the labeling itself and is
-  resolved after refinement by :func:`imgmesh.topology.repair_manifold`.
+  resolved after refinement by the repair pass, :func:`imgmesh.topology.repair`.
 
-With ``labeling="volume"`` (the default) the refined Del|P(E) is relabelled before the manifold
-repair: a tet whose centroid has another label than its circumcentre takes the centroid's label
-(largest tets first, :func:`imgmesh._refine.relabel_by_centroid`) when every interface face this
-makes or changes meets facet_size and facet_angle and each of its four vertices already touches
-that label. A tet spanning a layer thinner than the sampling has its circumcentre outside the
-layer, so circumcentre labels lose such layers; the relabelling gives them back their volume
-without new vertices, new label contacts or faces outside the criteria.
+Refinement returns a :class:`imgmesh.complex.LabelledComplex` (Del|P(E): circumcentre labels)
+and a report; the passes that follow it (volume relabelling, manifold repair, optimizers) are
+separate calls on that complex, run by :func:`imgmesh.mesh`.
 
 Work proceeds in *rounds*. Each round re-evaluates only the tets that changed, collects all bad
 elements of the current rule, orders them worst first and keeps a candidate unless its conflict

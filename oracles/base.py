@@ -24,6 +24,8 @@ __all__ = [
     "as_label_array",
     "bisection_steps",
     "check_affine",
+    "check_positive",
+    "check_vec3",
     "make_affine",
 ]
 
@@ -159,6 +161,25 @@ def _as_vector3(value, name: str) -> np.ndarray:
     if vec.shape != (3,):
         raise OracleError(f"{name}: expected three numbers, got shape {vec.shape}")
     return vec
+
+
+def check_vec3(value, name: str) -> np.ndarray:
+    """``value`` as a finite (3,) float64 vector; :class:`OracleError` naming ``name`` otherwise."""
+    arr = np.asarray(value, dtype=np.float64)
+    if arr.shape != (3,) or not np.all(np.isfinite(arr)):
+        raise OracleError(f"{name}: expected three finite numbers, got {value!r}")
+    return arr
+
+
+def check_positive(value, name: str) -> float:
+    """``value`` as a positive finite float; :class:`OracleError` naming ``name`` otherwise."""
+    try:
+        out = float(value)
+    except (TypeError, ValueError):
+        raise OracleError(f"{name}: expected a positive number, got {value!r}") from None
+    if not math.isfinite(out) or out <= 0:
+        raise OracleError(f"{name}: expected a positive finite number, got {value!r}")
+    return out
 
 
 def check_spacing(spacing, name: str = "spacing") -> np.ndarray:

@@ -12,7 +12,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from .base import Oracle, OracleError, as_points
+from .base import Oracle, OracleError, as_points, check_positive, check_vec3
 
 logger = logging.getLogger(__name__)
 
@@ -31,23 +31,6 @@ __all__ = [
 MAX_SEED_GRID_NODES = 64_000_000
 
 
-def _vec3(value, name: str) -> np.ndarray:
-    arr = np.asarray(value, dtype=np.float64)
-    if arr.shape != (3,) or not np.all(np.isfinite(arr)):
-        raise OracleError(f"{name}: expected three finite numbers, got {value!r}")
-    return arr
-
-
-def _positive(value, name: str) -> float:
-    try:
-        out = float(value)
-    except (TypeError, ValueError):
-        raise OracleError(f"{name}: expected a positive number, got {value!r}") from None
-    if not math.isfinite(out) or out <= 0:
-        raise OracleError(f"{name}: expected a positive finite number, got {value!r}")
-    return out
-
-
 # ----------------------------------------------------------------------------------------
 # primitives (callables with a negative inside)
 
@@ -56,8 +39,8 @@ class Sphere:
     """``|p - center| - radius``: the exact signed distance to a sphere."""
 
     def __init__(self, center=(0.0, 0.0, 0.0), radius: float = 1.0):
-        self.center = _vec3(center, "center")
-        self.radius = _positive(radius, "radius")
+        self.center = check_vec3(center, "center")
+        self.radius = check_positive(radius, "radius")
 
     def __call__(self, points) -> np.ndarray:
         p = np.asarray(points, dtype=np.float64)
@@ -79,8 +62,8 @@ class Ellipsoid:
     """
 
     def __init__(self, center=(0.0, 0.0, 0.0), axes=(1.0, 1.0, 1.0), rotation=None):
-        self.center = _vec3(center, "center")
-        self.axes = _vec3(axes, "axes")
+        self.center = check_vec3(center, "center")
+        self.axes = check_vec3(axes, "axes")
         if np.any(self.axes <= 0):
             raise OracleError(f"axes: semi-axes must be positive, got {self.axes.tolist()}")
         rot = np.eye(3) if rotation is None else np.asarray(rotation, dtype=np.float64)
@@ -109,9 +92,9 @@ class Torus:
     """``sqrt((rho - R)^2 + z^2) - r`` about the z axis through ``center``: exact signed distance."""
 
     def __init__(self, center=(0.0, 0.0, 0.0), R: float = 2.0, r: float = 1.0):
-        self.center = _vec3(center, "center")
-        self.R = _positive(R, "R")
-        self.r = _positive(r, "r")
+        self.center = check_vec3(center, "center")
+        self.R = check_positive(R, "R")
+        self.r = check_positive(r, "r")
         if self.r >= self.R:
             raise OracleError(f"r: the tube radius must be smaller than R (r={self.r}, R={self.R})")
 
@@ -125,7 +108,7 @@ class HalfSpace:
     """``n . p - offset`` with unit normal ``n``: negative on the side opposite to ``n``."""
 
     def __init__(self, normal=(0.0, 0.0, 1.0), offset: float = 0.0):
-        n = _vec3(normal, "normal")
+        n = check_vec3(normal, "normal")
         length = float(np.linalg.norm(n))
         if length == 0:
             raise OracleError("normal: must be non-zero")
@@ -215,8 +198,8 @@ class Implicit(Oracle):
             lo, hi = bbox
         except (TypeError, ValueError):
             raise OracleError(f"bbox: expected (lo, hi), got {bbox!r}") from None
-        lo = _vec3(lo, "bbox lo")
-        hi = _vec3(hi, "bbox hi")
+        lo = check_vec3(lo, "bbox lo")
+        hi = check_vec3(hi, "bbox hi")
         if np.any(hi <= lo):
             raise OracleError(f"bbox: expected lo < hi on every axis, got {lo.tolist()}, {hi.tolist()}")
         if priorities is None:
@@ -231,7 +214,7 @@ class Implicit(Oracle):
         self._priorities = prio
         self._lo = lo
         self._hi = hi
-        self._resolution = _positive(resolution, "resolution")
+        self._resolution = check_positive(resolution, "resolution")
         self._label_values = np.unique(self._labels[self._labels > 0]).astype(np.int32)
 
     @property
@@ -281,7 +264,7 @@ class Implicit(Oracle):
         affine : (4, 4) float64
             Node ``(i, j, k)`` to world.
         """
-        h = self._resolution if spacing is None else _positive(spacing, "spacing")
+        h = self._resolution if spacing is None else check_positive(spacing, "spacing")
         n = np.ceil((self._hi - self._lo) / h).astype(np.int64) + 3
         if int(np.prod(n)) > MAX_SEED_GRID_NODES:
             raise OracleError(

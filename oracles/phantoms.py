@@ -24,9 +24,9 @@ from collections import defaultdict
 import numpy as np
 from scipy import special
 
-from .base import OracleError, as_points
+from .base import OracleError, as_points, check_positive, check_vec3
 from .image import LabeledImage
-from .implicit import Ellipsoid, HalfSpace, Implicit, Sphere, Torus, _positive, _vec3, intersection
+from .implicit import Ellipsoid, HalfSpace, Implicit, Sphere, Torus, intersection
 from .io import write_nifti
 
 logger = logging.getLogger(__name__)
@@ -295,7 +295,7 @@ class Phantom(Implicit):
 
 
 def _default_resolution(resolution, feature: float) -> float:
-    return feature / 10.0 if resolution is None else _positive(resolution, "resolution")
+    return feature / 10.0 if resolution is None else check_positive(resolution, "resolution")
 
 
 def nested_spheres(radii=(10.0, 20.0, 30.0), *, center=(0.0, 0.0, 0.0), resolution=None) -> Phantom:
@@ -307,7 +307,7 @@ def nested_spheres(radii=(10.0, 20.0, 30.0), *, center=(0.0, 0.0, 0.0), resoluti
     r = np.asarray(radii, dtype=np.float64)
     if r.shape != (3,) or not np.all(np.isfinite(r)) or r[0] <= 0 or not (r[0] < r[1] < r[2]):
         raise OracleError(f"radii: expected three increasing positive radii, got {radii!r}")
-    c = _vec3(center, "center")
+    c = check_vec3(center, "center")
     res = _default_resolution(resolution, float(min(r[0], r[1] - r[0], r[2] - r[1])))
     r1, r2, r3 = (float(x) for x in r)
     ball = lambda x: 4.0 / 3.0 * math.pi * x**3  # noqa: E731
@@ -360,8 +360,8 @@ def three_junction(
     - Betti numbers: the disk and the two caps (1, 0, 0), the outer sphere (1, 0, 1);
     - the junction curve of labels 1, 2, 3 is the circle of radius ``sqrt(R^2 - h^2)``.
     """
-    R = _positive(radius, "radius")
-    Ro = _positive(outer_radius, "outer_radius")
+    R = check_positive(radius, "radius")
+    Ro = check_positive(outer_radius, "outer_radius")
     if Ro <= R:
         raise OracleError(f"outer_radius: must exceed radius ({Ro} <= {R})")
     try:
@@ -370,7 +370,7 @@ def three_junction(
         raise OracleError(f"cut: expected a number, got {cut!r}") from None
     if not abs(h) < R:
         raise OracleError(f"cut: the plane must cut the ball, |cut| < radius, got {cut!r}")
-    c = _vec3(center, "center")
+    c = check_vec3(center, "center")
     res = _default_resolution(resolution, min(R - abs(h), Ro - R))
     margin = 2.0 * res
     upper = intersection(Sphere(c, R), HalfSpace((0.0, 0.0, -1.0), -(c[2] + h)))
@@ -423,8 +423,8 @@ def shepp_logan(scale: float = 1.0, *, center=(0.0, 0.0, 0.0), resolution=None) 
     (2, 3) two components, (2, 4), (4, 5), (2, 6) three components; each component a sphere.
     Lengths scale with ``scale`` (1: a head of about 140 x 184 x 180 mm).
     """
-    s = _positive(scale, "scale")
-    c = _vec3(center, "center")
+    s = check_positive(scale, "scale")
+    c = check_vec3(center, "center")
     shapes = []
     for _, _, ctr, axes, deg in SHEPP_LOGAN_ELLIPSOIDS:
         shapes.append(Ellipsoid(c + s * np.asarray(ctr), s * np.asarray(axes), _rot_z(deg)))

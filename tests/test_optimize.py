@@ -112,7 +112,76 @@ def test_optimize_options():
         imgmesh.mesh(ph, optimize=("exude", "perturb"))
     seen = []
     m = imgmesh.mesh(ph, optimize="exude", facet_size=3.0, cell_size=3.0, progress=seen.append)
-    assert m.info["exudation"]["vertices_tried"] >= 0
+    ex = m.info["exudation"]
+    assert ex is m.info["passes"]["exude"] and list(m.info["passes"]) == ["refine", "relabel", "repair", "exude"]
+    # every vertex of a tet under the bound is tried in the first pass; some weights change
+    assert ex["slivers_before"] > 0 and ex["vertices_tried"] >= 4
+    assert 0 < ex["weights_changed"] <= ex["vertices_tried"] and ex["complete"] and m.info["complete"]
     passes = [info for info in seen if info["stage"] == "exude" and "slivers" in info]
-    assert len(passes) == m.info["exudation"]["passes"]
-    assert passes[-1]["slivers"] == m.info["exudation"]["slivers_after"]
+    assert len(passes) == ex["passes"]
+    assert passes[-1]["slivers"] == ex["slivers_after"]
+    # options per optimizer, checked before any work
+    with pytest.raises(MeshingError, match="unknown option"):
+        imgmesh.mesh(ph, optimize={"exude": {"sliver_angle": 5}})
+    with pytest.raises(MeshingError, match="time_limit"):
+        imgmesh.mesh(ph, optimize={"exude": {"time_limit": 0}})
+    with pytest.raises(MeshingError, match="twice"):
+        imgmesh.mesh(ph, optimize=("exude", "exude"))
+
+
+class _FakeClock:
+    """A clock that advances one second at every reading, shared by the driver and the exuder,
+    so that time limits are tested without depending on the machine's speed."""
+
+    def __init__(self):
+        self.now = 0.0
+
+    def perf_counter(self):
+        self.now += 1.0
+        return self.now
+
+
+def _with_fake_clock(monkeypatch):
+    import imgmesh.api
+    import imgmesh.optimize.exudation
+
+    clock = _FakeClock()
+    monkeypatch.setattr(imgmesh.api, "time", clock)
+    monkeypatch.setattr(imgmesh.optimize.exudation, "time", clock)
+    return clock
+
+
+def test_the_exuder_stops_within_the_time_left(monkeypatch):
+    ph = phantoms.nested_spheres(radii=(5.0, 10.0, 15.0))
+    crit = dict(facet_size=3.0, cell_size=3.0)
+    full = imgmesh.mesh(ph, optimize="exude", **crit)
+    tried = full.info["exudation"]["vertices_tried"]
+    assert tried > 60
+    _with_fake_clock(monkeypatch)
+    # refinement's own clock is the real one (it gets the fake seconds left: plenty); the
+    # exuder reads the fake clock once per vertex and gets what is left of the limit
+    limit = float(tried // 2)
+    cut = imgmesh.mesh(ph, optimize="exude", time_limit=limit, **crit)
+    ex = cut.info["exudation"]
+    assert not ex["complete"] and "time limit" in ex["stop_reason"]
+    assert not cut.info["complete"] and "exude: time limit" in cut.info["stop_reason"]
+    assert cut.info["passes"]["refine"]["complete"]
+    assert 0 < ex["vertices_tried"] <= limit < tried
+    # the same vertices get the same weights as in the full run, up to where it stopped: the
+    # labelled complex is valid and its regions are those of the run without exudation
+    plain = imgmesh.mesh(ph, **crit)
+    for lab, vol in Q.volume_by_label(plain).items():
+        assert Q.volume_by_label(cut)[lab] == pytest.approx(vol, rel=1e-12)
+    assert np.all(Q.signed_volumes(cut.points, cut.tets) > 0)
+    # its own limit, lower than what is left, wins
+    own = imgmesh.mesh(ph, optimize={"exude": {"time_limit": 10.0}}, time_limit=limit, **crit)
+    assert 0 < own.info["exudation"]["vertices_tried"] <= 10 and not own.info["complete"]
+
+
+def test_an_optimizer_with_no_time_left_is_skipped(monkeypatch):
+    ph = phantoms.nested_spheres(radii=(5.0, 10.0, 15.0))
+    _with_fake_clock(monkeypatch)
+    m = imgmesh.mesh(ph, optimize="exude", facet_size=3.0, cell_size=3.0, time_limit=3.0)
+    assert m.info["exudation"]["skipped"] and not m.info["complete"]
+    assert "before exude started" in m.info["stop_reason"]
+    assert len(m.tets) > 0 and np.all(Q.signed_volumes(m.points, m.tets) > 0)

@@ -211,12 +211,16 @@ def test_every_component_of_eight_voxels_or_more_is_meshed():
     assert missing == []
 
 
-def test_same_seed_gives_identical_arrays():
-    ph = phantoms.nested_spheres(radii=(5.0, 10.0, 15.0))
-    a = imgmesh.mesh(ph, facet_size=2.0, facet_distance=0.5, cell_size=3.0, seed=7)
-    b = imgmesh.mesh(ph, facet_size=2.0, facet_distance=0.5, cell_size=3.0, seed=7)
+def test_meshing_is_deterministic():
+    """Nothing random: two runs from fresh oracles give identical arrays (there is no seed)."""
+    crit = dict(facet_size=2.0, facet_distance=0.5, cell_size=3.0, optimize="exude")
+    a = imgmesh.mesh(phantoms.nested_spheres(radii=(5.0, 10.0, 15.0)), **crit)
+    b = imgmesh.mesh(phantoms.nested_spheres(radii=(5.0, 10.0, 15.0)), **crit)
+    assert len(a.tets) > 1000
     for name in ("points", "tets", "tet_labels", "faces", "face_patches", "vertex_dim"):
         assert np.array_equal(getattr(a, name), getattr(b, name)), name
+    with pytest.raises(TypeError, match="seed"):
+        imgmesh.mesh(phantoms.nested_spheres(), seed=7)
 
 
 def test_progress_time_limit_and_label_selection():
