@@ -10,7 +10,7 @@ environment, see ``benchmarks/README.md``), times its meshing call only (reading
 writing the result excluded; for ours the oracle's construction, i.e. its volume calibration, is
 included), records its peak resident memory (``resource.getrusage``) and
 writes a ``.vtu``. This script then measures both files with the same code:
-:func:`imgmesh.quality.quality` with the label image as oracle (per-label volume against voxel
+:func:`imgmesh.quality` with the label image as oracle (per-label volume against voxel
 volume, non-manifold interface patch edges, image components of >= 8 voxels, 26-connected, that
 no tet of their label reaches, dihedral angles), i.e. the definitions of
 ``../shared/tools/meshcheck.py``.

@@ -90,7 +90,7 @@ def manifold_defects(points, tets, labels) -> dict:
     -------
     dict
         ``non_manifold_edges``: patch edges in more than two faces of their patch (as
-        :func:`imgmesh.quality.non_manifold_patch_edges` counts them); ``non_fan_vertices``:
+        :func:`imgmesh.metrics.non_manifold_patch_edges` counts them); ``non_fan_vertices``:
         (vertex, patch) places whose faces do not form one edge-connected fan.
     """
     points, tets, labels = _prepare(points, tets, labels)

@@ -125,3 +125,54 @@ def test_remove_errors():
         tri.remove(50)
     with pytest.raises(ValueError):
         tri.move(4, [0.0, 0.0])
+
+
+def _all_quads(tri):
+    alive = np.flatnonzero(tri.tet_alive)
+    return {tuple(sorted(q)) for q in tri.tet_vertices[alive].tolist()}
+
+
+@pytest.mark.parametrize("kind", ["random", "lattice"])
+def test_relocate_reports_exactly_the_tets_that_changed(kind):
+    rng = np.random.default_rng(11)
+    if kind == "random":
+        pts, step = rng.random((300, 3)), 0.04
+    else:
+        pts, step = np.mgrid[0:6, 0:6, 0:6].reshape(3, -1).T.astype(float), 0.3
+    tri = Triangulation.from_points(pts)
+    inner = np.flatnonzero((pts > pts.min(0) + 1e-9).all(axis=1) & (pts < pts.max(0) - 1e-9).all(axis=1))
+    rows_before = {}
+    for k in range(60):
+        v = int(rng.choice(inner))
+        before = _all_quads(tri)
+        alive_before = tri.tet_alive.copy()
+        quads_before = tri.tet_vertices.copy()
+        target = tri.points[v] + rng.normal(scale=step, size=3)
+        res = tri.relocate(v, target)
+        assert res is not None and res.moved
+        np.testing.assert_array_equal(tri.points[v], target)
+        after = _all_quads(tri)
+        removed = {tuple(sorted(q)) for q in res.removed.tolist()}
+        created = {tuple(sorted(q)) for q in tri.tet_vertices[res.created].tolist()}
+        assert np.all(tri.tet_alive[res.created])
+        # the old rows reported held exactly the quads reported, and were alive
+        assert np.all(alive_before[res.removed_rows])
+        np.testing.assert_array_equal(quads_before[res.removed_rows], res.removed)
+        assert after == (before - removed) | created
+        # every row not reported is untouched
+        untouched = np.ones(len(alive_before), bool)
+        untouched[res.removed_rows] = False
+        untouched[res.created[res.created < len(untouched)]] = False
+        untouched &= alive_before
+        np.testing.assert_array_equal(tri.tet_vertices[: len(untouched)][untouched], quads_before[untouched])
+        if k % 20 == 19:
+            check_triangulation(tri, tri.points)
+            _same_as_fresh(tri)
+    # a move onto an existing vertex puts the vertex back and still reports the rows
+    v, u = int(inner[0]), int(inner[1])
+    old = tri.points[v].copy()
+    res = tri.relocate(v, tri.points[u])
+    assert res is not None and not res.moved
+    np.testing.assert_array_equal(tri.points[v], old)
+    check_triangulation(tri, tri.points)
+    _same_as_fresh(tri)

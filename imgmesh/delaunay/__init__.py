@@ -10,6 +10,6 @@
 from __future__ import annotations
 
 from ..errors import TriangulationError
-from .triangulation import INFINITE, InsertResult, Triangulation, delaunay
+from .triangulation import INFINITE, InsertResult, MoveResult, Triangulation, delaunay
 
-__all__ = ["INFINITE", "InsertResult", "Triangulation", "TriangulationError", "delaunay"]
+__all__ = ["INFINITE", "InsertResult", "MoveResult", "Triangulation", "TriangulationError", "delaunay"]

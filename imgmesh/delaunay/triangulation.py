@@ -60,7 +60,7 @@ from ..errors import TriangulationError
 from ..geometry import circumcenter_offsets
 from ._sort import brio_order
 
-__all__ = ["INFINITE", "InsertResult", "Triangulation", "TriangulationError", "delaunay"]
+__all__ = ["INFINITE", "InsertResult", "MoveResult", "Triangulation", "TriangulationError", "delaunay"]
 
 logger = logging.getLogger(__name__)
 
@@ -91,6 +91,29 @@ class InsertResult(NamedTuple):
     status: str
     created: np.ndarray
     deleted: np.ndarray
+
+
+class MoveResult(NamedTuple):
+    """Result of :meth:`Triangulation.relocate`.
+
+    Attributes
+    ----------
+    moved : bool
+        False when the new point was already a vertex and the vertex stayed where it was.
+    removed_rows : (D,) int32 array
+        Rows of the tets of the triangulation before the move that no longer exist (some may
+        now hold new tets).
+    removed : (D, 4) int32 array
+        Their vertex ids, as they were.
+    created : (K,) int32 array
+        Rows of the tets that replaced them, all alive. The removed and the created tets cover
+        the same region.
+    """
+
+    moved: bool
+    removed_rows: np.ndarray
+    removed: np.ndarray
+    created: np.ndarray
 
 
 def _as_points(points, name="points") -> np.ndarray:
@@ -548,6 +571,87 @@ class Triangulation:
         self._detach(v)
         self._pts[v] = p
         return self._reinsert(v)
+
+    def relocate(self, vertex: int, new_point) -> MoveResult | None:
+        """Move a vertex as :meth:`move` does, and report which tets changed.
+
+        Only the tets whose vertices change are replaced: the old star of ``vertex`` and the
+        tets in conflict with its new position; every other tet keeps its row. Callers that
+        keep per-tet data (labels) update just the rows reported.
+
+        Parameters
+        ----------
+        vertex : int
+            A vertex of the triangulation (status 0).
+        new_point : (3,) float
+
+        Returns
+        -------
+        MoveResult or None
+            ``None``, with nothing changed, when the move cannot be tracked: the vertex is not
+            in the triangulation, the triangulation has hidden vertices or ``vertex`` or a
+            vertex of its star has a non-zero weight (weighted moves can hide vertices), or its
+            star is degenerate for removal. When ``new_point`` is already a vertex the vertex
+            goes back to where it was (``moved`` False; the rows still change).
+
+        Raises
+        ------
+        ValueError
+            ``new_point`` is not three finite numbers.
+        """
+        v = self._check_vertex(vertex)
+        p = np.asarray(new_point, dtype=np.float64).reshape(-1)
+        if p.shape != (3,) or not np.all(np.isfinite(p)):
+            raise ValueError(f"new_point must be 3 finite coordinates, got {new_point!r}")
+        if self._vstat[v] != _k.V_IN or not self.dimension_complete or self._meta[_k.M_NHIDDEN] > 0:
+            return None
+        star = self.incident_tets(v)
+        star_quads = self._tv[star].copy()
+        if self._meta[_k.M_WEIGHTED]:
+            used = star_quads[star_quads >= 0]
+            if np.any(self._wts[used] != 0.0):
+                return None
+        box = np.empty(6)
+        while True:
+            code = _r.remove_vertex(self._pts, self._wts, self._rank, self._vstat, self._vtet, self._vmark,
+                                    self._tv, self._tn, self._alive, self._mark, self._meta, self._cav,
+                                    self._newt, v, box)
+            if code == _r.RM_OK:
+                break
+            if code == _k.R_NEED_TETS:
+                self._reserve_tets(self._tv.shape[0])
+            elif code == _k.R_NEED_WORK:
+                self._alloc_work(2 * self._cav.shape[0])
+            else:
+                return None  # degenerate star: nothing changed
+        first = self._newt[: self._meta[_k.M_NNEW]].copy()
+        old_point = self._pts[v].copy()
+        removed_rows, removed_quads, created = [star], [star_quads], first
+        moved = True
+        for point in (p, old_point):
+            self._pts[v] = point
+            self._vstat[v] = _k.V_PENDING
+            self._vtet[v] = -1
+            while True:
+                self._reserve_tets(256)
+                st, info = _k.insert_vertex(*self._state, v, int(created[0]) if len(created) else -1)
+                if st >= 0:
+                    break
+                self._grow(st)
+            if st == _k.R_INSERTED:
+                cav = self._cav[: self._meta[_k.M_NCAV]]
+                gone_old = ~np.isin(cav, created)
+                removed_rows.append(cav[gone_old].copy())
+                removed_quads.append(self._tv[cav[gone_old]].copy())
+                created = np.concatenate([created[~np.isin(created, cav)], self._newt[: self._meta[_k.M_NNEW]]])
+                if self._meta[_k.M_NHIDDEN] > 0:
+                    raise RuntimeError(f"moving vertex {v} hid a vertex (weighted triangulation)")
+                break
+            if st == _k.R_HIDDEN:
+                raise RuntimeError(f"moving vertex {v} hid it (weighted triangulation)")
+            moved = False  # a duplicate: back to the old point
+        return MoveResult(moved, np.concatenate(removed_rows).astype(np.int32),
+                          np.concatenate(removed_quads).astype(np.int32), created.astype(np.int32))
 
     def set_weight(self, vertex: int, weight: float) -> None:
         """Change the weight of a vertex (hidden vertices may appear or disappear)."""
