@@ -108,8 +108,8 @@ def test_exudation_keeps_the_labelled_complex_and_removes_slivers(junction_meshe
 
 def test_optimize_options():
     ph = phantoms.nested_spheres(radii=(5.0, 10.0, 15.0))
-    with pytest.raises(MeshingError, match="perturb"):
-        imgmesh.mesh(ph, optimize=("exude", "perturb"))
+    with pytest.raises(MeshingError, match="lloyd"):
+        imgmesh.mesh(ph, optimize=("exude", "lloyd"))
     seen = []
     m = imgmesh.mesh(ph, optimize="exude", facet_size=3.0, cell_size=3.0, progress=seen.append)
     ex = m.info["exudation"]

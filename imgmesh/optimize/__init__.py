@@ -14,8 +14,9 @@ Perturbation, ODT and Lloyd smoothing are planned.
 from __future__ import annotations
 
 from .exudation import exude
+from .perturbation import perturb
 
-__all__ = ["OPTIMIZERS", "exude"]
+__all__ = ["OPTIMIZERS", "exude", "perturb"]
 
-#: Optimizer name -> pass, in the order of a run.
-OPTIMIZERS = {"exude": exude}
+#: Optimizer name -> pass.
+OPTIMIZERS = {"perturb": perturb, "exude": exude}

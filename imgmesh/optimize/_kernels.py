@@ -258,3 +258,581 @@ def plan_weight(v, w, star, tv, tn, points, weights, lab, tmark, vmark, stamp, r
             new_q = min(new_q, min_dihedral(points, new_quads[k, 0], new_quads[k, 1], new_quads[k, 2],
                                             new_quads[k, 3]))
     return PLAN_OK, n, m, old_q, new_q
+
+
+# ------------------------------------------------------------------------------ perturbation
+
+RELABEL_OK = 0
+RELABEL_BOUNDARY = 1  # a face of the changed region's boundary is not a face before the move
+RELABEL_CONFLICT = 2  # the interface faces cannot be kept: two constraints disagree
+RELABEL_LOST = 3  # an interface face inside the region is gone
+RELABEL_OVERFLOW = 4  # the region is larger than the work space
+
+
+@njit(cache=True)
+def _min_dihedral_xyz(P):
+    best = 1.0
+    for e in range(6):
+        if e == 0:
+            i, j, k, m = 0, 1, 2, 3
+        elif e == 1:
+            i, j, k, m = 0, 2, 1, 3
+        elif e == 2:
+            i, j, k, m = 0, 3, 1, 2
+        elif e == 3:
+            i, j, k, m = 1, 2, 0, 3
+        elif e == 4:
+            i, j, k, m = 1, 3, 0, 2
+        else:
+            i, j, k, m = 2, 3, 0, 1
+        cs = _dihedral_cos(P[i, 0], P[i, 1], P[i, 2], P[j, 0], P[j, 1], P[j, 2],
+                           P[k, 0], P[k, 1], P[k, 2], P[m, 0], P[m, 1], P[m, 2])
+        if e == 0 or cs > best:
+            best = cs
+    if best > 1.0:
+        best = 1.0
+    return math.degrees(math.acos(best))
+
+
+@njit(cache=True)
+def star_quality(points, quads, labels, v, cand):
+    """For each candidate position ``cand[k]`` of vertex ``v``: the smallest dihedral angle of
+    the labelled tets of ``quads`` (its star, ``labels != 0``) with ``v`` moved there and the
+    star's combinatorics kept; -1 when a tet of the star would be inverted or flat."""
+    n = quads.shape[0]
+    out = np.empty(cand.shape[0])
+    P = np.empty((4, 3))
+    for c in range(cand.shape[0]):
+        q_min = 180.0
+        ok = True
+        for t in range(n):
+            for i in range(4):
+                u = quads[t, i]
+                for d in range(3):
+                    P[i, d] = cand[c, d] if u == v else points[u, d]
+            bx, by, bz = P[1, 0] - P[0, 0], P[1, 1] - P[0, 1], P[1, 2] - P[0, 2]
+            cx, cy, cz = P[2, 0] - P[0, 0], P[2, 1] - P[0, 1], P[2, 2] - P[0, 2]
+            dx, dy, dz = P[3, 0] - P[0, 0], P[3, 1] - P[0, 1], P[3, 2] - P[0, 2]
+            det = bx * (cy * dz - cz * dy) - by * (cx * dz - cz * dx) + bz * (cx * dy - cy * dx)
+            if not det > 0.0:
+                ok = False
+                break
+            if labels[t] != 0:
+                q = _min_dihedral_xyz(P)
+                if q < q_min:
+                    q_min = q
+        out[c] = q_min if ok else -1.0
+    return out
+
+
+@njit(cache=True)
+def region_min_dihedral(points, quads, labels):
+    """Smallest dihedral angle of the labelled tets among ``quads`` (180 if none)."""
+    q_min = 180.0
+    for t in range(quads.shape[0]):
+        if labels[t] != 0:
+            q = min_dihedral(points, quads[t, 0], quads[t, 1], quads[t, 2], quads[t, 3])
+            if q < q_min:
+                q_min = q
+    return q_min
+
+
+@njit(cache=True, inline="always")
+def _sorted3(a, b, c):
+    if a > b:
+        a, b = b, a
+    if b > c:
+        b, c = c, b
+    if a > b:
+        a, b = b, a
+    return a, b, c
+
+
+@njit(cache=True)
+def _find_face(keys, n, a, b, c):
+    for k in range(n):
+        if keys[k, 0] == a and keys[k, 1] == b and keys[k, 2] == c:
+            return k
+    return -1
+
+
+@njit(cache=True)
+def relabel_region(tv, tn, tet_labels, created, removed, removed_labels, mark, stamp, out):
+    """Labels of the tets ``created`` by a move that keep every interface face.
+
+    The removed tets (``removed``, their quads before the move, with ``removed_labels``) and
+    the created ones cover the same region R. Each created tet gets a label such that every
+    face of R's boundary keeps the label on its inner side, every interface face inside R
+    before the move exists after it with the same label pair, and no new interface face
+    appears. ``out[k]`` receives the label of ``created[k]``. ``mark`` (per tet row) is a work
+    array stamped with ``stamp``. Returns a ``RELABEL_*`` code.
+    """
+    nd = removed.shape[0]
+    nf = 4 * nd
+    keys = np.empty((nf, 3), np.int64)
+    lab1 = np.empty(nf, np.int64)
+    lab2 = np.empty(nf, np.int64)
+    count = np.zeros(nf, np.int64)
+    used = np.zeros(nf, np.bool_)
+    n = 0
+    for d in range(nd):
+        for j in range(4):
+            a, b, c = -1, -1, -1
+            m = 0
+            for i in range(4):
+                if i != j:
+                    if m == 0:
+                        a = removed[d, i]
+                    elif m == 1:
+                        b = removed[d, i]
+                    else:
+                        c = removed[d, i]
+                    m += 1
+            a, b, c = _sorted3(a, b, c)
+            k = _find_face(keys, n, a, b, c)
+            if k < 0:
+                keys[n, 0], keys[n, 1], keys[n, 2] = a, b, c
+                lab1[n] = removed_labels[d]
+                count[n] = 1
+                n += 1
+            else:
+                lab2[k] = removed_labels[d]
+                count[k] += 1
+    nc = created.shape[0]
+    for k in range(nc):
+        mark[created[k]] = stamp
+        out[k] = -1
+    # constraint graph between created tets: (k, other, face index or -1 for "equal")
+    adj_other = np.full((nc, 4), -1, np.int64)
+    adj_face = np.full((nc, 4), -1, np.int64)
+    pos = np.empty(nc, np.int64)
+    for k in range(nc):
+        pos[k] = k
+    for k in range(nc):
+        t = created[k]
+        for j in range(4):
+            m = 0
+            a, b, c = -1, -1, -1
+            for i in range(4):
+                if i != j:
+                    if m == 0:
+                        a = tv[t, i]
+                    elif m == 1:
+                        b = tv[t, i]
+                    else:
+                        c = tv[t, i]
+                    m += 1
+            a, b, c = _sorted3(a, b, c)
+            f = _find_face(keys, n, a, b, c)
+            s = tn[t, j]
+            if mark[s] != stamp:
+                # a face of R's boundary: the same face before, one removed tet inside
+                if f < 0 or count[f] != 1:
+                    return RELABEL_BOUNDARY
+                want = lab1[f]
+                if out[k] >= 0 and out[k] != want:
+                    return RELABEL_CONFLICT
+                out[k] = want
+                used[f] = True
+            else:
+                # the created neighbour's position
+                other = -1
+                for q in range(nc):
+                    if created[q] == s:
+                        other = q
+                        break
+                adj_other[k, j] = other
+                if f >= 0:
+                    if count[f] != 2:
+                        return RELABEL_BOUNDARY
+                    used[f] = True
+                    if lab1[f] != lab2[f]:
+                        adj_face[k, j] = f
+    for f in range(n):
+        if count[f] == 2 and lab1[f] != lab2[f] and not used[f]:
+            return RELABEL_LOST
+    # propagate: across a face that was an interface (a, b) the labels are a and b, else equal
+    stack = np.empty(nc * 4 + 4, np.int64)
+    top = 0
+    for k in range(nc):
+        if out[k] >= 0:
+            stack[top] = k
+            top += 1
+    while top > 0:
+        top -= 1
+        k = stack[top]
+        for j in range(4):
+            o = adj_other[k, j]
+            if o < 0:
+                continue
+            f = adj_face[k, j]
+            if f >= 0:
+                if out[k] == lab1[f]:
+                    want = lab2[f]
+                elif out[k] == lab2[f]:
+                    want = lab1[f]
+                else:
+                    return RELABEL_CONFLICT
+            else:
+                want = out[k]
+            if out[o] < 0:
+                out[o] = want
+                if top >= stack.shape[0]:
+                    return RELABEL_OVERFLOW
+                stack[top] = o
+                top += 1
+            elif out[o] != want:
+                return RELABEL_CONFLICT
+    for k in range(nc):
+        if out[k] < 0:
+            return RELABEL_CONFLICT
+    return RELABEL_OK
+
+
+@njit(cache=True)
+def _triangle_min_angle(points, a, b, c):
+    best = 180.0
+    for r in range(3):
+        if r == 0:
+            p, q, s = a, b, c
+        elif r == 1:
+            p, q, s = b, c, a
+        else:
+            p, q, s = c, a, b
+        ux, uy, uz = points[q, 0] - points[p, 0], points[q, 1] - points[p, 1], points[q, 2] - points[p, 2]
+        wx, wy, wz = points[s, 0] - points[p, 0], points[s, 1] - points[p, 1], points[s, 2] - points[p, 2]
+        nu = math.sqrt(ux * ux + uy * uy + uz * uz)
+        nw = math.sqrt(wx * wx + wy * wy + wz * wz)
+        if nu == 0.0 or nw == 0.0:
+            return 0.0
+        cs = (ux * wx + uy * wy + uz * wz) / (nu * nw)
+        cs = min(1.0, max(-1.0, cs))
+        ang = math.degrees(math.acos(cs))
+        if ang < best:
+            best = ang
+    return best
+
+
+@njit(cache=True)
+def vertex_interface(v, star, tv, tn, tet_labels, points, normal):
+    """The interface faces of ``v``'s star that contain ``v``.
+
+    Returns ``(n, lo, hi, min_angle)``: their number, the label pair of the first (``lo < hi``;
+    ``lo = -1`` when there are none or they belong to more than one pair), and their smallest
+    angle (180 if none); ``normal[:3]`` receives their area-weighted normal, pointing from the
+    smaller label to the larger.
+    """
+    normal[0] = 0.0
+    normal[1] = 0.0
+    normal[2] = 0.0
+    n = 0
+    lo = -1
+    hi = -1
+    mixed = False
+    best = 180.0
+    for k in range(star.shape[0]):
+        t = star[k]
+        mine = tet_labels[t]
+        for j in range(4):
+            if tv[t, j] == v:
+                continue
+            other = tet_labels[tn[t, j]]
+            if other <= mine:
+                continue  # each face once, from the side of the smaller label
+            a = tv[t, (j + 1) % 4]
+            b = tv[t, (j + 2) % 4]
+            c = tv[t, (j + 3) % 4]
+            d = tv[t, j]
+            ux, uy, uz = points[b, 0] - points[a, 0], points[b, 1] - points[a, 1], points[b, 2] - points[a, 2]
+            wx, wy, wz = points[c, 0] - points[a, 0], points[c, 1] - points[a, 1], points[c, 2] - points[a, 2]
+            nx, ny, nz = uy * wz - uz * wy, uz * wx - ux * wz, ux * wy - uy * wx
+            # outward from the tet of the smaller label
+            if nx * (points[a, 0] - points[d, 0]) + ny * (points[a, 1] - points[d, 1]) + nz * (points[a, 2] - points[d, 2]) < 0:
+                nx, ny, nz = -nx, -ny, -nz
+            normal[0] += nx
+            normal[1] += ny
+            normal[2] += nz
+            if n == 0:
+                lo, hi = mine, other
+            elif lo != mine or hi != other:
+                mixed = True
+            n += 1
+            ang = _triangle_min_angle(points, a, b, c)
+            if ang < best:
+                best = ang
+    if mixed:
+        lo = -1
+        hi = -1
+    return n, lo, hi, best
+
+
+@njit(cache=True)
+def _orient(ax, ay, az, bx, by, bz, cx, cy, cz, dx, dy, dz):
+    bx, by, bz = bx - ax, by - ay, bz - az
+    cx, cy, cz = cx - ax, cy - ay, cz - az
+    dx, dy, dz = dx - ax, dy - ay, dz - az
+    return bx * (cy * dz - cz * dy) - by * (cx * dz - cz * dx) + bz * (cx * dy - cy * dx)
+
+
+@njit(cache=True)
+def _coord(points, u, v, old, d):
+    return old[d] if u == v else points[u, d]
+
+
+@njit(cache=True)
+def _triangle_circumradius(points, a, b, c):
+    ux, uy, uz = points[b, 0] - points[a, 0], points[b, 1] - points[a, 1], points[b, 2] - points[a, 2]
+    wx, wy, wz = points[c, 0] - points[a, 0], points[c, 1] - points[a, 1], points[c, 2] - points[a, 2]
+    ex, ey, ez = points[c, 0] - points[b, 0], points[c, 1] - points[b, 1], points[c, 2] - points[b, 2]
+    nx, ny, nz = uy * wz - uz * wy, uz * wx - ux * wz, ux * wy - uy * wx
+    area2 = math.sqrt(nx * nx + ny * ny + nz * nz)
+    if area2 == 0.0:
+        return math.inf
+    return math.sqrt((ux * ux + uy * uy + uz * uz) * (wx * wx + wy * wy + wz * wz)
+                     * (ex * ex + ey * ey + ez * ez)) / (2.0 * area2)
+
+
+@njit(cache=True)
+def relabel_region_flexible(tv, tn, tet_labels, created, removed, removed_labels, points, v, old_point,
+                            dims, facet_floor, mark, stamp, out):
+    """Labels of the tets ``created`` by a move of ``v`` (from ``old_point``) that keep the
+    label partition's topology while its interface triangles inside the changed region R may
+    change (a surface sliver flipped to the other diagonal).
+
+    Created tets with a face on R's boundary keep the label inside that face; the others take
+    the label of the removed tet (old geometry) that contains their centroid. The result is
+    accepted when, per label pair, the interface triangles of R keep the same vertices, the
+    same count on every edge of R's boundary faces and on every edge with other than 0 or 2
+    triangles (junctions, borders), the same Euler characteristic, new interface triangles only
+    between interface vertices (``dims <= 2``), each at least ``facet_floor`` degrees in its
+    smallest angle and no larger (circumradius) than the largest one before. Returns a
+    ``RELABEL_*`` code.
+    """
+    nd = removed.shape[0]
+    nf = 4 * nd
+    keys = np.empty((nf, 3), np.int64)
+    lab1 = np.empty(nf, np.int64)
+    lab2 = np.empty(nf, np.int64)
+    outer = np.full(nf, -1, np.int64)
+    count = np.zeros(nf, np.int64)
+    n = 0
+    for d in range(nd):
+        for j in range(4):
+            a, b, c = _sorted3(removed[d, (j + 1) % 4], removed[d, (j + 2) % 4], removed[d, (j + 3) % 4])
+            k = _find_face(keys, n, a, b, c)
+            if k < 0:
+                keys[n, 0], keys[n, 1], keys[n, 2] = a, b, c
+                lab1[n] = removed_labels[d]
+                count[n] = 1
+                n += 1
+            else:
+                lab2[k] = removed_labels[d]
+                count[k] += 1
+    nc = created.shape[0]
+    for k in range(nc):
+        mark[created[k]] = stamp
+        out[k] = -1
+    # 1. labels fixed by R's boundary
+    for k in range(nc):
+        t = created[k]
+        for j in range(4):
+            s = tn[t, j]
+            if mark[s] == stamp:
+                continue
+            a, b, c = _sorted3(tv[t, (j + 1) % 4], tv[t, (j + 2) % 4], tv[t, (j + 3) % 4])
+            f = _find_face(keys, n, a, b, c)
+            if f < 0 or count[f] != 1:
+                return RELABEL_BOUNDARY
+            outer[f] = tet_labels[s]
+            if out[k] >= 0 and out[k] != lab1[f]:
+                return RELABEL_CONFLICT
+            out[k] = lab1[f]
+    # 2. the others: the label of the removed tet containing their centroid (old geometry)
+    for k in range(nc):
+        if out[k] >= 0:
+            continue
+        t = created[k]
+        cx = 0.25 * (points[tv[t, 0], 0] + points[tv[t, 1], 0] + points[tv[t, 2], 0] + points[tv[t, 3], 0])
+        cy = 0.25 * (points[tv[t, 0], 1] + points[tv[t, 1], 1] + points[tv[t, 2], 1] + points[tv[t, 3], 1])
+        cz = 0.25 * (points[tv[t, 0], 2] + points[tv[t, 1], 2] + points[tv[t, 2], 2] + points[tv[t, 3], 2])
+        best = -math.inf
+        pick = -1
+        for d in range(nd):
+            q0, q1, q2, q3 = removed[d, 0], removed[d, 1], removed[d, 2], removed[d, 3]
+            if q0 < 0 or q1 < 0 or q2 < 0 or q3 < 0:
+                continue
+            P = np.empty((4, 3))
+            for i in range(4):
+                for dd in range(3):
+                    P[i, dd] = _coord(points, removed[d, i], v, old_point, dd)
+            vol = _orient(P[0, 0], P[0, 1], P[0, 2], P[1, 0], P[1, 1], P[1, 2], P[2, 0], P[2, 1], P[2, 2],
+                          P[3, 0], P[3, 1], P[3, 2])
+            if not vol > 0.0:
+                continue
+            worst = math.inf
+            for i in range(4):
+                Q = P.copy()
+                Q[i, 0], Q[i, 1], Q[i, 2] = cx, cy, cz
+                w = _orient(Q[0, 0], Q[0, 1], Q[0, 2], Q[1, 0], Q[1, 1], Q[1, 2], Q[2, 0], Q[2, 1], Q[2, 2],
+                            Q[3, 0], Q[3, 1], Q[3, 2]) / vol
+                if w < worst:
+                    worst = w
+            if worst > best:
+                best = worst
+                pick = d
+        if pick < 0:
+            return RELABEL_CONFLICT
+        out[k] = removed_labels[pick]
+    # 3. interface triangles before (removed tets and R's boundary) and after (created tets)
+    max_e = 3 * 8 * (nf + 4 * nc)
+    ekeys = np.empty((max_e, 4), np.int64)
+    ecount = np.zeros((max_e, 3), np.int64)  # old count, new count, on R's boundary
+    ne = 0
+    max_v = 3 * (nf + 4 * nc)
+    vkeys = np.empty((max_v, 3), np.int64)
+    vflag = np.zeros((max_v, 2), np.int64)
+    nv = 0
+    # per pair Euler characteristic, accumulated as (pair, F_old, F_new) plus edges and vertices later
+    old_max_r = 0.0
+    old_min_angle = 180.0
+    for side in range(2):
+        nfaces = n if side == 0 else nc * 4
+        for idx in range(nfaces):
+            if side == 0:
+                f = idx
+                if count[f] == 2:
+                    la, lb = lab1[f], lab2[f]
+                    boundary = False
+                else:
+                    la, lb = lab1[f], outer[f]
+                    boundary = True
+                a, b, c = keys[f, 0], keys[f, 1], keys[f, 2]
+            else:
+                k = idx // 4
+                j = idx % 4
+                t = created[k]
+                s = tn[t, j]
+                if mark[s] != stamp:
+                    a, b, c = _sorted3(tv[t, (j + 1) % 4], tv[t, (j + 2) % 4], tv[t, (j + 3) % 4])
+                    f = _find_face(keys, n, a, b, c)
+                    la, lb = lab1[f], outer[f]
+                    boundary = True
+                else:
+                    if s < t:
+                        continue  # each interior face once
+                    ko = -1
+                    for q in range(nc):
+                        if created[q] == s:
+                            ko = q
+                            break
+                    la, lb = out[k], out[ko]
+                    a, b, c = _sorted3(tv[t, (j + 1) % 4], tv[t, (j + 2) % 4], tv[t, (j + 3) % 4])
+                    boundary = False
+            if la == lb:
+                continue
+            lo, hi = (la, lb) if la < lb else (lb, la)
+            if side == 0 and not boundary:
+                # old geometry: v at its old point
+                T = np.empty((3, 3))
+                for i in range(3):
+                    u = a if i == 0 else (b if i == 1 else c)
+                    for dd in range(3):
+                        T[i, dd] = _coord(points, u, v, old_point, dd)
+                r = _triangle_circumradius(T, 0, 1, 2)
+                ang = _triangle_min_angle(T, 0, 1, 2)
+                if r > old_max_r:
+                    old_max_r = r
+                if ang < old_min_angle:
+                    old_min_angle = ang
+            if side == 1 and not boundary:
+                f = _find_face(keys, n, a, b, c)
+                is_old = f >= 0 and count[f] == 2 and ((lab1[f] == lo and lab2[f] == hi) or (lab1[f] == hi and lab2[f] == lo))
+                if not is_old:
+                    if dims[a] > 2 or dims[b] > 2 or dims[c] > 2 or dims[a] < 0 or dims[b] < 0 or dims[c] < 0:
+                        return RELABEL_LOST
+                    if _triangle_min_angle(points, a, b, c) < min(facet_floor, old_min_angle) - 1e-9:
+                        return RELABEL_CONFLICT
+                    if _triangle_circumradius(points, a, b, c) > 1.5 * old_max_r + 1e-300:
+                        return RELABEL_CONFLICT
+            # edges
+            for r in range(3):
+                if r == 0:
+                    p, q = a, b
+                elif r == 1:
+                    p, q = b, c
+                else:
+                    p, q = a, c
+                found = -1
+                for e in range(ne):
+                    if ekeys[e, 0] == p and ekeys[e, 1] == q and ekeys[e, 2] == lo and ekeys[e, 3] == hi:
+                        found = e
+                        break
+                if found < 0:
+                    if ne >= max_e:
+                        return RELABEL_OVERFLOW
+                    ekeys[ne, 0], ekeys[ne, 1], ekeys[ne, 2], ekeys[ne, 3] = p, q, lo, hi
+                    ecount[ne, 0] = 0
+                    ecount[ne, 1] = 0
+                    ecount[ne, 2] = 0
+                    found = ne
+                    ne += 1
+                ecount[found, side] += 1
+                if boundary:
+                    ecount[found, 2] = 1
+            for w in (a, b, c):
+                found = -1
+                for e in range(nv):
+                    if vkeys[e, 0] == w and vkeys[e, 1] == lo and vkeys[e, 2] == hi:
+                        found = e
+                        break
+                if found < 0:
+                    if nv >= max_v:
+                        return RELABEL_OVERFLOW
+                    vkeys[nv, 0], vkeys[nv, 1], vkeys[nv, 2] = w, lo, hi
+                    vflag[nv, 0] = 0
+                    vflag[nv, 1] = 0
+                    found = nv
+                    nv += 1
+                vflag[found, side] += 1
+    # 4. the checks
+    for e in range(ne):
+        co, cn = ecount[e, 0], ecount[e, 1]
+        if co == cn:
+            continue
+        if ecount[e, 2] == 1:
+            return RELABEL_LOST
+        if not ((co == 0 or co == 2) and (cn == 0 or cn == 2)):
+            return RELABEL_LOST
+    for e in range(nv):
+        if (vflag[e, 0] > 0) != (vflag[e, 1] > 0):
+            return RELABEL_LOST
+    # Euler characteristic per pair: V - E + F, with F = sum over faces = (sum of vertex counts) / 3
+    for e in range(nv):
+        lo, hi = vkeys[e, 1], vkeys[e, 2]
+        # first vertex entry of this pair does the whole pair
+        first = True
+        for g in range(e):
+            if vkeys[g, 1] == lo and vkeys[g, 2] == hi:
+                first = False
+                break
+        if not first:
+            continue
+        chi_old = 0
+        chi_new = 0
+        s_old = 0
+        s_new = 0
+        for g in range(nv):
+            if vkeys[g, 1] == lo and vkeys[g, 2] == hi:
+                chi_old += 1 if vflag[g, 0] > 0 else 0
+                chi_new += 1 if vflag[g, 1] > 0 else 0
+                s_old += vflag[g, 0]
+                s_new += vflag[g, 1]
+        for g in range(ne):
+            if ekeys[g, 2] == lo and ekeys[g, 3] == hi:
+                chi_old -= 1 if ecount[g, 0] > 0 else 0
+                chi_new -= 1 if ecount[g, 1] > 0 else 0
+        chi_old += s_old // 3
+        chi_new += s_new // 3
+        if chi_old != chi_new:
+            return RELABEL_LOST
+    return RELABEL_OK

@@ -199,7 +199,7 @@ class Exuder:
         return False
 
 
-def exude(complex_: LabelledComplex, *, sliver_bound: float = 10.0, passes: int = 2, time_limit=None,
+def exude(complex_: LabelledComplex, oracle=None, *, sliver_bound: float = 10.0, passes: int = 2, time_limit=None,
           progress=None) -> dict:
     """Sliver exudation of a labelled complex, in place (see the module notes).
 
@@ -209,6 +209,9 @@ def exude(complex_: LabelledComplex, *, sliver_bound: float = 10.0, passes: int 
     Parameters
     ----------
     complex_ : LabelledComplex
+    oracle : LabelOracle, optional
+        Not used: exudation changes no vertex position (taken for the common signature of the
+        optimizers).
     sliver_bound : float
         Vertices of mesh tets with a dihedral angle below this (degrees) are pumped, worst
         first.

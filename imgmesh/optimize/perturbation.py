@@ -1,0 +1,333 @@
+"""Sliver perturbation: an optimizer pass over the labelled complex (:func:`perturb`).
+
+After Tournois, Srinivasan and Alliez (2009, "Perturbing slivers in 3D Delaunay meshes"; the
+perturber of CGAL Mesh_3) and seeds/003 §4.2. Slivers (tets with a small dihedral angle) are
+taken worst first under a rising bound; for each, its vertices are tried one after the other:
+
+- candidate positions: the vertex moved along the gradient of the sliver's volume (both ways),
+  along the gradient of its smallest dihedral angle, and in a few random directions, by steps
+  of a fraction of the vertex's shortest edge;
+- interior vertices move freely; a vertex on one interface patch (``vertex_dim`` 2) moves in
+  the patch's tangent plane and is then put back on the interface by the oracle's bisection
+  along the patch normal, between the patch's two labels; junction vertices and corners stay;
+- each candidate is scored by the smallest dihedral angle of the vertex's star with the star's
+  combinatorics kept (cheap, compiled), and the best one is made by the exact triangulation
+  (:meth:`imgmesh.delaunay.Triangulation.relocate`), which may flip tets around it;
+- the move is kept only when the labelled complex is unchanged (every interface face of the
+  changed region exists after the move with the same label pair, no new one appears, the
+  region's boundary keeps its labels: :func:`imgmesh.optimize._kernels.relabel_region`), the
+  smallest dihedral angle of the labelled tets it changes increases, and, for an interface
+  vertex, the smallest angle of its interface triangles stays at least
+  ``min(facet_angle, its value before)``. Otherwise the vertex goes back, which restores the
+  same tets (the regular triangulation of given points is unique).
+
+So every label keeps its interfaces face for face: the same patches, junctions, components
+and manifoldness; only the positions of moved vertices change, interface vertices staying on
+their interface (within the oracle's bisection tolerance). Volumes change by the small
+displacement of interface vertices along their surfaces.
+"""
+from __future__ import annotations
+
+import logging
+import math
+import time
+
+import numpy as np
+
+from ..complex import KIND_FAR, LabelledComplex
+from ..geometry import dihedral_angles
+from . import _kernels as K
+
+logger = logging.getLogger(__name__)
+
+__all__ = ["perturb"]
+
+# Steps of a move, as fractions of the vertex's shortest edge.
+STEP_FRACTIONS = (0.05, 0.1, 0.2, 0.35)
+# Random directions tried besides the gradients.
+RANDOM_DIRECTIONS = 4
+# The rising bound on the smallest dihedral angle: slivers below bound * k / STAGES, k = 1..STAGES.
+STAGES = 4
+# Real moves tried per vertex (best estimated candidates first).
+TRIES_PER_VERTEX = 2
+_SURFACE, _INTERIOR = 2, 3
+
+
+def _min_dihedral(points, quads) -> np.ndarray:
+    if len(quads) == 0:
+        return np.zeros(0)
+    return np.nan_to_num(dihedral_angles(points, quads).min(axis=1), nan=0.0)
+
+
+class _Perturber:
+    def __init__(self, cx: LabelledComplex, oracle, *, facet_angle: float, relative_error: float, rng):
+        self.cx = cx
+        self.tri = cx.triangulation
+        self.oracle = oracle
+        self.facet_angle = float(facet_angle)
+        self.relative_error = float(relative_error)
+        self.rng = rng
+        self.dims = cx.vertex_dims()
+        self.mark = np.zeros(self.tri.tet_vertices.shape[0], np.int64)
+        self.stamp = 0
+        self.stats = {"vertices_tried": 0, "moves_tried": 0, "moves_kept": 0, "reverted": 0,
+                      "interface_flips": 0, "rejected_labels": 0, "rejected_quality": 0, "rejected_facets": 0, "projection_failed": 0}
+
+    # ----------------------------------------------------------------- geometry
+    def _star(self, v):
+        star = self.tri.incident_tets(v)
+        quads = self.tri.tet_vertices[star].astype(np.int64)
+        return star, quads
+
+    def _interface_at(self, v, star):
+        """``(pair, normal, min_angle)`` of the interface faces at ``v`` (compiled); ``pair`` is
+        None when there are none or more than one label pair meets there."""
+        normal = np.zeros(3)
+        n, lo, hi, angle = K.vertex_interface(v, star.astype(np.int64), self.tri.tet_vertices,
+                                              self.tri.tet_neighbors, self.cx.tet_labels, self.tri.points, normal)
+        return (None if lo < 0 else (int(lo), int(hi))), normal, angle
+
+    def _candidates(self, v, star, quads, labels, sliver_quad):
+        """Candidate positions of ``v``: (C, 3), or an empty array."""
+        pts = self.tri.points
+        p = pts[v]
+        others = np.unique(quads[quads != v])
+        shortest = float(np.sqrt(((pts[others] - p) ** 2).sum(axis=1).min()))
+        a, b, c = [int(x) for x in sliver_quad if x != v]
+        n = np.cross(pts[b] - pts[a], pts[c] - pts[a])
+        if np.dot(n, p - pts[a]) < 0:
+            n = -n
+        norm = np.linalg.norm(n)
+        dirs = [n / norm, -n / norm] if norm > 0 else []
+        g = self.rng.normal(size=(RANDOM_DIRECTIONS, 3))
+        dirs.extend(g / np.linalg.norm(g, axis=1, keepdims=True))
+        dirs = np.asarray(dirs)
+        surface = self.dims[v] == _SURFACE
+        if surface:
+            pair, fn, face_angle = self._interface_at(v, star)
+            if pair is None:
+                return np.zeros((0, 3)), None
+            fl = np.linalg.norm(fn)
+            if fl == 0:
+                return np.zeros((0, 3)), None
+            normal = fn / fl
+            dirs = dirs - np.outer(dirs @ normal, normal)
+            length = np.linalg.norm(dirs, axis=1)
+            keep = length > 1e-6
+            dirs = dirs[keep] / length[keep, None]
+        steps = np.asarray(STEP_FRACTIONS) * shortest
+        cand = (p[None, None, :] + steps[None, :, None] * dirs[:, None, :]).reshape(-1, 3)
+        if not surface:
+            return cand, None
+        # back onto the interface: bisection along the normal, from the smaller label's side
+        h = np.tile(2.0 * steps, len(dirs)) + self.oracle.resolution
+        lo = cand - h[:, None] * normal
+        hi = cand + h[:, None] * normal
+        on, la, lb = self.oracle.intersect(lo, hi, relative_error=self.relative_error)
+        on = np.asarray(on, np.float64)
+        good = np.isfinite(on).all(axis=1) & (np.asarray(la) == pair[0]) & (np.asarray(lb) == pair[1])
+        if not good.any():
+            self.stats["projection_failed"] += 1
+        return on[good], (face_angle, pair)
+
+    # --------------------------------------------------------------------- moves
+    def _relabel(self, res, flexible=None):
+        cx = self.cx
+        cx.fit()
+        if len(self.mark) < self.tri.tet_vertices.shape[0]:
+            grown = np.zeros(self.tri.tet_vertices.shape[0], np.int64)
+            grown[: len(self.mark)] = self.mark
+            self.mark = grown
+        self.stamp += 1
+        out = np.empty(len(res.created), np.int64)
+        removed_labels = self.old_labels
+        args = (self.tri.tet_vertices, self.tri.tet_neighbors, cx.tet_labels, res.created.astype(np.int64),
+                res.removed.astype(np.int64), removed_labels.astype(np.int64))
+        if flexible is None:
+            code = K.relabel_region(*args, self.mark, self.stamp, out)
+        else:
+            v, old_point = flexible
+            code = K.relabel_region_flexible(*args, self.tri.points, v, old_point, self.dims, self.facet_angle,
+                                             self.mark, self.stamp, out)
+        return code, out
+
+    def _restore(self, v, old_point, res_forward):
+        """Move ``v`` back and give the restored tets their labels from before the move."""
+        back = self.tri.relocate(v, old_point)
+        if back is None:
+            raise RuntimeError(f"perturbation could not move vertex {v} back")
+        self.cx.fit()
+        # the tets back are those before the forward move: the ones it removed, and any it kept
+        # that the move back removes and makes again
+        before = {tuple(sorted(q)): int(lab)
+                  for q, lab in zip(back.removed.tolist(), self.cx.tet_labels[back.removed_rows].tolist())}
+        before.update((tuple(sorted(q)), int(lab)) for q, lab in zip(res_forward.removed.tolist(),
+                                                                       self.old_labels.tolist()))
+        quads = self.tri.tet_vertices[back.created]
+        labels = np.array([before[tuple(sorted(q))] for q in quads.tolist()], np.int32)
+        self.cx.tet_labels[back.created] = labels
+        self.stats["reverted"] += 1
+
+    def try_vertex(self, v, sliver_quad) -> bool:
+        tri, cx = self.tri, self.cx
+        star, quads = self._star(v)
+        if len(star) == 0 or (quads < 0).any():
+            return False
+        labels = cx.tet_labels[star]
+        cand, surf = self._candidates(v, star, quads, labels, sliver_quad)
+        self.stats["vertices_tried"] += 1
+        if len(cand) == 0:
+            return False
+        old_star_q = K.region_min_dihedral(tri.points, quads, labels)
+        score = K.star_quality(tri.points, quads, labels.astype(np.int64), v, np.ascontiguousarray(cand))
+        order = np.argsort(-score, kind="stable")
+        old_point = tri.points[v].copy()
+        old_face_angle = surf[0] if surf is not None else 180.0
+        face_floor = min(self.facet_angle, old_face_angle)
+        for k in order[:TRIES_PER_VERTEX]:
+            if not score[k] > old_star_q:
+                break
+            res = tri.relocate(v, cand[k])
+            if res is None:
+                return False
+            self.stats["moves_tried"] += 1
+            cx.fit()
+            self.old_labels = cx.tet_labels[res.removed_rows].copy()
+            if not res.moved:
+                self._restore_same(res)
+                continue
+            code, new_labels = self._relabel(res)
+            if code != K.RELABEL_OK and surf is not None:
+                # the interface triangles may change inside the region (a surface sliver flipped)
+                code, new_labels = self._relabel(res, flexible=(v, old_point))
+                if code == K.RELABEL_OK:
+                    self.stats["interface_flips"] += 1
+            ok = code == K.RELABEL_OK
+            if not ok:
+                self.stats["rejected_labels"] += 1
+            else:
+                new_quads = tri.tet_vertices[res.created]
+                far = (cx.vertex_kind[new_quads] == KIND_FAR).any(axis=1) & (new_labels != 0)
+                # the tets removed: v's star before the move (judged then) and tets without v
+                outer = ~(res.removed == v).any(axis=1)
+                q_old = min(old_star_q, K.region_min_dihedral(tri.points, res.removed[outer].astype(np.int64),
+                                                              self.old_labels[outer].astype(np.int64)))
+                q_new = K.region_min_dihedral(tri.points, tri.tet_vertices[res.created].astype(np.int64), new_labels)
+                ok = q_new > q_old + 1e-9 and not far.any()
+                if not ok:
+                    self.stats["rejected_quality"] += 1
+            if ok and surf is not None:
+                cx.tet_labels[res.created] = new_labels
+                ok = self._interface_at(v, tri.incident_tets(v))[2] >= face_floor - 1e-9
+                if not ok:
+                    self.stats["rejected_facets"] += 1
+            if ok:
+                cx.tet_labels[res.created] = new_labels
+                self.stats["moves_kept"] += 1
+                return True
+            self._restore(v, old_point, res)
+        return False
+
+    def _restore_same(self, res):
+        """A relocation that did not move (duplicate point): labels back by quad."""
+        before = {tuple(sorted(q)): int(lab) for q, lab in zip(res.removed.tolist(), self.old_labels.tolist())}
+        quads = self.tri.tet_vertices[res.created]
+        self.cx.tet_labels[res.created] = [before[tuple(sorted(q))] for q in quads.tolist()]
+
+
+def _labelled_quality(cx):
+    tri = cx.triangulation
+    cap = cx.n_rows
+    tv = tri.tet_vertices[:cap]
+    ids = np.flatnonzero(cx.finite_mask() & (cx.tet_labels[:cap] != 0))
+    return ids, _min_dihedral(tri.points, tv[ids].astype(np.int64))
+
+
+def perturb(complex_: LabelledComplex, oracle, *, sliver_bound: float = 12.0, max_iterations: int = STAGES,
+            facet_angle: float = 25.0, relative_error: float = 1e-3, seed: int = 0, time_limit=None,
+            progress=None) -> dict:
+    """Sliver perturbation of a labelled complex, in place (see the module notes).
+
+    Parameters
+    ----------
+    complex_ : LabelledComplex
+    oracle : LabelOracle
+        The oracle the complex was refined from: interface vertices are put back on its
+        interfaces.
+    sliver_bound : float
+        Tets with a smallest dihedral angle below this (degrees) are perturbed.
+    max_iterations : int
+        Stages of the rising bound (``sliver_bound * k / max_iterations``, k = 1, 2, ...).
+    facet_angle : float
+        Interface triangles at a moved vertex keep their smallest angle at least
+        ``min(facet_angle, its value before the move)``.
+    relative_error : float
+        Bisection tolerance of the projection, relative to ``oracle.resolution``.
+    seed : int
+        Seed of the random directions (the result is deterministic for a given seed).
+    time_limit : float, optional
+        Seconds after which perturbation stops (between two slivers).
+    progress : callable, optional
+        Called with a dict (``iteration``, ``bound``, ``done``, ``of``, ``slivers``) every 1000
+        slivers and after each stage.
+
+    Returns
+    -------
+    dict
+        ``complete``, ``stop_reason``, ``iterations``, ``vertices_tried``, ``moves_tried``,
+        ``moves_kept``, ``reverted``, rejection counts, ``seconds``,
+        ``min_dihedral_before``/``after``, ``slivers_before``/``after`` (labelled tets below
+        ``sliver_bound``).
+    """
+    start = time.perf_counter()
+    rng = np.random.default_rng(seed)
+    pt = _Perturber(complex_, oracle, facet_angle=facet_angle, relative_error=relative_error, rng=rng)
+    tri = complex_.triangulation
+    ids, q = _labelled_quality(complex_)
+    before = (float(q.min(initial=180.0)), int((q < sliver_bound).sum()))
+    stopped = False
+    it = 0
+    for it in range(1, max_iterations + 1):
+        bound = sliver_bound * it / max_iterations
+        sel = q < bound
+        order = np.argsort(q[sel], kind="stable")
+        todo = tri.tet_vertices[ids[sel][order]].astype(np.int64).copy()
+        kept = 0
+        for k, quad in enumerate(todo):
+            if time_limit is not None and time.perf_counter() - start > time_limit:
+                stopped = True
+                break
+            if progress is not None and k % 1000 == 999:
+                progress({"iteration": it, "bound": bound, "done": k + 1, "of": len(todo)})
+            # the sliver may be gone already (a neighbour's move flipped it)
+            star = tri.incident_tets(int(quad[0])) if tri.vertex_status[quad[0]] == 0 else np.zeros(0, np.int32)
+            rows = star[(np.sort(tri.tet_vertices[star], axis=1) == np.sort(quad)).all(axis=1)]
+            if len(rows) == 0 or complex_.tet_labels[rows[0]] == 0:
+                continue
+            pts = tri.points
+            if K.min_dihedral(pts, quad[0], quad[1], quad[2], quad[3]) >= bound:
+                continue
+            movable = [int(x) for x in quad if pt.dims[x] in (_SURFACE, _INTERIOR)]
+            movable.sort(key=lambda x: -int(pt.dims[x]))  # interior vertices first
+            for x in movable:
+                if pt.try_vertex(x, quad):
+                    kept += 1
+                    break
+        ids, q = _labelled_quality(complex_)
+        if progress is not None:
+            progress({"iteration": it, "bound": bound, "done": len(todo), "of": len(todo),
+                      "slivers": int((q < sliver_bound).sum())})
+        logger.info("perturbation stage %d (bound %.3g deg): %d of %d slivers improved; min dihedral %.3g",
+                    it, bound, kept, len(todo), q.min(initial=180.0))
+        if stopped:
+            break
+    stats = {"complete": not stopped,
+             "stop_reason": f"time limit of {time_limit:.3g} s reached" if stopped else "",
+             "iterations": it}
+    stats.update(pt.stats)
+    stats.update({"seconds": time.perf_counter() - start, "min_dihedral_before": before[0],
+                  "slivers_before": before[1], "min_dihedral_after": float(q.min(initial=180.0)),
+                  "slivers_after": int((q < sliver_bound).sum())})
+    if stopped:
+        logger.warning("perturbation stopped: %s", stats["stop_reason"])
+    return stats
