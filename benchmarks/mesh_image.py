@@ -86,7 +86,7 @@ def worker_ours(image_path: str, out: str, criteria: dict, runs: int) -> dict:
         t0, c0 = time.perf_counter(), time.process_time()
         # the oracle is built inside the timed block: its volume calibration is part of the job
         image = LabeledImage(array, affine)
-        mesh = imgmesh.mesh(image, seed=0, optimize=optimize, **criteria)
+        mesh = imgmesh.mesh(image, optimize=optimize, **criteria)
         times.append(time.perf_counter() - t0)
         cpu.append(time.process_time() - c0)
         meshes.append(mesh)
@@ -173,13 +173,13 @@ def measure(path: Path, image) -> dict:
     import meshio
     import numpy as np
 
-    from imgmesh.io import mesh_from_tets
     from imgmesh.metrics import quality
+    from imgmesh.result import Mesh
 
     m = meshio.read(path)
     tets = np.concatenate([b.data for b in m.cells if b.type == "tetra"])
     labels = np.concatenate([m.cell_data["label"][i] for i, b in enumerate(m.cells) if b.type == "tetra"])
-    mesh = mesh_from_tets(m.points, tets, labels)
+    mesh = Mesh.from_tets(m.points, tets, labels)
     q = quality(mesh, image)
     voxel = q["voxel_volume_by_label"]
     errors = {lab: (q["volume_by_label"].get(lab, 0.0) - ref) / ref for lab, ref in voxel.items()}

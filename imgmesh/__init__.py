@@ -16,9 +16,9 @@ logging.getLogger("imgmesh").addHandler(logging.NullHandler())
 from .api import mesh  # noqa: E402
 from .criteria import SizingImage  # noqa: E402
 from .errors import CriteriaError, MeshFormatError, MeshingError  # noqa: E402
-from .io import read_mesh as read, write_mesh  # noqa: E402
+from .io import write_mesh  # noqa: E402
 from .metrics import quality  # noqa: E402
-from .result import Mesh  # noqa: E402
+from .result import Mesh, read_mesh as read  # noqa: E402
 
 __all__ = [
     "CriteriaError",

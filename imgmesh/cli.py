@@ -29,16 +29,14 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import UsageError
+from .errors import CriteriaError, MeshFormatError, MeshingError, MeshReadError, UsageError
 
 __all__ = ["main", "build_parser", "UsageError"]
 
 PHANTOMS = ("nested_spheres", "torus", "three_junction", "shepp_logan")
-#: Optimizer names the mesher will know; none is available yet.
+#: Optimizer names the mesher knows or will know (:data:`imgmesh.optimize.OPTIMIZERS` has those
+#: available).
 PLANNED_OPTIMIZERS = ("perturb", "exude", "odt", "lloyd")
-MAX_FACET_ANGLE = 30.0
-MIN_RADIUS_EDGE = 2.0
-
 
 
 class _Parser(argparse.ArgumentParser):
@@ -103,17 +101,18 @@ def _size_map(text, option: str) -> dict[int, float] | None:
 def _optimizers(text: str) -> tuple[str, ...]:
     from .optimize import OPTIMIZERS
 
+    available = tuple(OPTIMIZERS)  # the names (keys) of the name -> pass mapping
     names = [t.strip().lower() for t in text.split(",") if t.strip()]
     if names == ["none"]:
         return ()
     unknown = [n for n in names if n not in PLANNED_OPTIMIZERS]
     if unknown or not names:
         raise UsageError(f"--optimize: unknown optimizer {', '.join(unknown) or text!r}; "
-                         f"use none or {', '.join(OPTIMIZERS)}")
-    missing = [n for n in names if n not in OPTIMIZERS]
+                         f"use none or {', '.join(available)}")
+    missing = [n for n in names if n not in available]
     if missing:
         raise UsageError(f"--optimize {text}: {', '.join(missing)} not available yet; "
-                         f"available: {', '.join(OPTIMIZERS)}")
+                         f"available: {', '.join(available)}")
     return tuple(names)
 
 
@@ -155,14 +154,11 @@ def _load_image(path: Path, **kwargs):
         raise UsageError(f"INPUT {os.fspath(path)!r}: {exc}") from exc
 
 
-def _check_labels(labels, image, option: str) -> None:
-    if labels is None:
-        return
-    present = set(int(v) for v in image.label_values)
-    missing = [lab for lab in labels if lab not in present]
-    if missing:
-        raise UsageError(f"{option}: label(s) {', '.join(map(str, missing))} not in the image "
-                         f"(labels: {', '.join(map(str, sorted(present)))})")
+def _meshed_labels(image, labels, exclude) -> set[int]:
+    """The labels that ``imgmesh.mesh(image, labels=labels, exclude=exclude)`` meshes (the
+    library checks that they are the image's and that some are left)."""
+    kept = set(labels) if labels is not None else set(int(v) for v in image.label_values)
+    return kept - set(exclude or ())
 
 
 # ---------------------------------------------------------------------------------------------
@@ -247,23 +243,28 @@ def _cmd_info(args) -> int:
 
 
 class _Progress:
-    """Turns the mesher's progress callback into a tqdm bar on stderr."""
+    """Turns the mesher's progress callback into a tqdm bar on stderr.
+
+    The bar appears at the first report, so that a run the library refuses while validating
+    its arguments prints its one-line error only.
+    """
 
     def __init__(self, enabled: bool):
+        self.enabled = enabled
         self.bar = None
         self._last = 0.0
         # a terminal gets a live bar; a log file or pipe gets a line every few seconds
         self._interval = 0.1 if sys.stderr.isatty() else 5.0
-        if enabled:
+
+    def __call__(self, info: dict) -> None:
+        if not self.enabled:
+            return
+        if self.bar is None:
             from tqdm import tqdm
 
             self.bar = tqdm(total=None, unit=" vertices", file=sys.stderr, dynamic_ncols=True,
                             mininterval=self._interval,
                             bar_format="{desc}: {n_fmt}{unit} [{elapsed}{postfix}]")
-
-    def __call__(self, info: dict) -> None:
-        if self.bar is None:
-            return
         self.bar.set_description_str(str(info.get("stage", "meshing")), refresh=False)
         vertices = info.get("vertices")
         if isinstance(vertices, (int, np.integer)):
@@ -281,8 +282,8 @@ class _Progress:
 
 
 def _logging_through(progress: "_Progress"):
-    """While the bar is shown, route log records through tqdm so they do not break its line."""
-    if progress.bar is None:
+    """While the bar may be shown, route log records through tqdm so they do not break its line."""
+    if not progress.enabled:
         return contextlib.nullcontext()
     from tqdm.contrib.logging import logging_redirect_tqdm
 
@@ -290,7 +291,12 @@ def _logging_through(progress: "_Progress"):
 
 
 def _mesh_options(args) -> dict:
-    """Validate every option of ``imgmesh mesh`` that needs no file."""
+    """Parse the options of ``imgmesh mesh`` into the library's values.
+
+    Only their form is checked here; :func:`imgmesh.mesh` validates the values (criteria by
+    :meth:`imgmesh.criteria.Criteria.build`, labels against the image), and its errors become
+    usage errors.
+    """
     options = {
         "facet_size": _positive(args.facet_size, "--facet-size"),
         "facet_distance": _positive(args.facet_distance, "--facet-distance"),
@@ -301,18 +307,9 @@ def _mesh_options(args) -> dict:
         "smooth": _positive(args.smooth, "--smooth"),
         "time_limit": _positive(args.time_limit, "--time-limit"),
         "optimize": _optimizers(args.optimize),
+        "facet_angle": _finite_float(args.facet_angle, "--facet-angle"),
+        "radius_edge": _finite_float(args.radius_edge, "--radius-edge"),
     }
-    angle = _finite_float(args.facet_angle, "--facet-angle")
-    if not 0 < angle <= MAX_FACET_ANGLE:
-        raise UsageError(f"--facet-angle: must be in (0, {MAX_FACET_ANGLE:g}] degrees "
-                         f"(refinement cannot terminate above {MAX_FACET_ANGLE:g}), got {args.facet_angle}")
-    ratio = _finite_float(args.radius_edge, "--radius-edge")
-    if ratio < MIN_RADIUS_EDGE:
-        raise UsageError(f"--radius-edge: must be at least {MIN_RADIUS_EDGE:g} "
-                         f"(refinement cannot terminate below), got {args.radius_edge}")
-    options["facet_angle"], options["radius_edge"] = angle, ratio
-    if options["labels"] and options["exclude"] and not set(options["labels"]) - set(options["exclude"]):
-        raise UsageError("--labels/--exclude leave no label to mesh")
     return options
 
 
@@ -323,8 +320,8 @@ def _cmd_mesh(args) -> int:
     input_path = _input_file(args.input)
     output = _output_target(args.output)
     try:
-        output_format = mesh_io.mesh_format(output)
-    except mesh_io.MeshFormatError as exc:
+        mesh_io.mesh_format(output)
+    except MeshFormatError as exc:
         raise UsageError(f"OUTPUT {exc}") from None
     surfaces = _output_directory(args.surfaces, "--surfaces") if args.surfaces else None
 
@@ -332,18 +329,7 @@ def _cmd_mesh(args) -> int:
     if args.no_volume_calibration:
         image_options["preserve_volumes"] = False
     image = _load_image(input_path, **image_options)
-    _check_labels(options["labels"], image, "--labels")
-    _check_labels(options["exclude"], image, "--exclude")
-    if options["sizes"]:
-        _check_labels(sorted(options["sizes"]), image, "--sizes")
-    oracle = image
-    if options["labels"]:
-        oracle = oracle.select(options["labels"])
-    if options["exclude"]:
-        keep = set(int(v) for v in oracle.label_values) - set(options["exclude"])
-        if not keep:
-            raise UsageError("--labels/--exclude leave no label to mesh")
-        oracle = oracle.exclude(options["exclude"])
+    meshed = _meshed_labels(image, options["labels"], options["exclude"])
 
     from . import api
     from .geometry import dihedral_angles
@@ -351,9 +337,10 @@ def _cmd_mesh(args) -> int:
 
     cell_size = options["cell_size"]
     if options["sizes"]:
-        default = cell_size if cell_size is not None else api.default_sizes(oracle)["cell_size"]
-        if isinstance(default, dict):  # per-label defaults: --sizes overrides them
-            cell_size = {**default, **options["sizes"]}
+        default = cell_size if cell_size is not None else api.default_sizes(image)["cell_size"]
+        if isinstance(default, dict):  # per-label defaults of the labels meshed: --sizes overrides them
+            cell_size = {**{k: v for k, v in default.items() if k == "default" or k in meshed},
+                         **options["sizes"]}
         else:
             cell_size = {**options["sizes"], "default": default}
     progress = _Progress(enabled=not args.quiet)
@@ -361,31 +348,30 @@ def _cmd_mesh(args) -> int:
     try:
         with _logging_through(progress):
             result = api.mesh(
-                oracle,
+                image,
                 facet_angle=options["facet_angle"],
                 facet_size=options["facet_size"],
                 facet_distance=options["facet_distance"],
                 cell_radius_edge_ratio=options["radius_edge"],
                 cell_size=cell_size,
                 labeling=args.labeling,
+                labels=options["labels"],
+                exclude=options["exclude"],
                 optimize=options["optimize"],
-                seed=args.seed,
                 progress=progress,
                 time_limit=options["time_limit"],
             )
-    except (api.MeshingError, api.CriteriaError) as exc:
+    except (MeshingError, CriteriaError) as exc:
         raise UsageError(str(exc)) from exc
     finally:
         progress.close()
     seconds = time.perf_counter() - start
     if result.n_tets == 0:
         raise RuntimeError("the mesher returned no tetrahedra")
-    if output_format == "gmsh" and result.tet_labels.min() <= 0:
-        raise RuntimeError("the mesher returned tets of label <= 0")
     mesh_io.write_mesh(result, output, msh_version=args.msh_version, surfaces_dir=surfaces)
 
     dihedral = dihedral_angles(result.points, result.tets)
-    reference = oracle.label_volumes()
+    reference = {lab: vol for lab, vol in image.label_volumes().items() if int(lab) in meshed}
     volumes = volume_by_label(result)
     summary = {
         "input": os.fspath(input_path),
@@ -424,23 +410,29 @@ def _cmd_mesh(args) -> int:
 # report, phantom
 
 
+def _read_mesh(path: Path):
+    from .result import Mesh
+
+    try:
+        return Mesh.read(path)
+    except (MeshReadError, ValueError) as exc:
+        raise UsageError(f"MESH {exc}") from exc
+
+
 def _cmd_report(args) -> int:
     from . import io as mesh_io
 
     mesh_path = _input_file(args.mesh, "MESH")
     try:
         mesh_io.mesh_format(mesh_path)
-    except mesh_io.MeshFormatError as exc:
+    except MeshFormatError as exc:
         raise UsageError(f"MESH {exc}") from None
     image = None
     if args.image:
         image = _load_image(_input_file(args.image, "--image"))
     out = args.out if args.out else os.fspath(mesh_path.with_name(mesh_path.name.split(".")[0] + "_report"))
     out_dir = _output_directory(out, "--out")
-    try:
-        mesh = mesh_io.read_mesh(mesh_path)
-    except (mesh_io.MeshReadError, ValueError) as exc:
-        raise UsageError(f"MESH {exc}") from exc
+    mesh = _read_mesh(mesh_path)
 
     from .report import write_report
 
@@ -465,13 +457,10 @@ def _cmd_convert(args) -> int:
     for what, path in (("MESH", mesh_path), ("OUTPUT", output)):
         try:
             mesh_io.mesh_format(path)
-        except mesh_io.MeshFormatError as exc:
+        except MeshFormatError as exc:
             raise UsageError(f"{what} {exc}") from None
     surfaces = _output_directory(args.surfaces, "--surfaces") if args.surfaces else None
-    try:
-        mesh = mesh_io.read_mesh(mesh_path)
-    except (mesh_io.MeshReadError, ValueError) as exc:
-        raise UsageError(f"MESH {exc}") from exc
+    mesh = _read_mesh(mesh_path)
     mesh_io.write_mesh(mesh, output, msh_version=args.msh_version, surfaces_dir=surfaces)
     if not args.quiet:
         print(f"wrote {output}: {mesh.n_points} vertices, {mesh.n_tets} tets")
@@ -500,6 +489,8 @@ def _cmd_phantom(args) -> int:
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser (errors raise :class:`UsageError` instead of exiting)."""
     from . import __version__
+    from .gmsh import MSH_VERSIONS
+    from .optimize import OPTIMIZERS
 
     parser = _Parser(prog="imgmesh", description="Tetrahedral meshes from segmented volumes.")
     parser.add_argument("--version", action="version", version=f"imgmesh {__version__}")
@@ -532,8 +523,9 @@ def build_parser() -> argparse.ArgumentParser:
     mesh.add_argument("--sizes", metavar="L=S,...", help="per-label cell size, e.g. 4=2,5=3")
     mesh.add_argument("--labels", metavar="L,...", help="mesh only these labels")
     mesh.add_argument("--exclude", metavar="L,...", help="mesh all labels but these")
-    mesh.add_argument("--optimize", metavar="NAMES", default="none", help="optimizers after refinement: none "
-                                                                           "(default) or exude")
+    mesh.add_argument("--optimize", metavar="NAMES", default="none",
+                      help="optimizers after refinement, comma-separated, run in the order given: none "
+                           f"(default) or some of {', '.join(OPTIMIZERS)}")
     mesh.add_argument("--smooth", metavar="SIGMA", help="label the image by Gaussian-smoothed indicators "
                                                         "(sigma in voxels)")
     mesh.add_argument("--labeling", choices=("volume", "circumcenter"), default="volume",
@@ -541,10 +533,10 @@ def build_parser() -> argparse.ArgumentParser:
                            "or circumcentre labels only")
     mesh.add_argument("--no-volume-calibration", action="store_true",
                       help="do not calibrate the labelled-trilinear labeling to the voxel volumes")
-    mesh.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     mesh.add_argument("--time-limit", metavar="SECONDS", help="stop refinement after this long")
     mesh.add_argument("--json", action="store_true", help="print the summary as JSON on stdout")
-    mesh.add_argument("--msh-version", choices=("4.1", "2.2"), default="4.1", help="Gmsh file version")
+    mesh.add_argument("--msh-version", choices=MSH_VERSIONS, default=MSH_VERSIONS[0],
+                      help="Gmsh file version")
     mesh.add_argument("--surfaces", metavar="DIR", help="also write one STL per interface patch into DIR")
     mesh.set_defaults(func=_cmd_mesh)
 
@@ -560,7 +552,8 @@ def build_parser() -> argparse.ArgumentParser:
                                          "format of OUTPUT's extension.")
     convert.add_argument("mesh", metavar="MESH")
     convert.add_argument("output", metavar="OUTPUT")
-    convert.add_argument("--msh-version", choices=("4.1", "2.2"), default="4.1", help="Gmsh file version")
+    convert.add_argument("--msh-version", choices=MSH_VERSIONS, default=MSH_VERSIONS[0],
+                      help="Gmsh file version")
     convert.add_argument("--surfaces", metavar="DIR", help="also write one STL per interface patch into DIR")
     convert.set_defaults(func=_cmd_convert)
 

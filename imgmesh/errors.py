@@ -9,7 +9,8 @@ oracle protocol, in the package that knows nothing of the mesher, and re-exporte
 ================================  ======================================================
 :class:`CriteriaError`            a meshing criterion cannot be used (``imgmesh.mesh``)
 :class:`MeshingError`             any other option or the request itself cannot be used
-:class:`MeshFormatError`          a mesh file extension or format option is not supported
+:class:`MeshFormatError`          a mesh file extension or format option is not supported,
+                                  or the format cannot hold the mesh (Gmsh: label <= 0)
 :class:`MeshReadError`            a mesh file exists but cannot be read
 :class:`NonManifoldSurfaceError`  Betti numbers asked of a non-manifold triangle surface
 :class:`TriangulationError`       :meth:`imgmesh.delaunay.Triangulation.check` failed
@@ -44,7 +45,8 @@ class CriteriaError(ValueError):
 
 
 class MeshFormatError(ValueError):
-    """A mesh file name whose extension (or a format option) is not supported."""
+    """A mesh file name whose extension (or a format option) is not supported, or a mesh that the
+    format cannot hold (a Gmsh file needs positive labels)."""
 
 
 class MeshReadError(OSError):

@@ -1,10 +1,10 @@
 """Numpy geometry and combinatorics of tets and triangles that every module shares.
 
 Plain vectorised numpy: circumcentres (with weights: power centres), volumes, dihedral angles,
-radius ratios, the faces of a tet set and its interface faces between labels, and the dimension
-of the feature each vertex lies on. The triangulation (:mod:`imgmesh.delaunay`), the labelled
-complex, the optimizers, the writers and the quality figures (:mod:`imgmesh.metrics`) all use
-these; none of them depends on anything but numpy.
+radius ratios, the faces of a tet set and its interface faces between labels (and the numbering
+of their patches), and the dimension of the feature each vertex lies on. The triangulation
+(:mod:`imgmesh.delaunay`), the labelled complex, the optimizers, the writers and the quality
+figures (:mod:`imgmesh.metrics`) all use these; none of them depends on anything but numpy.
 
 Conventions
 -----------
@@ -42,6 +42,7 @@ __all__ = [
     "group_rows",
     "inradius",
     "interface_faces",
+    "patch_table",
     "radius_edge_ratio",
     "radius_ratio",
     "signed_volumes",
@@ -371,6 +372,29 @@ def _interface_faces_from_neighbours(tets, tet_labels, neighbours):
     tri[flip] = tri[flip][:, ::-1]
     pairs = np.sort(np.stack([labels[t], other[t, k]], axis=1), axis=1)
     return _sorted_by_patch(tri, pairs)
+
+
+def patch_table(face_patches) -> tuple[np.ndarray, np.ndarray]:
+    """Number the interface patches.
+
+    Parameters
+    ----------
+    face_patches : (F, 2) int array
+        The label pair of each interface face (:func:`interface_faces`).
+
+    Returns
+    -------
+    pairs : (P, 2) int32 array
+        The distinct label pairs, in lexicographic order.
+    patch_ids : (F,) int32 array
+        Patch id of each face, 1-based: the row of its pair in ``pairs`` plus one (the MEDIT
+        reference and the Gmsh physical surface tag of the mesh files).
+    """
+    face_patches = np.asarray(face_patches, dtype=np.int32).reshape(-1, 2)
+    if len(face_patches) == 0:
+        return np.zeros((0, 2), np.int32), np.zeros(0, np.int32)
+    pairs, inverse = np.unique(face_patches, axis=0, return_inverse=True)
+    return pairs.astype(np.int32), (np.asarray(inverse).ravel() + 1).astype(np.int32)
 
 
 def face_edges(faces: np.ndarray) -> np.ndarray:

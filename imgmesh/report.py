@@ -11,7 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .io import atomic_path
+from oracles.files import atomic_path
+
 from .geometry import EDGES, dihedral_angles, radius_ratio
 from .metrics import quality
 

@@ -1,11 +1,22 @@
-"""The mesher's result: plain arrays describing a labelled tetrahedral mesh."""
+"""The mesher's result: plain arrays describing a labelled tetrahedral mesh.
+
+:class:`Mesh` holds the arrays; files go through :mod:`imgmesh.io` (:meth:`Mesh.write`,
+:meth:`Mesh.read`, :func:`read_mesh`, which :mod:`imgmesh` exports as ``imgmesh.read``), which
+knows nothing of this module: its readers return arrays that :meth:`Mesh.read` wraps.
+"""
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["Mesh"]
+from .io import read_arrays, write_mesh
+from .geometry import interface_faces, patch_table, signed_volumes, vertex_dim
+
+__all__ = ["Mesh", "read_mesh"]
+
+#: The cell data :meth:`Mesh.to_meshio` can attach.
+MESHIO_CELL_DATA = ("label", "patch", "medit:ref")
 
 # Values of Mesh.vertex_dim.
 CORNER, JUNCTION, SURFACE, INTERIOR = 0, 1, 2, 3
@@ -76,40 +87,84 @@ class Mesh:
         sel = (self.face_patches[:, 0] == lo) & (self.face_patches[:, 1] == hi)
         return self.faces[sel]
 
+    @classmethod
+    def from_tets(cls, points, tets, tet_labels, *, info: dict | None = None) -> "Mesh":
+        """A mesh from points, tets and labels, deriving everything else.
+
+        Negatively oriented tets are flipped (two vertices swapped); interface faces and patches
+        come from :func:`imgmesh.geometry.interface_faces`, vertex dimensions from
+        :func:`imgmesh.geometry.vertex_dim`.
+
+        Parameters
+        ----------
+        points : (N, 3) float array
+        tets : (M, 4) int array
+        tet_labels : (M,) int array
+        info : dict, optional
+        """
+        points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        tets = np.array(tets, dtype=np.int64).reshape(-1, 4)
+        tet_labels = np.asarray(tet_labels).reshape(-1)
+        if len(tet_labels) != len(tets):
+            raise ValueError(f"tet_labels has {len(tet_labels)} entries for {len(tets)} tets")
+        negative = signed_volumes(points, tets) < 0
+        tets[negative] = tets[negative][:, [0, 1, 3, 2]]
+        faces, patches = interface_faces(tets, tet_labels)
+        return cls(points, tets, tet_labels, faces, patches, vertex_dim(tets, tet_labels, len(points)),
+                   info=dict(info or {}))
+
     def write(self, path, **options):
         """Write the mesh to ``path``, the format chosen by its extension (atomically).
 
         See :func:`imgmesh.io.write_mesh` for the formats and options.
         """
-        from .io import write_mesh
-
         return write_mesh(self, path, **options)
 
     @classmethod
     def read(cls, path) -> "Mesh":
-        """Read a mesh written by :meth:`write` (see :func:`imgmesh.io.read_mesh`)."""
-        from .io import read_mesh
+        """Read a mesh written by :meth:`write` (or any file like it).
 
-        return read_mesh(path)
+        The file is read by :func:`imgmesh.io.read_arrays` (which names the errors raised).
+        ``.npz`` files come back exactly; from the other formats come the points, tets and
+        labels, with faces, patches and vertex dimensions recomputed (:meth:`from_tets`).
+        """
+        arrays = read_arrays(path)
+        if "faces" in arrays:
+            return cls(**arrays)
+        return cls.from_tets(**arrays)
 
-    def to_meshio(self):
+    def to_meshio(self, *, faces: bool = True, cell_data=MESHIO_CELL_DATA):
         """The mesh as a :class:`meshio.Mesh`: one tetra block and one triangle block.
 
-        Cell data ``label`` holds the tet label (and, for triangles, the larger label of the pair),
-        ``patch`` the ordered label pair as ``a * 65536 + b`` (0 for tets), and ``medit:ref``
-        the label, so that MEDIT writers keep the references.
+        Parameters
+        ----------
+        faces : bool, default True
+            Include the interface triangles (a second block, when there are any).
+        cell_data : sequence of str
+            Which of :data:`MESHIO_CELL_DATA` to attach, each with one array per block:
+
+            - ``label``: the tet label; for triangles the larger label of the pair.
+            - ``patch``: the ordered label pair as ``a * 65536 + b`` (0 for tets).
+            - ``medit:ref``: the tet label; for triangles the patch id (1-based index of the
+              patch in :func:`imgmesh.geometry.patch_table` order), the references of imgmesh's
+              ``.mesh`` files, which meshio's MEDIT writer takes from this name.
         """
         import meshio
 
+        unknown = sorted(set(cell_data) - set(MESHIO_CELL_DATA))
+        if unknown:
+            raise ValueError(f"cell_data: unknown name(s) {unknown}; use some of {list(MESHIO_CELL_DATA)}")
         cells = [("tetra", self.tets.astype(np.int64))]
-        label = [self.tet_labels]
-        patch = [np.zeros(len(self.tets), np.int64)]
-        if len(self.faces):
+        data = {"label": [self.tet_labels], "patch": [np.zeros(len(self.tets), np.int64)],
+                "medit:ref": [self.tet_labels.copy()]}
+        if faces and len(self.faces):
             cells.append(("triangle", self.faces.astype(np.int64)))
-            label.append(self.face_patches[:, 1].astype(np.int32))
-            patch.append(self.face_patches[:, 0].astype(np.int64) * 65536 + self.face_patches[:, 1])
-        return meshio.Mesh(
-            self.points,
-            cells,
-            cell_data={"label": label, "patch": patch, "medit:ref": [lab.copy() for lab in label]},
-        )
+            data["label"].append(self.face_patches[:, 1].copy())
+            data["patch"].append(self.face_patches[:, 0].astype(np.int64) * 65536 + self.face_patches[:, 1])
+            data["medit:ref"].append(patch_table(self.face_patches)[1])
+        return meshio.Mesh(self.points, cells, cell_data={name: data[name] for name in cell_data})
+
+
+def read_mesh(path) -> Mesh:
+    """Read a mesh file (``imgmesh.read``); see :meth:`Mesh.read`."""
+    return Mesh.read(path)

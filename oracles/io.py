@@ -21,13 +21,13 @@ from __future__ import annotations
 import gzip
 import logging
 import os
-import tempfile
 import zlib
 from pathlib import Path
 
 import numpy as np
 
 from .base import ImageReadError, OracleError, as_label_array, check_affine, make_affine
+from .files import atomic_path
 
 logger = logging.getLogger(__name__)
 
@@ -314,7 +314,7 @@ def _smallest_dtype(array: np.ndarray):
 
 
 def write_nifti(array, affine, path) -> Path:
-    """Write a label volume as NIfTI-1, atomically (temporary file in the same directory, then rename).
+    """Write a label volume as NIfTI-1, atomically (:func:`oracles.files.atomic_path`).
 
     Parameters
     ----------
@@ -342,16 +342,6 @@ def write_nifti(array, affine, path) -> Path:
     img.set_qform(aff, code=1)
     img.set_sform(aff, code=1)
     img.header.set_xyzt_units("mm")
-    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp" + ext, dir=p.parent)
-    os.close(fd)
-    try:
+    with atomic_path(p) as tmp:
         nib.save(img, tmp)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp creates 0600; give the usual permissions
-        os.replace(tmp, p)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
     return p

@@ -3,6 +3,7 @@
 real one)."""
 from __future__ import annotations
 
+import inspect
 import itertools
 import json
 import os
@@ -16,8 +17,15 @@ import numpy as np
 import pytest
 
 import imgmesh
+import imgmesh.api
 from imgmesh import cli
-from imgmesh.io import mesh_from_tets, read_mesh, write_mesh
+from imgmesh.errors import CriteriaError, MeshingError
+from imgmesh.io import write_mesh
+from imgmesh.optimize import OPTIMIZERS
+from imgmesh.result import Mesh, read_mesh
+
+#: The real mesher's signature, taken before any test replaces imgmesh.api.
+MESH_SIGNATURE = inspect.signature(imgmesh.api.mesh)
 
 REPO = Path(__file__).resolve().parents[1]
 HEAD_2MM = REPO / "sample_volumes" / "mni_head_labels_2mm.nii.gz"
@@ -125,10 +133,11 @@ def test_help_and_version():
 # --------------------------------------------------------------------------------------------
 # mesh: every bad input is refused before any work, with nothing left behind
 
+#: A planned optimizer that is not available yet, if any.
+UNAVAILABLE = [name for name in cli.PLANNED_OPTIMIZERS if name not in OPTIMIZERS][:1]
+
 BAD_MESH_OPTIONS = [
-    (["--facet-angle", "31"], ["--facet-angle", "30"]),
-    (["--facet-angle", "0"], ["--facet-angle"]),
-    (["--radius-edge", "1.9"], ["--radius-edge", "at least 2"]),
+    (["--facet-angle", "x"], ["--facet-angle", "number"]),
     (["--facet-size", "0"], ["--facet-size", "positive"]),
     (["--facet-distance", "-1"], ["--facet-distance", "positive"]),
     (["--cell-size", "abc"], ["--cell-size", "number"]),
@@ -137,20 +146,24 @@ BAD_MESH_OPTIONS = [
     (["--sizes", "1=0"], ["--sizes 1", "positive"]),
     (["--labels", "1,x"], ["--labels", "integer"]),
     (["--exclude", "-1"], ["--exclude", "positive"]),
-    (["--labels", "1", "--exclude", "1"], ["leave no label"]),
-    (["--optimize", "perturb,exude"], ["--optimize", "perturb not available yet"]),
+    *[(["--optimize", f"{name},exude"], ["--optimize", f"{name} not available yet"]) for name in UNAVAILABLE],
     (["--optimize", "polish"], ["--optimize", "polish"]),
     (["--smooth", "0"], ["--smooth", "positive"]),
     (["--time-limit", "0"], ["--time-limit", "positive"]),
-    (["--seed", "x"], ["--seed"]),
+    (["--seed", "1"], ["--seed"]),  # the mesher has no seed: nothing it does is random
     (["--msh-version", "3"], ["--msh-version"]),
     (["--frobnicate"], ["--frobnicate"]),
 ]
 
+# Refused by the library (imgmesh.mesh and Criteria.build), before any meshing.
 BAD_MESH_LABELS = [
-    (["--labels", "1,9"], ["--labels", "9", "not in the image"]),
-    (["--exclude", "7"], ["--exclude", "7", "not in the image"]),
-    (["--sizes", "2=1,8=2"], ["--sizes", "8", "not in the image"]),
+    (["--facet-angle", "31"], ["facet_angle", "above 30"]),
+    (["--facet-angle", "0"], ["facet_angle", "positive"]),
+    (["--radius-edge", "1.9"], ["cell_radius_edge_ratio", "below 2"]),
+    (["--labels", "1,9"], ["labels", "9", "not among the oracle's labels"]),
+    (["--exclude", "7"], ["exclude", "7", "not among the oracle's labels"]),
+    (["--sizes", "2=1,8=2"], ["cell_size", "8", "not among the oracle's labels"]),
+    (["--labels", "1", "--exclude", "1"], ["leave no label"]),
     (["--exclude", "1,2,3"], ["leave no label"]),
 ]
 
@@ -185,8 +198,9 @@ def test_mesh_bad_paths(image_path, tmp_path):
 # mesh with a stand-in mesher
 
 
-def _box_mesh(oracle, n=6):
-    """Kuhn triangulation of the oracle's box, tets labelled by the oracle at their centroids."""
+def _box_mesh(oracle, n=6, keep=None):
+    """Kuhn triangulation of the oracle's box, tets labelled by the oracle at their centroids
+    (only the labels in ``keep``, if given)."""
     lo, hi = (np.asarray(b, float) for b in oracle.bbox)
     g = [np.linspace(lo[d], hi[d], n + 1) for d in range(3)]
     points = np.stack(np.meshgrid(*g, indexing="ij"), -1).reshape(-1, 3)
@@ -202,31 +216,29 @@ def _box_mesh(oracle, n=6):
             tets.append(path)
     tets = np.array(tets)
     labels = oracle.labels(points[tets].mean(axis=1))
-    keep = labels > 0
-    return mesh_from_tets(points, tets[keep], labels[keep], info={"complete": True})
+    inside = labels > 0 if keep is None else np.isin(labels, sorted(keep))
+    return Mesh.from_tets(points, tets[inside], labels[inside], info={"complete": True})
 
 
 @pytest.fixture
 def fake_api(monkeypatch):
+    """A stand-in for imgmesh.api whose ``mesh`` takes exactly the real one's arguments."""
     calls = []
     api = types.ModuleType("imgmesh.api")
 
-    class MeshingError(ValueError):
-        pass
-
-    class CriteriaError(ValueError):
-        pass
-
     def mesh(oracle, **kwargs):
+        bound = MESH_SIGNATURE.bind(oracle, **kwargs)  # TypeError for a keyword the real mesh has not
         calls.append((oracle, kwargs))
         if kwargs.get("progress"):
             kwargs["progress"]({"stage": "facets", "vertices": 10, "bad_facets": 3, "bad_cells": 0})
         behaviour = api.behaviour
         if behaviour is not None:
             raise behaviour
-        return _box_mesh(oracle)
+        args = bound.arguments
+        keep = set(args.get("labels") or (int(v) for v in oracle.label_values)) - set(args.get("exclude") or ())
+        return _box_mesh(oracle, keep=keep)
 
-    api.mesh, api.MeshingError, api.CriteriaError = mesh, MeshingError, CriteriaError
+    api.mesh = mesh
     api.default_sizes = lambda oracle: {"facet_size": 4.0, "facet_distance": 1.0, "cell_size": 4.0}
     api.behaviour = None
     api.calls = calls
@@ -235,20 +247,42 @@ def fake_api(monkeypatch):
     return api
 
 
+def test_fake_mesher_refuses_a_misspelt_keyword(image_path, tmp_path, fake_api, monkeypatch, capsys):
+    """The stand-in takes exactly imgmesh.api.mesh's arguments, so a CLI passing a misspelt (or
+    removed) option fails here as it would with the real mesher."""
+    from oracles.image import LabeledImage
+
+    oracle = LabeledImage.from_file(image_path)
+    for bad in ({"facet_sise": 3.0}, {"seed": 0}, {"cell_radius_edge": 3.0}):
+        with pytest.raises(TypeError):
+            fake_api.mesh(oracle, **bad)
+    with pytest.raises(TypeError):
+        fake_api.mesh(oracle, 25.0)  # options are keyword-only
+    assert fake_api.calls == []
+    # A CLI that misspelt one: the run fails (internal error) instead of passing silently.
+    real = fake_api.mesh
+    monkeypatch.setattr(fake_api, "mesh", lambda oracle, **kwargs: real(oracle, facet_sise=1.0, **kwargs))
+    assert cli.main(["mesh", str(image_path), str(tmp_path / "o.vtu"), "--quiet"]) == 1
+    assert "TypeError" in capsys.readouterr().err and fake_api.calls == []
+    assert os.listdir(tmp_path) == []
+
+
 def test_mesh_writes_output_summary_and_surfaces(image_path, tmp_path, fake_api, capsys):
     out = tmp_path / "head.msh"
     code = cli.main(["mesh", str(image_path), str(out), "--json", "--quiet", "--facet-size", "3",
                      "--facet-distance", "0.5", "--cell-size", "4", "--radius-edge", "2.5", "--facet-angle", "30",
-                     "--sizes", "2=1.5", "--exclude", "3", "--seed", "7", "--time-limit", "60",
+                     "--sizes", "2=1.5", "--exclude", "3", "--time-limit", "60",
                      "--surfaces", str(tmp_path / "surfaces"), "--msh-version", "2.2"])
     captured = capsys.readouterr()
     assert code == 0, captured.err
     summary = json.loads(captured.out)
     oracle, kwargs = fake_api.calls[0]
     assert kwargs["facet_size"] == 3 and kwargs["facet_distance"] == 0.5 and kwargs["facet_angle"] == 30
-    assert kwargs["cell_radius_edge_ratio"] == 2.5 and kwargs["seed"] == 7 and kwargs["time_limit"] == 60
+    assert kwargs["cell_radius_edge_ratio"] == 2.5 and kwargs["time_limit"] == 60
     assert kwargs["cell_size"] == {2: 1.5, "default": 4.0}
-    assert sorted(int(v) for v in oracle.label_values) == [1, 2]
+    # the label selection is the library's: the whole image goes in, with exclude=
+    assert sorted(int(v) for v in oracle.label_values) == [1, 2, 3]
+    assert kwargs["labels"] is None and kwargs["exclude"] == [3] and kwargs["optimize"] == ()
     mesh = read_mesh(out)
     assert summary["tets"] == mesh.n_tets and summary["vertices"] == mesh.n_points
     assert [row["label"] for row in summary["labels"]] == [1, 2]
@@ -288,11 +322,11 @@ def test_mesh_interrupted_while_writing(image_path, tmp_path, fake_api, monkeypa
     out = tmp_path / "head.npz"
     import imgmesh.io as mio
 
-    def interrupt(mesh, tmp):
+    def interrupt(mesh, tmp, **options):
         tmp.write_bytes(b"half")
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(mio, "_write_npz", interrupt)
+    monkeypatch.setitem(mio.REGISTRY, ".npz", (mio.REGISTRY[".npz"][0], interrupt))
     assert cli.main(["mesh", str(image_path), str(out), "--quiet"]) == 130
     assert os.listdir(tmp_path) == []
 
@@ -308,10 +342,13 @@ def test_mesh_internal_failure_and_debug(image_path, tmp_path, fake_api, capsys)
     assert os.listdir(tmp_path) == []
 
 
-def test_mesh_criteria_error_from_the_mesher_is_a_usage_error(image_path, tmp_path, fake_api, capsys):
-    fake_api.behaviour = fake_api.CriteriaError("facet_size: too small for this image")
+@pytest.mark.parametrize("error", [CriteriaError("facet_size: too small for this image"),
+                                   MeshingError("labels: label(s) [9] are not among the oracle's labels")])
+def test_mesh_library_errors_are_usage_errors(image_path, tmp_path, fake_api, capsys, error):
+    fake_api.behaviour = error
     assert cli.main(["mesh", str(image_path), str(tmp_path / "o.vtu"), "--quiet"]) == 2
-    assert capsys.readouterr().err.strip() == "imgmesh: error: facet_size: too small for this image"
+    assert capsys.readouterr().err.strip() == f"imgmesh: error: {error}"
+    assert os.listdir(tmp_path) == []
 
 
 # --------------------------------------------------------------------------------------------
@@ -431,6 +468,28 @@ def test_phantom_to_every_format(tmp_path):
     assert sorted(os.listdir(tmp_path / "surfaces")) == sorted(patches)
     for name, watertight in patches.items():
         assert trimesh.load(tmp_path / "surfaces" / name).is_watertight == watertight
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not _mesher_available(), reason="imgmesh.api is not available")
+@pytest.mark.parametrize("selection", [{"labels": [1, 2]}, {"exclude": [2]}, {"labels": [1, 3], "exclude": [3]}],
+                         ids=["labels", "exclude", "both"])
+def test_cli_label_selection_is_the_library_call(image_path, tmp_path, selection):
+    """``--labels/--exclude`` give exactly the arrays of ``imgmesh.mesh(image, labels=, exclude=)``."""
+    from oracles.image import LabeledImage
+
+    options = []
+    for key, labels in selection.items():
+        options += [f"--{key}", ",".join(map(str, labels))]
+    out = tmp_path / "cli.npz"
+    assert cli.main(["mesh", str(image_path), str(out), "--quiet", *options]) == 0
+    got = read_mesh(out)
+    expected = imgmesh.mesh(LabeledImage.from_file(image_path), **selection)
+    assert got.n_tets > 0
+    for name in ("points", "tets", "tet_labels", "faces", "face_patches", "vertex_dim"):
+        np.testing.assert_array_equal(getattr(got, name), getattr(expected, name), err_msg=name)
+    kept = set(selection.get("labels", [1, 2, 3])) - set(selection.get("exclude", []))
+    assert set(np.unique(got.tet_labels).tolist()) <= kept
 
 
 def _has(module: str) -> bool:

@@ -1,5 +1,5 @@
-"""Mesh writers and readers: round trips through meshio, physical groups and element sets, atomic
-writes, interface surfaces."""
+"""Mesh writers and readers: the registry, round trips through meshio, physical groups and
+element sets, atomic writes, interface surfaces."""
 from __future__ import annotations
 
 import itertools
@@ -9,9 +9,11 @@ import meshio
 import numpy as np
 import pytest
 
+import imgmesh
 from imgmesh import io as mio
 from imgmesh import metrics as q
-from imgmesh.io import MeshFormatError, MeshReadError, mesh_from_tets, read_mesh, write_mesh, write_surfaces
+from imgmesh.io import MeshFormatError, MeshReadError, write_mesh, write_surfaces
+from imgmesh.result import Mesh, read_mesh
 
 MESH_EXTENSIONS = [".vtu", ".vtk", ".mesh", ".msh", ".inp", ".xdmf", ".npz"]
 
@@ -28,7 +30,7 @@ def nested_mesh(n=7, seed=0):
     points = points + jitter
     tets = Delaunay(points).simplices
     r = np.linalg.norm(points[tets].mean(axis=1), axis=1)
-    return mesh_from_tets(points, tets, np.where(r < 0.45, 3, np.where(r < 0.8, 2, 1)), info={"seed": seed})
+    return Mesh.from_tets(points, tets, np.where(r < 0.45, 3, np.where(r < 0.8, 2, 1)), info={"seed": seed})
 
 
 def block_mesh():
@@ -48,7 +50,7 @@ def block_mesh():
                 path.append(vid(p))
             tets.append(path)
             labels.append(2 if inner else 5)
-    return mesh_from_tets(points, tets, labels)
+    return Mesh.from_tets(points, tets, labels)
 
 
 def tet_label_map(points, tets, labels):
@@ -174,10 +176,76 @@ def test_xdmf_is_one_inline_file(mesh, tmp_path):
 
 
 def test_gmsh_rejects_non_positive_labels(tmp_path):
-    bad = mesh_from_tets(np.eye(4, 3) * [1, 1, 1], [[3, 0, 1, 2]], [0])
+    bad = Mesh.from_tets(np.eye(4, 3) * [1, 1, 1], [[3, 0, 1, 2]], [0])
     with pytest.raises(ValueError, match="positive"):
         write_mesh(bad, tmp_path / "bad.msh")
     assert os.listdir(tmp_path) == []
+
+
+def test_registry_covers_every_extension(mesh, tmp_path):
+    """Every extension mesh_format accepts has a reader and a writer, and nothing else does."""
+    assert set(mio.REGISTRY) == set(mio.FORMATS)
+    for ext in mio.FORMATS:
+        assert mio.mesh_format(f"a{ext}") == mio.FORMATS[ext]
+        assert mio.mesh_format(f"a{ext.upper()}") == mio.FORMATS[ext]
+        reader, writer = mio.REGISTRY[ext]
+        assert callable(reader) and callable(writer)
+        path = tmp_path / f"out{ext}"
+        write_mesh(mesh, path)
+        arrays = mio.read_arrays(path)
+        assert len(arrays["points"]) == mesh.n_points and len(arrays["tets"]) == mesh.n_tets
+        assert np.bincount(arrays["tet_labels"]).tolist() == np.bincount(mesh.tet_labels).tolist()
+
+
+def test_mesh_read_and_imgmesh_read(mesh, tmp_path):
+    path = tmp_path / "out.vtu"
+    mesh.write(path)
+    for back in (Mesh.read(path), read_mesh(path), imgmesh.read(path)):
+        assert isinstance(back, Mesh)
+        np.testing.assert_array_equal(back.tets, mesh.tets)
+        np.testing.assert_array_equal(back.face_patches, mesh.face_patches)
+    assert imgmesh.write_mesh is write_mesh
+
+
+def test_meshio_writers_take_to_meshio(mesh, tmp_path):
+    """The MEDIT file is what meshio writes from Mesh.to_meshio: triangles carry patch ids."""
+    path = tmp_path / "out.mesh"
+    write_mesh(mesh, path)
+    meshio.medit.write(str(tmp_path / "direct.mesh"), mesh.to_meshio(cell_data=("medit:ref",)))
+    assert path.read_bytes() == (tmp_path / "direct.mesh").read_bytes()
+    full = mesh.to_meshio()
+    assert [b.type for b in full.cells] == ["tetra", "triangle"]
+    assert sorted(full.cell_data) == ["label", "medit:ref", "patch"]
+    np.testing.assert_array_equal(full.cell_data["label"][1], mesh.face_patches[:, 1])
+    np.testing.assert_array_equal(full.cell_data["patch"][1] // 65536, mesh.face_patches[:, 0])
+    np.testing.assert_array_equal(full.cell_data["medit:ref"][1], mio.patch_table(mesh.face_patches)[1])
+    tets_only = mesh.to_meshio(faces=False, cell_data=("label",))
+    assert [b.type for b in tets_only.cells] == ["tetra"] and list(tets_only.cell_data) == ["label"]
+    with pytest.raises(ValueError, match="cell_data"):
+        mesh.to_meshio(cell_data=("labels",))
+
+
+def test_write_mesh_refuses_what_is_not_a_mesh(mesh, tmp_path):
+    with pytest.raises(TypeError, match="imgmesh.Mesh"):
+        write_mesh({"points": mesh.points}, tmp_path / "out.vtu")
+    assert os.listdir(tmp_path) == []
+
+
+def test_gmsh41_thin_layer_reads_back(tmp_path):
+    """A label all of whose nodes lie on interfaces (one tet thick) keeps its entity in MSH 4.1,
+    which meshio's own 4.1 writer would drop."""
+    # Two cubes side by side and a layer of label 9 between them that is a single tet thick.
+    points = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 1, 1], [-1, -1, -1]], float)
+    tets = [[0, 1, 2, 3], [1, 2, 3, 4], [0, 2, 1, 5]]
+    thin = Mesh.from_tets(points, tets, [4, 9, 7])
+    for binary in (True, False):
+        path = tmp_path / f"thin{binary}.msh"
+        write_mesh(thin, path, binary=binary)
+        names = meshio.read(path).field_data
+        assert {"label_4", "label_7", "label_9"} <= set(names)
+        back = read_mesh(path)
+        assert tet_label_map(back.points, back.tets, back.tet_labels) == tet_label_map(
+            thin.points, thin.tets, thin.tet_labels)
 
 
 # --------------------------------------------------------------------------------------------
@@ -216,16 +284,15 @@ def test_missing_directory_and_missing_or_bad_file(mesh, tmp_path):
 def test_failed_write_leaves_nothing_and_keeps_existing_output(mesh, tmp_path, monkeypatch, error, ext):
     target = tmp_path / f"out{ext}"
     target.write_bytes(b"previous result")
-    writer = {".vtu": "_write_vtk_like", ".msh": "_write_gmsh", ".npz": "_write_npz"}[ext]
-    real = getattr(mio, writer)
+    reader, real = mio.REGISTRY[ext]
 
-    def half_then_fail(mesh_, tmp, *args):
-        real(mesh_, tmp, *args)
+    def half_then_fail(mesh_, tmp, **options):
+        real(mesh_, tmp, **options)
         with open(tmp, "ab") as fh:
             fh.write(b"partial")
         raise error
 
-    monkeypatch.setattr(mio, writer, half_then_fail)
+    monkeypatch.setitem(mio.REGISTRY, ext, (reader, half_then_fail))
     with pytest.raises(type(error)):
         write_mesh(mesh, target)
     assert target.read_bytes() == b"previous result"
@@ -256,6 +323,59 @@ def test_atomic_path_keeps_the_extension(tmp_path):
         tmp.write_text("x")
     assert (tmp_path / "image.nii.gz").read_text() == "x"
     assert os.listdir(tmp_path) == ["image.nii.gz"]
+
+
+def test_one_atomic_helper_for_both_packages():
+    import oracles.files
+    from imgmesh import report
+
+    assert mio.atomic_path is oracles.files.atomic_path and mio.staged_files is oracles.files.staged_files
+    assert report.atomic_path is oracles.files.atomic_path
+
+
+@pytest.mark.parametrize("error", [RuntimeError("disk full"), KeyboardInterrupt()])
+def test_failed_report_figure_leaves_nothing(mesh, tmp_path, monkeypatch, error):
+    pytest.importorskip("matplotlib")
+    from matplotlib.figure import Figure
+
+    from imgmesh.report import plot_histograms
+
+    target = tmp_path / "angles.png"
+    target.write_bytes(b"previous figure")
+
+    def half_then_fail(self, fname, **kwargs):
+        with open(fname, "wb") as fh:
+            fh.write(b"\x89PNG partial")
+        raise error
+
+    monkeypatch.setattr(Figure, "savefig", half_then_fail)
+    with pytest.raises(type(error)):
+        plot_histograms(mesh, target)
+    assert target.read_bytes() == b"previous figure"
+    assert os.listdir(tmp_path) == ["angles.png"]
+
+
+@pytest.mark.parametrize("error", [RuntimeError("disk full"), KeyboardInterrupt()])
+def test_failed_surface_leaves_no_surface(mesh, tmp_path, monkeypatch, error):
+    """write_surfaces is all or nothing: the third patch fails, the first two are not kept."""
+    import trimesh
+
+    real, calls = trimesh.Trimesh.export, []
+
+    def third_fails(self, *args, **kwargs):
+        calls.append(1)
+        if len(calls) == 3:
+            raise error
+        return real(self, *args, **kwargs)
+
+    (tmp_path / "s").mkdir()
+    (tmp_path / "s" / "interface_0_1.stl").write_bytes(b"previous")
+    monkeypatch.setattr(trimesh.Trimesh, "export", third_fails)
+    with pytest.raises(type(error)):
+        write_surfaces(mesh, tmp_path / "s")
+    assert len(calls) == 3
+    assert os.listdir(tmp_path / "s") == ["interface_0_1.stl"]
+    assert (tmp_path / "s" / "interface_0_1.stl").read_bytes() == b"previous"
 
 
 # --------------------------------------------------------------------------------------------

@@ -207,6 +207,66 @@ def test_write_nifti_atomic_round_trip(tmp_path):
     np.testing.assert_array_equal(read_labels(path)[0], arr)
 
 
+@pytest.mark.parametrize("error", [RuntimeError("disk full"), KeyboardInterrupt()])
+def test_write_nifti_interrupted_mid_write_leaves_nothing(tmp_path, monkeypatch, error):
+    arr = label_volume().astype(np.int32)
+    aff = make_affine(SPACING, ORIGIN)
+    path = tmp_path / "out.nii.gz"
+    path.write_bytes(b"previous")
+    seen = []
+
+    def half_then_fail(img, filename, *args, **kwargs):
+        seen.append(Path(filename))
+        Path(filename).write_bytes(b"partial")
+        raise error
+
+    monkeypatch.setattr(nib, "save", half_then_fail)
+    with pytest.raises(type(error)):
+        write_nifti(arr, aff, path)
+    # nibabel was given a temporary file beside the target that keeps its extension
+    assert seen[0].parent == tmp_path and seen[0].name.endswith(".nii.gz") and seen[0] != path
+    assert path.read_bytes() == b"previous"
+    assert os.listdir(tmp_path) == ["out.nii.gz"]
+
+
+@pytest.mark.parametrize("error", [RuntimeError("disk full"), KeyboardInterrupt()])
+def test_atomic_helper_all_or_nothing(tmp_path, error):
+    from oracles.files import atomic_path, staged_files
+
+    (tmp_path / "a.txt").write_text("old a")
+    with pytest.raises(type(error)):
+        with atomic_path(tmp_path / "a.txt") as tmp:
+            assert tmp.parent == tmp_path and tmp.name.endswith("a.txt") and tmp.is_file()
+            tmp.write_text("new a, half")
+            raise error
+    assert os.listdir(tmp_path) == ["a.txt"] and (tmp_path / "a.txt").read_text() == "old a"
+    # several files: none is replaced unless all were written
+    with pytest.raises(type(error)):
+        with staged_files() as staging:
+            staging.temp_for(tmp_path / "a.txt").write_text("new a")
+            staging.temp_for(tmp_path / "b.txt").write_text("new b")
+            raise error
+    assert os.listdir(tmp_path) == ["a.txt"] and (tmp_path / "a.txt").read_text() == "old a"
+    with staged_files() as staging:
+        staging.temp_for(tmp_path / "a.txt").write_text("new a")
+        staging.temp_for(tmp_path / "b.txt").write_text("new b")
+        assert len(os.listdir(tmp_path)) == 3  # a.txt and two temporary files, no b.txt yet
+    assert sorted(os.listdir(tmp_path)) == ["a.txt", "b.txt"]
+    assert (tmp_path / "a.txt").read_text() == "new a" and (tmp_path / "b.txt").read_text() == "new b"
+
+
+def test_atomic_helper_gives_the_usual_permissions(tmp_path):
+    from oracles.files import atomic_path
+
+    umask = os.umask(0o022)
+    try:
+        with atomic_path(tmp_path / "x.bin") as tmp:
+            tmp.write_bytes(b"x")
+    finally:
+        os.umask(umask)
+    assert (tmp_path / "x.bin").stat().st_mode & 0o777 == 0o644
+
+
 def test_sample_head_volumes():
     img = LabeledImage.from_file(ROOT / "sample_volumes" / "mni_head_labels_2mm.nii.gz")
     assert img.shape == (99, 117, 95) and img.label_values.tolist() == [1, 2, 3, 4, 5]

@@ -14,7 +14,8 @@ import numpy as np
 import pytest
 
 from imgmesh import metrics as q
-from imgmesh.io import mesh_from_tets, write_mesh
+from imgmesh.io import write_mesh
+from imgmesh.result import Mesh
 
 from _lattice import kuhn
 
@@ -30,7 +31,7 @@ def kuhn_mesh(shape, label_of_cube):
     """Kuhn triangulation of a grid of unit cubes (6 tets per cube, conforming across cubes);
     ``label_of_cube(i, j, k)`` labels each cube (0 leaves it out)."""
     points, tets, labels, _ = kuhn(shape, lambda i, j, k: label_of_cube(i, j, k) or None)
-    return mesh_from_tets(points, tets, labels)
+    return Mesh.from_tets(points, tets, labels)
 
 
 def lattice_mesh(n=9, seed=0):
@@ -47,7 +48,7 @@ def lattice_mesh(n=9, seed=0):
     tets = Delaunay(points).simplices
     r = np.linalg.norm(points[tets].mean(axis=1), axis=1)
     labels = np.where(r < 0.45, 3, np.where(r < 0.8, 2, 1))
-    return mesh_from_tets(points, tets, labels)
+    return Mesh.from_tets(points, tets, labels)
 
 
 def torus_grid(n, m):
@@ -139,7 +140,7 @@ def test_bad_input_is_rejected():
 
 def test_interface_faces_two_tets():
     points = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 1, 1]], float)
-    mesh = mesh_from_tets(points, [[0, 1, 2, 3], [1, 2, 3, 4]], [1, 2])
+    mesh = Mesh.from_tets(points, [[0, 1, 2, 3], [1, 2, 3, 4]], [1, 2])
     pairs = [tuple(p) for p in mesh.face_patches]
     assert sorted(pairs) == [(0, 1)] * 3 + [(0, 2)] * 3 + [(1, 2)]
     shared = mesh.faces[mesh.face_patches[:, 1] == 2][mesh.face_patches[mesh.face_patches[:, 1] == 2, 0] == 1]
@@ -354,11 +355,10 @@ def test_figures_agree_with_meshcheck(tmp_path):
         assert ours[key].keys() == theirs[key].keys()
         for lab in ours[key]:
             assert ours[key][lab] == pytest.approx(theirs[key][lab], rel=1e-12)
-    # meshcheck.py measures the angle between the normals e x (c - a) and e x (d - a) with the
-    # sign flipped, i.e. 180 degrees minus the interior dihedral angle (it gives 109.47 for the
-    # regular tet); its minimum is our 180 - maximum and vice versa.
-    assert ours["min_dihedral"] == pytest.approx(180 - theirs["max_dihedral"], abs=1e-9)
-    assert ours["max_dihedral"] == pytest.approx(180 - theirs["min_dihedral"], abs=1e-9)
+    # meshcheck.py measures the angle between the normals e x (c - a) and e x (d - a) of the two
+    # faces at edge e = (a, b): the interior dihedral angle, as ours (70.53 for the regular tet).
+    assert ours["min_dihedral"] == pytest.approx(theirs["min_dihedral"], abs=1e-9)
+    assert ours["max_dihedral"] == pytest.approx(theirs["max_dihedral"], abs=1e-9)
     assert ours["missing_components"] == [[3, 8]]
 
 
