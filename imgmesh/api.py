@@ -181,7 +181,7 @@ def _optimizer_plan(optimize) -> list[tuple[str, object, dict]]:
         if name not in OPTIMIZERS:
             raise MeshingError(
                 f"optimize={optimize!r}: available optimizers are {tuple(OPTIMIZERS)}; "
-                "perturbation, ODT and Lloyd are planned"
+                "ODT and Lloyd are planned"
             )
         if name in seen:
             raise MeshingError(f"optimize={optimize!r}: {name!r} is asked for twice")

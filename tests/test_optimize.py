@@ -185,3 +185,73 @@ def test_an_optimizer_with_no_time_left_is_skipped(monkeypatch):
     assert m.info["exudation"]["skipped"] and not m.info["complete"]
     assert "before exude started" in m.info["stop_reason"]
     assert len(m.tets) > 0 and np.all(Q.signed_volumes(m.points, m.tets) > 0)
+
+
+# ------------------------------------------------------------------------------ perturbation
+
+
+@pytest.fixture(scope="module")
+def perturbed():
+    ph = phantoms.three_junction()
+    crit = dict(facet_size=3.0, facet_distance=0.3, cell_size=4.0)
+    return ph, {opt: imgmesh.mesh(ph, optimize=opt, **crit) for opt in ((), ("perturb",), ("perturb", "exude"))}
+
+
+def test_perturbation_removes_slivers_and_keeps_the_partition(perturbed):
+    ph, meshes = perturbed
+    plain, pert, both = meshes[()], meshes[("perturb",)], meshes[("perturb", "exude")]
+    q = {k: Q.dihedral_angles(m.points, m.tets).min(axis=1) for k, m in meshes.items()}
+    info = pert.info["passes"]["perturb"]
+    assert info["complete"] and info["moves_kept"] > 0 and info["slivers_after"] < info["slivers_before"]
+    # no optimizer lowers the smallest angle; the pair removes every tet under 5 degrees here
+    assert q[("perturb",)].min() > q[()].min() and q[("perturb", "exude")].min() >= q[("perturb",)].min()
+    assert (q[("perturb",)] < 10).sum() < 0.5 * (q[()] < 10).sum()
+    assert q[("perturb", "exude")].min() > 5.0
+    exact = ph.exact_volumes()
+    for m in (pert, both):
+        assert np.all(Q.signed_volumes(m.points, m.tets) > 0)
+        assert Q.faces_in_more_than_two_tets(m.tets) == 0
+        assert Q.quality(m)["non_manifold_patch_edges"] == 0
+        from imgmesh.topology import manifold_defects
+
+        assert manifold_defects(m.points, m.tets, m.tet_labels) == {"non_manifold_edges": 0, "non_fan_vertices": 0}
+        # the same patches with the same topology, volumes within 0.2% of the refined mesh's
+        assert sorted(set(map(tuple, m.face_patches.tolist()))) == sorted(set(map(tuple, plain.face_patches.tolist())))
+        for pair in set(map(tuple, plain.face_patches.tolist())):
+            assert Q.surface_betti(m.patch(*pair)) == Q.surface_betti(plain.patch(*pair)), pair
+        for lab, vol in Q.volume_by_label(plain).items():
+            assert Q.volume_by_label(m)[lab] == pytest.approx(vol, rel=2e-3)
+            assert Q.volume_by_label(m)[lab] == pytest.approx(exact[lab], rel=0.03)
+        # vertices keep their dimension; only interior and surface vertices move
+        np.testing.assert_array_equal(m.vertex_dim, plain.vertex_dim)
+        moved = np.flatnonzero((m.points != plain.points).any(axis=1))
+        assert len(moved) > 0 and set(np.unique(plain.vertex_dim[moved]).tolist()) <= {2, 3}
+
+
+def test_perturbed_surface_vertices_stay_on_their_interface(perturbed):
+    ph, meshes = perturbed
+    plain, pert = meshes[()], meshes[("perturb",)]
+    moved = np.flatnonzero((pert.points != plain.points).any(axis=1) & (pert.vertex_dim == 2))
+    assert len(moved) > 10
+    # the bisection stops within relative_error * resolution; the analytic distance says where
+    tol = 1e-3 * ph.resolution
+    before = ph.distance_to_interface(plain.points[moved])
+    after = ph.distance_to_interface(pert.points[moved])
+    assert np.all(after <= np.maximum(2 * tol, before + tol))
+
+
+def test_perturbation_seed_and_time_limit(monkeypatch):
+    ph = phantoms.nested_spheres(radii=(5.0, 10.0, 15.0))
+    crit = dict(facet_size=3.0, cell_size=3.0)
+    a = imgmesh.mesh(ph, optimize={"perturb": {"seed": 1}}, **crit)
+    b = imgmesh.mesh(ph, optimize={"perturb": {"seed": 1}}, **crit)
+    c = imgmesh.mesh(ph, optimize={"perturb": {"seed": 2}}, **crit)
+    np.testing.assert_array_equal(a.points, b.points)
+    np.testing.assert_array_equal(a.tets, b.tets)
+    assert not np.array_equal(a.points, c.points)  # the random directions differ
+    clock = _with_fake_clock(monkeypatch)
+    monkeypatch.setattr(importlib.import_module("imgmesh.optimize.perturbation"), "time", clock)
+    cut = imgmesh.mesh(ph, optimize={"perturb": {"time_limit": 5.0}}, **crit)
+    info = cut.info["passes"]["perturb"]
+    assert not info["complete"] and "time limit" in info["stop_reason"] and info["vertices_tried"] <= 5
+    assert np.all(Q.signed_volumes(cut.points, cut.tets) > 0)

@@ -6,10 +6,13 @@ every interface check are kept. :data:`OPTIMIZERS` maps the names accepted by
 ``imgmesh.mesh(optimize=...)`` and ``imgmesh mesh --optimize`` to them; they run in the order
 asked.
 
+- ``"perturb"``: sliver perturbation (:func:`perturb`, module
+  :mod:`imgmesh.optimize.perturbation`), which moves interior vertices and interface vertices
+  along their interface and keeps every patch's topology.
 - ``"exude"``: sliver exudation (:func:`exude`, module :mod:`imgmesh.optimize.exudation`), which
   changes vertex weights only and keeps every label's region exactly the same polyhedron.
 
-Perturbation, ODT and Lloyd smoothing are planned.
+ODT and Lloyd smoothing are planned. Shared kernels are in ``_kernels``.
 """
 from __future__ import annotations
 

@@ -36,10 +36,8 @@ def _dihedral_cos(ax, ay, az, bx, by, bz, cx, cy, cz, dx, dy, dz):
 
 
 @njit(cache=True)
-def min_dihedral(points, a, b, c, d):
-    """Smallest dihedral angle (degrees) of tet ``abcd`` (0 for a degenerate one)."""
-    ids = (a, b, c, d)
-    best = 1.0  # largest cosine seen, for the smallest angle
+def _min_dihedral_xyz(P):
+    best = 1.0
     for e in range(6):
         if e == 0:
             i, j, k, m = 0, 1, 2, 3
@@ -53,14 +51,22 @@ def min_dihedral(points, a, b, c, d):
             i, j, k, m = 1, 3, 0, 2
         else:
             i, j, k, m = 2, 3, 0, 1
-        p, q, r, s = ids[i], ids[j], ids[k], ids[m]
-        cs = _dihedral_cos(points[p, 0], points[p, 1], points[p, 2], points[q, 0], points[q, 1], points[q, 2],
-                           points[r, 0], points[r, 1], points[r, 2], points[s, 0], points[s, 1], points[s, 2])
+        cs = _dihedral_cos(P[i, 0], P[i, 1], P[i, 2], P[j, 0], P[j, 1], P[j, 2],
+                           P[k, 0], P[k, 1], P[k, 2], P[m, 0], P[m, 1], P[m, 2])
         if e == 0 or cs > best:
             best = cs
     if best > 1.0:
         best = 1.0
     return math.degrees(math.acos(best))
+
+
+@njit(cache=True)
+def min_dihedral(points, a, b, c, d):
+    """Smallest dihedral angle (degrees) of tet ``abcd`` (0 for a degenerate one)."""
+    P = np.empty((4, 3))
+    for i, u in enumerate((a, b, c, d)):
+        P[i, 0], P[i, 1], P[i, 2] = points[u, 0], points[u, 1], points[u, 2]
+    return _min_dihedral_xyz(P)
 
 
 @njit(cache=True)
@@ -267,31 +273,6 @@ RELABEL_BOUNDARY = 1  # a face of the changed region's boundary is not a face be
 RELABEL_CONFLICT = 2  # the interface faces cannot be kept: two constraints disagree
 RELABEL_LOST = 3  # an interface face inside the region is gone
 RELABEL_OVERFLOW = 4  # the region is larger than the work space
-
-
-@njit(cache=True)
-def _min_dihedral_xyz(P):
-    best = 1.0
-    for e in range(6):
-        if e == 0:
-            i, j, k, m = 0, 1, 2, 3
-        elif e == 1:
-            i, j, k, m = 0, 2, 1, 3
-        elif e == 2:
-            i, j, k, m = 0, 3, 1, 2
-        elif e == 3:
-            i, j, k, m = 1, 2, 0, 3
-        elif e == 4:
-            i, j, k, m = 1, 3, 0, 2
-        else:
-            i, j, k, m = 2, 3, 0, 1
-        cs = _dihedral_cos(P[i, 0], P[i, 1], P[i, 2], P[j, 0], P[j, 1], P[j, 2],
-                           P[k, 0], P[k, 1], P[k, 2], P[m, 0], P[m, 1], P[m, 2])
-        if e == 0 or cs > best:
-            best = cs
-    if best > 1.0:
-        best = 1.0
-    return math.degrees(math.acos(best))
 
 
 @njit(cache=True)

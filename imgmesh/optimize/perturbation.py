@@ -99,6 +99,14 @@ class _Perturber:
             n = -n
         norm = np.linalg.norm(n)
         dirs = [n / norm, -n / norm] if norm > 0 else []
+        # away from (and towards) the sliver's circumcentre: out of its circumsphere, which
+        # flips it away (CGAL's squared-radius perturbation)
+        d = int(v)
+        quad = np.array([d, a, b, c])
+        off = _circumcentre(pts[quad]) - p
+        ol = np.linalg.norm(off)
+        if np.isfinite(ol) and ol > 0:
+            dirs.extend([-off / ol, off / ol])
         g = self.rng.normal(size=(RANDOM_DIRECTIONS, 3))
         dirs.extend(g / np.linalg.norm(g, axis=1, keepdims=True))
         dirs = np.asarray(dirs)
@@ -184,8 +192,10 @@ class _Perturber:
         old_point = tri.points[v].copy()
         old_face_angle = surf[0] if surf is not None else 180.0
         face_floor = min(self.facet_angle, old_face_angle)
+        # the estimate keeps the star's combinatorics, so a move that flips the sliver away scores
+        # low: the best valid candidates are all made, the exact move decides
         for k in order[:TRIES_PER_VERTEX]:
-            if not score[k] > old_star_q:
+            if score[k] < 0:
                 break
             res = tri.relocate(v, cand[k])
             if res is None:
@@ -233,6 +243,16 @@ class _Perturber:
         before = {tuple(sorted(q)): int(lab) for q, lab in zip(res.removed.tolist(), self.old_labels.tolist())}
         quads = self.tri.tet_vertices[res.created]
         self.cx.tet_labels[res.created] = [before[tuple(sorted(q))] for q in quads.tolist()]
+
+
+def _circumcentre(P):
+    """Circumcentre of the tet with corner coordinates ``P`` (4, 3)."""
+    A = 2.0 * (P[1:] - P[0])
+    rhs = (P[1:] ** 2).sum(axis=1) - (P[0] ** 2).sum()
+    try:
+        return np.linalg.solve(A, rhs)
+    except np.linalg.LinAlgError:
+        return np.full(3, np.nan)
 
 
 def _labelled_quality(cx):
