@@ -153,3 +153,16 @@ def check_hidden(pts, wts, rank, vstat, tv, tn, alive, meta, nv):
                        rank[v]):
             return v
     return -1
+
+
+@njit(cache=True)
+def member(a, b):
+    """``out[i] = a[i] in b`` for the short id arrays of one move (a linear scan: no sort)."""
+    out = np.zeros(a.shape[0], dtype=np.bool_)
+    for i in range(a.shape[0]):
+        x = a[i]
+        for j in range(b.shape[0]):
+            if b[j] == x:
+                out[i] = True
+                break
+    return out

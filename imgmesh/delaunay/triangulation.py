@@ -640,10 +640,10 @@ class Triangulation:
                 self._grow(st)
             if st == _k.R_INSERTED:
                 cav = self._cav[: self._meta[_k.M_NCAV]]
-                gone_old = ~np.isin(cav, created)
+                gone_old = ~_q.member(cav, created)
                 removed_rows.append(cav[gone_old].copy())
                 removed_quads.append(self._tv[cav[gone_old]].copy())
-                created = np.concatenate([created[~np.isin(created, cav)], self._newt[: self._meta[_k.M_NNEW]]])
+                created = np.concatenate([created[~_q.member(created, cav)], self._newt[: self._meta[_k.M_NNEW]]])
                 if self._meta[_k.M_NHIDDEN] > 0:
                     raise RuntimeError(f"moving vertex {v} hid a vertex (weighted triangulation)")
                 break

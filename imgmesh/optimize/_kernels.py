@@ -817,3 +817,13 @@ def relabel_region_flexible(tv, tn, tet_labels, created, removed, removed_labels
         if chi_old != chi_new:
             return RELABEL_LOST
     return RELABEL_OK
+
+
+@njit(cache=True)
+def tets_min_dihedral(points, tv, ids):
+    """Smallest dihedral angle (degrees) of each tet row ``ids`` of ``tv``."""
+    out = np.empty(ids.shape[0])
+    for k in range(ids.shape[0]):
+        t = ids[k]
+        out[k] = min_dihedral(points, tv[t, 0], tv[t, 1], tv[t, 2], tv[t, 3])
+    return out

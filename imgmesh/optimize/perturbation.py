@@ -35,7 +35,6 @@ import time
 import numpy as np
 
 from ..complex import KIND_FAR, LabelledComplex
-from ..geometry import dihedral_angles
 from . import _kernels as K
 
 logger = logging.getLogger(__name__)
@@ -51,12 +50,6 @@ STAGES = 4
 # Real moves tried per vertex (best estimated candidates first).
 TRIES_PER_VERTEX = 2
 _SURFACE, _INTERIOR = 2, 3
-
-
-def _min_dihedral(points, quads) -> np.ndarray:
-    if len(quads) == 0:
-        return np.zeros(0)
-    return np.nan_to_num(dihedral_angles(points, quads).min(axis=1), nan=0.0)
 
 
 class _Perturber:
@@ -260,7 +253,7 @@ def _labelled_quality(cx):
     cap = cx.n_rows
     tv = tri.tet_vertices[:cap]
     ids = np.flatnonzero(cx.finite_mask() & (cx.tet_labels[:cap] != 0))
-    return ids, _min_dihedral(tri.points, tv[ids].astype(np.int64))
+    return ids, K.tets_min_dihedral(tri.points, tri.tet_vertices, ids.astype(np.int64))
 
 
 def perturb(complex_: LabelledComplex, oracle, *, sliver_bound: float = 12.0, max_iterations: int = STAGES,
