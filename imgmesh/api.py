@@ -20,7 +20,7 @@ from oracles.base import Oracle
 
 from .criteria import Criteria
 from .errors import MeshingError
-from .optimize import OPTIMIZERS
+from .optimize import DEFAULT as DEFAULT_OPTIMIZE, OPTIMIZERS
 from .refine import refine
 from .relabel import relabel
 from .result import Mesh
@@ -217,7 +217,7 @@ def mesh(
     relative_error: float = 1e-3,
     labels=None,
     exclude=None,
-    optimize=(),
+    optimize=DEFAULT_OPTIMIZE,
     progress=None,
     time_limit: float | None = None,
     max_vertices: int | None = None,
@@ -268,12 +268,15 @@ def mesh(
         Bisection tolerance, relative to ``oracle.resolution``.
     labels, exclude : sequence of int, optional
         Mesh only these labels / all labels but these (the others become background).
-    optimize : str, sequence of str or {str: dict}
-        Optimizers run after refinement, in the order given, default none: ``("exude",)`` runs
-        sliver exudation (:func:`imgmesh.optimize.exude`), which keeps every label's region
+    optimize : str, sequence of str or {str: dict}, default ("perturb", "exude")
+        Optimizers run after refinement, in the order given (``()`` for none): ``"perturb"``
+        (:func:`imgmesh.optimize.perturb`) moves vertices out of slivers, interface vertices
+        along their interface, keeping every patch's topology; ``"exude"``
+        (:func:`imgmesh.optimize.exude`) changes vertex weights and keeps every label's region
         exactly as it is. A mapping gives each its options, e.g.
-        ``{"exude": {"time_limit": 10, "sliver_bound": 12}}``. Perturbation, ODT and Lloyd
-        are planned.
+        ``{"perturb": {"sliver_bound": 12}, "exude": {"time_limit": 10}}``
+        (``time_limit``, ``sliver_bound``, ``max_iterations``, and for ``perturb`` ``seed``).
+        ODT and Lloyd are planned.
     progress : callable, optional
         ``progress(info: dict)`` after each refinement round (keys ``stage``, ``round``,
         ``vertices``, ``bad_facets``, ``bad_cells``, ``inserted``) and during each optimizer

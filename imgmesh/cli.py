@@ -269,7 +269,9 @@ class _Progress:
         vertices = info.get("vertices")
         if isinstance(vertices, (int, np.integer)):
             self.bar.n = int(vertices)
-        postfix = {k: info[k] for k in ("bad_facets", "bad_cells") if k in info}
+        postfix = {k: info[k] for k in ("bad_facets", "bad_cells", "iteration", "slivers") if k in info}
+        if "done" in info and "of" in info:
+            postfix["done"] = f"{info['done']}/{info['of']}"
         self.bar.set_postfix(postfix, refresh=False)
         now = time.monotonic()
         if now - self._last >= self._interval or info.get("stage") == "done":
@@ -490,7 +492,7 @@ def build_parser() -> argparse.ArgumentParser:
     """The argument parser (errors raise :class:`UsageError` instead of exiting)."""
     from . import __version__
     from .gmsh import MSH_VERSIONS
-    from .optimize import OPTIMIZERS
+    from .optimize import DEFAULT as DEFAULT_OPTIMIZE, OPTIMIZERS
 
     parser = _Parser(prog="imgmesh", description="Tetrahedral meshes from segmented volumes.")
     parser.add_argument("--version", action="version", version=f"imgmesh {__version__}")
@@ -523,9 +525,9 @@ def build_parser() -> argparse.ArgumentParser:
     mesh.add_argument("--sizes", metavar="L=S,...", help="per-label cell size, e.g. 4=2,5=3")
     mesh.add_argument("--labels", metavar="L,...", help="mesh only these labels")
     mesh.add_argument("--exclude", metavar="L,...", help="mesh all labels but these")
-    mesh.add_argument("--optimize", metavar="NAMES", default="none",
+    mesh.add_argument("--optimize", metavar="NAMES", default=",".join(DEFAULT_OPTIMIZE),
                       help="optimizers after refinement, comma-separated, run in the order given: none "
-                           f"(default) or some of {', '.join(OPTIMIZERS)}")
+                           f"or some of {', '.join(OPTIMIZERS)} (default {','.join(DEFAULT_OPTIMIZE)})")
     mesh.add_argument("--smooth", metavar="SIGMA", help="label the image by Gaussian-smoothed indicators "
                                                         "(sigma in voxels)")
     mesh.add_argument("--labeling", choices=("volume", "circumcenter"), default="volume",

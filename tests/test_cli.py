@@ -282,7 +282,7 @@ def test_mesh_writes_output_summary_and_surfaces(image_path, tmp_path, fake_api,
     assert kwargs["cell_size"] == {2: 1.5, "default": 4.0}
     # the label selection is the library's: the whole image goes in, with exclude=
     assert sorted(int(v) for v in oracle.label_values) == [1, 2, 3]
-    assert kwargs["labels"] is None and kwargs["exclude"] == [3] and kwargs["optimize"] == ()
+    assert kwargs["labels"] is None and kwargs["exclude"] == [3] and kwargs["optimize"] == ("perturb", "exude")
     mesh = read_mesh(out)
     assert summary["tets"] == mesh.n_tets and summary["vertices"] == mesh.n_points
     assert [row["label"] for row in summary["labels"]] == [1, 2]

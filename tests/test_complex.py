@@ -60,7 +60,7 @@ def test_refinement_builds_a_valid_complex(refined):
 def test_to_mesh_is_the_mesh_of_the_plain_pipeline(refined):
     ph, _, cx, _ = refined
     m = cx.to_mesh(info={"x": 1})
-    ref = imgmesh.mesh(ph, labeling="circumcenter", facet_topology="any", **CRIT)
+    ref = imgmesh.mesh(ph, labeling="circumcenter", facet_topology="any", optimize=(), **CRIT)
     for name in ARRAYS:
         np.testing.assert_array_equal(getattr(m, name), getattr(ref, name), err_msg=name)
     assert m.info == {"x": 1}

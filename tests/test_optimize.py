@@ -118,7 +118,7 @@ def test_optimize_options():
     assert ex["slivers_before"] > 0 and ex["vertices_tried"] >= 4
     assert 0 < ex["weights_changed"] <= ex["vertices_tried"] and ex["complete"] and m.info["complete"]
     passes = [info for info in seen if info["stage"] == "exude" and "slivers" in info]
-    assert len(passes) == ex["passes"]
+    assert len(passes) == ex["iterations"]
     assert passes[-1]["slivers"] == ex["slivers_after"]
     # options per optimizer, checked before any work
     with pytest.raises(MeshingError, match="unknown option"):
@@ -127,6 +127,12 @@ def test_optimize_options():
         imgmesh.mesh(ph, optimize={"exude": {"time_limit": 0}})
     with pytest.raises(MeshingError, match="twice"):
         imgmesh.mesh(ph, optimize=("exude", "exude"))
+    # the default pipeline is CGAL's: perturbation, then exudation
+    d = imgmesh.mesh(ph, facet_size=3.0, cell_size=3.0)
+    assert list(d.info["passes"]) == ["refine", "relabel", "repair", "perturb", "exude"]
+    assert d.info["criteria"]["optimize"] == ["perturb", "exude"]
+    none = imgmesh.mesh(ph, facet_size=3.0, cell_size=3.0, optimize=())
+    assert list(none.info["passes"]) == ["refine", "relabel", "repair"] and none.info["exudation"] is None
 
 
 class _FakeClock:
@@ -169,7 +175,7 @@ def test_the_exuder_stops_within_the_time_left(monkeypatch):
     assert 0 < ex["vertices_tried"] <= limit < tried
     # the same vertices get the same weights as in the full run, up to where it stopped: the
     # labelled complex is valid and its regions are those of the run without exudation
-    plain = imgmesh.mesh(ph, **crit)
+    plain = imgmesh.mesh(ph, optimize=(), **crit)
     for lab, vol in Q.volume_by_label(plain).items():
         assert Q.volume_by_label(cut)[lab] == pytest.approx(vol, rel=1e-12)
     assert np.all(Q.signed_volumes(cut.points, cut.tets) > 0)
@@ -222,10 +228,28 @@ def test_perturbation_removes_slivers_and_keeps_the_partition(perturbed):
         for lab, vol in Q.volume_by_label(plain).items():
             assert Q.volume_by_label(m)[lab] == pytest.approx(vol, rel=2e-3)
             assert Q.volume_by_label(m)[lab] == pytest.approx(exact[lab], rel=0.03)
-        # vertices keep their dimension; only interior and surface vertices move
+        # vertices keep their dimension; corners never move
         np.testing.assert_array_equal(m.vertex_dim, plain.vertex_dim)
         moved = np.flatnonzero((m.points != plain.points).any(axis=1))
-        assert len(moved) > 0 and set(np.unique(plain.vertex_dim[moved]).tolist()) <= {2, 3}
+        assert len(moved) > 0 and set(np.unique(plain.vertex_dim[moved]).tolist()) <= {1, 2, 3}
+
+
+def _junction_distance(points, radius=20.0, cut=4.0):
+    """Distance to the three-junction phantom's junction circle (radius sqrt(R^2 - h^2) in z = h)."""
+    rho = np.hypot(points[:, 0], points[:, 1])
+    return np.hypot(rho - np.sqrt(radius**2 - cut**2), points[:, 2] - cut)
+
+
+def test_perturbed_junction_vertices_stay_near_the_junction(perturbed):
+    _, meshes = perturbed
+    plain = meshes[()]
+    junction = np.flatnonzero(plain.vertex_dim == 1)
+    assert len(junction) > 20
+    facet_distance = 0.3
+    before = _junction_distance(plain.points[junction])
+    for opt in (("perturb",), ("perturb", "exude")):
+        after = _junction_distance(meshes[opt].points[junction])
+        assert np.all(after <= np.maximum(before, facet_distance) + 1e-9), opt
 
 
 def test_perturbed_surface_vertices_stay_on_their_interface(perturbed):

@@ -21,8 +21,9 @@ SPHERE_SIZES = {1: 10 / 8, 2: 20 / 8, 3: 30 / 8}  # facet_size = R/8 for each sp
 @pytest.fixture(scope="module")
 def spheres():
     ph = phantoms.nested_spheres()  # radii 10, 20, 30
+    # the refinement's own contract: the optimizers trade cell criteria for angles
     m = imgmesh.mesh(ph, facet_angle=25, facet_size=SPHERE_SIZES, facet_distance={1: 0.1, 2: 0.2, 3: 0.3},
-                     cell_size=SPHERE_SIZES)
+                     cell_size=SPHERE_SIZES, optimize=())
     return ph, m
 
 
@@ -227,7 +228,12 @@ def test_progress_time_limit_and_label_selection():
     ph = phantoms.nested_spheres(radii=(5.0, 10.0, 15.0))
     seen = []
     m = imgmesh.mesh(ph, facet_size=2.0, facet_distance=0.5, cell_size=3.0, progress=seen.append)
-    assert seen and seen[-1]["stage"] == "done" and {"vertices", "round"} <= set(seen[0])
+    stages = [s["stage"] for s in seen]
+    assert {"vertices", "round"} <= set(seen[0])
+    # refinement's rounds, its "done", then each optimizer's reports, in the order run
+    done = stages.index("done")
+    assert set(stages[:done]) <= {"seeds", "facets", "cells", "manifold"} and stages[-1] == "exude"
+    assert "perturb" in stages[done:] and stages.index("perturb") < stages.index("exude")
     assert m.info["complete"]
     only = imgmesh.mesh(ph, labels=[1, 2], facet_size=2.0, facet_distance=0.5, cell_size=3.0)
     assert set(np.unique(only.tet_labels)) == {1, 2}
@@ -335,7 +341,7 @@ def thin_shell():
     the facet size, as the CSF layer of the 2 mm sample head."""
     ph = phantoms.nested_spheres(radii=(10.0, 11.0, 16.0), resolution=0.25)
     crit = dict(facet_angle=25, facet_size=3.0, facet_distance=0.5, cell_size=3.0)
-    return ph, {lab: imgmesh.mesh(ph, labeling=lab, **crit) for lab in ("circumcenter", "volume")}
+    return ph, {lab: imgmesh.mesh(ph, labeling=lab, optimize=(), **crit) for lab in ("circumcenter", "volume")}
 
 
 def test_volume_labeling_keeps_a_thin_layer(thin_shell):

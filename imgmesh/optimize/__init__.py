@@ -19,7 +19,11 @@ from __future__ import annotations
 from .exudation import exude
 from .perturbation import perturb
 
-__all__ = ["OPTIMIZERS", "exude", "perturb"]
+__all__ = ["DEFAULT", "OPTIMIZERS", "exude", "perturb"]
 
 #: Optimizer name -> pass.
 OPTIMIZERS = {"perturb": perturb, "exude": exude}
+#: What ``imgmesh.mesh`` and ``imgmesh mesh`` run after refinement unless told otherwise:
+#: perturbation moves vertices (interface vertices along their interface) out of slivers, then
+#: exudation removes most of what is left with vertex weights (CGAL Mesh_3's default order).
+DEFAULT = ("perturb", "exude")

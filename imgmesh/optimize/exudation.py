@@ -199,7 +199,7 @@ class Exuder:
         return False
 
 
-def exude(complex_: LabelledComplex, oracle=None, *, sliver_bound: float = 10.0, passes: int = 2, time_limit=None,
+def exude(complex_: LabelledComplex, oracle=None, *, sliver_bound: float = 10.0, max_iterations: int = 2, time_limit=None,
           progress=None) -> dict:
     """Sliver exudation of a labelled complex, in place (see the module notes).
 
@@ -215,7 +215,7 @@ def exude(complex_: LabelledComplex, oracle=None, *, sliver_bound: float = 10.0,
     sliver_bound : float
         Vertices of mesh tets with a dihedral angle below this (degrees) are pumped, worst
         first.
-    passes : int
+    max_iterations : int
         Passes over those vertices.
     time_limit : float, optional
         Seconds after which exudation stops (between two vertices; the report's ``complete``
@@ -227,7 +227,8 @@ def exude(complex_: LabelledComplex, oracle=None, *, sliver_bound: float = 10.0,
     Returns
     -------
     dict
-        ``complete``, ``stop_reason``, ``vertices_tried``, ``weights_changed``, ``reverted``, ``passes``, ``seconds``,
+        ``complete``, ``stop_reason``, ``iterations`` (passes made), ``vertices_tried`` and
+        ``weights_changed`` (also as ``moves_tried`` and ``moves_kept``), ``reverted``, ``seconds``,
         ``min_dihedral_before``/``after`` and ``slivers_before``/``after`` (mesh tets below
         ``sliver_bound``).
     """
@@ -248,7 +249,7 @@ def exude(complex_: LabelledComplex, oracle=None, *, sliver_bound: float = 10.0,
     before = (float(q.min(initial=180.0)), int((q < sliver_bound).sum()))
     n_pass = 0
     stopped = False
-    for n_pass in range(1, passes + 1):
+    for n_pass in range(1, max_iterations + 1):
         bad = ids[q < sliver_bound]
         order = np.argsort(q[q < sliver_bound], kind="stable")
         verts = []
@@ -266,21 +267,22 @@ def exude(complex_: LabelledComplex, oracle=None, *, sliver_bound: float = 10.0,
                 break
             changed += ex.pump(x)
             if progress is not None and k % 1000 == 999:
-                progress({"pass": n_pass, "done": k + 1, "of": len(verts)})
+                progress({"iteration": n_pass, "done": k + 1, "of": len(verts)})
         ids, q = mesh_quality()
         if progress is not None:
-            progress({"pass": n_pass, "done": len(verts), "of": len(verts), "slivers": int((q < sliver_bound).sum())})
+            progress({"iteration": n_pass, "done": len(verts), "of": len(verts), "slivers": int((q < sliver_bound).sum())})
         logger.info("exudation pass %d: %d of %d vertices re-weighted; min dihedral %.3g", n_pass, changed,
                     len(verts), q.min(initial=180.0))
         if stopped or changed == 0:
             break
-        if time_limit is not None and time.perf_counter() - start > time_limit and n_pass < passes:
+        if time_limit is not None and time.perf_counter() - start > time_limit and n_pass < max_iterations:
             stopped = True
             break
     stats = {"complete": not stopped,
              "stop_reason": f"time limit of {time_limit:.3g} s reached" if stopped else ""}
     stats.update(ex.stats)
-    stats.update({"passes": n_pass, "seconds": time.perf_counter() - start,
+    stats.update({"iterations": n_pass, "moves_tried": ex.stats["vertices_tried"],
+                  "moves_kept": ex.stats["weights_changed"], "seconds": time.perf_counter() - start,
                   "min_dihedral_before": before[0], "slivers_before": before[1],
                   "min_dihedral_after": float(q.min(initial=180.0)), "slivers_after": int((q < sliver_bound).sum())})
     if stopped:

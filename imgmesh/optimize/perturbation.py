@@ -49,7 +49,7 @@ RANDOM_DIRECTIONS = 4
 STAGES = 4
 # Real moves tried per vertex (best estimated candidates first).
 TRIES_PER_VERTEX = 2
-_SURFACE, _INTERIOR = 2, 3
+_JUNCTION, _SURFACE, _INTERIOR = 1, 2, 3
 
 
 class _Perturber:
@@ -80,12 +80,41 @@ class _Perturber:
                                               self.tri.tet_neighbors, self.cx.tet_labels, self.tri.points, normal)
         return (None if lo < 0 else (int(lo), int(hi))), normal, angle
 
+    def _junction_neighbours(self, v, star, quads, labels):
+        """The two vertices next to ``v`` along its junction curve (edges of interface
+        triangles of two or more label pairs), or None."""
+        nb = self.tri.tet_neighbors[star]
+        pairs = {}
+        for t in range(len(star)):
+            mine = int(labels[t])
+            for j in range(4):
+                if quads[t, j] == v:
+                    continue
+                other = int(self.cx.tet_labels[nb[t, j]])
+                if other == mine:
+                    continue
+                pair = (min(mine, other), max(mine, other))
+                for u in quads[t]:
+                    if u != v and u != quads[t, j]:
+                        pairs.setdefault(int(u), set()).add(pair)
+        along = [u for u, ps in pairs.items() if len(ps) >= 2]
+        return along if len(along) == 2 else None
+
     def _candidates(self, v, star, quads, labels, sliver_quad):
         """Candidate positions of ``v``: (C, 3), or an empty array."""
         pts = self.tri.points
         p = pts[v]
         others = np.unique(quads[quads != v])
         shortest = float(np.sqrt(((pts[others] - p) ** 2).sum(axis=1).min()))
+        if self.dims[v] == _JUNCTION:
+            # along the junction polyline, towards either neighbour on it: the vertex stays on
+            # the curve's chords, within the facet distance of the curve
+            along = self._junction_neighbours(v, star, quads, labels)
+            if along is None:
+                return np.zeros((0, 3)), None
+            steps = np.asarray(STEP_FRACTIONS)
+            cand = np.concatenate([p + steps[:, None] * (pts[u] - p) for u in along])
+            return cand, (self._interface_at(v, star)[2], None)
         a, b, c = [int(x) for x in sliver_quad if x != v]
         n = np.cross(pts[b] - pts[a], pts[c] - pts[a])
         if np.dot(n, p - pts[a]) < 0:
@@ -320,7 +349,7 @@ def perturb(complex_: LabelledComplex, oracle, *, sliver_bound: float = 12.0, ma
             pts = tri.points
             if K.min_dihedral(pts, quad[0], quad[1], quad[2], quad[3]) >= bound:
                 continue
-            movable = [int(x) for x in quad if pt.dims[x] in (_SURFACE, _INTERIOR)]
+            movable = [int(x) for x in quad if pt.dims[x] in (_JUNCTION, _SURFACE, _INTERIOR)]
             movable.sort(key=lambda x: -int(pt.dims[x]))  # interior vertices first
             for x in movable:
                 if pt.try_vertex(x, quad):
