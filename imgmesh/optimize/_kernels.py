@@ -273,6 +273,8 @@ RELABEL_BOUNDARY = 1  # a face of the changed region's boundary is not a face be
 RELABEL_CONFLICT = 2  # the interface faces cannot be kept: two constraints disagree
 RELABEL_LOST = 3  # an interface face inside the region is gone
 RELABEL_OVERFLOW = 4  # the region is larger than the work space
+RELABEL_ANGLE = 5  # a new interface triangle would have a smaller angle than allowed
+RELABEL_SIZE = 6  # a new interface triangle would be larger than allowed
 
 
 @njit(cache=True)
@@ -580,8 +582,9 @@ def relabel_region_flexible(tv, tn, tet_labels, created, removed, removed_labels
     label partition's topology while its interface triangles inside the changed region R may
     change (a surface sliver flipped to the other diagonal).
 
-    Created tets with a face on R's boundary keep the label inside that face; the others take
-    the label of the removed tet (old geometry) that contains their centroid. The result is
+    Created tets with faces on R's boundary keep the label inside those faces when they agree;
+    the others take the label of the removed tet (old geometry) that contains their centroid,
+    so R's boundary faces may change their label pair too. The result is
     accepted when, per label pair, the interface triangles of R keep the same vertices, the
     same count on every edge of R's boundary faces and on every edge with other than 0 or 2
     triangles (junctions, borders), the same Euler characteristic, new interface triangles only
@@ -625,9 +628,15 @@ def relabel_region_flexible(tv, tn, tet_labels, created, removed, removed_labels
             if f < 0 or count[f] != 1:
                 return RELABEL_BOUNDARY
             outer[f] = tet_labels[s]
+            if out[k] == -2:
+                continue
             if out[k] >= 0 and out[k] != lab1[f]:
-                return RELABEL_CONFLICT
+                out[k] = -2  # boundary faces of two labels: its label comes from step 2
+                continue
             out[k] = lab1[f]
+    for k in range(nc):
+        if out[k] == -2:
+            out[k] = -1
     # 2. the others: the label of the removed tet containing their centroid (old geometry)
     for k in range(nc):
         if out[k] >= 0:
@@ -696,7 +705,7 @@ def relabel_region_flexible(tv, tn, tet_labels, created, removed, removed_labels
                 if mark[s] != stamp:
                     a, b, c = _sorted3(tv[t, (j + 1) % 4], tv[t, (j + 2) % 4], tv[t, (j + 3) % 4])
                     f = _find_face(keys, n, a, b, c)
-                    la, lb = lab1[f], outer[f]
+                    la, lb = out[k], outer[f]
                     boundary = True
                 else:
                     if s < t:
@@ -712,7 +721,7 @@ def relabel_region_flexible(tv, tn, tet_labels, created, removed, removed_labels
             if la == lb:
                 continue
             lo, hi = (la, lb) if la < lb else (lb, la)
-            if side == 0 and not boundary:
+            if side == 0:
                 # old geometry: v at its old point
                 T = np.empty((3, 3))
                 for i in range(3):
@@ -725,16 +734,17 @@ def relabel_region_flexible(tv, tn, tet_labels, created, removed, removed_labels
                     old_max_r = r
                 if ang < old_min_angle:
                     old_min_angle = ang
-            if side == 1 and not boundary:
+            if side == 1:
                 f = _find_face(keys, n, a, b, c)
-                is_old = f >= 0 and count[f] == 2 and ((lab1[f] == lo and lab2[f] == hi) or (lab1[f] == hi and lab2[f] == lo))
+                other = lab2[f] if count[f] == 2 else outer[f]
+                is_old = f >= 0 and ((lab1[f] == lo and other == hi) or (lab1[f] == hi and other == lo))
                 if not is_old:
                     if dims[a] > 2 or dims[b] > 2 or dims[c] > 2 or dims[a] < 0 or dims[b] < 0 or dims[c] < 0:
                         return RELABEL_LOST
                     if _triangle_min_angle(points, a, b, c) < min(facet_floor, old_min_angle) - 1e-9:
-                        return RELABEL_CONFLICT
+                        return RELABEL_ANGLE
                     if _triangle_circumradius(points, a, b, c) > 1.5 * old_max_r + 1e-300:
-                        return RELABEL_CONFLICT
+                        return RELABEL_SIZE
             # edges
             for r in range(3):
                 if r == 0:

@@ -47,8 +47,15 @@ STEP_FRACTIONS = (0.05, 0.1, 0.2, 0.35)
 RANDOM_DIRECTIONS = 4
 # The rising bound on the smallest dihedral angle: slivers below bound * k / STAGES, k = 1..STAGES.
 STAGES = 4
+# Half-lengths of the segments along the normal that put a moved interface vertex back on its
+# interface, in units of the move's step (plus 5% of the resolution), shortest first.
+PROJECTION_REACH = (0.5, 1.5, 4.0)
 # Real moves tried per vertex (best estimated candidates first).
 TRIES_PER_VERTEX = 2
+# The last stages search harder around the tets still below half the bound (few of them):
+# more random directions, more steps, more real moves per vertex.
+HARD_EFFORT = ((0.02, 0.05, 0.1, 0.2, 0.35, 0.5), 24, 6)
+HARD_STAGES = 2
 _JUNCTION, _SURFACE, _INTERIOR = 1, 2, 3
 
 
@@ -100,7 +107,7 @@ class _Perturber:
         along = [u for u, ps in pairs.items() if len(ps) >= 2]
         return along if len(along) == 2 else None
 
-    def _candidates(self, v, star, quads, labels, sliver_quad):
+    def _candidates(self, v, star, quads, labels, sliver_quad, effort):
         """Candidate positions of ``v``: (C, 3), or an empty array."""
         pts = self.tri.points
         p = pts[v]
@@ -112,7 +119,7 @@ class _Perturber:
             along = self._junction_neighbours(v, star, quads, labels)
             if along is None:
                 return np.zeros((0, 3)), None
-            steps = np.asarray(STEP_FRACTIONS)
+            steps = np.asarray(effort[0])
             cand = np.concatenate([p + steps[:, None] * (pts[u] - p) for u in along])
             return cand, (self._interface_at(v, star)[2], None)
         a, b, c = [int(x) for x in sliver_quad if x != v]
@@ -129,7 +136,7 @@ class _Perturber:
         ol = np.linalg.norm(off)
         if np.isfinite(ol) and ol > 0:
             dirs.extend([-off / ol, off / ol])
-        g = self.rng.normal(size=(RANDOM_DIRECTIONS, 3))
+        g = self.rng.normal(size=(effort[1], 3))
         dirs.extend(g / np.linalg.norm(g, axis=1, keepdims=True))
         dirs = np.asarray(dirs)
         surface = self.dims[v] == _SURFACE
@@ -145,20 +152,30 @@ class _Perturber:
             length = np.linalg.norm(dirs, axis=1)
             keep = length > 1e-6
             dirs = dirs[keep] / length[keep, None]
-        steps = np.asarray(STEP_FRACTIONS) * shortest
+        steps = np.asarray(effort[0]) * shortest
         cand = (p[None, None, :] + steps[None, :, None] * dirs[:, None, :]).reshape(-1, 3)
         if not surface:
             return cand, None
-        # back onto the interface: bisection along the normal, from the smaller label's side
-        h = np.tile(2.0 * steps, len(dirs)) + self.oracle.resolution
-        lo = cand - h[:, None] * normal
-        hi = cand + h[:, None] * normal
-        on, la, lb = self.oracle.intersect(lo, hi, relative_error=self.relative_error)
-        on = np.asarray(on, np.float64)
-        good = np.isfinite(on).all(axis=1) & (np.asarray(la) == pair[0]) & (np.asarray(lb) == pair[1])
+        # back onto the interface: bisection along the normal, from the smaller label's side,
+        # over a short segment first (a thin layer's other interface is near), then longer
+        out = np.full_like(cand, np.nan)
+        todo = np.arange(len(cand))
+        base = np.tile(steps, len(dirs))
+        for reach in PROJECTION_REACH:
+            h = reach * base + 0.05 * self.oracle.resolution
+            seg = todo
+            on, la, lb = self.oracle.intersect(cand[seg] - h[seg, None] * normal, cand[seg] + h[seg, None] * normal,
+                                               relative_error=self.relative_error)
+            on = np.asarray(on, np.float64)
+            good = np.isfinite(on).all(axis=1) & (np.asarray(la) == pair[0]) & (np.asarray(lb) == pair[1])
+            out[seg[good]] = on[good]
+            todo = seg[~good]
+            if len(todo) == 0:
+                break
+        good = np.isfinite(out).all(axis=1)
         if not good.any():
             self.stats["projection_failed"] += 1
-        return on[good], (face_angle, pair)
+        return out[good], (face_angle, pair)
 
     # --------------------------------------------------------------------- moves
     def _relabel(self, res, flexible=None):
@@ -198,13 +215,13 @@ class _Perturber:
         self.cx.tet_labels[back.created] = labels
         self.stats["reverted"] += 1
 
-    def try_vertex(self, v, sliver_quad) -> bool:
+    def try_vertex(self, v, sliver_quad, effort=(STEP_FRACTIONS, RANDOM_DIRECTIONS, TRIES_PER_VERTEX)) -> bool:
         tri, cx = self.tri, self.cx
         star, quads = self._star(v)
         if len(star) == 0 or (quads < 0).any():
             return False
         labels = cx.tet_labels[star]
-        cand, surf = self._candidates(v, star, quads, labels, sliver_quad)
+        cand, surf = self._candidates(v, star, quads, labels, sliver_quad, effort)
         self.stats["vertices_tried"] += 1
         if len(cand) == 0:
             return False
@@ -216,7 +233,7 @@ class _Perturber:
         face_floor = min(self.facet_angle, old_face_angle)
         # the estimate keeps the star's combinatorics, so a move that flips the sliver away scores
         # low: the best valid candidates are all made, the exact move decides
-        for k in order[:TRIES_PER_VERTEX]:
+        for k in order[:effort[2]]:
             if score[k] < 0:
                 break
             res = tri.relocate(v, cand[k])
@@ -232,6 +249,7 @@ class _Perturber:
             if code != K.RELABEL_OK and surf is not None:
                 # the interface triangles may change inside the region (a surface sliver flipped)
                 code, new_labels = self._relabel(res, flexible=(v, old_point))
+                self.stats[f"flexible_{code}"] = self.stats.get(f"flexible_{code}", 0) + 1
                 if code == K.RELABEL_OK:
                     self.stats["interface_flips"] += 1
             ok = code == K.RELABEL_OK
@@ -299,7 +317,9 @@ def perturb(complex_: LabelledComplex, oracle, *, sliver_bound: float = 12.0, ma
     sliver_bound : float
         Tets with a smallest dihedral angle below this (degrees) are perturbed.
     max_iterations : int
-        Stages of the rising bound (``sliver_bound * k / max_iterations``, k = 1, 2, ...).
+        Stages of the rising bound (``sliver_bound * k / max_iterations``, k = 1, 2, ...);
+        then up to ``HARD_STAGES`` stages search harder around the tets still below half the
+        bound (stopping at the first that improves none).
     facet_angle : float
         Interface triangles at a moved vertex keep their smallest angle at least
         ``min(facet_angle, its value before the move)``.
@@ -329,9 +349,12 @@ def perturb(complex_: LabelledComplex, oracle, *, sliver_bound: float = 12.0, ma
     before = (float(q.min(initial=180.0)), int((q < sliver_bound).sum()))
     stopped = False
     it = 0
-    for it in range(1, max_iterations + 1):
-        bound = sliver_bound * it / max_iterations
-        sel = q < bound
+    n_stages = max_iterations + HARD_STAGES
+    for it in range(1, n_stages + 1):
+        hard = it > max_iterations
+        bound = sliver_bound * min(it, max_iterations) / max_iterations
+        effort = HARD_EFFORT if hard else (STEP_FRACTIONS, RANDOM_DIRECTIONS, TRIES_PER_VERTEX)
+        sel = q < (0.5 * sliver_bound if hard else bound)
         order = np.argsort(q[sel], kind="stable")
         todo = tri.tet_vertices[ids[sel][order]].astype(np.int64).copy()
         kept = 0
@@ -352,7 +375,7 @@ def perturb(complex_: LabelledComplex, oracle, *, sliver_bound: float = 12.0, ma
             movable = [int(x) for x in quad if pt.dims[x] in (_JUNCTION, _SURFACE, _INTERIOR)]
             movable.sort(key=lambda x: -int(pt.dims[x]))  # interior vertices first
             for x in movable:
-                if pt.try_vertex(x, quad):
+                if pt.try_vertex(x, quad, effort):
                     kept += 1
                     break
         ids, q = _labelled_quality(complex_)
@@ -361,7 +384,7 @@ def perturb(complex_: LabelledComplex, oracle, *, sliver_bound: float = 12.0, ma
                       "slivers": int((q < sliver_bound).sum())})
         logger.info("perturbation stage %d (bound %.3g deg): %d of %d slivers improved; min dihedral %.3g",
                     it, bound, kept, len(todo), q.min(initial=180.0))
-        if stopped:
+        if stopped or (hard and kept == 0):
             break
     stats = {"complete": not stopped,
              "stop_reason": f"time limit of {time_limit:.3g} s reached" if stopped else "",
