@@ -389,7 +389,7 @@ def mesh(
             def pass_progress(info, _name=name):
                 progress({"stage": _name, "vertices": int(cx.triangulation.n_vertices), **info})
 
-            context = {"facet_angle": criteria.facet_angle, "relative_error": rel}
+            context = {"facet_angle": criteria.facet_angle, "relative_error": rel, "criteria": criteria}
             accepted = inspect.signature(fn).parameters
             options = {**{k: v for k, v in context.items() if k in accepted}, **options}
             report = fn(cx, oracle, time_limit=limit, progress=pass_progress if progress is not None else None,

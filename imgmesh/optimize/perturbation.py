@@ -35,6 +35,7 @@ import time
 import numpy as np
 
 from ..complex import KIND_FAR, LabelledComplex
+from ..geometry import circumradius, radius_edge_ratio
 from . import _kernels as K
 
 logger = logging.getLogger(__name__)
@@ -50,6 +51,10 @@ STAGES = 4
 # Half-lengths of the segments along the normal that put a moved interface vertex back on its
 # interface, in units of the move's step (plus 5% of the resolution), shortest first.
 PROJECTION_REACH = (0.5, 1.5, 4.0)
+# A move may not make a labelled tet worse than this factor of its cell criteria (circumradius
+# over cell_size, radius-edge ratio over cell_radius_edge_ratio), nor worse than the star was.
+# Measured on the 2 mm head without the bound: 1,914 tets above cell_size 4, up to 12.1.
+CELL_SLACK = 1.5
 # Real moves tried per vertex (best estimated candidates first).
 TRIES_PER_VERTEX = 2
 # The last stages search harder around the tets still below half the bound (few of them):
@@ -60,18 +65,20 @@ _JUNCTION, _SURFACE, _INTERIOR = 1, 2, 3
 
 
 class _Perturber:
-    def __init__(self, cx: LabelledComplex, oracle, *, facet_angle: float, relative_error: float, rng):
+    def __init__(self, cx: LabelledComplex, oracle, *, facet_angle: float, relative_error: float, rng,
+                 criteria=None):
         self.cx = cx
         self.tri = cx.triangulation
         self.oracle = oracle
         self.facet_angle = float(facet_angle)
         self.relative_error = float(relative_error)
         self.rng = rng
+        self.criteria = criteria
         self.dims = cx.vertex_dims()
         self.mark = np.zeros(self.tri.tet_vertices.shape[0], np.int64)
         self.stamp = 0
         self.stats = {"vertices_tried": 0, "moves_tried": 0, "moves_kept": 0, "reverted": 0,
-                      "interface_flips": 0, "rejected_labels": 0, "rejected_quality": 0, "rejected_facets": 0, "projection_failed": 0}
+                      "interface_flips": 0, "rejected_cells": 0, "rejected_labels": 0, "rejected_quality": 0, "rejected_facets": 0, "projection_failed": 0}
 
     # ----------------------------------------------------------------- geometry
     def _star(self, v):
@@ -229,6 +236,7 @@ class _Perturber:
         score = K.star_quality(tri.points, quads, labels.astype(np.int64), v, np.ascontiguousarray(cand))
         order = np.argsort(-score, kind="stable")
         old_point = tri.points[v].copy()
+        old_cell = self._cell_badness(tri.points, quads, labels) if self.criteria is not None else 0.0
         old_face_angle = surf[0] if surf is not None else 180.0
         face_floor = min(self.facet_angle, old_face_angle)
         # the estimate keeps the star's combinatorics, so a move that flips the sliver away scores
@@ -271,12 +279,29 @@ class _Perturber:
                 ok = self._interface_at(v, tri.incident_tets(v))[2] >= face_floor - 1e-9
                 if not ok:
                     self.stats["rejected_facets"] += 1
+            if ok and self.criteria is not None:
+                ok = self._cell_badness(tri.points, tri.tet_vertices[res.created], new_labels) <= \
+                    max(CELL_SLACK, old_cell) + 1e-9
+                if not ok:
+                    self.stats["rejected_cells"] += 1
             if ok:
                 cx.tet_labels[res.created] = new_labels
                 self.stats["moves_kept"] += 1
                 return True
             self._restore(v, old_point, res)
         return False
+
+    def _cell_badness(self, points, quads, labels) -> float:
+        """The largest cell-criteria badness among the labelled tets of ``quads`` (0 if none)."""
+        sel = np.asarray(labels) != 0
+        if not sel.any():
+            return 0.0
+        q = np.asarray(quads, np.int64)[sel]
+        lab = np.asarray(labels)[sel]
+        crit = self.criteria
+        size = crit.cell_size.evaluate(points[q].mean(axis=1), lab)
+        bad = np.maximum(circumradius(points, q) / size, radius_edge_ratio(points, q) / crit.cell_radius_edge_ratio)
+        return float(np.nan_to_num(bad, nan=np.inf).max())
 
     def _restore_same(self, res):
         """A relocation that did not move (duplicate point): labels back by quad."""
@@ -304,8 +329,8 @@ def _labelled_quality(cx):
 
 
 def perturb(complex_: LabelledComplex, oracle, *, sliver_bound: float = 12.0, max_iterations: int = STAGES,
-            facet_angle: float = 25.0, relative_error: float = 1e-3, seed: int = 0, time_limit=None,
-            progress=None) -> dict:
+            facet_angle: float = 25.0, relative_error: float = 1e-3, criteria=None, seed: int = 0,
+            time_limit=None, progress=None) -> dict:
     """Sliver perturbation of a labelled complex, in place (see the module notes).
 
     Parameters
@@ -325,6 +350,10 @@ def perturb(complex_: LabelledComplex, oracle, *, sliver_bound: float = 12.0, ma
         ``min(facet_angle, its value before the move)``.
     relative_error : float
         Bisection tolerance of the projection, relative to ``oracle.resolution``.
+    criteria : imgmesh.criteria.Criteria, optional
+        The refinement's criteria (``imgmesh.mesh`` passes them): a move may not make a
+        labelled tet exceed its cell criteria by more than ``CELL_SLACK`` (nor more than the
+        vertex's star did before). None: no such bound.
     seed : int
         Seed of the random directions (the result is deterministic for a given seed).
     time_limit : float, optional
@@ -343,7 +372,8 @@ def perturb(complex_: LabelledComplex, oracle, *, sliver_bound: float = 12.0, ma
     """
     start = time.perf_counter()
     rng = np.random.default_rng(seed)
-    pt = _Perturber(complex_, oracle, facet_angle=facet_angle, relative_error=relative_error, rng=rng)
+    pt = _Perturber(complex_, oracle, facet_angle=facet_angle, relative_error=relative_error, rng=rng,
+                    criteria=criteria)
     tri = complex_.triangulation
     ids, q = _labelled_quality(complex_)
     before = (float(q.min(initial=180.0)), int((q < sliver_bound).sum()))
