@@ -493,25 +493,30 @@ class Triangulation:
 
     def _remove_in(self, v: int) -> None:
         box = np.empty(6)
-        while True:
-            code = _r.remove_vertex(self._pts, self._wts, self._rank, self._vstat, self._vtet,
-                                    self._vmark, self._tv, self._tn, self._alive, self._mark,
-                                    self._meta,
-                                    self._cav, self._newt, v, box)
-            if code == _r.RM_OK:
-                break
-            if code == _k.R_NEED_TETS:
-                self._reserve_tets(self._tv.shape[0])
-            elif code == _k.R_NEED_WORK:
-                self._alloc_work(2 * self._cav.shape[0])
-            else:
-                self._rebuild(v)
-                return
+        if not self._remove_star(v, box):
+            self._rebuild(v)
+            return
         if self._meta[_k.M_NHIDDEN] > 0:
             ids = _r.hidden_in_box(self._pts, self._vstat, self._nv, box)
             if ids.size:
                 _r.forget_hidden(self._vstat, self._meta, ids, _k.V_PENDING)
                 self._insert_ids(ids)
+
+    def _remove_star(self, v: int, box: np.ndarray) -> bool:
+        """Remove vertex ``v`` by re-triangulating its star (growing work space as needed);
+        False, with nothing changed, when the star is degenerate for removal."""
+        while True:
+            code = _r.remove_vertex(self._pts, self._wts, self._rank, self._vstat, self._vtet, self._vmark,
+                                    self._tv, self._tn, self._alive, self._mark, self._meta, self._cav,
+                                    self._newt, v, box)
+            if code == _r.RM_OK:
+                return True
+            if code == _k.R_NEED_TETS:
+                self._reserve_tets(self._tv.shape[0])
+            elif code == _k.R_NEED_WORK:
+                self._alloc_work(2 * self._cav.shape[0])
+            else:
+                return False
 
     def _rebuild(self, removed: int) -> None:
         logger.debug("rebuilding the triangulation after removing hull vertex %d", removed)
@@ -611,19 +616,8 @@ class Triangulation:
             used = star_quads[star_quads >= 0]
             if np.any(self._wts[used] != 0.0):
                 return None
-        box = np.empty(6)
-        while True:
-            code = _r.remove_vertex(self._pts, self._wts, self._rank, self._vstat, self._vtet, self._vmark,
-                                    self._tv, self._tn, self._alive, self._mark, self._meta, self._cav,
-                                    self._newt, v, box)
-            if code == _r.RM_OK:
-                break
-            if code == _k.R_NEED_TETS:
-                self._reserve_tets(self._tv.shape[0])
-            elif code == _k.R_NEED_WORK:
-                self._alloc_work(2 * self._cav.shape[0])
-            else:
-                return None  # degenerate star: nothing changed
+        if not self._remove_star(v, np.empty(6)):
+            return None  # degenerate star: nothing changed
         first = self._newt[: self._meta[_k.M_NNEW]].copy()
         old_point = self._pts[v].copy()
         removed_rows, removed_quads, created = [star], [star_quads], first

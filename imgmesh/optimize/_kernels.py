@@ -340,6 +340,32 @@ def _find_face(keys, n, a, b, c):
 
 
 @njit(cache=True)
+def _old_faces(removed, removed_labels):
+    """Faces of the removed tets: sorted triples, the label on one side (and the other side's
+    when two removed tets share the face), and how many removed tets have it; ``n`` used rows."""
+    nd = removed.shape[0]
+    nf = 4 * nd
+    keys = np.empty((nf, 3), np.int64)
+    lab1 = np.empty(nf, np.int64)
+    lab2 = np.empty(nf, np.int64)
+    count = np.zeros(nf, np.int64)
+    n = 0
+    for d in range(nd):
+        for j in range(4):
+            a, b, c = _sorted3(removed[d, (j + 1) % 4], removed[d, (j + 2) % 4], removed[d, (j + 3) % 4])
+            k = _find_face(keys, n, a, b, c)
+            if k < 0:
+                keys[n, 0], keys[n, 1], keys[n, 2] = a, b, c
+                lab1[n] = removed_labels[d]
+                count[n] = 1
+                n += 1
+            else:
+                lab2[k] = removed_labels[d]
+                count[k] += 1
+    return keys, lab1, lab2, count, n
+
+
+@njit(cache=True)
 def relabel_region(tv, tn, tet_labels, created, removed, removed_labels, mark, stamp, out):
     """Labels of the tets ``created`` by a move that keep every interface face.
 
@@ -350,37 +376,8 @@ def relabel_region(tv, tn, tet_labels, created, removed, removed_labels, mark, s
     appears. ``out[k]`` receives the label of ``created[k]``. ``mark`` (per tet row) is a work
     array stamped with ``stamp``. Returns a ``RELABEL_*`` code.
     """
-    nd = removed.shape[0]
-    nf = 4 * nd
-    keys = np.empty((nf, 3), np.int64)
-    lab1 = np.empty(nf, np.int64)
-    lab2 = np.empty(nf, np.int64)
-    count = np.zeros(nf, np.int64)
-    used = np.zeros(nf, np.bool_)
-    n = 0
-    for d in range(nd):
-        for j in range(4):
-            a, b, c = -1, -1, -1
-            m = 0
-            for i in range(4):
-                if i != j:
-                    if m == 0:
-                        a = removed[d, i]
-                    elif m == 1:
-                        b = removed[d, i]
-                    else:
-                        c = removed[d, i]
-                    m += 1
-            a, b, c = _sorted3(a, b, c)
-            k = _find_face(keys, n, a, b, c)
-            if k < 0:
-                keys[n, 0], keys[n, 1], keys[n, 2] = a, b, c
-                lab1[n] = removed_labels[d]
-                count[n] = 1
-                n += 1
-            else:
-                lab2[k] = removed_labels[d]
-                count[k] += 1
+    keys, lab1, lab2, count, n = _old_faces(removed, removed_labels)
+    used = np.zeros(keys.shape[0], np.bool_)
     nc = created.shape[0]
     for k in range(nc):
         mark[created[k]] = stamp
@@ -593,25 +590,9 @@ def relabel_region_flexible(tv, tn, tet_labels, created, removed, removed_labels
     ``RELABEL_*`` code.
     """
     nd = removed.shape[0]
-    nf = 4 * nd
-    keys = np.empty((nf, 3), np.int64)
-    lab1 = np.empty(nf, np.int64)
-    lab2 = np.empty(nf, np.int64)
+    keys, lab1, lab2, count, n = _old_faces(removed, removed_labels)
+    nf = keys.shape[0]
     outer = np.full(nf, -1, np.int64)
-    count = np.zeros(nf, np.int64)
-    n = 0
-    for d in range(nd):
-        for j in range(4):
-            a, b, c = _sorted3(removed[d, (j + 1) % 4], removed[d, (j + 2) % 4], removed[d, (j + 3) % 4])
-            k = _find_face(keys, n, a, b, c)
-            if k < 0:
-                keys[n, 0], keys[n, 1], keys[n, 2] = a, b, c
-                lab1[n] = removed_labels[d]
-                count[n] = 1
-                n += 1
-            else:
-                lab2[k] = removed_labels[d]
-                count[k] += 1
     nc = created.shape[0]
     for k in range(nc):
         mark[created[k]] = stamp
