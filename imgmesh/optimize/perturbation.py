@@ -35,7 +35,7 @@ import time
 import numpy as np
 
 from ..complex import KIND_FAR, LabelledComplex
-from ..geometry import circumradius, radius_edge_ratio
+from ..geometry import circumspheres_into
 from . import _kernels as K
 
 logger = logging.getLogger(__name__)
@@ -57,11 +57,15 @@ PROJECTION_REACH = (0.5, 1.5, 4.0)
 CELL_SLACK = 1.5
 # Real moves tried per vertex (best estimated candidates first).
 TRIES_PER_VERTEX = 2
-# The last stages search harder around the tets still below half the bound (few of them):
+# The last stages search harder around the worst tets still below HARD_FRACTION of the bound:
 # more random directions, more steps, more real moves per vertex.
-HARD_EFFORT = ((0.02, 0.05, 0.1, 0.2, 0.35, 0.5), 24, 6)
-HARD_STAGES = 2
+HARD_FRACTION = 0.75
+HARD_EFFORT = ((0.02, 0.05, 0.1, 0.2, 0.35, 0.5), 16, 4)
+HARD_STAGES = 3
+HARD_MAX = 200  # the worst ones only
 _JUNCTION, _SURFACE, _INTERIOR = 1, 2, 3
+_FLIP_REFUSALS = {K.RELABEL_BOUNDARY: "boundary", K.RELABEL_CONFLICT: "labels", K.RELABEL_LOST: "topology",
+                  K.RELABEL_OVERFLOW: "overflow", K.RELABEL_ANGLE: "angle", K.RELABEL_SIZE: "size"}
 
 
 class _Perturber:
@@ -74,6 +78,7 @@ class _Perturber:
         self.relative_error = float(relative_error)
         self.rng = rng
         self.criteria = criteria
+        self.size_lut = _size_table(criteria.cell_size, cx.tet_labels) if criteria is not None else None
         self.dims = cx.vertex_dims()
         self.mark = np.zeros(self.tri.tet_vertices.shape[0], np.int64)
         self.stamp = 0
@@ -257,9 +262,11 @@ class _Perturber:
             if code != K.RELABEL_OK and surf is not None:
                 # the interface triangles may change inside the region (a surface sliver flipped)
                 code, new_labels = self._relabel(res, flexible=(v, old_point))
-                self.stats[f"flexible_{code}"] = self.stats.get(f"flexible_{code}", 0) + 1
                 if code == K.RELABEL_OK:
                     self.stats["interface_flips"] += 1
+                else:
+                    key = "flips_refused_" + _FLIP_REFUSALS.get(code, str(code))
+                    self.stats[key] = self.stats.get(key, 0) + 1
             ok = code == K.RELABEL_OK
             if not ok:
                 self.stats["rejected_labels"] += 1
@@ -296,11 +303,17 @@ class _Perturber:
         sel = np.asarray(labels) != 0
         if not sel.any():
             return 0.0
-        q = np.asarray(quads, np.int64)[sel]
+        q = np.ascontiguousarray(np.asarray(quads)[sel], dtype=np.int32)
         lab = np.asarray(labels)[sel]
+        n = len(q)
+        cc, r2, me2 = np.empty((n, 3)), np.empty(n), np.empty(n)
+        circumspheres_into(q, points, np.arange(n, dtype=np.int64), cc, r2, me2)
         crit = self.criteria
-        size = crit.cell_size.evaluate(points[q].mean(axis=1), lab)
-        bad = np.maximum(circumradius(points, q) / size, radius_edge_ratio(points, q) / crit.cell_radius_edge_ratio)
+        if self.size_lut is not None and lab.max() < len(self.size_lut):
+            size = self.size_lut[lab]
+            bad = np.maximum(np.sqrt(r2) / size, np.sqrt(r2 / me2) / crit.cell_radius_edge_ratio)
+        else:
+            bad = crit.cell_badness(cc, r2, me2, lab)[1]
         return float(np.nan_to_num(bad, nan=np.inf).max())
 
     def _restore_same(self, res):
@@ -308,6 +321,17 @@ class _Perturber:
         before = {tuple(sorted(q)): int(lab) for q, lab in zip(res.removed.tolist(), self.old_labels.tolist())}
         quads = self.tri.tet_vertices[res.created]
         self.cx.tet_labels[res.created] = [before[tuple(sorted(q))] for q in quads.tolist()]
+
+
+def _size_table(sizing, labels):
+    """``cell_size`` per label as a lookup table when it does not vary in space, else None."""
+    if sizing.field is not None:
+        return None
+    top = int(max(np.asarray(labels).max(initial=0), max(sizing.per_label or {0: 0}))) + 1
+    table = np.full(top, sizing.constant if sizing.constant is not None else sizing.default)
+    for lab, value in (sizing.per_label or {}).items():
+        table[lab] = value
+    return table
 
 
 def _circumcentre(P):
@@ -343,8 +367,8 @@ def perturb(complex_: LabelledComplex, oracle, *, sliver_bound: float = 12.0, ma
         Tets with a smallest dihedral angle below this (degrees) are perturbed.
     max_iterations : int
         Stages of the rising bound (``sliver_bound * k / max_iterations``, k = 1, 2, ...);
-        then up to ``HARD_STAGES`` stages search harder around the tets still below half the
-        bound (stopping at the first that improves none).
+        then up to ``HARD_STAGES`` stages search harder around the ``HARD_MAX`` worst tets still
+        below ``HARD_FRACTION`` of the bound (stopping at the first that improves none).
     facet_angle : float
         Interface triangles at a moved vertex keep their smallest angle at least
         ``min(facet_angle, its value before the move)``.
@@ -384,8 +408,10 @@ def perturb(complex_: LabelledComplex, oracle, *, sliver_bound: float = 12.0, ma
         hard = it > max_iterations
         bound = sliver_bound * min(it, max_iterations) / max_iterations
         effort = HARD_EFFORT if hard else (STEP_FRACTIONS, RANDOM_DIRECTIONS, TRIES_PER_VERTEX)
-        sel = q < (0.5 * sliver_bound if hard else bound)
+        sel = q < (HARD_FRACTION * sliver_bound if hard else bound)
         order = np.argsort(q[sel], kind="stable")
+        if hard:
+            order = order[:HARD_MAX]
         todo = tri.tet_vertices[ids[sel][order]].astype(np.int64).copy()
         kept = 0
         for k, quad in enumerate(todo):
