@@ -55,6 +55,8 @@ PROJECTION_REACH = (0.5, 1.5, 4.0)
 # over cell_size, radius-edge ratio over cell_radius_edge_ratio), nor worse than the star was.
 # Measured on the 2 mm head without the bound: 1,914 tets above cell_size 4, up to 12.1.
 CELL_SLACK = 1.5
+# The moves kept may change no label's volume by more than this fraction in all (signed sum).
+VOLUME_BUDGET = 1e-3
 # Real moves tried per vertex (best estimated candidates first).
 TRIES_PER_VERTEX = 2
 # The last stages search harder around the worst tets still below HARD_FRACTION of the bound:
@@ -79,11 +81,14 @@ class _Perturber:
         self.rng = rng
         self.criteria = criteria
         self.size_lut = _size_table(criteria.cell_size, cx.tet_labels) if criteria is not None else None
+        # every label's volume, and how far the moves kept so far have changed it
+        self.volume = _label_volumes(cx)
+        self.drift = np.zeros_like(self.volume)
         self.dims = cx.vertex_dims()
         self.mark = np.zeros(self.tri.tet_vertices.shape[0], np.int64)
         self.stamp = 0
         self.stats = {"vertices_tried": 0, "moves_tried": 0, "moves_kept": 0, "reverted": 0,
-                      "interface_flips": 0, "rejected_cells": 0, "rejected_labels": 0, "rejected_quality": 0, "rejected_facets": 0, "projection_failed": 0}
+                      "interface_flips": 0, "rejected_cells": 0, "rejected_volume": 0, "rejected_labels": 0, "rejected_quality": 0, "rejected_facets": 0, "projection_failed": 0}
 
     # ----------------------------------------------------------------- geometry
     def _star(self, v):
@@ -292,6 +297,13 @@ class _Perturber:
                 if not ok:
                     self.stats["rejected_cells"] += 1
             if ok:
+                delta = self._volume_change(res, new_labels, v, old_point)
+                drift = self.drift + delta
+                ok = bool(np.all(np.abs(drift) <= VOLUME_BUDGET * self.volume + 1e-12))
+                if not ok:
+                    self.stats["rejected_volume"] += 1
+            if ok:
+                self.drift = drift
                 cx.tet_labels[res.created] = new_labels
                 self.stats["moves_kept"] += 1
                 return True
@@ -315,6 +327,26 @@ class _Perturber:
         else:
             bad = crit.cell_badness(cc, r2, me2, lab)[1]
         return float(np.nan_to_num(bad, nan=np.inf).max())
+
+    def _volume_change(self, res, new_labels, v, old_point) -> np.ndarray:
+        """Per-label volume the move adds (created tets) minus what it removes (old geometry)."""
+        pts = self.tri.points
+        new_q = self.tri.tet_vertices[res.created].astype(np.int64)
+        old_q = res.removed.astype(np.int64)
+        out = np.zeros(len(self.volume))
+        for quads, labels, sign, moved_from in ((new_q, new_labels, 1.0, None), (old_q, self.old_labels, -1.0, old_point)):
+            sel = (np.asarray(labels) != 0) & (quads >= 0).all(axis=1)
+            if not sel.any():
+                continue
+            q = quads[sel]
+            P = pts[q]
+            if moved_from is not None:
+                P[q == v] = moved_from
+            e1, e2, e3 = P[:, 1] - P[:, 0], P[:, 2] - P[:, 0], P[:, 3] - P[:, 0]
+            vol = np.einsum("ij,ij->i", np.cross(e1, e2), e3) / 6.0
+            lab = np.minimum(np.asarray(labels)[sel], len(out) - 1)
+            out += sign * np.bincount(lab, weights=vol, minlength=len(out))
+        return out
 
     def _restore_same(self, res):
         """A relocation that did not move (duplicate point): labels back by quad."""
@@ -342,6 +374,15 @@ def _circumcentre(P):
         return np.linalg.solve(A, rhs)
     except np.linalg.LinAlgError:
         return np.full(3, np.nan)
+
+
+def _label_volumes(cx) -> np.ndarray:
+    """Volume of each label's labelled tets, indexed by label (0 unused)."""
+    lt = cx.labelled_tets()
+    P = lt.points[lt.tets]
+    vol = np.einsum("ij,ij->i", np.cross(P[:, 1] - P[:, 0], P[:, 2] - P[:, 0]), P[:, 3] - P[:, 0]) / 6.0
+    top = int(cx.tet_labels.max(initial=0)) + 1
+    return np.bincount(lt.labels, weights=vol, minlength=top)[:top].astype(np.float64)
 
 
 def _labelled_quality(cx):
