@@ -192,7 +192,7 @@ def _optimizer_plan(optimize) -> list[tuple[str, object, dict]]:
             raise MeshingError(f"optimize[{name!r}] must be a dict of options, got {options!r}")
         fn = OPTIMIZERS[name]
         allowed = [p for p, spec in inspect.signature(fn).parameters.items()
-                   if spec.kind is inspect.Parameter.KEYWORD_ONLY and p != "progress"]
+                   if spec.kind is inspect.Parameter.KEYWORD_ONLY and p not in ("progress", "criteria")]
         unknown = sorted(set(options) - set(allowed))
         if unknown:
             raise MeshingError(f"optimize[{name!r}]: unknown option(s) {unknown}; {name} takes {allowed}")
