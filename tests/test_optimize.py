@@ -279,3 +279,35 @@ def test_perturbation_seed_and_time_limit(monkeypatch):
     info = cut.info["passes"]["perturb"]
     assert not info["complete"] and "time limit" in info["stop_reason"] and info["vertices_tried"] <= 5
     assert np.all(Q.signed_volumes(cut.points, cut.tets) > 0)
+
+
+def test_perturbation_survives_a_move_back_that_cannot_be_tracked(monkeypatch):
+    """A vertex whose new star is degenerate for removal cannot be moved back by a tracked
+    relocation; the triangulation then rebuilds and every tet gets its label back by quad."""
+    from imgmesh.delaunay import Triangulation
+    from imgmesh.topology import manifold_defects
+
+    real = Triangulation.relocate
+    calls = {"n": 0}
+
+    def relocate(self, vertex, new_point):
+        calls["n"] += 1
+        if calls["n"] % 3 == 0:
+            return None  # as remove_vertex does on a degenerate star: nothing changed
+        return real(self, vertex, new_point)
+
+    monkeypatch.setattr(Triangulation, "relocate", relocate)
+    ph = phantoms.three_junction()
+    crit = dict(facet_size=3.0, facet_distance=0.3, cell_size=4.0)
+    m = imgmesh.mesh(ph, optimize=("perturb",), **crit)
+    info = m.info["passes"]["perturb"]
+    assert info.get("rebuilt", 0) > 0 and info["moves_kept"] > 0
+    monkeypatch.setattr(Triangulation, "relocate", real)
+    plain = imgmesh.mesh(ph, optimize=(), **crit)
+    assert np.all(Q.signed_volumes(m.points, m.tets) > 0)
+    assert Q.quality(m)["non_manifold_patch_edges"] == 0
+    assert manifold_defects(m.points, m.tets, m.tet_labels) == {"non_manifold_edges": 0, "non_fan_vertices": 0}
+    for pair in set(map(tuple, plain.face_patches.tolist())):
+        assert Q.surface_betti(m.patch(*pair)) == Q.surface_betti(plain.patch(*pair)), pair
+    for lab, vol in Q.volume_by_label(plain).items():
+        assert Q.volume_by_label(m)[lab] == pytest.approx(vol, rel=2e-3)

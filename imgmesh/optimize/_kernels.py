@@ -526,8 +526,15 @@ def vertex_interface(v, star, tv, tn, tet_labels, points, normal):
             ux, uy, uz = points[b, 0] - points[a, 0], points[b, 1] - points[a, 1], points[b, 2] - points[a, 2]
             wx, wy, wz = points[c, 0] - points[a, 0], points[c, 1] - points[a, 1], points[c, 2] - points[a, 2]
             nx, ny, nz = uy * wz - uz * wy, uz * wx - ux * wz, ux * wy - uy * wx
-            # outward from the tet of the smaller label
-            if nx * (points[a, 0] - points[d, 0]) + ny * (points[a, 1] - points[d, 1]) + nz * (points[a, 2] - points[d, 2]) < 0:
+            # outward from the tet of the smaller label: away from its opposite vertex, or, for
+            # an infinite tet (a hull face), towards the opposite vertex of the finite tet across
+            if d >= 0:
+                sx, sy, sz = points[a, 0] - points[d, 0], points[a, 1] - points[d, 1], points[a, 2] - points[d, 2]
+            else:
+                s = tn[t, j]
+                e = tv[s, 0] + tv[s, 1] + tv[s, 2] + tv[s, 3] - a - b - c
+                sx, sy, sz = points[e, 0] - points[a, 0], points[e, 1] - points[a, 1], points[e, 2] - points[a, 2]
+            if nx * sx + ny * sy + nz * sz < 0:
                 nx, ny, nz = -nx, -ny, -nz
             normal[0] += nx
             normal[1] += ny

@@ -219,7 +219,8 @@ class _Perturber:
         """Move ``v`` back and give the restored tets their labels from before the move."""
         back = self.tri.relocate(v, old_point)
         if back is None:
-            raise RuntimeError(f"perturbation could not move vertex {v} back")
+            self._restore_rebuilt(v, old_point, res_forward)
+            return
         self.cx.fit()
         # the tets back are those before the forward move: the ones it removed, and any it kept
         # that the move back removes and makes again
@@ -231,6 +232,26 @@ class _Perturber:
         labels = np.array([before[tuple(sorted(q))] for q in quads.tolist()], np.int32)
         self.cx.tet_labels[back.created] = labels
         self.stats["reverted"] += 1
+
+    def _restore_rebuilt(self, v, old_point, res_forward):
+        """Move ``v`` back when its new star is degenerate for removal: the triangulation
+        rebuilds whatever it must, and every tet gets its label back by its vertex quad (the
+        regular triangulation of the old points is the one before the move)."""
+        tri, cx = self.tri, self.cx
+        cx.fit()
+        created = np.zeros(tri.tet_vertices.shape[0], np.bool_)
+        created[res_forward.created] = True
+        keep = np.flatnonzero(tri.tet_alive & ~created[: len(tri.tet_alive)])
+        quads = np.concatenate([tri.tet_vertices[keep], res_forward.removed]).astype(np.int64)
+        labels = np.concatenate([cx.tet_labels[keep], self.old_labels]).astype(np.int32)
+        tri.move(v, old_point)
+        cx.fit()
+        rows = np.flatnonzero(tri.tet_alive)
+        cx.tet_labels[rows] = _labels_by_quad(quads, labels, tri.tet_vertices[rows].astype(np.int64))
+        if len(self.mark) < tri.tet_vertices.shape[0]:
+            self.mark = np.zeros(tri.tet_vertices.shape[0], np.int64)
+        self.stats["reverted"] += 1
+        self.stats["rebuilt"] = self.stats.get("rebuilt", 0) + 1
 
     def try_vertex(self, v, sliver_quad, effort=(STEP_FRACTIONS, RANDOM_DIRECTIONS, TRIES_PER_VERTEX)) -> bool:
         tri, cx = self.tri, self.cx
@@ -353,6 +374,21 @@ class _Perturber:
         before = {tuple(sorted(q)): int(lab) for q, lab in zip(res.removed.tolist(), self.old_labels.tolist())}
         quads = self.tri.tet_vertices[res.created]
         self.cx.tet_labels[res.created] = [before[tuple(sorted(q))] for q in quads.tolist()]
+
+
+def _labels_by_quad(quads, labels, wanted):
+    """Labels of the tets ``wanted`` (K, 4) looked up by vertex set among ``quads`` (M, 4)."""
+    a = np.sort(quads, axis=1)
+    b = np.sort(wanted, axis=1)
+    both = np.concatenate([a, b])
+    _, inverse = np.unique(both, axis=0, return_inverse=True)
+    inverse = inverse.reshape(-1)
+    table = np.full(inverse.max() + 1, -1, np.int64)
+    table[inverse[: len(a)]] = labels
+    out = table[inverse[len(a):]]
+    if np.any(out < 0):
+        raise RuntimeError("perturbation: a tet after moving a vertex back is not one of before")
+    return out.astype(np.int32)
 
 
 def _size_table(sizing, labels):
