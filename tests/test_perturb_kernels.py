@@ -1104,3 +1104,24 @@ def test_relabel_region_flexible_angle_and_size_bounds():
                 check_flexible_move(mv, stats, floor=floor)
             restore(sc, mv, mv.created * 0 - 1)
     assert stats[("rejected", SIZE)] > 0 and stats[("rejected", ANGLE)] > 0 and stats[("flexible", OK)] > 0, stats
+
+
+# moves (found by a sweep like the ones above) whose flexible labels keep every patch's
+# vertices and edge counts in R but not its Euler characteristic
+EULER_ONLY = [(0, "stripes", 118, (1.378270928979827, 3.294638122478933, 7.406879679118992)),
+              (7, "halfball", 160, (2.8640916369363816, 3.093077320079068, 4.3992163561649456)),
+              (7, "stripes", 164, (8.592987113553846, 4.6556061251883785, 6.663491537798927))]
+
+
+@pytest.mark.parametrize("seed, partition, v, p", EULER_ONLY)
+def test_relabel_region_flexible_rejects_a_change_of_euler_characteristic(seed, partition, v, p):
+    sc = Scene(random_points(seed, 200), partition)
+    before = patch_topology(sc)
+    mv = Move(sc, v, np.array(p))
+    assert mv.ok
+    code, out = check_flexible_move(mv, Counter())
+    assert code == LOST
+    assert flexible_violations(mv, out) - DOC_ONLY == {"euler"}
+    # and the change is real on the whole complex: the labels would change a patch's topology
+    sc.labels[mv.created] = out
+    assert not same_patch_topology(before, patch_topology(sc))

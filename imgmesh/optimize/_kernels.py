@@ -589,12 +589,13 @@ def relabel_region_flexible(tv, tn, tet_labels, created, removed, removed_labels
     Created tets with faces on R's boundary keep the label inside those faces when they agree;
     the others take the label of the removed tet (old geometry) that contains their centroid,
     so R's boundary faces may change their label pair too. The result is
-    accepted when, per label pair, the interface triangles of R keep the same vertices, the
-    same count on every edge of R's boundary faces and on every edge with other than 0 or 2
-    triangles (junctions, borders), the same Euler characteristic, new interface triangles only
-    between interface vertices (``dims <= 2``), each at least ``facet_floor`` degrees in its
-    smallest angle and no larger (circumradius) than the largest one before. Returns a
-    ``RELABEL_*`` code.
+    accepted when, per label pair, the interface triangles of R keep the same vertices; every
+    edge of an interface triangle keeps its count of that pair's triangles where the edge lies
+    on R's boundary faces or where either count is other than 0 or 2 (junctions, borders);
+    the Euler characteristic is the same; and new interface triangles join interface vertices
+    only (``dims <= 2``), with a smallest angle of at least ``min(facet_floor, the smallest
+    angle of R's interface triangles before)`` and a circumradius of at most 1.5 times the
+    largest before. Returns a ``RELABEL_*`` code.
     """
     nd = removed.shape[0]
     keys, lab1, lab2, count, n = _old_faces(removed, removed_labels)
