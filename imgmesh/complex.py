@@ -42,7 +42,8 @@ class LabelledTets(NamedTuple):
     """The labelled tets of a complex as a compact mesh (see :meth:`LabelledComplex.labelled_tets`)."""
 
     ids: np.ndarray  # (M,) int64: the tet rows of the triangulation, increasing
-    points: np.ndarray  # (N, 3) float64: the vertices these tets use, in vertex-id order
+    vertex_ids: np.ndarray  # (N,) int64: the triangulation vertices these tets use, increasing
+    points: np.ndarray  # (N, 3) float64: their coordinates
     tets: np.ndarray  # (M, 4) int64: renumbered into ``points``
     labels: np.ndarray  # (M,) int32
     neighbours: np.ndarray  # (M, 4) int64: face neighbours among the M tets, -1 outside
@@ -111,16 +112,16 @@ class LabelledComplex:
         Returns
         -------
         LabelledTets
-            ``ids`` (their tet rows), ``points`` (the vertices they use, renumbered in their old
-            order), ``tets``, ``labels`` and ``neighbours`` (face neighbours from the
+            ``ids`` (their tet rows), ``vertex_ids`` and ``points`` (the vertices they use,
+            renumbered in their old order), ``tets``, ``labels`` and ``neighbours`` (face neighbours from the
             triangulation, renumbered; -1 where the neighbour is not a labelled tet).
         """
         tri = self.triangulation
         cap = self.n_rows
         tv = tri.tet_vertices[:cap]
         keep = np.flatnonzero(self.finite_mask() & (self.tet_labels[:cap] != 0))
-        points, tets = _compact(tri.points[: tri.n_vertices], tv[keep].astype(np.int64))
-        return LabelledTets(keep, points, tets, self.tet_labels[keep],
+        used, tets = _compact(tri.n_vertices, tv[keep].astype(np.int64))
+        return LabelledTets(keep, used, tri.points[used], tets, self.tet_labels[keep],
                             _kept_neighbours(tri.tet_neighbors[:cap], keep, cap))
 
     def interface_faces(self):
@@ -136,8 +137,7 @@ class LabelledComplex:
         """
         lt = self.labelled_tets()
         faces, pairs = interface_faces(lt.tets, lt.labels, neighbours=lt.neighbours)
-        used = np.flatnonzero(_used_mask(self.triangulation.n_vertices, lt.ids, self.triangulation.tet_vertices))
-        return used[faces].astype(np.int32), pairs
+        return lt.vertex_ids[faces].astype(np.int32), pairs
 
     def vertex_dims(self) -> np.ndarray:
         """(V,) int8: the dimension of the feature each triangulation vertex lies on.
@@ -152,7 +152,7 @@ class LabelledComplex:
         faces, pairs = interface_faces(lt.tets, lt.labels, neighbours=lt.neighbours)
         dims = vertex_dim(lt.tets, lt.labels, len(lt.points), interfaces=(faces, pairs))
         out = np.full(self.triangulation.n_vertices, -1, np.int8)
-        out[_used_mask(self.triangulation.n_vertices, lt.ids, self.triangulation.tet_vertices)] = dims
+        out[lt.vertex_ids] = dims
         return out
 
     def to_mesh(self, *, info: dict | None = None) -> Mesh:
@@ -190,12 +190,6 @@ class LabelledComplex:
             raise ValueError("a labelled tet uses a corner of the enlarged bounding box")
 
 
-def _used_mask(n_vertices, ids, tet_vertices):
-    mask = np.zeros(n_vertices, np.bool_)
-    mask[tet_vertices[ids].ravel()] = True
-    return mask
-
-
 def _kept_neighbours(neighbours, keep, n_old):
     """Neighbour table ``(len(keep), 4)`` of the tets ``keep`` (ids into ``neighbours``,
     ``n_old`` rows), renumbered to positions in ``keep``; -1 where the neighbour is not kept."""
@@ -204,11 +198,11 @@ def _kept_neighbours(neighbours, keep, n_old):
     return remap[neighbours[keep]]
 
 
-def _compact(points, tets):
-    """Keep only the vertices that tets use, renumbered contiguously in their old order."""
-    mask = np.zeros(len(points), np.bool_)
+def _compact(n_vertices, tets):
+    """The vertices that tets use (increasing ids) and the tets renumbered into them."""
+    mask = np.zeros(n_vertices, np.bool_)
     mask[tets.ravel()] = True
     used = np.flatnonzero(mask)
-    remap = np.full(len(points), -1, np.int64)
+    remap = np.full(n_vertices, -1, np.int64)
     remap[used] = np.arange(len(used))
-    return points[used], remap[tets]
+    return used, remap[tets]

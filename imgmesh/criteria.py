@@ -15,6 +15,7 @@ refinement engine never needs to know which form the user gave.
 """
 from __future__ import annotations
 
+import functools
 import math
 import numbers
 from collections.abc import Callable, Mapping
@@ -23,6 +24,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from .errors import CriteriaError
+
+# Largest label value for which a per-label sizing is looked up in a table.
+MAX_LABEL_TABLE = 1 << 20
 
 __all__ = [
     "Sizing",
@@ -122,6 +126,18 @@ class Sizing:
             and math.isinf(self.default)
         )
 
+    @functools.cached_property
+    def _label_table(self):
+        """``per_label`` as an array indexed by label, the default last; None for labels too
+        large for a table."""
+        top = max(self.per_label, default=0) + 1
+        if top > MAX_LABEL_TABLE:
+            return None
+        table = np.full(top + 1, self.default)
+        for lab, val in self.per_label.items():
+            table[lab] = val
+        return table
+
     def minimum(self) -> float:
         """The smallest value the sizing takes where it is known without sampling (``inf`` if none)."""
         if self.constant is not None:
@@ -147,10 +163,16 @@ class Sizing:
         if self.constant is not None:
             return np.full(n, self.constant)
         if self.per_label is not None:
-            out = np.full(n, self.default)
-            for lab, val in self.per_label.items():
-                out[labels == lab] = val
-            return out
+            table = self._label_table
+            labels = np.asarray(labels)
+            if table is None:
+                out = np.full(n, self.default)
+                for lab, val in self.per_label.items():
+                    out[labels == lab] = val
+                return out
+            # one lookup whatever the number of labels; the last entry is the default
+            inside = (labels >= 0) & (labels < len(table) - 1)
+            return table[np.where(inside, labels, len(table) - 1)]
         if self.field is not None:
             if n == 0:
                 return np.zeros(0)

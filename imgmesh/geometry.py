@@ -240,7 +240,8 @@ def group_rows(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Group equal rows of an (K, c) int array.
 
     Returns ``order, starts, counts``: ``rows[order]`` is sorted, group ``g`` occupies
-    ``order[starts[g]:starts[g] + counts[g]]``.
+    ``order[starts[g]:starts[g] + counts[g]]``, its row indices in increasing order (the sort
+    is stable).
     """
     if len(rows) == 0:
         empty = np.zeros(0, np.int64)

@@ -340,6 +340,15 @@ def _find_face(keys, n, a, b, c):
 
 
 @njit(cache=True)
+def _position(ids, x):
+    """Index of ``x`` in the short array ``ids`` (-1 if absent)."""
+    for q in range(ids.shape[0]):
+        if ids[q] == x:
+            return q
+    return -1
+
+
+@njit(cache=True)
 def _old_faces(removed, removed_labels):
     """Faces of the removed tets: sorted triples, the label on one side (and the other side's
     when two removed tets share the face), and how many removed tets have it; ``n`` used rows."""
@@ -385,24 +394,10 @@ def relabel_region(tv, tn, tet_labels, created, removed, removed_labels, mark, s
     # constraint graph between created tets: (k, other, face index or -1 for "equal")
     adj_other = np.full((nc, 4), -1, np.int64)
     adj_face = np.full((nc, 4), -1, np.int64)
-    pos = np.empty(nc, np.int64)
-    for k in range(nc):
-        pos[k] = k
     for k in range(nc):
         t = created[k]
         for j in range(4):
-            m = 0
-            a, b, c = -1, -1, -1
-            for i in range(4):
-                if i != j:
-                    if m == 0:
-                        a = tv[t, i]
-                    elif m == 1:
-                        b = tv[t, i]
-                    else:
-                        c = tv[t, i]
-                    m += 1
-            a, b, c = _sorted3(a, b, c)
+            a, b, c = _sorted3(tv[t, (j + 1) % 4], tv[t, (j + 2) % 4], tv[t, (j + 3) % 4])
             f = _find_face(keys, n, a, b, c)
             s = tn[t, j]
             if mark[s] != stamp:
@@ -415,13 +410,7 @@ def relabel_region(tv, tn, tet_labels, created, removed, removed_labels, mark, s
                 out[k] = want
                 used[f] = True
             else:
-                # the created neighbour's position
-                other = -1
-                for q in range(nc):
-                    if created[q] == s:
-                        other = q
-                        break
-                adj_other[k, j] = other
+                adj_other[k, j] = _position(created, s)
                 if f >= 0:
                     if count[f] != 2:
                         return RELABEL_BOUNDARY
@@ -699,12 +688,7 @@ def relabel_region_flexible(tv, tn, tet_labels, created, removed, removed_labels
                 else:
                     if s < t:
                         continue  # each interior face once
-                    ko = -1
-                    for q in range(nc):
-                        if created[q] == s:
-                            ko = q
-                            break
-                    la, lb = out[k], out[ko]
+                    la, lb = out[k], out[_position(created, s)]
                     a, b, c = _sorted3(tv[t, (j + 1) % 4], tv[t, (j + 2) % 4], tv[t, (j + 3) % 4])
                     boundary = False
             if la == lb:

@@ -35,7 +35,7 @@ import time
 import numpy as np
 
 from ..complex import KIND_FAR, LabelledComplex
-from ..geometry import circumspheres_into
+from ..geometry import circumspheres_into, group_rows, signed_volumes
 from . import _kernels as K
 
 logger = logging.getLogger(__name__)
@@ -80,15 +80,16 @@ class _Perturber:
         self.relative_error = float(relative_error)
         self.rng = rng
         self.criteria = criteria
-        self.size_lut = _size_table(criteria.cell_size, cx.tet_labels) if criteria is not None else None
         # every label's volume, and how far the moves kept so far have changed it
-        self.volume = _label_volumes(cx)
+        lt = cx.labelled_tets()
+        self.volume = _volumes_by_label(lt.points, lt.tets, lt.labels, int(cx.tet_labels.max(initial=0)) + 1)
         self.drift = np.zeros_like(self.volume)
         self.dims = cx.vertex_dims()
         self.mark = np.zeros(self.tri.tet_vertices.shape[0], np.int64)
         self.stamp = 0
         self.stats = {"vertices_tried": 0, "moves_tried": 0, "moves_kept": 0, "reverted": 0,
-                      "interface_flips": 0, "rejected_cells": 0, "rejected_volume": 0, "rejected_labels": 0, "rejected_quality": 0, "rejected_facets": 0, "projection_failed": 0}
+                      "interface_flips": 0, "rejected_cells": 0, "rejected_volume": 0, "rejected_labels": 0,
+                      "rejected_quality": 0, "rejected_facets": 0, "projection_failed": 0}
 
     # ----------------------------------------------------------------- geometry
     def _star(self, v):
@@ -128,8 +129,6 @@ class _Perturber:
         """Candidate positions of ``v``: (C, 3), or an empty array."""
         pts = self.tri.points
         p = pts[v]
-        others = np.unique(quads[quads != v])
-        shortest = float(np.sqrt(((pts[others] - p) ** 2).sum(axis=1).min()))
         if self.dims[v] == _JUNCTION:
             # along the junction polyline, towards either neighbour on it: the vertex stays on
             # the curve's chords, within the facet distance of the curve
@@ -139,6 +138,8 @@ class _Perturber:
             steps = np.asarray(effort[0])
             cand = np.concatenate([p + steps[:, None] * (pts[u] - p) for u in along])
             return cand, (self._interface_at(v, star)[2], None)
+        others = np.unique(quads[quads != v])
+        shortest = float(np.sqrt(((pts[others] - p) ** 2).sum(axis=1).min()))
         a, b, c = [int(x) for x in sliver_quad if x != v]
         n = np.cross(pts[b] - pts[a], pts[c] - pts[a])
         if np.dot(n, p - pts[a]) < 0:
@@ -147,9 +148,9 @@ class _Perturber:
         dirs = [n / norm, -n / norm] if norm > 0 else []
         # away from (and towards) the sliver's circumcentre: out of its circumsphere, which
         # flips it away (CGAL's squared-radius perturbation)
-        d = int(v)
-        quad = np.array([d, a, b, c])
-        off = _circumcentre(pts[quad]) - p
+        cc, r2, me2 = np.empty((1, 3)), np.empty(1), np.empty(1)
+        circumspheres_into(np.array([[v, a, b, c]], np.int32), pts, np.zeros(1, np.int64), cc, r2, me2)
+        off = cc[0] - p
         ol = np.linalg.norm(off)
         if np.isfinite(ol) and ol > 0:
             dirs.extend([-off / ol, off / ol])
@@ -223,14 +224,11 @@ class _Perturber:
             return
         self.cx.fit()
         # the tets back are those before the forward move: the ones it removed, and any it kept
-        # that the move back removes and makes again
-        before = {tuple(sorted(q)): int(lab)
-                  for q, lab in zip(back.removed.tolist(), self.cx.tet_labels[back.removed_rows].tolist())}
-        before.update((tuple(sorted(q)), int(lab)) for q, lab in zip(res_forward.removed.tolist(),
-                                                                       self.old_labels.tolist()))
-        quads = self.tri.tet_vertices[back.created]
-        labels = np.array([before[tuple(sorted(q))] for q in quads.tolist()], np.int32)
-        self.cx.tet_labels[back.created] = labels
+        # that the move back removes and makes again (their rows still hold their labels; rows
+        # the forward move made hold none, and the forward move's own record comes first)
+        quads = np.concatenate([res_forward.removed, back.removed])
+        labels = np.concatenate([self.old_labels, self.cx.tet_labels[back.removed_rows]])
+        self.cx.tet_labels[back.created] = _labels_by_quad(quads, labels, self.tri.tet_vertices[back.created])
         self.stats["reverted"] += 1
 
     def _restore_rebuilt(self, v, old_point, res_forward):
@@ -247,9 +245,7 @@ class _Perturber:
         tri.move(v, old_point)
         cx.fit()
         rows = np.flatnonzero(tri.tet_alive)
-        cx.tet_labels[rows] = _labels_by_quad(quads, labels, tri.tet_vertices[rows].astype(np.int64))
-        if len(self.mark) < tri.tet_vertices.shape[0]:
-            self.mark = np.zeros(tri.tet_vertices.shape[0], np.int64)
+        cx.tet_labels[rows] = _labels_by_quad(quads, labels, tri.tet_vertices[rows])
         self.stats["reverted"] += 1
         self.stats["rebuilt"] = self.stats.get("rebuilt", 0) + 1
 
@@ -341,90 +337,55 @@ class _Perturber:
         n = len(q)
         cc, r2, me2 = np.empty((n, 3)), np.empty(n), np.empty(n)
         circumspheres_into(q, points, np.arange(n, dtype=np.int64), cc, r2, me2)
-        crit = self.criteria
-        if self.size_lut is not None and lab.max() < len(self.size_lut):
-            size = self.size_lut[lab]
-            bad = np.maximum(np.sqrt(r2) / size, np.sqrt(r2 / me2) / crit.cell_radius_edge_ratio)
-        else:
-            bad = crit.cell_badness(cc, r2, me2, lab)[1]
+        bad = self.criteria.cell_badness(cc, r2, me2, lab)[1]
         return float(np.nan_to_num(bad, nan=np.inf).max())
 
     def _volume_change(self, res, new_labels, v, old_point) -> np.ndarray:
         """Per-label volume the move adds (created tets) minus what it removes (old geometry)."""
+        n = len(self.volume)
         pts = self.tri.points
-        new_q = self.tri.tet_vertices[res.created].astype(np.int64)
-        old_q = res.removed.astype(np.int64)
-        out = np.zeros(len(self.volume))
-        for quads, labels, sign, moved_from in ((new_q, new_labels, 1.0, None), (old_q, self.old_labels, -1.0, old_point)):
-            sel = (np.asarray(labels) != 0) & (quads >= 0).all(axis=1)
-            if not sel.any():
-                continue
-            q = quads[sel]
-            P = pts[q]
-            if moved_from is not None:
-                P[q == v] = moved_from
-            e1, e2, e3 = P[:, 1] - P[:, 0], P[:, 2] - P[:, 0], P[:, 3] - P[:, 0]
-            vol = np.einsum("ij,ij->i", np.cross(e1, e2), e3) / 6.0
-            lab = np.minimum(np.asarray(labels)[sel], len(out) - 1)
-            out += sign * np.bincount(lab, weights=vol, minlength=len(out))
-        return out
+        return (_volumes_by_label(pts, self.tri.tet_vertices[res.created], new_labels, n)
+                - _volumes_by_label(pts, res.removed, self.old_labels, n, moved=(v, old_point)))
 
     def _restore_same(self, res):
         """A relocation that did not move (duplicate point): labels back by quad."""
-        before = {tuple(sorted(q)): int(lab) for q, lab in zip(res.removed.tolist(), self.old_labels.tolist())}
-        quads = self.tri.tet_vertices[res.created]
-        self.cx.tet_labels[res.created] = [before[tuple(sorted(q))] for q in quads.tolist()]
+        self.cx.tet_labels[res.created] = _labels_by_quad(res.removed, self.old_labels,
+                                                          self.tri.tet_vertices[res.created])
 
 
 def _labels_by_quad(quads, labels, wanted):
-    """Labels of the tets ``wanted`` (K, 4) looked up by vertex set among ``quads`` (M, 4)."""
-    a = np.sort(quads, axis=1)
-    b = np.sort(wanted, axis=1)
-    both = np.concatenate([a, b])
-    _, inverse = np.unique(both, axis=0, return_inverse=True)
-    inverse = inverse.reshape(-1)
-    table = np.full(inverse.max() + 1, -1, np.int64)
-    table[inverse[: len(a)]] = labels
-    out = table[inverse[len(a):]]
+    """Labels of the tets ``wanted`` (K, 4) found by vertex set among ``quads`` (M, 4); where a
+    vertex set stands more than once in ``quads``, its first row's label."""
+    rows = np.sort(np.concatenate([quads, wanted]).astype(np.int64), axis=1)
+    order, starts, counts = group_rows(rows)  # stable: each group's first index is its smallest
+    group = np.empty(len(rows), np.int64)
+    group[order] = np.repeat(np.arange(len(starts)), counts)
+    first = order[starts]
+    table = np.where(first < len(quads), np.append(np.asarray(labels, np.int64), -1)[np.minimum(first, len(quads))], -1)
+    out = table[group[len(quads):]]
     if np.any(out < 0):
         raise RuntimeError("perturbation: a tet after moving a vertex back is not one of before")
     return out.astype(np.int32)
 
 
-def _size_table(sizing, labels):
-    """``cell_size`` per label as a lookup table when it does not vary in space, else None."""
-    if sizing.field is not None:
-        return None
-    top = int(max(np.asarray(labels).max(initial=0), max(sizing.per_label or {0: 0}))) + 1
-    table = np.full(top, sizing.constant if sizing.constant is not None else sizing.default)
-    for lab, value in (sizing.per_label or {}).items():
-        table[lab] = value
-    return table
-
-
-def _circumcentre(P):
-    """Circumcentre of the tet with corner coordinates ``P`` (4, 3)."""
-    A = 2.0 * (P[1:] - P[0])
-    rhs = (P[1:] ** 2).sum(axis=1) - (P[0] ** 2).sum()
-    try:
-        return np.linalg.solve(A, rhs)
-    except np.linalg.LinAlgError:
-        return np.full(3, np.nan)
-
-
-def _label_volumes(cx) -> np.ndarray:
-    """Volume of each label's labelled tets, indexed by label (0 unused)."""
-    lt = cx.labelled_tets()
-    P = lt.points[lt.tets]
-    vol = np.einsum("ij,ij->i", np.cross(P[:, 1] - P[:, 0], P[:, 2] - P[:, 0]), P[:, 3] - P[:, 0]) / 6.0
-    top = int(cx.tet_labels.max(initial=0)) + 1
-    return np.bincount(lt.labels, weights=vol, minlength=top)[:top].astype(np.float64)
+def _volumes_by_label(points, quads, labels, n_labels, *, moved=None) -> np.ndarray:
+    """Volume of the tets ``quads`` with a non-zero label, summed per label (``n_labels``
+    entries); ``moved=(v, point)`` reads vertex ``v`` at ``point`` instead."""
+    labels = np.asarray(labels)
+    sel = labels != 0
+    if not sel.any():
+        return np.zeros(n_labels)
+    used, local = np.unique(np.asarray(quads)[sel], return_inverse=True)
+    corners = points[used]
+    if moved is not None:
+        corners[used == moved[0]] = moved[1]
+    vol = signed_volumes(corners, local.reshape(-1, 4))
+    return np.bincount(np.minimum(labels[sel], n_labels - 1), weights=vol, minlength=n_labels)[:n_labels]
 
 
 def _labelled_quality(cx):
     tri = cx.triangulation
     cap = cx.n_rows
-    tv = tri.tet_vertices[:cap]
     ids = np.flatnonzero(cx.finite_mask() & (cx.tet_labels[:cap] != 0))
     return ids, K.tets_min_dihedral(tri.points, tri.tet_vertices, ids.astype(np.int64))
 
