@@ -19,36 +19,6 @@ FACE_VERTICES = np.array([[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]], dtype=np.
 
 
 @njit(cache=True)
-def find_changed(tet_vertices, tet_alive, snap_vertices, snap_alive, n_tets):
-    """Ids of live tets whose vertices differ from the snapshot, and update the snapshot.
-
-    Returns
-    -------
-    (K,) int64 array of tet ids.
-    """
-    out = np.empty(n_tets, np.int64)
-    k = 0
-    for t in range(n_tets):
-        alive = tet_alive[t]
-        if not alive:
-            snap_alive[t] = False
-            continue
-        same = snap_alive[t]
-        if same:
-            for c in range(4):
-                if tet_vertices[t, c] != snap_vertices[t, c]:
-                    same = False
-                    break
-        if not same:
-            out[k] = t
-            k += 1
-            for c in range(4):
-                snap_vertices[t, c] = tet_vertices[t, c]
-            snap_alive[t] = True
-    return out[:k]
-
-
-@njit(cache=True)
 def _mirror_index(tet_neighbors, n, t):
     for j in range(4):
         if tet_neighbors[n, j] == t:

@@ -92,6 +92,7 @@ class _Refiner:
         self.pending_facets: list[np.ndarray] = []  # keys t * 4 + i of facets found bad
         self._timers: dict[str, float] = {}
         self.tri = Triangulation(capacity=4096)
+        self.tri.track_changes(True)
         self.cap = 0
         self.kind = np.zeros(0, np.int8)
         self._visit_stamp = 0
@@ -110,8 +111,6 @@ class _Refiner:
             return new
 
         if old == 0:
-            self.snap_vertices = np.full((cap, 4), -2, np.int32)
-            self.snap_alive = np.zeros(cap, np.bool_)
             self.label = np.zeros(cap, np.int32)
             self.cc = np.full((cap, 3), np.nan)
             self.r2 = np.full(cap, np.inf)
@@ -129,8 +128,6 @@ class _Refiner:
             self.claim = np.zeros(cap, np.int64)
             self.stack = np.zeros(cap, np.int64)
         else:
-            self.snap_vertices = grow(self.snap_vertices, -2)
-            self.snap_alive = grow(self.snap_alive, False)
             self.label = grow(self.label, 0)
             self.cc = grow(self.cc, np.nan)
             self.r2 = grow(self.r2, np.inf)
@@ -178,7 +175,7 @@ class _Refiner:
         self._ensure_capacity()
         tri = self.tri
         tv, tn, alive = tri.tet_vertices, tri.tet_neighbors, tri.tet_alive
-        changed = K.find_changed(tv, alive, self.snap_vertices, self.snap_alive, tv.shape[0])
+        changed = tri.pop_changed()  # the tets created since the last call, ascending
         if len(changed) == 0:
             return
         points = tri.points
@@ -503,6 +500,7 @@ class _Refiner:
                     logger.info("refinement finished with %s", self.stats.stop_reason)
             break
         self._update()  # the labels of the last batch's tets
+        self.tri.track_changes(False)
         self.stats.seconds = dict(self._timers)
         self.stats.seconds["total"] = time.perf_counter() - start_time
         self._report("done", bad_facets=0, bad_cells=0)

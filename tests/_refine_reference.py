@@ -115,8 +115,9 @@ def other_side(table, tet_vertices, t, i):
 
 
 # ------------------------------------------------------------------------------ references
-def ref_find_changed(tet_vertices, tet_alive, snap_vertices, snap_alive, n_tets):
-    """Expected ids and snapshot after ``find_changed`` (numpy, no loop over tets)."""
+def ref_snapshot_changed(tet_vertices, tet_alive, snap_vertices, snap_alive, n_tets):
+    """Live tets whose vertices differ from a snapshot (or whose slot was dead in it), and the
+    updated snapshot: what ``Triangulation.pop_changed`` must return (numpy, no loop)."""
     tv = np.asarray(tet_vertices)[:n_tets]
     alive = np.asarray(tet_alive)[:n_tets]
     differs = (tv != np.asarray(snap_vertices)[:n_tets]).any(axis=1)

@@ -8,7 +8,7 @@ points (every five corners of a cube cospherical), arguments have the dtypes the
 
 What is exact and what is floating point
 ----------------------------------------
-- Exact (``==`` / ``array_equal``): every id, index, mask and count (``find_changed``,
+- Exact (``==`` / ``array_equal``): every id, index, mask and count (``pop_changed``,
   ``facet_segments`` rows and ``restricted`` updates, ``facet_shape`` vertices and
   ``off_surface``, ``select_independent``'s choice, ``collect_*``, ``incident_finite_tets``);
   the copied circumcentres of ``facet_segments``; ``tet_geometry``'s ``min_edge2``, which is
@@ -210,60 +210,66 @@ def test_tet_geometry_synthetic_tables(points, rows, seed):
     np.testing.assert_array_equal(me22, me2)
 
 
-# ----------------------------------------------------------------------- find_changed
+# ------------------------------------------------------------ pop_changed (refine._update)
 @SETTINGS
-@given(point_sets, st.integers(0, 2**31), st.integers(1, 12))
-def test_find_changed_after_insertions(kind_data, seed, n_new):
+@given(point_sets, st.integers(0, 2**31), st.lists(st.integers(1, 12), min_size=1, max_size=3),
+       st.sampled_from(["log", "overflow", "remove"]))
+def test_pop_changed_is_the_snapshot_difference(kind_data, seed, batches, mode):
+    """The tets refinement re-evaluates are exactly those a snapshot comparison finds: live
+    tets whose vertices changed (or whose slot was dead), whether the creation log is used,
+    overflows (then a scan) or a removal forces every live tet."""
+    import imgmesh.delaunay.triangulation as T
+
+    with pytest.MonkeyPatch.context() as mp:
+        if mode == "overflow":  # a log too small for the batch: the changed tets are found by a scan
+            mp.setattr(T, "LOG_PER_POINT", 1)
+            mp.setattr(T, "LOG_SLACK", 0)
+        _check_pop_changed(kind_data, seed, batches, mode)
+
+
+def _check_pop_changed(kind_data, seed, batches, mode):
     kind, data = kind_data
     tri = triangulate(points_from(kind, data))
     rng = np.random.default_rng(seed)
-    cap = tri.capacity
-    snap = np.full((cap, 4), -2, np.int32)
-    snap_alive = np.zeros(cap, np.bool_)
-    first = K.find_changed(tri.tet_vertices, tri.tet_alive, snap, snap_alive, cap)
-    np.testing.assert_array_equal(first, all_live(tri))  # an empty snapshot: every live tet
-    assert len(K.find_changed(tri.tet_vertices, tri.tet_alive, snap, snap_alive, cap)) == 0
+    tri.track_changes(True)
+    assert len(tri.pop_changed()) == 0  # nothing created since tracking started
+    snap_tv = tri.tet_vertices.copy()
+    snap_alive = tri.tet_alive.copy()
     lo, hi = tri.points.min(0), tri.points.max(0)
-    new = lo + rng.random((n_new, 3)) * (hi - lo + 1.0) - 0.5
-    if kind == "int":
-        new = np.round(new * 2) / 2  # half-integers: more cospherical ties
-    n_before = tri.n_vertices
-    new_ids = np.asarray(tri.insert_points(new))
-    if tri.capacity > cap:  # arrays grew: the caller grows its snapshot (refine._ensure_capacity)
-        grown = np.full((tri.capacity, 4), -2, np.int32)
-        grown[:cap] = snap
-        snap = grown
-        a = np.zeros(tri.capacity, np.bool_)
-        a[:cap] = snap_alive
-        snap_alive = a
-    n_tets = tri.capacity
-    expected, exp_snap, exp_alive = R.ref_find_changed(tri.tet_vertices, tri.tet_alive, snap, snap_alive, n_tets)
-    got = K.find_changed(tri.tet_vertices, tri.tet_alive, snap, snap_alive, n_tets)
+    fresh_any = False
+    for n_new in batches:
+        new = lo + rng.random((n_new, 3)) * (hi - lo + 1.0) - 0.5
+        if kind == "int":
+            new = np.round(new * 2) / 2  # half-integers: more cospherical ties
+        n_before = tri.n_vertices
+        ids = np.asarray(tri.insert_points(new))
+        fresh_any |= bool(((ids >= n_before) & (tri.vertex_status[ids] == 0)).any())
+    if mode == "remove":
+        inside = np.flatnonzero(tri.vertex_status[: tri.n_vertices] == 0)
+        tri.remove(int(inside[0]))
+        got = tri.pop_changed()
+        np.testing.assert_array_equal(got, all_live(tri))
+        return
+    n = tri.capacity
+    grown_tv = np.full((n, 4), -2, np.int32)
+    grown_tv[: len(snap_tv)] = snap_tv
+    grown_alive = np.zeros(n, np.bool_)
+    grown_alive[: len(snap_alive)] = snap_alive
+    expected, _, _ = R.ref_snapshot_changed(tri.tet_vertices, tri.tet_alive, grown_tv, grown_alive, n)
+    got = tri.pop_changed()
+    assert got.dtype == np.int64
     np.testing.assert_array_equal(got, expected)
-    np.testing.assert_array_equal(snap, exp_snap)
-    np.testing.assert_array_equal(snap_alive, exp_alive)
-    fresh = (new_ids >= n_before) & (tri.vertex_status[new_ids] == 0)  # as refine._insert tells duplicates
-    if fresh.any():  # a vertex was added: it created tets
+    if fresh_any:  # a vertex was added: it created tets
         assert len(got) > 0
-    assert len(K.find_changed(tri.tet_vertices, tri.tet_alive, snap, snap_alive, n_tets)) == 0
+    assert len(tri.pop_changed()) == 0  # a new record starts empty
 
 
-@SETTINGS
-@given(st.integers(0, 2**31), st.integers(1, 40))
-def test_find_changed_synthetic(seed, t):
-    rng = np.random.default_rng(seed)
-    tv = rng.integers(-1, 4, (t, 4)).astype(np.int32)
-    snap = tv.copy()
-    flip = rng.random((t, 4)) < 0.1
-    snap[flip] = rng.integers(-1, 4, int(flip.sum()))
-    alive = rng.random(t) < 0.7
-    snap_alive = rng.random(t) < 0.7
-    n_tets = int(rng.integers(0, t + 1))
-    expected, exp_snap, exp_alive = R.ref_find_changed(tv, alive, snap, snap_alive, n_tets)
-    got = K.find_changed(tv, alive, snap, snap_alive, n_tets)
-    np.testing.assert_array_equal(got, expected)
-    np.testing.assert_array_equal(snap, exp_snap)
-    np.testing.assert_array_equal(snap_alive, exp_alive)
+def test_pop_changed_needs_tracking():
+    from imgmesh.errors import TriangulationError
+
+    tri = Triangulation()
+    with pytest.raises(TriangulationError, match="tracking is off"):
+        tri.pop_changed()
 
 
 # --------------------------------------------------------------------- facet_segments

@@ -67,6 +67,7 @@ M_NHIDDEN = 8
 M_WEIGHTED = 9  # 1 once any non-zero weight was inserted
 M_NALIVE = 10
 M_MARKBASE = 11  # mark[] holds stamp - meta[M_MARKBASE] (int32)
+M_NLOG = 12  # tetrahedra recorded in the creation log of insert_many (-1: the log overflowed)
 META_SIZE = 16
 
 _LCG_A = 6364136223846793005
@@ -577,12 +578,16 @@ def insert_vertex(pts, wts, rank, vstat, vtet, vmark, tv, tn, alive, mark, meta,
 
 @njit(cache=True)
 def insert_many(pts, wts, rank, vstat, vtet, vmark, tv, tn, alive, mark, meta,
-                cav, bnd, newt, hkey, hval, hstamp, order, start, out):
+                cav, bnd, newt, hkey, hval, hstamp, order, start, out, log):
     """Insert ``order[start:]`` one after the other, each located from the previous one.
 
     ``out[i]`` receives the id of ``order[i]``'s vertex (the existing vertex for duplicates).
+    When ``log`` is not empty, the ids of the tetrahedra created are appended to it from
+    ``meta[M_NLOG]`` on (some of them may die again within the batch); once it is full,
+    ``meta[M_NLOG]`` becomes -1 and logging stops (the caller then scans instead).
     Returns ``(next_index, code)``; ``code < 0`` asks the caller to grow and call again.
     """
+    logging = log.shape[0] > 0
     for i in range(start, order.shape[0]):
         v = order[i]
         st, info = insert_vertex(pts, wts, rank, vstat, vtet, vmark, tv, tn, alive, mark, meta,
@@ -590,4 +595,13 @@ def insert_many(pts, wts, rank, vstat, vtet, vmark, tv, tn, alive, mark, meta,
         if st < 0:
             return i, st
         out[i] = info if st == R_DUPLICATE else v
+        if logging and st == R_INSERTED and meta[M_NLOG] >= 0:
+            n = meta[M_NLOG]
+            m = meta[M_NNEW]
+            if n + m > log.shape[0]:
+                meta[M_NLOG] = -1
+            else:
+                for q in range(m):
+                    log[n + q] = newt[q]
+                meta[M_NLOG] = n + m
     return order.shape[0], 0

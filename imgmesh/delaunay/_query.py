@@ -50,13 +50,51 @@ def incident_tets(tv, tn, mark, meta, vtet, v, out):
 
 
 @njit(cache=True)
-def relabel_tets(tv, meta, base, rank):
-    """Replace every vertex id ``v >= base`` of the used tets by ``rank[v]``."""
-    for t in range(meta[M_USED]):
+def relabel_tets(tv, meta, base, rank, ids, n_ids):
+    """Replace every vertex id ``v >= base`` by ``rank[v]``: in tets ``ids[:n_ids]``, or in
+    every used tet when ``n_ids < 0``."""
+    n = meta[M_USED] if n_ids < 0 else n_ids
+    for k in range(n):
+        t = k if n_ids < 0 else ids[k]
         for i in range(4):
             v = tv[t, i]
             if v >= base:
                 tv[t, i] = rank[v]
+
+
+@njit(cache=True)
+def distinct_sorted(ids, n, seen, alive_only, alive):
+    """The distinct values of ``ids[:n]`` in ascending order (those with ``alive[t]`` when
+    ``alive_only``); ``seen`` is a False scratch array over tet slots, left False."""
+    out = np.empty(n, np.int64)
+    k = 0
+    for q in range(n):
+        t = ids[q]
+        if not seen[t] and (not alive_only or alive[t]):
+            seen[t] = True
+            out[k] = t
+            k += 1
+    out = np.sort(out[:k])
+    for q in range(k):
+        seen[out[q]] = False
+    return out
+
+
+@njit(cache=True)
+def live_tets_with_vertex_from(tv, alive, meta, base):
+    """Ids (ascending) of live tets with a vertex id ``>= base``: after insertions only, the
+    tets created since vertex ``base`` was added (every new tet has a new vertex as apex)."""
+    used = meta[M_USED]
+    out = np.empty(used, np.int64)
+    k = 0
+    for t in range(used):
+        if alive[t]:
+            for i in range(4):
+                if tv[t, i] >= base:
+                    out[k] = t
+                    k += 1
+                    break
+    return out[:k]
 
 
 @njit(cache=True)

@@ -97,12 +97,13 @@ def triangulate_small(pts, wts, rank, weighted):
             rest[k] = i
             k += 1
     out = rest.copy()
+    no_log = np.zeros(0, dtype=np.int32)  # the small rebuild logs nothing
     w = 64
     cav, bnd, newt, hkey, hval, hstamp = _work(w)
     start = 0
     while start < rest.shape[0]:
         start, code = insert_many(pts, wts, rank, vstat, vtet, vmark, tv, tn, alive, mark, meta,
-                                  cav, bnd, newt, hkey, hval, hstamp, rest, start, out)
+                                  cav, bnd, newt, hkey, hval, hstamp, rest, start, out, no_log)
         if code == R_NEED_TETS:
             tv, tn, alive, mark = _grow_tets(tv, tn, alive, mark)
         elif code == R_NEED_WORK:

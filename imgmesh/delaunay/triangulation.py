@@ -60,6 +60,14 @@ from ..errors import TriangulationError
 from ..geometry import circumcenter_offsets
 from ._sort import brio_order
 
+# Creation log of a batch insertion: room for this many tets per point (a refinement point
+# creates about 20, some of which die again within the batch); batches larger than the log
+# allows are relabelled by a scan of every tet instead.
+LOG_PER_POINT = 48
+LOG_SLACK = 1024
+LOG_MIN_CAPACITY = 1 << 22
+_NO_LOG = np.zeros(0, dtype=np.int32)
+
 __all__ = ["INFINITE", "InsertResult", "MoveResult", "Triangulation", "TriangulationError", "delaunay"]
 
 logger = logging.getLogger(__name__)
@@ -166,6 +174,11 @@ class Triangulation:
         self._alloc_work(1024)
         self._pending: list[int] = []
         self._state_cache = None
+        # change tracking (track_changes / pop_changed)
+        self._tracking = False
+        self._track_base = 0
+        self._track_logs: list[np.ndarray] = []
+        self._track_mode = "log"
 
     # ---------------------------------------------------------------- storage management
     def _alloc_vertices(self, cap: int) -> None:
@@ -334,7 +347,9 @@ class Triangulation:
     def _insert_batch(self, pts: np.ndarray, wts: np.ndarray, *, seed: int) -> np.ndarray:
         # The batch is stored and inserted in BRIO/Hilbert order, so that consecutive
         # insertions touch nearby memory, with rank[] = final id so that the symbolic
-        # perturbation is the one of the final ids; then the new vertices are relabelled.
+        # perturbation is the one of the final ids; then the new vertices are relabelled in
+        # the tets created (logged by the insertion kernel), or by a scan of every tet when
+        # the batch is too large for the log.
         n = pts.shape[0]
         self._reserve_vertices(n)
         base = self._nv
@@ -347,14 +362,28 @@ class Triangulation:
         self._vtet[sl] = -1
         self._nv = base + n
         seq = np.arange(base, base + n, dtype=np.int64)
+        logged = self.dimension_complete
         if not self.dimension_complete:
             cand = np.concatenate([np.asarray(self._pending, dtype=np.int64), seq])
             self._pending = []
             seq = self._start(cand)
-        res = self._insert_ids(seq)
+            self._untracked()  # the first tets are made outside the log
+        size = LOG_PER_POINT * n + LOG_SLACK
+        log = np.empty(size if logged and size <= max(LOG_MIN_CAPACITY, 4 * self._tv.shape[0]) else 0, np.int32)
+        self._meta[_k.M_NLOG] = 0
+        res = self._insert_ids(seq, log)
+        n_log = int(self._meta[_k.M_NLOG]) if log.shape[0] else -1
+        # a slot can be made, killed and made again within the batch: each row once
+        created = (_q.distinct_sorted(log, n_log, self._scratch(), False, self._alive).astype(np.int32)
+                   if n_log >= 0 else _NO_LOG)
         # relabel internal id base + j -> final id base + order[j]
         rank = self._rank
-        _q.relabel_tets(self._tv, self._meta, base, rank)
+        _q.relabel_tets(self._tv, self._meta, base, rank, created, len(created) if n_log >= 0 else -1)
+        if self._tracking:
+            if n_log >= 0:
+                self._track_logs.append(created)
+            elif self._track_mode == "log":
+                self._track_mode = "scan"
         for arr in (self._pts, self._wts, self._vstat, self._vtet, self._vmark):
             arr[base + order] = arr[sl].copy()
         self._pending = [int(rank[u]) for u in self._pending]
@@ -363,6 +392,54 @@ class Triangulation:
         out[rank[seq[m]] - base] = rank[res[m]]
         rank[sl] = np.arange(base, base + n)
         return out.astype(np.int32)
+
+    # ---------------------------------------------------------------- change tracking
+    def track_changes(self, on: bool = True) -> None:
+        """Start (or stop) recording the tets that change, for :meth:`pop_changed`.
+
+        Refinement re-evaluates only the tets its insertions create; the insertion kernel
+        logs them, so finding them costs nothing per unchanged tet.
+        """
+        self._tracking = bool(on)
+        self._track_base = self._nv
+        self._track_logs = []
+        self._track_mode = "log"
+
+    def pop_changed(self) -> np.ndarray:
+        """Ids (ascending, int64) of the live tets created since tracking started or since the
+        last call, then start a new record. After a change other than :meth:`insert_points`
+        (a removal, a move, a weight change, a single insertion) every live tet is returned.
+
+        Raises
+        ------
+        TriangulationError
+            Tracking is off (:meth:`track_changes`).
+        """
+        if not self._tracking:
+            raise TriangulationError("pop_changed: change tracking is off; call track_changes() first")
+        used = int(self._meta[_k.M_USED])
+        if self._track_mode == "all":
+            out = np.flatnonzero(self._alive[:used]).astype(np.int64)
+        elif self._track_mode == "scan":
+            out = _q.live_tets_with_vertex_from(self._tv, self._alive, self._meta, self._track_base)
+        else:
+            ids = (self._track_logs[0] if len(self._track_logs) == 1 else np.concatenate(self._track_logs)) \
+                if self._track_logs else _NO_LOG
+            out = _q.distinct_sorted(ids, len(ids), self._scratch(), True, self._alive)
+        self.track_changes(True)
+        return out
+
+    def _scratch(self) -> np.ndarray:
+        """A False flag per tet slot, for kernels that leave it False."""
+        f = getattr(self, "_flags", None)
+        if f is None or f.shape[0] < self._tv.shape[0]:
+            f = self._flags = np.zeros(self._tv.shape[0], np.bool_)
+        return f
+
+    def _untracked(self) -> None:
+        """A change the creation log does not see: the next :meth:`pop_changed` returns all."""
+        if self._tracking:
+            self._track_mode = "all"
 
     def _start(self, cand: np.ndarray) -> np.ndarray:
         """Build the first tet from the first four affinely independent vertices of ``cand``;
@@ -380,14 +457,15 @@ class Triangulation:
         keep[sel] = False
         return cand[keep]
 
-    def _insert_ids(self, order: np.ndarray) -> np.ndarray:
+    def _insert_ids(self, order: np.ndarray, log: np.ndarray = _NO_LOG) -> np.ndarray:
         """Insert stored vertices ``order`` (int64) one after the other; returns their ids
-        (the existing vertex for duplicates)."""
+        (the existing vertex for duplicates). A non-empty ``log`` records the tets created
+        (``_k.insert_many``)."""
         res = order.copy()
         start = 0
         while start < order.shape[0]:
             self._reserve_tets(64)
-            start, code = _k.insert_many(*self._state, order, start, res)
+            start, code = _k.insert_many(*self._state, order, start, res, log)
             if code < 0:
                 self._grow(code)
         return res
@@ -407,6 +485,7 @@ class Triangulation:
         InsertResult
             Duplicates (a point equal to an existing vertex, whatever its weight) consume no id.
         """
+        self._untracked()
         if len(point) != 3:
             raise ValueError(f"point must have 3 coordinates, got {point!r}")
         x, y, z = float(point[0]), float(point[1]), float(point[2])
@@ -475,6 +554,7 @@ class Triangulation:
         ValueError
             If ``vertex`` is out of range, a duplicate or already removed.
         """
+        self._untracked()
         v = self._check_vertex(vertex)
         self._detach(v)
 
@@ -569,6 +649,7 @@ class Triangulation:
             point is a duplicate (``vertex`` then gets status 2).  A moved point that becomes
             hidden keeps its id with status 1.
         """
+        self._untracked()
         v = self._check_vertex(vertex)
         p = np.asarray(new_point, dtype=np.float64).reshape(-1)
         if p.shape != (3,) or not np.all(np.isfinite(p)):
@@ -604,6 +685,7 @@ class Triangulation:
         ValueError
             ``new_point`` is not three finite numbers.
         """
+        self._untracked()
         v = self._check_vertex(vertex)
         p = np.asarray(new_point, dtype=np.float64).reshape(-1)
         if p.shape != (3,) or not np.all(np.isfinite(p)):
@@ -649,6 +731,7 @@ class Triangulation:
 
     def set_weight(self, vertex: int, weight: float) -> None:
         """Change the weight of a vertex (hidden vertices may appear or disappear)."""
+        self._untracked()
         v = self._check_vertex(vertex)
         weight = float(weight)
         if not np.isfinite(weight):
