@@ -9,15 +9,15 @@ per arrow: ``oracle.seed_points()`` -> :func:`imgmesh.refine.refine` (a
 from __future__ import annotations
 
 import logging
-import math
 import inspect
 import numbers
 import time
 
 import numpy as np
 
-from oracles.base import Oracle
+from oracles.base import CheckedOracle, Oracle
 
+from . import limits
 from .criteria import Criteria
 from .errors import MeshingError
 from .optimize import DEFAULT as DEFAULT_OPTIMIZE, OPTIMIZERS
@@ -83,22 +83,41 @@ def default_sizes(oracle, *, per_label: bool = True) -> dict:
     return sizes
 
 
-def _check_oracle(oracle) -> None:
+def _check_oracle(oracle) -> CheckedOracle:
+    """``oracle`` behind the one check of everything it returns (:class:`oracles.base.CheckedOracle`)."""
     missing = [m for m in _ORACLE_MEMBERS if not hasattr(oracle, m)]
     if missing:
         raise TypeError(
             f"oracle: {type(oracle).__name__} is not a label oracle (missing {', '.join(missing)}); "
             "use oracles.LabeledImage, oracles.Implicit or a phantom"
         )
-    lo, hi = oracle.bbox
-    lo = np.asarray(lo, float)
-    hi = np.asarray(hi, float)
-    if lo.shape != (3,) or hi.shape != (3,) or not np.all(np.isfinite(lo)) or not np.all(np.isfinite(hi)) \
-            or np.any(hi <= lo):
-        raise MeshingError(f"oracle.bbox must be two finite (3,) corners with lo < hi, got {lo}, {hi}")
-    res = float(oracle.resolution)
-    if not math.isfinite(res) or res <= 0:
-        raise MeshingError(f"oracle.resolution must be positive, got {res}")
+    return oracle if isinstance(oracle, CheckedOracle) else CheckedOracle(oracle)
+
+
+def _label_sizes(oracle, labels) -> dict[int, str]:
+    """``{label: "N voxels, V mm^3"}`` (what the oracle knows of them) for messages."""
+    counts = getattr(oracle, "voxel_counts", None)
+    volumes = getattr(oracle, "label_volumes", None)
+    counts = counts() if callable(counts) else {}
+    volumes = volumes() if callable(volumes) else {}
+    out = {}
+    for lab in labels:
+        parts = []
+        if lab in counts:
+            parts.append(f"{counts[lab]} voxel{'s' if counts[lab] != 1 else ''}")
+        if lab in volumes:
+            parts.append(f"volume {volumes[lab]:.4g}")
+        out[lab] = ", ".join(parts) if parts else "size unknown"
+    return out
+
+
+def _no_seeds_message(oracle) -> str:
+    sigma = getattr(oracle, "sigma", None)
+    base = (f"{type(oracle.oracle).__name__}.seed_points() found no interface: the labeling shows no "
+            f"boundary between labels {np.asarray(oracle.label_values).tolist()[:20]} and the background")
+    if sigma:
+        return base + f" (smoothing with sigma {sigma:g} voxels hides every structure; use a smaller --smooth)"
+    return base
 
 
 def _label_list(name, value, label_values) -> list[int]:
@@ -288,7 +307,10 @@ def mesh(
         own ``time_limit``, whichever is less) and is skipped when none is left. A run cut
         short has ``mesh.info["complete"] = False`` and says why in ``mesh.info["stop_reason"]``.
     max_vertices : int, optional
-        Stop refinement once the triangulation has this many vertices.
+        The most vertices the run may make: criteria whose estimated vertex count
+        (:func:`imgmesh.limits.estimate_vertices`) is beyond it are refused before any work,
+        and refinement stops there (``complete`` False). Default
+        :func:`imgmesh.limits.default_max_vertices`, what half of this machine's memory holds.
 
     Defaults for sizes not given: see :func:`default_sizes`.
 
@@ -303,10 +325,17 @@ def mesh(
     TypeError
         ``oracle`` is not an oracle.
     CriteriaError, MeshingError
-        A criterion or option has a value that cannot be used.
+        A criterion or option has a value that cannot be used, sizes below the refinement
+        floor ``min_size``, an estimate beyond ``max_vertices``
+        (:func:`imgmesh.limits.check_sizes`); after refinement, a label that got no tet although
+        the run was not stopped by a limit (the message names it and its size).
+    OracleError
+        The oracle returned something unusable (wrong shape, NaN, a fractional label, a label
+        not in ``label_values`` or beyond int32, a seed outside its bbox); names the member.
     """
     t_start = time.perf_counter()
-    _check_oracle(oracle)
+    oracle = _check_oracle(oracle)
+    checked = oracle
     if facet_topology not in _TOPOLOGIES:
         raise MeshingError(f"facet_topology must be one of {_TOPOLOGIES}, got {facet_topology!r}")
     if labeling not in _LABELINGS:
@@ -315,7 +344,9 @@ def mesh(
     if time_limit is not None and (isinstance(time_limit, bool) or not isinstance(time_limit, numbers.Real)
                                    or not time_limit > 0):
         raise MeshingError(f"time_limit must be a positive number of seconds, got {time_limit!r}")
-    if max_vertices is not None and (not isinstance(max_vertices, numbers.Integral) or max_vertices < 8):
+    if max_vertices is None:
+        max_vertices = limits.default_max_vertices()
+    if isinstance(max_vertices, bool) or not isinstance(max_vertices, numbers.Integral) or max_vertices < 8:
         raise MeshingError(f"max_vertices must be an integer >= 8, got {max_vertices!r}")
     if progress is not None and not callable(progress):
         raise MeshingError("progress must be callable")
@@ -355,7 +386,8 @@ def mesh(
         min_size=used["min_size"],
         label_values=values,
     )
-    logger.info("meshing %s with %s", type(oracle).__name__, used)
+    estimate = limits.check_sizes(oracle, criteria, max_vertices=int(max_vertices))
+    logger.info("meshing %s with %s (about %d vertices)", type(checked.oracle).__name__, used, estimate["vertices"])
     deadline = None if time_limit is None else t_start + float(time_limit)
 
     def remaining():
@@ -363,10 +395,12 @@ def mesh(
 
     t0 = time.perf_counter()
     seeds, seed_pairs = oracle.seed_points()
+    if len(seeds) == 0:
+        raise MeshingError(_no_seeds_message(checked))
     seed_seconds = time.perf_counter() - t0
     cx, refinement = refine(oracle, criteria, seeds, seed_pairs, relative_error=rel,
-                            facet_topology=facet_topology, progress=progress, time_limit=remaining(),
-                            max_vertices=max_vertices)
+                            facet_topology=facet_topology, progress=progress,
+                            time_limit=limits.refinement_budget(remaining()), max_vertices=max_vertices)
     refinement["seconds"]["seeds"] = seed_seconds
     passes = {"refine": refinement}
     seconds = dict(refinement["seconds"])
@@ -419,6 +453,18 @@ def mesh(
             **{k: (v if isinstance(v, (int, float, dict)) else repr(v)) for k, v in used.items()},
         },
     })
+    info["estimated_vertices"] = estimate["vertices"]
+    info["max_vertices"] = int(max_vertices)
     result = cx.to_mesh(info=info)
+    present = set(np.unique(result.tet_labels).tolist())
+    lost = [int(v) for v in values if int(v) not in present]
+    if lost:
+        if not unfinished:  # never an empty or label-less mesh marked complete
+            sizes = _label_sizes(checked, lost)
+            raise MeshingError(
+                "no tetrahedron of label " + ", ".join(f"{lab} ({sizes[lab]})" for lab in lost)
+                + " was made: the structure is smaller than these criteria resolve (min_size "
+                  f"{criteria.min_size:.3g}, oracle resolution {checked.resolution:.3g})")
+        result.info["lost_labels"] = lost
     result.info["seconds_total"] = time.perf_counter() - t_start
     return result

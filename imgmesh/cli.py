@@ -8,11 +8,15 @@
     imgmesh convert MESH OUTPUT [--msh-version V] [--surfaces DIR]
     imgmesh phantom NAME OUTPUT [--spacing S]
 
-Exit codes: 0 success, 2 a user error (bad path, unknown format, bad option value, labels not in
-the image, criteria that cannot terminate) reported as one line ``imgmesh: error: ...`` before
-any work, 1 an internal failure (a one-line message; the traceback only with ``--debug``),
-130 interrupted (Ctrl-C). Outputs are written atomically: a failed or interrupted run leaves no
-partial file and an existing output untouched.
+Exit codes (:data:`imgmesh.safety.EXIT_CODES`): 0 success; 1 an internal failure (a one-line
+message; the traceback only with ``--debug``); 2 a user error (bad path, unknown format, bad option
+value, an output that is the input or cannot be written, labels not in the image, criteria the
+image cannot resolve or that would make more than ``--max-vertices``) reported as one line
+``imgmesh: error: ...`` before any work; 3 stopped by a limit (``--time-limit``,
+``--max-vertices``) with the criteria not met, the mesh written only with ``--allow-partial``;
+129 / 130 / 143 hang-up / interrupted (Ctrl-C) / terminated. Outputs are written atomically: a
+failed or interrupted run leaves no partial file and an existing output untouched, and the
+message says whether the output was written.
 """
 from __future__ import annotations
 
@@ -29,7 +33,11 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import CriteriaError, MeshFormatError, MeshingError, MeshReadError, UsageError
+from oracles.files import checkpoint
+from oracles.image import MAX_SMOOTH_SIGMA
+
+from . import safety
+from .errors import CriteriaError, Interrupted, MeshFormatError, MeshingError, MeshReadError, OracleError, UsageError
 
 __all__ = ["main", "build_parser", "UsageError"]
 
@@ -37,6 +45,20 @@ PHANTOMS = ("nested_spheres", "torus", "three_junction", "shepp_logan")
 #: Optimizer names the mesher knows or will know (:data:`imgmesh.optimize.OPTIMIZERS` has those
 #: available).
 PLANNED_OPTIMIZERS = ("perturb", "exude", "odt", "lloyd")
+#: Largest ``--time-limit``, seconds (30 days).
+MAX_TIME_LIMIT = 30 * 86400.0
+#: The hard time limit of a run with ``--time-limit T`` is ``HARD_FACTOR * T + HARD_SLACK``
+#: seconds after it started: past it the run stops wherever it is and writes nothing.
+HARD_FACTOR = 1.1
+HARD_SLACK = 0.5
+#: Share of the time left after reading the input that writing the output is kept.
+WRITE_SHARE = 0.1
+#: The clock of time limits (tests replace it).
+clock = time.monotonic
+
+
+class _Stopped(Exception):
+    """The run stopped at a limit before it had a mesh to write (exit code 3)."""
 
 
 class _Parser(argparse.ArgumentParser):
@@ -58,12 +80,26 @@ def _finite_float(text: str, option: str) -> float:
     return value
 
 
-def _positive(text, option: str) -> float | None:
+def _positive(text, option: str, *, maximum: float | None = None) -> float | None:
     if text is None:
         return None
     value = _finite_float(text, option)
     if value <= 0:
         raise UsageError(f"{option}: must be positive, got {text}")
+    if maximum is not None and value > maximum:
+        raise UsageError(f"{option}: at most {maximum:g}, got {text}")
+    return value
+
+
+def _count(text, option: str, *, minimum: int) -> int | None:
+    if text is None:
+        return None
+    try:
+        value = int(text)
+    except ValueError:
+        raise UsageError(f"{option}: expected an integer, got {text!r}") from None
+    if value < minimum:
+        raise UsageError(f"{option}: at least {minimum}, got {text}")
     return value
 
 
@@ -123,25 +159,12 @@ def _input_file(text: str, what: str = "INPUT") -> Path:
     return path
 
 
-def _output_target(text: str, what: str = "OUTPUT") -> Path:
-    path = Path(text)
-    if path.is_dir():
-        raise UsageError(f"{what} {text!r} is a directory")
-    parent = path.parent
-    if not parent.is_dir():
-        raise UsageError(f"{what} {text!r}: directory {os.fspath(parent)!r} does not exist")
-    if not os.access(parent, os.W_OK):
-        raise UsageError(f"{what} {text!r}: directory {os.fspath(parent)!r} is not writable")
-    return path
+def _output_target(text: str, what: str = "OUTPUT", *, inputs=()) -> Path:
+    return safety.check_output(text, inputs=inputs, what=what)
 
 
 def _output_directory(text: str, what: str) -> Path:
-    path = Path(text)
-    if path.exists() and not path.is_dir():
-        raise UsageError(f"{what} {text!r} exists and is not a directory")
-    if not path.parent.is_dir():
-        raise UsageError(f"{what} {text!r}: directory {os.fspath(path.parent)!r} does not exist")
-    return path
+    return safety.check_output_directory(text, what=what)
 
 
 def _load_image(path: Path, **kwargs):
@@ -151,6 +174,8 @@ def _load_image(path: Path, **kwargs):
     try:
         return LabeledImage.from_file(path, **kwargs)
     except (OracleError, OSError) as exc:
+        if isinstance(exc, BrokenPipeError):
+            raise
         raise UsageError(f"INPUT {os.fspath(path)!r}: {exc}") from exc
 
 
@@ -306,8 +331,9 @@ def _mesh_options(args) -> dict:
         "sizes": _size_map(args.sizes, "--sizes"),
         "labels": _label_list(args.labels, "--labels"),
         "exclude": _label_list(args.exclude, "--exclude"),
-        "smooth": _positive(args.smooth, "--smooth"),
-        "time_limit": _positive(args.time_limit, "--time-limit"),
+        "smooth": _positive(args.smooth, "--smooth", maximum=MAX_SMOOTH_SIGMA),
+        "time_limit": _positive(args.time_limit, "--time-limit", maximum=MAX_TIME_LIMIT),
+        "max_vertices": _count(args.max_vertices, "--max-vertices", minimum=8),
         "optimize": _optimizers(args.optimize),
         "facet_angle": _finite_float(args.facet_angle, "--facet-angle"),
         "radius_edge": _finite_float(args.radius_edge, "--radius-edge"),
@@ -315,23 +341,55 @@ def _mesh_options(args) -> dict:
     return options
 
 
+def _deadline_left(args) -> float | None:
+    """Seconds left of ``--time-limit`` (None without one)."""
+    limit = getattr(args, "time_limit_seconds", None)
+    return None if limit is None else args.started + limit - clock()
+
+
+def _run_progress(progress: "_Progress", guard):
+    """The progress callback given to the mesher: the bar, the ``refine`` test checkpoint, and a
+    signal that something below swallowed is raised again here."""
+    state = {"refining": False}
+
+    def report(info: dict) -> None:
+        if guard is not None and guard.received is not None:
+            raise Interrupted(guard.received, "signal")
+        if not state["refining"] and info.get("stage") in ("seeds", "facets", "cells"):
+            state["refining"] = True
+            checkpoint("refine")
+        progress(info)
+
+    return report
+
+
 def _cmd_mesh(args) -> int:
     from . import io as mesh_io
 
     options = _mesh_options(args)
     input_path = _input_file(args.input)
-    output = _output_target(args.output)
+    output = _output_target(args.output, inputs=[input_path])
     try:
         mesh_io.mesh_format(output)
     except MeshFormatError as exc:
         raise UsageError(f"OUTPUT {exc}") from None
     surfaces = _output_directory(args.surfaces, "--surfaces") if args.surfaces else None
+    args.outputs = safety.Outputs([output])
+    limit = options["time_limit"]
+    guard = getattr(args, "guard", None)
+    if limit is not None:
+        args.time_limit_seconds = limit
+        if guard is not None:  # past this, the run stops wherever it is (SIGALRM) and writes nothing
+            guard.arm(args.started + HARD_FACTOR * limit + HARD_SLACK - clock())
 
     image_options = {"smooth": options["smooth"]} if options["smooth"] else {}
     if args.no_volume_calibration:
         image_options["preserve_volumes"] = False
     image = _load_image(input_path, **image_options)
     meshed = _meshed_labels(image, options["labels"], options["exclude"])
+    left = _deadline_left(args)
+    if left is not None and left <= 0:
+        raise _Stopped(f"the time limit of {limit:g} s ran out while reading {os.fspath(input_path)!r}")
 
     from . import api
     from .geometry import dihedral_angles
@@ -360,16 +418,25 @@ def _cmd_mesh(args) -> int:
                 labels=options["labels"],
                 exclude=options["exclude"],
                 optimize=options["optimize"],
-                progress=progress,
-                time_limit=options["time_limit"],
+                progress=_run_progress(progress, guard),
+                time_limit=None if left is None else left * (1.0 - WRITE_SHARE),
+                max_vertices=options["max_vertices"],
             )
-    except (MeshingError, CriteriaError) as exc:
+    except (MeshingError, CriteriaError, OracleError) as exc:
         raise UsageError(str(exc)) from exc
     finally:
         progress.close()
     seconds = time.perf_counter() - start
-    if result.n_tets == 0:
+    complete = bool(result.info.get("complete", True))
+    if not complete:
+        reason = result.info.get("stop_reason") or "a limit was reached"
+        if result.n_tets == 0:
+            raise _Stopped(f"{reason}; no tetrahedra were made")
+        if not args.allow_partial:
+            raise _Stopped(f"{reason}; the criteria are not all met (--allow-partial writes such a mesh)")
+    elif result.n_tets == 0:
         raise RuntimeError("the mesher returned no tetrahedra")
+    checkpoint("write")
     mesh_io.write_mesh(result, output, msh_version=args.msh_version, surfaces_dir=surfaces)
 
     dihedral = dihedral_angles(result.points, result.tets)
@@ -384,7 +451,8 @@ def _cmd_mesh(args) -> int:
         "min_dihedral": float(np.nanmin(dihedral)),
         "max_dihedral": float(np.nanmax(dihedral)),
         "seconds": seconds,
-        "complete": bool(result.info.get("complete", True)),
+        "complete": complete,
+        "stop_reason": result.info.get("stop_reason", ""),
         "labels": [
             {"label": lab, "volume": volumes.get(lab, 0.0), "voxel_volume": ref,
              "relative_error": (volumes.get(lab, 0.0) - ref) / ref if ref else None}
@@ -400,12 +468,12 @@ def _cmd_mesh(args) -> int:
               f"{summary['interface_triangles']} interface triangles in {seconds:.1f} s")
         print(f"dihedral angles {summary['min_dihedral']:.2f} to {summary['max_dihedral']:.2f} degrees")
         if not summary["complete"]:
-            print("stopped at the time limit: the criteria are not all met")
+            print(f"stopped: {result.info.get('stop_reason') or 'a limit was reached'}; the criteria are not all met")
         print(f"{'label':>8} {'mesh mm^3':>14} {'voxels mm^3':>14} {'error':>8}")
         for row in summary["labels"]:
             err = "" if row["relative_error"] is None else f"{100 * row['relative_error']:+.2f}%"
             print(f"{row['label']:>8} {row['volume']:>14.1f} {row['voxel_volume']:>14.1f} {err:>8}")
-    return 0
+    return 0 if summary["complete"] else safety.EXIT_INCOMPLETE
 
 
 # ---------------------------------------------------------------------------------------------
@@ -455,7 +523,7 @@ def _cmd_convert(args) -> int:
     from . import io as mesh_io
 
     mesh_path = _input_file(args.mesh, "MESH")
-    output = _output_target(args.output)
+    output = _output_target(args.output, inputs=[mesh_path])
     for what, path in (("MESH", mesh_path), ("OUTPUT", output)):
         try:
             mesh_io.mesh_format(path)
@@ -535,7 +603,14 @@ def build_parser() -> argparse.ArgumentParser:
                            "or circumcentre labels only")
     mesh.add_argument("--no-volume-calibration", action="store_true",
                       help="do not calibrate the labelled-trilinear labeling to the voxel volumes")
-    mesh.add_argument("--time-limit", metavar="SECONDS", help="stop refinement after this long")
+    mesh.add_argument("--time-limit", metavar="SECONDS",
+                      help="bound the whole run, reading to writing (a run stopped by it exits 3 and "
+                           "writes nothing unless --allow-partial)")
+    mesh.add_argument("--max-vertices", metavar="N",
+                      help="refuse criteria estimated to make more vertices, and stop refinement there "
+                           "(default: what half of this machine's memory holds)")
+    mesh.add_argument("--allow-partial", action="store_true",
+                      help="write the mesh of a run stopped by --time-limit or --max-vertices (exit code 3)")
     mesh.add_argument("--json", action="store_true", help="print the summary as JSON on stdout")
     mesh.add_argument("--msh-version", choices=MSH_VERSIONS, default=MSH_VERSIONS[0],
                       help="Gmsh file version")
@@ -569,38 +644,79 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _one_line(text) -> str:
+    """A message on one line (some libraries put newlines in theirs)."""
+    return " ".join(str(text).split())
+
+
+def _interrupted_message(args, signum: int) -> str:
+    import signal as _signal
+
+    outputs = getattr(args, "outputs", None)
+    written = outputs.replaced() if outputs is not None else []
+    if signum == getattr(_signal, "SIGALRM", None):
+        limit = getattr(args, "time_limit_seconds", None)
+        what = f"stopped: the hard time limit ({HARD_FACTOR:g} x {limit:g} s + {HARD_SLACK:g} s) ran out"
+    else:
+        name = {int(_signal.SIGINT): "SIGINT"}.get(int(signum)) or _signal.Signals(signum).name
+        what = f"interrupted ({name})"
+    if written:
+        return f"imgmesh: {what} after {', '.join(map(os.fspath, written))} was written completely"
+    return f"imgmesh: {what}; no output written"
+
+
 def main(argv=None) -> int:
-    """Run the command line; returns the exit code."""
+    """Run the command line; returns the exit code (:data:`imgmesh.safety.EXIT_CODES`)."""
+    started = clock()
     argv = sys.argv[1:] if argv is None else list(argv)
     try:
         args = build_parser().parse_args(argv)
     except UsageError as exc:
-        print(f"imgmesh: error: {exc}", file=sys.stderr)
-        return 2
+        print(f"imgmesh: error: {_one_line(exc)}", file=sys.stderr)
+        return safety.EXIT_USAGE
     except SystemExit as exc:  # --help, --version
         return int(exc.code or 0)
     debug = bool(getattr(args, "debug", False))
     logging.basicConfig(level=logging.DEBUG if debug else logging.WARNING, stream=sys.stderr,
                         format="imgmesh: %(levelname)s: %(message)s")
-    try:
-        return args.func(args)
-    except UsageError as exc:
-        print(f"imgmesh: error: {exc}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("imgmesh: interrupted; no output written", file=sys.stderr)
-        return 130
-    except BrokenPipeError:
+    args.started = started
+    with safety.SignalGuard() as guard:
+        args.guard = guard
+        try:
+            try:
+                return args.func(args)
+            finally:
+                guard.disarm()
+        except BaseException as exc:  # noqa: BLE001 - the one place that turns failures into exit codes
+            return _exit_code(args, guard, exc, debug)
+
+
+def _exit_code(args, guard, exc: BaseException, debug: bool) -> int:
+    signum = guard.interruption(exc)
+    if signum is not None:
+        print(_interrupted_message(args, signum), file=sys.stderr)
+        return safety.exit_code_for_signal(signum)
+    if isinstance(exc, UsageError):
+        print(f"imgmesh: error: {_one_line(exc)}", file=sys.stderr)
+        return safety.EXIT_USAGE
+    if isinstance(exc, _Stopped):
+        print(f"imgmesh: stopped: {_one_line(exc)}; no output written", file=sys.stderr)
+        return safety.EXIT_INCOMPLETE
+    if isinstance(exc, BrokenPipeError):
         # stdout closed early (``imgmesh info x --json | head``): not a failure of ours.
         with contextlib.suppress(OSError):
             os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
-        return 0
-    except Exception as exc:  # noqa: BLE001 - the one place that turns failures into exit codes
-        if debug:
-            traceback.print_exc()
-        print(f"imgmesh: internal error: {type(exc).__name__}: {exc}"
-              + ("" if debug else " (run with --debug for the traceback)"), file=sys.stderr)
-        return 1
+        return safety.EXIT_OK
+    if isinstance(exc, SystemExit):
+        raise exc
+    if debug:
+        traceback.print_exception(type(exc), exc, exc.__traceback__)
+    written = getattr(args, "outputs", None)
+    written = written.replaced() if written is not None else []
+    note = f"; {', '.join(map(os.fspath, written))} was written" if written else ""
+    print(f"imgmesh: internal error: {type(exc).__name__}: {_one_line(exc)}{note}"
+          + ("" if debug else " (run with --debug for the traceback)"), file=sys.stderr)
+    return safety.EXIT_INTERNAL
 
 
 if __name__ == "__main__":

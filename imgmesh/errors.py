@@ -1,6 +1,6 @@
 """Every exception type of imgmesh, in one place.
 
-All are ``ValueError`` / ``OSError`` subclasses, so existing ``except ValueError`` code keeps
+All but :class:`Interrupted` and :class:`UsageError` are ``ValueError`` / ``OSError`` subclasses, so existing ``except ValueError`` code keeps
 working; each message names the offending argument and its value. The oracles' own errors
 (:class:`oracles.base.OracleError`, :class:`oracles.base.ImageReadError`) are defined with the
 oracle protocol, in the package that knows nothing of the mesher, and re-exported here, so that
@@ -15,6 +15,8 @@ oracle protocol, in the package that knows nothing of the mesher, and re-exporte
 :class:`NonManifoldSurfaceError`  Betti numbers asked of a non-manifold triangle surface
 :class:`TriangulationError`       :meth:`imgmesh.delaunay.Triangulation.check` failed
 :class:`UsageError`               a command-line mistake (exit code 2)
+:class:`Interrupted`              the command line got SIGINT, SIGTERM, SIGHUP or hit its
+                                  hard time limit (a ``KeyboardInterrupt``)
 :class:`OracleError`              bad input to an oracle (from :mod:`oracles.base`)
 :class:`ImageReadError`           a label file is missing, unreadable or truncated
 ================================  ======================================================
@@ -26,6 +28,7 @@ from oracles.base import ImageReadError, OracleError
 __all__ = [
     "CriteriaError",
     "ImageReadError",
+    "Interrupted",
     "MeshFormatError",
     "MeshReadError",
     "MeshingError",
@@ -64,3 +67,22 @@ class TriangulationError(ValueError):
 
 class UsageError(Exception):
     """A command-line mistake: reported as one line, exit code 2."""
+
+
+class Interrupted(KeyboardInterrupt):
+    """A signal stopped the command line (raised by :class:`imgmesh.safety.SignalGuard`).
+
+    A ``KeyboardInterrupt``, so that every cleanup written for Ctrl-C (the atomic writer's
+    included) runs for SIGTERM too.
+
+    Attributes
+    ----------
+    signum : int
+    name : str
+        ``"SIGINT"``, ``"SIGTERM"``, ``"SIGHUP"`` or ``"SIGALRM"`` (the hard time limit).
+    """
+
+    def __init__(self, signum: int, name: str):
+        super().__init__(name)
+        self.signum = int(signum)
+        self.name = name

@@ -34,6 +34,7 @@ vectorised, and is deterministic.
 from __future__ import annotations
 
 import logging
+import math
 import time
 from dataclasses import dataclass, field
 
@@ -434,7 +435,10 @@ class _Refiner:
         self.seed_pairs = np.sort(np.asarray(seed_pairs, np.int64).reshape(-1, 2), axis=1)[~seed_dup]
         self.seed_done = np.zeros(len(self.seed_ids), np.bool_)  # given up
         self.seed_attempts = np.zeros(len(self.seed_ids), np.int64)
-        self.max_seed_attempts = 40
+        # a safeguard, not the floor (min_size is): shrinking the Voronoi cell of a seed from
+        # the size of the box down to a one-voxel component takes rounds in proportion to
+        # log(box / min_size) (a single voxel in a 30^3 image needs 42)
+        self.max_seed_attempts = 40 + int(16 * math.log2(max(self.diag / crit.min_size, 2.0)))
         self._tick("insert", t0)
         self.stats.seeds = len(seeds)
         logger.info("seeded %d interface points", len(seeds))
@@ -444,7 +448,7 @@ class _Refiner:
         while True:
             if self.time_limit is not None and time.perf_counter() - start_time > self.time_limit:
                 self.stats.complete = False
-                self.stats.stop_reason = f"time limit of {self.time_limit} s reached"
+                self.stats.stop_reason = f"time limit of {self.time_limit:.1f} s reached"
                 logger.warning("refinement stopped: %s", self.stats.stop_reason)
                 break
             if self.max_vertices is not None and self.tri.n_vertices >= self.max_vertices:

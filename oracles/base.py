@@ -16,6 +16,7 @@ import numpy as np
 logger = logging.getLogger(__name__)
 
 __all__ = [
+    "CheckedOracle",
     "OracleError",
     "ImageReadError",
     "LabelOracle",
@@ -467,3 +468,212 @@ class Oracle(abc.ABC):
     def _bisect_faces(self, ijk, axis, affine):
         a, b = self._face_ends(ijk, axis, affine)
         return self.intersect(a, b)
+
+
+# ----------------------------------------------------------------------------------------
+# what an oracle returns, checked at the mesher's boundary
+
+
+class CheckedOracle:
+    """An oracle whose answers are checked before the mesher uses them.
+
+    :func:`imgmesh.mesh` wraps every oracle in one, so that an oracle that returns the wrong
+    shape, NaN, fractional labels, labels outside ``label_values`` or beyond int32, or seeds
+    outside its own box fails at once with an :class:`OracleError` naming the member at
+    fault, instead of deep inside refinement (or, worse, being truncated and meshed). Each
+    call's result is checked as a whole, vectorised (a few passes over the returned array).
+
+    Construction checks ``bbox``, ``resolution`` and ``label_values``; ``labels``,
+    ``intersect`` and ``seed_points`` are checked at every call. Other attributes
+    (``label_thickness``, ``label_volumes``, ``array``, ...) are the wrapped oracle's.
+
+    Parameters
+    ----------
+    oracle : LabelOracle
+
+    Raises
+    ------
+    OracleError
+        ``bbox``, ``resolution`` or ``label_values`` are unusable (names the member).
+    """
+
+    def __init__(self, oracle):
+        self._oracle = oracle
+        name = type(oracle).__name__
+        self._name = name
+        try:
+            lo, hi = oracle.bbox
+            lo = np.asarray(lo, dtype=np.float64)
+            hi = np.asarray(hi, dtype=np.float64)
+        except (TypeError, ValueError) as exc:
+            raise OracleError(f"{name}.bbox: expected two (3,) corners (lo, hi), got an error: {exc}") from None
+        if lo.shape != (3,) or hi.shape != (3,) or not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))) \
+                or np.any(hi <= lo):
+            raise OracleError(f"{name}.bbox: expected two finite (3,) corners with lo < hi, got {lo}, {hi}")
+        self._bbox = (lo, hi)
+        try:
+            res = float(oracle.resolution)
+        except (TypeError, ValueError):
+            raise OracleError(f"{name}.resolution: expected a positive number, got {oracle.resolution!r}") from None
+        if not math.isfinite(res) or res <= 0:
+            raise OracleError(f"{name}.resolution: expected a positive finite number, got {res}")
+        self._resolution = res
+        self._values = self._check_label_values(oracle.label_values)
+        top = int(self._values[-1]) if len(self._values) else 0
+        # a table of the labels allowed (0 included) when they are small enough for one
+        self._allowed = None
+        if top < (1 << 22):
+            self._allowed = np.zeros(top + 1, np.bool_)
+            self._allowed[0] = True
+            self._allowed[self._values] = True
+        # a box a little larger than bbox, for the seeds (rounding of the oracle's own bisection)
+        slack = 1e-6 * float(np.linalg.norm(hi - lo)) + 1e-3 * res
+        self._seed_box = (lo - slack, hi + slack)
+
+    def _check_label_values(self, values) -> np.ndarray:
+        name = f"{self._name}.label_values"
+        try:
+            arr = np.asarray(values)
+        except (TypeError, ValueError):
+            raise OracleError(f"{name}: expected a 1-D array of labels, got {values!r}") from None
+        if arr.ndim != 1 or arr.size == 0:
+            raise OracleError(f"{name}: expected a non-empty 1-D array of labels, got shape {arr.shape}")
+        self._check_whole(arr, name)
+        if arr.min() <= 0:
+            raise OracleError(f"{name}: labels must be positive (0 is background), got {arr.min()}")
+        if arr.max() > INT32_MAX:
+            raise OracleError(f"{name}: label {arr.max()} does not fit in int32 (max {INT32_MAX})")
+        out = arr.astype(np.int32)
+        if np.any(np.diff(out) <= 0):
+            raise OracleError(f"{name}: labels must be sorted and distinct, got {out.tolist()[:20]}")
+        return out
+
+    @staticmethod
+    def _check_whole(arr: np.ndarray, name: str) -> None:
+        kind = arr.dtype.kind
+        if kind == "f":
+            if not np.all(np.isfinite(arr)):
+                raise OracleError(f"{name}: returned NaN or infinite labels")
+            if not np.array_equal(arr, np.floor(arr)):
+                bad = arr[arr != np.floor(arr)][0]
+                raise OracleError(f"{name}: returned a label that is not a whole number ({bad})")
+        elif kind == "b":
+            return
+        elif kind not in "iu":
+            raise OracleError(f"{name}: expected integer labels, got dtype {arr.dtype}")
+
+    def _check_labels(self, out, n: int, member: str) -> np.ndarray:
+        name = f"{self._name}.{member}"
+        try:
+            arr = np.asarray(out)
+        except (TypeError, ValueError):
+            raise OracleError(f"{name}: expected an (N,) integer array, got {type(out).__name__}") from None
+        if arr.shape != (n,):
+            raise OracleError(f"{name}: returned shape {arr.shape} for {n} points; expected ({n},)")
+        if arr.dtype != np.int32:
+            self._check_whole(arr, name)
+            if n and (arr.min() < 0 or arr.max() > INT32_MAX):
+                bad = arr.min() if arr.min() < 0 else arr.max()
+                raise OracleError(f"{name}: returned label {bad}, outside 0..{INT32_MAX} (int32)")
+            arr = arr.astype(np.int32)
+        if n:
+            if self._allowed is not None:
+                inside = (arr >= 0) & (arr < len(self._allowed))
+                ok = np.all(inside) and np.all(self._allowed[arr])
+            else:
+                ok = np.all(np.isin(arr, self._values) | (arr == 0))
+            if not ok:
+                known = np.concatenate(([0], self._values))
+                bad = arr[~np.isin(arr, known)][0]
+                raise OracleError(f"{name}: returned label {bad}, which is not 0 or among label_values "
+                                  f"{self._values.tolist()[:20]}")
+        return arr
+
+    # -- the protocol ---------------------------------------------------------------------
+
+    @property
+    def oracle(self):
+        """The oracle checked."""
+        return self._oracle
+
+    @property
+    def bbox(self) -> tuple[np.ndarray, np.ndarray]:
+        return self._bbox[0].copy(), self._bbox[1].copy()
+
+    @property
+    def resolution(self) -> float:
+        return self._resolution
+
+    @property
+    def label_values(self) -> np.ndarray:
+        return self._values.copy()
+
+    def labels(self, points) -> np.ndarray:
+        """The wrapped oracle's labels, checked: ``(N,) int32``, each 0 or in ``label_values``."""
+        pts = as_points(points)
+        return self._check_labels(self._oracle.labels(pts), len(pts), "labels")
+
+    def intersect(self, a, b, *, relative_error: float = 1e-3):
+        """The wrapped oracle's crossings, checked (shapes, labels, finite where they differ)."""
+        pa, pb, rel = check_segments(a, b, relative_error)
+        n = len(pa)
+        try:
+            points, la, lb = self._oracle.intersect(pa, pb, relative_error=rel)
+        except (TypeError, ValueError) as exc:
+            if isinstance(exc, OracleError):
+                raise
+            raise OracleError(f"{self._name}.intersect: expected (points, labels_a, labels_b), "
+                              f"got an error: {exc}") from None
+        points = np.asarray(points, dtype=np.float64)
+        if points.shape != (n, 3):
+            raise OracleError(f"{self._name}.intersect: returned points of shape {points.shape} for {n} "
+                              f"segments; expected ({n}, 3)")
+        la = self._check_labels(la, n, "intersect")
+        lb = self._check_labels(lb, n, "intersect")
+        if not np.all(np.isfinite(points[la != lb])):
+            raise OracleError(f"{self._name}.intersect: returned a NaN or infinite crossing for a segment "
+                              "whose end labels differ")
+        return points, la, lb
+
+    def seed_points(self) -> tuple[np.ndarray, np.ndarray]:
+        """The wrapped oracle's seeds, checked: finite, inside ``bbox``, label pairs of distinct
+        labels, each 0 or in ``label_values``."""
+        name = f"{self._name}.seed_points"
+        try:
+            points, pairs = self._oracle.seed_points()
+        except (TypeError, ValueError) as exc:
+            if isinstance(exc, OracleError):
+                raise
+            raise OracleError(f"{name}: expected (points, pairs), got an error: {exc}") from None
+        try:
+            points = np.asarray(points, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise OracleError(f"{name}: points are not numbers") from None
+        if points.size == 0:
+            points = points.reshape(0, 3)
+        if points.ndim != 2 or points.shape[1] != 3:
+            raise OracleError(f"{name}: expected (S, 3) points, got shape {points.shape}")
+        s = len(points)
+        pairs = np.asarray(pairs)
+        if pairs.size == 0 and s == 0:
+            pairs = pairs.reshape(0, 2)
+        if pairs.shape != (s, 2):
+            raise OracleError(f"{name}: expected ({s}, 2) label pairs for {s} points, got shape {pairs.shape}")
+        if not np.all(np.isfinite(points)):
+            raise OracleError(f"{name}: returned NaN or infinite points")
+        lo, hi = self._seed_box
+        outside = np.any((points < lo) | (points > hi), axis=1)
+        if outside.any():
+            raise OracleError(f"{name}: seed {points[outside][0].tolist()} lies outside the oracle's bbox "
+                              f"{self._bbox[0].tolist()} .. {self._bbox[1].tolist()}")
+        flat = self._check_labels(pairs.reshape(-1), 2 * s, "seed_points").reshape(s, 2)
+        if np.any(flat[:, 0] == flat[:, 1]):
+            raise OracleError(f"{name}: a seed's label pair has the same label on both sides "
+                              f"({flat[flat[:, 0] == flat[:, 1]][0].tolist()})")
+        return np.ascontiguousarray(points), np.ascontiguousarray(np.sort(flat, axis=1))
+
+    def __getattr__(self, name):
+        # everything else (label_thickness, label_volumes, array, ...) is the wrapped oracle's
+        if name.startswith("__") or name == "_oracle":
+            raise AttributeError(name)
+        return getattr(self._oracle, name)

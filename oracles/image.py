@@ -31,6 +31,9 @@ CALIBRATION_TOLERANCE = 2e-4  # stop once every label's sampled volume is this c
 CALIBRATION_ITERATIONS = 30
 CALIBRATION_MAX_SAMPLES = 4_000_000  # undecided samples kept (48 bytes each) before falling back to q = 1
 CALIBRATION_TABLE_MAX = 1 << 20  # offsets live in a table indexed by label value
+#: Largest Gaussian sigma of ``smooth``, voxels: wider smoothing erases every structure a label
+#: map holds, and its cost grows with sigma (``smooth=1e6`` would run for hours).
+MAX_SMOOTH_SIGMA = 10.0
 
 
 class LabeledImage(Oracle):
@@ -62,7 +65,8 @@ class LabeledImage(Oracle):
         (background = 1 - sum of the others), ties to the smaller label.
     smooth : float, optional
         Gaussian sigma in voxels (per axis, in index units); giving it selects
-        ``interpolation="smooth"``. ``interpolation="smooth"`` alone uses sigma 1.
+        ``interpolation="smooth"``. ``interpolation="smooth"`` alone uses sigma 1. At most
+        ``MAX_SMOOTH_SIGMA`` (10).
     preserve_volumes : bool, optional
         Volume calibration of the ``linear`` labeling (the default there; ignored by
         ``nearest``, whose volumes are exact; not available with ``smooth``). Labelled trilinear
@@ -129,6 +133,9 @@ class LabeledImage(Oracle):
                 raise OracleError(f"smooth: expected a positive sigma in voxels, got {smooth!r}") from None
             if not np.isfinite(sigma) or sigma <= 0:
                 raise OracleError(f"smooth: expected a positive sigma in voxels, got {smooth!r}")
+            if sigma > MAX_SMOOTH_SIGMA:
+                raise OracleError(f"smooth: sigma {sigma:g} voxels is above {MAX_SMOOTH_SIGMA:g}; smoothing that "
+                                  "wide erases the structures of a label map")
             interpolation = "smooth"
         elif interpolation == "smooth":
             sigma = 1.0

@@ -111,7 +111,8 @@ def read_labels(path, *, spacing=None, origin=None) -> tuple[np.ndarray, np.ndar
     except (ImageReadError, OracleError):
         raise
     except _READ_ERRORS as exc:
-        raise ImageReadError(f"{p}: cannot read the file ({type(exc).__name__}: {exc})") from exc
+        reason = " ".join(str(exc).split())  # one line: some readers put newlines in their messages
+        raise ImageReadError(f"{p}: cannot read the file ({type(exc).__name__}: {reason})") from exc
     affine, _, _ = check_affine(affine, f"{p}: affine")
     array = as_label_array(data, str(p))
     logger.debug("read %s: shape %s", p, array.shape)
@@ -126,12 +127,34 @@ def _read_nifti(p: Path):
     import nibabel as nib
     from nibabel.filebasedimages import ImageFileError
 
+    # nibabel logs its own header fixes ("setting 0 dims to 1"); the one that matters is refused
+    # below, on one line of ours
+    quiet = logging.getLogger("nibabel.global")
+    level = quiet.level
+    quiet.setLevel(logging.CRITICAL)
     try:
         img = nib.load(str(p))
+        _check_nifti_voxel_size(img, p)
         data = np.asanyarray(img.dataobj)
     except ImageFileError as exc:
         raise ImageReadError(f"{p}: not a NIfTI file ({exc})") from exc
+    finally:
+        quiet.setLevel(level)
     return data, np.asarray(img.affine, dtype=np.float64)
+
+
+def _check_nifti_voxel_size(img, p: Path) -> None:
+    """Refuse a NIfTI header whose geometry comes from ``pixdim`` (no sform) with a zero or
+    non-finite voxel size (nibabel would take 1 instead, and say so on its own line)."""
+    from nibabel.openers import ImageOpener
+
+    with ImageOpener(str(p)) as f:
+        raw = type(img.header).from_fileobj(f, check=False)  # the header as stored, unfixed
+    pixdim = np.asarray(raw["pixdim"][1:4], dtype=np.float64)
+    if int(raw["sform_code"]) == 0 and not np.all(np.isfinite(pixdim) & (pixdim != 0)):
+        raise ImageReadError(
+            f"{p}: the header's voxel size pixdim[1:4] = {pixdim.tolist()} has a zero or non-finite entry "
+            "and no sform gives the geometry")
 
 
 # ----------------------------------------------------------------------------------------
@@ -179,7 +202,12 @@ def _read_dicom(p: Path):
     import SimpleITK as sitk
 
     reader = sitk.ImageSeriesReader()
-    ids = reader.GetGDCMSeriesIDs(str(p))
+    shown = sitk.ProcessObject_GetGlobalWarningDisplay()
+    sitk.ProcessObject_SetGlobalWarningDisplay(False)  # ITK's own "No Series were found" warning
+    try:
+        ids = reader.GetGDCMSeriesIDs(str(p))
+    finally:
+        sitk.ProcessObject_SetGlobalWarningDisplay(shown)
     if not ids:
         raise ImageReadError(f"{p}: directory holds no DICOM series")
     if len(ids) > 1:
