@@ -278,7 +278,8 @@ def test_mesh_writes_output_summary_and_surfaces(image_path, tmp_path, fake_api,
     summary = json.loads(captured.out)
     oracle, kwargs = fake_api.calls[0]
     assert kwargs["facet_size"] == 3 and kwargs["facet_distance"] == 0.5 and kwargs["facet_angle"] == 30
-    assert kwargs["cell_radius_edge_ratio"] == 2.5 and kwargs["time_limit"] == 60
+    # the mesher gets what is left of --time-limit after reading, less the share kept for writing
+    assert kwargs["cell_radius_edge_ratio"] == 2.5 and 0 < kwargs["time_limit"] <= 60 * (1 - cli.WRITE_SHARE)
     assert kwargs["cell_size"] == {2: 1.5, "default": 4.0}
     # the label selection is the library's: the whole image goes in, with exclude=
     assert sorted(int(v) for v in oracle.label_values) == [1, 2, 3]

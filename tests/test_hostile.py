@@ -201,11 +201,19 @@ def test_runaway_options_are_refused(volume, tmp_path, options, fragments):
     assert out.read_bytes() == b"previous" and sorted(os.listdir(tmp_path)) == ["out.vtu"]
 
 
-def test_smoothing_that_hides_every_interface_says_so(tmp_path):
-    array = np.zeros((12, 12, 12), np.int16)
-    array[6, 6, 6] = 1
-    path = tmp_path / "speck.npz"
+def one_voxel(n, directory=None):
+    """An n^3 image holding one voxel of label 1 in its middle (an npz file in ``directory``)."""
+    array = np.zeros((n, n, n), np.int16)
+    array[n // 2, n // 2, n // 2] = 1
+    if directory is None:
+        return LabeledImage(array)
+    path = Path(directory) / f"voxel{n}.npz"
     np.savez(path, labels=array)
+    return path
+
+
+def test_smoothing_that_hides_every_interface_says_so(tmp_path):
+    path = one_voxel(12, tmp_path)
     result = run("mesh", path, tmp_path / "o.vtu", "--smooth", "3", "--quiet")
     assert result.returncode == 2
     assert "smoothing with sigma 3 voxels hides every structure" in one_line(result)
@@ -305,10 +313,7 @@ def test_write_protected_output_is_not_replaced(volume, tmp_path):
 
 
 def test_one_voxel_in_a_large_image_is_meshed(tmp_path):
-    array = np.zeros((30, 30, 30), np.int16)
-    array[15, 15, 15] = 1
-    path = tmp_path / "voxel.npz"
-    np.savez(path, labels=array)
+    path = one_voxel(30, tmp_path)
     result = run("mesh", path, tmp_path / "voxel.vtu", "--quiet", "--optimize", "none")
     assert result.returncode == 0, result.stderr
     mesh = imgmesh.read(tmp_path / "voxel.vtu")
@@ -316,9 +321,7 @@ def test_one_voxel_in_a_large_image_is_meshed(tmp_path):
 
 
 def test_a_label_that_cannot_be_meshed_is_a_user_error_naming_it():
-    array = np.zeros((30, 30, 30), np.int16)
-    array[15, 15, 15] = 1
-    image = LabeledImage(array)
+    image = one_voxel(30)
     with pytest.raises(MeshingError, match=r"label 1 \(1 voxel, volume 1\)"):
         imgmesh.mesh(image, min_size=5.0, facet_size=5.0, cell_size=5.0, facet_distance=5.0, optimize=())
 
