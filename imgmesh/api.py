@@ -402,6 +402,9 @@ def mesh(
                             facet_topology=facet_topology, progress=progress,
                             time_limit=limits.refinement_budget(remaining()), max_vertices=max_vertices)
     refinement["seconds"]["seeds"] = seed_seconds
+    if time_limit is not None and not refinement["complete"] and refinement["stop_reason"].startswith("time limit"):
+        refinement["stop_reason"] = (f"refinement stopped at its share ({limits.REFINEMENT_SHARE:.0%}) of the "
+                                     f"time limit of {float(time_limit):.1f} s")
     passes = {"refine": refinement}
     seconds = dict(refinement["seconds"])
     if labeling == "volume":

@@ -50,9 +50,9 @@ MAX_TIME_LIMIT = 30 * 86400.0
 #: The hard time limit of a run with ``--time-limit T`` is ``HARD_FACTOR * T + HARD_SLACK``
 #: seconds after it started: past it the run stops wherever it is and writes nothing.
 HARD_FACTOR = 1.1
-HARD_SLACK = 0.5
+HARD_SLACK = 0.25
 #: Share of the time left after reading the input that writing the output is kept.
-WRITE_SHARE = 0.1
+WRITE_SHARE = 0.15
 #: The clock of time limits (tests replace it).
 clock = time.monotonic
 
@@ -354,7 +354,7 @@ def _run_progress(progress: "_Progress", guard):
 
     def report(info: dict) -> None:
         if guard is not None and guard.received is not None:
-            raise Interrupted(guard.received, "signal")
+            raise Interrupted(guard.received, safety.signal_name(guard.received))
         if not state["refining"] and info.get("stage") in ("seeds", "facets", "cells"):
             state["refining"] = True
             checkpoint("refine")
@@ -436,9 +436,8 @@ def _cmd_mesh(args) -> int:
             raise _Stopped(f"{reason}; the criteria are not all met (--allow-partial writes such a mesh)")
     elif result.n_tets == 0:
         raise RuntimeError("the mesher returned no tetrahedra")
-    checkpoint("write")
-    mesh_io.write_mesh(result, output, msh_version=args.msh_version, surfaces_dir=surfaces)
-
+    # the summary first: writing is the run's last step, and the time limit's hard stop ends
+    # with it
     dihedral = dihedral_angles(result.points, result.tets)
     reference = {lab: vol for lab, vol in image.label_volumes().items() if int(lab) in meshed}
     volumes = volume_by_label(result)
@@ -461,6 +460,10 @@ def _cmd_mesh(args) -> int:
     }
     if surfaces is not None:
         summary["surfaces"] = os.fspath(surfaces)
+    checkpoint("write")
+    mesh_io.write_mesh(result, output, msh_version=args.msh_version, surfaces_dir=surfaces)
+    if guard is not None:
+        guard.disarm()
     if args.json:
         print(json.dumps(summary, indent=1))
     elif not args.quiet:
@@ -658,8 +661,7 @@ def _interrupted_message(args, signum: int) -> str:
         limit = getattr(args, "time_limit_seconds", None)
         what = f"stopped: the hard time limit ({HARD_FACTOR:g} x {limit:g} s + {HARD_SLACK:g} s) ran out"
     else:
-        name = {int(_signal.SIGINT): "SIGINT"}.get(int(signum)) or _signal.Signals(signum).name
-        what = f"interrupted ({name})"
+        what = f"interrupted ({safety.signal_name(signum)})"
     if written:
         return f"imgmesh: {what} after {', '.join(map(os.fspath, written))} was written completely"
     return f"imgmesh: {what}; no output written"

@@ -54,7 +54,7 @@ BYTES_PER_VERTEX = 4200
 MEMORY_FRACTION = 0.5
 #: Share of a time limit refinement gets; the passes after it (relabelling, repair, the
 #: optimizers and the compaction into a Mesh) have the rest.
-REFINEMENT_SHARE = 0.8
+REFINEMENT_SHARE = 0.5
 
 
 def _physical_memory() -> int | None:

@@ -37,6 +37,7 @@ __all__ = [
     "check_output",
     "check_output_directory",
     "exit_code_for_signal",
+    "signal_name",
 ]
 
 EXIT_OK = 0
@@ -57,6 +58,14 @@ EXIT_CODES = {
 }
 
 _NAMES = {getattr(signal, n): n for n in ("SIGINT", "SIGTERM", "SIGHUP", "SIGALRM") if hasattr(signal, n)}
+
+
+def signal_name(signum: int) -> str:
+    """``"SIGINT"``, ``"SIGTERM"``, ... for a signal number."""
+    try:
+        return signal.Signals(signum).name
+    except ValueError:
+        return f"signal {signum}"
 
 
 def exit_code_for_signal(signum: int) -> int:
@@ -84,7 +93,7 @@ class SignalGuard:
     def _handler(self, signum, frame):
         if self.received is None:
             self.received = signum
-        raise Interrupted(signum, _NAMES.get(signum, str(signum)))
+        raise Interrupted(signum, signal_name(signum))
 
     def __enter__(self) -> "SignalGuard":
         if threading.current_thread() is threading.main_thread():

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings, strategies as st
+from hypothesis import HealthCheck, event, given, settings, strategies as st
 
 import imgmesh
 from imgmesh import cli, safety
@@ -263,14 +263,17 @@ def test_time_limit_in_refinement_exits_3(volume, tmp_path, monkeypatch, capsys,
     if allow:
         mesh = imgmesh.read(out)
         assert mesh.n_tets > 0 and mesh.info["complete"] is False
-        assert "stopped: time limit of" in captured.out
+        assert "stopped: refinement stopped at its share (50%) of the time limit of" in captured.out
     else:
         assert out.read_bytes() == b"previous"
         line = captured.err.strip()
-        assert line.startswith("imgmesh: stopped: time limit of ") and "--allow-partial" in line
-        # the limit is printed rounded, not as a raw float
-        value = line.split("time limit of ")[1].split(" s ")[0]
-        assert len(value.split(".")[-1]) <= 1, line
+        assert line.startswith("imgmesh: stopped: refinement stopped at its share (50%) of the time limit of ")
+        assert "--allow-partial" in line
+    # the limits are printed rounded, not as raw floats ("19.91995606499995 s")
+    import re
+
+    for value in re.findall(r"time limit of ([0-9.]+) s", captured.err + captured.out):
+        assert "." not in value or len(value.split(".")[1]) <= 1, value
     assert temporaries(tmp_path) == []
 
 
@@ -456,23 +459,25 @@ def check_run(code, err, out, directory, existing):
     if code != 0:
         assert len(lines) == 1 and lines[0].startswith("imgmesh: "), err
     assert temporaries(directory) == []
-    if code == 0 or (code == 3 and out.read_bytes() != existing):
+    now = out.read_bytes() if out.exists() else None
+    if code == 0 or (code == 3 and now != existing):
         assert imgmesh.read(out).n_tets > 0  # a complete, readable output
     else:
-        assert out.read_bytes() == existing  # failed: the existing output is untouched
+        assert now == existing  # failed: no output, or the existing one untouched
 
 
-@settings(max_examples=25, deadline=None, suppress_health_check=list(HealthCheck))
+@settings(max_examples=60, deadline=None, suppress_health_check=list(HealthCheck))
 @given(volumes(), st.dictionaries(st.sampled_from(sorted(OPTION_VALUES)), st.integers(0, 10), max_size=3),
-       st.booleans())
-def test_fuzz_the_command_line(tmp_path_factory, volume_spacing, picks, allow_partial):
+       st.booleans(), st.booleans())
+def test_fuzz_the_command_line(tmp_path_factory, volume_spacing, picks, allow_partial, previous):
     array, spacing = volume_spacing
     directory = tmp_path_factory.mktemp("fuzz")
     path = directory / "in.npz"
     np.savez(path, labels=array, spacing=np.array(spacing))
     out = directory / "out.npz"
-    existing = b"previous"
-    out.write_bytes(existing)
+    existing = b"previous" if previous else None
+    if previous:
+        out.write_bytes(existing)
     options = ["--facet-size", "3", "--cell-size", "3", "--facet-distance", "1", "--optimize", "none"]
     for option, k in picks.items():
         values = OPTION_VALUES[option]
@@ -485,6 +490,7 @@ def test_fuzz_the_command_line(tmp_path_factory, volume_spacing, picks, allow_pa
     err = io.StringIO()
     with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
         code = cli.main(["mesh", str(path), str(out), "--quiet", *options])
+    event(f"exit code {code}")
     check_run(code, err.getvalue(), out, directory, existing)
 
 

@@ -405,5 +405,6 @@ def test_default_sizes_refine_thin_labels_only():
 
     remapped = _RemappedOracle(img, {1: 1, 2: 0})
     assert set(remapped.label_thickness()) == {1}
-    m = imgmesh.mesh(img, labels=[1], max_vertices=200)
+    # (max_vertices also refuses criteria estimated beyond it: these make about 6,400)
+    m = imgmesh.mesh(img, labels=[1], max_vertices=10_000, optimize=())
     assert m.info["criteria"]["facet_size"][1] == pytest.approx(2.0)
