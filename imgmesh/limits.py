@@ -195,5 +195,5 @@ def check_sizes(oracle, criteria, *, max_vertices: int) -> dict:
         raise MeshingError(
             f"these criteria would make about {estimate['vertices']:,} vertices (interface area "
             f"{estimate['interface_area']:.4g}, volume {estimate['volume_sampled']:.4g}), more than "
-            f"max_vertices={max_vertices:,}; use larger facet_size/cell_size or raise max_vertices")
+            f"max_vertices={max_vertices:,}; use larger facet_size, cell_size or facet_distance, or raise max_vertices")
     return estimate
