@@ -18,6 +18,7 @@ import numpy as np
 from oracles.base import CheckedOracle, Oracle
 
 from . import limits
+from .audit import audit
 from .criteria import Criteria
 from .errors import MeshingError
 from .optimize import DEFAULT as DEFAULT_OPTIMIZE, OPTIMIZERS
@@ -459,6 +460,10 @@ def mesh(
     info["estimated_vertices"] = estimate["vertices"]
     info["max_vertices"] = int(max_vertices)
     result = cx.to_mesh(info=info)
+    t0 = time.perf_counter()
+    final_audit = audit(result.points, result.tets, result.tet_labels, result.faces, result.face_patches, criteria)
+    result.info["criteria_exceptions"] = _exceptions_report(final_audit, refinement, criteria)
+    result.info["seconds"]["audit"] = time.perf_counter() - t0
     present = set(np.unique(result.tet_labels).tolist())
     lost = [int(v) for v in values if int(v) not in present]
     if lost:
@@ -471,3 +476,33 @@ def mesh(
         result.info["lost_labels"] = lost
     result.info["seconds_total"] = time.perf_counter() - t_start
     return result
+
+
+def _exceptions_report(final: dict, refinement: dict, criteria: Criteria) -> dict:
+    """``mesh.info["criteria_exceptions"]``: for each audited criterion (:func:`imgmesh.audit.audit`
+    of the final mesh) the elements that break it, by cause.
+
+    A completed refinement leaves every element it could refine within the criteria, so an
+    exception is at the ``min_size`` floor, or was made after refinement (volume relabelling,
+    manifold repair, optimizers) or given up by refinement beside the floor; a refinement
+    stopped early (time or vertex limit) leaves its own.
+    """
+    report = {}
+    for key in ("facet_angle", "facet_size", "cell_size", "cell_radius_edge_ratio"):
+        entry = final[key]
+        why = {}
+        if entry["at_min_size"]:
+            why[f"at the refinement floor (min_size {criteria.min_size:.3g})"] = entry["at_min_size"]
+        rest = entry["exceptions"] - entry["at_min_size"]
+        if rest > 0:
+            if refinement["complete"]:
+                why["made after refinement (volume relabelling, manifold repair, optimizers) "
+                    "or given up by refinement beside the floor"] = rest
+            else:
+                why["refinement stopped early: " + refinement["stop_reason"]] = rest
+        report[key] = {"exceptions": entry["exceptions"], "worst_ratio": entry["worst_ratio"], "causes": why}
+    report["audited"] = {"faces": final["faces"], "tets": final["tets"]}
+    report["not_audited"] = {"facet_distance": "defined by the surface Delaunay balls of restricted facets, "
+                                               "which only refinement knows; met by every restricted facet "
+                                               "when refinement completes"}
+    return report

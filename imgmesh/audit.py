@@ -1,0 +1,141 @@
+"""Which elements of a mesh break the refinement criteria, and why (:func:`audit`).
+
+Refinement stops when every restricted facet and every labelled tet meets the criteria, but
+it has a floor (``min_size``: elements whose Delaunay ball is smaller are not refined), it may
+be stopped (``time_limit``, ``max_vertices``), and the passes after it change elements: the
+volume relabelling and the manifold repair make interface faces that were not restricted
+facets, and the optimizers move vertices and change weights. :func:`imgmesh.mesh` audits the
+refined complex and the final mesh with the same function and reports both in
+``mesh.info["criteria_exceptions"]``, so that a user sees every exception with its cause
+instead of trusting that "the criteria hold".
+
+Measures, for interface triangles: the smallest angle (``facet_angle``) and the circumradius
+(``facet_size``: a lower bound of the surface Delaunay ball's radius, which refinement bounds,
+so a triangle over it certainly breaks the criterion); for labelled tets: the circumradius
+(``cell_size``) and the radius-edge ratio. ``facet_distance`` is defined by the surface
+Delaunay ball of a restricted facet, which only refinement knows: it is not audited (every
+restricted facet meets it when refinement completes). A value counts as an exception when it
+exceeds its bound by more than ``TOLERANCE`` (relative). No oracle call: the audit costs a few
+vectorised passes over the elements.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from .criteria import Criteria
+from .geometry import circumspheres_into
+
+__all__ = ["audit", "TOLERANCE"]
+
+# Relative slack before a value counts as breaking its bound (floating-point noise of the
+# criteria's own evaluation).
+TOLERANCE = 1e-3
+
+
+def _triangle_figures(points: np.ndarray, faces: np.ndarray):
+    """Circumcentres (F, 3), circumradii (F,), unit normals (F, 3) and smallest angles
+    (degrees, (F,)) of triangles; degenerate ones get NaN centres and a 0 angle."""
+    a, b, c = (points[faces[:, k]] for k in range(3))
+    u, v = b - a, c - a
+    n = np.cross(u, v)
+    n2 = np.einsum("ij,ij->i", n, n)
+    u2 = np.einsum("ij,ij->i", u, u)
+    v2 = np.einsum("ij,ij->i", v, v)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        off = (u2[:, None] * np.cross(v, n) + v2[:, None] * np.cross(n, u)) / (2.0 * n2[:, None])
+        centres = a + off
+        radius = np.sqrt(np.einsum("ij,ij->i", off, off))
+        normals = n / np.sqrt(n2)[:, None]
+        w2 = np.einsum("ij,ij->i", c - b, c - b)
+        edges = np.stack([np.sqrt(u2), np.sqrt(v2), np.sqrt(w2)], axis=1)
+        # the smallest angle is opposite the shortest edge: sin = 2 area / (product of the others)
+        area2 = np.sqrt(n2)
+        e = np.sort(edges, axis=1)
+        sin_min = np.clip(area2 / (e[:, 1] * e[:, 2]), 0.0, 1.0)
+    angle = np.degrees(np.arcsin(np.nan_to_num(sin_min)))
+    return centres, radius, normals, angle
+
+
+def _entry(values: np.ndarray, bounds: np.ndarray, floor: np.ndarray) -> dict:
+    """Exceptions among ``values`` > ``bounds`` (relative TOLERANCE): count, worst ratio,
+    and how many are at the refinement floor."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratio = values / bounds
+    bad = np.isfinite(ratio) & (ratio > 1.0 + TOLERANCE)
+    return {"exceptions": int(bad.sum()),
+            "at_min_size": int((bad & floor).sum()),
+            "worst_ratio": float(ratio[bad].max()) if bad.any() else None}
+
+
+def audit(points, tets, tet_labels, faces, face_patches, criteria: Criteria) -> dict:
+    """Elements that break ``criteria``.
+
+    Parameters
+    ----------
+    points : (N, 3) float array
+    tets : (T, 4) int array
+    tet_labels : (T,) int array
+        Tets labelled 0 are not audited.
+    faces : (F, 3) int array
+        Interface triangles.
+    face_patches : (F, 2) int array
+        The two labels on either side of each face.
+    criteria : Criteria
+
+    Returns
+    -------
+    dict
+        One entry per audited criterion (``facet_angle``, ``facet_size``, ``cell_size``,
+        ``cell_radius_edge_ratio``): ``exceptions`` (count), ``at_min_size`` (of those,
+        elements whose circumradius is at most ``min_size``: refinement's floor forbids
+        refining them), ``worst_ratio`` (value over bound; for ``facet_angle`` bound over
+        value). Plus ``faces`` and ``tets`` (how many were audited).
+    """
+    points = np.asarray(points, np.float64)
+    tets = np.asarray(tets, np.int64).reshape(-1, 4)
+    labels = np.asarray(tet_labels, np.int64).reshape(-1)
+    faces = np.asarray(faces, np.int64).reshape(-1, 3)
+    pairs = np.asarray(face_patches, np.int64).reshape(-1, 2)
+    keep = labels != 0
+    tets, labels = tets[keep], labels[keep]
+    floor = criteria.min_size * (1.0 + TOLERANCE)
+    out: dict = {"faces": int(len(faces)), "tets": int(len(tets))}
+
+    centres, radius, _, angle = _triangle_figures(points, faces)
+    at_floor = radius <= floor
+    if len(faces):
+        size_bound = np.minimum(criteria.facet_size.evaluate_sides(centres, pairs[:, 0]),
+                                criteria.facet_size.evaluate_sides(centres, pairs[:, 1]))
+    else:
+        size_bound = np.zeros(0)
+    out["facet_size"] = _entry(radius, size_bound, at_floor)
+    if criteria.facet_angle > 0:
+        with np.errstate(divide="ignore"):
+            inverse = np.where(angle > 0, criteria.facet_angle / angle, np.inf)
+        entry = _entry(inverse, np.ones(len(faces)), at_floor)
+        # an angle of 0 (a degenerate triangle) is an exception too
+        zero = angle <= 0
+        entry["exceptions"] += int(zero.sum())
+        entry["at_min_size"] += int((zero & at_floor).sum())
+        out["facet_angle"] = entry
+    else:
+        out["facet_angle"] = {"exceptions": 0, "at_min_size": 0, "worst_ratio": None}
+
+    if len(tets):
+        n = len(tets)
+        cc, r2, me2 = np.empty((n, 3)), np.empty(n), np.empty(n)
+        circumspheres_into(np.ascontiguousarray(tets, dtype=np.int32), points, np.arange(n, dtype=np.int64),
+                           cc, r2, me2)  # one compiled pass
+        rc = np.sqrt(r2)
+        cell_floor = rc <= floor
+        out["cell_size"] = _entry(rc, criteria.cell_size.evaluate(cc, labels), cell_floor)
+        if np.isfinite(criteria.cell_radius_edge_ratio):
+            with np.errstate(divide="ignore", invalid="ignore"):
+                ratio = np.sqrt(r2 / me2)
+            out["cell_radius_edge_ratio"] = _entry(ratio, np.full(n, criteria.cell_radius_edge_ratio), cell_floor)
+        else:
+            out["cell_radius_edge_ratio"] = {"exceptions": 0, "at_min_size": 0, "worst_ratio": None}
+    else:
+        for key in ("cell_size", "cell_radius_edge_ratio"):
+            out[key] = {"exceptions": 0, "at_min_size": 0, "worst_ratio": None}
+    return out
