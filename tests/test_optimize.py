@@ -311,3 +311,61 @@ def test_perturbation_survives_a_move_back_that_cannot_be_tracked(monkeypatch):
         assert Q.surface_betti(m.patch(*pair)) == Q.surface_betti(plain.patch(*pair)), pair
     for lab, vol in Q.volume_by_label(plain).items():
         assert Q.volume_by_label(m)[lab] == pytest.approx(vol, rel=2e-3)
+
+
+# ------------------------------------------------------------------------------------ odt
+
+
+@pytest.fixture(scope="module")
+def smoothed():
+    ph = phantoms.three_junction()
+    crit = dict(facet_size=3.0, facet_distance=0.3, cell_size=4.0)
+    one = {"odt": {"max_iterations": 1}}
+    return {name: imgmesh.mesh(ph, optimize=opt, **crit)
+            for name, opt in (("plain", ()), ("odt", one), ("odt+perturb", {**one, "perturb": {}}))}
+
+
+def test_odt_moves_interior_vertices_only_and_keeps_every_region(smoothed):
+    plain, odt = smoothed["plain"], smoothed["odt"]
+    info = odt.info["passes"]["odt"]
+    assert info["complete"] and info["moves_kept"] > 0.2 * info["interior_vertices"]
+    # interface, junction and corner vertices stay exactly; interior ones move
+    np.testing.assert_array_equal(odt.vertex_dim, plain.vertex_dim)
+    fixed = plain.vertex_dim < 3
+    np.testing.assert_array_equal(odt.points[fixed], plain.points[fixed])
+    assert (odt.points[~fixed] != plain.points[~fixed]).any(axis=1).sum() > 0.2 * info["interior_vertices"]
+    # the same interface triangles (by vertex), so the same regions: volumes equal up to rounding
+    key = lambda m: sorted(map(tuple, np.sort(m.faces, axis=1).tolist()))
+    assert key(odt) == key(plain)
+    for lab, vol in Q.volume_by_label(plain).items():
+        assert Q.volume_by_label(odt)[lab] == pytest.approx(vol, rel=1e-9)
+    assert np.all(Q.signed_volumes(odt.points, odt.tets) > 0)
+    # the smallest angle never decreases; the average shape improves
+    q0 = Q.dihedral_angles(plain.points, plain.tets).min(axis=1)
+    q1 = Q.dihedral_angles(odt.points, odt.tets).min(axis=1)
+    assert q1.min() >= q0.min() - 1e-9
+    assert q1.mean() > q0.mean() + 0.5
+    assert info["mean_min_dihedral_after"] > info["mean_min_dihedral_before"]
+
+
+def test_odt_before_perturbation_keeps_the_partition(smoothed):
+    plain, both = smoothed["plain"], smoothed["odt+perturb"]
+    assert list(both.info["passes"])[-2:] == ["odt", "perturb"]
+    q = Q.dihedral_angles(both.points, both.tets).min(axis=1)
+    assert q.min() > Q.dihedral_angles(plain.points, plain.tets).min()
+    assert Q.quality(both)["non_manifold_patch_edges"] == 0
+    for lab, vol in Q.volume_by_label(plain).items():
+        assert Q.volume_by_label(both)[lab] == pytest.approx(vol, rel=2e-3)
+
+
+def test_odt_time_limit_and_options(monkeypatch):
+    ph = phantoms.nested_spheres(radii=(5.0, 10.0, 15.0))
+    crit = dict(facet_size=3.0, cell_size=3.0)
+    with pytest.raises(Exception, match="max_iterations"):
+        imgmesh.mesh(ph, optimize={"odt": {"max_iterations": 0}}, **crit)
+    clock = _with_fake_clock(monkeypatch)
+    monkeypatch.setattr(importlib.import_module("imgmesh.optimize.smoothing"), "time", clock)
+    cut = imgmesh.mesh(ph, optimize={"odt": {"time_limit": 5.0}}, **crit)
+    info = cut.info["passes"]["odt"]
+    assert not info["complete"] and "time limit" in info["stop_reason"] and info["vertices_tried"] <= 5
+    assert np.all(Q.signed_volumes(cut.points, cut.tets) > 0)

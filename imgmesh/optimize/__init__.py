@@ -12,17 +12,21 @@ asked.
 - ``"exude"``: sliver exudation (:func:`exude`, module :mod:`imgmesh.optimize.exudation`), which
   changes vertex weights only and keeps every label's region exactly the same polyhedron.
 
-ODT and Lloyd smoothing are planned. Shared kernels are in ``_kernels``.
+- ``"odt"``: ODT smoothing of the interior vertices (:func:`odt`, module
+  :mod:`imgmesh.optimize.smoothing`), on request, before perturbation.
+
+Lloyd smoothing is planned. Shared kernels are in ``_kernels``.
 """
 from __future__ import annotations
 
 from .exudation import exude
 from .perturbation import perturb
+from .smoothing import odt
 
-__all__ = ["DEFAULT", "OPTIMIZERS", "exude", "perturb"]
+__all__ = ["DEFAULT", "OPTIMIZERS", "exude", "odt", "perturb"]
 
 #: Optimizer name -> pass.
-OPTIMIZERS = {"perturb": perturb, "exude": exude}
+OPTIMIZERS = {"perturb": perturb, "exude": exude, "odt": odt}
 #: What ``imgmesh.mesh`` and ``imgmesh mesh`` run after refinement unless told otherwise:
 #: perturbation moves vertices (interface vertices along their interface) out of slivers, then
 #: exudation removes most of what is left with vertex weights (CGAL Mesh_3's default order).

@@ -249,13 +249,21 @@ class _Perturber:
         self.stats["reverted"] += 1
         self.stats["rebuilt"] = self.stats.get("rebuilt", 0) + 1
 
-    def try_vertex(self, v, sliver_quad, effort=(STEP_FRACTIONS, RANDOM_DIRECTIONS, TRIES_PER_VERTEX)) -> bool:
+    def try_vertex(self, v, sliver_quad, effort=(STEP_FRACTIONS, RANDOM_DIRECTIONS, TRIES_PER_VERTEX), *,
+                   candidates=None, strict: bool = True) -> bool:
+        """Try moving ``v`` out of ``sliver_quad``'s way; keep the first move that passes every
+        check. ``candidates`` (C, 3) replaces the generated positions (interior vertices only:
+        smoothing); ``strict=False`` keeps a move that leaves the smallest angle of the tets it
+        changes unchanged instead of requiring it to increase."""
         tri, cx = self.tri, self.cx
         star, quads = self._star(v)
         if len(star) == 0 or (quads < 0).any():
             return False
         labels = cx.tet_labels[star]
-        cand, surf = self._candidates(v, star, quads, labels, sliver_quad, effort)
+        if candidates is None:
+            cand, surf = self._candidates(v, star, quads, labels, sliver_quad, effort)
+        else:
+            cand, surf = np.ascontiguousarray(candidates, dtype=np.float64).reshape(-1, 3), None
         self.stats["vertices_tried"] += 1
         if len(cand) == 0:
             return False
@@ -300,7 +308,7 @@ class _Perturber:
                 q_old = min(old_star_q, K.region_min_dihedral(tri.points, res.removed[outer].astype(np.int64),
                                                               self.old_labels[outer].astype(np.int64)))
                 q_new = K.region_min_dihedral(tri.points, tri.tet_vertices[res.created].astype(np.int64), new_labels)
-                ok = q_new > q_old + 1e-9 and not far.any()
+                ok = (q_new > q_old + 1e-9 if strict else q_new >= q_old) and not far.any()
                 if not ok:
                     self.stats["rejected_quality"] += 1
             if ok and surf is not None:

@@ -1,0 +1,127 @@
+"""ODT smoothing: an optimizer pass over the labelled complex (:func:`odt`).
+
+Optimal Delaunay triangulation (Chen and Xu 2004; Alliez, Cohen-Steiner, Yvinec and Desbrun
+2005, "Variational tetrahedral meshing"; seeds/000 and seeds/002; CGAL Mesh_3's ``odt``):
+each interior vertex moves to the volume-weighted mean of the circumcentres of its incident
+tets, the minimiser of the interpolation error of ``|x|^2`` over its star. It improves the
+average shape of the tets (fewer poorly shaped ones) rather than the worst one, which is why
+it runs on request before perturbation (``optimize=("odt", "perturb", "exude")``).
+
+Only interior vertices (``vertex_dim`` 3) move: interface, junction and corner vertices stay,
+so every label's region, interface and volume is exactly kept. Each move is made by the exact
+triangulation (:meth:`imgmesh.delaunay.Triangulation.relocate`, which flips tets around it)
+and kept under the perturber's checks (:meth:`_Perturber.try_vertex`): the labels of the
+changed region are those before, the smallest dihedral angle of the tets it changes does not
+decrease (so the mesh's smallest angle never does), and no labelled tet exceeds its cell
+criteria by more than the perturber's ``CELL_SLACK``. Otherwise the vertex goes back.
+"""
+from __future__ import annotations
+
+import logging
+import time
+
+import numpy as np
+
+from ..complex import KIND_FAR, LabelledComplex
+from ..geometry import circumspheres_into, signed_volumes
+from .perturbation import _INTERIOR, _labelled_quality, _Perturber
+
+logger = logging.getLogger(__name__)
+
+__all__ = ["odt"]
+
+# Positions tried per vertex: the ODT point and the point half-way to it.
+RELAXATIONS = (1.0, 0.5)
+# Stop when an iteration keeps fewer moves than this fraction of the interior vertices.
+CONVERGED_FRACTION = 0.01
+
+
+def _odt_target(tri, v) -> np.ndarray | None:
+    """The volume-weighted mean of the circumcentres of ``v``'s finite star, or None."""
+    star = tri.incident_tets(v)
+    quads = tri.tet_vertices[star]
+    if len(star) == 0 or (quads < 0).any():
+        return None
+    n = len(star)
+    cc, r2, me2 = np.empty((n, 3)), np.empty(n), np.empty(n)
+    circumspheres_into(np.ascontiguousarray(quads, dtype=np.int32), tri.points, np.arange(n, dtype=np.int64),
+                       cc, r2, me2)
+    vol = np.abs(signed_volumes(tri.points, quads))
+    if not np.isfinite(cc).all() or vol.sum() <= 0:
+        return None
+    return (vol[:, None] * cc).sum(axis=0) / vol.sum()
+
+
+def odt(complex_: LabelledComplex, oracle=None, *, max_iterations: int = 3, facet_angle: float = 25.0,
+        relative_error: float = 1e-3, criteria=None, time_limit=None, progress=None) -> dict:
+    """ODT smoothing of the interior vertices of a labelled complex, in place (module notes).
+
+    Parameters
+    ----------
+    complex_ : LabelledComplex
+    oracle : LabelOracle, optional
+        Not used (interface vertices do not move); accepted like every optimizer's.
+    max_iterations : int
+        Sweeps over the interior vertices; fewer when a sweep keeps under
+        ``CONVERGED_FRACTION`` of them.
+    facet_angle, relative_error : float
+        Passed to the perturber's checks (no interface vertex moves, so they do not bind).
+    criteria : imgmesh.criteria.Criteria, optional
+        The refinement's criteria: a move may not make a labelled tet exceed its cell criteria
+        by more than the perturber's ``CELL_SLACK``.
+    time_limit : float, optional
+        Seconds after which smoothing stops (between two vertices).
+    progress : callable, optional
+        Called with a dict (``iteration``, ``done``, ``of``) every 1000 vertices and after each sweep.
+
+    Returns
+    -------
+    dict
+        ``complete``, ``stop_reason``, ``iterations``, ``vertices_tried``, ``moves_tried``,
+        ``moves_kept``, ``reverted``, rejection counts, ``seconds``, ``min_dihedral_before`` /
+        ``after``, ``mean_min_dihedral_before`` / ``after`` (over labelled tets).
+    """
+    if isinstance(max_iterations, bool) or not isinstance(max_iterations, (int, np.integer)) or max_iterations < 1:
+        raise ValueError(f"max_iterations: expected a positive integer, got {max_iterations!r}")
+    start = time.perf_counter()
+    pt = _Perturber(complex_, oracle, facet_angle=facet_angle, relative_error=relative_error,
+                    rng=np.random.default_rng(0), criteria=criteria)
+    tri = complex_.triangulation
+    _, q = _labelled_quality(complex_)
+    before = (float(q.min(initial=180.0)), float(q.mean()) if len(q) else 180.0)
+    n = tri.n_vertices
+    interior = np.flatnonzero((pt.dims[:n] == _INTERIOR) & (complex_.vertex_kind[:n] != KIND_FAR)
+                              & (tri.vertex_status[:n] == 0))
+    stopped = False
+    it = 0
+    for it in range(1, max_iterations + 1):
+        kept = 0
+        for k, v in enumerate(interior):
+            if time_limit is not None and time.perf_counter() - start > time_limit:
+                stopped = True
+                break
+            if progress is not None and k % 1000 == 999:
+                progress({"iteration": it, "done": k + 1, "of": len(interior)})
+            target = _odt_target(tri, int(v))
+            if target is None:
+                continue
+            p = tri.points[v]
+            cand = np.array([p + r * (target - p) for r in RELAXATIONS])
+            if pt.try_vertex(int(v), None, ((), 0, len(RELAXATIONS)), candidates=cand, strict=False):
+                kept += 1
+        if progress is not None:
+            progress({"iteration": it, "done": len(interior), "of": len(interior)})
+        logger.info("odt sweep %d: %d of %d interior vertices moved", it, kept, len(interior))
+        if stopped or kept < CONVERGED_FRACTION * max(len(interior), 1):
+            break
+    _, q = _labelled_quality(complex_)
+    stats = {"complete": not stopped,
+             "stop_reason": f"time limit of {time_limit:.1f} s reached" if stopped else "",
+             "iterations": it, "interior_vertices": int(len(interior))}
+    stats.update(pt.stats)
+    stats.update({"seconds": time.perf_counter() - start, "min_dihedral_before": before[0],
+                  "mean_min_dihedral_before": before[1], "min_dihedral_after": float(q.min(initial=180.0)),
+                  "mean_min_dihedral_after": float(q.mean()) if len(q) else 180.0})
+    if stopped:
+        logger.warning("odt stopped: %s", stats["stop_reason"])
+    return stats
