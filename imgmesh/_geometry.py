@@ -1,17 +1,22 @@
-"""Numba kernels of :mod:`imgmesh.geometry`: per-tet circumspheres of triangulation rows."""
+"""Numba kernels of :mod:`imgmesh.geometry`: per-tet circumspheres of triangulation rows.
+
+``parallel=True``: each tet row is computed from its own vertices and written by one iteration,
+so the results are identical whatever the number of threads (:mod:`imgmesh.parallel`).
+"""
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
+from numba import njit, prange
 
 
-@njit(cache=True)
+@njit(cache=True, parallel=True)
 def tet_geometry(tet_vertices, points, ids, cc, r2, min_edge2):
     """Circumcentre, squared circumradius and squared shortest edge of tets ``ids``.
 
-    Infinite tets get ``nan`` centres and infinite radii.
+    Infinite tets get ``nan`` centres and infinite radii. A row listed twice in ``ids`` is
+    written twice with the same values.
     """
-    for k in range(ids.shape[0]):
+    for k in prange(ids.shape[0]):
         t = ids[k]
         v0 = tet_vertices[t, 0]
         v1 = tet_vertices[t, 1]

@@ -8,12 +8,14 @@ per arrow: ``oracle.seed_points()`` -> :func:`imgmesh.refine.refine` (a
 """
 from __future__ import annotations
 
+import functools
 import logging
 import math
 import inspect
 import numbers
 import time
 
+import numba
 import numpy as np
 
 from oracles.base import Oracle
@@ -21,6 +23,7 @@ from oracles.base import Oracle
 from .criteria import Criteria
 from .errors import MeshingError
 from .optimize import DEFAULT as DEFAULT_OPTIMIZE, OPTIMIZERS
+from .parallel import check_threads, limited_threads
 from .refine import refine
 from .relabel import relabel
 from .result import Mesh
@@ -203,6 +206,18 @@ def _optimizer_plan(optimize) -> list[tuple[str, object, dict]]:
     return plan
 
 
+def _threads_option(fn):
+    """Run ``fn`` with ``threads=`` numba threads (checked first), the previous count restored."""
+
+    @functools.wraps(fn)
+    def run(oracle, **options):
+        with limited_threads(check_threads(options.get("threads"))):
+            return fn(oracle, **options)
+
+    return run
+
+
+@_threads_option
 def mesh(
     oracle,
     *,
@@ -221,6 +236,7 @@ def mesh(
     progress=None,
     time_limit: float | None = None,
     max_vertices: int | None = None,
+    threads: int | None = None,
 ) -> Mesh:
     """Mesh the partition described by ``oracle`` into labelled tetrahedra.
 
@@ -289,6 +305,13 @@ def mesh(
         short has ``mesh.info["complete"] = False`` and says why in ``mesh.info["stop_reason"]``.
     max_vertices : int, optional
         Stop refinement once the triangulation has this many vertices.
+    threads : int, optional
+        Threads of the compiled kernels that work on independent elements (the image oracle's
+        label queries and bisections, the circumspheres; see :mod:`imgmesh.parallel`), from 1
+        to ``numba.config.NUMBA_NUM_THREADS``. Default: numba's current setting, which is every
+        core unless ``NUMBA_NUM_THREADS`` or ``numba.set_num_threads`` says otherwise. The
+        previous setting is restored afterwards. The mesh is the same, array for array,
+        whatever the count; ``mesh.info["threads"]`` records it.
 
     Defaults for sizes not given: see :func:`default_sizes`.
 
@@ -419,6 +442,7 @@ def mesh(
             **{k: (v if isinstance(v, (int, float, dict)) else repr(v)) for k, v in used.items()},
         },
     })
+    info["threads"] = int(numba.get_num_threads())
     result = cx.to_mesh(info=info)
     result.info["seconds_total"] = time.perf_counter() - t_start
     return result

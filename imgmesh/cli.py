@@ -7,6 +7,7 @@
     imgmesh report MESH [--image INPUT] [--out DIR]
     imgmesh convert MESH OUTPUT [--msh-version V] [--surfaces DIR]
     imgmesh phantom NAME OUTPUT [--spacing S]
+    imgmesh batch MANIFEST.csv OUTDIR [--scheduler ADDRESS] [--workers N] [--threads-per-worker K]
 
 Exit codes: 0 success, 2 a user error (bad path, unknown format, bad option value, labels not in
 the image, criteria that cannot terminate) reported as one line ``imgmesh: error: ...`` before
@@ -29,7 +30,9 @@ from pathlib import Path
 
 import numpy as np
 
+from .batch_cli import add_parser as add_batch_parser
 from .errors import CriteriaError, MeshFormatError, MeshingError, MeshReadError, UsageError
+from .options import add_criteria_arguments, add_threads_argument
 
 __all__ = ["main", "build_parser", "UsageError"]
 
@@ -114,6 +117,20 @@ def _optimizers(text: str) -> tuple[str, ...]:
         raise UsageError(f"--optimize {text}: {', '.join(missing)} not available yet; "
                          f"available: {', '.join(available)}")
     return tuple(names)
+
+
+def _threads(text) -> int | None:
+    from .parallel import max_threads
+
+    if text is None:
+        return None
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if not 1 <= value <= max_threads():
+        raise UsageError(f"--threads: expected an integer from 1 to {max_threads()}, got {text!r}")
+    return value
 
 
 def _input_file(text: str, what: str = "INPUT") -> Path:
@@ -311,6 +328,7 @@ def _mesh_options(args) -> dict:
         "optimize": _optimizers(args.optimize),
         "facet_angle": _finite_float(args.facet_angle, "--facet-angle"),
         "radius_edge": _finite_float(args.radius_edge, "--radius-edge"),
+        "threads": _threads(args.threads),
     }
     return options
 
@@ -362,6 +380,7 @@ def _cmd_mesh(args) -> int:
                 optimize=options["optimize"],
                 progress=progress,
                 time_limit=options["time_limit"],
+                threads=options["threads"],
             )
     except (MeshingError, CriteriaError) as exc:
         raise UsageError(str(exc)) from exc
@@ -515,13 +534,8 @@ def build_parser() -> argparse.ArgumentParser:
                                       "(.vtu .vtk .mesh .msh .inp .xdmf .npz).")
     mesh.add_argument("input", metavar="INPUT", help="label image")
     mesh.add_argument("output", metavar="OUTPUT", help="mesh file")
-    mesh.add_argument("--facet-size", metavar="MM", help="upper bound on interface surface-ball radius")
-    mesh.add_argument("--facet-distance", metavar="MM", help="upper bound on interface-to-surface distance")
-    mesh.add_argument("--cell-size", metavar="MM", help="upper bound on tet circumradius")
-    mesh.add_argument("--radius-edge", metavar="R", default="3", help="upper bound on tet radius-edge ratio "
-                                                                       "(>= 2, default 3)")
-    mesh.add_argument("--facet-angle", metavar="DEG", default="25", help="lower bound on interface "
-                                                                          "triangle angles (<= 30, default 25)")
+    add_criteria_arguments(mesh)  # the same options as imgmesh batch
+    add_threads_argument(mesh, help="numba threads of the mesher's parallel kernels (default: every core)")
     mesh.add_argument("--sizes", metavar="L=S,...", help="per-label cell size, e.g. 4=2,5=3")
     mesh.add_argument("--labels", metavar="L,...", help="mesh only these labels")
     mesh.add_argument("--exclude", metavar="L,...", help="mesh all labels but these")
@@ -566,6 +580,8 @@ def build_parser() -> argparse.ArgumentParser:
     phantom.add_argument("output", metavar="OUTPUT", help=".nii or .nii.gz")
     phantom.add_argument("--spacing", metavar="MM", default="1", help="voxel size (default 1)")
     phantom.set_defaults(func=_cmd_phantom)
+
+    add_batch_parser(sub, parents=[common])
     return parser
 
 

@@ -9,6 +9,7 @@ oracle protocol, in the package that knows nothing of the mesher, and re-exporte
 ================================  ======================================================
 :class:`CriteriaError`            a meshing criterion cannot be used (``imgmesh.mesh``)
 :class:`MeshingError`             any other option or the request itself cannot be used
+:class:`ManifestError`            a cohort manifest (``imgmesh batch``) cannot be used
 :class:`MeshFormatError`          a mesh file extension or format option is not supported,
                                   or the format cannot hold the mesh (Gmsh: label <= 0)
 :class:`MeshReadError`            a mesh file exists but cannot be read
@@ -26,6 +27,7 @@ from oracles.base import ImageReadError, OracleError
 __all__ = [
     "CriteriaError",
     "ImageReadError",
+    "ManifestError",
     "MeshFormatError",
     "MeshReadError",
     "MeshingError",
@@ -38,6 +40,11 @@ __all__ = [
 
 class MeshingError(ValueError):
     """The meshing request cannot be carried out (names the offending argument)."""
+
+
+class ManifestError(ValueError):
+    """A cohort manifest (:func:`imgmesh.batch.run`) that cannot be used: a missing column, a
+    bad value, a duplicate or escaping output; names the file, its line and the column."""
 
 
 class CriteriaError(ValueError):

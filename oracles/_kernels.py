@@ -8,12 +8,20 @@ Every kernel takes only arrays and scalars. Conventions shared by all of them:
 - Index-space box of the image: ``-0.5 <= v < n - 0.5``; outside it every labeling is 0.
 - Comparisons are done in floating point before any cast to int, so NaN points fall outside.
 
+The label queries and bisections are ``parallel=True``: the points (segments) are cut into
+blocks of ``BLOCK`` that numba's threads take in any order, each with its own scratch arrays;
+every point's result is computed from that point alone and written once, so the results are
+identical whatever the thread count (:mod:`imgmesh.parallel`).
+
 The plain-numpy reference implementations are in ``tests/test_oracle_kernels.py``.
 """
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
+from numba import njit, prange
+
+#: Points (or segments) per block of the parallel label queries and bisections.
+BLOCK = 2048
 
 @njit(cache=True, inline="always")
 def _to_index(minv, t, x, y, z):
@@ -213,32 +221,43 @@ def _smooth_at(smoothed, label_ids, v0, v1, v2, vals):
     return best
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
+def _blocks(n):
+    return (n + BLOCK - 1) // BLOCK
+
+
+@njit(cache=True, parallel=True)
 def labels_nearest(grid, minv, t, points, out):
     """Nearest-voxel labels of ``points (N, 3)`` into ``out (N,) int32``."""
-    for n in range(points.shape[0]):
-        v0, v1, v2 = _to_index(minv, t, points[n, 0], points[n, 1], points[n, 2])
-        out[n] = _nearest_at(grid, v0, v1, v2)
+    total = points.shape[0]
+    for block in prange(_blocks(total)):
+        for n in range(block * BLOCK, min(total, (block + 1) * BLOCK)):
+            v0, v1, v2 = _to_index(minv, t, points[n, 0], points[n, 1], points[n, 2])
+            out[n] = _nearest_at(grid, v0, v1, v2)
 
 
-@njit(cache=True)
+@njit(cache=True, parallel=True)
 def labels_linear(grid, minv, t, bias, points, out):
     """Labelled-trilinear labels of ``points (N, 3)`` into ``out (N,) int32``; ``bias`` is the
     per-label offset table (indexed by label value)."""
-    labs = np.empty(8, np.int64)
-    ws = np.empty(8, np.float64)
-    for n in range(points.shape[0]):
-        v0, v1, v2 = _to_index(minv, t, points[n, 0], points[n, 1], points[n, 2])
-        out[n] = _linear_at(grid, v0, v1, v2, labs, ws, bias)
+    total = points.shape[0]
+    for block in prange(_blocks(total)):
+        labs = np.empty(8, np.int64)
+        ws = np.empty(8, np.float64)
+        for n in range(block * BLOCK, min(total, (block + 1) * BLOCK)):
+            v0, v1, v2 = _to_index(minv, t, points[n, 0], points[n, 1], points[n, 2])
+            out[n] = _linear_at(grid, v0, v1, v2, labs, ws, bias)
 
 
-@njit(cache=True)
+@njit(cache=True, parallel=True)
 def labels_smooth(smoothed, label_ids, minv, t, points, out):
     """Smoothed-indicator labels; ``smoothed`` is ``(I, J, K, L) float32`` for ``label_ids (L,)``."""
-    vals = np.empty(smoothed.shape[3], np.float64)
-    for n in range(points.shape[0]):
-        v0, v1, v2 = _to_index(minv, t, points[n, 0], points[n, 1], points[n, 2])
-        out[n] = _smooth_at(smoothed, label_ids, v0, v1, v2, vals)
+    total = points.shape[0]
+    for block in prange(_blocks(total)):
+        vals = np.empty(smoothed.shape[3], np.float64)
+        for n in range(block * BLOCK, min(total, (block + 1) * BLOCK)):
+            v0, v1, v2 = _to_index(minv, t, points[n, 0], points[n, 1], points[n, 2])
+            out[n] = _smooth_at(smoothed, label_ids, v0, v1, v2, vals)
 
 
 # Bisection, one kernel per labeling (a run-time switch inside the loop costs 2-3x).
@@ -249,108 +268,114 @@ def labels_smooth(smoothed, label_ids, minv, t, points, out):
 # ``steps[k]`` halvings for segment k.
 
 
-@njit(cache=True)
+@njit(cache=True, parallel=True)
 def bisect_nearest(grid, minv, t, lo, hi, la, lb, steps):
-    for n in range(lo.shape[0]):
-        a0, a1, a2 = lo[n, 0], lo[n, 1], lo[n, 2]
-        b0, b1, b2 = hi[n, 0], hi[n, 1], hi[n, 2]
-        v0, v1, v2 = _to_index(minv, t, a0, a1, a2)
-        lab_a = _nearest_at(grid, v0, v1, v2)
-        v0, v1, v2 = _to_index(minv, t, b0, b1, b2)
-        lab_b = _nearest_at(grid, v0, v1, v2)
-        la[n] = lab_a
-        lb[n] = lab_b
-        if lab_a == lab_b:
-            continue
-        for _ in range(steps[n]):
-            m0 = 0.5 * (a0 + b0)
-            m1 = 0.5 * (a1 + b1)
-            m2 = 0.5 * (a2 + b2)
-            v0, v1, v2 = _to_index(minv, t, m0, m1, m2)
-            lm = _nearest_at(grid, v0, v1, v2)
-            if lm == lab_a:
-                a0, a1, a2 = m0, m1, m2
-            else:
-                b0, b1, b2 = m0, m1, m2
-                lab_b = lm
-        lo[n, 0], lo[n, 1], lo[n, 2] = a0, a1, a2
-        hi[n, 0], hi[n, 1], hi[n, 2] = b0, b1, b2
-        lb[n] = lab_b
+    total = lo.shape[0]
+    for block in prange(_blocks(total)):
+        for n in range(block * BLOCK, min(total, (block + 1) * BLOCK)):
+            a0, a1, a2 = lo[n, 0], lo[n, 1], lo[n, 2]
+            b0, b1, b2 = hi[n, 0], hi[n, 1], hi[n, 2]
+            v0, v1, v2 = _to_index(minv, t, a0, a1, a2)
+            lab_a = _nearest_at(grid, v0, v1, v2)
+            v0, v1, v2 = _to_index(minv, t, b0, b1, b2)
+            lab_b = _nearest_at(grid, v0, v1, v2)
+            la[n] = lab_a
+            lb[n] = lab_b
+            if lab_a == lab_b:
+                continue
+            for _ in range(steps[n]):
+                m0 = 0.5 * (a0 + b0)
+                m1 = 0.5 * (a1 + b1)
+                m2 = 0.5 * (a2 + b2)
+                v0, v1, v2 = _to_index(minv, t, m0, m1, m2)
+                lm = _nearest_at(grid, v0, v1, v2)
+                if lm == lab_a:
+                    a0, a1, a2 = m0, m1, m2
+                else:
+                    b0, b1, b2 = m0, m1, m2
+                    lab_b = lm
+            lo[n, 0], lo[n, 1], lo[n, 2] = a0, a1, a2
+            hi[n, 0], hi[n, 1], hi[n, 2] = b0, b1, b2
+            lb[n] = lab_b
 
 
-@njit(cache=True)
+@njit(cache=True, parallel=True)
 def bisect_linear(grid, minv, t, bias, lo, hi, la, lb, steps):
     # Successive midpoints mostly fall in the same interpolation cell: its corner labels are
     # loaded once (same arithmetic as _linear_at, so the labels are identical).
     ni, nj, nk = grid.shape
-    labs = np.empty(8, np.int64)
-    ws = np.empty(8, np.float64)
-    for n in range(lo.shape[0]):
-        a0, a1, a2 = lo[n, 0], lo[n, 1], lo[n, 2]
-        b0, b1, b2 = hi[n, 0], hi[n, 1], hi[n, 2]
-        v0, v1, v2 = _to_index(minv, t, a0, a1, a2)
-        lab_a = _linear_at(grid, v0, v1, v2, labs, ws, bias)
-        v0, v1, v2 = _to_index(minv, t, b0, b1, b2)
-        lab_b = _linear_at(grid, v0, v1, v2, labs, ws, bias)
-        la[n] = lab_a
-        lb[n] = lab_b
-        if lab_a == lab_b:
-            continue
-        ci = -(1 << 40)
-        cj = 0
-        ck = 0
-        uniform = False
-        for _ in range(steps[n]):
-            m0 = 0.5 * (a0 + b0)
-            m1 = 0.5 * (a1 + b1)
-            m2 = 0.5 * (a2 + b2)
-            v0, v1, v2 = _to_index(minv, t, m0, m1, m2)
-            ok, i0, j0, k0, fx, fy, fz = _linear_cell(v0, v1, v2, ni, nj, nk)
-            if not ok or not _in_box(v0, v1, v2, ni, nj, nk):
-                lm = 0
-            else:
-                if i0 != ci or j0 != cj or k0 != ck:
-                    uniform = _load_cell(grid, i0, j0, k0, labs)
-                    ci, cj, ck = i0, j0, k0
-                lm = labs[0] if uniform else _decide(labs, fx, fy, fz, ws, bias)
-            if lm == lab_a:
-                a0, a1, a2 = m0, m1, m2
-            else:
-                b0, b1, b2 = m0, m1, m2
-                lab_b = lm
-        lo[n, 0], lo[n, 1], lo[n, 2] = a0, a1, a2
-        hi[n, 0], hi[n, 1], hi[n, 2] = b0, b1, b2
-        lb[n] = lab_b
+    total = lo.shape[0]
+    for block in prange(_blocks(total)):
+        labs = np.empty(8, np.int64)
+        ws = np.empty(8, np.float64)
+        for n in range(block * BLOCK, min(total, (block + 1) * BLOCK)):
+            a0, a1, a2 = lo[n, 0], lo[n, 1], lo[n, 2]
+            b0, b1, b2 = hi[n, 0], hi[n, 1], hi[n, 2]
+            v0, v1, v2 = _to_index(minv, t, a0, a1, a2)
+            lab_a = _linear_at(grid, v0, v1, v2, labs, ws, bias)
+            v0, v1, v2 = _to_index(minv, t, b0, b1, b2)
+            lab_b = _linear_at(grid, v0, v1, v2, labs, ws, bias)
+            la[n] = lab_a
+            lb[n] = lab_b
+            if lab_a == lab_b:
+                continue
+            ci = -(1 << 40)
+            cj = 0
+            ck = 0
+            uniform = False
+            for _ in range(steps[n]):
+                m0 = 0.5 * (a0 + b0)
+                m1 = 0.5 * (a1 + b1)
+                m2 = 0.5 * (a2 + b2)
+                v0, v1, v2 = _to_index(minv, t, m0, m1, m2)
+                ok, i0, j0, k0, fx, fy, fz = _linear_cell(v0, v1, v2, ni, nj, nk)
+                if not ok or not _in_box(v0, v1, v2, ni, nj, nk):
+                    lm = 0
+                else:
+                    if i0 != ci or j0 != cj or k0 != ck:
+                        uniform = _load_cell(grid, i0, j0, k0, labs)
+                        ci, cj, ck = i0, j0, k0
+                    lm = labs[0] if uniform else _decide(labs, fx, fy, fz, ws, bias)
+                if lm == lab_a:
+                    a0, a1, a2 = m0, m1, m2
+                else:
+                    b0, b1, b2 = m0, m1, m2
+                    lab_b = lm
+            lo[n, 0], lo[n, 1], lo[n, 2] = a0, a1, a2
+            hi[n, 0], hi[n, 1], hi[n, 2] = b0, b1, b2
+            lb[n] = lab_b
 
 
-@njit(cache=True)
+@njit(cache=True, parallel=True)
 def bisect_smooth(smoothed, label_ids, minv, t, lo, hi, la, lb, steps):
-    vals = np.empty(smoothed.shape[3], np.float64)
-    for n in range(lo.shape[0]):
-        a0, a1, a2 = lo[n, 0], lo[n, 1], lo[n, 2]
-        b0, b1, b2 = hi[n, 0], hi[n, 1], hi[n, 2]
-        v0, v1, v2 = _to_index(minv, t, a0, a1, a2)
-        lab_a = _smooth_at(smoothed, label_ids, v0, v1, v2, vals)
-        v0, v1, v2 = _to_index(minv, t, b0, b1, b2)
-        lab_b = _smooth_at(smoothed, label_ids, v0, v1, v2, vals)
-        la[n] = lab_a
-        lb[n] = lab_b
-        if lab_a == lab_b:
-            continue
-        for _ in range(steps[n]):
-            m0 = 0.5 * (a0 + b0)
-            m1 = 0.5 * (a1 + b1)
-            m2 = 0.5 * (a2 + b2)
-            v0, v1, v2 = _to_index(minv, t, m0, m1, m2)
-            lm = _smooth_at(smoothed, label_ids, v0, v1, v2, vals)
-            if lm == lab_a:
-                a0, a1, a2 = m0, m1, m2
-            else:
-                b0, b1, b2 = m0, m1, m2
-                lab_b = lm
-        lo[n, 0], lo[n, 1], lo[n, 2] = a0, a1, a2
-        hi[n, 0], hi[n, 1], hi[n, 2] = b0, b1, b2
-        lb[n] = lab_b
+    total = lo.shape[0]
+    for block in prange(_blocks(total)):
+        vals = np.empty(smoothed.shape[3], np.float64)
+        for n in range(block * BLOCK, min(total, (block + 1) * BLOCK)):
+            a0, a1, a2 = lo[n, 0], lo[n, 1], lo[n, 2]
+            b0, b1, b2 = hi[n, 0], hi[n, 1], hi[n, 2]
+            v0, v1, v2 = _to_index(minv, t, a0, a1, a2)
+            lab_a = _smooth_at(smoothed, label_ids, v0, v1, v2, vals)
+            v0, v1, v2 = _to_index(minv, t, b0, b1, b2)
+            lab_b = _smooth_at(smoothed, label_ids, v0, v1, v2, vals)
+            la[n] = lab_a
+            lb[n] = lab_b
+            if lab_a == lab_b:
+                continue
+            for _ in range(steps[n]):
+                m0 = 0.5 * (a0 + b0)
+                m1 = 0.5 * (a1 + b1)
+                m2 = 0.5 * (a2 + b2)
+                v0, v1, v2 = _to_index(minv, t, m0, m1, m2)
+                lm = _smooth_at(smoothed, label_ids, v0, v1, v2, vals)
+                if lm == lab_a:
+                    a0, a1, a2 = m0, m1, m2
+                else:
+                    b0, b1, b2 = m0, m1, m2
+                    lab_b = lm
+            lo[n, 0], lo[n, 1], lo[n, 2] = a0, a1, a2
+            hi[n, 0], hi[n, 1], hi[n, 2] = b0, b1, b2
+            lb[n] = lab_b
 
 
 @njit(cache=True, inline="always")
