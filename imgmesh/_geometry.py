@@ -1,22 +1,26 @@
 """Numba kernels of :mod:`imgmesh.geometry`: per-tet circumspheres of triangulation rows.
 
-``parallel=True``: each tet row is computed from its own vertices and written by one iteration,
-so the results are identical whatever the number of threads (:mod:`imgmesh.parallel`).
+:func:`tet_geometry_parallel` runs :func:`tet_geometry` on blocks of ``ids`` in parallel; each
+row is computed from its own vertices and written by one block, so the results are identical
+whatever the number of threads (:mod:`imgmesh.parallel`).
 """
 from __future__ import annotations
 
 import numpy as np
 from numba import njit, prange
 
+#: Tets per block of :func:`tet_geometry_parallel`, and the fewest worth it.
+TET_BLOCK = 4096
+PARALLEL_TETS = 16384
 
-@njit(cache=True, parallel=True)
+
+@njit(cache=True)
 def tet_geometry(tet_vertices, points, ids, cc, r2, min_edge2):
     """Circumcentre, squared circumradius and squared shortest edge of tets ``ids``.
 
-    Infinite tets get ``nan`` centres and infinite radii. A row listed twice in ``ids`` is
-    written twice with the same values.
+    Infinite tets get ``nan`` centres and infinite radii.
     """
-    for k in prange(ids.shape[0]):
+    for k in range(ids.shape[0]):
         t = ids[k]
         v0 = tet_vertices[t, 0]
         v1 = tet_vertices[t, 1]
@@ -65,3 +69,14 @@ def tet_geometry(tet_vertices, points, ids, cc, r2, min_edge2):
             if e2 < m:
                 m = e2
         min_edge2[t] = m
+
+
+@njit(cache=True, parallel=True)
+def tet_geometry_parallel(tet_vertices, points, ids, cc, r2, min_edge2):
+    """:func:`tet_geometry` on blocks of ``ids``, in parallel (identical results; a row listed
+    twice in ``ids`` is written twice with the same values)."""
+    total = ids.shape[0]
+    for b in prange((total + TET_BLOCK - 1) // TET_BLOCK):
+        lo = b * TET_BLOCK
+        hi = min(total, lo + TET_BLOCK)
+        tet_geometry(tet_vertices, points, ids[lo:hi], cc, r2, min_edge2)

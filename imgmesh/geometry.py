@@ -24,6 +24,7 @@ Conventions
 """
 from __future__ import annotations
 
+import numba
 import numpy as np
 
 from . import _geometry
@@ -500,4 +501,7 @@ def circumspheres_into(tet_vertices, points, ids, centres, r2, min_edge2) -> Non
         Outputs, written at rows ``ids``: infinite tets get ``nan`` centres and infinite
         radii and edges; a flat tet (zero determinant) a ``nan`` centre and infinite radius.
     """
-    _geometry.tet_geometry(tet_vertices, points, ids, centres, r2, min_edge2)
+    kernel = _geometry.tet_geometry
+    if len(ids) >= _geometry.PARALLEL_TETS and numba.get_num_threads() > 1:
+        kernel = _geometry.tet_geometry_parallel  # the same values, on numba's threads
+    kernel(tet_vertices, points, ids, centres, r2, min_edge2)

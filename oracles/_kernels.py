@@ -8,10 +8,13 @@ Every kernel takes only arrays and scalars. Conventions shared by all of them:
 - Index-space box of the image: ``-0.5 <= v < n - 0.5``; outside it every labeling is 0.
 - Comparisons are done in floating point before any cast to int, so NaN points fall outside.
 
-The label queries and bisections are ``parallel=True``: the points (segments) are cut into
-blocks of ``BLOCK`` that numba's threads take in any order, each with its own scratch arrays;
-every point's result is computed from that point alone and written once, so the results are
-identical whatever the thread count (:mod:`imgmesh.parallel`).
+The label queries and bisections also have ``_parallel`` forms (``parallel=True``) for large
+batches: they cut the points (segments) into blocks that numba's threads take in any order and
+run the serial kernel on each block's rows. Every point's result is computed from that point
+alone and written once, so the results are identical to the serial kernel's whatever the thread
+count (:mod:`imgmesh.parallel`). Small batches stay serial: starting the threads costs more than
+they save there, and much more on a loaded machine (``oracles.image`` chooses by
+``PARALLEL_POINTS`` / ``PARALLEL_SEGMENTS``).
 
 The plain-numpy reference implementations are in ``tests/test_oracle_kernels.py``.
 """
@@ -20,8 +23,12 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, prange
 
-#: Points (or segments) per block of the parallel label queries and bisections.
-BLOCK = 2048
+#: Rows per block of the parallel forms.
+POINT_BLOCK = 4096
+SEGMENT_BLOCK = 512
+#: Smallest batches worth the parallel forms (label queries; bisection segments).
+PARALLEL_POINTS = 32768
+PARALLEL_SEGMENTS = 4096
 
 @njit(cache=True, inline="always")
 def _to_index(minv, t, x, y, z):
@@ -221,43 +228,32 @@ def _smooth_at(smoothed, label_ids, v0, v1, v2, vals):
     return best
 
 
-@njit(cache=True, inline="always")
-def _blocks(n):
-    return (n + BLOCK - 1) // BLOCK
-
-
-@njit(cache=True, parallel=True)
+@njit(cache=True)
 def labels_nearest(grid, minv, t, points, out):
     """Nearest-voxel labels of ``points (N, 3)`` into ``out (N,) int32``."""
-    total = points.shape[0]
-    for block in prange(_blocks(total)):
-        for n in range(block * BLOCK, min(total, (block + 1) * BLOCK)):
-            v0, v1, v2 = _to_index(minv, t, points[n, 0], points[n, 1], points[n, 2])
-            out[n] = _nearest_at(grid, v0, v1, v2)
+    for n in range(points.shape[0]):
+        v0, v1, v2 = _to_index(minv, t, points[n, 0], points[n, 1], points[n, 2])
+        out[n] = _nearest_at(grid, v0, v1, v2)
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True)
 def labels_linear(grid, minv, t, bias, points, out):
     """Labelled-trilinear labels of ``points (N, 3)`` into ``out (N,) int32``; ``bias`` is the
     per-label offset table (indexed by label value)."""
-    total = points.shape[0]
-    for block in prange(_blocks(total)):
-        labs = np.empty(8, np.int64)
-        ws = np.empty(8, np.float64)
-        for n in range(block * BLOCK, min(total, (block + 1) * BLOCK)):
-            v0, v1, v2 = _to_index(minv, t, points[n, 0], points[n, 1], points[n, 2])
-            out[n] = _linear_at(grid, v0, v1, v2, labs, ws, bias)
+    labs = np.empty(8, np.int64)
+    ws = np.empty(8, np.float64)
+    for n in range(points.shape[0]):
+        v0, v1, v2 = _to_index(minv, t, points[n, 0], points[n, 1], points[n, 2])
+        out[n] = _linear_at(grid, v0, v1, v2, labs, ws, bias)
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True)
 def labels_smooth(smoothed, label_ids, minv, t, points, out):
     """Smoothed-indicator labels; ``smoothed`` is ``(I, J, K, L) float32`` for ``label_ids (L,)``."""
-    total = points.shape[0]
-    for block in prange(_blocks(total)):
-        vals = np.empty(smoothed.shape[3], np.float64)
-        for n in range(block * BLOCK, min(total, (block + 1) * BLOCK)):
-            v0, v1, v2 = _to_index(minv, t, points[n, 0], points[n, 1], points[n, 2])
-            out[n] = _smooth_at(smoothed, label_ids, v0, v1, v2, vals)
+    vals = np.empty(smoothed.shape[3], np.float64)
+    for n in range(points.shape[0]):
+        v0, v1, v2 = _to_index(minv, t, points[n, 0], points[n, 1], points[n, 2])
+        out[n] = _smooth_at(smoothed, label_ids, v0, v1, v2, vals)
 
 
 # Bisection, one kernel per labeling (a run-time switch inside the loop costs 2-3x).
@@ -268,114 +264,168 @@ def labels_smooth(smoothed, label_ids, minv, t, points, out):
 # ``steps[k]`` halvings for segment k.
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True)
 def bisect_nearest(grid, minv, t, lo, hi, la, lb, steps):
-    total = lo.shape[0]
-    for block in prange(_blocks(total)):
-        for n in range(block * BLOCK, min(total, (block + 1) * BLOCK)):
-            a0, a1, a2 = lo[n, 0], lo[n, 1], lo[n, 2]
-            b0, b1, b2 = hi[n, 0], hi[n, 1], hi[n, 2]
-            v0, v1, v2 = _to_index(minv, t, a0, a1, a2)
-            lab_a = _nearest_at(grid, v0, v1, v2)
-            v0, v1, v2 = _to_index(minv, t, b0, b1, b2)
-            lab_b = _nearest_at(grid, v0, v1, v2)
-            la[n] = lab_a
-            lb[n] = lab_b
-            if lab_a == lab_b:
-                continue
-            for _ in range(steps[n]):
-                m0 = 0.5 * (a0 + b0)
-                m1 = 0.5 * (a1 + b1)
-                m2 = 0.5 * (a2 + b2)
-                v0, v1, v2 = _to_index(minv, t, m0, m1, m2)
-                lm = _nearest_at(grid, v0, v1, v2)
-                if lm == lab_a:
-                    a0, a1, a2 = m0, m1, m2
-                else:
-                    b0, b1, b2 = m0, m1, m2
-                    lab_b = lm
-            lo[n, 0], lo[n, 1], lo[n, 2] = a0, a1, a2
-            hi[n, 0], hi[n, 1], hi[n, 2] = b0, b1, b2
-            lb[n] = lab_b
+    for n in range(lo.shape[0]):
+        a0, a1, a2 = lo[n, 0], lo[n, 1], lo[n, 2]
+        b0, b1, b2 = hi[n, 0], hi[n, 1], hi[n, 2]
+        v0, v1, v2 = _to_index(minv, t, a0, a1, a2)
+        lab_a = _nearest_at(grid, v0, v1, v2)
+        v0, v1, v2 = _to_index(minv, t, b0, b1, b2)
+        lab_b = _nearest_at(grid, v0, v1, v2)
+        la[n] = lab_a
+        lb[n] = lab_b
+        if lab_a == lab_b:
+            continue
+        for _ in range(steps[n]):
+            m0 = 0.5 * (a0 + b0)
+            m1 = 0.5 * (a1 + b1)
+            m2 = 0.5 * (a2 + b2)
+            v0, v1, v2 = _to_index(minv, t, m0, m1, m2)
+            lm = _nearest_at(grid, v0, v1, v2)
+            if lm == lab_a:
+                a0, a1, a2 = m0, m1, m2
+            else:
+                b0, b1, b2 = m0, m1, m2
+                lab_b = lm
+        lo[n, 0], lo[n, 1], lo[n, 2] = a0, a1, a2
+        hi[n, 0], hi[n, 1], hi[n, 2] = b0, b1, b2
+        lb[n] = lab_b
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True)
 def bisect_linear(grid, minv, t, bias, lo, hi, la, lb, steps):
     # Successive midpoints mostly fall in the same interpolation cell: its corner labels are
     # loaded once (same arithmetic as _linear_at, so the labels are identical).
     ni, nj, nk = grid.shape
-    total = lo.shape[0]
-    for block in prange(_blocks(total)):
-        labs = np.empty(8, np.int64)
-        ws = np.empty(8, np.float64)
-        for n in range(block * BLOCK, min(total, (block + 1) * BLOCK)):
-            a0, a1, a2 = lo[n, 0], lo[n, 1], lo[n, 2]
-            b0, b1, b2 = hi[n, 0], hi[n, 1], hi[n, 2]
-            v0, v1, v2 = _to_index(minv, t, a0, a1, a2)
-            lab_a = _linear_at(grid, v0, v1, v2, labs, ws, bias)
-            v0, v1, v2 = _to_index(minv, t, b0, b1, b2)
-            lab_b = _linear_at(grid, v0, v1, v2, labs, ws, bias)
-            la[n] = lab_a
-            lb[n] = lab_b
-            if lab_a == lab_b:
-                continue
-            ci = -(1 << 40)
-            cj = 0
-            ck = 0
-            uniform = False
-            for _ in range(steps[n]):
-                m0 = 0.5 * (a0 + b0)
-                m1 = 0.5 * (a1 + b1)
-                m2 = 0.5 * (a2 + b2)
-                v0, v1, v2 = _to_index(minv, t, m0, m1, m2)
-                ok, i0, j0, k0, fx, fy, fz = _linear_cell(v0, v1, v2, ni, nj, nk)
-                if not ok or not _in_box(v0, v1, v2, ni, nj, nk):
-                    lm = 0
-                else:
-                    if i0 != ci or j0 != cj or k0 != ck:
-                        uniform = _load_cell(grid, i0, j0, k0, labs)
-                        ci, cj, ck = i0, j0, k0
-                    lm = labs[0] if uniform else _decide(labs, fx, fy, fz, ws, bias)
-                if lm == lab_a:
-                    a0, a1, a2 = m0, m1, m2
-                else:
-                    b0, b1, b2 = m0, m1, m2
-                    lab_b = lm
-            lo[n, 0], lo[n, 1], lo[n, 2] = a0, a1, a2
-            hi[n, 0], hi[n, 1], hi[n, 2] = b0, b1, b2
-            lb[n] = lab_b
+    labs = np.empty(8, np.int64)
+    ws = np.empty(8, np.float64)
+    for n in range(lo.shape[0]):
+        a0, a1, a2 = lo[n, 0], lo[n, 1], lo[n, 2]
+        b0, b1, b2 = hi[n, 0], hi[n, 1], hi[n, 2]
+        v0, v1, v2 = _to_index(minv, t, a0, a1, a2)
+        lab_a = _linear_at(grid, v0, v1, v2, labs, ws, bias)
+        v0, v1, v2 = _to_index(minv, t, b0, b1, b2)
+        lab_b = _linear_at(grid, v0, v1, v2, labs, ws, bias)
+        la[n] = lab_a
+        lb[n] = lab_b
+        if lab_a == lab_b:
+            continue
+        ci = -(1 << 40)
+        cj = 0
+        ck = 0
+        uniform = False
+        for _ in range(steps[n]):
+            m0 = 0.5 * (a0 + b0)
+            m1 = 0.5 * (a1 + b1)
+            m2 = 0.5 * (a2 + b2)
+            v0, v1, v2 = _to_index(minv, t, m0, m1, m2)
+            ok, i0, j0, k0, fx, fy, fz = _linear_cell(v0, v1, v2, ni, nj, nk)
+            if not ok or not _in_box(v0, v1, v2, ni, nj, nk):
+                lm = 0
+            else:
+                if i0 != ci or j0 != cj or k0 != ck:
+                    uniform = _load_cell(grid, i0, j0, k0, labs)
+                    ci, cj, ck = i0, j0, k0
+                lm = labs[0] if uniform else _decide(labs, fx, fy, fz, ws, bias)
+            if lm == lab_a:
+                a0, a1, a2 = m0, m1, m2
+            else:
+                b0, b1, b2 = m0, m1, m2
+                lab_b = lm
+        lo[n, 0], lo[n, 1], lo[n, 2] = a0, a1, a2
+        hi[n, 0], hi[n, 1], hi[n, 2] = b0, b1, b2
+        lb[n] = lab_b
+
+
+@njit(cache=True)
+def bisect_smooth(smoothed, label_ids, minv, t, lo, hi, la, lb, steps):
+    vals = np.empty(smoothed.shape[3], np.float64)
+    for n in range(lo.shape[0]):
+        a0, a1, a2 = lo[n, 0], lo[n, 1], lo[n, 2]
+        b0, b1, b2 = hi[n, 0], hi[n, 1], hi[n, 2]
+        v0, v1, v2 = _to_index(minv, t, a0, a1, a2)
+        lab_a = _smooth_at(smoothed, label_ids, v0, v1, v2, vals)
+        v0, v1, v2 = _to_index(minv, t, b0, b1, b2)
+        lab_b = _smooth_at(smoothed, label_ids, v0, v1, v2, vals)
+        la[n] = lab_a
+        lb[n] = lab_b
+        if lab_a == lab_b:
+            continue
+        for _ in range(steps[n]):
+            m0 = 0.5 * (a0 + b0)
+            m1 = 0.5 * (a1 + b1)
+            m2 = 0.5 * (a2 + b2)
+            v0, v1, v2 = _to_index(minv, t, m0, m1, m2)
+            lm = _smooth_at(smoothed, label_ids, v0, v1, v2, vals)
+            if lm == lab_a:
+                a0, a1, a2 = m0, m1, m2
+            else:
+                b0, b1, b2 = m0, m1, m2
+                lab_b = lm
+        lo[n, 0], lo[n, 1], lo[n, 2] = a0, a1, a2
+        hi[n, 0], hi[n, 1], hi[n, 2] = b0, b1, b2
+        lb[n] = lab_b
+
+
+@njit(cache=True, inline="always")
+def _block(b, size, total):
+    lo = b * size
+    return lo, min(total, lo + size)
 
 
 @njit(cache=True, parallel=True)
-def bisect_smooth(smoothed, label_ids, minv, t, lo, hi, la, lb, steps):
+def labels_nearest_parallel(grid, minv, t, points, out):
+    """:func:`labels_nearest` on blocks of rows, in parallel (identical results)."""
+    total = points.shape[0]
+    for b in prange((total + POINT_BLOCK - 1) // POINT_BLOCK):
+        lo, hi = _block(b, POINT_BLOCK, total)
+        labels_nearest(grid, minv, t, points[lo:hi], out[lo:hi])
+
+
+@njit(cache=True, parallel=True)
+def labels_linear_parallel(grid, minv, t, bias, points, out):
+    """:func:`labels_linear` on blocks of rows, in parallel (identical results)."""
+    total = points.shape[0]
+    for b in prange((total + POINT_BLOCK - 1) // POINT_BLOCK):
+        lo, hi = _block(b, POINT_BLOCK, total)
+        labels_linear(grid, minv, t, bias, points[lo:hi], out[lo:hi])
+
+
+@njit(cache=True, parallel=True)
+def labels_smooth_parallel(smoothed, label_ids, minv, t, points, out):
+    """:func:`labels_smooth` on blocks of rows, in parallel (identical results)."""
+    total = points.shape[0]
+    for b in prange((total + POINT_BLOCK - 1) // POINT_BLOCK):
+        lo, hi = _block(b, POINT_BLOCK, total)
+        labels_smooth(smoothed, label_ids, minv, t, points[lo:hi], out[lo:hi])
+
+
+@njit(cache=True, parallel=True)
+def bisect_nearest_parallel(grid, minv, t, lo, hi, la, lb, steps):
+    """:func:`bisect_nearest` on blocks of segments, in parallel (identical results)."""
     total = lo.shape[0]
-    for block in prange(_blocks(total)):
-        vals = np.empty(smoothed.shape[3], np.float64)
-        for n in range(block * BLOCK, min(total, (block + 1) * BLOCK)):
-            a0, a1, a2 = lo[n, 0], lo[n, 1], lo[n, 2]
-            b0, b1, b2 = hi[n, 0], hi[n, 1], hi[n, 2]
-            v0, v1, v2 = _to_index(minv, t, a0, a1, a2)
-            lab_a = _smooth_at(smoothed, label_ids, v0, v1, v2, vals)
-            v0, v1, v2 = _to_index(minv, t, b0, b1, b2)
-            lab_b = _smooth_at(smoothed, label_ids, v0, v1, v2, vals)
-            la[n] = lab_a
-            lb[n] = lab_b
-            if lab_a == lab_b:
-                continue
-            for _ in range(steps[n]):
-                m0 = 0.5 * (a0 + b0)
-                m1 = 0.5 * (a1 + b1)
-                m2 = 0.5 * (a2 + b2)
-                v0, v1, v2 = _to_index(minv, t, m0, m1, m2)
-                lm = _smooth_at(smoothed, label_ids, v0, v1, v2, vals)
-                if lm == lab_a:
-                    a0, a1, a2 = m0, m1, m2
-                else:
-                    b0, b1, b2 = m0, m1, m2
-                    lab_b = lm
-            lo[n, 0], lo[n, 1], lo[n, 2] = a0, a1, a2
-            hi[n, 0], hi[n, 1], hi[n, 2] = b0, b1, b2
-            lb[n] = lab_b
+    for b in prange((total + SEGMENT_BLOCK - 1) // SEGMENT_BLOCK):
+        i, j = _block(b, SEGMENT_BLOCK, total)
+        bisect_nearest(grid, minv, t, lo[i:j], hi[i:j], la[i:j], lb[i:j], steps[i:j])
+
+
+@njit(cache=True, parallel=True)
+def bisect_linear_parallel(grid, minv, t, bias, lo, hi, la, lb, steps):
+    """:func:`bisect_linear` on blocks of segments, in parallel (identical results)."""
+    total = lo.shape[0]
+    for b in prange((total + SEGMENT_BLOCK - 1) // SEGMENT_BLOCK):
+        i, j = _block(b, SEGMENT_BLOCK, total)
+        bisect_linear(grid, minv, t, bias, lo[i:j], hi[i:j], la[i:j], lb[i:j], steps[i:j])
+
+
+@njit(cache=True, parallel=True)
+def bisect_smooth_parallel(smoothed, label_ids, minv, t, lo, hi, la, lb, steps):
+    """:func:`bisect_smooth` on blocks of segments, in parallel (identical results)."""
+    total = lo.shape[0]
+    for b in prange((total + SEGMENT_BLOCK - 1) // SEGMENT_BLOCK):
+        i, j = _block(b, SEGMENT_BLOCK, total)
+        bisect_smooth(smoothed, label_ids, minv, t, lo[i:j], hi[i:j], la[i:j], lb[i:j], steps[i:j])
 
 
 @njit(cache=True, inline="always")

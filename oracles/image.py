@@ -4,6 +4,7 @@ from __future__ import annotations
 import logging
 import os
 
+import numba
 import numpy as np
 
 from . import _kernels
@@ -293,12 +294,16 @@ class LabeledImage(Oracle):
         """
         pts = as_points(points)
         out = np.empty(pts.shape[0], dtype=np.int32)
+        par = _parallel(pts.shape[0], _kernels.PARALLEL_POINTS)
         if self._interpolation == "nearest":
-            _kernels.labels_nearest(self._grid, self._minv, self._t, pts, out)
+            kernel = _kernels.labels_nearest_parallel if par else _kernels.labels_nearest
+            kernel(self._grid, self._minv, self._t, pts, out)
         elif self._interpolation == "linear":
-            _kernels.labels_linear(self._grid, self._minv, self._t, self._bias, pts, out)
+            kernel = _kernels.labels_linear_parallel if par else _kernels.labels_linear
+            kernel(self._grid, self._minv, self._t, self._bias, pts, out)
         else:
-            _kernels.labels_smooth(self._smoothed, self._label_values, self._minv, self._t, pts, out)
+            kernel = _kernels.labels_smooth_parallel if par else _kernels.labels_smooth
+            kernel(self._smoothed, self._label_values, self._minv, self._t, pts, out)
         return out
 
     def intersect(self, a, b, *, relative_error: float = 1e-3):
@@ -310,12 +315,16 @@ class LabeledImage(Oracle):
         lb = np.empty(pa.shape[0], dtype=np.int32)
         lo = pa.copy()
         hi = pb.copy()
+        par = _parallel(pa.shape[0], _kernels.PARALLEL_SEGMENTS)
         if self._interpolation == "nearest":
-            _kernels.bisect_nearest(self._grid, self._minv, self._t, lo, hi, la, lb, steps)
+            kernel = _kernels.bisect_nearest_parallel if par else _kernels.bisect_nearest
+            kernel(self._grid, self._minv, self._t, lo, hi, la, lb, steps)
         elif self._interpolation == "linear":
-            _kernels.bisect_linear(self._grid, self._minv, self._t, self._bias, lo, hi, la, lb, steps)
+            kernel = _kernels.bisect_linear_parallel if par else _kernels.bisect_linear
+            kernel(self._grid, self._minv, self._t, self._bias, lo, hi, la, lb, steps)
         else:
-            _kernels.bisect_smooth(self._smoothed, self._label_values, self._minv, self._t, lo, hi, la, lb, steps)
+            kernel = _kernels.bisect_smooth_parallel if par else _kernels.bisect_smooth
+            kernel(self._smoothed, self._label_values, self._minv, self._t, lo, hi, la, lb, steps)
         points = 0.5 * (lo + hi)
         points[la == lb] = np.nan
         return points, la, lb
@@ -500,6 +509,12 @@ class LabeledImage(Oracle):
             f"LabeledImage(shape={self.shape}, spacing={np.round(self._spacing, 6).tolist()}, "
             f"labels={self._label_values.tolist()}, interpolation={self._interpolation!r})"
         )
+
+
+def _parallel(n: int, minimum: int) -> bool:
+    """Whether a batch of ``n`` goes to the parallel form of a kernel: large enough, and numba
+    has more than one thread for this caller (``imgmesh.mesh(threads=)``)."""
+    return n >= minimum and numba.get_num_threads() > 1
 
 
 def _label_counts(arr: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

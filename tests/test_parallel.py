@@ -1,0 +1,169 @@
+"""One mesh on several cores: the parallel forms of the kernels give the serial kernels' results
+bit for bit, ``imgmesh.mesh(threads=)`` gives identical arrays for 1 and 2 threads on the 2 mm
+head, and the thread option is checked and restored."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numba
+import numpy as np
+import pytest
+
+import imgmesh
+from imgmesh import _geometry
+from imgmesh.errors import MeshingError
+from imgmesh.parallel import check_threads, limited_threads
+from oracles import _kernels as OK
+from oracles.image import LabeledImage
+
+REPO = Path(__file__).resolve().parents[1]
+HEAD_2MM = REPO / "sample_volumes" / "mni_head_labels_2mm.nii.gz"
+TWO = pytest.mark.skipif(numba.config.NUMBA_NUM_THREADS < 2, reason="numba has one thread here")
+
+
+@pytest.fixture(scope="module")
+def grid_inputs():
+    rng = np.random.default_rng(7)
+    grid = rng.integers(0, 4, size=(9, 8, 7)).astype(np.uint8)
+    grid[2:7, 2:6, 2:5] = 3
+    minv = np.ascontiguousarray(np.linalg.inv(np.diag([1.5, 1.0, 2.0]) @ np.array(
+        [[np.cos(0.4), -np.sin(0.4), 0], [np.sin(0.4), np.cos(0.4), 0], [0, 0, 1]])))
+    t = np.array([-1.0, 2.0, 0.5])
+    n = 3 * OK.POINT_BLOCK + 17  # several blocks and a partial one
+    points = rng.uniform(-4.0, 16.0, size=(n, 3))
+    points[::97] = np.nan
+    bias = np.zeros(4)
+    bias[1:] = [0.03, -0.02, 0.05]
+    smoothed = np.ascontiguousarray(rng.dirichlet(np.ones(4), size=(9, 8, 7))[..., :3].astype(np.float32))
+    return grid, minv, t, points, bias, smoothed
+
+
+def _bisection_inputs(points, rng):
+    a = points[: 2 * OK.SEGMENT_BLOCK + 5].copy()
+    b = a + rng.normal(scale=3.0, size=a.shape)
+    steps = rng.integers(0, 40, size=len(a)).astype(np.int64)
+    return a, b, steps
+
+
+@TWO
+@pytest.mark.parametrize("kind", ["nearest", "linear", "smooth"])
+def test_parallel_label_queries_equal_serial(grid_inputs, kind):
+    grid, minv, t, points, bias, smoothed = grid_inputs
+    labels = np.array([1, 2, 3], np.int32)
+    args = {"nearest": (grid, minv, t), "linear": (grid, minv, t, bias),
+            "smooth": (smoothed, labels, minv, t)}[kind]
+    serial = getattr(OK, f"labels_{kind}")
+    parallel = getattr(OK, f"labels_{kind}_parallel")
+    ref = np.empty(len(points), np.int32)
+    serial(*args, points, ref)
+    # the serial kernel point by point is the definition
+    one = np.empty(1, np.int32)
+    for k in range(0, len(points), 251):
+        serial(*args, points[k:k + 1], one)
+        assert one[0] == ref[k]
+    for threads in (1, 2):
+        out = np.full(len(points), -7, np.int32)
+        with limited_threads(threads):
+            parallel(*args, points, out)
+        np.testing.assert_array_equal(out, ref)
+    assert len(np.unique(ref)) >= 3
+
+
+@TWO
+@pytest.mark.parametrize("kind", ["nearest", "linear", "smooth"])
+def test_parallel_bisection_equals_serial(grid_inputs, kind):
+    grid, minv, t, points, bias, smoothed = grid_inputs
+    labels = np.array([1, 2, 3], np.int32)
+    args = {"nearest": (grid, minv, t), "linear": (grid, minv, t, bias),
+            "smooth": (smoothed, labels, minv, t)}[kind]
+    a, b, steps = _bisection_inputs(points, np.random.default_rng(3))
+
+    def bisect(kernel):
+        lo, hi = a.copy(), b.copy()
+        la = np.full(len(a), -7, np.int32)
+        lb = np.full(len(a), -7, np.int32)
+        kernel(*args, lo, hi, la, lb, steps)
+        return lo, hi, la, lb
+
+    ref = bisect(getattr(OK, f"bisect_{kind}"))
+    assert np.count_nonzero(ref[2] != ref[3]) > 10
+    for threads in (1, 2):
+        with limited_threads(threads):
+            got = bisect(getattr(OK, f"bisect_{kind}_parallel"))
+        for x, y in zip(got, ref):
+            np.testing.assert_array_equal(x, y)
+
+
+@TWO
+def test_parallel_circumspheres_equal_serial():
+    rng = np.random.default_rng(11)
+    points = rng.normal(size=(500, 3))
+    tv = rng.integers(0, 500, size=(3 * _geometry.TET_BLOCK + 9, 4)).astype(np.int32)
+    tv[::50, 2] = -1  # infinite tets
+    tv[1::50, 1] = tv[1::50, 0]  # flat tets
+    ids = rng.permutation(len(tv)).astype(np.int64)
+
+    def run(kernel):
+        cc = np.full((len(tv), 3), -7.0)
+        r2 = np.full(len(tv), -7.0)
+        me = np.full(len(tv), -7.0)
+        kernel(tv, points, ids, cc, r2, me)
+        return cc, r2, me
+
+    ref = run(_geometry.tet_geometry)
+    for threads in (1, 2):
+        with limited_threads(threads):
+            got = run(_geometry.tet_geometry_parallel)
+        for x, y in zip(got, ref):
+            np.testing.assert_array_equal(x, y)
+
+
+def test_thread_option_is_checked_and_restored():
+    before = numba.get_num_threads()
+    for bad in (0, -1, 1.5, True, "2", numba.config.NUMBA_NUM_THREADS + 1):
+        with pytest.raises(MeshingError, match="threads"):
+            check_threads(bad)
+        with pytest.raises(MeshingError, match="threads"):
+            imgmesh.mesh(LabeledImage(np.ones((3, 3, 3), np.uint8)), threads=bad)
+    with limited_threads(1):
+        assert numba.get_num_threads() == 1
+    assert numba.get_num_threads() == before
+    with pytest.raises(RuntimeError):
+        with limited_threads(1):
+            raise RuntimeError("inside")
+    assert numba.get_num_threads() == before
+
+
+@TWO
+def test_one_and_two_threads_give_identical_meshes(monkeypatch):
+    """The 2 mm head at coarse criteria, refinement and the passes after it (the optimizers call
+    the same circumspheres and oracle kernels): 1 thread (serial kernels only) against 2
+    threads with every batch of a few hundred or more sent to the parallel forms."""
+    image = LabeledImage.from_file(HEAD_2MM)
+    criteria = dict(facet_size=8.0, facet_distance=3.0, cell_size=10.0, optimize=())
+    before = numba.get_num_threads()
+    one = imgmesh.mesh(image, threads=1, **criteria)
+    assert numba.get_num_threads() == before and one.info["threads"] == 1
+
+    calls = {"labels": 0, "bisect": 0, "spheres": 0}
+
+    def counted(name, kernel):
+        def call(*args):
+            calls[name] += 1
+            return kernel(*args)
+        return call
+
+    monkeypatch.setattr(OK, "PARALLEL_POINTS", 512)
+    monkeypatch.setattr(OK, "PARALLEL_SEGMENTS", 128)
+    monkeypatch.setattr(_geometry, "PARALLEL_TETS", 512)
+    monkeypatch.setattr(OK, "labels_linear_parallel", counted("labels", OK.labels_linear_parallel))
+    monkeypatch.setattr(OK, "bisect_linear_parallel", counted("bisect", OK.bisect_linear_parallel))
+    monkeypatch.setattr(_geometry, "tet_geometry_parallel", counted("spheres", _geometry.tet_geometry_parallel))
+    two = imgmesh.mesh(image, threads=2, **criteria)
+    assert numba.get_num_threads() == before and two.info["threads"] == 2
+    assert min(calls.values()) > 0, calls
+    assert one.n_tets > 50_000
+    for name in ("points", "tets", "tet_labels", "faces", "face_patches", "vertex_dim"):
+        a, b = getattr(one, name), getattr(two, name)
+        assert a.dtype == b.dtype and a.shape == b.shape, name
+        np.testing.assert_array_equal(a, b, err_msg=name)
