@@ -167,3 +167,31 @@ def test_one_and_two_threads_give_identical_meshes(monkeypatch):
         a, b = getattr(one, name), getattr(two, name)
         assert a.dtype == b.dtype and a.shape == b.shape, name
         np.testing.assert_array_equal(a, b, err_msg=name)
+
+
+def test_cli_threads_option(tmp_path, monkeypatch, capsys):
+    import subprocess
+    import sys
+
+    import imgmesh.api
+    from imgmesh import cli
+    from oracles import phantoms
+
+    image = tmp_path / "spheres.nii.gz"
+    phantoms.nested_spheres(radii=(4.0, 8.0, 12.0)).save(image, spacing=2.0)
+    for bad in ("0", "x", str(numba.config.NUMBA_NUM_THREADS + 1)):
+        result = subprocess.run([sys.executable, "-m", "imgmesh.cli", "mesh", str(image), str(tmp_path / "o.vtu"),
+                                 "--threads", bad], capture_output=True, text=True, timeout=300)
+        assert result.returncode == 2 and "--threads" in result.stderr, result.stderr
+    seen = []
+    real = imgmesh.api.mesh
+
+    def mesh(oracle, **kwargs):
+        seen.append(kwargs["threads"])
+        return real(oracle, **kwargs)
+
+    monkeypatch.setattr(imgmesh.api, "mesh", mesh)
+    out = tmp_path / "o.vtu"
+    assert cli.main(["mesh", str(image), str(out), "--threads", "1", "--facet-size", "6", "--cell-size", "6",
+                     "--optimize", "none", "--quiet"]) == 0
+    assert seen == [1] and out.exists()
