@@ -38,6 +38,15 @@ def grid_inputs():
     return grid, minv, t, points, bias, smoothed
 
 
+def _kernel_args(grid_inputs, kind):
+    """The points, and the arguments before them of the ``kind`` kernels."""
+    grid, minv, t, points, bias, smoothed = grid_inputs
+    labels = np.array([1, 2, 3], np.int32)
+    args = {"nearest": (grid, minv, t), "linear": (grid, minv, t, bias),
+            "smooth": (smoothed, labels, minv, t)}[kind]
+    return points, args
+
+
 def _bisection_inputs(points, rng):
     a = points[: 2 * OK.SEGMENT_BLOCK + 5].copy()
     b = a + rng.normal(scale=3.0, size=a.shape)
@@ -48,10 +57,7 @@ def _bisection_inputs(points, rng):
 @TWO
 @pytest.mark.parametrize("kind", ["nearest", "linear", "smooth"])
 def test_parallel_label_queries_equal_serial(grid_inputs, kind):
-    grid, minv, t, points, bias, smoothed = grid_inputs
-    labels = np.array([1, 2, 3], np.int32)
-    args = {"nearest": (grid, minv, t), "linear": (grid, minv, t, bias),
-            "smooth": (smoothed, labels, minv, t)}[kind]
+    points, args = _kernel_args(grid_inputs, kind)
     serial = getattr(OK, f"labels_{kind}")
     parallel = getattr(OK, f"labels_{kind}_parallel")
     ref = np.empty(len(points), np.int32)
@@ -72,10 +78,7 @@ def test_parallel_label_queries_equal_serial(grid_inputs, kind):
 @TWO
 @pytest.mark.parametrize("kind", ["nearest", "linear", "smooth"])
 def test_parallel_bisection_equals_serial(grid_inputs, kind):
-    grid, minv, t, points, bias, smoothed = grid_inputs
-    labels = np.array([1, 2, 3], np.int32)
-    args = {"nearest": (grid, minv, t), "linear": (grid, minv, t, bias),
-            "smooth": (smoothed, labels, minv, t)}[kind]
+    points, args = _kernel_args(grid_inputs, kind)
     a, b, steps = _bisection_inputs(points, np.random.default_rng(3))
 
     def bisect(kernel):
