@@ -307,7 +307,8 @@ def mesh(
         Stop refinement once the triangulation has this many vertices.
     threads : int, optional
         Threads of the compiled kernels that work on independent elements (the image oracle's
-        label queries and bisections, the circumspheres; see :mod:`imgmesh.parallel`), from 1
+        label queries and bisections, the circumspheres; see :mod:`imgmesh.parallel`; the image's
+        volume calibration runs when the image is built, under the caller's setting), from 1
         to ``numba.config.NUMBA_NUM_THREADS``. Default: numba's current setting, which is every
         core unless ``NUMBA_NUM_THREADS`` or ``numba.set_num_threads`` says otherwise. The
         previous setting is restored afterwards. The mesh is the same, array for array,

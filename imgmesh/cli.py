@@ -33,6 +33,7 @@ import numpy as np
 from .batch_cli import add_parser as add_batch_parser
 from .errors import CriteriaError, MeshFormatError, MeshingError, MeshReadError, UsageError
 from .options import add_criteria_arguments, add_threads_argument
+from .parallel import limited_threads
 
 __all__ = ["main", "build_parser", "UsageError"]
 
@@ -334,6 +335,12 @@ def _mesh_options(args) -> dict:
 
 
 def _cmd_mesh(args) -> int:
+    # --threads holds for the whole command: the image's volume calibration runs on them too
+    with limited_threads(_threads(args.threads)):
+        return _mesh_command(args)
+
+
+def _mesh_command(args) -> int:
     from . import io as mesh_io
 
     options = _mesh_options(args)

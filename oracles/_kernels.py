@@ -14,7 +14,8 @@ run the serial kernel on each block's rows. Every point's result is computed fro
 alone and written once, so the results are identical to the serial kernel's whatever the thread
 count (:mod:`imgmesh.parallel`). Small batches stay serial: starting the threads costs more than
 they save there, and much more on a loaded machine (``oracles.image`` chooses by
-``PARALLEL_POINTS`` / ``PARALLEL_SEGMENTS``).
+``PARALLEL_POINTS`` / ``PARALLEL_SEGMENTS``). The volume calibration's sampling has a parallel
+form over slabs of the grid, :func:`linear_calibration_samples_parallel`, with the same samples.
 
 The plain-numpy reference implementations are in ``tests/test_oracle_kernels.py``.
 """
@@ -601,6 +602,53 @@ def _top3(labs, ws, out_l, out_w):
             out_w[r] = s
 
 
+@njit(cache=True, inline="always")
+def _calibration_slab(grid, q, margin, i0, seq, m, fixed, store, out_l, out_w, labs, ws, tl, tw):
+    """The cells of slab ``i0`` (all j0, k0) of :func:`linear_calibration_samples`, from sample
+    number ``seq`` and stored row ``m``; returns both after the slab."""
+    ni, nj, nk = grid.shape
+    q3 = q * q * q
+    for j0 in range(-1, nj):
+        for k0 in range(-1, nk):
+            if _load_cell(grid, i0, j0, k0, labs):
+                if labs[0] != 0 and not store:
+                    fixed[labs[0]] += q3
+                continue
+            for a in range(q):
+                for b in range(q):
+                    for c in range(q):
+                        # jittered sub-cube sample (the R3 low-discrepancy sequence): on
+                        # the regular sub-grid the summed weights take few values, and the
+                        # volumes would jump in steps of the offsets instead of varying
+                        seq += 1
+                        fx = (a + (0.5 + seq * R3_A) % 1.0) / q
+                        fy = (b + (0.5 + seq * R3_B) % 1.0) / q
+                        fz = (c + (0.5 + seq * R3_C) % 1.0) / q
+                        if (i0 + fx < -0.5 or i0 + fx >= ni - 0.5 or j0 + fy < -0.5
+                                or j0 + fy >= nj - 0.5 or k0 + fz < -0.5 or k0 + fz >= nk - 0.5):
+                            continue
+                        cc = 0
+                        for di in range(2):
+                            wx = fx if di == 1 else 1.0 - fx
+                            for dj in range(2):
+                                wy = fy if dj == 1 else 1.0 - fy
+                                for dk in range(2):
+                                    wz = fz if dk == 1 else 1.0 - fz
+                                    ws[cc] = wx * wy * wz
+                                    cc += 1
+                        _top3(labs, ws, tl, tw)
+                        if tl[1] < 0 or tw[0] - tw[1] >= margin:
+                            if not store and tl[0] != 0:
+                                fixed[tl[0]] += 1.0
+                            continue
+                        if store:
+                            for r in range(3):
+                                out_l[m, r] = tl[r]
+                                out_w[m, r] = tw[r]
+                        m += 1
+    return seq, m
+
+
 @njit(cache=True)
 def linear_calibration_samples(grid, q, margin, fixed, store, out_l, out_w):
     """Sample the mixed interpolation cells of ``grid`` for the volume calibration.
@@ -611,54 +659,81 @@ def linear_calibration_samples(grid, q, margin, fixed, store, out_l, out_w):
     their three best labels and weights are written to ``out_l (M, 3) int64`` and ``out_w (M, 3)
     float64``. Returns that number M.
     """
-    ni, nj, nk = grid.shape
+    ni = grid.shape[0]
     labs = np.empty(8, np.int64)
     ws = np.empty(8, np.float64)
     tl = np.empty(3, np.int64)
     tw = np.empty(3, np.float64)
-    q3 = q * q * q
     m = 0
     seq = 0
     for i0 in range(-1, ni):
+        seq, m = _calibration_slab(grid, q, margin, i0, seq, m, fixed, store, out_l, out_w, labs, ws, tl, tw)
+    return m
+
+
+@njit(cache=True, parallel=True)
+def _mixed_cells_per_slab(grid):
+    """Number of interpolation cells holding several labels in each slab ``i0 = -1 .. ni - 1``."""
+    ni, nj, nk = grid.shape
+    mixed = np.zeros(ni + 1, np.int64)
+    for s in prange(ni + 1):
+        labs = np.empty(8, np.int64)
+        count = 0
         for j0 in range(-1, nj):
             for k0 in range(-1, nk):
-                if _load_cell(grid, i0, j0, k0, labs):
-                    if labs[0] != 0 and not store:
-                        fixed[labs[0]] += q3
-                    continue
-                for a in range(q):
-                    for b in range(q):
-                        for c in range(q):
-                            # jittered sub-cube sample (the R3 low-discrepancy sequence): on
-                            # the regular sub-grid the summed weights take few values, and the
-                            # volumes would jump in steps of the offsets instead of varying
-                            seq += 1
-                            fx = (a + (0.5 + seq * R3_A) % 1.0) / q
-                            fy = (b + (0.5 + seq * R3_B) % 1.0) / q
-                            fz = (c + (0.5 + seq * R3_C) % 1.0) / q
-                            if (i0 + fx < -0.5 or i0 + fx >= ni - 0.5 or j0 + fy < -0.5
-                                    or j0 + fy >= nj - 0.5 or k0 + fz < -0.5 or k0 + fz >= nk - 0.5):
-                                continue
-                            cc = 0
-                            for di in range(2):
-                                wx = fx if di == 1 else 1.0 - fx
-                                for dj in range(2):
-                                    wy = fy if dj == 1 else 1.0 - fy
-                                    for dk in range(2):
-                                        wz = fz if dk == 1 else 1.0 - fz
-                                        ws[cc] = wx * wy * wz
-                                        cc += 1
-                            _top3(labs, ws, tl, tw)
-                            if tl[1] < 0 or tw[0] - tw[1] >= margin:
-                                if not store and tl[0] != 0:
-                                    fixed[tl[0]] += 1.0
-                                continue
-                            if store:
-                                for r in range(3):
-                                    out_l[m, r] = tl[r]
-                                    out_w[m, r] = tw[r]
-                            m += 1
-    return m
+                if not _load_cell(grid, s - 1, j0, k0, labs):
+                    count += 1
+        mixed[s] = count
+    return mixed
+
+
+#: Largest (chunks x labels) table of per-chunk counts in the parallel calibration sampling.
+CALIBRATION_CHUNK_TABLE = 1 << 22
+
+
+@njit(cache=True, parallel=True)
+def linear_calibration_samples_parallel(grid, q, margin, fixed, store, out_l, out_w, slab_counts):
+    """:func:`linear_calibration_samples` on slabs in parallel, with identical results.
+
+    ``slab_counts (ni + 1,) int64``: with ``store`` False it receives the number of stored
+    samples of each slab; with ``store`` True it must hold them (from the call with ``store``
+    False on the same grid, q and margin) and gives each slab its first row. Each slab starts its
+    sample numbers where the serial kernel would (``q^3`` per mixed cell before it); the counts
+    of ``fixed`` are whole numbers summed per chunk of slabs, so their sum is exact in any order.
+    """
+    ni = grid.shape[0]
+    q3 = q * q * q
+    nslab = ni + 1
+    mixed = _mixed_cells_per_slab(grid)
+    seq0 = np.zeros(nslab, np.int64)
+    for s in range(1, nslab):
+        seq0[s] = seq0[s - 1] + q3 * mixed[s - 1]
+    m0 = np.zeros(nslab, np.int64)
+    if store:
+        for s in range(1, nslab):
+            m0[s] = m0[s - 1] + slab_counts[s - 1]
+    chunks = max(1, min(nslab, CALIBRATION_CHUNK_TABLE // fixed.shape[0]))
+    per = (nslab + chunks - 1) // chunks
+    table = np.zeros((chunks, 1 if store else fixed.shape[0]))
+    for c in prange(chunks):
+        labs = np.empty(8, np.int64)
+        ws = np.empty(8, np.float64)
+        tl = np.empty(3, np.int64)
+        tw = np.empty(3, np.float64)
+        mine = table[c]
+        for s in range(c * per, min(nslab, (c + 1) * per)):
+            seq, m = _calibration_slab(grid, q, margin, s - 1, seq0[s], m0[s], mine, store, out_l, out_w,
+                                       labs, ws, tl, tw)
+            if not store:
+                slab_counts[s] = m - m0[s]
+    total = 0
+    for s in range(nslab):
+        total += slab_counts[s]
+    if not store:
+        for c in range(chunks):
+            for lab in range(fixed.shape[0]):
+                fixed[lab] += table[c, lab]
+    return total
 
 
 @njit(cache=True, inline="always")

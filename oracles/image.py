@@ -32,6 +32,7 @@ CALIBRATION_TOLERANCE = 2e-4  # stop once every label's sampled volume is this c
 CALIBRATION_ITERATIONS = 30
 CALIBRATION_MAX_SAMPLES = 4_000_000  # undecided samples kept (48 bytes each) before falling back to q = 1
 CALIBRATION_TABLE_MAX = 1 << 20  # offsets live in a table indexed by label value
+CALIBRATION_PARALLEL_VOXELS = 1 << 18  # grids at least this large are sampled on numba's threads
 
 
 class LabeledImage(Oracle):
@@ -558,14 +559,22 @@ def _calibrate_linear(grid: np.ndarray, values: np.ndarray, counts: np.ndarray):
     size = int(values[-1]) + 1
     dummy_l = np.zeros((0, 3), np.int64)
     dummy_w = np.zeros((0, 3))
+    # the same samples either way; slabs of the grid in parallel on large grids
+    slabs = np.zeros(grid.shape[0] + 1, np.int64)
+    if _parallel(grid.size, CALIBRATION_PARALLEL_VOXELS):
+        def sample(q, fixed, store, out_l, out_w):
+            return _kernels.linear_calibration_samples_parallel(grid, q, margin, fixed, store, out_l, out_w, slabs)
+    else:
+        def sample(q, fixed, store, out_l, out_w):
+            return _kernels.linear_calibration_samples(grid, q, margin, fixed, store, out_l, out_w)
     for q in (CALIBRATION_SUBDIVISION, 1):
         fixed = np.zeros(size)
-        n = _kernels.linear_calibration_samples(grid, q, margin, fixed, False, dummy_l, dummy_w)
+        n = sample(q, fixed, False, dummy_l, dummy_w)
         if n <= CALIBRATION_MAX_SAMPLES:
             break  # else one sample per mixed cell: memory stays bounded on large images
     out_l = np.empty((n, 3), np.int64)
     out_w = np.empty((n, 3))
-    _kernels.linear_calibration_samples(grid, q, margin, np.zeros(size), True, out_l, out_w)
+    sample(q, np.zeros(size), True, out_l, out_w)
     target = counts.astype(np.float64) * q ** 3  # a voxel is one cell: q^3 samples
     index = np.full(size, -1, np.int64)
     index[values] = np.arange(len(values))

@@ -190,11 +190,48 @@ def test_cli_threads_option(tmp_path, monkeypatch, capsys):
     real = imgmesh.api.mesh
 
     def mesh(oracle, **kwargs):
-        seen.append(kwargs["threads"])
+        seen.append((kwargs["threads"], numba.get_num_threads()))
         return real(oracle, **kwargs)
 
     monkeypatch.setattr(imgmesh.api, "mesh", mesh)
     out = tmp_path / "o.vtu"
+    before = numba.get_num_threads()
     assert cli.main(["mesh", str(image), str(out), "--threads", "1", "--facet-size", "6", "--cell-size", "6",
                      "--optimize", "none", "--quiet"]) == 0
-    assert seen == [1] and out.exists()
+    assert seen == [(1, 1)] and out.exists()
+    assert numba.get_num_threads() == before
+
+
+@TWO
+@pytest.mark.parametrize("q", [1, 2])
+def test_parallel_calibration_sampling_equals_serial(q):
+    image = LabeledImage.from_file(HEAD_2MM, preserve_volumes=False)
+    grid = np.ascontiguousarray(image.array[20:70, 10:90, 15:80]).astype(np.uint8)
+    size = int(grid.max()) + 1
+    margin = 0.2
+    dummy_l, dummy_w = np.zeros((0, 3), np.int64), np.zeros((0, 3))
+    fixed = np.zeros(size)
+    n = OK.linear_calibration_samples(grid, q, margin, fixed, False, dummy_l, dummy_w)
+    out_l, out_w = np.empty((n, 3), np.int64), np.empty((n, 3))
+    OK.linear_calibration_samples(grid, q, margin, np.zeros(size), True, out_l, out_w)
+    assert n > 1000 and fixed.sum() > 0
+    for threads in (1, 2):
+        with limited_threads(threads):
+            slabs = np.zeros(grid.shape[0] + 1, np.int64)
+            fixed_p = np.zeros(size)
+            assert OK.linear_calibration_samples_parallel(grid, q, margin, fixed_p, False, dummy_l, dummy_w,
+                                                          slabs) == n
+            got_l, got_w = np.full((n, 3), -9, np.int64), np.full((n, 3), -9.0)
+            OK.linear_calibration_samples_parallel(grid, q, margin, np.zeros(size), True, got_l, got_w, slabs)
+        np.testing.assert_array_equal(fixed_p, fixed)
+        np.testing.assert_array_equal(got_l, out_l)
+        np.testing.assert_array_equal(got_w, out_w)
+
+
+@TWO
+def test_calibration_identical_with_one_and_two_threads():
+    with limited_threads(1):
+        one = LabeledImage.from_file(HEAD_2MM)
+    with limited_threads(2):
+        two = LabeledImage.from_file(HEAD_2MM)
+    assert one.label_offsets == two.label_offsets and one.calibration == two.calibration
