@@ -8,11 +8,13 @@ per arrow: ``oracle.seed_points()`` -> :func:`imgmesh.refine.refine` (a
 """
 from __future__ import annotations
 
+import functools
 import logging
 import inspect
 import numbers
 import time
 
+import numba
 import numpy as np
 
 from oracles.base import CheckedOracle, Oracle
@@ -22,6 +24,7 @@ from .audit import audit
 from .criteria import Criteria
 from .errors import MeshingError
 from .optimize import DEFAULT as DEFAULT_OPTIMIZE, OPTIMIZERS
+from .parallel import check_threads, limited_threads
 from .refine import refine
 from .relabel import relabel
 from .result import Mesh
@@ -223,6 +226,18 @@ def _optimizer_plan(optimize) -> list[tuple[str, object, dict]]:
     return plan
 
 
+def _threads_option(fn):
+    """Run ``fn`` with ``threads=`` numba threads (checked first), the previous count restored."""
+
+    @functools.wraps(fn)
+    def run(oracle, **options):
+        with limited_threads(check_threads(options.get("threads"))):
+            return fn(oracle, **options)
+
+    return run
+
+
+@_threads_option
 def mesh(
     oracle,
     *,
@@ -241,6 +256,7 @@ def mesh(
     progress=None,
     time_limit: float | None = None,
     max_vertices: int | None = None,
+    threads: int | None = None,
 ) -> Mesh:
     """Mesh the partition described by ``oracle`` into labelled tetrahedra.
 
@@ -312,6 +328,14 @@ def mesh(
         (:func:`imgmesh.limits.estimate_vertices`) is beyond it are refused before any work,
         and refinement stops there (``complete`` False). Default
         :func:`imgmesh.limits.default_max_vertices`, what half of this machine's memory holds.
+    threads : int, optional
+        Threads of the compiled kernels that work on independent elements (the image oracle's
+        label queries and bisections, the circumspheres; see :mod:`imgmesh.parallel`; the image's
+        volume calibration runs when the image is built, under the caller's setting), from 1
+        to ``numba.config.NUMBA_NUM_THREADS``. Default: numba's current setting, which is every
+        core unless ``NUMBA_NUM_THREADS`` or ``numba.set_num_threads`` says otherwise. The
+        previous setting is restored afterwards. The mesh is the same, array for array,
+        whatever the count; ``mesh.info["threads"]`` records it.
 
     Defaults for sizes not given: see :func:`default_sizes`.
 
@@ -459,6 +483,7 @@ def mesh(
     })
     info["estimated_vertices"] = estimate["vertices"]
     info["max_vertices"] = int(max_vertices)
+    info["threads"] = int(numba.get_num_threads())
     result = cx.to_mesh(info=info)
     t0 = time.perf_counter()
     final_audit = audit(result.points, result.tets, result.tet_labels, result.faces, result.face_patches, criteria)

@@ -7,6 +7,7 @@
     imgmesh report MESH [--image INPUT] [--out DIR]
     imgmesh convert MESH OUTPUT [--msh-version V] [--surfaces DIR]
     imgmesh phantom NAME OUTPUT [--spacing S]
+    imgmesh batch MANIFEST.csv OUTDIR [--scheduler ADDRESS] [--workers N] [--threads-per-worker K]
 
 Exit codes (:data:`imgmesh.safety.EXIT_CODES`): 0 success; 1 an internal failure (a one-line
 message; the traceback only with ``--debug``); 2 a user error (bad path, unknown format, bad option
@@ -37,7 +38,10 @@ from oracles.files import checkpoint
 from oracles.image import MAX_SMOOTH_SIGMA
 
 from . import safety
+from .batch_cli import add_parser as add_batch_parser
 from .errors import CriteriaError, Interrupted, MeshFormatError, MeshingError, MeshReadError, OracleError, UsageError
+from .options import add_criteria_arguments, add_threads_argument
+from .parallel import limited_threads
 
 __all__ = ["main", "build_parser", "UsageError"]
 
@@ -150,6 +154,20 @@ def _optimizers(text: str) -> tuple[str, ...]:
         raise UsageError(f"--optimize {text}: {', '.join(missing)} not available yet; "
                          f"available: {', '.join(available)}")
     return tuple(names)
+
+
+def _threads(text) -> int | None:
+    from .parallel import max_threads
+
+    if text is None:
+        return None
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if not 1 <= value <= max_threads():
+        raise UsageError(f"--threads: expected an integer from 1 to {max_threads()}, got {text!r}")
+    return value
 
 
 def _input_file(text: str, what: str = "INPUT") -> Path:
@@ -337,6 +355,7 @@ def _mesh_options(args) -> dict:
         "optimize": _optimizers(args.optimize),
         "facet_angle": _finite_float(args.facet_angle, "--facet-angle"),
         "radius_edge": _finite_float(args.radius_edge, "--radius-edge"),
+        "threads": _threads(args.threads),
     }
     return options
 
@@ -364,6 +383,12 @@ def _run_progress(progress: "_Progress", guard):
 
 
 def _cmd_mesh(args) -> int:
+    # --threads holds for the whole command: the image's volume calibration runs on them too
+    with limited_threads(_threads(args.threads)):
+        return _mesh_command(args)
+
+
+def _mesh_command(args) -> int:
     from . import io as mesh_io
 
     options = _mesh_options(args)
@@ -421,6 +446,7 @@ def _cmd_mesh(args) -> int:
                 progress=_run_progress(progress, guard),
                 time_limit=None if left is None else left * (1.0 - WRITE_SHARE),
                 max_vertices=options["max_vertices"],
+                threads=options["threads"],
             )
     except (MeshingError, CriteriaError, OracleError) as exc:
         raise UsageError(str(exc)) from exc
@@ -586,13 +612,8 @@ def build_parser() -> argparse.ArgumentParser:
                                       "(.vtu .vtk .mesh .msh .inp .xdmf .npz).")
     mesh.add_argument("input", metavar="INPUT", help="label image")
     mesh.add_argument("output", metavar="OUTPUT", help="mesh file")
-    mesh.add_argument("--facet-size", metavar="MM", help="upper bound on interface surface-ball radius")
-    mesh.add_argument("--facet-distance", metavar="MM", help="upper bound on interface-to-surface distance")
-    mesh.add_argument("--cell-size", metavar="MM", help="upper bound on tet circumradius")
-    mesh.add_argument("--radius-edge", metavar="R", default="3", help="upper bound on tet radius-edge ratio "
-                                                                       "(>= 2, default 3)")
-    mesh.add_argument("--facet-angle", metavar="DEG", default="25", help="lower bound on interface "
-                                                                          "triangle angles (<= 30, default 25)")
+    add_criteria_arguments(mesh)  # the same options as imgmesh batch
+    add_threads_argument(mesh, help="numba threads of the mesher's parallel kernels (default: every core)")
     mesh.add_argument("--sizes", metavar="L=S,...", help="per-label cell size, e.g. 4=2,5=3")
     mesh.add_argument("--labels", metavar="L,...", help="mesh only these labels")
     mesh.add_argument("--exclude", metavar="L,...", help="mesh all labels but these")
@@ -644,6 +665,8 @@ def build_parser() -> argparse.ArgumentParser:
     phantom.add_argument("output", metavar="OUTPUT", help=".nii or .nii.gz")
     phantom.add_argument("--spacing", metavar="MM", default="1", help="voxel size (default 1)")
     phantom.set_defaults(func=_cmd_phantom)
+
+    add_batch_parser(sub, parents=[common])
     return parser
 
 

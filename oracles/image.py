@@ -4,6 +4,7 @@ from __future__ import annotations
 import logging
 import os
 
+import numba
 import numpy as np
 
 from . import _kernels
@@ -34,6 +35,7 @@ CALIBRATION_TABLE_MAX = 1 << 20  # offsets live in a table indexed by label valu
 #: Largest Gaussian sigma of ``smooth``, voxels: wider smoothing erases every structure a label
 #: map holds, and its cost grows with sigma (``smooth=1e6`` would run for hours).
 MAX_SMOOTH_SIGMA = 10.0
+CALIBRATION_PARALLEL_VOXELS = 1 << 18  # grids at least this large are sampled on numba's threads
 
 
 class LabeledImage(Oracle):
@@ -300,12 +302,16 @@ class LabeledImage(Oracle):
         """
         pts = as_points(points)
         out = np.empty(pts.shape[0], dtype=np.int32)
+        par = _parallel(pts.shape[0], _kernels.PARALLEL_POINTS)
         if self._interpolation == "nearest":
-            _kernels.labels_nearest(self._grid, self._minv, self._t, pts, out)
+            kernel = _kernels.labels_nearest_parallel if par else _kernels.labels_nearest
+            kernel(self._grid, self._minv, self._t, pts, out)
         elif self._interpolation == "linear":
-            _kernels.labels_linear(self._grid, self._minv, self._t, self._bias, pts, out)
+            kernel = _kernels.labels_linear_parallel if par else _kernels.labels_linear
+            kernel(self._grid, self._minv, self._t, self._bias, pts, out)
         else:
-            _kernels.labels_smooth(self._smoothed, self._label_values, self._minv, self._t, pts, out)
+            kernel = _kernels.labels_smooth_parallel if par else _kernels.labels_smooth
+            kernel(self._smoothed, self._label_values, self._minv, self._t, pts, out)
         return out
 
     def intersect(self, a, b, *, relative_error: float = 1e-3):
@@ -317,12 +323,16 @@ class LabeledImage(Oracle):
         lb = np.empty(pa.shape[0], dtype=np.int32)
         lo = pa.copy()
         hi = pb.copy()
+        par = _parallel(pa.shape[0], _kernels.PARALLEL_SEGMENTS)
         if self._interpolation == "nearest":
-            _kernels.bisect_nearest(self._grid, self._minv, self._t, lo, hi, la, lb, steps)
+            kernel = _kernels.bisect_nearest_parallel if par else _kernels.bisect_nearest
+            kernel(self._grid, self._minv, self._t, lo, hi, la, lb, steps)
         elif self._interpolation == "linear":
-            _kernels.bisect_linear(self._grid, self._minv, self._t, self._bias, lo, hi, la, lb, steps)
+            kernel = _kernels.bisect_linear_parallel if par else _kernels.bisect_linear
+            kernel(self._grid, self._minv, self._t, self._bias, lo, hi, la, lb, steps)
         else:
-            _kernels.bisect_smooth(self._smoothed, self._label_values, self._minv, self._t, lo, hi, la, lb, steps)
+            kernel = _kernels.bisect_smooth_parallel if par else _kernels.bisect_smooth
+            kernel(self._smoothed, self._label_values, self._minv, self._t, lo, hi, la, lb, steps)
         points = 0.5 * (lo + hi)
         points[la == lb] = np.nan
         return points, la, lb
@@ -509,6 +519,12 @@ class LabeledImage(Oracle):
         )
 
 
+def _parallel(n: int, minimum: int) -> bool:
+    """Whether a batch of ``n`` goes to the parallel form of a kernel: large enough, and numba
+    has more than one thread for this caller (``imgmesh.mesh(threads=)``)."""
+    return n >= minimum and numba.get_num_threads() > 1
+
+
 def _label_counts(arr: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Sorted non-zero labels (int32) and their voxel counts (int64)."""
     hi = int(arr.max())
@@ -550,14 +566,22 @@ def _calibrate_linear(grid: np.ndarray, values: np.ndarray, counts: np.ndarray):
     size = int(values[-1]) + 1
     dummy_l = np.zeros((0, 3), np.int64)
     dummy_w = np.zeros((0, 3))
+    # the same samples either way; slabs of the grid in parallel on large grids
+    slabs = np.zeros(grid.shape[0] + 1, np.int64)
+    if _parallel(grid.size, CALIBRATION_PARALLEL_VOXELS):
+        def sample(q, fixed, store, out_l, out_w):
+            return _kernels.linear_calibration_samples_parallel(grid, q, margin, fixed, store, out_l, out_w, slabs)
+    else:
+        def sample(q, fixed, store, out_l, out_w):
+            return _kernels.linear_calibration_samples(grid, q, margin, fixed, store, out_l, out_w)
     for q in (CALIBRATION_SUBDIVISION, 1):
         fixed = np.zeros(size)
-        n = _kernels.linear_calibration_samples(grid, q, margin, fixed, False, dummy_l, dummy_w)
+        n = sample(q, fixed, False, dummy_l, dummy_w)
         if n <= CALIBRATION_MAX_SAMPLES:
             break  # else one sample per mixed cell: memory stays bounded on large images
     out_l = np.empty((n, 3), np.int64)
     out_w = np.empty((n, 3))
-    _kernels.linear_calibration_samples(grid, q, margin, np.zeros(size), True, out_l, out_w)
+    sample(q, np.zeros(size), True, out_l, out_w)
     target = counts.astype(np.float64) * q ** 3  # a voxel is one cell: q^3 samples
     index = np.full(size, -1, np.int64)
     index[values] = np.arange(len(values))
