@@ -65,12 +65,17 @@ HARD_FRACTION = 0.75
 HARD_EFFORT = ((0.02, 0.05, 0.1, 0.2, 0.35, 0.5), 16, 4)
 HARD_STAGES = 3
 HARD_MAX = 200  # the worst ones only
-_JUNCTION, _SURFACE, _INTERIOR = 1, 2, 3
+#: ``vertex_dim`` of junction, interface and interior vertices.
+DIM_JUNCTION, DIM_SURFACE, DIM_INTERIOR = 1, 2, 3
 _FLIP_REFUSALS = {K.RELABEL_BOUNDARY: "boundary", K.RELABEL_CONFLICT: "labels", K.RELABEL_LOST: "topology",
                   K.RELABEL_OVERFLOW: "overflow", K.RELABEL_ANGLE: "angle", K.RELABEL_SIZE: "size"}
 
 
-class _Perturber:
+class VertexMover:
+    """Checked moves of single vertices of a labelled complex (:meth:`try_vertex`), shared by
+    the perturbation and the ODT smoothing: each move is made by the exact triangulation and
+    kept only when the labelled complex, the angles, the cell criteria and the volumes pass."""
+
     def __init__(self, cx: LabelledComplex, oracle, *, facet_angle: float, relative_error: float, rng,
                  criteria=None):
         self.cx = cx
@@ -129,7 +134,7 @@ class _Perturber:
         """Candidate positions of ``v``: (C, 3), or an empty array."""
         pts = self.tri.points
         p = pts[v]
-        if self.dims[v] == _JUNCTION:
+        if self.dims[v] == DIM_JUNCTION:
             # along the junction polyline, towards either neighbour on it: the vertex stays on
             # the curve's chords, within the facet distance of the curve
             along = self._junction_neighbours(v, star, quads, labels)
@@ -157,7 +162,7 @@ class _Perturber:
         g = self.rng.normal(size=(effort[1], 3))
         dirs.extend(g / np.linalg.norm(g, axis=1, keepdims=True))
         dirs = np.asarray(dirs)
-        surface = self.dims[v] == _SURFACE
+        surface = self.dims[v] == DIM_SURFACE
         if surface:
             pair, fn, face_angle = self._interface_at(v, star)
             if pair is None:
@@ -391,7 +396,7 @@ def _volumes_by_label(points, quads, labels, n_labels, *, moved=None) -> np.ndar
     return np.bincount(np.minimum(labels[sel], n_labels - 1), weights=vol, minlength=n_labels)[:n_labels]
 
 
-def _labelled_quality(cx):
+def labelled_quality(cx):
     tri = cx.triangulation
     cap = cx.n_rows
     ids = np.flatnonzero(cx.finite_mask() & (cx.tet_labels[:cap] != 0))
@@ -442,10 +447,10 @@ def perturb(complex_: LabelledComplex, oracle, *, sliver_bound: float = 12.0, ma
     """
     start = time.perf_counter()
     rng = np.random.default_rng(seed)
-    pt = _Perturber(complex_, oracle, facet_angle=facet_angle, relative_error=relative_error, rng=rng,
+    pt = VertexMover(complex_, oracle, facet_angle=facet_angle, relative_error=relative_error, rng=rng,
                     criteria=criteria)
     tri = complex_.triangulation
-    ids, q = _labelled_quality(complex_)
+    ids, q = labelled_quality(complex_)
     before = (float(q.min(initial=180.0)), int((q < sliver_bound).sum()))
     stopped = False
     it = 0
@@ -474,13 +479,13 @@ def perturb(complex_: LabelledComplex, oracle, *, sliver_bound: float = 12.0, ma
             pts = tri.points
             if K.min_dihedral(pts, quad[0], quad[1], quad[2], quad[3]) >= bound:
                 continue
-            movable = [int(x) for x in quad if pt.dims[x] in (_JUNCTION, _SURFACE, _INTERIOR)]
+            movable = [int(x) for x in quad if pt.dims[x] in (DIM_JUNCTION, DIM_SURFACE, DIM_INTERIOR)]
             movable.sort(key=lambda x: -int(pt.dims[x]))  # interior vertices first
             for x in movable:
                 if pt.try_vertex(x, quad, effort):
                     kept += 1
                     break
-        ids, q = _labelled_quality(complex_)
+        ids, q = labelled_quality(complex_)
         if progress is not None:
             progress({"iteration": it, "bound": bound, "done": len(todo), "of": len(todo),
                       "slivers": int((q < sliver_bound).sum())})

@@ -10,7 +10,7 @@ it runs on request before perturbation (``optimize=("odt", "perturb", "exude")``
 Only interior vertices (``vertex_dim`` 3) move: interface, junction and corner vertices stay,
 so every label's region, interface and volume is exactly kept. Each move is made by the exact
 triangulation (:meth:`imgmesh.delaunay.Triangulation.relocate`, which flips tets around it)
-and kept under the perturber's checks (:meth:`_Perturber.try_vertex`): the labels of the
+and kept under the perturber's checks (:meth:`VertexMover.try_vertex`): the labels of the
 changed region are those before, the smallest dihedral angle of the tets it changes does not
 decrease (so the mesh's smallest angle never does), and no labelled tet exceeds its cell
 criteria by more than the perturber's ``CELL_SLACK``. Otherwise the vertex goes back.
@@ -24,7 +24,7 @@ import numpy as np
 
 from ..complex import KIND_FAR, LabelledComplex
 from ..geometry import circumspheres_into, signed_volumes
-from .perturbation import _INTERIOR, _labelled_quality, _Perturber
+from .perturbation import DIM_INTERIOR, labelled_quality, VertexMover
 
 logger = logging.getLogger(__name__)
 
@@ -84,13 +84,13 @@ def odt(complex_: LabelledComplex, oracle=None, *, max_iterations: int = 3, face
     if isinstance(max_iterations, bool) or not isinstance(max_iterations, (int, np.integer)) or max_iterations < 1:
         raise ValueError(f"max_iterations: expected a positive integer, got {max_iterations!r}")
     start = time.perf_counter()
-    pt = _Perturber(complex_, oracle, facet_angle=facet_angle, relative_error=relative_error,
+    pt = VertexMover(complex_, oracle, facet_angle=facet_angle, relative_error=relative_error,
                     rng=np.random.default_rng(0), criteria=criteria)
     tri = complex_.triangulation
-    _, q = _labelled_quality(complex_)
+    _, q = labelled_quality(complex_)
     before = (float(q.min(initial=180.0)), float(q.mean()) if len(q) else 180.0)
     n = tri.n_vertices
-    interior = np.flatnonzero((pt.dims[:n] == _INTERIOR) & (complex_.vertex_kind[:n] != KIND_FAR)
+    interior = np.flatnonzero((pt.dims[:n] == DIM_INTERIOR) & (complex_.vertex_kind[:n] != KIND_FAR)
                               & (tri.vertex_status[:n] == 0))
     stopped = False
     it = 0
@@ -114,7 +114,7 @@ def odt(complex_: LabelledComplex, oracle=None, *, max_iterations: int = 3, face
         logger.info("odt sweep %d: %d of %d interior vertices moved", it, kept, len(interior))
         if stopped or kept < CONVERGED_FRACTION * max(len(interior), 1):
             break
-    _, q = _labelled_quality(complex_)
+    _, q = labelled_quality(complex_)
     stats = {"complete": not stopped,
              "stop_reason": f"time limit of {time_limit:.1f} s reached" if stopped else "",
              "iterations": it, "interior_vertices": int(len(interior))}
