@@ -84,7 +84,7 @@ CASES = {
     "head1mm": {"image": "sample_volumes/mni_head_labels_1mm.nii.gz",
                 "criteria": {**_HEAD, "facet_size": 2.0, "facet_distance": 0.5, "cell_size": 3.0}},
 }
-QUICK_CASES = ("spheres", "head2mm")
+QUICK_CASES = ("spheres", "junction")
 PEERS = ("imgmesh", "CGAL", "TetGen", "fTetWild", "gmsh")
 #: what each peer worker must import
 PEER_MODULES = {"CGAL": "pygalmesh", "TetGen": "tetgen", "fTetWild": "pytetwild"}
@@ -316,28 +316,37 @@ def run_worker(python, name, image_path, out, criteria, timeout):
     return json.loads(result.stdout.strip().splitlines()[-1]), ""
 
 
-def hausdorff(mesh, phantom, *, samples=20000, seed=0):
-    """Hausdorff distance between the mesh's interfaces and the phantom's (see the module docstring)."""
-    rng = np.random.default_rng(seed)
-    tri = mesh.points[mesh.faces]
-    bary = rng.dirichlet((1.0, 1.0, 1.0), size=samples)
-    which = rng.integers(0, len(tri), samples)
-    random_points = np.einsum("ij,ijk->ik", bary, tri[which])
-    points = np.concatenate([mesh.points[np.unique(mesh.faces)], tri.mean(axis=1), random_points])
-    pairs = np.concatenate([np.zeros((len(np.unique(mesh.faces)), 2), np.int32) - 1,
-                            mesh.face_patches, mesh.face_patches[which]])
-    mesh_to_true = float(phantom.distance_to_interface(points).max())
+def hausdorff(mesh, phantom, *, samples=20000, mesh_samples=300000, seed=0) -> dict:
+    """Distances between the mesh's interfaces and the phantom's (see the module docstring).
+
+    Returns ``{"mesh_to_true", "true_to_mesh", "hausdorff"}`` in world units. ``mesh_to_true`` is
+    exact at the mesh's vertices, face centroids and ``mesh_samples`` random points (uniform by
+    area); ``true_to_mesh`` measures ``samples`` area-uniform points of each true interface against
+    those points of the mesh patch with the same label pair (an upper bound by at most the
+    sampling's spacing, about 0.1 mm for the phantoms here).
+    """
     from scipy.spatial import cKDTree
 
+    rng = np.random.default_rng(seed)
+    tri = mesh.points[mesh.faces]
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    which = rng.choice(len(tri), size=mesh_samples, p=area / area.sum())
+    bary = rng.dirichlet((1.0, 1.0, 1.0), size=mesh_samples)
+    # each face's corners, centroid and random points, with the face's label pair
+    corners = tri.reshape(-1, 3)
+    points = np.concatenate([corners, tri.mean(axis=1), np.einsum("ij,ijk->ik", bary, tri[which])])
+    pairs = np.concatenate([np.repeat(mesh.face_patches, 3, axis=0), mesh.face_patches, mesh.face_patches[which]])
+    mesh_to_true = float(phantom.distance_to_interface(points).max())
     true_points, true_pairs = phantom.sample_interface(samples, seed=seed)
     true_to_mesh = 0.0
     for pair in np.unique(true_pairs, axis=0):
         mine = points[(pairs == pair).all(axis=1)]
-        sel = (true_pairs == pair).all(axis=1)
         if not len(mine):
-            return math.inf
+            true_to_mesh = math.inf
+            break
+        sel = (true_pairs == pair).all(axis=1)
         true_to_mesh = max(true_to_mesh, float(cKDTree(mine).query(true_points[sel])[0].max()))
-    return max(mesh_to_true, true_to_mesh)
+    return {"mesh_to_true": mesh_to_true, "true_to_mesh": true_to_mesh, "hausdorff": max(mesh_to_true, true_to_mesh)}
 
 
 def measure(npz, image, phantom=None) -> dict:
@@ -357,7 +366,8 @@ def measure(npz, image, phantom=None) -> dict:
         "mean_min_dihedral": float(np.nanmean(per_tet_min)), "tets_under_10_degrees": q["tets_under_10_degrees"],
         "volume_error_by_label": errors, "worst_volume_error": max(abs(e) for e in errors.values()),
         "volume_reference": "exact" if phantom is not None else "voxels",
-        "hausdorff": hausdorff(mesh, phantom) if phantom is not None else None,
+        **(hausdorff(mesh, phantom) if phantom is not None
+           else {"hausdorff": None, "mesh_to_true": None, "true_to_mesh": None}),
         "non_manifold_patch_edges": q["non_manifold_patch_edges"],
         "missing_components": len(q["missing_components"]), "components": q["components_of_8_voxels_or_more"],
         "inverted_or_flat_tets": q["inverted_or_flat_tets"],
