@@ -49,7 +49,8 @@ Hausdorff distance between the mesh's interfaces and the phantom's true surfaces
 random points) to the true interfaces and (b) the distance from area-uniform samples of each true
 interface to the nearest of those points on the mesh patch of the same label pair (an upper
 bound, within the sampling density). Time is wall clock of the meshing (for TetGen and fTetWild
-including the marching cubes), peak memory the worker subprocess's ``ru_maxrss``.
+including the marching cubes), peak memory the worker subprocess's peak resident set
+(``VmHWM``; ``ru_maxrss`` would include the driver's memory, which Linux carries into the child).
 
 Output: a markdown table on stdout (and in ``--out``/compare.md), a PNG chart
 (``--out``/compare.png) and, with ``--json``, the figures as JSON.
@@ -98,6 +99,17 @@ NOT_RUN = {"gmsh": "gmsh meshes volumes bounded by surface loops; building the v
 
 
 def _peak_rss_mb() -> float:
+    """Peak resident memory of this process (MB): ``VmHWM`` of ``/proc/self/status``.
+
+    Not ``ru_maxrss``: Linux keeps it across ``fork`` and ``execve``, so a worker would report at
+    least the driver's memory at the time it was started.
+    """
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return float(line.split()[1]) / 1024.0  # kB
+    except OSError:
+        pass
     import resource
 
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # kB on Linux
@@ -439,8 +451,10 @@ def chart(rows, path) -> Path:
               ("smallest dihedral (deg)", lambda r: r["min_dihedral"] or 0.0, False),
               ("tets under 10 deg", lambda r: r["tets_under_10_degrees"] + 0.5, True),
               ("worst volume error (%)", lambda r: 100 * r["worst_volume_error"], False),
-              ("non-manifold patch edges", lambda r: r["non_manifold_patch_edges"] + 0.5, True)]
-    fig, axes = plt.subplots(2, 3, figsize=(13, 7))
+              ("non-manifold patch edges", lambda r: r["non_manifold_patch_edges"] + 0.5, True),
+              ("peak memory (MB)", lambda r: r["run"]["peak_rss_mb"], False),
+              ("Hausdorff to the phantom (mm)", lambda r: np.nan if r["hausdorff"] is None else r["hausdorff"], False)]
+    fig, axes = plt.subplots(2, 4, figsize=(17, 7))
     width = 0.8 / max(len(meshers), 1)
     for ax, (title, fn, log) in zip(axes.ravel(), panels):
         for k, mesher in enumerate(meshers):
