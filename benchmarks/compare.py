@@ -314,12 +314,15 @@ def probe_peers(python, wanted):
 
 
 def run_worker(python, name, image_path, out, criteria, timeout):
+    # in the output's folder: fTetWild and TetGen leave files in the working directory
+    # (__tracked_surface.stl, _skipped.node / .face)
     cmd = [python, os.fspath(Path(__file__).resolve()), "--worker", name, "--image", os.fspath(image_path),
            "--npz", os.fspath(out), "--criteria", json.dumps(criteria)]
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join([str(ROOT), *filter(None, [env.get("PYTHONPATH")])])
     try:
-        result = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=timeout)
+        result = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=timeout,
+                                cwd=Path(out).parent)
     except subprocess.TimeoutExpired:
         return None, f"stopped after {timeout:.0f} s"
     if result.returncode != 0:
