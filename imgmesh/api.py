@@ -24,7 +24,7 @@ from .audit import audit
 from .criteria import Criteria
 from .errors import MeshingError
 from .optimize import DEFAULT as DEFAULT_OPTIMIZE, OPTIMIZERS
-from .parallel import check_threads, limited_threads
+from .parallel import DEFAULT_THREADS, check_threads, limited_threads
 from .refine import refine
 from .relabel import relabel
 from .result import Mesh
@@ -231,7 +231,8 @@ def _threads_option(fn):
 
     @functools.wraps(fn)
     def run(oracle, **options):
-        with limited_threads(check_threads(options.get("threads"))):
+        threads = options.get("threads")
+        with limited_threads(DEFAULT_THREADS if threads is None else check_threads(threads)):
             return fn(oracle, **options)
 
     return run
@@ -332,9 +333,9 @@ def mesh(
         Threads of the compiled kernels that work on independent elements (the image oracle's
         label queries and bisections, the circumspheres; see :mod:`imgmesh.parallel`; the image's
         volume calibration runs when the image is built, under the caller's setting), from 1
-        to ``numba.config.NUMBA_NUM_THREADS``. Default: numba's current setting, which is every
-        core unless ``NUMBA_NUM_THREADS`` or ``numba.set_num_threads`` says otherwise. The
-        previous setting is restored afterwards. The mesh is the same, array for array,
+        to ``numba.config.NUMBA_NUM_THREADS``. Default :data:`imgmesh.parallel.DEFAULT_THREADS`
+        (1: measured, more threads did not pay on 2 cores and their kernels cost compile time).
+        The previous setting is restored afterwards. The mesh is the same, array for array,
         whatever the count; ``mesh.info["threads"]`` records it.
 
     Defaults for sizes not given: see :func:`default_sizes`.

@@ -160,7 +160,9 @@ def _threads(text) -> int | None:
     from .parallel import max_threads
 
     if text is None:
-        return None
+        from .parallel import DEFAULT_THREADS
+
+        return DEFAULT_THREADS
     try:
         value = int(text)
     except ValueError:
@@ -613,7 +615,7 @@ def build_parser() -> argparse.ArgumentParser:
     mesh.add_argument("input", metavar="INPUT", help="label image")
     mesh.add_argument("output", metavar="OUTPUT", help="mesh file")
     add_criteria_arguments(mesh)  # the same options as imgmesh batch
-    add_threads_argument(mesh, help="numba threads of the mesher's parallel kernels (default: every core)")
+    add_threads_argument(mesh, help="numba threads of the mesher's parallel kernels (default 1)")
     mesh.add_argument("--sizes", metavar="L=S,...", help="per-label cell size, e.g. 4=2,5=3")
     mesh.add_argument("--labels", metavar="L,...", help="mesh only these labels")
     mesh.add_argument("--exclude", metavar="L,...", help="mesh all labels but these")

@@ -16,7 +16,15 @@ import os
 
 from .errors import MeshingError
 
-__all__ = ["available_cores", "check_threads", "limited_threads", "max_threads"]
+__all__ = ["DEFAULT_THREADS", "available_cores", "check_threads", "limited_threads", "max_threads"]
+
+#: Threads of one mesh unless told otherwise (``imgmesh.mesh(threads=None)``, ``imgmesh mesh``
+#: without ``--threads``). Measured on the 2-core machine (2 mm head, refinement): 2 threads
+#: give no speed-up (warm 7.6 s against 6.5 s with 1; the refinement loop is serial and the
+#: parallel kernels are a few percent of the time) and their compilation adds about 30 s to
+#: the first run (115.5 s against 85.6 s with an empty numba cache), so one mesh is serial by
+#: default and the parallel kernels are there on request.
+DEFAULT_THREADS = 1
 
 
 def available_cores() -> int:

@@ -235,3 +235,16 @@ def test_calibration_identical_with_one_and_two_threads():
     with limited_threads(2):
         two = LabeledImage.from_file(HEAD_2MM)
     assert one.label_offsets == two.label_offsets and one.calibration == two.calibration
+
+
+def test_one_mesh_is_serial_by_default():
+    """threads=None means imgmesh.parallel.DEFAULT_THREADS (1), whatever numba's own setting."""
+    from oracles import phantoms
+
+    from imgmesh.parallel import DEFAULT_THREADS
+
+    before = numba.get_num_threads()
+    m = imgmesh.mesh(phantoms.nested_spheres(radii=(5.0, 10.0, 15.0)), facet_size=6.0, cell_size=6.0,
+                     optimize=())
+    assert m.info["threads"] == DEFAULT_THREADS == 1
+    assert numba.get_num_threads() == before
