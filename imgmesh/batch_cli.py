@@ -13,7 +13,7 @@ import logging
 import sys
 
 from .errors import CriteriaError, ManifestError, MeshingError, UsageError
-from .options import CRITERIA, add_criteria_arguments, add_threads_argument
+from .options import CRITERIA, add_criteria_arguments, add_threads_argument, parse_optimize
 
 __all__ = ["add_parser", "command"]
 
@@ -57,19 +57,6 @@ def _number(text, option: str, *, integer: bool = False):
     if not value > 0 or value == float("inf"):
         raise UsageError(f"{option}: must be positive and finite, got {text}")
     return value
-
-
-def _optimize(text: str) -> tuple[str, ...]:
-    from .optimize import OPTIMIZERS
-
-    names = [t.strip().lower() for t in text.split(",") if t.strip()]
-    if names == ["none"]:
-        return ()
-    unknown = [n for n in names if n not in OPTIMIZERS]
-    if unknown or not names:
-        raise UsageError(f"--optimize: unknown optimizer {', '.join(unknown) or text!r}; "
-                         f"use none or {', '.join(OPTIMIZERS)}")
-    return tuple(names)
 
 
 class _Bar:
@@ -122,7 +109,7 @@ def command(args) -> int:
         "n_workers": _number(args.workers, "--workers", integer=True),
         "threads_per_worker": _number(args.threads_per_worker, "--threads-per-worker", integer=True),
         "threads": _number(args.threads, "--threads", integer=True),
-        "optimize": _optimize(args.optimize),
+        "optimize": parse_optimize(args.optimize),
         "time_limit": _number(args.time_limit, "--time-limit"),
     }
     if not args.debug:

@@ -40,15 +40,12 @@ from oracles.image import MAX_SMOOTH_SIGMA
 from . import safety
 from .batch_cli import add_parser as add_batch_parser
 from .errors import CriteriaError, Interrupted, MeshFormatError, MeshingError, MeshReadError, OracleError, UsageError
-from .options import add_criteria_arguments, add_threads_argument
+from .options import add_criteria_arguments, add_threads_argument, parse_optimize
 from .parallel import limited_threads
 
 __all__ = ["main", "build_parser", "UsageError"]
 
 PHANTOMS = ("nested_spheres", "torus", "three_junction", "shepp_logan")
-#: Optimizer names the mesher knows or will know (:data:`imgmesh.optimize.OPTIMIZERS` has those
-#: available).
-PLANNED_OPTIMIZERS = ("perturb", "exude", "odt", "lloyd")
 #: Largest ``--time-limit``, seconds (30 days).
 MAX_TIME_LIMIT = 30 * 86400.0
 #: The hard time limit of a run with ``--time-limit T`` is ``HARD_FACTOR * T + HARD_SLACK``
@@ -136,24 +133,6 @@ def _size_map(text, option: str) -> dict[int, float] | None:
             raise UsageError(f"{option}: labels must be positive integers, got {label!r}")
         sizes[lab] = _positive(size, f"{option} {lab}")
     return sizes
-
-
-def _optimizers(text: str) -> tuple[str, ...]:
-    from .optimize import OPTIMIZERS
-
-    available = tuple(OPTIMIZERS)  # the names (keys) of the name -> pass mapping
-    names = [t.strip().lower() for t in text.split(",") if t.strip()]
-    if names == ["none"]:
-        return ()
-    unknown = [n for n in names if n not in PLANNED_OPTIMIZERS]
-    if unknown or not names:
-        raise UsageError(f"--optimize: unknown optimizer {', '.join(unknown) or text!r}; "
-                         f"use none or {', '.join(available)}")
-    missing = [n for n in names if n not in available]
-    if missing:
-        raise UsageError(f"--optimize {text}: {', '.join(missing)} not available yet; "
-                         f"available: {', '.join(available)}")
-    return tuple(names)
 
 
 def _threads(text) -> int | None:
@@ -354,7 +333,7 @@ def _mesh_options(args) -> dict:
         "smooth": _positive(args.smooth, "--smooth", maximum=MAX_SMOOTH_SIGMA),
         "time_limit": _positive(args.time_limit, "--time-limit", maximum=MAX_TIME_LIMIT),
         "max_vertices": _count(args.max_vertices, "--max-vertices", minimum=8),
-        "optimize": _optimizers(args.optimize),
+        "optimize": parse_optimize(args.optimize),
         "facet_angle": _finite_float(args.facet_angle, "--facet-angle"),
         "radius_edge": _finite_float(args.radius_edge, "--radius-edge"),
         "threads": _threads(args.threads),

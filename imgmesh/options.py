@@ -4,13 +4,20 @@ Both commands take the meshing criteria through :func:`add_criteria_arguments`, 
 names, defaults and help cannot drift apart; :data:`CRITERIA` maps each option to the column
 name a cohort manifest uses for it (:mod:`imgmesh.batch`) and to the keyword of
 :func:`imgmesh.mesh` it becomes. :func:`add_threads_argument` is the ``--threads`` option of
-both.
+both, and :func:`parse_optimize` reads the value of ``--optimize`` for both.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
 
-__all__ = ["CRITERIA", "Criterion", "add_criteria_arguments", "add_threads_argument"]
+from .errors import UsageError
+
+__all__ = ["CRITERIA", "PLANNED_OPTIMIZERS", "Criterion", "add_criteria_arguments", "add_threads_argument",
+           "parse_optimize"]
+
+#: Optimizer names the mesher knows or will know (:data:`imgmesh.optimize.OPTIMIZERS` has those
+#: available).
+PLANNED_OPTIMIZERS = ("perturb", "exude", "odt", "lloyd")
 
 
 @dataclass(frozen=True)
@@ -53,3 +60,28 @@ def add_criteria_arguments(parser) -> None:
 def add_threads_argument(parser, *, help: str) -> None:
     """Add ``--threads N`` (text, checked by the command) to an ``argparse`` parser."""
     parser.add_argument("--threads", metavar="N", help=help)
+
+
+def parse_optimize(text: str) -> tuple[str, ...]:
+    """The optimizer names of an ``--optimize`` value (``none`` or comma-separated names).
+
+    Raises
+    ------
+    UsageError
+        An unknown name, or a planned one that is not available yet.
+    """
+    from .optimize import OPTIMIZERS
+
+    available = tuple(OPTIMIZERS)  # the names (keys) of the name -> pass mapping
+    names = [t.strip().lower() for t in text.split(",") if t.strip()]
+    if names == ["none"]:
+        return ()
+    unknown = [n for n in names if n not in PLANNED_OPTIMIZERS]
+    if unknown or not names:
+        raise UsageError(f"--optimize: unknown optimizer {', '.join(unknown) or text!r}; "
+                         f"use none or {', '.join(available)}")
+    missing = [n for n in names if n not in available]
+    if missing:
+        raise UsageError(f"--optimize {text}: {', '.join(missing)} not available yet; "
+                         f"available: {', '.join(available)}")
+    return tuple(names)

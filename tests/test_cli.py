@@ -22,6 +22,7 @@ from imgmesh import cli
 from imgmesh.errors import CriteriaError, MeshingError
 from imgmesh.io import write_mesh
 from imgmesh.optimize import OPTIMIZERS
+from imgmesh.options import PLANNED_OPTIMIZERS
 from imgmesh.result import Mesh, read_mesh
 
 #: The real mesher's signature, taken before any test replaces imgmesh.api.
@@ -134,7 +135,7 @@ def test_help_and_version():
 # mesh: every bad input is refused before any work, with nothing left behind
 
 #: A planned optimizer that is not available yet, if any.
-UNAVAILABLE = [name for name in cli.PLANNED_OPTIMIZERS if name not in OPTIMIZERS][:1]
+UNAVAILABLE = [name for name in PLANNED_OPTIMIZERS if name not in OPTIMIZERS][:1]
 
 BAD_MESH_OPTIONS = [
     (["--facet-angle", "x"], ["--facet-angle", "number"]),

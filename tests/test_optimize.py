@@ -264,6 +264,17 @@ def test_perturbed_surface_vertices_stay_on_their_interface(perturbed):
     assert np.all(after <= np.maximum(2 * tol, before + tol))
 
 
+def _check_own_time_limit(monkeypatch, ph, crit, name, module):
+    """Optimizer ``name`` (its clock in ``module``) with its own time_limit of 5 fake seconds
+    (one per vertex): stopped, saying why, after at most 5 vertices, with a valid mesh."""
+    clock = _with_fake_clock(monkeypatch)
+    monkeypatch.setattr(importlib.import_module(module), "time", clock)
+    cut = imgmesh.mesh(ph, optimize={name: {"time_limit": 5.0}}, **crit)
+    info = cut.info["passes"][name]
+    assert not info["complete"] and "time limit" in info["stop_reason"] and info["vertices_tried"] <= 5
+    assert np.all(Q.signed_volumes(cut.points, cut.tets) > 0)
+
+
 def test_perturbation_seed_and_time_limit(monkeypatch):
     ph = phantoms.nested_spheres(radii=(5.0, 10.0, 15.0))
     crit = dict(facet_size=3.0, cell_size=3.0)
@@ -273,12 +284,7 @@ def test_perturbation_seed_and_time_limit(monkeypatch):
     np.testing.assert_array_equal(a.points, b.points)
     np.testing.assert_array_equal(a.tets, b.tets)
     assert not np.array_equal(a.points, c.points)  # the random directions differ
-    clock = _with_fake_clock(monkeypatch)
-    monkeypatch.setattr(importlib.import_module("imgmesh.optimize.perturbation"), "time", clock)
-    cut = imgmesh.mesh(ph, optimize={"perturb": {"time_limit": 5.0}}, **crit)
-    info = cut.info["passes"]["perturb"]
-    assert not info["complete"] and "time limit" in info["stop_reason"] and info["vertices_tried"] <= 5
-    assert np.all(Q.signed_volumes(cut.points, cut.tets) > 0)
+    _check_own_time_limit(monkeypatch, ph, crit, "perturb", "imgmesh.optimize.perturbation")
 
 
 def test_perturbation_survives_a_move_back_that_cannot_be_tracked(monkeypatch):
@@ -363,9 +369,4 @@ def test_odt_time_limit_and_options(monkeypatch):
     crit = dict(facet_size=3.0, cell_size=3.0)
     with pytest.raises(Exception, match="max_iterations"):
         imgmesh.mesh(ph, optimize={"odt": {"max_iterations": 0}}, **crit)
-    clock = _with_fake_clock(monkeypatch)
-    monkeypatch.setattr(importlib.import_module("imgmesh.optimize.smoothing"), "time", clock)
-    cut = imgmesh.mesh(ph, optimize={"odt": {"time_limit": 5.0}}, **crit)
-    info = cut.info["passes"]["odt"]
-    assert not info["complete"] and "time limit" in info["stop_reason"] and info["vertices_tried"] <= 5
-    assert np.all(Q.signed_volumes(cut.points, cut.tets) > 0)
+    _check_own_time_limit(monkeypatch, ph, crit, "odt", "imgmesh.optimize.smoothing")

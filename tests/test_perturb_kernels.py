@@ -1005,6 +1005,27 @@ def check_flexible_move(mv, stats, topology_before=None, floor=FACET_FLOOR, dims
     return code, out
 
 
+def interface_vertices(sc):
+    """The vertices of ``sc`` on an interface (vertex_dim 0 to 2), away from the hull."""
+    dims = sc.dims()
+    return [v for v in sc.interior_vertices(1.0) if 0 <= dims[v] <= 2]
+
+
+def interface_moves(sc, verts, rng, count, steps, *, topology=True):
+    """Moves of up to ``count`` of ``verts`` (chosen by ``rng``) to targets at ``steps``: yields
+    ``(move, patch topology before it or None)`` for each move the triangulation made; the
+    caller restores it before asking for the next."""
+    for v in rng.choice(verts, min(count, len(verts)), replace=False):
+        v = int(v)
+        p = sc.target(v, rng, steps)
+        if p is None:
+            continue
+        before = patch_topology(sc) if topology else None
+        mv = Move(sc, v, p)
+        if mv.ok:
+            yield mv, before
+
+
 @given(seed=st.integers(0, 10**6), partition=st.sampled_from(sorted(PARTITIONS)),
        lattice=st.booleans())
 @SETTINGS
@@ -1015,19 +1036,10 @@ def test_relabel_region_flexible_accepted_results_keep_the_patches(seed, partiti
     pts = lattice_points(6) if lattice else random_points(seed)
     sc = Scene(pts, partition)
     rng = np.random.default_rng(seed)
-    dims = sc.dims()
     stats = Counter()
-    verts = [v for v in sc.interior_vertices(1.0) if 0 <= dims[v] <= 2]
+    verts = interface_vertices(sc)
     assume(verts)
-    for v in rng.choice(verts, min(6, len(verts)), replace=False):
-        v = int(v)
-        p = sc.target(v, rng, STEPS_ALL)
-        if p is None:
-            continue
-        before = patch_topology(sc)
-        mv = Move(sc, v, p)
-        if not mv.ok:
-            continue
+    for mv, before in interface_moves(sc, verts, rng, 6, STEPS_ALL):
         code, out = check_flexible_move(mv, stats, before)
         restore(sc, mv, out if code == OK else mv.created * 0 - 1)
 
@@ -1044,17 +1056,7 @@ def test_relabel_region_flexible_sweep_and_agreement_with_strict():
                                      (7, "stripes", False), (8, "stripes", True)]:
         sc = Scene(lattice_points(6) if lattice else random_points(seed, 200), partition)
         rng = np.random.default_rng(seed)
-        dims = sc.dims()
-        verts = [v for v in sc.interior_vertices(1.0) if 0 <= dims[v] <= 2]
-        for v in rng.choice(verts, min(28, len(verts)), replace=False):
-            v = int(v)
-            p = sc.target(v, rng, STEPS_ALL)
-            if p is None:
-                continue
-            before = patch_topology(sc)
-            mv = Move(sc, v, p)
-            if not mv.ok:
-                continue
+        for mv, before in interface_moves(sc, interface_vertices(sc), rng, 28, STEPS_ALL):
             scode, sout, _ = check_strict_move(mv)
             fcode, fout = check_flexible_move(mv, stats, before)
             # the angle and size bounds on their own: no angle floor, a high one
@@ -1090,16 +1092,7 @@ def test_relabel_region_flexible_angle_and_size_bounds():
     for seed, partition in [(1, "quadrants"), (2, "layers"), (4, "quadrants")]:
         sc = Scene(random_points(seed, 200), partition)
         rng = np.random.default_rng(seed)
-        dims = sc.dims()
-        verts = [v for v in sc.interior_vertices(1.0) if 0 <= dims[v] <= 2]
-        for v in rng.choice(verts, min(30, len(verts)), replace=False):
-            v = int(v)
-            p = sc.target(v, rng, (0.35, 0.5, 0.8, 1.2))
-            if p is None:
-                continue
-            mv = Move(sc, v, p)
-            if not mv.ok:
-                continue
+        for mv, _ in interface_moves(sc, interface_vertices(sc), rng, 30, (0.35, 0.5, 0.8, 1.2), topology=False):
             for floor in (0.0, 60.0):
                 check_flexible_move(mv, stats, floor=floor)
             restore(sc, mv, mv.created * 0 - 1)

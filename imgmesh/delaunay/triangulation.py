@@ -179,6 +179,7 @@ class Triangulation:
         self._track_base = 0
         self._track_logs: list[np.ndarray] = []
         self._track_mode = "log"
+        self._flags = np.zeros(0, np.bool_)  # scratch flags per tet slot (_scratch)
 
     # ---------------------------------------------------------------- storage management
     def _alloc_vertices(self, cap: int) -> None:
@@ -431,10 +432,9 @@ class Triangulation:
 
     def _scratch(self) -> np.ndarray:
         """A False flag per tet slot, for kernels that leave it False."""
-        f = getattr(self, "_flags", None)
-        if f is None or f.shape[0] < self._tv.shape[0]:
-            f = self._flags = np.zeros(self._tv.shape[0], np.bool_)
-        return f
+        if self._flags.shape[0] < self._tv.shape[0]:
+            self._flags = np.zeros(self._tv.shape[0], np.bool_)
+        return self._flags
 
     def _untracked(self) -> None:
         """A change the creation log does not see: the next :meth:`pop_changed` returns all."""
