@@ -28,6 +28,7 @@ from .parallel import DEFAULT_THREADS, check_threads, limited_threads
 from .refine import refine
 from .relabel import relabel
 from .result import Mesh
+from .thin import label_volume_errors, thin_criteria, thin_report, thin_sizing
 from .topology import repair
 
 logger = logging.getLogger(__name__)
@@ -178,6 +179,12 @@ class _RemappedOracle:
             return {}
         return {lab: t for lab, t in base().items() if 0 < lab < len(self._lut) and self._lut[lab] == lab}
 
+    def local_thickness(self, *, cap):
+        """The base oracle's local thickness: a kept label's thickness is the same in the
+        remapped partition (its interfaces with removed labels become interfaces with the
+        background, and the background's own thickness is never used)."""
+        return self._base.local_thickness(cap=cap)
+
     def seed_points(self):
         pts, pairs = self._base.seed_points()
         pairs = self._lut[np.asarray(pairs, np.int64)]
@@ -258,6 +265,7 @@ def mesh(
     time_limit: float | None = None,
     max_vertices: int | None = None,
     threads: int | None = None,
+    thin_structures: bool = True,
 ) -> Mesh:
     """Mesh the partition described by ``oracle`` into labelled tetrahedra.
 
@@ -338,6 +346,13 @@ def mesh(
         The previous setting is restored afterwards. The mesh is the same, array for array,
         whatever the count; ``mesh.info["threads"]`` records it.
 
+    thin_structures : bool, default True
+        Sizes are upper bounds: where a label is locally thinner than the sampling (vessels,
+        sheets, small blobs), the sizes there are bounded by its local thickness so that it
+        keeps its volume (:mod:`imgmesh.thin`; oracles with ``local_thickness``, i.e.
+        :class:`oracles.LabeledImage`). ``mesh.info["thin_structures"]`` says how many vertices
+        lie where that made the mesh finer, by label and where. False meshes at the sizes given.
+
     Defaults for sizes not given: see :func:`default_sizes`.
 
     Returns
@@ -376,6 +391,8 @@ def mesh(
         raise MeshingError(f"max_vertices must be an integer >= 8, got {max_vertices!r}")
     if progress is not None and not callable(progress):
         raise MeshingError("progress must be callable")
+    if not isinstance(thin_structures, (bool, np.bool_)):
+        raise MeshingError(f"thin_structures must be True or False, got {thin_structures!r}")
     try:
         rel = float(relative_error)
     except (TypeError, ValueError):
@@ -413,11 +430,39 @@ def mesh(
         label_values=values,
     )
     estimate = limits.check_sizes(oracle, criteria, max_vertices=int(max_vertices))
+    given = criteria
+    thin = None
+    if thin_structures:
+        thin = thin_sizing(oracle, criteria, fallback_size=float(np.max(
+            [v for v in (defaults["facet_size"], defaults["cell_size"]) if isinstance(v, (int, float))] or [1.0])))
     logger.info("meshing %s with %s (about %d vertices)", type(checked.oracle).__name__, used, estimate["vertices"])
     deadline = None if time_limit is None else t_start + float(time_limit)
 
     def remaining():
         return None if deadline is None else deadline - time.perf_counter()
+
+    # thin-structure sampling: once refinement at the sizes given completes, labels that lost
+    # volume (after the volume relabelling) and have thin places are refined further there
+    thin_state = {}
+
+    def followup(cx_now):
+        if thin is None:
+            return None
+        relabelled = relabel(cx_now, oracle, criteria) if labeling == "volume" else None
+        t0 = time.perf_counter()
+        errors = label_volume_errors(cx_now, oracle)
+        thin_state.setdefault("errors_before", errors)
+        thin_state.setdefault("vertices_before", int(cx_now.triangulation.n_vertices))
+        thin_state["relabelled"] = (cx_now, relabelled)
+        changed = thin.escalate(errors)
+        thin_state["rounds"] = thin_state.get("rounds", 0) + bool(changed)
+        thin_state["seconds"] = thin_state.get("seconds", 0.0) + time.perf_counter() - t0
+        if not changed:
+            return None
+        logger.info("thin structures: labels %s are off in volume (%s); their thin places are sampled more "
+                    "finely (levels %s)", changed, {lab: round(errors[lab], 4) for lab in changed},
+                    {lab: thin.levels[lab] for lab in changed})
+        return thin_criteria(criteria, thin)
 
     t0 = time.perf_counter()
     seeds, seed_pairs = oracle.seed_points()
@@ -426,14 +471,22 @@ def mesh(
     seed_seconds = time.perf_counter() - t0
     cx, refinement = refine(oracle, criteria, seeds, seed_pairs, relative_error=rel,
                             facet_topology=facet_topology, progress=progress,
-                            time_limit=limits.refinement_budget(remaining()), max_vertices=max_vertices)
+                            time_limit=limits.refinement_budget(remaining()), max_vertices=max_vertices,
+                            followup=followup)
     refinement["seconds"]["seeds"] = seed_seconds
+    if thin is not None:
+        refinement["seconds"]["thin_structures"] = thin_state.get("seconds", 0.0)
+        thin_state["vertices_after"] = int(cx.triangulation.n_vertices)
     if time_limit is not None and not refinement["complete"] and refinement["stop_reason"].startswith("time limit"):
         refinement["stop_reason"] = (f"refinement stopped at its share ({limits.REFINEMENT_SHARE:.0%}) of the "
                                      f"time limit of {float(time_limit):.1f} s")
     passes = {"refine": refinement}
     seconds = dict(refinement["seconds"])
-    if labeling == "volume":
+    if labeling == "volume" and "relabelled" in thin_state and refinement["complete"]:
+        # refinement ended at the thin-structure check, which relabelled this very complex
+        cx, passes["relabel"] = thin_state["relabelled"]
+        seconds["volume_relabel"] = passes["relabel"]["seconds"]
+    elif labeling == "volume":
         passes["relabel"] = relabel(cx, oracle, criteria)
         seconds["volume_relabel"] = passes["relabel"]["seconds"]
     if facet_topology == "manifold":
@@ -490,6 +543,7 @@ def mesh(
     final_audit = audit(result.points, result.tets, result.tet_labels, result.faces, result.face_patches, criteria)
     result.info["criteria_exceptions"] = _exceptions_report(final_audit, refinement, criteria)
     result.info["seconds"]["audit"] = time.perf_counter() - t0
+    result.info["thin_structures"] = thin_report(result, thin, given, thin_state)
     present = set(np.unique(result.tet_labels).tolist())
     lost = [int(v) for v in values if int(v) not in present]
     if lost:

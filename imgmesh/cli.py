@@ -428,6 +428,7 @@ def _mesh_command(args) -> int:
                 time_limit=None if left is None else left * (1.0 - WRITE_SHARE),
                 max_vertices=options["max_vertices"],
                 threads=options["threads"],
+                thin_structures=not args.no_thin_structures,
             )
     except (MeshingError, CriteriaError, OracleError) as exc:
         raise UsageError(str(exc)) from exc
@@ -608,6 +609,9 @@ def build_parser() -> argparse.ArgumentParser:
                            "or circumcentre labels only")
     mesh.add_argument("--no-volume-calibration", action="store_true",
                       help="do not calibrate the labelled-trilinear labeling to the voxel volumes")
+    mesh.add_argument("--no-thin-structures", action="store_true",
+                      help="mesh at the sizes given even where a label that loses volume is thinner than "
+                           "the sampling (by default such places are sampled more finely)")
     mesh.add_argument("--time-limit", metavar="SECONDS",
                       help="bound the whole run, reading to writing (a run stopped by it exits 3 and "
                            "writes nothing unless --allow-partial)")

@@ -15,6 +15,7 @@ refinement engine never needs to know which form the user gave.
 """
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 import numbers
@@ -109,6 +110,10 @@ class Sizing:
         Value for labels missing from ``per_label``.
     field : callable or None
         ``f(points) -> values``.
+    limit : callable or None
+        ``g(points, labels) -> values``, an upper bound that applies on top of the sizing
+        (the thin-structure sizing of :func:`imgmesh.api.thin_sizing`): the size is the smaller
+        of the two.
     """
 
     name: str
@@ -116,12 +121,14 @@ class Sizing:
     per_label: dict | None = None
     default: float = math.inf
     field: Callable | None = None
+    limit: Callable | None = None
 
     @property
     def is_unconstrained(self) -> bool:
         return (
             self.constant is None
             and self.field is None
+            and self.limit is None
             and (not self.per_label or all(math.isinf(v) for v in self.per_label.values()))
             and math.isinf(self.default)
         )
@@ -159,6 +166,12 @@ class Sizing:
         -------
         (N,) float64 array, ``inf`` where unconstrained.
         """
+        base = self._evaluate_base(points, labels)
+        if self.limit is None or len(base) == 0:
+            return base
+        return np.minimum(base, np.asarray(self.limit(points, labels), np.float64).reshape(-1))
+
+    def _evaluate_base(self, points, labels) -> np.ndarray:
         n = len(labels)
         if self.constant is not None:
             return np.full(n, self.constant)
@@ -183,6 +196,10 @@ class Sizing:
                 raise CriteriaError(f"{self.name} field returned non-positive or NaN sizes")
             return vals
         return np.full(n, math.inf)
+
+    def bounded(self, limit: Callable | None) -> "Sizing":
+        """This sizing with ``limit`` (``g(points, labels) -> values``) as an upper bound."""
+        return dataclasses.replace(self, limit=limit)
 
     def evaluate_sides(self, points: np.ndarray, labels: np.ndarray) -> np.ndarray:
         """:meth:`evaluate` for one side of a face: ``inf`` where that side is the outside or

@@ -67,6 +67,7 @@ class RefinementStats:
     cell_insertions: int = 0
     manifold_insertions: int = 0
     duplicates: int = 0
+    continued: int = 0
     complete: bool = True
     stop_reason: str = ""
     seconds: dict = field(default_factory=dict)
@@ -359,8 +360,8 @@ class _Refiner:
         return np.unique(tets[pick]).astype(np.int64)
 
     def _refine_cells(self, cells, *, allow_encroachment: bool = True, kind: int = KIND_INTERIOR) -> int:
-        points = self.cc[cells]
         badness = self.c_bad[cells] if allow_encroachment else self.r2[cells]
+        points = self.cc[cells]
         accepted, out_points, out_facet, dropped = self._select(points, cells, badness,
                                                                 encroachment=allow_encroachment)
         if not allow_encroachment:
@@ -416,7 +417,7 @@ class _Refiner:
             info.update(extra)
             self.progress(info)
 
-    def run(self, seeds, seed_pairs) -> LabelledComplex:
+    def run(self, seeds, seed_pairs, followup=None) -> LabelledComplex:
         start_time = time.perf_counter()
         crit = self.criteria
         margin = 0.25 * self.diag + 4 * crit.min_size
@@ -440,7 +441,33 @@ class _Refiner:
         self.stats.seeds = len(seeds)
         logger.info("seeded %d interface points", len(seeds))
         self._report("seeds", seeds=len(seeds))
+        self._loop(start_time)
+        self._update()  # the labels of the last batch's tets
+        while followup is not None and self.stats.complete:
+            more = followup(self._complex())
+            if more is None:
+                break
+            # continue under the new criteria: every tet is judged again
+            self.criteria = more
+            self.sin_bound = more.sin_bound
+            self.tri.mark_all_changed()
+            self.f_stuck[:] = False
+            self.c_stuck[:] = False
+            self.pending_facets = []
+            self.stats.continued += 1
+            self._loop(start_time)
+            self._update()
+        self.tri.track_changes(False)
+        self.stats.seconds = dict(self._timers)
+        self.stats.seconds["total"] = time.perf_counter() - start_time
+        self._report("done", bad_facets=0, bad_cells=0)
+        return self._complex()
 
+    def _complex(self) -> LabelledComplex:
+        return LabelledComplex(self.tri, self.label[: self.cap].copy(), self.kind[: self.tri.n_vertices].copy())
+
+    def _loop(self, start_time: float) -> None:
+        """Refinement rounds until nothing is bad or a limit is reached."""
         stage = "facets"
         while True:
             if self.time_limit is not None and time.perf_counter() - start_time > self.time_limit:
@@ -503,12 +530,6 @@ class _Refiner:
                     )
                     logger.info("refinement finished with %s", self.stats.stop_reason)
             break
-        self._update()  # the labels of the last batch's tets
-        self.tri.track_changes(False)
-        self.stats.seconds = dict(self._timers)
-        self.stats.seconds["total"] = time.perf_counter() - start_time
-        self._report("done", bad_facets=0, bad_cells=0)
-        return LabelledComplex(self.tri, self.label[: self.cap].copy(), self.kind[: self.tri.n_vertices].copy())
 
     def report(self) -> dict:
         """The refinement's counts, stop reason and stage timings."""
@@ -519,6 +540,7 @@ class _Refiner:
             "cell_insertions": self.stats.cell_insertions,
             "manifold_insertions": self.stats.manifold_insertions,
             "duplicates": self.stats.duplicates,
+            "continued": self.stats.continued,
             "complete": self.stats.complete,
             "stop_reason": self.stats.stop_reason,
             "seconds": dict(self.stats.seconds),
@@ -528,7 +550,7 @@ class _Refiner:
 
 def refine(oracle, criteria: Criteria, seeds, seed_pairs, *, relative_error: float = 1e-3,
            facet_topology: str = "manifold", progress=None, time_limit=None,
-           max_vertices=None) -> tuple[LabelledComplex, dict]:
+           max_vertices=None, followup=None) -> tuple[LabelledComplex, dict]:
     """Run restricted Delaunay refinement of ``oracle`` under ``criteria`` from ``seeds``.
 
     Parameters
@@ -550,6 +572,12 @@ def refine(oracle, criteria: Criteria, seeds, seed_pairs, *, relative_error: flo
         Seconds after which refinement stops (the report's ``complete`` is then False).
     max_vertices : int, optional
         Stop once the triangulation has this many vertices.
+    followup : callable, optional
+        ``followup(complex) -> Criteria or None``, called each time refinement completes
+        (with the complex as it stands, circumcentre labels): new criteria continue the
+        refinement on the same triangulation, every tet judged again (the thin-structure
+        sampling of :mod:`imgmesh.thin` uses it); None ends it. The report's ``continued``
+        counts the continuations.
 
     Returns
     -------
@@ -567,5 +595,5 @@ def refine(oracle, criteria: Criteria, seeds, seed_pairs, *, relative_error: flo
     """
     refiner = _Refiner(oracle, criteria, relative_error=relative_error, facet_topology=facet_topology,
                        progress=progress, time_limit=time_limit, max_vertices=max_vertices)
-    cx = refiner.run(seeds, seed_pairs)
+    cx = refiner.run(seeds, seed_pairs, followup)
     return cx, refiner.report()

@@ -407,6 +407,21 @@ class LabeledImage(Oracle):
         volumes = self.label_volumes()
         return {v: 2.0 * volumes[v] / area[v] for v in volumes}
 
+    def local_thickness(self, *, cap: float):
+        """Local thickness of the labels, as a :class:`oracles.thickness.ThicknessField`.
+
+        Parameters
+        ----------
+        cap : float
+            Largest thickness of interest (world units); thicker places report ``cap``.
+
+        See :func:`oracles.thickness.local_thickness` (one pass over the voxels for every label).
+        """
+        from .thickness import ThicknessField, local_thickness
+
+        thick = local_thickness(self._grid, self._spacing, cap=cap)
+        return ThicknessField(self._grid, self._affine, thick, cap)
+
     def components(self, *, connectivity: int = 1) -> dict[int, np.ndarray]:
         """Connected components of each non-zero label.
 

@@ -1,0 +1,247 @@
+"""Thin-structure sampling: sizes bounded by the local thickness of each label.
+
+Sizes given by the user (or :func:`imgmesh.api.default_sizes`) are upper bounds. Where a
+label is locally thinner than that sampling (a vessel, a one-voxel sheet, a small blob), a
+restricted Delaunay mesh at the given sizes has too few vertices across the structure: its tets
+span it with circumcentres outside, its polyhedral surface cuts deep into a tube of the
+facet size's diameter, and the structure loses much of its volume (or disappears). With the
+local thickness ``t`` of the label at a point (:meth:`oracles.LabeledImage.local_thickness`,
+one pass over the voxels for every label), the sizes there become at most
+
+- ``facet_size`` and ``cell_size``: ``THIN_FACET_SIZE * t`` (about two faces across the
+  structure),
+- ``facet_distance``: ``THIN_FACET_DISTANCE * t`` (the depth of a chord across a tube of
+  diameter ``t`` that keeps its cross-section's area within about 3%),
+
+never below the floors ``THIN_SIZE_FLOOR`` and ``THIN_DISTANCE_FLOOR`` (in units of the
+oracle's resolution): below a voxel the image holds no more shape to follow. Where the label is
+thicker than ``given facet_size / THIN_FACET_SIZE`` nothing changes, so meshes of images with
+no thin structure are the same with and without it. An oracle without ``local_thickness``
+(implicit functions, phantoms) is meshed at the given sizes.
+"""
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import time
+
+import numpy as np
+
+from .criteria import Criteria
+from .geometry import signed_volumes
+
+logger = logging.getLogger(__name__)
+
+__all__ = ["THIN_LEVELS", "THIN_TOLERANCE", "ThinSizing", "thin_sizing", "label_volume_errors",
+           "thin_criteria", "thin_report"]
+
+#: The bounds, gentlest first: ``(facet_size and cell_size, facet_distance)`` at most these
+#: times the local thickness. A label that loses volume at the sizes given is refined at the
+#: first level where it is thin; one still off after that goes to the next level.
+THIN_LEVELS = ((2.0, 0.2), (1.0, 0.1), (1.0, 0.05), (0.7, 0.025))
+#: A structure is thin where it is thinner than this times the largest facet_size / cell_size
+#: given; the bounds apply there only.
+THIN_BELOW = 3.0
+#: A label is sampled more finely where it is thin when, meshed at the sizes given (after
+#: the volume relabelling), its volume is off by more than this (relative).
+THIN_TOLERANCE = 0.02
+#: Floors of the thin sizes, in units of the oracle's resolution (facet_size) and of its
+#: coarsest voxel spacing (facet_distance).
+THIN_SIZE_FLOOR = 0.5
+THIN_DISTANCE_FLOOR = 0.1
+
+
+class ThinSizing:
+    """The thin-structure bounds of one run (see the module notes).
+
+    The local thickness is computed on first use (:meth:`prepare`): a run whose labels all
+    keep their volume at the sizes given never pays for it.
+
+    Parameters
+    ----------
+    oracle : LabelOracle
+        With ``local_thickness(cap=...)``.
+    cap : float
+        Thickness from which a structure counts as sampled well enough by the sizes given.
+    size_floor, distance_floor : float
+        Floors of the bounds on facet_size / cell_size and on facet_distance.
+    """
+
+    def __init__(self, oracle, cap: float, size_floor: float, distance_floor: float):
+        self._oracle = oracle
+        self.cap = float(cap)
+        self.size_floor = float(size_floor)
+        self.distance_floor = float(distance_floor)
+        self.field = None  # oracles.thickness.ThicknessField, once prepared
+        self.levels: dict[int, int] = {}  # label -> index into THIN_LEVELS (labels refined)
+        self.seconds = 0.0
+
+    def prepare(self):
+        """Compute the local thickness (once); returns the field."""
+        if self.field is None:
+            t0 = time.perf_counter()
+            self.field = self._oracle.local_thickness(cap=self.cap)
+            self.seconds += time.perf_counter() - t0
+        return self.field
+
+    def thin_labels(self) -> set[int]:
+        """Labels with a place thinner than the cap."""
+        field = self.prepare()
+        values = np.asarray(field.grid[field.thickness < field.cap], np.int64)
+        return set(np.flatnonzero(np.bincount(values)).tolist()) if values.size else set()
+
+    @property
+    def labels(self) -> list[int]:
+        """The labels the bounds apply to (those that lost volume), ascending."""
+        return sorted(self.levels)
+
+    def _factors(self, points, labels):
+        """Local thickness and this run's factors at each point: ``(t, size factor, distance
+        factor)``, the factors ``inf`` where the label is not refined or the place not thin."""
+        labels = np.asarray(labels, np.int64)
+        t = self.prepare()(points, labels)
+        size = np.full(len(labels), np.inf)
+        dist = np.full(len(labels), np.inf)
+        for lab, level in self.levels.items():
+            sel = (labels == lab) & (t < self.cap)
+            size[sel], dist[sel] = THIN_LEVELS[level]
+        return t, size, dist
+
+    def facet_size(self, points, labels) -> np.ndarray:
+        """``(N,)`` bound on facet_size and cell_size at ``points`` in regions ``labels``
+        (``inf`` where the structure is not thin or its label not refined)."""
+        t, size, _ = self._factors(points, labels)
+        return np.maximum(size * t, self.size_floor)
+
+    def facet_distance(self, points, labels) -> np.ndarray:
+        """``(N,)`` bound on facet_distance (``inf`` where not thin or not refined)."""
+        t, _, dist = self._factors(points, labels)
+        return np.maximum(dist * t, self.distance_floor)
+
+    def escalate(self, errors: dict[int, float]) -> list[int]:
+        """Refine the labels whose volume is off by more than ``THIN_TOLERANCE`` and that have
+        thin places one level further (the first level for those not refined yet).
+
+        Returns
+        -------
+        list of int
+            The labels whose level changed (none: nothing more to do).
+        """
+        off = sorted(lab for lab, err in errors.items() if abs(err) > THIN_TOLERANCE)
+        if not off:
+            return []
+        thin = self.thin_labels()
+        changed = []
+        for lab in off:
+            if lab not in thin:
+                continue
+            level = self.levels.get(lab, -1) + 1
+            if level < len(THIN_LEVELS):
+                self.levels[lab] = level
+                changed.append(lab)
+        return changed
+
+
+def _largest_size(sizing, fallback: float) -> float:
+    """The largest value a sizing takes where it is known without sampling."""
+    if sizing.constant is not None:
+        return sizing.constant
+    if sizing.per_label:
+        values = [v for v in [sizing.default, *sizing.per_label.values()] if math.isfinite(v)]
+        return max(values) if values else fallback
+    return fallback
+
+
+def thin_sizing(oracle, criteria: Criteria, *, fallback_size: float) -> ThinSizing | None:
+    """The thin-structure bounds for ``oracle`` at the sampling of ``criteria``.
+
+    Parameters
+    ----------
+    oracle : LabelOracle
+        Used when it has ``local_thickness(cap=...)`` and ``label_volumes()``
+        (:class:`oracles.LabeledImage`).
+    criteria : Criteria
+        The criteria given.
+    fallback_size : float
+        The facet size assumed where ``criteria.facet_size`` is a field.
+
+    Returns
+    -------
+    ThinSizing or None
+        None when the oracle cannot tell its thickness or volumes.
+    """
+    if not callable(getattr(oracle, "local_thickness", None)) or not callable(getattr(oracle, "label_volumes", None)):
+        return None
+    h = float(oracle.resolution)
+    # the staircase of a voxel surface is as deep as the coarsest spacing allows: a facet
+    # distance below a tenth of it chases steps, not shape
+    coarse = float(np.max(getattr(oracle, "spacing", h)))
+    top = max(_largest_size(criteria.facet_size, fallback_size), _largest_size(criteria.cell_size, fallback_size))
+    # structures at least this thick are sampled well enough by the sizes given
+    return ThinSizing(oracle, THIN_BELOW * top, THIN_SIZE_FLOOR * h, THIN_DISTANCE_FLOOR * coarse)
+
+
+def label_volume_errors(complex_, oracle) -> dict[int, float]:
+    """Relative volume error of each label of ``complex_`` against ``oracle.label_volumes()``."""
+    lt = complex_.labelled_tets()
+    vol = np.abs(signed_volumes(lt.points, lt.tets))
+    target = oracle.label_volumes()
+    top = int(max(max(target, default=0), lt.labels.max(initial=0))) + 1
+    made = np.bincount(lt.labels, weights=vol, minlength=top)
+    return {int(lab): float(made[lab] / v - 1.0) for lab, v in target.items() if v > 0}
+
+
+def thin_criteria(criteria: Criteria, sizing: ThinSizing) -> Criteria:
+    """``criteria`` with the thin-structure bounds of ``sizing`` (at its current levels)."""
+    return dataclasses.replace(
+        criteria,
+        facet_size=criteria.facet_size.bounded(sizing.facet_size),
+        facet_distance=criteria.facet_distance.bounded(sizing.facet_distance),
+        cell_size=criteria.cell_size.bounded(sizing.facet_size),
+    )
+
+
+def thin_report(mesh, sizing: ThinSizing | None, given: Criteria, state: dict) -> dict:
+    """``mesh.info["thin_structures"]``: what the thin-structure sampling did.
+
+    Returns
+    -------
+    dict
+        ``enabled`` (the oracle knows its local thickness and voxel volumes); ``labels`` (those refined further: their volume was off by more than
+        ``THIN_TOLERANCE`` at the sizes given); ``volume_error_before`` per such label
+        (relative, after the volume relabelling); ``vertices_added`` (vertices the further
+        refinement inserted); ``vertices`` (vertices of tets where the thin bounds are below the
+        sizes given), ``by_label`` and ``bbox_by_label`` (where they are); ``seconds`` (the volume
+        check, and the local thickness when it was needed), ``thickness_seconds``.
+    """
+    if sizing is None:
+        return {"enabled": False, "labels": [], "vertices_added": 0, "vertices": 0, "by_label": {},
+                "bbox_by_label": {}}
+    labels = sizing.labels
+    out = {"enabled": True, "labels": labels, "levels": {lab: sizing.levels[lab] for lab in labels},
+           "tolerance": THIN_TOLERANCE,
+           "volume_error_before": {lab: state["errors_before"][lab] for lab in labels},
+           "vertices_added": int(state.get("vertices_after", 0)) - int(state.get("vertices_before", 0)),
+           "vertices": 0, "by_label": {}, "bbox_by_label": {},
+           "seconds": state.get("seconds", 0.0), "thickness_seconds": sizing.seconds}
+    if not labels:
+        out["vertices_added"] = 0
+        return out
+    tets = mesh.tets
+    tet_labels = np.asarray(mesh.tet_labels, np.int64)
+    centroids = mesh.points[tets].mean(axis=1)
+    binding = ((sizing.facet_size(centroids, tet_labels) < given.facet_size.evaluate(centroids, tet_labels))
+               | (sizing.facet_distance(centroids, tet_labels) < given.facet_distance.evaluate(centroids, tet_labels)))
+    marked = np.zeros(len(mesh.points), bool)
+    for lab in labels:
+        sel = binding & (tet_labels == lab)
+        if not sel.any():
+            continue
+        verts = np.unique(tets[sel])
+        marked[verts] = True
+        out["by_label"][lab] = int(len(verts))
+        pts = mesh.points[verts]
+        out["bbox_by_label"][lab] = [pts.min(axis=0).round(3).tolist(), pts.max(axis=0).round(3).tolist()]
+    out["vertices"] = int(marked.sum())
+    return out
