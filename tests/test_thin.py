@@ -1,0 +1,198 @@
+"""Local thickness (oracles.thickness) and thin-structure sampling (imgmesh.thin).
+
+The kernels are checked against plain numpy/scipy references (exact where the arithmetic is:
+squared distances on a unit grid are whole numbers, exact in float32); the sampling against
+phantoms whose voxel volumes are the answer.
+"""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy import ndimage
+
+import imgmesh
+import oracles
+from oracles import _thickness as K
+from oracles.thickness import local_thickness
+
+from _thin_phantoms import sheets, vessel_tree
+
+
+# ----------------------------------------------------------------------------- references
+def interface_reference(grid):
+    padded = np.pad(grid, 1)  # the outside is label 0
+    out = np.zeros(grid.shape, bool)
+    core = padded[1:-1, 1:-1, 1:-1]
+    for axis in range(3):
+        for step in (-1, 1):
+            out |= np.roll(padded, step, axis=axis)[1:-1, 1:-1, 1:-1] != core
+    return out
+
+
+def run_max_reference(grid, values, axis, width):
+    g = np.moveaxis(grid, axis, 0)
+    v = np.moveaxis(values, axis, 0)
+    out = np.empty_like(v)
+    n = g.shape[0]
+    for s in range(n):
+        best = v[s].copy()
+        for direction in (-1, 1):
+            same = np.ones(g.shape[1:], bool)
+            for d in range(1, width + 1):
+                r = s + direction * d
+                if not 0 <= r < n:
+                    break
+                same &= g[r] == g[s]
+                best = np.where(same, np.maximum(best, v[r]), best)
+        out[s] = best
+    return np.moveaxis(out, 0, axis)
+
+
+small_grids = st.tuples(st.integers(2, 9), st.integers(2, 9), st.integers(2, 9), st.integers(1, 4),
+                        st.integers(0, 2**31 - 1))
+
+
+def random_grid(shape_seed):
+    """Noise over blocky structures (2-voxel blocks), labels 0..n."""
+    *shape, n_labels, seed = shape_seed
+    rng = np.random.default_rng(seed)
+    noise = rng.integers(0, n_labels + 1, size=shape)
+    coarse = rng.integers(0, n_labels + 1, size=[(s + 1) // 2 for s in shape])
+    blocky = coarse.repeat(2, 0).repeat(2, 1).repeat(2, 2)[: shape[0], : shape[1], : shape[2]]
+    return np.where(rng.random(shape) < 0.3, noise, blocky).astype(np.int32)
+
+
+# ------------------------------------------------------------------------------- kernels
+@settings(max_examples=60, deadline=None)
+@given(small_grids)
+def test_interface_voxels_match_reference(spec):
+    grid = random_grid(spec)
+    out = np.empty(grid.shape, bool)
+    K.interface_voxels(grid, out)
+    assert np.array_equal(out, interface_reference(grid))
+
+
+@settings(max_examples=60, deadline=None)
+@given(small_grids, st.integers(0, 4))
+def test_run_max_matches_reference(spec, width):
+    grid = random_grid(spec)
+    values = np.random.default_rng(spec[-1]).random(grid.shape).astype(np.float32)
+    for axis in range(3):
+        out = np.empty_like(values)
+        K.run_max(grid, values, axis, width, out)
+        assert np.array_equal(out, run_max_reference(grid, values, axis, width))
+
+
+@settings(max_examples=60, deadline=None)
+@given(small_grids, st.integers(1, 4))
+def test_bounded_distance_is_exact_within_its_reach(spec, reach):
+    """Three min-plus passes give the squared Euclidean distance to the nearest interface voxel
+    wherever it is at most reach^2 (whole numbers on a unit grid: exact in float32)."""
+    grid = random_grid(spec)
+    interface = np.empty(grid.shape, bool)
+    K.interface_voxels(grid, interface)
+    if not interface.any():
+        return
+    far = np.float32(reach * reach)
+    r = np.where(interface, 0.0, far).astype(np.float32)
+    out = np.empty_like(r)
+    for axis in range(3):
+        K.min_plus(r, axis, reach, 1.0, out)
+        r, out = out, r
+    exact = ndimage.distance_transform_edt(~interface) ** 2
+    near = exact <= reach * reach
+    assert np.array_equal(r[near], exact[near].astype(np.float32))
+    assert np.all(r[~near] >= far)
+
+
+def test_thickness_of_slabs_and_tubes():
+    """A slab w voxels thick has thickness w; a tube of radius R about 2 R; thick places the cap."""
+    grid = np.zeros((40, 30, 30), np.int32)
+    grid[5:8, 2:28, 2:28] = 1  # a slab 3 voxels thick along i
+    grid[20:21, 2:28, 2:28] = 2  # one voxel thick
+    grid[25:39, 2:28, 2:28] = 3  # 14 thick: beyond a cap of 8
+    t = local_thickness(grid, (1.0, 1.0, 1.0), cap=8.0)
+    assert np.allclose(t[grid == 1][:100], 3.0)
+    assert np.all(t[grid == 2] == 1.0)
+    assert np.all(t[30:34, 10:20, 10:20] == 8.0)
+    # anisotropic spacing: the slab along i is 3 x 2 = 6 thick (half a voxel of the smallest
+    # spacing is added on each side, so a voxel-thick layer along a coarse axis reads thinner)
+    t2 = local_thickness(grid, (2.0, 1.0, 1.0), cap=20.0)
+    assert np.all(t2[6, 10:20, 10:20] == pytest.approx(5.0))
+    tube = np.zeros((30, 30, 20), np.int32)
+    ii, jj = np.meshgrid(np.arange(30), np.arange(30), indexing="ij")
+    tube[(ii - 15) ** 2 + (jj - 15) ** 2 <= 9, :] = 1  # radius 3
+    tt = local_thickness(tube, (1.0, 1.0, 1.0), cap=12.0)
+    assert 5.0 <= np.median(tt[tube == 1]) <= 7.5
+
+
+def test_thickness_at_reads_the_label_asked_for():
+    grid = np.zeros((20, 20, 20), np.int32)
+    grid[:, :, :10] = 1
+    grid[:, :, 10] = 2  # a sheet on top of a thick block
+    image = oracles.LabeledImage(grid)
+    field = image.local_thickness(cap=6.0)
+    p = np.array([[10.0, 10.0, 9.6], [10.0, 10.0, 9.6], [10.0, 10.0, 9.6], [-5.0, 0.0, 0.0]])
+    t = field(p, np.array([1, 2, 0, 1]))
+    assert t[0] == 6.0  # the block: thicker than the cap
+    assert t[1] == 1.0  # the sheet at the same point
+    assert t[3] == 6.0  # outside the image: the cap (nothing known)
+
+
+# ------------------------------------------------------------------------- thin sampling
+def _volume_errors(mesh, arr):
+    p = mesh.points[mesh.tets]
+    vol = np.abs(np.einsum("ij,ij->i", np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), p[:, 3] - p[:, 0])) / 6
+    return {int(lab): float(vol[mesh.tet_labels == lab].sum() / np.sum(arr == lab) - 1.0)
+            for lab in np.unique(arr[arr > 0])}
+
+
+def test_one_voxel_sheets_keep_their_volume():
+    """Sheets one voxel thick (flat, tilted, wavy) within 10% at the default sizes; without
+    the thin-structure sampling the tilted and wavy ones lose about a fifth."""
+    arr = sheets()
+    image = oracles.LabeledImage(arr)
+    plain = imgmesh.mesh(image, optimize=(), thin_structures=False)
+    thin = imgmesh.mesh(image, optimize=())
+    before, after = _volume_errors(plain, arr), _volume_errors(thin, arr)
+    assert min(before.values()) < -0.10  # the case is a real one
+    assert all(abs(e) <= 0.10 for e in after.values()), after
+    report = thin.info["thin_structures"]
+    assert report["enabled"] and set(report["labels"]) >= {2, 3}
+    # the same refinement up to the volume check, then the added vertices (the meshes leave
+    # out the vertices no labelled tet uses)
+    added = len(thin.points) - len(plain.points)
+    assert report["vertices_added"] > 0 and abs(added - report["vertices_added"]) <= 0.05 * report["vertices_added"]
+    assert report["vertices"] > 0 and set(report["by_label"]) <= set(report["labels"])
+    lo, hi = image.bbox
+    for box in report["bbox_by_label"].values():
+        assert np.all(np.asarray(box[0]) >= lo - 1e-9) and np.all(np.asarray(box[1]) <= hi + 1e-9)
+    assert not plain.info["thin_structures"]["enabled"]
+
+
+def test_vessel_tree_keeps_its_volume_at_three_times_the_smallest_radius():
+    """Tubes of radius 1 to 3 voxels: within 3% at facet_size 3 (three times the smallest radius)."""
+    arr = vessel_tree()
+    mesh = imgmesh.mesh(oracles.LabeledImage(arr), facet_size=3.0, optimize=())
+    (error,) = _volume_errors(mesh, arr).values()
+    assert abs(error) <= 0.03, error
+    plain = imgmesh.mesh(oracles.LabeledImage(arr), facet_size=3.0, optimize=(), thin_structures=False)
+    assert _volume_errors(plain, arr)[1] < -0.05
+
+
+def test_nothing_changes_where_every_label_keeps_its_volume():
+    """Thick structures: the same arrays with and without the thin-structure sampling."""
+    g = np.indices((30, 30, 30)).astype(float)
+    arr = ((g[0] - 15) ** 2 + (g[1] - 15) ** 2 + (g[2] - 15) ** 2 <= 100).astype(np.int32)
+    image = oracles.LabeledImage(arr)
+    a = imgmesh.mesh(image, facet_size=3.0, facet_distance=0.5, cell_size=3.0, optimize=())
+    b = imgmesh.mesh(image, facet_size=3.0, facet_distance=0.5, cell_size=3.0, optimize=(), thin_structures=False)
+    assert np.array_equal(a.points, b.points) and np.array_equal(a.tets, b.tets)
+    assert a.info["thin_structures"]["labels"] == [] and a.info["thin_structures"]["vertices_added"] == 0
+
+
+def test_thin_structures_option_is_checked_before_work():
+    with pytest.raises(imgmesh.MeshingError, match="thin_structures"):
+        imgmesh.mesh(oracles.LabeledImage(np.ones((4, 4, 4), np.int32)), thin_structures="yes")
