@@ -641,8 +641,11 @@ def _run_tasks(tasks, rows, counts, report, scheduler, n_workers, threads_per_wo
 
     with _client(scheduler, n_workers, threads_per_worker) as client:
         futures = {}
-        for i, task in tasks:
-            future = client.submit(mesh_subject, task, key=f"imgmesh-batch-{i}-{task['output']}", pure=False)
+        # largest inputs first (longest-processing-time order): a large subject started last
+        # would leave the other workers idle at the end of the batch
+        for rank, (i, task) in enumerate(sorted(tasks, key=lambda item: -_input_size(item[1]["input_path"]))):
+            future = client.submit(mesh_subject, task, key=f"imgmesh-batch-{i}-{task['output']}", pure=False,
+                                   priority=len(tasks) - rank)
             futures[future] = (i, task)
         try:
             for future in as_completed(futures):
@@ -659,6 +662,14 @@ def _run_tasks(tasks, rows, counts, report, scheduler, n_workers, threads_per_wo
                 report(output=row["output"], status=row["status"])
         finally:
             client.cancel(list(futures))
+
+
+def _input_size(path: str) -> int:
+    """Bytes of an input file (0 when it cannot be read): the work a subject takes grows with it."""
+    try:
+        return os.stat(path).st_size
+    except OSError:
+        return 0
 
 
 def format_table(summary: dict) -> str:
