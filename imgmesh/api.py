@@ -462,7 +462,7 @@ def mesh(
         logger.info("thin structures: labels %s are off in volume (%s); their thin places are sampled more "
                     "finely (levels %s)", changed, {lab: round(errors[lab], 4) for lab in changed},
                     {lab: thin.levels[lab] for lab in changed})
-        return thin_criteria(criteria, thin)
+        return thin_criteria(criteria, thin), changed
 
     t0 = time.perf_counter()
     seeds, seed_pairs = oracle.seed_points()

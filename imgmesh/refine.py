@@ -99,6 +99,7 @@ class _Refiner:
         self.kind = np.zeros(0, np.int8)
         self._visit_stamp = 0
         self._round_stamp = 0
+        self._forced = None  # tets to judge again at the next update (continuations)
 
     # ------------------------------------------------------------------ storage
     def _ensure_capacity(self) -> None:
@@ -178,6 +179,9 @@ class _Refiner:
         tri = self.tri
         tv, tn, alive = tri.tet_vertices, tri.tet_neighbors, tri.tet_alive
         changed = tri.pop_changed()  # the tets created since the last call, ascending
+        if self._forced is not None:  # a continuation under new criteria: these are judged again
+            changed = np.union1d(changed, self._forced[tri.tet_alive[self._forced]])
+            self._forced = None
         if len(changed) == 0:
             return
         points = tri.points
@@ -447,10 +451,11 @@ class _Refiner:
             more = followup(self._complex())
             if more is None:
                 break
-            # continue under the new criteria: every tet is judged again
-            self.criteria = more
-            self.sin_bound = more.sin_bound
-            self.tri.mark_all_changed()
+            # continue under the new criteria: the tets of the labels they change, and their
+            # neighbours (for the facets between them), are judged again
+            self.criteria, labels = more
+            self.sin_bound = self.criteria.sin_bound
+            self._forced = self._tets_of_labels(labels)
             self.f_stuck[:] = False
             self.c_stuck[:] = False
             self.pending_facets = []
@@ -462,6 +467,19 @@ class _Refiner:
         self.stats.seconds["total"] = time.perf_counter() - start_time
         self._report("done", bad_facets=0, bad_cells=0)
         return self._complex()
+
+    def _tets_of_labels(self, labels) -> np.ndarray:
+        """Live tets with a label in ``labels`` or a face neighbour with one (ascending)."""
+        tri = self.tri
+        n = self.cap
+        alive = tri.tet_alive[:n]
+        mine = alive & np.isin(self.label[:n], np.asarray(labels, np.int64))
+        nb = tri.tet_neighbors[:n]
+        near = mine.copy()
+        for i in range(4):
+            valid = nb[:, i] >= 0
+            near[nb[mine & valid, i]] = True
+        return np.flatnonzero(near & alive).astype(np.int64)
 
     def _complex(self) -> LabelledComplex:
         return LabelledComplex(self.tri, self.label[: self.cap].copy(), self.kind[: self.tri.n_vertices].copy())
@@ -573,10 +591,11 @@ def refine(oracle, criteria: Criteria, seeds, seed_pairs, *, relative_error: flo
     max_vertices : int, optional
         Stop once the triangulation has this many vertices.
     followup : callable, optional
-        ``followup(complex) -> Criteria or None``, called each time refinement completes
-        (with the complex as it stands, circumcentre labels): new criteria continue the
-        refinement on the same triangulation, every tet judged again (the thin-structure
-        sampling of :mod:`imgmesh.thin` uses it); None ends it. The report's ``continued``
+        ``followup(complex) -> (Criteria, labels) or None``, called each time refinement
+        completes (with the complex as it stands, circumcentre labels): new criteria that differ
+        from the current ones only for ``labels`` continue the refinement on the same
+        triangulation, the tets of those labels and their neighbours judged again (the
+        thin-structure sampling of :mod:`imgmesh.thin` uses it); None ends it. The report's ``continued``
         counts the continuations.
 
     Returns

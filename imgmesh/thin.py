@@ -1,23 +1,28 @@
-"""Thin-structure sampling: sizes bounded by the local thickness of each label.
+"""Thin-structure sampling: sizes bounded by the local thickness of each label that needs it.
 
 Sizes given by the user (or :func:`imgmesh.api.default_sizes`) are upper bounds. Where a
 label is locally thinner than that sampling (a vessel, a one-voxel sheet, a small blob), a
 restricted Delaunay mesh at the given sizes has too few vertices across the structure: its tets
-span it with circumcentres outside, its polyhedral surface cuts deep into a tube of the
-facet size's diameter, and the structure loses much of its volume (or disappears). With the
-local thickness ``t`` of the label at a point (:meth:`oracles.LabeledImage.local_thickness`,
-one pass over the voxels for every label), the sizes there become at most
+span it with circumcentres outside, its polyhedral surface cuts deep into a tube a few faces
+round, chords cut across the steps of a one-voxel sheet, and the structure loses much of its
+volume. So, once refinement at the given sizes completes, each label's volume (after the volume
+relabelling) is compared with its voxel volume; a label off by more than ``THIN_TOLERANCE``
+that has places thinner than ``THIN_BELOW`` times the largest size given is refined further
+there, refinement continuing on the same triangulation. With ``t`` the local thickness of the
+label at a point (:meth:`oracles.LabeledImage.local_thickness`, one pass over the voxels for
+every label, computed only when some label is off), the sizes there become at most
 
-- ``facet_size`` and ``cell_size``: ``THIN_FACET_SIZE * t`` (about two faces across the
-  structure),
-- ``facet_distance``: ``THIN_FACET_DISTANCE * t`` (the depth of a chord across a tube of
-  diameter ``t`` that keeps its cross-section's area within about 3%),
+- ``facet_size``: ``a * t``,
+- ``facet_distance``: ``b * t`` (a chord's depth relative to the structure's own size),
 
-never below the floors ``THIN_SIZE_FLOOR`` and ``THIN_DISTANCE_FLOOR`` (in units of the
-oracle's resolution): below a voxel the image holds no more shape to follow. Where the label is
-thicker than ``given facet_size / THIN_FACET_SIZE`` nothing changes, so meshes of images with
-no thin structure are the same with and without it. An oracle without ``local_thickness``
-(implicit functions, phantoms) is meshed at the given sizes.
+with ``(a, b)`` the first level of ``THIN_LEVELS`` (gentlest first); a label still off after
+that goes one level further, up to the last. The bounds never go below ``THIN_SIZE_FLOOR``
+(resolution units) and ``THIN_DISTANCE_FLOOR`` (units of the coarsest voxel spacing: a facet
+distance below a tenth of a voxel's step chases the staircase, not the shape). ``cell_size``
+is not bounded: measured, bounding it too added 8% vertices on the abdomen phantom for no
+volume gained. Labels that keep their volume get exactly the mesh they would get without it.
+An oracle without ``local_thickness`` and ``label_volumes`` (implicit functions, phantoms) is
+meshed at the given sizes.
 """
 from __future__ import annotations
 
@@ -36,7 +41,7 @@ logger = logging.getLogger(__name__)
 __all__ = ["THIN_LEVELS", "THIN_TOLERANCE", "ThinSizing", "thin_sizing", "label_volume_errors",
            "thin_criteria", "thin_report"]
 
-#: The bounds, gentlest first: ``(facet_size and cell_size, facet_distance)`` at most these
+#: The bounds, gentlest first: ``(facet_size, facet_distance)`` at most these
 #: times the local thickness. A label that loses volume at the sizes given is refined at the
 #: first level where it is thin; one still off after that goes to the next level.
 THIN_LEVELS = ((2.0, 0.2), (1.0, 0.1), (1.0, 0.05), (0.7, 0.025))
@@ -65,7 +70,7 @@ class ThinSizing:
     cap : float
         Thickness from which a structure counts as sampled well enough by the sizes given.
     size_floor, distance_floor : float
-        Floors of the bounds on facet_size / cell_size and on facet_distance.
+        Floors of the bounds on facet_size and on facet_distance.
     """
 
     def __init__(self, oracle, cap: float, size_floor: float, distance_floor: float):
@@ -109,7 +114,7 @@ class ThinSizing:
         return t, size, dist
 
     def facet_size(self, points, labels) -> np.ndarray:
-        """``(N,)`` bound on facet_size and cell_size at ``points`` in regions ``labels``
+        """``(N,)`` bound on facet_size at ``points`` in regions ``labels``
         (``inf`` where the structure is not thin or its label not refined)."""
         t, size, _ = self._factors(points, labels)
         return np.maximum(size * t, self.size_floor)
@@ -198,7 +203,6 @@ def thin_criteria(criteria: Criteria, sizing: ThinSizing) -> Criteria:
         criteria,
         facet_size=criteria.facet_size.bounded(sizing.facet_size),
         facet_distance=criteria.facet_distance.bounded(sizing.facet_distance),
-        cell_size=criteria.cell_size.bounded(sizing.facet_size),
     )
 
 
