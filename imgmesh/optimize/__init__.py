@@ -20,13 +20,14 @@ Lloyd smoothing is planned. Shared kernels are in ``_kernels``.
 from __future__ import annotations
 
 from .exudation import exude
+from .insertion import insert
 from .perturbation import perturb
 from .smoothing import odt
 
-__all__ = ["DEFAULT", "OPTIMIZERS", "exude", "odt", "perturb"]
+__all__ = ["DEFAULT", "OPTIMIZERS", "exude", "insert", "odt", "perturb"]
 
 #: Optimizer name -> pass.
-OPTIMIZERS = {"perturb": perturb, "exude": exude, "odt": odt}
+OPTIMIZERS = {"perturb": perturb, "exude": exude, "odt": odt, "insert": insert}
 #: What ``imgmesh.mesh`` and ``imgmesh mesh`` run after refinement unless told otherwise:
 #: perturbation moves vertices (interface vertices along their interface) out of slivers, then
 #: exudation removes most of what is left with vertex weights (CGAL Mesh_3's default order).

@@ -1,0 +1,265 @@
+"""Sliver-driven point insertion: an optimizer pass over the labelled complex (:func:`insert`).
+
+Perturbation cannot remove a sliver whose four vertices lie on interfaces when every move
+that would flip it changes an interface triangle below the facet angle or the patch's
+topology (a flat tet lying against a surface, often carrying two of its triangles, or spanning
+a thin layer), nor one whose vertices are corners. Delaunay refinement removes such a tet by
+inserting a point in its circumball (Chew; Shewchuk's and Li's sliver-driven refinement,
+seeds/003 §4.2): every tet whose circumball contains the point is replaced by the point's star.
+Here the point is chosen so that the labelled complex keeps every interface face:
+
+- candidates: the sliver's circumcentre and points of its circumball along the normal of its
+  largest face, both ways, and in a few other directions, at fractions of its circumradius;
+- a candidate is admissible only when its whole conflict region (the tets the insertion
+  replaces, :meth:`imgmesh.delaunay.Triangulation.conflict_region`, exact) consists of finite
+  tets of the sliver's own label. The new tets, the point joined to the region's boundary
+  faces, then all take that label: every label's region is exactly the same polyhedron, so
+  volumes, interface faces (with their label pairs), components and manifoldness are untouched;
+  the new vertex is an interior vertex;
+- the new tets are predicted from the conflict region (exactly the tets the insertion makes);
+  the candidate whose new tets have the largest smallest dihedral angle is inserted when that
+  angle exceeds the smallest angle of the tets it replaces, and no new tet exceeds its cell
+  criteria by more than the perturber's ``CELL_SLACK`` (nor more than the replaced tets did).
+
+So the mesh's smallest dihedral angle never decreases; the price is one vertex per sliver
+removed.
+"""
+from __future__ import annotations
+
+import logging
+import time
+
+import numpy as np
+
+from ..complex import KIND_INTERIOR, LabelledComplex
+from ..geometry import circumspheres_into, dihedral_angles
+from .perturbation import CELL_SLACK, labelled_quality
+
+logger = logging.getLogger(__name__)
+
+__all__ = ["insert"]
+
+# Candidate points, as fractions of the sliver's circumradius from its circumcentre: along the
+# normal of its largest face (both ways) and along RANDOM_DIRECTIONS random directions.
+NORMAL_OFFSETS = (0.0, 0.2, -0.2, 0.4, -0.4, 0.6, -0.6, 0.8, -0.8)
+RANDOM_OFFSETS = (0.3, 0.6)
+RANDOM_DIRECTIONS = 6
+# Conflict regions larger than this are not considered (a far-reaching circumball).
+MAX_REGION = 200
+
+
+def _min_dihedral(points, quads) -> float:
+    if len(quads) == 0:
+        return 180.0
+    a = dihedral_angles(points, quads)
+    return float(np.nan_to_num(a, nan=0.0).min())
+
+
+class Inserter:
+    """Checked insertions of single points into a labelled complex (:meth:`try_sliver`)."""
+
+    def __init__(self, cx: LabelledComplex, *, criteria=None, rng=None):
+        self.cx = cx
+        self.tri = cx.triangulation
+        self.criteria = criteria
+        self.rng = rng if rng is not None else np.random.default_rng(0)
+        self.stats = {"slivers_tried": 0, "candidates": 0, "points_inserted": 0, "rejected_labels": 0,
+                      "rejected_quality": 0, "rejected_cells": 0, "reverted": 0}
+
+    def _cell_badness(self, points, quads, labels) -> float:
+        if self.criteria is None or len(quads) == 0:
+            return 0.0
+        q = np.ascontiguousarray(quads, dtype=np.int32)
+        n = len(q)
+        cc, r2, me2 = np.empty((n, 3)), np.empty(n), np.empty(n)
+        circumspheres_into(q, points, np.arange(n, dtype=np.int64), cc, r2, me2)
+        bad = self.criteria.cell_badness(cc, r2, me2, np.asarray(labels))[1]
+        return float(np.nan_to_num(bad, nan=np.inf).max())
+
+    def _candidates(self, quad) -> np.ndarray:
+        pts = self.tri.points
+        cc, r2, me2 = np.empty((1, 3)), np.empty(1), np.empty(1)
+        circumspheres_into(np.asarray([quad], np.int32), pts, np.zeros(1, np.int64), cc, r2, me2)
+        c, r = cc[0], float(np.sqrt(r2[0]))
+        if not (np.isfinite(c).all() and np.isfinite(r)) or r <= 0:
+            return np.zeros((0, 3))
+        p = pts[np.asarray(quad)]
+        best, normal = -1.0, None
+        for j in range(4):
+            f = np.delete(p, j, axis=0)
+            n = np.cross(f[1] - f[0], f[2] - f[0])
+            a = float(np.linalg.norm(n))
+            if a > best:
+                best, normal = a, n / a if a > 0 else n
+        out = [c + s * r * normal for s in NORMAL_OFFSETS]
+        g = self.rng.normal(size=(RANDOM_DIRECTIONS, 3))
+        g /= np.linalg.norm(g, axis=1, keepdims=True)
+        for s in RANDOM_OFFSETS:
+            out.extend(c + s * r * g)
+        return np.asarray(out)
+
+    def _plan(self, p, row, label):
+        """``(q_new, q_old, new_quads, points)`` for inserting ``p``, or None when its conflict
+        region is not made of finite tets of ``label`` containing ``row``."""
+        tri, cx = self.tri, self.cx
+        region = tri.conflict_region(p, hint=int(row))
+        if len(region) == 0 or len(region) > MAX_REGION or row not in region:
+            return None
+        tv, tn = tri.tet_vertices, tri.tet_neighbors
+        quads = tv[region]
+        if (quads < 0).any() or (cx.tet_labels[region] != label).any():
+            self.stats["rejected_labels"] += 1
+            return None
+        inside = np.isin(tn[region], region)
+        faces = []
+        for j in range(4):
+            sel = ~inside[:, j]
+            if sel.any():
+                # the face opposite vertex j, oriented so that (face, p) is positive like the tet
+                # with p in place of vertex j
+                faces.append(np.where(np.arange(4)[None, :] == j, -1, quads[sel]))
+        new = np.concatenate(faces)  # -1 marks p's place
+        used = np.unique(quads)
+        points = np.vstack([tri.points[used], p[None, :]])
+        remap = np.full(new.shape, len(used), np.int64)
+        remap[new >= 0] = np.searchsorted(used, new[new >= 0])
+        old_local = np.searchsorted(used, quads)
+        return _min_dihedral(points, remap), _min_dihedral(points, old_local), remap, points, quads
+
+    def try_sliver(self, row) -> bool:
+        """Insert the best admissible candidate point for the sliver at tet ``row``."""
+        tri, cx = self.tri, self.cx
+        label = int(cx.tet_labels[row])
+        quad = tri.tet_vertices[row].astype(np.int64)
+        self.stats["slivers_tried"] += 1
+        best = None
+        for p in self._candidates(quad):
+            self.stats["candidates"] += 1
+            plan = self._plan(p, row, label)
+            if plan is None:
+                continue
+            q_new, q_old = plan[0], plan[1]
+            if q_new <= q_old + 1e-9:
+                self.stats["rejected_quality"] += 1
+                continue
+            if best is None or q_new > best[1][0]:
+                best = (p, plan)
+        if best is None:
+            return False
+        p, (q_new, q_old, new_local, points, old_quads) = best
+        if self.criteria is not None:
+            old_bad = self._cell_badness(tri.points, old_quads, np.full(len(old_quads), label))
+            if self._cell_badness(points, new_local, np.full(len(new_local), label)) > max(CELL_SLACK, old_bad) + 1e-9:
+                self.stats["rejected_cells"] += 1
+                return False
+        res = tri.insert(p, hint=int(row))
+        if res.status != "inserted":
+            return False
+        cx.fit()
+        if len(cx.vertex_kind) < tri.n_vertices:
+            kind = np.zeros(max(tri.n_vertices, 2 * len(cx.vertex_kind)), np.int8)
+            kind[: len(cx.vertex_kind)] = cx.vertex_kind
+            cx.vertex_kind = kind
+        cx.vertex_kind[res.vertex] = KIND_INTERIOR
+        cx.tet_labels[res.created] = label
+        # the insertion made exactly the predicted tets (the same exact conflict region): check
+        created_q = _min_dihedral(tri.points, tri.tet_vertices[res.created].astype(np.int64))
+        hidden = (tri.vertex_status[np.unique(old_quads)] != 0).any()
+        if len(res.created) != len(new_local) or hidden or created_q <= q_old + 1e-9:
+            self._revert(res.vertex, old_quads, label)
+            return False
+        self.stats["points_inserted"] += 1
+        return True
+
+    def _revert(self, v, old_quads, label):
+        """Remove the inserted vertex: the tets before come back; give them ``label``."""
+        tri, cx = self.tri, self.cx
+        tri.remove(int(v))
+        cx.fit()
+        want = {tuple(sorted(q)) for q in old_quads.tolist()}
+        for u in np.unique(old_quads):
+            for t in tri.incident_tets(int(u)):
+                if tuple(sorted(tri.tet_vertices[t].tolist())) in want:
+                    cx.tet_labels[t] = label
+        cx.vertex_kind[v] = 0
+        self.stats["reverted"] += 1
+
+
+def insert(complex_: LabelledComplex, oracle=None, *, sliver_bound: float = 10.0, max_iterations: int = 2,
+           criteria=None, seed: int = 0, time_limit=None, progress=None) -> dict:
+    """Sliver-driven point insertion into a labelled complex, in place (see the module notes).
+
+    Parameters
+    ----------
+    complex_ : LabelledComplex
+    oracle : LabelOracle, optional
+        Not used: the point goes inside one label's region, which the conflict region's labels
+        decide (taken for the common signature of the optimizers).
+    sliver_bound : float
+        Labelled tets with a smallest dihedral angle below this (degrees) are treated, worst
+        first.
+    max_iterations : int
+        Passes over the slivers (a pass stops the iterations when it inserts nothing).
+    criteria : imgmesh.criteria.Criteria, optional
+        The refinement's criteria: no new tet may exceed its cell criteria by more than
+        ``CELL_SLACK`` (nor more than the tets it replaces). None: no such bound.
+    seed : int
+        Seed of the random candidate directions (deterministic for a given seed).
+    time_limit : float, optional
+        Seconds after which the pass stops (between two slivers).
+    progress : callable, optional
+        Called with a dict (``iteration``, ``done``, ``of``, ``slivers``) every 100 slivers and
+        after each pass.
+
+    Returns
+    -------
+    dict
+        ``complete``, ``stop_reason``, ``iterations``, ``slivers_tried``, ``candidates``,
+        ``points_inserted`` (also as ``moves_tried`` / ``moves_kept``), rejection counts,
+        ``seconds``, ``min_dihedral_before``/``after``, ``slivers_before``/``after``.
+    """
+    if isinstance(max_iterations, bool) or not isinstance(max_iterations, (int, np.integer)) or max_iterations < 1:
+        raise ValueError(f"max_iterations: expected a positive integer, got {max_iterations!r}")
+    start = time.perf_counter()
+    ins = Inserter(complex_, criteria=criteria, rng=np.random.default_rng(seed))
+    tri = complex_.triangulation
+    ids, q = labelled_quality(complex_)
+    before = (float(q.min(initial=180.0)), int((q < sliver_bound).sum()))
+    stopped = False
+    it = 0
+    for it in range(1, max_iterations + 1):
+        sel = q < sliver_bound
+        order = np.argsort(q[sel], kind="stable")
+        todo = tri.tet_vertices[ids[sel][order]].astype(np.int64).copy()
+        done = 0
+        for k, quad in enumerate(todo):
+            if time_limit is not None and time.perf_counter() - start > time_limit:
+                stopped = True
+                break
+            if progress is not None and k % 100 == 99:
+                progress({"iteration": it, "done": k + 1, "of": len(todo)})
+            if tri.vertex_status[quad[0]] != 0:
+                continue
+            star = tri.incident_tets(int(quad[0]))
+            rows = star[(np.sort(tri.tet_vertices[star], axis=1) == np.sort(quad)).all(axis=1)]
+            if len(rows) == 0 or complex_.tet_labels[rows[0]] == 0:
+                continue  # gone already (an earlier insertion replaced it)
+            done += ins.try_sliver(int(rows[0]))
+        ids, q = labelled_quality(complex_)
+        if progress is not None:
+            progress({"iteration": it, "done": len(todo), "of": len(todo), "slivers": int((q < sliver_bound).sum())})
+        logger.info("insertion pass %d: %d points inserted for %d slivers; min dihedral %.3g", it, done, len(todo),
+                    q.min(initial=180.0))
+        if stopped or done == 0:
+            break
+    stats = {"complete": not stopped,
+             "stop_reason": f"time limit of {time_limit:.3g} s reached" if stopped else "",
+             "iterations": it}
+    stats.update(ins.stats)
+    stats.update({"moves_tried": ins.stats["slivers_tried"], "moves_kept": ins.stats["points_inserted"],
+                  "seconds": time.perf_counter() - start, "min_dihedral_before": before[0],
+                  "slivers_before": before[1], "min_dihedral_after": float(q.min(initial=180.0)),
+                  "slivers_after": int((q < sliver_bound).sum())})
+    if stopped:
+        logger.warning("insertion stopped: %s", stats["stop_reason"])
+    return stats
