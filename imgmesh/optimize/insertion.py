@@ -39,13 +39,25 @@ logger = logging.getLogger(__name__)
 
 __all__ = ["insert"]
 
-# Candidate points, as fractions of the sliver's circumradius from its circumcentre: along the
-# normal of its largest face (both ways) and along RANDOM_DIRECTIONS random directions.
-NORMAL_OFFSETS = (0.0, 0.2, -0.2, 0.4, -0.4, 0.6, -0.6, 0.8, -0.8)
-RANDOM_OFFSETS = (0.3, 0.6)
-RANDOM_DIRECTIONS = 6
+# Candidate points: the sliver's circumcentre and points along the normal of its largest face,
+# both ways, at these fractions of its circumradius; then RANDOM_POINTS points drawn uniformly in
+# its circumball (a flat tet lying against an interface has admissible points only in a small
+# part of its ball, on its own label's side, away from the other labels' circumballs).
+NORMAL_OFFSETS = (0.0, 0.3, -0.3, 0.6, -0.6)
+RANDOM_POINTS = 48
+# Random points drawn in the ball before those inside the circumball of a tet of another label
+# at the sliver's vertices (which the conflict region would reach) are set aside.
+RANDOM_DRAWS = 1000
+# A candidate whose new tets have at least this smallest dihedral angle (degrees) is taken at once.
+GOOD_ENOUGH = 20.0
 # Conflict regions larger than this are not considered (a far-reaching circumball).
 MAX_REGION = 200
+
+
+def label_row(tri, quad, rows):
+    """The row among ``rows`` holding the tet ``quad``."""
+    hit = (np.sort(tri.tet_vertices[rows], axis=1) == np.sort(np.asarray(quad))).all(axis=1)
+    return rows[np.flatnonzero(hit)[0]]
 
 
 def _min_dihedral(points, quads) -> float:
@@ -91,12 +103,28 @@ class Inserter:
             a = float(np.linalg.norm(n))
             if a > best:
                 best, normal = a, n / a if a > 0 else n
-        out = [c + s * r * normal for s in NORMAL_OFFSETS]
-        g = self.rng.normal(size=(RANDOM_DIRECTIONS, 3))
-        g /= np.linalg.norm(g, axis=1, keepdims=True)
-        for s in RANDOM_OFFSETS:
-            out.extend(c + s * r * g)
-        return np.asarray(out)
+        out = np.asarray([c + s * r * normal for s in NORMAL_OFFSETS])
+        g = self.rng.normal(size=(RANDOM_DRAWS, 3))
+        g *= (r * self.rng.uniform(0.0, 1.0, size=(RANDOM_DRAWS, 1)) ** (1.0 / 3.0)
+              / np.linalg.norm(g, axis=1, keepdims=True))
+        g += c
+        # tets of another label around the sliver: a point in one of their circumballs would
+        # put it in the conflict region
+        tri, cx = self.tri, self.cx
+        near = np.unique(np.concatenate([tri.incident_tets(int(x)) for x in quad]))
+        quads = tri.tet_vertices[near]
+        foreign = near[((quads < 0).any(axis=1)) | (cx.tet_labels[near] != cx.tet_labels[label_row(tri, quad, near)])]
+        fin = foreign[(tri.tet_vertices[foreign] >= 0).all(axis=1)]
+        if len(fin):
+            m = len(fin)
+            fc, fr2, fme = np.empty((m, 3)), np.empty(m), np.empty(m)
+            circumspheres_into(np.ascontiguousarray(tri.tet_vertices[fin]), tri.points, np.arange(m, dtype=np.int64),
+                               fc, fr2, fme)
+            ok = np.isfinite(fr2)
+            fc, fr2 = fc[ok], fr2[ok]
+            d2 = ((g[:, None, :] - fc[None, :, :]) ** 2).sum(axis=2)
+            g = g[(d2 > fr2[None, :]).all(axis=1)]
+        return np.concatenate([out, g[:RANDOM_POINTS]])
 
     def _plan(self, p, row, label):
         """``(q_new, q_old, new_quads, points)`` for inserting ``p``, or None when its conflict
@@ -144,6 +172,8 @@ class Inserter:
                 continue
             if best is None or q_new > best[1][0]:
                 best = (p, plan)
+                if q_new >= GOOD_ENOUGH:
+                    break
         if best is None:
             return False
         p, (q_new, q_old, new_local, points, old_quads) = best
