@@ -1,0 +1,187 @@
+"""Sliver-driven point insertion (imgmesh.optimize.insert): the labelled complex kept exactly,
+the smallest angle never lowered, slivers removed, time limits honoured."""
+from __future__ import annotations
+
+import importlib
+
+import numpy as np
+import pytest
+
+import imgmesh
+import imgmesh.geometry
+from imgmesh.complex import KIND_INTERIOR, KIND_SURFACE, LabelledComplex
+from imgmesh.delaunay import Triangulation
+from imgmesh.optimize import OPTIMIZERS, insert
+from imgmesh.optimize import insertion as I
+from imgmesh.topology import manifold_defects
+from oracles import phantoms
+
+Q = importlib.import_module("imgmesh.metrics")
+CRIT = dict(facet_size=3.0, facet_distance=0.3, cell_size=4.0)
+
+
+@pytest.fixture(scope="module")
+def inserted():
+    ph = phantoms.three_junction()
+    plans = ((), ("perturb",), ("perturb", "insert"), ("perturb", "insert", "exude"), ("insert",))
+    return ph, {opt: imgmesh.mesh(ph, optimize=opt, **CRIT) for opt in plans}
+
+
+def _face_key(m):
+    return sorted(zip(map(tuple, np.sort(m.faces, axis=1).tolist()), map(tuple, m.face_patches.tolist())))
+
+
+def test_insertion_keeps_every_region_exactly(inserted):
+    ph, meshes = inserted
+    for before, after in ((("perturb",), ("perturb", "insert")), ((), ("insert",))):
+        a, b = meshes[before], meshes[after]
+        info = b.info["passes"]["insert"]
+        assert info["complete"] and info["points_inserted"] > 0
+        n = len(a.points)
+        # the old vertices stay where they were, in the same order; the new ones come after them
+        assert len(b.points) == n + info["points_inserted"]
+        np.testing.assert_array_equal(b.points[:n], a.points)
+        # the same interface triangles with the same label pairs: every region is the same polyhedron
+        assert _face_key(a) == _face_key(b)
+        np.testing.assert_array_equal(b.vertex_dim[:n], a.vertex_dim)
+        assert np.all(b.vertex_dim[n:] == 3)  # every inserted point is an interior vertex
+        for lab, vol in Q.volume_by_label(a).items():
+            assert Q.volume_by_label(b)[lab] == pytest.approx(vol, rel=1e-9)
+        assert np.all(Q.signed_volumes(b.points, b.tets) > 0)
+        assert Q.faces_in_more_than_two_tets(b.tets) == 0
+        assert Q.quality(b)["non_manifold_patch_edges"] == 0
+        assert manifold_defects(b.points, b.tets, b.tet_labels) == {"non_manifold_edges": 0, "non_fan_vertices": 0}
+        for pair in set(map(tuple, a.face_patches.tolist())):
+            assert Q.surface_betti(b.patch(*pair)) == Q.surface_betti(a.patch(*pair)), pair
+        # each label's tets form as many connected pieces as before (no component lost)
+        assert _label_pieces(b) == _label_pieces(a)
+
+
+def _label_pieces(m):
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    out = {}
+    for lab in np.unique(m.tet_labels):
+        tets = m.tets[m.tet_labels == lab]
+        faces = np.sort(np.concatenate([tets[:, [1, 2, 3]], tets[:, [0, 2, 3]], tets[:, [0, 1, 3]],
+                                        tets[:, [0, 1, 2]]]), axis=1)
+        owner = np.tile(np.arange(len(tets)), 4)
+        _, inv = np.unique(faces, axis=0, return_inverse=True)
+        order = np.argsort(inv.ravel(), kind="stable")
+        inv = inv.ravel()[order]
+        same = np.flatnonzero(inv[1:] == inv[:-1])
+        a, b = owner[order][same], owner[order][same + 1]
+        g = coo_matrix((np.ones(len(a)), (a, b)), shape=(len(tets), len(tets)))
+        out[int(lab)] = connected_components(g, directed=False)[0]
+    return out
+
+
+def test_insertion_removes_slivers_and_never_lowers_the_smallest_angle(inserted):
+    _, meshes = inserted
+    q = {k: Q.dihedral_angles(m.points, m.tets).min(axis=1) for k, m in meshes.items()}
+    assert q[("perturb", "insert")].min() >= q[("perturb",)].min()
+    assert q[("insert",)].min() >= q[()].min()
+    assert q[("perturb", "insert", "exude")].min() >= q[("perturb", "insert")].min()
+    assert (q[("perturb", "insert")] < 10).sum() < 0.5 * (q[("perturb",)] < 10).sum()
+    assert (q[("insert",)] < 10).sum() < 0.5 * (q[()] < 10).sum()
+    info = meshes[("perturb", "insert")].info["passes"]["insert"]
+    assert info["slivers_after"] < info["slivers_before"]
+    assert info["min_dihedral_after"] >= info["min_dihedral_before"]
+    assert info["moves_kept"] == info["points_inserted"] <= info["moves_tried"] == info["slivers_tried"]
+
+
+def test_insertion_keeps_junction_and_surface_vertices(inserted):
+    """Insertion moves no vertex: junction vertices stay at their distance from the phantom's
+    junction circle, surface vertices on their interface."""
+    ph, meshes = inserted
+    a, b = meshes[("perturb",)], meshes[("perturb", "insert")]
+    n = len(a.points)
+    for dim in (1, 2):
+        sel = np.flatnonzero(a.vertex_dim == dim)
+        assert len(sel) > 10
+        np.testing.assert_array_equal(b.points[sel], a.points[sel])
+    assert np.all(b.vertex_dim[:n] == a.vertex_dim)
+
+
+def _random_complex(seed=0, n=400):
+    rng = np.random.default_rng(seed)
+    points = rng.uniform(0, 10, (n, 3))
+    tri = Triangulation.from_points(points)
+    tv = tri.tet_vertices
+    lab = np.zeros(tv.shape[0], np.int32)
+    finite = tri.tet_alive & (tv >= 0).all(axis=1)
+    centroids = points[np.where(finite[:, None], tv, 0)].mean(axis=1)
+    lab[finite] = 1 + (centroids[finite, 0] > 5)
+    return LabelledComplex(tri, lab, np.full(n, KIND_SURFACE, np.int8))
+
+
+def _state(cx):
+    tri = cx.triangulation
+    rows = np.flatnonzero(cx.finite_mask())
+    return sorted(zip(map(tuple, np.sort(tri.tet_vertices[rows], axis=1).tolist()), cx.tet_labels[rows].tolist()))
+
+
+def test_an_insertion_taken_back_restores_the_triangulation_and_labels(monkeypatch):
+    cx = _random_complex()
+    before = _state(cx)
+    n = cx.triangulation.n_vertices
+    # every check after the real insertion fails: the point is removed again
+    # (the plans use small local point arrays, the check after insertion the triangulation's)
+    monkeypatch.setattr(I, "_min_dihedral", lambda points, quads, _real=I._min_dihedral: (
+        -1.0 if len(points) > n else _real(points, quads)))
+    ins = I.Inserter(cx)
+    tried = 0
+    for row in np.flatnonzero(cx.finite_mask())[:40]:
+        tried += 1
+        ins.try_sliver(int(row))
+    assert ins.stats["reverted"] > 0 and ins.stats["points_inserted"] == 0
+    assert _state(cx) == before
+    cx.check()
+
+
+def test_insertion_on_a_random_complex_keeps_labels_and_raises_angles():
+    cx = _random_complex(1)
+    tri = cx.triangulation
+
+    def faces(cx):
+        lt = cx.labelled_tets()
+        f, p = imgmesh.geometry.interface_faces(lt.tets, lt.labels, neighbours=lt.neighbours)
+        return sorted(zip(map(tuple, np.sort(lt.vertex_ids[f], axis=1).tolist()), map(tuple, p.tolist())))
+
+    f0 = faces(cx)
+    q0 = I.labelled_quality(cx)[1]
+    report = insert(cx, sliver_bound=15.0)
+    q1 = I.labelled_quality(cx)[1]
+    assert report["points_inserted"] > 0 and report["complete"]
+    assert q1.min() >= q0.min() and (q1 < 15).sum() < (q0 < 15).sum()
+    assert faces(cx) == f0
+    new = np.arange(400, tri.n_vertices)
+    assert np.all(cx.vertex_kind[new][tri.vertex_status[new] == 0] == KIND_INTERIOR)
+    cx.check()
+    with pytest.raises(ValueError, match="max_iterations"):
+        insert(cx, max_iterations=0)
+
+
+class _FakeClock:
+    def __init__(self):
+        self.now = 0.0
+
+    def perf_counter(self):
+        self.now += 1.0
+        return self.now
+
+
+def test_insertion_time_limit(monkeypatch):
+    import imgmesh.api
+
+    ph = phantoms.three_junction()
+    clock = _FakeClock()
+    monkeypatch.setattr(imgmesh.api, "time", clock)
+    monkeypatch.setattr(I, "time", clock)
+    cut = imgmesh.mesh(ph, optimize={"insert": {"time_limit": 5.0}}, **CRIT)
+    info = cut.info["passes"]["insert"]
+    assert not info["complete"] and "time limit" in info["stop_reason"] and 0 < info["slivers_tried"] <= 5
+    assert not cut.info["complete"] and "insert: time limit" in cut.info["stop_reason"]
+    assert np.all(Q.signed_volumes(cut.points, cut.tets) > 0)
+    assert "insert" in OPTIMIZERS
