@@ -810,3 +810,52 @@ def tets_min_dihedral(points, tv, ids):
         t = ids[k]
         out[k] = min_dihedral(points, tv[t, 0], tv[t, 1], tv[t, 2], tv[t, 3])
     return out
+
+
+# status codes of insertion_plan
+INSERT_OK = 0
+INSERT_LABELS = 1  # the conflict region has an infinite tet or a tet of another label
+
+
+@njit(cache=True)
+def insertion_plan(points, tv, tn, tet_labels, region, label, px, py, pz, mark, stamp):
+    """What inserting the point ``(px, py, pz)`` would do to the tets of its conflict region
+    ``region`` (tet ids, from the exact triangulation).
+
+    The new tets are the point joined to the region's boundary faces (the faces of region
+    tets whose neighbour across is outside the region). ``mark`` (per tet row) is a work
+    array stamped with ``stamp``. Returns ``(code, q_new, q_old, n_new)``: ``INSERT_LABELS``
+    when a region tet is infinite or not of ``label`` (then the rest is 0), else
+    ``INSERT_OK``, the smallest dihedral angle (degrees) of the new tets and of the region's
+    tets, and the number of new tets.
+    """
+    n = region.shape[0]
+    for k in range(n):
+        t = region[k]
+        if tv[t, 0] < 0 or tv[t, 1] < 0 or tv[t, 2] < 0 or tv[t, 3] < 0 or tet_labels[t] != label:
+            return INSERT_LABELS, 0.0, 0.0, 0
+        mark[t] = stamp
+    q_old = 180.0
+    q_new = 180.0
+    m = 0
+    P = np.empty((4, 3))
+    for k in range(n):
+        t = region[k]
+        q = min_dihedral(points, tv[t, 0], tv[t, 1], tv[t, 2], tv[t, 3])
+        if q < q_old:
+            q_old = q
+        for j in range(4):
+            s = tn[t, j]
+            if s >= 0 and mark[s] == stamp:
+                continue
+            for i in range(4):
+                if i == j:
+                    P[i, 0], P[i, 1], P[i, 2] = px, py, pz
+                else:
+                    u = tv[t, i]
+                    P[i, 0], P[i, 1], P[i, 2] = points[u, 0], points[u, 1], points[u, 2]
+            q = _min_dihedral_xyz(P)
+            if q < q_new:
+                q_new = q
+            m += 1
+    return INSERT_OK, q_new, q_old, m

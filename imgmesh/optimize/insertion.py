@@ -33,6 +33,7 @@ import numpy as np
 
 from ..complex import KIND_INTERIOR, LabelledComplex
 from ..geometry import circumspheres_into, dihedral_angles
+from . import _kernels as K
 from .perturbation import CELL_SLACK, labelled_quality
 
 logger = logging.getLogger(__name__)
@@ -75,6 +76,8 @@ class Inserter:
         self.tri = cx.triangulation
         self.criteria = criteria
         self.rng = rng if rng is not None else np.random.default_rng(0)
+        self.mark = np.zeros(0, np.int64)
+        self.stamp = 0
         self.stats = {"slivers_tried": 0, "candidates": 0, "points_inserted": 0, "rejected_labels": 0,
                       "rejected_quality": 0, "rejected_cells": 0, "reverted": 0}
 
@@ -161,22 +164,32 @@ class Inserter:
         quad = tri.tet_vertices[row].astype(np.int64)
         self.stats["slivers_tried"] += 1
         best = None
+        tri_points = tri.points
+        if len(self.mark) < tri.tet_vertices.shape[0]:
+            self.mark = np.zeros(tri.tet_vertices.shape[0], np.int64)
         for p in self._candidates(quad):
             self.stats["candidates"] += 1
-            plan = self._plan(p, row, label)
-            if plan is None:
+            region = tri.conflict_region(p, hint=int(row))
+            if len(region) == 0 or len(region) > MAX_REGION or row not in region:
                 continue
-            q_new, q_old = plan[0], plan[1]
+            self.stamp += 1
+            code, q_new, q_old, _ = K.insertion_plan(tri_points, tri.tet_vertices, tri.tet_neighbors, cx.tet_labels,
+                                                     region.astype(np.int64), label, float(p[0]), float(p[1]),
+                                                     float(p[2]), self.mark, self.stamp)
+            if code != K.INSERT_OK:
+                self.stats["rejected_labels"] += 1
+                continue
             if q_new <= q_old + 1e-9:
                 self.stats["rejected_quality"] += 1
                 continue
-            if best is None or q_new > best[1][0]:
-                best = (p, plan)
+            if best is None or q_new > best[1]:
+                best = (p, q_new)
                 if q_new >= GOOD_ENOUGH:
                     break
         if best is None:
             return False
-        p, (q_new, q_old, new_local, points, old_quads) = best
+        p = best[0]
+        q_new, q_old, new_local, points, old_quads = self._plan(p, row, label)
         if self.criteria is not None:
             old_bad = self._cell_badness(tri.points, old_quads, np.full(len(old_quads), label))
             if self._cell_badness(points, new_local, np.full(len(new_local), label)) > max(CELL_SLACK, old_bad) + 1e-9:
