@@ -51,6 +51,12 @@ RANDOM_POINTS = 48
 RANDOM_DRAWS = 1000
 # A candidate whose new tets have at least this smallest dihedral angle (degrees) is taken at once.
 GOOD_ENOUGH = 20.0
+# A sliver carrying two interface triangles of one patch may first be given the label on their
+# other side (a 2-2 flip of the interface: its two other faces become the interface) when each
+# new triangle's circumcentre is within facet_distance of the interface along its normal (found
+# by the oracle; without an oracle: when the sliver's smallest height is at most FLIP_THICKNESS
+# times facet_distance); then a point is inserted on that side.
+FLIP_THICKNESS = 0.25
 # Conflict regions larger than this are not considered (a far-reaching circumball).
 MAX_REGION = 200
 
@@ -59,6 +65,19 @@ def label_row(tri, quad, rows):
     """The row among ``rows`` holding the tet ``quad``."""
     hit = (np.sort(tri.tet_vertices[rows], axis=1) == np.sort(np.asarray(quad))).all(axis=1)
     return rows[np.flatnonzero(hit)[0]]
+
+
+def _thickness(p) -> float:
+    """The largest distance of a vertex of the tet ``p`` (4, 3) from the plane of the other three
+    along its smallest height: the tet's smallest height."""
+    best = np.inf
+    for j in range(4):
+        f = np.delete(p, j, axis=0)
+        n = np.cross(f[1] - f[0], f[2] - f[0])
+        area = np.linalg.norm(n)
+        if area > 0:
+            best = min(best, abs(float(np.dot(p[j] - f[0], n))) / area)
+    return best
 
 
 def _min_dihedral(points, quads) -> float:
@@ -71,15 +90,19 @@ def _min_dihedral(points, quads) -> float:
 class Inserter:
     """Checked insertions of single points into a labelled complex (:meth:`try_sliver`)."""
 
-    def __init__(self, cx: LabelledComplex, *, criteria=None, rng=None):
+    def __init__(self, cx: LabelledComplex, *, oracle=None, criteria=None, relative_error: float = 1e-3, rng=None):
         self.cx = cx
+        self.oracle = oracle
+        self.relative_error = float(relative_error)
         self.tri = cx.triangulation
         self.criteria = criteria
         self.rng = rng if rng is not None else np.random.default_rng(0)
         self.mark = np.zeros(0, np.int64)
         self.stamp = 0
         self.stats = {"slivers_tried": 0, "candidates": 0, "points_inserted": 0, "rejected_labels": 0,
-                      "rejected_quality": 0, "rejected_cells": 0, "reverted": 0}
+                      "rejected_quality": 0, "rejected_cells": 0, "reverted": 0, "flips_out": 0,
+                      "flips_with_insertion": 0, "flips_refused_topology": 0, "flips_refused_angle": 0,
+                      "flips_refused_distance": 0}
 
     def _cell_badness(self, points, quads, labels) -> float:
         if self.criteria is None or len(quads) == 0:
@@ -214,6 +237,94 @@ class Inserter:
         self.stats["points_inserted"] += 1
         return True
 
+    def _edge_interface_faces(self, u, w) -> int:
+        """The number of interface faces (any label pair) that contain edge ``uw``."""
+        tri, lab = self.tri, self.cx.tet_labels
+        tv, tn = tri.tet_vertices, tri.tet_neighbors
+        seen = set()
+        for t in tri.incident_tets(int(u)):
+            q = tv[t]
+            if w not in q:
+                continue
+            for j in range(4):
+                if q[j] == u or q[j] == w or lab[t] == lab[tn[t, j]]:
+                    continue
+                seen.add(tuple(sorted(int(x) for x in np.delete(q, j))))
+        return len(seen)
+
+    def try_flip(self, row, facet_angle: float) -> bool:
+        """For a sliver with exactly two interface faces, both against one label ``M``: give it
+        ``M`` (the interface there takes the sliver's two other faces, the other diagonal of
+        the same quad) and insert a point on ``M``'s side; or, when ``M`` is the outside, just
+        leave the sliver out of the mesh. Kept when the patch stays the same surface (the old
+        diagonal lies in no other interface face, the new one in none before), the new
+        triangles keep their smallest angle at least ``min(facet_angle, the old ones')``, and
+        the sliver is thin (``FLIP_THICKNESS`` of facet_distance); otherwise nothing changes."""
+        tri, cx = self.tri, self.cx
+        tv, tn, lab = tri.tet_vertices, tri.tet_neighbors, cx.tet_labels
+        quad = tv[row].astype(np.int64)
+        own = int(lab[row])
+        sides = [j for j in range(4) if lab[tn[row, j]] != own]
+        if len(sides) != 2 or lab[tn[row, sides[0]]] != lab[tn[row, sides[1]]]:
+            return False
+        other = int(lab[tn[row, sides[0]]])
+        c, d = int(quad[sides[0]]), int(quad[sides[1]])  # the old faces are those without c, d
+        a, b = [int(x) for x in quad if x != c and x != d]
+        if self._edge_interface_faces(a, b) != 2 or self._edge_interface_faces(c, d) != 0:
+            self.stats["flips_refused_topology"] += 1
+            return False
+        pts = tri.points
+        angle = K._triangle_min_angle
+        old = min(angle(pts, a, b, c), angle(pts, a, b, d))
+        new = min(angle(pts, a, c, d), angle(pts, b, c, d))
+        if new < min(facet_angle, old) - 1e-9:
+            self.stats["flips_refused_angle"] += 1
+            return False
+        if self.criteria is not None and not self._near_interface(((a, c, d), (b, c, d)), (own, other)):
+            self.stats["flips_refused_distance"] += 1
+            return False
+        lab[row] = other
+        if other == 0:
+            self.stats["flips_out"] += 1
+            return True
+        if self.try_sliver(row):
+            self.stats["flips_with_insertion"] += 1
+            return True
+        # the insertion did not happen (nothing changed, or it was taken back: rows may differ)
+        for t in tri.incident_tets(a):
+            if (np.sort(tv[t]) == np.sort(quad)).all():
+                lab[t] = own
+                return False
+        raise RuntimeError("insertion: the flipped sliver is gone after an insertion was taken back")
+
+    def _near_interface(self, triangles, pair) -> bool:
+        """Whether each triangle's circumcentre is within facet_distance of the interface between
+        the labels ``pair``, along the triangle's normal (the oracle's bisection)."""
+        pts = self.tri.points
+        tris = np.asarray(triangles, np.int64)
+        p0, p1, p2 = pts[tris[:, 0]], pts[tris[:, 1]], pts[tris[:, 2]]
+        u, w = p1 - p0, p2 - p0
+        n = np.cross(u, w)
+        n2 = (n * n).sum(axis=1)
+        if np.any(n2 == 0):
+            return False
+        # circumcentre of each triangle
+        cc = p0 + (np.cross(n, u) * (w * w).sum(axis=1, keepdims=True)
+                   - np.cross(n, w) * (u * u).sum(axis=1, keepdims=True)) / (2.0 * n2[:, None])
+        labels = np.array([pair[0], pair[1]])
+        limit = np.min(self.criteria.facet_distance.evaluate_sides(np.vstack([cc, cc]), np.repeat(labels, len(cc))))
+        if not np.isfinite(limit):
+            return True
+        if self.oracle is None:
+            return _thickness(pts[np.unique(tris)]) <= FLIP_THICKNESS * limit
+        nrm = n / np.sqrt(n2)[:, None]
+        on, la, lb = self.oracle.intersect(cc - limit * nrm, cc + limit * nrm, relative_error=self.relative_error)
+        on = np.asarray(on, np.float64)
+        ok = np.isfinite(on).all(axis=1)
+        ok &= ((np.asarray(la) == pair[0]) & (np.asarray(lb) == pair[1])) | \
+            ((np.asarray(la) == pair[1]) & (np.asarray(lb) == pair[0]))
+        return bool(ok.all())
+
     def _revert(self, v, old_quads, label):
         """Remove the inserted vertex: the tets before come back; give them ``label``."""
         tri, cx = self.tri, self.cx
@@ -228,21 +339,33 @@ class Inserter:
         self.stats["reverted"] += 1
 
 
-def insert(complex_: LabelledComplex, oracle=None, *, sliver_bound: float = 10.0, max_iterations: int = 2,
-           criteria=None, seed: int = 0, time_limit=None, progress=None) -> dict:
+def insert(complex_: LabelledComplex, oracle=None, *, sliver_bound: float = 10.0, max_iterations: int = 4,
+           flip: bool = True, facet_angle: float = 25.0, relative_error: float = 1e-3, criteria=None, seed: int = 0,
+           time_limit=None, progress=None) -> dict:
     """Sliver-driven point insertion into a labelled complex, in place (see the module notes).
 
     Parameters
     ----------
     complex_ : LabelledComplex
     oracle : LabelOracle, optional
-        Not used: the point goes inside one label's region, which the conflict region's labels
-        decide (taken for the common signature of the optimizers).
+        The oracle the complex was refined from: a flip's new interface triangles must lie
+        within facet_distance of its interface (without one, a flip is judged by the sliver's
+        thickness). Insertions do not use it: the point goes inside one label's region, which
+        the conflict region's labels decide.
     sliver_bound : float
         Labelled tets with a smallest dihedral angle below this (degrees) are treated, worst
         first.
     max_iterations : int
         Passes over the slivers (a pass stops the iterations when it inserts nothing).
+    flip : bool
+        When no point can be inserted for a sliver carrying two interface triangles against
+        one label, try the 2-2 flip of the interface there, then an insertion on the other
+        side (:meth:`Inserter.try_flip`). False: interface faces never change.
+    facet_angle : float
+        A flip keeps the smallest angle of the new interface triangles at least
+        ``min(facet_angle, the old ones')``.
+    relative_error : float
+        Bisection tolerance of the oracle, relative to its resolution.
     criteria : imgmesh.criteria.Criteria, optional
         The refinement's criteria: no new tet may exceed its cell criteria by more than
         ``CELL_SLACK`` (nor more than the tets it replaces). None: no such bound.
@@ -264,7 +387,8 @@ def insert(complex_: LabelledComplex, oracle=None, *, sliver_bound: float = 10.0
     if isinstance(max_iterations, bool) or not isinstance(max_iterations, (int, np.integer)) or max_iterations < 1:
         raise ValueError(f"max_iterations: expected a positive integer, got {max_iterations!r}")
     start = time.perf_counter()
-    ins = Inserter(complex_, criteria=criteria, rng=np.random.default_rng(seed))
+    ins = Inserter(complex_, oracle=oracle, criteria=criteria, relative_error=relative_error,
+                   rng=np.random.default_rng(seed))
     tri = complex_.triangulation
     ids, q = labelled_quality(complex_)
     before = (float(q.min(initial=180.0)), int((q < sliver_bound).sum()))
@@ -287,7 +411,14 @@ def insert(complex_: LabelledComplex, oracle=None, *, sliver_bound: float = 10.0
             rows = star[(np.sort(tri.tet_vertices[star], axis=1) == np.sort(quad)).all(axis=1)]
             if len(rows) == 0 or complex_.tet_labels[rows[0]] == 0:
                 continue  # gone already (an earlier insertion replaced it)
-            done += ins.try_sliver(int(rows[0]))
+            if ins.try_sliver(int(rows[0])):
+                done += 1
+                continue
+            if flip:
+                star = tri.incident_tets(int(quad[0]))
+                rows = star[(np.sort(tri.tet_vertices[star], axis=1) == np.sort(quad)).all(axis=1)]
+                if len(rows) and ins.try_flip(int(rows[0]), facet_angle):
+                    done += 1
         ids, q = labelled_quality(complex_)
         if progress is not None:
             progress({"iteration": it, "done": len(todo), "of": len(todo), "slivers": int((q < sliver_bound).sum())})
