@@ -305,10 +305,11 @@ def mesh(
         Bisection tolerance, relative to ``oracle.resolution``.
     labels, exclude : sequence of int, optional
         Mesh only these labels / all labels but these (the others become background).
-    optimize : str, sequence of str or {str: dict}, default ("perturb", "exude")
+    optimize : str, sequence of str or {str: dict}, default ("perturb", "insert", "exude")
         Optimizers run after refinement, in the order given (``()`` for none): ``"perturb"``
         (:func:`imgmesh.optimize.perturb`) moves vertices out of slivers, interface vertices
-        along their interface, keeping every patch's topology; ``"exude"``
+        along their interface, keeping every patch's topology; ``"insert"``
+        (:func:`imgmesh.optimize.insert`) puts points in the slivers left; ``"exude"``
         (:func:`imgmesh.optimize.exude`) changes vertex weights and keeps every label's region
         exactly as it is. A mapping gives each its options, e.g.
         ``{"perturb": {"sliver_bound": 12}, "exude": {"time_limit": 10}}``

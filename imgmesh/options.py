@@ -17,7 +17,7 @@ __all__ = ["CRITERIA", "PLANNED_OPTIMIZERS", "Criterion", "add_criteria_argument
 
 #: Optimizer names the mesher knows or will know (:data:`imgmesh.optimize.OPTIMIZERS` has those
 #: available).
-PLANNED_OPTIMIZERS = ("perturb", "exude", "odt", "lloyd")
+PLANNED_OPTIMIZERS = ("perturb", "exude", "insert", "odt", "lloyd")
 
 
 @dataclass(frozen=True)

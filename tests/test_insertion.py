@@ -20,11 +20,15 @@ Q = importlib.import_module("imgmesh.metrics")
 CRIT = dict(facet_size=3.0, facet_distance=0.3, cell_size=4.0)
 
 
+# optimize= plans by name; the exactness tests turn the interface flips off
+PLANS = {"plain": (), "perturb": ("perturb",), "perturb+insert": {"perturb": {}, "insert": {"flip": False}},
+         "insert": {"insert": {"flip": False}}, "default": ("perturb", "insert", "exude")}
+
+
 @pytest.fixture(scope="module")
 def inserted():
     ph = phantoms.three_junction()
-    plans = ((), ("perturb",), ("perturb", "insert"), ("perturb", "insert", "exude"), ("insert",))
-    return ph, {opt: imgmesh.mesh(ph, optimize=opt, **CRIT) for opt in plans}
+    return ph, {name: imgmesh.mesh(ph, optimize=opt, **CRIT) for name, opt in PLANS.items()}
 
 
 def _face_key(m):
@@ -33,7 +37,7 @@ def _face_key(m):
 
 def test_insertion_keeps_every_region_exactly(inserted):
     ph, meshes = inserted
-    for before, after in ((("perturb",), ("perturb", "insert")), ((), ("insert",))):
+    for before, after in (("perturb", "perturb+insert"), ("plain", "insert")):
         a, b = meshes[before], meshes[after]
         info = b.info["passes"]["insert"]
         assert info["complete"] and info["points_inserted"] > 0
@@ -80,12 +84,14 @@ def _label_pieces(m):
 def test_insertion_removes_slivers_and_never_lowers_the_smallest_angle(inserted):
     _, meshes = inserted
     q = {k: Q.dihedral_angles(m.points, m.tets).min(axis=1) for k, m in meshes.items()}
-    assert q[("perturb", "insert")].min() >= q[("perturb",)].min()
-    assert q[("insert",)].min() >= q[()].min()
-    assert q[("perturb", "insert", "exude")].min() >= q[("perturb", "insert")].min()
-    assert (q[("perturb", "insert")] < 10).sum() < 0.5 * (q[("perturb",)] < 10).sum()
-    assert (q[("insert",)] < 10).sum() < 0.5 * (q[()] < 10).sum()
-    info = meshes[("perturb", "insert")].info["passes"]["insert"]
+    assert q["perturb+insert"].min() >= q["perturb"].min()
+    assert q["insert"].min() >= q["plain"].min()
+    assert q["default"].min() >= q["perturb+insert"].min()
+    assert (q["perturb+insert"] < 10).sum() < 0.5 * (q["perturb"] < 10).sum()
+    assert (q["insert"] < 10).sum() < 0.5 * (q["plain"] < 10).sum()
+    # the default pipeline on this phantom: no tet under 10 degrees
+    assert q["default"].min() >= 10.0
+    info = meshes["perturb+insert"].info["passes"]["insert"]
     assert info["slivers_after"] < info["slivers_before"]
     assert info["min_dihedral_after"] >= info["min_dihedral_before"]
     assert info["moves_kept"] == info["points_inserted"] <= info["moves_tried"] == info["slivers_tried"]
@@ -95,7 +101,7 @@ def test_insertion_keeps_junction_and_surface_vertices(inserted):
     """Insertion moves no vertex: junction vertices stay at their distance from the phantom's
     junction circle, surface vertices on their interface."""
     ph, meshes = inserted
-    a, b = meshes[("perturb",)], meshes[("perturb", "insert")]
+    a, b = meshes["perturb"], meshes["perturb+insert"]
     n = len(a.points)
     for dim in (1, 2):
         sel = np.flatnonzero(a.vertex_dim == dim)
@@ -151,7 +157,7 @@ def test_insertion_on_a_random_complex_keeps_labels_and_raises_angles():
 
     f0 = faces(cx)
     q0 = I.labelled_quality(cx)[1]
-    report = insert(cx, sliver_bound=15.0)
+    report = insert(cx, sliver_bound=15.0, flip=False)
     q1 = I.labelled_quality(cx)[1]
     assert report["points_inserted"] > 0 and report["complete"]
     assert q1.min() >= q0.min() and (q1 < 15).sum() < (q0 < 15).sum()
@@ -161,6 +167,53 @@ def test_insertion_on_a_random_complex_keeps_labels_and_raises_angles():
     cx.check()
     with pytest.raises(ValueError, match="max_iterations"):
         insert(cx, max_iterations=0)
+
+
+def _patches(cx):
+    lt = cx.labelled_tets()
+    f, p = imgmesh.geometry.interface_faces(lt.tets, lt.labels, neighbours=lt.neighbours)
+    out = {}
+    for pair in set(map(tuple, p.tolist())):
+        faces = f[(p == pair).all(axis=1)]
+        edges = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [0, 2]]]), axis=1)
+        _, counts = np.unique(edges, axis=0, return_counts=True)
+        # Euler characteristic and how many edges lie in 1, 2, 3, ... triangles of the patch
+        euler = len(np.unique(faces)) - len(counts) + len(faces)
+        out[pair] = (euler, tuple(np.bincount(counts).tolist()))
+    return out
+
+
+def test_interface_flips_keep_the_partition_topology():
+    """``try_flip`` on the slivers of a random two-label complex that carry two interface faces
+    against the other label: every patch keeps its Euler characteristic and its count of edges
+    in 1, 2, 3... triangles (junction and border edges stay what they were), vertex dims stay,
+    volumes move by the slivers' volumes only and the smallest angle does not drop."""
+    cx = _random_complex(2, n=500)
+    tri = cx.triangulation
+    ins = I.Inserter(cx)
+    betti, dims = _patches(cx), cx.vertex_dims()
+    lt = cx.labelled_tets()
+    vol0 = Q.volume_by_label(imgmesh.Mesh.from_tets(lt.points, lt.tets, lt.labels))
+    q0 = I.labelled_quality(cx)[1].min()
+    flipped = 0
+    for row in np.flatnonzero(cx.finite_mask()):
+        if not tri.tet_alive[row] or (tri.tet_vertices[row] < 0).any():
+            continue
+        own = cx.tet_labels[row]
+        if (cx.tet_labels[tri.tet_neighbors[row]] != own).sum() != 2:
+            continue
+        if ins.try_flip(int(row), 0.0):
+            flipped += 1
+            assert _patches(cx) == betti
+            np.testing.assert_array_equal(cx.vertex_dims()[: len(dims)], dims)
+    assert ins.stats["flips_with_insertion"] > 0
+    assert ins.stats["flips_with_insertion"] + ins.stats["flips_out"] == flipped
+    lt = cx.labelled_tets()
+    m = imgmesh.Mesh.from_tets(lt.points, lt.tets, lt.labels)
+    for lab, vol in vol0.items():
+        assert Q.volume_by_label(m)[lab] == pytest.approx(vol, rel=0.05)
+    assert I.labelled_quality(cx)[1].min() >= q0
+    cx.check()
 
 
 class _FakeClock:

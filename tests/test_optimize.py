@@ -127,10 +127,10 @@ def test_optimize_options():
         imgmesh.mesh(ph, optimize={"exude": {"time_limit": 0}})
     with pytest.raises(MeshingError, match="twice"):
         imgmesh.mesh(ph, optimize=("exude", "exude"))
-    # the default pipeline is CGAL's: perturbation, then exudation
+    # the default pipeline: perturbation, sliver-driven insertion, then exudation
     d = imgmesh.mesh(ph, facet_size=3.0, cell_size=3.0)
-    assert list(d.info["passes"]) == ["refine", "relabel", "repair", "perturb", "exude"]
-    assert d.info["criteria"]["optimize"] == ["perturb", "exude"]
+    assert list(d.info["passes"]) == ["refine", "relabel", "repair", "perturb", "insert", "exude"]
+    assert d.info["criteria"]["optimize"] == ["perturb", "insert", "exude"]
     none = imgmesh.mesh(ph, facet_size=3.0, cell_size=3.0, optimize=())
     assert list(none.info["passes"]) == ["refine", "relabel", "repair"] and none.info["exudation"] is None
 

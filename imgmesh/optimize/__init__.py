@@ -9,6 +9,10 @@ asked.
 - ``"perturb"``: sliver perturbation (:func:`perturb`, module
   :mod:`imgmesh.optimize.perturbation`), which moves interior vertices and interface vertices
   along their interface and keeps every patch's topology.
+- ``"insert"``: sliver-driven point insertion (:func:`insert`, module
+  :mod:`imgmesh.optimize.insertion`), which puts a point in a sliver's circumball where the
+  whole conflict region is of the sliver's label (every region stays the same polyhedron), and
+  flips the interface under a sliver carrying two of its triangles when nothing else can.
 - ``"exude"``: sliver exudation (:func:`exude`, module :mod:`imgmesh.optimize.exudation`), which
   changes vertex weights only and keeps every label's region exactly the same polyhedron.
 
@@ -29,6 +33,9 @@ __all__ = ["DEFAULT", "OPTIMIZERS", "exude", "insert", "odt", "perturb"]
 #: Optimizer name -> pass.
 OPTIMIZERS = {"perturb": perturb, "exude": exude, "odt": odt, "insert": insert}
 #: What ``imgmesh.mesh`` and ``imgmesh mesh`` run after refinement unless told otherwise:
-#: perturbation moves vertices (interface vertices along their interface) out of slivers, then
-#: exudation removes most of what is left with vertex weights (CGAL Mesh_3's default order).
-DEFAULT = ("perturb", "exude")
+#: perturbation moves vertices (interface vertices along their interface) out of slivers,
+#: insertion removes most of what is left (the slivers against interfaces and at junctions that
+#: no move may flip), then exudation re-weights the last few. Measured (notes/issue-10): 2 mm
+#: head min dihedral 3.70 -> 6.52 deg, tets < 10 deg 111 -> 2; 48-label partition 6.97 -> 10.0,
+#: 39 -> 0; abdomen 6.89 -> 8.94, 161 -> 2; about 2-3 s more.
+DEFAULT = ("perturb", "insert", "exude")
