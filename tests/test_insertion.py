@@ -15,6 +15,7 @@ from imgmesh.optimize import OPTIMIZERS, insert
 from imgmesh.optimize import insertion as I
 from imgmesh.topology import manifold_defects
 from oracles import phantoms
+from test_optimize import _FakeClock
 
 Q = importlib.import_module("imgmesh.metrics")
 CRIT = dict(facet_size=3.0, facet_distance=0.3, cell_size=4.0)
@@ -214,15 +215,6 @@ def test_interface_flips_keep_the_partition_topology():
         assert Q.volume_by_label(m)[lab] == pytest.approx(vol, rel=0.05)
     assert I.labelled_quality(cx)[1].min() >= q0
     cx.check()
-
-
-class _FakeClock:
-    def __init__(self):
-        self.now = 0.0
-
-    def perf_counter(self):
-        self.now += 1.0
-        return self.now
 
 
 def test_insertion_time_limit(monkeypatch):

@@ -61,10 +61,15 @@ FLIP_THICKNESS = 0.25
 MAX_REGION = 200
 
 
-def label_row(tri, quad, rows):
-    """The row among ``rows`` holding the tet ``quad``."""
-    hit = (np.sort(tri.tet_vertices[rows], axis=1) == np.sort(np.asarray(quad))).all(axis=1)
-    return rows[np.flatnonzero(hit)[0]]
+def _row_of(tri, quad, rows=None) -> int:
+    """The live tet row holding the vertex set ``quad`` (among ``rows``, by default the tets at
+    its first vertex), or -1."""
+    if rows is None:
+        if tri.vertex_status[quad[0]] != 0:
+            return -1
+        rows = tri.incident_tets(int(quad[0]))
+    hit = np.flatnonzero((np.sort(tri.tet_vertices[rows], axis=1) == np.sort(np.asarray(quad))).all(axis=1))
+    return int(rows[hit[0]]) if len(hit) else -1
 
 
 def _thickness(p) -> float:
@@ -139,7 +144,7 @@ class Inserter:
         tri, cx = self.tri, self.cx
         near = np.unique(np.concatenate([tri.incident_tets(int(x)) for x in quad]))
         quads = tri.tet_vertices[near]
-        foreign = near[((quads < 0).any(axis=1)) | (cx.tet_labels[near] != cx.tet_labels[label_row(tri, quad, near)])]
+        foreign = near[((quads < 0).any(axis=1)) | (cx.tet_labels[near] != cx.tet_labels[_row_of(tri, quad, near)])]
         fin = foreign[(tri.tet_vertices[foreign] >= 0).all(axis=1)]
         if len(fin):
             m = len(fin)
@@ -291,11 +296,11 @@ class Inserter:
             self.stats["flips_with_insertion"] += 1
             return True
         # the insertion did not happen (nothing changed, or it was taken back: rows may differ)
-        for t in tri.incident_tets(a):
-            if (np.sort(tv[t]) == np.sort(quad)).all():
-                lab[t] = own
-                return False
-        raise RuntimeError("insertion: the flipped sliver is gone after an insertion was taken back")
+        row = _row_of(tri, quad)
+        if row < 0:
+            raise RuntimeError("insertion: the flipped sliver is gone after an insertion was taken back")
+        lab[row] = own
+        return False
 
     def _near_interface(self, triangles, pair) -> bool:
         """Whether each triangle's circumcentre is within facet_distance of the interface between
@@ -405,20 +410,16 @@ def insert(complex_: LabelledComplex, oracle=None, *, sliver_bound: float = 10.0
                 break
             if progress is not None and k % 100 == 99:
                 progress({"iteration": it, "done": k + 1, "of": len(todo)})
-            if tri.vertex_status[quad[0]] != 0:
-                continue
-            star = tri.incident_tets(int(quad[0]))
-            rows = star[(np.sort(tri.tet_vertices[star], axis=1) == np.sort(quad)).all(axis=1)]
-            if len(rows) == 0 or complex_.tet_labels[rows[0]] == 0:
+            row = _row_of(tri, quad)
+            if row < 0 or complex_.tet_labels[row] == 0:
                 continue  # gone already (an earlier insertion replaced it)
-            if ins.try_sliver(int(rows[0])):
+            if ins.try_sliver(row):
                 done += 1
                 continue
-            if flip:
-                star = tri.incident_tets(int(quad[0]))
-                rows = star[(np.sort(tri.tet_vertices[star], axis=1) == np.sort(quad)).all(axis=1)]
-                if len(rows) and ins.try_flip(int(rows[0]), facet_angle):
-                    done += 1
+            # (a candidate taken back may have moved the sliver to another row)
+            row = _row_of(tri, quad)
+            if flip and row >= 0 and ins.try_flip(row, facet_angle):
+                done += 1
         ids, q = labelled_quality(complex_)
         if progress is not None:
             progress({"iteration": it, "done": len(todo), "of": len(todo), "slivers": int((q < sliver_bound).sum())})
