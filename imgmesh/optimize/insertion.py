@@ -23,6 +23,21 @@ Here the point is chosen so that the labelled complex keeps every interface face
 
 So the mesh's smallest dihedral angle never decreases; the price is one vertex per sliver
 removed.
+
+When no candidate is admissible for a sliver that carries exactly two interface triangles,
+both against one other label ``M`` (a flat tet lying on a patch: its four vertices are the
+corners of a quad of that patch, the two triangles one diagonal of it), the interface there
+may be flipped to the quad's other diagonal (:meth:`Inserter.try_flip`): the sliver takes
+``M``, so that its two other faces become the interface, and a point is then inserted for it
+on ``M``'s side as above (when ``M`` is the outside, the sliver simply leaves the mesh). The
+flip is kept only when the patch stays the same surface (the old diagonal lies in no other
+interface triangle and the new one in none: edges, vertex dimensions, Euler characteristic
+and junctions are unchanged), the new triangles keep their smallest angle at least
+``min(facet_angle, the old ones')``, their circumcentres are within facet_distance of the
+interface along their normals (the oracle's bisection) and, when ``M`` is a label, the
+insertion succeeds; otherwise nothing changes. A flip moves the sliver's (tiny) volume from
+one label to the other. ``flip=False`` turns flips off: then every region stays exactly the
+same polyhedron.
 """
 from __future__ import annotations
 
