@@ -10,12 +10,11 @@ import pytest
 import imgmesh
 import imgmesh.geometry
 from imgmesh.complex import KIND_INTERIOR, KIND_SURFACE, LabelledComplex
-from imgmesh.delaunay import Triangulation
 from imgmesh.optimize import OPTIMIZERS, insert
 from imgmesh.optimize import insertion as I
 from imgmesh.topology import manifold_defects
 from oracles import phantoms
-from test_optimize import _FakeClock
+from test_optimize import _FakeClock, _labelled_triangulation
 
 Q = importlib.import_module("imgmesh.metrics")
 CRIT = dict(facet_size=3.0, facet_distance=0.3, cell_size=4.0)
@@ -112,14 +111,8 @@ def test_insertion_keeps_junction_and_surface_vertices(inserted):
 
 
 def _random_complex(seed=0, n=400):
-    rng = np.random.default_rng(seed)
-    points = rng.uniform(0, 10, (n, 3))
-    tri = Triangulation.from_points(points)
-    tv = tri.tet_vertices
-    lab = np.zeros(tv.shape[0], np.int32)
-    finite = tri.tet_alive & (tv >= 0).all(axis=1)
-    centroids = points[np.where(finite[:, None], tv, 0)].mean(axis=1)
-    lab[finite] = 1 + (centroids[finite, 0] > 5)
+    """A Delaunay triangulation of random points, labelled 1, 2, 3 by the tets' centroids."""
+    tri, lab = _labelled_triangulation(seed, n)
     return LabelledComplex(tri, lab, np.full(n, KIND_SURFACE, np.int8))
 
 

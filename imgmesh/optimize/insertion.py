@@ -8,8 +8,11 @@ inserting a point in its circumball (Chew; Shewchuk's and Li's sliver-driven ref
 seeds/003 §4.2): every tet whose circumball contains the point is replaced by the point's star.
 Here the point is chosen so that the labelled complex keeps every interface face:
 
-- candidates: the sliver's circumcentre and points of its circumball along the normal of its
-  largest face, both ways, and in a few other directions, at fractions of its circumradius;
+- candidates: the sliver's circumcentre, points of its circumball along the normal of its
+  largest face (both ways), and points drawn uniformly in the ball that lie outside the
+  circumballs of the tets of other labels at the sliver's vertices (the admissible part of the
+  ball of a flat tet lying on an interface is small: on its own label's side, away from the
+  other side's circumballs);
 - a candidate is admissible only when its whole conflict region (the tets the insertion
   replaces, :meth:`imgmesh.delaunay.Triangulation.conflict_region`, exact) consists of finite
   tets of the sliver's own label. The new tets, the point joined to the region's boundary
@@ -173,7 +176,8 @@ class Inserter:
         return np.concatenate([out, g[:RANDOM_POINTS]])
 
     def _plan(self, p, row, label):
-        """``(q_new, q_old, new_quads, points)`` for inserting ``p``, or None when its conflict
+        """``(q_new, q_old, new_quads, points, old_quads)`` for inserting ``p``: the new tets as
+        quads into ``points`` (the region's vertices, then ``p``), or None when its conflict
         region is not made of finite tets of ``label`` containing ``row``."""
         tri, cx = self.tri, self.cx
         region = tri.conflict_region(p, hint=int(row))
