@@ -1,0 +1,459 @@
+"""Sliver-driven point insertion: an optimizer pass over the labelled complex (:func:`insert`).
+
+Perturbation cannot remove a sliver whose four vertices lie on interfaces when every move
+that would flip it changes an interface triangle below the facet angle or the patch's
+topology (a flat tet lying against a surface, often carrying two of its triangles, or spanning
+a thin layer), nor one whose vertices are corners. Delaunay refinement removes such a tet by
+inserting a point in its circumball (Chew; Shewchuk's and Li's sliver-driven refinement,
+seeds/003 §4.2): every tet whose circumball contains the point is replaced by the point's star.
+Here the point is chosen so that the labelled complex keeps every interface face:
+
+- candidates: the sliver's circumcentre, points of its circumball along the normal of its
+  largest face (both ways), and points drawn uniformly in the ball that lie outside the
+  circumballs of the tets of other labels at the sliver's vertices (the admissible part of the
+  ball of a flat tet lying on an interface is small: on its own label's side, away from the
+  other side's circumballs);
+- a candidate is admissible only when its whole conflict region (the tets the insertion
+  replaces, :meth:`imgmesh.delaunay.Triangulation.conflict_region`, exact) consists of finite
+  tets of the sliver's own label. The new tets, the point joined to the region's boundary
+  faces, then all take that label: every label's region is exactly the same polyhedron, so
+  volumes, interface faces (with their label pairs), components and manifoldness are untouched;
+  the new vertex is an interior vertex;
+- the new tets are predicted from the conflict region (exactly the tets the insertion makes);
+  the candidate whose new tets have the largest smallest dihedral angle is inserted when that
+  angle exceeds the smallest angle of the tets it replaces, and no new tet exceeds its cell
+  criteria by more than the perturber's ``CELL_SLACK`` (nor more than the replaced tets did).
+
+So the mesh's smallest dihedral angle never decreases; the price is one vertex per sliver
+removed.
+
+When no candidate is admissible for a sliver that carries exactly two interface triangles,
+both against one other label ``M`` (a flat tet lying on a patch: its four vertices are the
+corners of a quad of that patch, the two triangles one diagonal of it), the interface there
+may be flipped to the quad's other diagonal (:meth:`Inserter.try_flip`): the sliver takes
+``M``, so that its two other faces become the interface, and a point is then inserted for it
+on ``M``'s side as above (when ``M`` is the outside, the sliver simply leaves the mesh). The
+flip is kept only when the patch stays the same surface (the old diagonal lies in no other
+interface triangle and the new one in none: edges, vertex dimensions, Euler characteristic
+and junctions are unchanged), the new triangles keep their smallest angle at least
+``min(facet_angle, the old ones')``, their circumcentres are within facet_distance of the
+interface along their normals (the oracle's bisection) and, when ``M`` is a label, the
+insertion succeeds; otherwise nothing changes. A flip moves the sliver's (tiny) volume from
+one label to the other. ``flip=False`` turns flips off: then every region stays exactly the
+same polyhedron.
+"""
+from __future__ import annotations
+
+import logging
+import time
+
+import numpy as np
+
+from ..complex import KIND_INTERIOR, LabelledComplex
+from ..geometry import circumspheres_into, dihedral_angles
+from . import _kernels as K
+from .perturbation import CELL_SLACK, labelled_quality
+
+logger = logging.getLogger(__name__)
+
+__all__ = ["insert"]
+
+# Candidate points: the sliver's circumcentre and points along the normal of its largest face,
+# both ways, at these fractions of its circumradius; then RANDOM_POINTS points drawn uniformly in
+# its circumball (a flat tet lying against an interface has admissible points only in a small
+# part of its ball, on its own label's side, away from the other labels' circumballs).
+NORMAL_OFFSETS = (0.0, 0.3, -0.3, 0.6, -0.6)
+RANDOM_POINTS = 48
+# Random points drawn in the ball before those inside the circumball of a tet of another label
+# at the sliver's vertices (which the conflict region would reach) are set aside.
+RANDOM_DRAWS = 1000
+# A candidate whose new tets have at least this smallest dihedral angle (degrees) is taken at once.
+GOOD_ENOUGH = 20.0
+# A sliver carrying two interface triangles of one patch may first be given the label on their
+# other side (a 2-2 flip of the interface: its two other faces become the interface) when each
+# new triangle's circumcentre is within facet_distance of the interface along its normal (found
+# by the oracle; without an oracle: when the sliver's smallest height is at most FLIP_THICKNESS
+# times facet_distance); then a point is inserted on that side.
+FLIP_THICKNESS = 0.25
+# Conflict regions larger than this are not considered (a far-reaching circumball).
+MAX_REGION = 200
+
+
+def _row_of(tri, quad, rows=None) -> int:
+    """The live tet row holding the vertex set ``quad`` (among ``rows``, by default the tets at
+    its first vertex), or -1."""
+    if rows is None:
+        if tri.vertex_status[quad[0]] != 0:
+            return -1
+        rows = tri.incident_tets(int(quad[0]))
+    hit = np.flatnonzero((np.sort(tri.tet_vertices[rows], axis=1) == np.sort(np.asarray(quad))).all(axis=1))
+    return int(rows[hit[0]]) if len(hit) else -1
+
+
+def _thickness(p) -> float:
+    """The largest distance of a vertex of the tet ``p`` (4, 3) from the plane of the other three
+    along its smallest height: the tet's smallest height."""
+    best = np.inf
+    for j in range(4):
+        f = np.delete(p, j, axis=0)
+        n = np.cross(f[1] - f[0], f[2] - f[0])
+        area = np.linalg.norm(n)
+        if area > 0:
+            best = min(best, abs(float(np.dot(p[j] - f[0], n))) / area)
+    return best
+
+
+def _min_dihedral(points, quads) -> float:
+    if len(quads) == 0:
+        return 180.0
+    a = dihedral_angles(points, quads)
+    return float(np.nan_to_num(a, nan=0.0).min())
+
+
+class Inserter:
+    """Checked insertions of single points into a labelled complex (:meth:`try_sliver`)."""
+
+    def __init__(self, cx: LabelledComplex, *, oracle=None, criteria=None, relative_error: float = 1e-3, rng=None):
+        self.cx = cx
+        self.oracle = oracle
+        self.relative_error = float(relative_error)
+        self.tri = cx.triangulation
+        self.criteria = criteria
+        self.rng = rng if rng is not None else np.random.default_rng(0)
+        self.mark = np.zeros(0, np.int64)
+        self.stamp = 0
+        self.stats = {"slivers_tried": 0, "candidates": 0, "points_inserted": 0, "rejected_labels": 0,
+                      "rejected_quality": 0, "rejected_cells": 0, "reverted": 0, "flips_out": 0,
+                      "flips_with_insertion": 0, "flips_refused_topology": 0, "flips_refused_angle": 0,
+                      "flips_refused_distance": 0}
+
+    def _cell_badness(self, points, quads, labels) -> float:
+        if self.criteria is None or len(quads) == 0:
+            return 0.0
+        q = np.ascontiguousarray(quads, dtype=np.int32)
+        n = len(q)
+        cc, r2, me2 = np.empty((n, 3)), np.empty(n), np.empty(n)
+        circumspheres_into(q, points, np.arange(n, dtype=np.int64), cc, r2, me2)
+        bad = self.criteria.cell_badness(cc, r2, me2, np.asarray(labels))[1]
+        return float(np.nan_to_num(bad, nan=np.inf).max())
+
+    def _candidates(self, quad) -> np.ndarray:
+        pts = self.tri.points
+        cc, r2, me2 = np.empty((1, 3)), np.empty(1), np.empty(1)
+        circumspheres_into(np.asarray([quad], np.int32), pts, np.zeros(1, np.int64), cc, r2, me2)
+        c, r = cc[0], float(np.sqrt(r2[0]))
+        if not (np.isfinite(c).all() and np.isfinite(r)) or r <= 0:
+            return np.zeros((0, 3))
+        p = pts[np.asarray(quad)]
+        best, normal = -1.0, None
+        for j in range(4):
+            f = np.delete(p, j, axis=0)
+            n = np.cross(f[1] - f[0], f[2] - f[0])
+            a = float(np.linalg.norm(n))
+            if a > best:
+                best, normal = a, n / a if a > 0 else n
+        out = np.asarray([c + s * r * normal for s in NORMAL_OFFSETS])
+        g = self.rng.normal(size=(RANDOM_DRAWS, 3))
+        g *= (r * self.rng.uniform(0.0, 1.0, size=(RANDOM_DRAWS, 1)) ** (1.0 / 3.0)
+              / np.linalg.norm(g, axis=1, keepdims=True))
+        g += c
+        # tets of another label around the sliver: a point in one of their circumballs would
+        # put it in the conflict region
+        tri, cx = self.tri, self.cx
+        near = np.unique(np.concatenate([tri.incident_tets(int(x)) for x in quad]))
+        quads = tri.tet_vertices[near]
+        foreign = near[((quads < 0).any(axis=1)) | (cx.tet_labels[near] != cx.tet_labels[_row_of(tri, quad, near)])]
+        fin = foreign[(tri.tet_vertices[foreign] >= 0).all(axis=1)]
+        if len(fin):
+            m = len(fin)
+            fc, fr2, fme = np.empty((m, 3)), np.empty(m), np.empty(m)
+            circumspheres_into(np.ascontiguousarray(tri.tet_vertices[fin]), tri.points, np.arange(m, dtype=np.int64),
+                               fc, fr2, fme)
+            ok = np.isfinite(fr2)
+            fc, fr2 = fc[ok], fr2[ok]
+            d2 = ((g[:, None, :] - fc[None, :, :]) ** 2).sum(axis=2)
+            g = g[(d2 > fr2[None, :]).all(axis=1)]
+        return np.concatenate([out, g[:RANDOM_POINTS]])
+
+    def _plan(self, p, row, label):
+        """``(q_new, q_old, new_quads, points, old_quads)`` for inserting ``p``: the new tets as
+        quads into ``points`` (the region's vertices, then ``p``), or None when its conflict
+        region is not made of finite tets of ``label`` containing ``row``."""
+        tri, cx = self.tri, self.cx
+        region = tri.conflict_region(p, hint=int(row))
+        if len(region) == 0 or len(region) > MAX_REGION or row not in region:
+            return None
+        tv, tn = tri.tet_vertices, tri.tet_neighbors
+        quads = tv[region]
+        if (quads < 0).any() or (cx.tet_labels[region] != label).any():
+            self.stats["rejected_labels"] += 1
+            return None
+        inside = np.isin(tn[region], region)
+        faces = []
+        for j in range(4):
+            sel = ~inside[:, j]
+            if sel.any():
+                # the face opposite vertex j, oriented so that (face, p) is positive like the tet
+                # with p in place of vertex j
+                faces.append(np.where(np.arange(4)[None, :] == j, -1, quads[sel]))
+        new = np.concatenate(faces)  # -1 marks p's place
+        used = np.unique(quads)
+        points = np.vstack([tri.points[used], p[None, :]])
+        remap = np.full(new.shape, len(used), np.int64)
+        remap[new >= 0] = np.searchsorted(used, new[new >= 0])
+        old_local = np.searchsorted(used, quads)
+        return _min_dihedral(points, remap), _min_dihedral(points, old_local), remap, points, quads
+
+    def try_sliver(self, row) -> bool:
+        """Insert the best admissible candidate point for the sliver at tet ``row``."""
+        tri, cx = self.tri, self.cx
+        label = int(cx.tet_labels[row])
+        quad = tri.tet_vertices[row].astype(np.int64)
+        self.stats["slivers_tried"] += 1
+        best = None
+        tri_points = tri.points
+        if len(self.mark) < tri.tet_vertices.shape[0]:
+            self.mark = np.zeros(tri.tet_vertices.shape[0], np.int64)
+        for p in self._candidates(quad):
+            self.stats["candidates"] += 1
+            region = tri.conflict_region(p, hint=int(row))
+            if len(region) == 0 or len(region) > MAX_REGION or row not in region:
+                continue
+            self.stamp += 1
+            code, q_new, q_old, _ = K.insertion_plan(tri_points, tri.tet_vertices, tri.tet_neighbors, cx.tet_labels,
+                                                     region.astype(np.int64), label, float(p[0]), float(p[1]),
+                                                     float(p[2]), self.mark, self.stamp)
+            if code != K.INSERT_OK:
+                self.stats["rejected_labels"] += 1
+                continue
+            if q_new <= q_old + 1e-9:
+                self.stats["rejected_quality"] += 1
+                continue
+            if best is None or q_new > best[1]:
+                best = (p, q_new)
+                if q_new >= GOOD_ENOUGH:
+                    break
+        if best is None:
+            return False
+        p = best[0]
+        q_new, q_old, new_local, points, old_quads = self._plan(p, row, label)
+        if self.criteria is not None:
+            old_bad = self._cell_badness(tri.points, old_quads, np.full(len(old_quads), label))
+            if self._cell_badness(points, new_local, np.full(len(new_local), label)) > max(CELL_SLACK, old_bad) + 1e-9:
+                self.stats["rejected_cells"] += 1
+                return False
+        res = tri.insert(p, hint=int(row))
+        if res.status != "inserted":
+            return False
+        cx.fit()
+        if len(cx.vertex_kind) < tri.n_vertices:
+            kind = np.zeros(max(tri.n_vertices, 2 * len(cx.vertex_kind)), np.int8)
+            kind[: len(cx.vertex_kind)] = cx.vertex_kind
+            cx.vertex_kind = kind
+        cx.vertex_kind[res.vertex] = KIND_INTERIOR
+        cx.tet_labels[res.created] = label
+        # the insertion made exactly the predicted tets (the same exact conflict region): check
+        created_q = _min_dihedral(tri.points, tri.tet_vertices[res.created].astype(np.int64))
+        hidden = (tri.vertex_status[np.unique(old_quads)] != 0).any()
+        if len(res.created) != len(new_local) or hidden or created_q <= q_old + 1e-9:
+            self._revert(res.vertex, old_quads, label)
+            return False
+        self.stats["points_inserted"] += 1
+        return True
+
+    def _edge_interface_faces(self, u, w) -> int:
+        """The number of interface faces (any label pair) that contain edge ``uw``."""
+        tri, lab = self.tri, self.cx.tet_labels
+        tv, tn = tri.tet_vertices, tri.tet_neighbors
+        seen = set()
+        for t in tri.incident_tets(int(u)):
+            q = tv[t]
+            if w not in q:
+                continue
+            for j in range(4):
+                if q[j] == u or q[j] == w or lab[t] == lab[tn[t, j]]:
+                    continue
+                seen.add(tuple(sorted(int(x) for x in np.delete(q, j))))
+        return len(seen)
+
+    def try_flip(self, row, facet_angle: float) -> bool:
+        """For a sliver with exactly two interface faces, both against one label ``M``: give it
+        ``M`` (the interface there takes the sliver's two other faces, the other diagonal of
+        the same quad) and insert a point on ``M``'s side; or, when ``M`` is the outside, just
+        leave the sliver out of the mesh. Kept when the patch stays the same surface (the old
+        diagonal lies in no other interface face, the new one in none before), the new
+        triangles keep their smallest angle at least ``min(facet_angle, the old ones')``, and
+        the sliver is thin (``FLIP_THICKNESS`` of facet_distance); otherwise nothing changes."""
+        tri, cx = self.tri, self.cx
+        tv, tn, lab = tri.tet_vertices, tri.tet_neighbors, cx.tet_labels
+        quad = tv[row].astype(np.int64)
+        own = int(lab[row])
+        sides = [j for j in range(4) if lab[tn[row, j]] != own]
+        if len(sides) != 2 or lab[tn[row, sides[0]]] != lab[tn[row, sides[1]]]:
+            return False
+        other = int(lab[tn[row, sides[0]]])
+        c, d = int(quad[sides[0]]), int(quad[sides[1]])  # the old faces are those without c, d
+        a, b = [int(x) for x in quad if x != c and x != d]
+        if self._edge_interface_faces(a, b) != 2 or self._edge_interface_faces(c, d) != 0:
+            self.stats["flips_refused_topology"] += 1
+            return False
+        pts = tri.points
+        angle = K._triangle_min_angle
+        old = min(angle(pts, a, b, c), angle(pts, a, b, d))
+        new = min(angle(pts, a, c, d), angle(pts, b, c, d))
+        if new < min(facet_angle, old) - 1e-9:
+            self.stats["flips_refused_angle"] += 1
+            return False
+        if self.criteria is not None and not self._near_interface(((a, c, d), (b, c, d)), (own, other)):
+            self.stats["flips_refused_distance"] += 1
+            return False
+        lab[row] = other
+        if other == 0:
+            self.stats["flips_out"] += 1
+            return True
+        if self.try_sliver(row):
+            self.stats["flips_with_insertion"] += 1
+            return True
+        # the insertion did not happen (nothing changed, or it was taken back: rows may differ)
+        row = _row_of(tri, quad)
+        if row < 0:
+            raise RuntimeError("insertion: the flipped sliver is gone after an insertion was taken back")
+        lab[row] = own
+        return False
+
+    def _near_interface(self, triangles, pair) -> bool:
+        """Whether each triangle's circumcentre is within facet_distance of the interface between
+        the labels ``pair``, along the triangle's normal (the oracle's bisection)."""
+        pts = self.tri.points
+        tris = np.asarray(triangles, np.int64)
+        p0, p1, p2 = pts[tris[:, 0]], pts[tris[:, 1]], pts[tris[:, 2]]
+        u, w = p1 - p0, p2 - p0
+        n = np.cross(u, w)
+        n2 = (n * n).sum(axis=1)
+        if np.any(n2 == 0):
+            return False
+        # circumcentre of each triangle
+        cc = p0 + (np.cross(n, u) * (w * w).sum(axis=1, keepdims=True)
+                   - np.cross(n, w) * (u * u).sum(axis=1, keepdims=True)) / (2.0 * n2[:, None])
+        labels = np.array([pair[0], pair[1]])
+        limit = np.min(self.criteria.facet_distance.evaluate_sides(np.vstack([cc, cc]), np.repeat(labels, len(cc))))
+        if not np.isfinite(limit):
+            return True
+        if self.oracle is None:
+            return _thickness(pts[np.unique(tris)]) <= FLIP_THICKNESS * limit
+        nrm = n / np.sqrt(n2)[:, None]
+        on, la, lb = self.oracle.intersect(cc - limit * nrm, cc + limit * nrm, relative_error=self.relative_error)
+        on = np.asarray(on, np.float64)
+        ok = np.isfinite(on).all(axis=1)
+        ok &= ((np.asarray(la) == pair[0]) & (np.asarray(lb) == pair[1])) | \
+            ((np.asarray(la) == pair[1]) & (np.asarray(lb) == pair[0]))
+        return bool(ok.all())
+
+    def _revert(self, v, old_quads, label):
+        """Remove the inserted vertex: the tets before come back; give them ``label``."""
+        tri, cx = self.tri, self.cx
+        tri.remove(int(v))
+        cx.fit()
+        want = {tuple(sorted(q)) for q in old_quads.tolist()}
+        for u in np.unique(old_quads):
+            for t in tri.incident_tets(int(u)):
+                if tuple(sorted(tri.tet_vertices[t].tolist())) in want:
+                    cx.tet_labels[t] = label
+        cx.vertex_kind[v] = 0
+        self.stats["reverted"] += 1
+
+
+def insert(complex_: LabelledComplex, oracle=None, *, sliver_bound: float = 10.0, max_iterations: int = 4,
+           flip: bool = True, facet_angle: float = 25.0, relative_error: float = 1e-3, criteria=None, seed: int = 0,
+           time_limit=None, progress=None) -> dict:
+    """Sliver-driven point insertion into a labelled complex, in place (see the module notes).
+
+    Parameters
+    ----------
+    complex_ : LabelledComplex
+    oracle : LabelOracle, optional
+        The oracle the complex was refined from: a flip's new interface triangles must lie
+        within facet_distance of its interface (without one, a flip is judged by the sliver's
+        thickness). Insertions do not use it: the point goes inside one label's region, which
+        the conflict region's labels decide.
+    sliver_bound : float
+        Labelled tets with a smallest dihedral angle below this (degrees) are treated, worst
+        first.
+    max_iterations : int
+        Passes over the slivers (a pass stops the iterations when it inserts nothing).
+    flip : bool
+        When no point can be inserted for a sliver carrying two interface triangles against
+        one label, try the 2-2 flip of the interface there, then an insertion on the other
+        side (:meth:`Inserter.try_flip`). False: interface faces never change.
+    facet_angle : float
+        A flip keeps the smallest angle of the new interface triangles at least
+        ``min(facet_angle, the old ones')``.
+    relative_error : float
+        Bisection tolerance of the oracle, relative to its resolution.
+    criteria : imgmesh.criteria.Criteria, optional
+        The refinement's criteria: no new tet may exceed its cell criteria by more than
+        ``CELL_SLACK`` (nor more than the tets it replaces). None: no such bound.
+    seed : int
+        Seed of the random candidate directions (deterministic for a given seed).
+    time_limit : float, optional
+        Seconds after which the pass stops (between two slivers).
+    progress : callable, optional
+        Called with a dict (``iteration``, ``done``, ``of``, ``slivers``) every 100 slivers and
+        after each pass.
+
+    Returns
+    -------
+    dict
+        ``complete``, ``stop_reason``, ``iterations``, ``slivers_tried``, ``candidates``,
+        ``points_inserted`` (also as ``moves_tried`` / ``moves_kept``), rejection counts,
+        ``seconds``, ``min_dihedral_before``/``after``, ``slivers_before``/``after``.
+    """
+    if isinstance(max_iterations, bool) or not isinstance(max_iterations, (int, np.integer)) or max_iterations < 1:
+        raise ValueError(f"max_iterations: expected a positive integer, got {max_iterations!r}")
+    start = time.perf_counter()
+    ins = Inserter(complex_, oracle=oracle, criteria=criteria, relative_error=relative_error,
+                   rng=np.random.default_rng(seed))
+    tri = complex_.triangulation
+    ids, q = labelled_quality(complex_)
+    before = (float(q.min(initial=180.0)), int((q < sliver_bound).sum()))
+    stopped = False
+    it = 0
+    for it in range(1, max_iterations + 1):
+        sel = q < sliver_bound
+        order = np.argsort(q[sel], kind="stable")
+        todo = tri.tet_vertices[ids[sel][order]].astype(np.int64).copy()
+        done = 0
+        for k, quad in enumerate(todo):
+            if time_limit is not None and time.perf_counter() - start > time_limit:
+                stopped = True
+                break
+            if progress is not None and k % 100 == 99:
+                progress({"iteration": it, "done": k + 1, "of": len(todo)})
+            row = _row_of(tri, quad)
+            if row < 0 or complex_.tet_labels[row] == 0:
+                continue  # gone already (an earlier insertion replaced it)
+            if ins.try_sliver(row):
+                done += 1
+                continue
+            # (a candidate taken back may have moved the sliver to another row)
+            row = _row_of(tri, quad)
+            if flip and row >= 0 and ins.try_flip(row, facet_angle):
+                done += 1
+        ids, q = labelled_quality(complex_)
+        if progress is not None:
+            progress({"iteration": it, "done": len(todo), "of": len(todo), "slivers": int((q < sliver_bound).sum())})
+        logger.info("insertion pass %d: %d points inserted for %d slivers; min dihedral %.3g", it, done, len(todo),
+                    q.min(initial=180.0))
+        if stopped or done == 0:
+            break
+    stats = {"complete": not stopped,
+             "stop_reason": f"time limit of {time_limit:.3g} s reached" if stopped else "",
+             "iterations": it}
+    stats.update(ins.stats)
+    stats.update({"moves_tried": ins.stats["slivers_tried"], "moves_kept": ins.stats["points_inserted"],
+                  "seconds": time.perf_counter() - start, "min_dihedral_before": before[0],
+                  "slivers_before": before[1], "min_dihedral_after": float(q.min(initial=180.0)),
+                  "slivers_after": int((q < sliver_bound).sum())})
+    if stopped:
+        logger.warning("insertion stopped: %s", stats["stop_reason"])
+    return stats
