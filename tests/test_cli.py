@@ -21,7 +21,7 @@ import imgmesh.api
 from imgmesh import cli
 from imgmesh.errors import CriteriaError, MeshingError
 from imgmesh.io import write_mesh
-from imgmesh.optimize import OPTIMIZERS
+from imgmesh.optimize import DEFAULT as DEFAULT_OPTIMIZE, OPTIMIZERS
 from imgmesh.options import PLANNED_OPTIMIZERS
 from imgmesh.result import Mesh, read_mesh
 
@@ -284,7 +284,7 @@ def test_mesh_writes_output_summary_and_surfaces(image_path, tmp_path, fake_api,
     assert kwargs["cell_size"] == {2: 1.5, "default": 4.0}
     # the label selection is the library's: the whole image goes in, with exclude=
     assert sorted(int(v) for v in oracle.label_values) == [1, 2, 3]
-    assert kwargs["labels"] is None and kwargs["exclude"] == [3] and kwargs["optimize"] == ("perturb", "exude")
+    assert kwargs["labels"] is None and kwargs["exclude"] == [3] and kwargs["optimize"] == tuple(DEFAULT_OPTIMIZE)
     mesh = read_mesh(out)
     assert summary["tets"] == mesh.n_tets and summary["vertices"] == mesh.n_points
     assert [row["label"] for row in summary["labels"]] == [1, 2]
