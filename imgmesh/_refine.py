@@ -204,8 +204,9 @@ def select_independent(cand_points, cand_tet, cand_facet, order, use_encroachmen
 
     The conflict region of a point is found by a breadth-first walk from ``cand_tet`` over
     finite tets whose circumball contains it; an accepted point claims the first
-    ``claim_limit`` tets of its walk, and a candidate whose walk meets a claimed tet waits. With ``use_encroachment`` (cell candidates,
-    Rule 2), a candidate inside the surface Delaunay ball of a restricted facet met on the way
+    ``claim_limit`` tets of its walk, and a candidate whose walk meets a claimed tet waits for the
+    next round, at once (the rest of its region is not walked). With ``use_encroachment`` (cell
+    candidates, Rule 2), a candidate inside the surface Delaunay ball of a restricted facet met on the way
     is replaced by that facet's ball centre, or dropped when the facet is too small to refine.
 
     Returns
@@ -248,9 +249,11 @@ def select_independent(cand_points, cand_tet, cand_facet, order, use_encroachmen
                 t = stack[head]
                 head += 1
                 if claim[t] == round_stamp:
+                    # too close to a point accepted this round: it waits for the next one (walking
+                    # the rest of its conflict region for encroachment would be wasted: it was
+                    # 2/3 of the refinement time on the abdomen phantom)
                     clash = True
-                    if walk_limit == claim_limit:
-                        break
+                    break
                 if use_encroachment and not replaced:
                     for i in range(4):
                         if restricted[t, i]:

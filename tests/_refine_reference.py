@@ -240,7 +240,8 @@ def ref_select_independent(cand_points, cand_tet, order, use_encroachment, tet_v
     """Greedy choice of candidates in ``order`` (the documented rule of ``select_independent``).
 
     A candidate walks its conflict region (:func:`conflict_walk`). With ``use_encroachment``
-    the whole region is walked first; if ``p`` lies strictly inside the surface ball of a
+    the region is walked first, up to its first claimed tet (breadth-first), where the walk
+    stops: the candidate then waits unless a facet it encroaches was met before; if ``p`` lies strictly inside the surface ball of a
     restricted facet of a walked tet, the largest such ball (first found on ties) decides: a
     facet that is not refinable drops the candidate, otherwise its centre replaces the
     candidate and a new walk starts at that facet's tet. The candidate is accepted unless a tet
@@ -266,7 +267,14 @@ def ref_select_independent(cand_points, cand_tet, order, use_encroachment, tet_v
         limit = None if use_encroachment else claim_limit
         walk = conflict_walk(start, p, tet_vertices, tet_neighbors, cc, r2, limit)
         walks += 1
+        clash = False
         if use_encroachment:
+            # the walk stops at the first claimed tet (breadth-first order): the candidate waits
+            # unless a facet it encroaches was met before that
+            hit = [n for n, t in enumerate(walk) if t in claimed]
+            if hit:
+                met = walk[hit[0]]
+                walk, clash = walk[:hit[0]], True
             best, best_r2 = None, -1.0
             for t in walk:
                 for i in range(4):
@@ -274,6 +282,9 @@ def ref_select_independent(cand_points, cand_tet, order, use_encroachment, tet_v
                         e = [p[c] - f_center[t, i, c] for c in range(3)]
                         if e[0] * e[0] + e[1] * e[1] + e[2] * e[2] < f_r2[t, i] and f_r2[t, i] > best_r2:
                             best, best_r2 = (t, i), f_r2[t, i]
+            if best is None and clash:  # its region reached a claimed tet: it waits
+                examined[k] = walk + [met]
+                continue
             if best is not None:
                 if not f_refinable[best]:
                     dropped[k] = True
