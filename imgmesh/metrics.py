@@ -202,34 +202,19 @@ def _image_figures(oracle, mesh, *, min_component_voxels: int = 8, reach_voxels:
     centroid within ``reach_voxels`` voxel steps (the longest voxel axis, L1 length) of one of the
     component's voxel centres.
     """
-    from scipy import ndimage as ndi
-    from scipy.spatial import cKDTree
+    from oracles.image import label_statistics, unreached_components
 
     array = np.asarray(oracle.array)
     affine = np.asarray(oracle.affine, dtype=np.float64)
     linear = affine[:3, :3]
     voxel_volume = abs(float(np.linalg.det(linear)))
-    values, counts = np.unique(array, return_counts=True)
-    voxel_volumes = {int(v): float(c) * voxel_volume for v, c in zip(values, counts) if v != 0}
+    # one pass over the voxels for every label (a whole-body image has 100+ labels)
+    values, counts, _ = label_statistics(array)
+    voxel_volumes = {int(v): float(c) * voxel_volume for v, c in zip(values, counts)}
     centroids = mesh.points[mesh.tets].mean(axis=1)
     step = float(np.abs(linear).sum(axis=0).max())
-    missing, total = [], 0
-    structure = np.ones((3, 3, 3), bool)
-    for lab in voxel_volumes:
-        comp, _ = ndi.label(array == lab, structure=structure)
-        mine = centroids[mesh.tet_labels == lab]
-        tree = cKDTree(mine) if len(mine) else None
-        for k, sl in enumerate(ndi.find_objects(comp), start=1):
-            if sl is None:
-                continue
-            ijk = np.argwhere(comp[sl] == k) + [s.start for s in sl]
-            if len(ijk) < min_component_voxels:
-                continue
-            total += 1
-            xyz = ijk @ linear.T + affine[:3, 3]
-            dist = np.inf if tree is None else tree.query(xyz, distance_upper_bound=reach_voxels * step)[0]
-            if not np.isfinite(dist).any():
-                missing.append([int(lab), int(len(ijk))])
+    total, missing = unreached_components(array, affine, centroids, mesh.tet_labels, radius=reach_voxels * step,
+                                          connectivity=3, min_voxels=min_component_voxels)
     return {
         "voxel_volume_by_label": voxel_volumes,
         f"components_of_{min_component_voxels}_voxels_or_more": total,

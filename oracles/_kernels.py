@@ -447,6 +447,45 @@ def _union(parent, x, y):
         parent[rx] = ry
 
 
+@njit(cache=True, inline="always")
+def _slab_faces(grid, i, axis, lower, index, f):
+    """Number the faces whose lower voxel lies in slab ``i`` (from face ``f``, in linear order
+    of the lower voxel, then axis) into ``axis``/``lower`` and ``index[i % 2, d, j, k]``;
+    returns the next face number."""
+    ni, nj, nk = grid.shape
+    slot = i % 2
+    for j in range(nj):
+        for k in range(nk):
+            lab = grid[i, j, k]
+            lin = (i * nj + j) * nk + k
+            index[slot, 0, j, k] = -1
+            index[slot, 1, j, k] = -1
+            index[slot, 2, j, k] = -1
+            if i + 1 < ni and grid[i + 1, j, k] != lab:
+                axis[f] = 0
+                lower[f] = lin
+                index[slot, 0, j, k] = f
+                f += 1
+            if j + 1 < nj and grid[i, j + 1, k] != lab:
+                axis[f] = 1
+                lower[f] = lin
+                index[slot, 1, j, k] = f
+                f += 1
+            if k + 1 < nk and grid[i, j, k + 1] != lab:
+                axis[f] = 2
+                lower[f] = lin
+                index[slot, 2, j, k] = f
+                f += 1
+    return f
+
+
+@njit(cache=True, inline="always")
+def _face_at(index, d, i, j, k):
+    """Face number of the face normal to ``d`` whose lower voxel is ``(i, j, k)`` (slab ``i``
+    or ``i + 1`` of the rolling index), -1 when there is none."""
+    return index[i % 2, d, j, k]
+
+
 @njit(cache=True)
 def interface_face_components(grid):
     """Faces between face-adjacent voxels of different labels, grouped into components.
@@ -456,6 +495,10 @@ def interface_face_components(grid):
     edge around which the four voxels form exactly two arcs of labels (one label change on
     each side of the edge: a manifold edge of a two-label interface). Junction edges (three
     or four arcs) join nothing, which can only split a component, never merge two.
+
+    One pass over the voxels, whatever the number of labels; besides the faces, memory is a
+    rolling index of two slabs (the edges of slab ``i`` only meet faces of slabs ``i`` and
+    ``i + 1``).
 
     Returns
     -------
@@ -467,10 +510,6 @@ def interface_face_components(grid):
     ncomp : int
     """
     ni, nj, nk = grid.shape
-    n = (ni, nj, nk)
-    stride = (nj * nk, nk, 1)
-    total = ni * nj * nk
-    flat = grid.ravel()
     nf = 0
     for i in range(ni):
         for j in range(nj):
@@ -484,48 +523,38 @@ def interface_face_components(grid):
                     nf += 1
     axis = np.empty(nf, np.int8)
     lower = np.empty(nf, np.int64)
-    index = np.full(3 * total, -1, np.int32)
-    f = 0
-    for i in range(ni):
-        for j in range(nj):
-            for k in range(nk):
-                lab = grid[i, j, k]
-                lin = (i * nj + j) * nk + k
-                if i + 1 < ni and grid[i + 1, j, k] != lab:
-                    axis[f] = 0
-                    lower[f] = lin
-                    index[lin] = f
-                    f += 1
-                if j + 1 < nj and grid[i, j + 1, k] != lab:
-                    axis[f] = 1
-                    lower[f] = lin
-                    index[total + lin] = f
-                    f += 1
-                if k + 1 < nk and grid[i, j, k + 1] != lab:
-                    axis[f] = 2
-                    lower[f] = lin
-                    index[2 * total + lin] = f
-                    f += 1
+    index = np.empty((2, 3, nj, nk), np.int32)
     parent = np.arange(nf).astype(np.int32)
-    for e in range(3):
-        u = (e + 1) % 3
-        w = (e + 2) % 3
-        su = stride[u]
-        sw = stride[w]
-        for i in range(ni):
+    f = _slab_faces(grid, 0, axis, lower, index, 0)
+    for i in range(ni):
+        if i + 1 < ni:
+            f = _slab_faces(grid, i + 1, axis, lower, index, f)
+        for e in range(3):
+            u = (e + 1) % 3
+            w = (e + 2) % 3
+            # the edge along e at voxel v0 = (i, j, k) is surrounded by v0, v1 = v0 + u,
+            # v2 = v0 + u + w and v3 = v0 + w
             for j in range(nj):
                 for k in range(nk):
-                    c = (i, j, k)
-                    if c[u] + 1 >= n[u] or c[w] + 1 >= n[w]:
+                    c0 = i
+                    c1 = j
+                    c2 = k
+                    cu = c0 if u == 0 else (c1 if u == 1 else c2)
+                    cw = c0 if w == 0 else (c1 if w == 1 else c2)
+                    nu = ni if u == 0 else (nj if u == 1 else nk)
+                    nw = ni if w == 0 else (nj if w == 1 else nk)
+                    if cu + 1 >= nu or cw + 1 >= nw:
                         continue
-                    v0 = (i * nj + j) * nk + k
-                    v1 = v0 + su
-                    v2 = v1 + sw
-                    v3 = v0 + sw
-                    l0 = flat[v0]
-                    l1 = flat[v1]
-                    l2 = flat[v2]
-                    l3 = flat[v3]
+                    i1 = i + (1 if u == 0 else 0)
+                    j1 = j + (1 if u == 1 else 0)
+                    k1 = k + (1 if u == 2 else 0)
+                    i3 = i + (1 if w == 0 else 0)
+                    j3 = j + (1 if w == 1 else 0)
+                    k3 = k + (1 if w == 2 else 0)
+                    l0 = grid[i, j, k]
+                    l1 = grid[i1, j1, k1]
+                    l2 = grid[i1 + i3 - i, j1 + j3 - j, k1 + k3 - k]
+                    l3 = grid[i3, j3, k3]
                     c01 = l0 != l1
                     c12 = l1 != l2
                     c23 = l2 != l3
@@ -535,21 +564,21 @@ def interface_face_components(grid):
                     first = -1
                     second = -1
                     if c01:
-                        first = index[u * total + v0]
+                        first = _face_at(index, u, i, j, k)
                     if c12:
-                        g = index[w * total + v1]
+                        g = _face_at(index, w, i1, j1, k1)
                         if first < 0:
                             first = g
                         else:
                             second = g
                     if c23:
-                        g = index[u * total + v3]
+                        g = _face_at(index, u, i3, j3, k3)
                         if first < 0:
                             first = g
                         else:
                             second = g
                     if c30:
-                        second = index[w * total + v0]
+                        second = _face_at(index, w, i, j, k)
                     _union(parent, first, second)
     comp = np.empty(nf, np.int32)
     remap = np.full(nf, -1, np.int32)

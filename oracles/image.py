@@ -7,7 +7,7 @@ import os
 import numba
 import numpy as np
 
-from . import _kernels
+from . import _image, _kernels
 from .base import (
     Oracle,
     OracleError,
@@ -21,7 +21,7 @@ from .base import (
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["LabeledImage", "INTERPOLATIONS"]
+__all__ = ["LabeledImage", "INTERPOLATIONS", "label_statistics", "label_components", "unreached_components"]
 
 INTERPOLATIONS = ("nearest", "linear", "smooth")
 
@@ -141,7 +141,7 @@ class LabeledImage(Oracle):
             interpolation = "smooth"
         elif interpolation == "smooth":
             sigma = 1.0
-        values, counts = _label_counts(arr)
+        values, counts, faces = label_statistics(arr)
         if values.size == 0:
             raise OracleError("array: the volume holds only background (label 0)")
         arr.flags.writeable = False
@@ -153,6 +153,7 @@ class LabeledImage(Oracle):
         self._t = np.ascontiguousarray(aff[:3, 3])
         self._label_values = values
         self._counts = counts
+        self._faces = faces
         self._interpolation = interpolation
         self._sigma = sigma
         # the kernels read a compact copy when labels fit in a byte (4x less memory traffic)
@@ -392,20 +393,12 @@ class LabeledImage(Oracle):
         times the true area, so it is about half the thickness there; for a ball of radius
         ``R`` it is ``2 R / 3``. :func:`imgmesh.api.default_sizes` uses it to size thin labels.
         """
-        padded = np.pad(self._array, 1)
-        top = int(self._label_values[-1]) + 1
-        area = np.zeros(top)
+        area = np.zeros(len(self._label_values))
         for axis in range(3):
-            lo = [slice(None)] * 3
-            hi = [slice(None)] * 3
-            lo[axis] = slice(0, -1)
-            hi[axis] = slice(1, None)
-            a, b = padded[tuple(lo)], padded[tuple(hi)]
-            differ = a != b
             face = float(np.prod(np.delete(self._spacing, axis)))
-            area += face * (np.bincount(a[differ], minlength=top) + np.bincount(b[differ], minlength=top))
+            area += face * self._faces[axis]
         volumes = self.label_volumes()
-        return {v: 2.0 * volumes[v] / area[v] for v in volumes}
+        return {v: 2.0 * volumes[v] / a for v, a in zip(volumes, area)}
 
     def components(self, *, connectivity: int = 1) -> dict[int, np.ndarray]:
         """Connected components of each non-zero label.
@@ -419,21 +412,10 @@ class LabeledImage(Oracle):
         -------
         dict label -> (C,) int64
             Component sizes in voxels, largest first; ``len`` gives the component count.
-        """
-        from scipy import ndimage
 
-        if connectivity not in (1, 2, 3):
-            raise OracleError(f"connectivity: expected 1, 2 or 3, got {connectivity!r}")
-        structure = ndimage.generate_binary_structure(3, connectivity)
-        out = {}
-        for value in self._label_values:
-            mask = self._array == value
-            objects = ndimage.find_objects(mask.astype(np.int8))
-            sl = objects[0]
-            lab, n = ndimage.label(mask[sl], structure=structure)
-            sizes = np.bincount(lab.ravel(), minlength=n + 1)[1:]
-            out[int(value)] = np.sort(sizes)[::-1].astype(np.int64)
-        return out
+        One pass over the voxels for all labels (:func:`label_components`).
+        """
+        return label_components(self._array, connectivity=connectivity)
 
     # -- selecting, merging, cropping -----------------------------------------------------------
 
@@ -525,17 +507,129 @@ def _parallel(n: int, minimum: int) -> bool:
     return n >= minimum and numba.get_num_threads() > 1
 
 
-def _label_counts(arr: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Sorted non-zero labels (int32) and their voxel counts (int64)."""
-    hi = int(arr.max())
-    if hi < 1 << 20:
-        counts = np.bincount(arr.ravel(), minlength=hi + 1)
-        values = np.flatnonzero(counts)
-        values = values[values > 0]
-        return values.astype(np.int32), counts[values].astype(np.int64)
-    values, counts = np.unique(arr, return_counts=True)
-    keep = values > 0
-    return values[keep].astype(np.int32), counts[keep].astype(np.int64)
+#: Label values below this index the per-label tables of the voxel passes directly; larger ones
+#: are first renumbered (a sort of the voxels).
+LABEL_TABLE_MAX = 1 << 20
+
+
+def label_statistics(array: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Non-zero labels, their voxel counts and interface face counts, in one pass over the voxels.
+
+    Parameters
+    ----------
+    array : (I, J, K) int32
+        Label grid (0 = background), C-contiguous.
+
+    Returns
+    -------
+    values : (L,) int32
+        The sorted non-zero labels present.
+    counts : (L,) int64
+        Voxels of each label.
+    faces : (3, L) int64
+        ``faces[d, m]``: voxel faces normal to axis ``d`` between label ``values[m]`` and another
+        label or the outside of the image.
+    """
+    grid = np.ascontiguousarray(array, dtype=np.int32)
+    hi = int(grid.max())
+    if hi < LABEL_TABLE_MAX:
+        counts = np.zeros(hi + 1, np.int64)
+        faces = np.zeros((3, hi + 1), np.int64)
+        _image.label_faces(grid, counts, faces)
+        values = np.flatnonzero(counts[1:]) + 1
+        return values.astype(np.int32), counts[values], np.ascontiguousarray(faces[:, values])
+    # large label values: compact indices 1..L (0 stays background), then the same pass
+    values = np.unique(grid)
+    values = values[values > 0].astype(np.int32)
+    compact = np.searchsorted(np.concatenate(([0], values)), grid).astype(np.int32)
+    counts = np.zeros(values.size + 1, np.int64)
+    faces = np.zeros((3, values.size + 1), np.int64)
+    _image.label_faces(compact, counts, faces)
+    return values, counts[1:], np.ascontiguousarray(faces[:, 1:])
+
+
+def _check_connectivity(connectivity) -> int:
+    if isinstance(connectivity, bool) or connectivity not in (1, 2, 3):
+        raise OracleError(f"connectivity: expected 1, 2 or 3, got {connectivity!r}")
+    return int(connectivity)
+
+
+def _component_runs(array: np.ndarray, connectivity: int):
+    """Runs of the non-zero labels and their connected components (see ``oracles._image``)."""
+    grid = np.ascontiguousarray(array, dtype=np.int32)
+    row_start, k0, k1, lab = _image.label_runs(grid)
+    comp, ncomp = _image.run_components(row_start, k0, k1, lab, grid.shape[1], connectivity)
+    sizes = np.bincount(comp, weights=(k1 - k0 + 1).astype(np.float64), minlength=ncomp).astype(np.int64)
+    comp_label = np.zeros(ncomp, np.int32)
+    comp_label[comp] = lab
+    return (row_start, k0, k1, lab, comp), comp_label, sizes
+
+
+def label_components(array: np.ndarray, *, connectivity: int = 1) -> dict[int, np.ndarray]:
+    """Connected components of every non-zero label of a label grid, in one pass.
+
+    Union-find over runs of one label along the last axis (``oracles._image``); memory grows
+    with the number of runs (the interfaces), not with labels x voxels.
+
+    Parameters
+    ----------
+    array : (I, J, K) integer array
+    connectivity : {1, 2, 3}
+        1: voxels sharing a face, 2: also an edge, 3: also a corner.
+
+    Returns
+    -------
+    dict label -> (C,) int64
+        Component sizes in voxels, largest first, for every non-zero label present.
+    """
+    connectivity = _check_connectivity(connectivity)
+    _, comp_label, sizes = _component_runs(array, connectivity)
+    order = np.lexsort((-sizes, comp_label))
+    labels, start = np.unique(comp_label[order], return_index=True)
+    groups = np.split(sizes[order], start[1:])
+    return {int(v): g.astype(np.int64) for v, g in zip(labels, groups)}
+
+
+def unreached_components(array: np.ndarray, affine: np.ndarray, points: np.ndarray, point_labels: np.ndarray,
+                         *, radius: float, connectivity: int = 3, min_voxels: int = 8) -> tuple[int, list]:
+    """Components of a label grid that no point of their label comes near.
+
+    Parameters
+    ----------
+    array : (I, J, K) integer array
+        Label grid (0 = background).
+    affine : (4, 4) float64
+        Voxel index to world.
+    points : (P, 3) float64
+        World points (e.g. tet centroids) and ``point_labels (P,)`` their labels.
+    radius : float
+        A component is reached when a point of its label lies closer than ``radius`` (world,
+        Euclidean) to one of its voxel centres.
+    connectivity : {1, 2, 3}
+    min_voxels : int
+        Smaller components are not considered.
+
+    Returns
+    -------
+    total : int
+        Components of at least ``min_voxels`` voxels.
+    missing : list of [label, voxels]
+        Those not reached, by label, then in order of their first voxel (C order).
+    """
+    connectivity = _check_connectivity(connectivity)
+    grid = np.ascontiguousarray(array, dtype=np.int32)
+    aff = np.asarray(affine, dtype=np.float64)
+    linear = np.ascontiguousarray(aff[:3, :3])
+    runs, comp_label, sizes = _component_runs(grid, connectivity)
+    reached = np.zeros(len(sizes), np.bool_)
+    pts = as_points(points)
+    labs = np.ascontiguousarray(point_labels, dtype=np.int32)
+    _image.reached_components(*runs, grid.shape[1], grid.shape[2], linear, np.ascontiguousarray(aff[:3, 3]),
+                              np.ascontiguousarray(np.linalg.inv(linear)), pts, labs, float(radius), reached)
+    big = sizes >= min_voxels
+    missing = np.flatnonzero(big & ~reached)
+    missing = missing[np.argsort(comp_label[missing], kind="stable")]
+    return int(big.sum()), [[int(comp_label[c]), int(sizes[c])] for c in missing]
 
 
 def _smoothed_indicators(arr: np.ndarray, values: np.ndarray, sigma: float) -> np.ndarray:

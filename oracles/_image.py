@@ -1,0 +1,264 @@
+"""Numba kernels of :mod:`oracles.image`: single passes over the voxels of a label grid.
+
+Every kernel reads the grid once, whatever the number of labels (a whole-body segmentation
+has 100+ labels and 10^8 voxels: a pass per label is not affordable there), and keeps its
+memory bounded by the interfaces or by a table indexed by label value, never by labels x
+voxels. ``grid`` is a C-contiguous ``(I, J, K) int32`` label volume (0 = background) whose
+values index the tables (callers with label values too large for a table pass a grid of
+compact indices instead, see :func:`oracles.image.label_statistics`).
+
+- :func:`label_faces`: voxel count of every label and, per axis, the number of voxel faces
+  between it and another label (the outside of the image counts as label 0).
+- :func:`label_runs` / :func:`run_components`: connected components of every label at once,
+  by union-find over runs (maximal stretches of one label along the last axis) of
+  face-, edge- or corner-adjacent voxels with the same label; memory grows with the number of
+  runs, i.e. with the interfaces.
+- :func:`reached_components`: which components have a given point of their label within a
+  distance of one of their voxel centres (the mesh check of :func:`imgmesh.quality`).
+
+The plain-numpy references are in ``tests/test_oracle_voxels.py``.
+"""
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+
+@njit(cache=True)
+def label_faces(grid, counts, faces):
+    """Voxel counts and interface face counts of every label, in one pass.
+
+    Parameters
+    ----------
+    grid : (I, J, K) int32
+    counts : (T,) int64
+        ``counts[l]`` is increased by the number of voxels of label ``l`` (``T`` > max label).
+    faces : (3, T) int64
+        ``faces[d, l]`` is increased by the number of voxel faces normal to axis ``d`` between a
+        voxel of label ``l`` and a voxel of another label or the outside of the image (label 0);
+        each such face counts once for each of its two labels.
+    """
+    ni, nj, nk = grid.shape
+    for i in range(ni):
+        for j in range(nj):
+            for k in range(nk):
+                lab = grid[i, j, k]
+                counts[lab] += 1
+                # faces towards the lower neighbour (the outside below index 0)
+                other = grid[i - 1, j, k] if i > 0 else 0
+                if other != lab:
+                    faces[0, lab] += 1
+                    faces[0, other] += 1
+                other = grid[i, j - 1, k] if j > 0 else 0
+                if other != lab:
+                    faces[1, lab] += 1
+                    faces[1, other] += 1
+                other = grid[i, j, k - 1] if k > 0 else 0
+                if other != lab:
+                    faces[2, lab] += 1
+                    faces[2, other] += 1
+                # the image's upper border
+                if i == ni - 1 and lab != 0:
+                    faces[0, lab] += 1
+                    faces[0, 0] += 1
+                if j == nj - 1 and lab != 0:
+                    faces[1, lab] += 1
+                    faces[1, 0] += 1
+                if k == nk - 1 and lab != 0:
+                    faces[2, lab] += 1
+                    faces[2, 0] += 1
+
+
+@njit(cache=True)
+def label_runs(grid):
+    """Runs of the non-zero labels along the last axis.
+
+    A run is a maximal stretch ``k0 .. k1`` (inclusive) of one non-zero label in the row
+    ``(i, j)``. Runs are numbered row by row (``r = i * J + j``), then by ``k``.
+
+    Returns
+    -------
+    row_start : (I * J + 1,) int64
+        Runs of row ``r`` are ``row_start[r] .. row_start[r + 1] - 1``.
+    k0, k1 : (R,) int32
+        First and last index of each run along the last axis.
+    lab : (R,) int32
+        Label of each run.
+    """
+    ni, nj, nk = grid.shape
+    row_start = np.zeros(ni * nj + 1, np.int64)
+    nrun = 0
+    for i in range(ni):
+        for j in range(nj):
+            prev = 0
+            for k in range(nk):
+                v = grid[i, j, k]
+                if v != 0 and v != prev:
+                    nrun += 1
+                prev = v
+            row_start[i * nj + j + 1] = nrun
+    k0 = np.empty(nrun, np.int32)
+    k1 = np.empty(nrun, np.int32)
+    lab = np.empty(nrun, np.int32)
+    r = 0
+    for i in range(ni):
+        for j in range(nj):
+            prev = 0
+            for k in range(nk):
+                v = grid[i, j, k]
+                if v != prev:
+                    if prev != 0:
+                        k1[r - 1] = k - 1
+                    if v != 0:
+                        k0[r] = k
+                        lab[r] = v
+                        r += 1
+                prev = v
+            if prev != 0:
+                k1[r - 1] = nk - 1
+    return row_start, k0, k1, lab
+
+
+@njit(cache=True, inline="always")
+def _find(parent, x):
+    while parent[x] != x:
+        parent[x] = parent[parent[x]]
+        x = parent[x]
+    return x
+
+
+@njit(cache=True, inline="always")
+def _join_rows(parent, k0, k1, lab, sa, ea, sb, eb, ext):
+    """Union the runs of rows ``sa..ea-1`` and ``sb..eb-1`` (each sorted along k) that carry
+    the same label and overlap once their ends are extended by ``ext`` (0 or 1)."""
+    b = sb
+    for a in range(sa, ea):
+        while b < eb and k1[b] + ext < k0[a]:
+            b += 1
+        bb = b
+        while bb < eb and k0[bb] <= k1[a] + ext:
+            if lab[bb] == lab[a]:
+                ra = _find(parent, a)
+                rb = _find(parent, bb)
+                if ra < rb:
+                    parent[rb] = ra
+                elif rb < ra:
+                    parent[ra] = rb
+            bb += 1
+
+
+@njit(cache=True)
+def run_components(row_start, k0, k1, lab, nj, connectivity):
+    """Connected components of the runs of :func:`label_runs`.
+
+    Two voxels of the same label are adjacent when they share a face (``connectivity`` 1),
+    also an edge (2), also a corner (3).
+
+    Parameters
+    ----------
+    row_start, k0, k1, lab
+        The runs (:func:`label_runs`).
+    nj : int
+        Rows per slab (``J`` of the grid).
+    connectivity : {1, 2, 3}
+
+    Returns
+    -------
+    comp : (R,) int32
+        Component of each run, numbered by first appearance in run order.
+    ncomp : int
+    """
+    nrow = row_start.shape[0] - 1
+    ni = nrow // nj
+    nrun = k0.shape[0]
+    parent = np.arange(nrun).astype(np.int32)
+    face_ext = 0 if connectivity == 1 else 1
+    diag = connectivity >= 2
+    diag_ext = 1 if connectivity == 3 else 0
+    for i in range(ni):
+        for j in range(nj):
+            r = i * nj + j
+            sa, ea = row_start[r], row_start[r + 1]
+            if sa == ea:
+                continue
+            if j > 0:
+                _join_rows(parent, k0, k1, lab, sa, ea, row_start[r - 1], row_start[r], face_ext)
+            if i > 0:
+                q = r - nj
+                _join_rows(parent, k0, k1, lab, sa, ea, row_start[q], row_start[q + 1], face_ext)
+                if diag:
+                    if j > 0:
+                        _join_rows(parent, k0, k1, lab, sa, ea, row_start[q - 1], row_start[q], diag_ext)
+                    if j + 1 < nj:
+                        _join_rows(parent, k0, k1, lab, sa, ea, row_start[q + 1], row_start[q + 2], diag_ext)
+    comp = np.empty(nrun, np.int32)
+    remap = np.full(nrun, -1, np.int32)
+    ncomp = 0
+    for r in range(nrun):
+        root = _find(parent, r)
+        if remap[root] < 0:
+            remap[root] = ncomp
+            ncomp += 1
+        comp[r] = remap[root]
+    return comp, ncomp
+
+
+@njit(cache=True)
+def reached_components(row_start, k0, k1, lab, comp, nj, nk, linear, t, minv, points, point_labels,
+                       radius, reached):
+    """Mark the components that some point of their own label comes near.
+
+    A component is reached when one of ``points`` whose label (``point_labels``) is the
+    component's lies closer than ``radius`` (world units, Euclidean) to the centre of one of
+    its voxels.
+
+    Parameters
+    ----------
+    row_start, k0, k1, lab, comp
+        Runs (:func:`label_runs`) and their components (:func:`run_components`).
+    nj, nk : int
+        The grid's second and third dimensions.
+    linear : (3, 3) float64
+        Voxel index to world (linear part of the affine); ``t`` (3,) its translation.
+    minv : (3, 3) float64
+        Inverse of ``linear``.
+    points : (P, 3) float64
+    point_labels : (P,) int32
+    radius : float
+    reached : (C,) bool
+        Set to True for every component reached (others are left as they are).
+    """
+    nrow = row_start.shape[0] - 1
+    ni = nrow // nj
+    r2 = radius * radius
+    half = np.empty(3)
+    for d in range(3):
+        half[d] = radius * np.sqrt(minv[d, 0] ** 2 + minv[d, 1] ** 2 + minv[d, 2] ** 2)
+    for p in range(points.shape[0]):
+        x, y, z = points[p, 0], points[p, 1], points[p, 2]
+        want = point_labels[p]
+        dx, dy, dz = x - t[0], y - t[1], z - t[2]
+        v0 = minv[0, 0] * dx + minv[0, 1] * dy + minv[0, 2] * dz
+        v1 = minv[1, 0] * dx + minv[1, 1] * dy + minv[1, 2] * dz
+        v2 = minv[2, 0] * dx + minv[2, 1] * dy + minv[2, 2] * dz
+        i_lo = max(0, int(np.ceil(v0 - half[0])) - 1)
+        i_hi = min(ni - 1, int(np.floor(v0 + half[0])) + 1)
+        j_lo = max(0, int(np.ceil(v1 - half[1])) - 1)
+        j_hi = min(nj - 1, int(np.floor(v1 + half[1])) + 1)
+        k_lo = max(0, int(np.ceil(v2 - half[2])) - 1)
+        k_hi = min(nk - 1, int(np.floor(v2 + half[2])) + 1)
+        for i in range(i_lo, i_hi + 1):
+            for j in range(j_lo, j_hi + 1):
+                row = i * nj + j
+                for r in range(row_start[row], row_start[row + 1]):
+                    if k0[r] > k_hi:
+                        break
+                    if k1[r] < k_lo or lab[r] != want or reached[comp[r]]:
+                        continue
+                    for k in range(max(k0[r], k_lo), min(k1[r], k_hi) + 1):
+                        wx = linear[0, 0] * i + linear[0, 1] * j + linear[0, 2] * k + t[0] - x
+                        wy = linear[1, 0] * i + linear[1, 1] * j + linear[1, 2] * k + t[1] - y
+                        wz = linear[2, 0] * i + linear[2, 1] * j + linear[2, 2] * k + t[2] - z
+                        if wx * wx + wy * wy + wz * wz < r2:
+                            reached[comp[r]] = True
+                            break

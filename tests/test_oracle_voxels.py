@@ -1,0 +1,350 @@
+"""Single-pass voxel statistics of label images against per-label references (issue 11).
+
+Building an image oracle, seeding it, its label thickness and its component analysis are
+single compiled passes over the voxels whatever the number of labels (``oracles/_image.py``,
+``oracles._kernels.interface_face_components``). Here every one of them is checked against a
+straightforward per-label numpy / scipy reference (a loop over the labels, which is what the
+compiled passes replace) on small random many-label images: random label values with gaps,
+small and large (beyond the per-label tables, 2**20), and random permutations of the values,
+which must permute the results and change nothing else. Integers are compared exactly;
+floats are compared exactly where the same operations run in the same order.
+"""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from scipy import ndimage
+from scipy.spatial import cKDTree
+
+from oracles import LabeledImage, OracleError
+from oracles import _image
+from oracles.image import LABEL_TABLE_MAX, label_components, label_statistics, unreached_components
+
+SPACING = (0.7, 1.1, 1.9)
+
+
+# ---------------------------------------------------------------------------- references
+
+
+def counts_ref(arr):
+    """{label: voxels}, a pass per label."""
+    return {int(v): int((arr == v).sum()) for v in np.unique(arr) if v != 0}
+
+
+def faces_ref(arr, value):
+    """(3,) faces normal to each axis between ``value`` and another label or the outside."""
+    padded = np.pad(arr, 1)
+    out = np.zeros(3, np.int64)
+    for axis in range(3):
+        a = np.take(padded, np.arange(padded.shape[axis] - 1), axis=axis)
+        b = np.take(padded, np.arange(1, padded.shape[axis]), axis=axis)
+        out[axis] = int((((a == value) | (b == value)) & (a != b)).sum())
+    return out
+
+
+def thickness_ref(arr, spacing):
+    """``2 V / A`` per label, a pass per label, the float operations of LabeledImage."""
+    voxel = float(np.prod(spacing))
+    out = {}
+    for v, c in counts_ref(arr).items():
+        area = 0.0
+        for axis, n in enumerate(faces_ref(arr, v)):
+            area += float(np.prod(np.delete(np.asarray(spacing, float), axis))) * n
+        out[v] = 2.0 * (float(c) * voxel) / area
+    return out
+
+
+def components_ref(arr, connectivity):
+    """{label: component sizes, largest first}: scipy's labelling of each label's mask."""
+    structure = ndimage.generate_binary_structure(3, connectivity)
+    out = {}
+    for v in np.unique(arr):
+        if v == 0:
+            continue
+        lab, n = ndimage.label(arr == v, structure=structure)
+        out[int(v)] = np.sort(np.bincount(lab.ravel(), minlength=n + 1)[1:])[::-1]
+    return out
+
+
+def unreached_ref(arr, affine, points, point_labels, radius, min_voxels):
+    """The per-label rule of imgmesh.quality before issue 11 (26-connected components, a k-d
+    tree of the points of each label)."""
+    linear = affine[:3, :3]
+    missing, total = [], 0
+    for lab in np.unique(arr):
+        if lab == 0:
+            continue
+        comp, _ = ndimage.label(arr == lab, structure=np.ones((3, 3, 3), bool))
+        mine = points[point_labels == lab]
+        tree = cKDTree(mine) if len(mine) else None
+        for k, sl in enumerate(ndimage.find_objects(comp), start=1):
+            ijk = np.argwhere(comp[sl] == k) + [s.start for s in sl]
+            if len(ijk) < min_voxels:
+                continue
+            total += 1
+            xyz = ijk @ linear.T + affine[:3, 3]
+            dist = np.inf if tree is None else tree.query(xyz, distance_upper_bound=radius)[0]
+            if not np.isfinite(dist).any():
+                missing.append([int(lab), int(len(ijk))])
+    return total, missing
+
+
+def runs_ref(arr):
+    """Runs of :func:`oracles._image.label_runs`, row by row with numpy."""
+    ni, nj, nk = arr.shape
+    starts, k0, k1, lab = [0], [], [], []
+    for i in range(ni):
+        for j in range(nj):
+            row = arr[i, j]
+            change = np.flatnonzero(np.diff(row)) + 1
+            bounds = np.concatenate(([0], change, [nk]))
+            for a, b in zip(bounds[:-1], bounds[1:]):
+                if row[a] != 0:
+                    k0.append(a)
+                    k1.append(b - 1)
+                    lab.append(row[a])
+            starts.append(len(k0))
+    return np.array(starts), np.array(k0), np.array(k1), np.array(lab)
+
+
+def interface_components_ref(padded):
+    """{(a, b): number of interface components} per label pair: faces between a and b, joined
+    across the grid edges around which the four voxels hold a, a, b, b in two arcs."""
+    shape = padded.shape
+    faces = {}
+    for d in range(3):
+        lo = np.take(padded, np.arange(shape[d] - 1), axis=d)
+        hi = np.take(padded, np.arange(1, shape[d]), axis=d)
+        for ijk in np.argwhere(lo != hi):
+            a, b = int(lo[tuple(ijk)]), int(hi[tuple(ijk)])
+            faces[(d, *ijk)] = (min(a, b), max(a, b))
+    parent = {f: f for f in faces}
+
+    def find(x):
+        while parent[x] != x:
+            x = parent[x]
+        return x
+
+    for e in range(3):
+        u, w = (e + 1) % 3, (e + 2) % 3
+        for v0 in np.ndindex(*shape):
+            v0 = np.array(v0)
+            if v0[u] + 1 >= shape[u] or v0[w] + 1 >= shape[w]:
+                continue
+            du, dw = np.eye(3, dtype=int)[u], np.eye(3, dtype=int)[w]
+            ring = [v0, v0 + du, v0 + du + dw, v0 + dw]
+            labs = [padded[tuple(v)] for v in ring]
+            if sum(labs[q] != labs[(q + 1) % 4] for q in range(4)) != 2:
+                continue
+            # the two faces of the ring across which the label changes
+            sides = [(u, v0), (w, v0 + du), (u, v0 + dw), (w, v0)]
+            changed = [(d, *v) for q, (d, v) in enumerate(sides) if labs[q] != labs[(q + 1) % 4]]
+            ra, rb = find(changed[0]), find(changed[1])
+            if ra != rb:
+                parent[ra] = rb
+    out = {}
+    for f in faces:
+        if find(f) == f:
+            out[faces[f]] = out.get(faces[f], 0) + 1
+    return out
+
+
+# ---------------------------------------------------------------------------- images
+
+
+def _random_image(seed, shape, n_labels, values, background):
+    """A random many-label image: blobs of a coarse random field, voxel noise on top."""
+    rng = np.random.default_rng(seed)
+    coarse = rng.integers(0, n_labels + 1, size=tuple(max(1, s // 3) for s in shape))
+    idx = np.kron(coarse, np.ones((3, 3, 3), np.int64))[: shape[0], : shape[1], : shape[2]]
+    idx = np.pad(idx, [(0, s - t) for s, t in zip(shape, idx.shape)], mode="edge")
+    noise = rng.random(shape) < 0.15
+    idx[noise] = rng.integers(0, n_labels + 1, size=int(noise.sum()))
+    if not background:
+        idx[idx == 0] = 1
+    if not idx.any():
+        idx[0, 0, 0] = 1
+    table = np.concatenate(([0], values[:n_labels]))
+    return table[idx].astype(np.int32)
+
+
+@st.composite
+def label_images(draw, max_side=12, max_labels=20):
+    shape = tuple(draw(st.integers(1, max_side)) for _ in range(3))
+    n = draw(st.integers(1, max_labels))
+    pool = draw(st.sampled_from(["small", "gaps", "large", "mixed"]))
+    bounds = {"small": (1, n + 2), "gaps": (1, 5000), "large": (LABEL_TABLE_MAX, 2**31 - 1),
+              "mixed": (1, 2**31 - 1)}[pool]
+    values = draw(st.lists(st.integers(*bounds), min_size=n, max_size=n, unique=True))
+    seed = draw(st.integers(0, 2**32 - 1))
+    return _random_image(seed, shape, n, np.array(values, np.int64), draw(st.booleans()))
+
+
+def _permuted(arr, rng, *, monotone=False):
+    """``arr`` with its non-zero labels mapped by a random permutation (or an order-preserving
+    relabelling with new gaps when ``monotone``), and the mapping."""
+    values = np.unique(arr[arr != 0])
+    if monotone:
+        new = np.cumsum(rng.integers(1, 1000, size=len(values)))
+    else:
+        new = rng.permutation(values)
+    mapping = {int(a): int(b) for a, b in zip(values, new)}
+    out = np.zeros_like(arr)
+    for a, b in mapping.items():
+        out[arr == a] = b
+    return out, mapping
+
+
+FAST = settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+
+
+# ---------------------------------------------------------------------------- the kernels
+
+
+@FAST
+@given(label_images())
+def test_label_faces_kernel_matches_reference(arr):
+    values = np.unique(arr)
+    values = values[values > 0]
+    compact = np.searchsorted(np.concatenate(([0], values)), arr).astype(np.int32)
+    counts = np.zeros(len(values) + 1, np.int64)
+    faces = np.zeros((3, len(values) + 1), np.int64)
+    _image.label_faces(compact, counts, faces)
+    for m, v in enumerate(values, start=1):
+        assert counts[m] == int((arr == v).sum())
+        np.testing.assert_array_equal(faces[:, m], faces_ref(arr, v))
+    assert counts.sum() == arr.size
+
+
+@FAST
+@given(label_images())
+def test_label_runs_kernel_matches_reference(arr):
+    for got, want in zip(_image.label_runs(arr), runs_ref(arr)):
+        np.testing.assert_array_equal(got, want)
+
+
+# ---------------------------------------------------------------------------- the oracle
+
+
+@FAST
+@given(label_images(), st.sampled_from([1, 2, 3]))
+def test_statistics_and_components_match_per_label_reference(arr, connectivity):
+    img = LabeledImage(arr, spacing=SPACING, interpolation="nearest")
+    want = counts_ref(arr)
+    assert img.voxel_counts() == want
+    assert img.label_values.tolist() == sorted(want)
+    assert img.label_thickness() == thickness_ref(arr, SPACING)
+    got = img.components(connectivity=connectivity)
+    ref = components_ref(arr, connectivity)
+    assert set(got) == set(ref)
+    for v in ref:
+        assert got[v].dtype == np.int64
+        np.testing.assert_array_equal(got[v], ref[v])
+    values, counts, faces = label_statistics(arr)
+    assert values.tolist() == sorted(want) and counts.tolist() == [want[v] for v in sorted(want)]
+    assert faces.shape == (3, len(values))
+
+
+@FAST
+@given(label_images(), st.sampled_from(["nearest", "linear"]))
+def test_seed_components_match_per_pair_reference(arr, interpolation):
+    img = LabeledImage(arr, spacing=SPACING, interpolation=interpolation)
+    points, pairs = img.seed_points(max_per_component=1)
+    # one seed per interface component (never merged): at least the reference's count of
+    # every pair, exactly when no component is split at a junction edge
+    ref = interface_components_ref(np.pad(arr, 1))
+    got = {}
+    for a, b in pairs.tolist():
+        got[(a, b)] = got.get((a, b), 0) + 1
+    assert set(got) == set(ref)
+    assert all(got[p] >= ref[p] for p in ref)
+    # each seed lies on a voxel face of its pair (half a voxel from both voxel centres)
+    idx = img.world_to_index(points)
+    near = np.round(idx * 2) / 2
+    assert np.abs(idx - near).max() <= 0.5 * 1e-2 + 0.1 + 1e-9  # bisection to 1e-3 + calibration
+    for p, (a, b) in zip(near, pairs):
+        axis = int(np.argmax(np.abs(p - np.round(p))))
+        lo = np.round(p).astype(int)
+        lo[axis] = int(np.floor(p[axis]))
+        hi = lo.copy()
+        hi[axis] += 1
+        labs = [int(arr[tuple(v)]) if np.all((v >= 0) & (v < arr.shape)) else 0 for v in (lo, hi)]
+        assert sorted(labs) == [a, b]
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(label_images(max_side=10, max_labels=12), st.integers(0, 2**32 - 1))
+def test_permuting_labels_permutes_the_results(arr, seed):
+    rng = np.random.default_rng(seed)
+    perm, mapping = _permuted(arr, rng)
+    a = LabeledImage(arr, spacing=SPACING, interpolation="nearest")
+    b = LabeledImage(perm, spacing=SPACING, interpolation="nearest")
+    assert b.voxel_counts() == {mapping[v]: c for v, c in a.voxel_counts().items()}
+    assert b.label_thickness() == {mapping[v]: t for v, t in a.label_thickness().items()}
+    cb = b.components(connectivity=3)
+    for v, sizes in a.components(connectivity=3).items():
+        np.testing.assert_array_equal(cb[mapping[v]], sizes)
+    # seeding only compares labels for equality: the same points, the pairs mapped
+    pa, qa = a.seed_points()
+    pb, qb = b.seed_points()
+    np.testing.assert_array_equal(pa, pb)
+    lut = np.vectorize(lambda v: mapping.get(int(v), 0))
+    np.testing.assert_array_equal(np.sort(lut(qa), axis=1), qb)
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(label_images(max_side=10, max_labels=12).filter(lambda a: a.max() < LABEL_TABLE_MAX),
+       st.integers(0, 2**32 - 1))
+def test_calibration_is_invariant_under_relabelling(arr, seed):
+    rng = np.random.default_rng(seed)
+    a = LabeledImage(arr, spacing=SPACING)
+    # an order-preserving relabelling (other gaps, other table sizes): exactly the same
+    mono, mapping = _permuted(arr, rng, monotone=True)
+    b = LabeledImage(mono, spacing=SPACING)
+    oa, ob = a.label_offsets, b.label_offsets
+    assert ob == {mapping[v]: o for v, o in oa.items()}
+    np.testing.assert_array_equal(a.seed_points()[0], b.seed_points()[0])
+    assert a.calibration["samples"] == b.calibration["samples"]
+    # any permutation: the same offsets up to rounding and the tie rule (ties go to the
+    # smaller label, which jittered samples practically never meet)
+    perm, mapping = _permuted(arr, rng)
+    c = LabeledImage(perm, spacing=SPACING)
+    assert c.calibration["samples"] == a.calibration["samples"]
+    oc = c.label_offsets
+    for v, o in oa.items():
+        assert oc[mapping[v]] == pytest.approx(o, abs=1e-9)
+
+
+def test_large_label_values_use_compact_tables():
+    arr = np.zeros((6, 5, 4), np.int32)
+    arr[1:3, 1:4, 1:3] = 2**31 - 1
+    arr[3:5, 1:4, 1:3] = LABEL_TABLE_MAX + 5
+    arr[0, 0, 0] = 3
+    img = LabeledImage(arr, spacing=SPACING)
+    assert img.voxel_counts() == counts_ref(arr)
+    assert img.label_thickness() == thickness_ref(arr, SPACING)
+    assert {v: s.tolist() for v, s in img.components().items()} == {3: [1], LABEL_TABLE_MAX + 5: [12],
+                                                                     2**31 - 1: [12]}
+
+
+@FAST
+@given(label_images(max_side=10), st.integers(0, 2**32 - 1), st.sampled_from([1, 3, 8]))
+def test_unreached_components_match_the_per_label_rule(arr, seed, min_voxels):
+    rng = np.random.default_rng(seed)
+    affine = np.diag([*SPACING, 1.0])
+    affine[:3, 3] = rng.normal(size=3)
+    n = int(rng.integers(0, 60))
+    extent = np.array(arr.shape) * SPACING
+    points = affine[:3, 3] + rng.random((n, 3)) * extent
+    present = np.unique(arr)
+    point_labels = rng.choice(present, size=n).astype(np.int32)
+    radius = float(rng.uniform(0.5, 3.0))
+    got = unreached_components(arr, affine, points, point_labels, radius=radius, min_voxels=min_voxels)
+    assert got == unreached_ref(arr, affine, points, point_labels, radius, min_voxels)
+
+
+def test_components_connectivity_is_checked():
+    with pytest.raises(OracleError, match="connectivity"):
+        label_components(np.ones((2, 2, 2), np.int32), connectivity=4)
