@@ -262,3 +262,238 @@ def reached_components(row_start, k0, k1, lab, comp, nj, nk, linear, t, minv, po
                         if wx * wx + wy * wy + wz * wz < r2:
                             reached[comp[r]] = True
                             break
+
+
+# Volume calibration (oracles.image._calibrate_linear): the stored samples whose three best
+# labels are only two, grouped by their ordered label pair (a, b) (a the better without offsets)
+# and sorted by d = w_a - w_b within each group. With offsets B, b wins a sample iff
+# w_b + B_b > w_a + B_a (ties to the smaller label), i.e. iff d < B_b - B_a up to rounding:
+# each group is split by two binary searches, and only the samples within PAIR_SLACK of the
+# threshold are decided one by one with exactly the comparison of ``oracles._kernels`` (same
+# counts, same Jacobian; the sum of the winning weights is added in another order). The values
+# compared are at most 1 + CALIBRATION_LIMIT: rounding moves them by less than 1e-15.
+PAIR_SLACK = 1e-12
+
+
+@njit(cache=True, inline="always")
+def _first_at_least(d, lo, hi, x):
+    """First index in ``lo..hi`` (``d`` sorted there) with ``d[m] >= x``."""
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if d[mid] < x:
+            lo = mid + 1
+        else:
+            hi = mid
+    return lo
+
+
+@njit(cache=True, inline="always")
+def _first_above(d, lo, hi, x):
+    """First index in ``lo..hi`` (``d`` sorted there) with ``d[m] > x``."""
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if d[mid] <= x:
+            lo = mid + 1
+        else:
+            hi = mid
+    return lo
+
+
+@njit(cache=True, inline="always")
+def _b_wins(wa, wb, ba, bb, a, b):
+    """Whether label b wins a two-label sample (the comparison of ``_sample_winner``)."""
+    x = wa + ba
+    y = wb + bb
+    return y > x or (y == x and b < a)
+
+
+@njit(cache=True)
+def pair_calibration_counts(gstart, ga, gb, d, wa, wb, sa, sb, bias, counts):
+    """:func:`oracles._kernels.calibration_counts` of the two-label samples, by group.
+
+    Parameters
+    ----------
+    gstart : (G + 1,) int64
+        Samples of group ``g`` are ``gstart[g] .. gstart[g + 1] - 1``.
+    ga, gb : (G,) int64
+        The group's labels: ``a`` wins without offsets, ``b`` is the runner-up.
+    d, wa, wb : (M,) float64
+        ``wa - wb``, sorted within each group, and the two summed weights.
+    sa, sb : (M + 1,) float64
+        Prefix sums of ``wa`` and ``wb``.
+    bias : (T,) float64
+        Offsets by label value.
+    counts : (T,) float64
+        Receives the number of samples each label wins.
+
+    Returns
+    -------
+    float
+        The sum over the samples of the winning weight plus offset.
+    """
+    total = 0.0
+    for g in range(ga.shape[0]):
+        a = ga[g]
+        b = gb[g]
+        ba = bias[a]
+        bb = bias[b]
+        theta = bb - ba
+        g0 = gstart[g]
+        g1 = gstart[g + 1]
+        lo = _first_at_least(d, g0, g1, theta - PAIR_SLACK)
+        hi = _first_above(d, lo, g1, theta + PAIR_SLACK)
+        nb = lo - g0
+        na = g1 - hi
+        total += (sb[lo] - sb[g0]) + nb * bb + (sa[g1] - sa[hi]) + na * ba
+        for m in range(lo, hi):
+            if _b_wins(wa[m], wb[m], ba, bb, a, b):
+                nb += 1
+                total += wb[m] + bb
+            else:
+                na += 1
+                total += wa[m] + ba
+        counts[a] += na
+        counts[b] += nb
+    return total
+
+
+@njit(cache=True)
+def pair_calibration_jacobian(gstart, ga, gb, d, wa, wb, bias, delta, index, jac):
+    """:func:`oracles._kernels.calibration_jacobian` of the two-label samples, by group
+    (arguments as :func:`pair_calibration_counts`; ``delta``, ``index`` and ``jac`` as there)."""
+    for g in range(ga.shape[0]):
+        a = ga[g]
+        b = gb[g]
+        ba = bias[a]
+        bb = bias[b]
+        theta = bb - ba
+        g0 = gstart[g]
+        g1 = gstart[g + 1]
+        lo = _first_at_least(d, g0, g1, theta - PAIR_SLACK)
+        hi = _first_above(d, lo, g1, theta + PAIR_SLACK)
+        n_ab = 0  # samples a wins that b would win with its offset raised by delta
+        n_ba = 0  # samples b wins that a would win with its offset raised by delta
+        for m in range(lo, hi):
+            x = wa[m] + ba
+            y = wb[m] + bb
+            if y > x or (y == x and b < a):
+                s = x + delta
+                if s > y or (s == y and a < b):
+                    n_ba += 1
+            else:
+                s = y + delta
+                if s > x or (s == x and b < a):
+                    n_ab += 1
+        # a wins on hi .. g1: b takes those with d below theta + delta
+        sure = max(hi, _first_at_least(d, hi, g1, theta + delta - PAIR_SLACK))
+        edge = _first_above(d, sure, g1, theta + delta + PAIR_SLACK)
+        n_ab += sure - hi
+        for m in range(sure, edge):
+            x = wa[m] + ba
+            s = (wb[m] + bb) + delta
+            if s > x or (s == x and b < a):
+                n_ab += 1
+        # b wins on g0 .. lo: a takes those with d above theta - delta
+        edge = _first_at_least(d, g0, lo, theta - delta - PAIR_SLACK)
+        sure = max(edge, _first_above(d, edge, lo, theta - delta + PAIR_SLACK))
+        n_ba += lo - sure
+        for m in range(edge, sure):
+            y = wb[m] + bb
+            s = (wa[m] + ba) + delta
+            if s > y or (s == y and a < b):
+                n_ba += 1
+        ia = index[a]
+        ib = index[b]
+        if ib >= 0 and n_ab:
+            jac[ib, ib] += n_ab
+            if ia >= 0:
+                jac[ia, ib] -= n_ab
+        if ia >= 0 and n_ba:
+            jac[ia, ia] += n_ba
+            if ib >= 0:
+                jac[ib, ia] -= n_ba
+
+
+@njit(cache=True)
+def pair_order(a, b, d, size):
+    """Order of the two-label samples by label pair ``(a, b)``, then by ``d`` (counting sorts by
+    ``b`` then ``a``, labels below ``size``; a sort of ``d`` within each pair).
+
+    Returns
+    -------
+    order : (M,) int64
+    """
+    m = a.shape[0]
+    tmp = np.empty(m, np.int64)
+    order = np.empty(m, np.int64)
+    start = np.zeros(size + 1, np.int64)
+    for n in range(m):
+        start[b[n] + 1] += 1
+    for v in range(size):
+        start[v + 1] += start[v]
+    for n in range(m):
+        tmp[start[b[n]]] = n
+        start[b[n]] += 1
+    start[:] = 0
+    for n in range(m):
+        start[a[n] + 1] += 1
+    for v in range(size):
+        start[v + 1] += start[v]
+    for n in range(m):
+        s = tmp[n]
+        order[start[a[s]]] = s
+        start[a[s]] += 1
+    g0 = 0
+    while g0 < m:
+        g1 = g0 + 1
+        while g1 < m and a[order[g1]] == a[order[g0]] and b[order[g1]] == b[order[g0]]:
+            g1 += 1
+        if g1 - g0 > 1:
+            part = order[g0:g1].copy()
+            keys = np.empty(g1 - g0)
+            for n in range(g1 - g0):
+                keys[n] = d[part[n]]
+            idx = np.argsort(keys, kind="mergesort")
+            for n in range(g1 - g0):
+                order[g0 + n] = part[idx[n]]
+        g0 = g1
+    return order
+
+
+@njit(cache=True)
+def solve_dense(a, b):
+    """``x`` with ``a @ x = b``: Gaussian elimination with partial pivoting (``a`` (n, n)
+    float64, ``b`` (n,) float64; both left unchanged). The calibration's Newton systems are at
+    most labels x labels; solving them here keeps BLAS threads from fighting numba's workers
+    for the cores right after the parallel sampling."""
+    n = b.shape[0]
+    m = a.copy()
+    x = b.copy()
+    for c in range(n):
+        p = c
+        big = abs(m[c, c])
+        for r in range(c + 1, n):
+            if abs(m[r, c]) > big:
+                big = abs(m[r, c])
+                p = r
+        if p != c:
+            for k in range(n):
+                t = m[c, k]
+                m[c, k] = m[p, k]
+                m[p, k] = t
+            t = x[c]
+            x[c] = x[p]
+            x[p] = t
+        pivot = m[c, c]
+        for r in range(c + 1, n):
+            f = m[r, c] / pivot
+            if f != 0.0:
+                for k in range(c + 1, n):
+                    m[r, k] -= f * m[c, k]
+                x[r] -= f * x[c]
+    for c in range(n - 1, -1, -1):
+        s = x[c]
+        for k in range(c + 1, n):
+            s -= m[c, k] * x[k]
+        x[c] = s / m[c, c]
+    return x

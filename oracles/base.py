@@ -421,16 +421,20 @@ class Oracle(abc.ABC):
         axis, lower, comp, ncomp = interface_face_components(grid)
         if ncomp == 0:
             return np.empty((0, 3)), np.empty((0, 2), dtype=np.int32)
-        ijk = np.stack(np.unravel_index(lower, grid.shape), axis=1)
+        def ijk(faces):
+            return np.stack(np.unravel_index(lower[faces], grid.shape), axis=1)
+
         counts = np.bincount(comp, minlength=ncomp)
         take = np.clip((counts + 63) // 64, 1, max(1, int(max_per_component)))
-        order = np.lexsort((ijk[:, 0], comp))
+        # by component, then along the first axis: faces come in linear order of their lower
+        # node, so a stable sort by component is that order
+        order = np.argsort(comp, kind="stable")
         start = np.concatenate(([0], np.cumsum(counts)[:-1]))
         comp_of_pick = np.repeat(np.arange(ncomp), take)
         rank = np.arange(comp_of_pick.size) - np.repeat(np.cumsum(take) - take, take)
         offset = ((rank + 0.5) * counts[comp_of_pick] / take[comp_of_pick]).astype(np.int64)
         picked = order[start[comp_of_pick] + offset]
-        points, la, lb = self._bisect_faces(ijk[picked], axis[picked], affine)
+        points, la, lb = self._bisect_faces(ijk(picked), axis[picked], affine)
         keep = la != lb
         # a chosen crossing can be hidden by the labeling (smoothing); then look for any
         # visible crossing of the same component
@@ -438,11 +442,11 @@ class Oracle(abc.ABC):
         extra = []
         if lost.size:
             faces = np.flatnonzero(np.isin(comp, lost))
-            ends = self._face_ends(ijk[faces], axis[faces], affine)
+            ends = self._face_ends(ijk(faces), axis[faces], affine)
             visible = faces[self.labels(ends[0]) != self.labels(ends[1])]
             first = visible[np.unique(comp[visible], return_index=True)[1]]
             if first.size:
-                extra = [self._bisect_faces(ijk[first], axis[first], affine)]
+                extra = [self._bisect_faces(ijk(first), axis[first], affine)]
             if first.size < lost.size:
                 logger.info(
                     "seed_points: %d of %d interface components of the grid are hidden by "

@@ -36,6 +36,10 @@ CALIBRATION_TABLE_MAX = 1 << 20  # offsets live in a table indexed by label valu
 #: map holds, and its cost grows with sigma (``smooth=1e6`` would run for hours).
 MAX_SMOOTH_SIGMA = 10.0
 CALIBRATION_PARALLEL_VOXELS = 1 << 18  # grids at least this large are sampled on numba's threads
+#: Newton systems of more labels are solved by ``_image.solve_dense``: right after the parallel
+#: sampling, numpy's BLAS threads and numba's spinning workers fight for the cores (17 solves of a
+#: 110 x 110 system took 3.6 s on a loaded 2-core machine, 2 ms alone).
+SOLVE_LAPACK_MAX = 16
 
 
 class LabeledImage(Oracle):
@@ -365,7 +369,8 @@ class LabeledImage(Oracle):
         pairs : (S, 2) int32
             Label pairs ``(a, b)`` with ``a < b`` on the two sides of each seed.
         """
-        padded = np.pad(self._array, 1)
+        padded = np.zeros(tuple(n + 2 for n in self._array.shape), np.int32)
+        padded[1:-1, 1:-1, 1:-1] = self._array
         aff = self._affine.copy()
         aff[:3, 3] = self._affine[:3, 3] - self._affine[:3, :3] @ np.ones(3)
         return self._seeds_from_grid(padded, aff, max_per_component=max_per_component)
@@ -644,6 +649,29 @@ def _smoothed_indicators(arr: np.ndarray, values: np.ndarray, sigma: float) -> n
     return np.ascontiguousarray(out)
 
 
+def _pair_groups(out_l: np.ndarray, out_w: np.ndarray, size: int):
+    """The calibration samples split for counting (see ``oracles._image``): the two-label ones
+    as groups of one ordered label pair sorted by weight difference, ``(gstart, ga, gb, d, wa,
+    wb, sa, sb)``, and the others, ``(out_l, out_w)`` as they were (in their order)."""
+    two = out_l[:, 2] < 0
+    a, b = out_l[two, 0], out_l[two, 1]
+    wa, wb = out_w[two, 0], out_w[two, 1]
+    d = wa - wb
+    order = _image.pair_order(a, b, d, size)
+    key = a[order] * size + b[order]
+    d, wa, wb = d[order], wa[order], wb[order]
+    first = np.flatnonzero(np.diff(key)) + 1 if len(key) else np.zeros(0, np.int64)
+    gstart = np.concatenate(([0], first, [len(key)])).astype(np.int64) if len(key) else np.zeros(1, np.int64)
+    head = gstart[:-1]
+    ga, gb = key[head] // size, key[head] % size
+    sa = np.concatenate(([0.0], np.cumsum(wa)))
+    sb = np.concatenate(([0.0], np.cumsum(wb)))
+    rest = ~two
+    pairs = (gstart, ga.astype(np.int64), gb.astype(np.int64), np.ascontiguousarray(d), np.ascontiguousarray(wa),
+             np.ascontiguousarray(wb), sa, sb)
+    return pairs, np.ascontiguousarray(out_l[rest]), np.ascontiguousarray(out_w[rest])
+
+
 def _calibrate_linear(grid: np.ndarray, values: np.ndarray, counts: np.ndarray):
     """Per-label offsets that make the labelled-trilinear volumes equal the voxel volumes.
 
@@ -680,10 +708,11 @@ def _calibrate_linear(grid: np.ndarray, values: np.ndarray, counts: np.ndarray):
     index = np.full(size, -1, np.int64)
     index[values] = np.arange(len(values))
     delta = 0.05 * CALIBRATION_LIMIT
+    pairs, out_l, out_w = _pair_groups(out_l, out_w, size)
 
     def evaluate(b):
         c = fixed.copy()
-        total = _kernels.calibration_counts(out_l, out_w, b, c)
+        total = _image.pair_calibration_counts(*pairs, b, c) + _kernels.calibration_counts(out_l, out_w, b, c)
         phi = total + float(fixed[values] @ b[values]) - float(target @ b[values])
         return phi, c[values] - target
 
@@ -695,10 +724,13 @@ def _calibrate_linear(grid: np.ndarray, values: np.ndarray, counts: np.ndarray):
     while iterations < CALIBRATION_ITERATIONS and np.abs(grad / target).max() > CALIBRATION_TOLERANCE:
         iterations += 1
         jac = np.zeros((len(values), len(values)))
+        _image.pair_calibration_jacobian(*pairs[:6], bias, delta, index, jac)
         _kernels.calibration_jacobian(out_l, out_w, bias, delta, index, jac)
         hess = 0.5 * (jac + jac.T) / delta
         hess[np.diag_indices_from(hess)] += 1e-6 * max(float(np.abs(np.diag(hess)).max()), 1.0)
-        step = -np.linalg.solve(hess, grad)
+        # LAPACK for the few labels of most images (single-threaded there, the results as they
+        # were); many labels: see _image.solve_dense
+        step = -(np.linalg.solve(hess, grad) if len(values) <= SOLVE_LAPACK_MAX else _image.solve_dense(hess, grad))
         base = bias[values].copy()
         t = 1.0
         while True:

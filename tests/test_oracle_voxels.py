@@ -348,3 +348,82 @@ def test_unreached_components_match_the_per_label_rule(arr, seed, min_voxels):
 def test_components_connectivity_is_checked():
     with pytest.raises(OracleError, match="connectivity"):
         label_components(np.ones((2, 2, 2), np.int32), connectivity=4)
+
+
+# ---------------------------------------------------------------------------- calibration
+
+
+def _random_samples(rng, size, m):
+    """Stored calibration samples (top-3 labels and weights, best first), some with exact ties."""
+    out_l = np.full((m, 3), -1, np.int64)
+    out_w = np.full((m, 3), -np.inf)
+    coarse = rng.random() < 0.5  # weights and offsets on a coarse grid: many exact ties
+    for n in range(m):
+        k = 3 if rng.random() < 0.2 else 2
+        labs = rng.choice(size, k, replace=False)
+        ws = np.sort(rng.random(k))[::-1]
+        if coarse:
+            ws = np.round(ws * 8) / 8
+        out_l[n, :k], out_w[n, :k] = labs, ws
+    return out_l, out_w
+
+
+def counts_by_sample(out_l, out_w, bias, size):
+    """The winner of every sample, one by one (the rule of oracles._kernels._sample_winner)."""
+    counts = np.zeros(size)
+    for labs, ws in zip(out_l, out_w):
+        best, bestw = labs[0], ws[0] + bias[labs[0]]
+        for lab, w in zip(labs[1:], ws[1:]):
+            if lab >= 0 and (w + bias[lab] > bestw or (w + bias[lab] == bestw and lab < best)):
+                best, bestw = lab, w + bias[lab]
+        counts[best] += 1
+    return counts
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.integers(0, 2**32 - 1))
+def test_pair_counting_matches_counting_sample_by_sample(seed):
+    from oracles import _kernels
+    from oracles.image import _pair_groups
+
+    rng = np.random.default_rng(seed)
+    size = int(rng.integers(3, 14))
+    out_l, out_w = _random_samples(rng, size, int(rng.integers(1, 600)))
+    bias = np.zeros(size)
+    bias[1:] = rng.uniform(-0.1, 0.1, size - 1)
+    if rng.random() < 0.5:
+        bias[1:] = np.round(bias[1:] * 40) / 40  # offsets that tie weights exactly
+    pairs, rest_l, rest_w = _pair_groups(out_l, out_w, size)
+    counts = np.zeros(size)
+    total = _image.pair_calibration_counts(*pairs, bias, counts) + _kernels.calibration_counts(rest_l, rest_w, bias,
+                                                                                               counts)
+    np.testing.assert_array_equal(counts, counts_by_sample(out_l, out_w, bias, size))
+    whole = np.zeros(size)
+    assert total == pytest.approx(_kernels.calibration_counts(out_l, out_w, bias, whole), rel=1e-12, abs=1e-12)
+    index = np.arange(size) - 1  # label 0 (background) is not calibrated
+    jac = np.zeros((size - 1, size - 1))
+    _image.pair_calibration_jacobian(*pairs[:6], bias, 0.005, index, jac)
+    _kernels.calibration_jacobian(rest_l, rest_w, bias, 0.005, index, jac)
+    ref = np.zeros_like(jac)
+    _kernels.calibration_jacobian(out_l, out_w, bias, 0.005, index, ref)  # itself checked in test_oracle_calibration
+    np.testing.assert_array_equal(jac, ref)
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.integers(0, 2**32 - 1))
+def test_pair_order_is_lexicographic(seed):
+    rng = np.random.default_rng(seed)
+    m, size = int(rng.integers(0, 3000)), int(rng.integers(1, 40))
+    a, b = rng.integers(0, size, m), rng.integers(0, size, m)
+    d = np.round(rng.random(m) * rng.choice([4, 1000])) / 7  # with ties
+    np.testing.assert_array_equal(_image.pair_order(a, b, d, size), np.lexsort((d, a * size + b)))
+
+
+@pytest.mark.parametrize("n", [1, 2, 5, 40, 120])
+def test_solve_dense_matches_lapack(n):
+    rng = np.random.default_rng(n)
+    a = rng.normal(size=(n, n)) + n * np.eye(n)
+    b = rng.normal(size=n)
+    np.testing.assert_allclose(_image.solve_dense(a, b), np.linalg.solve(a, b), rtol=1e-10, atol=1e-12)
+    pivoting = np.array([[0.0, 1.0], [1.0, 0.0]])  # needs a row exchange
+    np.testing.assert_array_equal(_image.solve_dense(pivoting, np.array([2.0, 3.0])), [3.0, 2.0])
