@@ -15,6 +15,10 @@ compact indices instead, see :func:`oracles.image.label_statistics`).
   runs, i.e. with the interfaces.
 - :func:`reached_components`: which components have a given point of their label within a
   distance of one of their voxel centres (the mesh check of :func:`imgmesh.quality`).
+- :func:`pair_order`, :func:`pair_calibration_counts`, :func:`pair_calibration_jacobian`: the
+  volume calibration's two-label samples counted by label pair with binary searches (the same
+  counts as ``oracles._kernels.calibration_counts`` sample by sample), and :func:`solve_dense`
+  for its Newton systems.
 
 The plain-numpy references are in ``tests/test_oracle_voxels.py``.
 """

@@ -35,6 +35,9 @@ CALIBRATION_TABLE_MAX = 1 << 20  # offsets live in a table indexed by label valu
 #: Largest Gaussian sigma of ``smooth``, voxels: wider smoothing erases every structure a label
 #: map holds, and its cost grows with sigma (``smooth=1e6`` would run for hours).
 MAX_SMOOTH_SIGMA = 10.0
+#: Largest table of smoothed indicators (``smooth``: one float32 volume per label, labels x
+#: voxels by construction), bytes; a whole-body map (110 labels, 52 M voxels) would need 23 GB.
+MAX_SMOOTH_BYTES = 2 << 30
 CALIBRATION_PARALLEL_VOXELS = 1 << 18  # grids at least this large are sampled on numba's threads
 #: Newton systems of more labels are solved by ``_image.solve_dense``: right after the parallel
 #: sampling, numpy's BLAS threads and numba's spinning workers fight for the cores (17 solves of a
@@ -72,7 +75,8 @@ class LabeledImage(Oracle):
     smooth : float, optional
         Gaussian sigma in voxels (per axis, in index units); giving it selects
         ``interpolation="smooth"``. ``interpolation="smooth"`` alone uses sigma 1. At most
-        ``MAX_SMOOTH_SIGMA`` (10).
+        ``MAX_SMOOTH_SIGMA`` (10). Smoothing keeps one float32 volume per label (labels x
+        voxels): more than ``MAX_SMOOTH_BYTES`` (2 GiB) of them is refused.
     preserve_volumes : bool, optional
         Volume calibration of the ``linear`` labeling (the default there; ignored by
         ``nearest``, whose volumes are exact; not available with ``smooth``). Labelled trilinear
@@ -148,6 +152,11 @@ class LabeledImage(Oracle):
         values, counts, faces = label_statistics(arr)
         if values.size == 0:
             raise OracleError("array: the volume holds only background (label 0)")
+        if interpolation == "smooth" and 4 * arr.size * values.size > MAX_SMOOTH_BYTES:
+            raise OracleError(
+                f"smooth: {values.size} labels x {arr.size:,} voxels would need "
+                f"{4 * arr.size * values.size / 2**30:.1f} GiB of smoothed indicators (at most "
+                f"{MAX_SMOOTH_BYTES / 2**30:.0f} GiB); use interpolation='linear' (volume-calibrated) or select labels")
         arr.flags.writeable = False
         self._array = arr
         self._affine = aff

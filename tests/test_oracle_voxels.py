@@ -427,3 +427,14 @@ def test_solve_dense_matches_lapack(n):
     np.testing.assert_allclose(_image.solve_dense(a, b), np.linalg.solve(a, b), rtol=1e-10, atol=1e-12)
     pivoting = np.array([[0.0, 1.0], [1.0, 0.0]])  # needs a row exchange
     np.testing.assert_array_equal(_image.solve_dense(pivoting, np.array([2.0, 3.0])), [3.0, 2.0])
+
+
+def test_smoothing_too_many_labels_is_refused_before_any_work(monkeypatch):
+    import oracles.image as image
+
+    arr = np.arange(1, 28, dtype=np.int32).reshape(3, 3, 3)  # 27 labels x 27 voxels
+    monkeypatch.setattr(image, "MAX_SMOOTH_BYTES", 4 * 27 * 27 - 1)
+    with pytest.raises(OracleError, match="smooth: 27 labels x 27 voxels"):
+        LabeledImage(arr, smooth=1.0)
+    monkeypatch.setattr(image, "MAX_SMOOTH_BYTES", 4 * 27 * 27)
+    assert LabeledImage(arr, smooth=1.0).interpolation == "smooth"
