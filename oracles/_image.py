@@ -124,11 +124,46 @@ def label_runs(grid):
 
 
 @njit(cache=True, inline="always")
-def _find(parent, x):
+def find_root(parent, x):
+    """Root of ``x`` in the union-find forest ``parent`` (path halving)."""
     while parent[x] != x:
         parent[x] = parent[parent[x]]
         x = parent[x]
     return x
+
+
+@njit(cache=True, inline="always")
+def union_roots(parent, x, y):
+    """Join the sets of ``x`` and ``y``; the smaller root becomes the root."""
+    rx = find_root(parent, x)
+    ry = find_root(parent, y)
+    if rx < ry:
+        parent[ry] = rx
+    elif ry < rx:
+        parent[rx] = ry
+
+
+@njit(cache=True)
+def number_sets(parent):
+    """Set of every element of a union-find forest, numbered by first appearance.
+
+    Returns
+    -------
+    comp : (N,) int32
+    n : int
+        Number of sets.
+    """
+    size = parent.shape[0]
+    comp = np.empty(size, np.int32)
+    remap = np.full(size, -1, np.int32)
+    n = 0
+    for x in range(size):
+        r = find_root(parent, x)
+        if remap[r] < 0:
+            remap[r] = n
+            n += 1
+        comp[x] = remap[r]
+    return comp, n
 
 
 @njit(cache=True, inline="always")
@@ -142,12 +177,7 @@ def _join_rows(parent, k0, k1, lab, sa, ea, sb, eb, ext):
         bb = b
         while bb < eb and k0[bb] <= k1[a] + ext:
             if lab[bb] == lab[a]:
-                ra = _find(parent, a)
-                rb = _find(parent, bb)
-                if ra < rb:
-                    parent[rb] = ra
-                elif rb < ra:
-                    parent[ra] = rb
+                union_roots(parent, a, bb)
             bb += 1
 
 
@@ -195,16 +225,7 @@ def run_components(row_start, k0, k1, lab, nj, connectivity):
                         _join_rows(parent, k0, k1, lab, sa, ea, row_start[q - 1], row_start[q], diag_ext)
                     if j + 1 < nj:
                         _join_rows(parent, k0, k1, lab, sa, ea, row_start[q + 1], row_start[q + 2], diag_ext)
-    comp = np.empty(nrun, np.int32)
-    remap = np.full(nrun, -1, np.int32)
-    ncomp = 0
-    for r in range(nrun):
-        root = _find(parent, r)
-        if remap[root] < 0:
-            remap[root] = ncomp
-            ncomp += 1
-        comp[r] = remap[root]
-    return comp, ncomp
+    return number_sets(parent)
 
 
 @njit(cache=True)
@@ -304,6 +325,23 @@ def _first_above(d, lo, hi, x):
 
 
 @njit(cache=True, inline="always")
+def _split_group(gstart, ga, gb, d, bias, g):
+    """Group ``g``'s labels ``a, b``, their offsets, the threshold ``theta = B_b - B_a``, its
+    samples ``g0 .. g1 - 1`` and ``lo .. hi - 1``, those within ``PAIR_SLACK`` of ``theta``
+    (below ``lo`` b wins, from ``hi`` on a wins)."""
+    a = ga[g]
+    b = gb[g]
+    ba = bias[a]
+    bb = bias[b]
+    theta = bb - ba
+    g0 = gstart[g]
+    g1 = gstart[g + 1]
+    lo = _first_at_least(d, g0, g1, theta - PAIR_SLACK)
+    hi = _first_above(d, lo, g1, theta + PAIR_SLACK)
+    return a, b, ba, bb, theta, g0, g1, lo, hi
+
+
+@njit(cache=True, inline="always")
 def _b_wins(wa, wb, ba, bb, a, b):
     """Whether label b wins a two-label sample (the comparison of ``_sample_winner``)."""
     x = wa + ba
@@ -337,15 +375,7 @@ def pair_calibration_counts(gstart, ga, gb, d, wa, wb, sa, sb, bias, counts):
     """
     total = 0.0
     for g in range(ga.shape[0]):
-        a = ga[g]
-        b = gb[g]
-        ba = bias[a]
-        bb = bias[b]
-        theta = bb - ba
-        g0 = gstart[g]
-        g1 = gstart[g + 1]
-        lo = _first_at_least(d, g0, g1, theta - PAIR_SLACK)
-        hi = _first_above(d, lo, g1, theta + PAIR_SLACK)
+        a, b, ba, bb, theta, g0, g1, lo, hi = _split_group(gstart, ga, gb, d, bias, g)
         nb = lo - g0
         na = g1 - hi
         total += (sb[lo] - sb[g0]) + nb * bb + (sa[g1] - sa[hi]) + na * ba
@@ -366,15 +396,7 @@ def pair_calibration_jacobian(gstart, ga, gb, d, wa, wb, bias, delta, index, jac
     """:func:`oracles._kernels.calibration_jacobian` of the two-label samples, by group
     (arguments as :func:`pair_calibration_counts`; ``delta``, ``index`` and ``jac`` as there)."""
     for g in range(ga.shape[0]):
-        a = ga[g]
-        b = gb[g]
-        ba = bias[a]
-        bb = bias[b]
-        theta = bb - ba
-        g0 = gstart[g]
-        g1 = gstart[g + 1]
-        lo = _first_at_least(d, g0, g1, theta - PAIR_SLACK)
-        hi = _first_above(d, lo, g1, theta + PAIR_SLACK)
+        a, b, ba, bb, theta, g0, g1, lo, hi = _split_group(gstart, ga, gb, d, bias, g)
         n_ab = 0  # samples a wins that b would win with its offset raised by delta
         n_ba = 0  # samples b wins that a would win with its offset raised by delta
         for m in range(lo, hi):

@@ -24,6 +24,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, prange
 
+from ._image import number_sets, union_roots
+
 #: Rows per block of the parallel forms.
 POINT_BLOCK = 4096
 SEGMENT_BLOCK = 512
@@ -430,24 +432,6 @@ def bisect_smooth_parallel(smoothed, label_ids, minv, t, lo, hi, la, lb, steps):
 
 
 @njit(cache=True, inline="always")
-def _find(parent, x):
-    while parent[x] != x:
-        parent[x] = parent[parent[x]]
-        x = parent[x]
-    return x
-
-
-@njit(cache=True, inline="always")
-def _union(parent, x, y):
-    rx = _find(parent, x)
-    ry = _find(parent, y)
-    if rx < ry:
-        parent[ry] = rx
-    elif ry < rx:
-        parent[rx] = ry
-
-
-@njit(cache=True, inline="always")
 def _slab_faces(grid, i, axis, lower, index, f):
     """Number the faces whose lower voxel lies in slab ``i`` (from face ``f``, in linear order
     of the lower voxel, then axis) into ``axis``/``lower`` and ``index[i % 2, d, j, k]``;
@@ -579,16 +563,8 @@ def interface_face_components(grid):
                             second = g
                     if c30:
                         second = _face_at(index, w, i, j, k)
-                    _union(parent, first, second)
-    comp = np.empty(nf, np.int32)
-    remap = np.full(nf, -1, np.int32)
-    ncomp = 0
-    for f in range(nf):
-        r = _find(parent, f)
-        if remap[r] < 0:
-            remap[r] = ncomp
-            ncomp += 1
-        comp[f] = remap[r]
+                    union_roots(parent, first, second)
+    comp, ncomp = number_sets(parent)
     return axis, lower, comp, ncomp
 
 

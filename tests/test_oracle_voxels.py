@@ -21,6 +21,7 @@ from scipy.spatial import cKDTree
 from oracles import LabeledImage, OracleError
 from oracles import _image
 from oracles.image import LABEL_TABLE_MAX, label_components, label_statistics, unreached_components
+from test_oracle_kernels import components_ref as face_components_ref
 
 SPACING = (0.7, 1.1, 1.9)
 
@@ -110,45 +111,15 @@ def runs_ref(arr):
 
 
 def interface_components_ref(padded):
-    """{(a, b): number of interface components} per label pair: faces between a and b, joined
-    across the grid edges around which the four voxels hold a, a, b, b in two arcs."""
-    shape = padded.shape
-    faces = {}
-    for d in range(3):
-        lo = np.take(padded, np.arange(shape[d] - 1), axis=d)
-        hi = np.take(padded, np.arange(1, shape[d]), axis=d)
-        for ijk in np.argwhere(lo != hi):
-            a, b = int(lo[tuple(ijk)]), int(hi[tuple(ijk)])
-            faces[(d, *ijk)] = (min(a, b), max(a, b))
-    parent = {f: f for f in faces}
-
-    def find(x):
-        while parent[x] != x:
-            x = parent[x]
-        return x
-
-    for e in range(3):
-        u, w = (e + 1) % 3, (e + 2) % 3
-        for v0 in np.ndindex(*shape):
-            v0 = np.array(v0)
-            if v0[u] + 1 >= shape[u] or v0[w] + 1 >= shape[w]:
-                continue
-            du, dw = np.eye(3, dtype=int)[u], np.eye(3, dtype=int)[w]
-            ring = [v0, v0 + du, v0 + du + dw, v0 + dw]
-            labs = [padded[tuple(v)] for v in ring]
-            if sum(labs[q] != labs[(q + 1) % 4] for q in range(4)) != 2:
-                continue
-            # the two faces of the ring across which the label changes
-            sides = [(u, v0), (w, v0 + du), (u, v0 + dw), (w, v0)]
-            changed = [(d, *v) for q, (d, v) in enumerate(sides) if labs[q] != labs[(q + 1) % 4]]
-            ra, rb = find(changed[0]), find(changed[1])
-            if ra != rb:
-                parent[ra] = rb
-    out = {}
-    for f in faces:
-        if find(f) == f:
-            out[faces[f]] = out.get(faces[f], 0) + 1
-    return out
+    """{(a, b): number of interface components} per label pair, from the plain-Python face
+    components of ``test_oracle_kernels`` (faces joined across edges with two label arcs)."""
+    roots = {}
+    for (d, i, j, k), root in face_components_ref(padded).items():
+        q = [i, j, k]
+        q[d] += 1
+        x, y = int(padded[i, j, k]), int(padded[tuple(q)])
+        roots.setdefault((min(x, y), max(x, y)), set()).add(root)
+    return {pair: len(r) for pair, r in roots.items()}
 
 
 # ---------------------------------------------------------------------------- images
