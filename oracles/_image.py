@@ -523,3 +523,76 @@ def solve_dense(a, b):
             s -= m[c, k] * x[k]
         x[c] = s / m[c, c]
     return x
+
+
+@njit(cache=True)
+def pair_groups(out_l, out_w, size):
+    """Split the stored calibration samples (``(M, 3)`` labels and weights, best first) into
+    the two-label ones, grouped for :func:`pair_calibration_counts`, and the others.
+
+    Returns
+    -------
+    gstart, ga, gb, d, wa, wb, sa, sb
+        The groups (see :func:`pair_calibration_counts`), ordered by ``(a, b)``, then ``d``.
+    rest_l : (R, 3) int64
+    rest_w : (R, 3) float64
+        The samples with three labels, in their order.
+    """
+    m = out_l.shape[0]
+    n2 = 0
+    for n in range(m):
+        if out_l[n, 2] < 0:
+            n2 += 1
+    a = np.empty(n2, np.int64)
+    b = np.empty(n2, np.int64)
+    d = np.empty(n2)
+    rest_l = np.empty((m - n2, 3), np.int64)
+    rest_w = np.empty((m - n2, 3))
+    p = 0
+    r = 0
+    for n in range(m):
+        if out_l[n, 2] < 0:
+            a[p] = out_l[n, 0]
+            b[p] = out_l[n, 1]
+            d[p] = out_w[n, 0] - out_w[n, 1]
+            p += 1
+        else:
+            for c in range(3):
+                rest_l[r, c] = out_l[n, c]
+                rest_w[r, c] = out_w[n, c]
+            r += 1
+    two = np.empty(n2, np.int64)
+    p = 0
+    for n in range(m):
+        if out_l[n, 2] < 0:
+            two[p] = n
+            p += 1
+    order = pair_order(a, b, d, size)
+    ds = np.empty(n2)
+    wa = np.empty(n2)
+    wb = np.empty(n2)
+    sa = np.zeros(n2 + 1)
+    sb = np.zeros(n2 + 1)
+    ngroup = 0
+    for p in range(n2):
+        o = order[p]
+        ds[p] = d[o]
+        wa[p] = out_w[two[o], 0]
+        wb[p] = out_w[two[o], 1]
+        sa[p + 1] = sa[p] + wa[p]
+        sb[p + 1] = sb[p] + wb[p]
+        if p == 0 or a[o] != a[order[p - 1]] or b[o] != b[order[p - 1]]:
+            ngroup += 1
+    gstart = np.empty(ngroup + 1, np.int64)
+    ga = np.empty(ngroup, np.int64)
+    gb = np.empty(ngroup, np.int64)
+    g = 0
+    for p in range(n2):
+        o = order[p]
+        if p == 0 or a[o] != a[order[p - 1]] or b[o] != b[order[p - 1]]:
+            gstart[g] = p
+            ga[g] = a[o]
+            gb[g] = b[o]
+            g += 1
+    gstart[ngroup] = n2
+    return gstart, ga, gb, ds, wa, wb, sa, sb, rest_l, rest_w

@@ -658,29 +658,6 @@ def _smoothed_indicators(arr: np.ndarray, values: np.ndarray, sigma: float) -> n
     return np.ascontiguousarray(out)
 
 
-def _pair_groups(out_l: np.ndarray, out_w: np.ndarray, size: int):
-    """The calibration samples split for counting (see ``oracles._image``): the two-label ones
-    as groups of one ordered label pair sorted by weight difference, ``(gstart, ga, gb, d, wa,
-    wb, sa, sb)``, and the others, ``(out_l, out_w)`` as they were (in their order)."""
-    two = out_l[:, 2] < 0
-    a, b = out_l[two, 0], out_l[two, 1]
-    wa, wb = out_w[two, 0], out_w[two, 1]
-    d = wa - wb
-    order = _image.pair_order(a, b, d, size)
-    key = a[order] * size + b[order]
-    d, wa, wb = d[order], wa[order], wb[order]
-    first = np.flatnonzero(np.diff(key)) + 1 if len(key) else np.zeros(0, np.int64)
-    gstart = np.concatenate(([0], first, [len(key)])).astype(np.int64) if len(key) else np.zeros(1, np.int64)
-    head = gstart[:-1]
-    ga, gb = key[head] // size, key[head] % size
-    sa = np.concatenate(([0.0], np.cumsum(wa)))
-    sb = np.concatenate(([0.0], np.cumsum(wb)))
-    rest = ~two
-    pairs = (gstart, ga.astype(np.int64), gb.astype(np.int64), np.ascontiguousarray(d), np.ascontiguousarray(wa),
-             np.ascontiguousarray(wb), sa, sb)
-    return pairs, np.ascontiguousarray(out_l[rest]), np.ascontiguousarray(out_w[rest])
-
-
 def _calibrate_linear(grid: np.ndarray, values: np.ndarray, counts: np.ndarray):
     """Per-label offsets that make the labelled-trilinear volumes equal the voxel volumes.
 
@@ -717,7 +694,8 @@ def _calibrate_linear(grid: np.ndarray, values: np.ndarray, counts: np.ndarray):
     index = np.full(size, -1, np.int64)
     index[values] = np.arange(len(values))
     delta = 0.05 * CALIBRATION_LIMIT
-    pairs, out_l, out_w = _pair_groups(out_l, out_w, size)
+    # two-label samples grouped by label pair for counting (see oracles._image), the rest as they are
+    *pairs, out_l, out_w = _image.pair_groups(out_l, out_w, size)
 
     def evaluate(b):
         c = fixed.copy()

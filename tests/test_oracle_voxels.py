@@ -355,7 +355,6 @@ def counts_by_sample(out_l, out_w, bias, size):
 @given(st.integers(0, 2**32 - 1))
 def test_pair_counting_matches_counting_sample_by_sample(seed):
     from oracles import _kernels
-    from oracles.image import _pair_groups
 
     rng = np.random.default_rng(seed)
     size = int(rng.integers(3, 14))
@@ -364,7 +363,7 @@ def test_pair_counting_matches_counting_sample_by_sample(seed):
     bias[1:] = rng.uniform(-0.1, 0.1, size - 1)
     if rng.random() < 0.5:
         bias[1:] = np.round(bias[1:] * 40) / 40  # offsets that tie weights exactly
-    pairs, rest_l, rest_w = _pair_groups(out_l, out_w, size)
+    *pairs, rest_l, rest_w = _image.pair_groups(out_l, out_w, size)
     counts = np.zeros(size)
     total = _image.pair_calibration_counts(*pairs, bias, counts) + _kernels.calibration_counts(rest_l, rest_w, bias,
                                                                                                counts)
