@@ -43,6 +43,11 @@ CALIBRATION_PARALLEL_VOXELS = 1 << 18  # grids at least this large are sampled o
 #: sampling, numpy's BLAS threads and numba's spinning workers fight for the cores (17 solves of a
 #: 110 x 110 system took 3.6 s on a loaded 2-core machine, 2 ms alone).
 SOLVE_LAPACK_MAX = 16
+#: From this many stored samples on, the calibration counts its two-label samples by label pair
+#: (``_image.pair_calibration_counts``: a sort once, then two binary searches per pair and pass;
+#: on the whole-body benchmark 55 passes over 2.2 M samples took 0.04 s instead of 7.7 s). Below
+#: it the few passes over the samples cost less than the sort (and the kernels' compilation).
+PAIR_COUNTING_MIN_SAMPLES = 1 << 20
 
 
 class LabeledImage(Oracle):
@@ -694,12 +699,16 @@ def _calibrate_linear(grid: np.ndarray, values: np.ndarray, counts: np.ndarray):
     index = np.full(size, -1, np.int64)
     index[values] = np.arange(len(values))
     delta = 0.05 * CALIBRATION_LIMIT
-    # two-label samples grouped by label pair for counting (see oracles._image), the rest as they are
-    *pairs, out_l, out_w = _image.pair_groups(out_l, out_w, size)
+    pairs = None
+    if n >= PAIR_COUNTING_MIN_SAMPLES:
+        # two-label samples grouped by label pair for counting (see oracles._image), the rest as they are
+        *pairs, out_l, out_w = _image.pair_groups(out_l, out_w, size)
 
     def evaluate(b):
         c = fixed.copy()
-        total = _image.pair_calibration_counts(*pairs, b, c) + _kernels.calibration_counts(out_l, out_w, b, c)
+        total = _kernels.calibration_counts(out_l, out_w, b, c)
+        if pairs is not None:
+            total = _image.pair_calibration_counts(*pairs, b, c) + total
         phi = total + float(fixed[values] @ b[values]) - float(target @ b[values])
         return phi, c[values] - target
 
@@ -711,7 +720,8 @@ def _calibrate_linear(grid: np.ndarray, values: np.ndarray, counts: np.ndarray):
     while iterations < CALIBRATION_ITERATIONS and np.abs(grad / target).max() > CALIBRATION_TOLERANCE:
         iterations += 1
         jac = np.zeros((len(values), len(values)))
-        _image.pair_calibration_jacobian(*pairs[:6], bias, delta, index, jac)
+        if pairs is not None:
+            _image.pair_calibration_jacobian(*pairs[:6], bias, delta, index, jac)
         _kernels.calibration_jacobian(out_l, out_w, bias, delta, index, jac)
         hess = 0.5 * (jac + jac.T) / delta
         hess[np.diag_indices_from(hess)] += 1e-6 * max(float(np.abs(np.diag(hess)).max()), 1.0)

@@ -408,3 +408,19 @@ def test_smoothing_too_many_labels_is_refused_before_any_work(monkeypatch):
         LabeledImage(arr, smooth=1.0)
     monkeypatch.setattr(image, "MAX_SMOOTH_BYTES", 4 * 27 * 27)
     assert LabeledImage(arr, smooth=1.0).interpolation == "smooth"
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(label_images(max_side=10, max_labels=12).filter(lambda a: a.max() < LABEL_TABLE_MAX))
+def test_calibration_by_label_pair_gives_the_same_offsets(arr):
+    import oracles.image as image
+
+    direct = LabeledImage(arr, spacing=SPACING)
+    saved = image.PAIR_COUNTING_MIN_SAMPLES
+    image.PAIR_COUNTING_MIN_SAMPLES = 0  # the pair counting on every image
+    try:
+        paired = LabeledImage(arr, spacing=SPACING)
+    finally:
+        image.PAIR_COUNTING_MIN_SAMPLES = saved
+    assert paired.label_offsets == direct.label_offsets
+    assert paired.calibration["iterations"] == direct.calibration["iterations"]
