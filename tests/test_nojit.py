@@ -12,7 +12,9 @@ nearly degenerate float input that needs the double-double and expansion stages)
 circumspheres (``imgmesh/_geometry.py::tet_geometry``), the refinement's ``facet_shape`` and
 ``select_independent`` (``imgmesh/_refine.py``), the oracle's voxel lookups and bisection
 (``oracles/_kernels.py``: labels_nearest, labels_linear with volume offsets, bisect_linear,
-interface_face_components) and ``imgmesh/_topology.py::star_table``.
+interface_face_components), the oracle's voxel passes and calibration pair counting
+(``oracles/_image.py``: label_faces, label_runs, run_components, reached_components, pair_groups,
+pair_calibration_counts and _jacobian, solve_dense) and ``imgmesh/_topology.py::star_table``.
 
 Every result must be *identical*, floats included, with no tolerance: the compiled code
 evaluates the same IEEE-754 double operations in the same order as the interpreter (numba
@@ -33,6 +35,7 @@ import numpy as np
 from imgmesh import _geometry, _refine, _topology
 from imgmesh.delaunay import Triangulation
 from imgmesh.delaunay import _predicates as P
+from oracles import _image
 from oracles import _kernels as OK
 
 TESTS = Path(__file__).resolve().parent
@@ -216,6 +219,34 @@ def run_kernels(inp: dict) -> dict:
     res.update(bis_lo=lo, bis_hi=hi, bis_la=la, bis_lb=lb)
     for name, arr in zip(("axis", "lower", "comp", "ncomp"), OK.interface_face_components(grid)):
         res[f"ifc_{name}"] = np.asarray(arr)
+    # single passes over the voxels (oracles/_image.py)
+    g32 = grid.astype(np.int32)
+    counts, faces = np.zeros(4, np.int64), np.zeros((3, 4), np.int64)
+    _image.label_faces(g32, counts, faces)
+    res.update(vox_counts=counts, vox_faces=faces)
+    runs = _image.label_runs(g32)
+    for conn in (1, 3):
+        comp, ncomp = _image.run_components(*runs, g32.shape[1], conn)
+        res[f"vox_comp{conn}"], res[f"vox_ncomp{conn}"] = comp, np.asarray(ncomp)
+    reached = np.zeros(int(res["vox_ncomp3"]), np.bool_)
+    linear = np.ascontiguousarray(np.linalg.inv(minv))
+    _image.reached_components(*runs, comp, g32.shape[1], g32.shape[2], linear, t, minv, q[:50],
+                              lab[:50].astype(np.int32), 1.2, reached)
+    res["vox_reached"] = reached
+    # the calibration's pair counting on the grid's own samples
+    size = 4
+    n = OK.linear_calibration_samples(grid, 2, 0.2, np.zeros(size), False, np.zeros((0, 3), np.int64), np.zeros((0, 3)))
+    out_l, out_w = np.empty((n, 3), np.int64), np.empty((n, 3))
+    OK.linear_calibration_samples(grid, 2, 0.2, np.zeros(size), True, out_l, out_w)
+    groups = _image.pair_groups(out_l, out_w, size)
+    pc = np.zeros(size)
+    res["pair_total"] = np.asarray(_image.pair_calibration_counts(*groups[:8], bias, pc))
+    res["pair_counts"] = pc
+    jac = np.zeros((3, 3))
+    _image.pair_calibration_jacobian(*groups[:6], bias, 0.05, np.arange(size) - 1, jac)
+    res["pair_jac"] = jac
+    res["solve_dense"] = _image.solve_dense(np.array([[2.0, 1.0, 0.5], [1.0, 3.0, 0.25], [0.5, 0.25, 4.0]]),
+                                            np.array([1.0, -2.0, 0.5]))
 
     for key, cells_ in (("tets", inp["star_tets"]), ("tris", inp["star_tris"])):
         start, of = _topology.star_table(cells_, int(cells_.max()) + 3)
