@@ -7,7 +7,7 @@ import os
 import numba
 import numpy as np
 
-from . import _kernels
+from . import _image, _kernels
 from .base import (
     Oracle,
     OracleError,
@@ -21,7 +21,7 @@ from .base import (
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["LabeledImage", "INTERPOLATIONS"]
+__all__ = ["LabeledImage", "INTERPOLATIONS", "label_statistics", "label_components", "unreached_components"]
 
 INTERPOLATIONS = ("nearest", "linear", "smooth")
 
@@ -35,7 +35,19 @@ CALIBRATION_TABLE_MAX = 1 << 20  # offsets live in a table indexed by label valu
 #: Largest Gaussian sigma of ``smooth``, voxels: wider smoothing erases every structure a label
 #: map holds, and its cost grows with sigma (``smooth=1e6`` would run for hours).
 MAX_SMOOTH_SIGMA = 10.0
+#: Largest table of smoothed indicators (``smooth``: one float32 volume per label, labels x
+#: voxels by construction), bytes; a whole-body map (110 labels, 52 M voxels) would need 23 GB.
+MAX_SMOOTH_BYTES = 2 << 30
 CALIBRATION_PARALLEL_VOXELS = 1 << 18  # grids at least this large are sampled on numba's threads
+#: Newton systems of more labels are solved by ``_image.solve_dense``: right after the parallel
+#: sampling, numpy's BLAS threads and numba's spinning workers fight for the cores (17 solves of a
+#: 110 x 110 system took 3.6 s on a loaded 2-core machine, 2 ms alone).
+SOLVE_LAPACK_MAX = 16
+#: From this many stored samples on, the calibration counts its two-label samples by label pair
+#: (``_image.pair_calibration_counts``: a sort once, then two binary searches per pair and pass;
+#: on the whole-body benchmark 55 passes over 2.2 M samples took 0.04 s instead of 7.7 s). Below
+#: it the few passes over the samples cost less than the sort (and the kernels' compilation).
+PAIR_COUNTING_MIN_SAMPLES = 1 << 20
 
 
 class LabeledImage(Oracle):
@@ -68,7 +80,8 @@ class LabeledImage(Oracle):
     smooth : float, optional
         Gaussian sigma in voxels (per axis, in index units); giving it selects
         ``interpolation="smooth"``. ``interpolation="smooth"`` alone uses sigma 1. At most
-        ``MAX_SMOOTH_SIGMA`` (10).
+        ``MAX_SMOOTH_SIGMA`` (10). Smoothing keeps one float32 volume per label (labels x
+        voxels): more than ``MAX_SMOOTH_BYTES`` (2 GiB) of them is refused.
     preserve_volumes : bool, optional
         Volume calibration of the ``linear`` labeling (the default there; ignored by
         ``nearest``, whose volumes are exact; not available with ``smooth``). Labelled trilinear
@@ -141,9 +154,14 @@ class LabeledImage(Oracle):
             interpolation = "smooth"
         elif interpolation == "smooth":
             sigma = 1.0
-        values, counts = _label_counts(arr)
+        values, counts, faces = label_statistics(arr)
         if values.size == 0:
             raise OracleError("array: the volume holds only background (label 0)")
+        if interpolation == "smooth" and 4 * arr.size * values.size > MAX_SMOOTH_BYTES:
+            raise OracleError(
+                f"smooth: {values.size} labels x {arr.size:,} voxels would need "
+                f"{4 * arr.size * values.size / 2**30:.1f} GiB of smoothed indicators (at most "
+                f"{MAX_SMOOTH_BYTES / 2**30:.0f} GiB); use interpolation='linear' (volume-calibrated) or select labels")
         arr.flags.writeable = False
         self._array = arr
         self._affine = aff
@@ -153,6 +171,7 @@ class LabeledImage(Oracle):
         self._t = np.ascontiguousarray(aff[:3, 3])
         self._label_values = values
         self._counts = counts
+        self._faces = faces
         self._interpolation = interpolation
         self._sigma = sigma
         # the kernels read a compact copy when labels fit in a byte (4x less memory traffic)
@@ -364,7 +383,8 @@ class LabeledImage(Oracle):
         pairs : (S, 2) int32
             Label pairs ``(a, b)`` with ``a < b`` on the two sides of each seed.
         """
-        padded = np.pad(self._array, 1)
+        padded = np.zeros(tuple(n + 2 for n in self._array.shape), np.int32)
+        padded[1:-1, 1:-1, 1:-1] = self._array
         aff = self._affine.copy()
         aff[:3, 3] = self._affine[:3, 3] - self._affine[:3, :3] @ np.ones(3)
         return self._seeds_from_grid(padded, aff, max_per_component=max_per_component)
@@ -392,20 +412,12 @@ class LabeledImage(Oracle):
         times the true area, so it is about half the thickness there; for a ball of radius
         ``R`` it is ``2 R / 3``. :func:`imgmesh.api.default_sizes` uses it to size thin labels.
         """
-        padded = np.pad(self._array, 1)
-        top = int(self._label_values[-1]) + 1
-        area = np.zeros(top)
+        area = np.zeros(len(self._label_values))
         for axis in range(3):
-            lo = [slice(None)] * 3
-            hi = [slice(None)] * 3
-            lo[axis] = slice(0, -1)
-            hi[axis] = slice(1, None)
-            a, b = padded[tuple(lo)], padded[tuple(hi)]
-            differ = a != b
             face = float(np.prod(np.delete(self._spacing, axis)))
-            area += face * (np.bincount(a[differ], minlength=top) + np.bincount(b[differ], minlength=top))
+            area += face * self._faces[axis]
         volumes = self.label_volumes()
-        return {v: 2.0 * volumes[v] / area[v] for v in volumes}
+        return {v: 2.0 * volumes[v] / a for v, a in zip(volumes, area)}
 
     def local_thickness(self, *, cap: float):
         """Local thickness of the labels, as a :class:`oracles.thickness.ThicknessField`.
@@ -434,21 +446,10 @@ class LabeledImage(Oracle):
         -------
         dict label -> (C,) int64
             Component sizes in voxels, largest first; ``len`` gives the component count.
-        """
-        from scipy import ndimage
 
-        if connectivity not in (1, 2, 3):
-            raise OracleError(f"connectivity: expected 1, 2 or 3, got {connectivity!r}")
-        structure = ndimage.generate_binary_structure(3, connectivity)
-        out = {}
-        for value in self._label_values:
-            mask = self._array == value
-            objects = ndimage.find_objects(mask.astype(np.int8))
-            sl = objects[0]
-            lab, n = ndimage.label(mask[sl], structure=structure)
-            sizes = np.bincount(lab.ravel(), minlength=n + 1)[1:]
-            out[int(value)] = np.sort(sizes)[::-1].astype(np.int64)
-        return out
+        One pass over the voxels for all labels (:func:`label_components`).
+        """
+        return label_components(self._array, connectivity=connectivity)
 
     # -- selecting, merging, cropping -----------------------------------------------------------
 
@@ -540,17 +541,129 @@ def _parallel(n: int, minimum: int) -> bool:
     return n >= minimum and numba.get_num_threads() > 1
 
 
-def _label_counts(arr: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Sorted non-zero labels (int32) and their voxel counts (int64)."""
-    hi = int(arr.max())
-    if hi < 1 << 20:
-        counts = np.bincount(arr.ravel(), minlength=hi + 1)
-        values = np.flatnonzero(counts)
-        values = values[values > 0]
-        return values.astype(np.int32), counts[values].astype(np.int64)
-    values, counts = np.unique(arr, return_counts=True)
-    keep = values > 0
-    return values[keep].astype(np.int32), counts[keep].astype(np.int64)
+#: Label values below this index the per-label tables of the voxel passes directly; larger ones
+#: are first renumbered (a sort of the voxels).
+LABEL_TABLE_MAX = 1 << 20
+
+
+def label_statistics(array: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Non-zero labels, their voxel counts and interface face counts, in one pass over the voxels.
+
+    Parameters
+    ----------
+    array : (I, J, K) int32
+        Label grid (0 = background), C-contiguous.
+
+    Returns
+    -------
+    values : (L,) int32
+        The sorted non-zero labels present.
+    counts : (L,) int64
+        Voxels of each label.
+    faces : (3, L) int64
+        ``faces[d, m]``: voxel faces normal to axis ``d`` between label ``values[m]`` and another
+        label or the outside of the image.
+    """
+    grid = np.ascontiguousarray(array, dtype=np.int32)
+    hi = int(grid.max())
+    if hi < LABEL_TABLE_MAX:
+        counts = np.zeros(hi + 1, np.int64)
+        faces = np.zeros((3, hi + 1), np.int64)
+        _image.label_faces(grid, counts, faces)
+        values = np.flatnonzero(counts[1:]) + 1
+        return values.astype(np.int32), counts[values], np.ascontiguousarray(faces[:, values])
+    # large label values: compact indices 1..L (0 stays background), then the same pass
+    values = np.unique(grid)
+    values = values[values > 0].astype(np.int32)
+    compact = np.searchsorted(np.concatenate(([0], values)), grid).astype(np.int32)
+    counts = np.zeros(values.size + 1, np.int64)
+    faces = np.zeros((3, values.size + 1), np.int64)
+    _image.label_faces(compact, counts, faces)
+    return values, counts[1:], np.ascontiguousarray(faces[:, 1:])
+
+
+def _check_connectivity(connectivity) -> int:
+    if isinstance(connectivity, bool) or connectivity not in (1, 2, 3):
+        raise OracleError(f"connectivity: expected 1, 2 or 3, got {connectivity!r}")
+    return int(connectivity)
+
+
+def _component_runs(array: np.ndarray, connectivity: int):
+    """Runs of the non-zero labels and their connected components (see ``oracles._image``)."""
+    grid = np.ascontiguousarray(array, dtype=np.int32)
+    row_start, k0, k1, lab = _image.label_runs(grid)
+    comp, ncomp = _image.run_components(row_start, k0, k1, lab, grid.shape[1], connectivity)
+    sizes = np.bincount(comp, weights=(k1 - k0 + 1).astype(np.float64), minlength=ncomp).astype(np.int64)
+    comp_label = np.zeros(ncomp, np.int32)
+    comp_label[comp] = lab
+    return (row_start, k0, k1, lab, comp), comp_label, sizes
+
+
+def label_components(array: np.ndarray, *, connectivity: int = 1) -> dict[int, np.ndarray]:
+    """Connected components of every non-zero label of a label grid, in one pass.
+
+    Union-find over runs of one label along the last axis (``oracles._image``); memory grows
+    with the number of runs (the interfaces), not with labels x voxels.
+
+    Parameters
+    ----------
+    array : (I, J, K) integer array
+    connectivity : {1, 2, 3}
+        1: voxels sharing a face, 2: also an edge, 3: also a corner.
+
+    Returns
+    -------
+    dict label -> (C,) int64
+        Component sizes in voxels, largest first, for every non-zero label present.
+    """
+    connectivity = _check_connectivity(connectivity)
+    _, comp_label, sizes = _component_runs(array, connectivity)
+    order = np.lexsort((-sizes, comp_label))
+    labels, start = np.unique(comp_label[order], return_index=True)
+    groups = np.split(sizes[order], start[1:])
+    return {int(v): g.astype(np.int64) for v, g in zip(labels, groups)}
+
+
+def unreached_components(array: np.ndarray, affine: np.ndarray, points: np.ndarray, point_labels: np.ndarray,
+                         *, radius: float, connectivity: int = 3, min_voxels: int = 8) -> tuple[int, list]:
+    """Components of a label grid that no point of their label comes near.
+
+    Parameters
+    ----------
+    array : (I, J, K) integer array
+        Label grid (0 = background).
+    affine : (4, 4) float64
+        Voxel index to world.
+    points : (P, 3) float64
+        World points (e.g. tet centroids) and ``point_labels (P,)`` their labels.
+    radius : float
+        A component is reached when a point of its label lies closer than ``radius`` (world,
+        Euclidean) to one of its voxel centres.
+    connectivity : {1, 2, 3}
+    min_voxels : int
+        Smaller components are not considered.
+
+    Returns
+    -------
+    total : int
+        Components of at least ``min_voxels`` voxels.
+    missing : list of [label, voxels]
+        Those not reached, by label, then in order of their first voxel (C order).
+    """
+    connectivity = _check_connectivity(connectivity)
+    grid = np.ascontiguousarray(array, dtype=np.int32)
+    aff = np.asarray(affine, dtype=np.float64)
+    linear = np.ascontiguousarray(aff[:3, :3])
+    runs, comp_label, sizes = _component_runs(grid, connectivity)
+    reached = np.zeros(len(sizes), np.bool_)
+    pts = as_points(points)
+    labs = np.ascontiguousarray(point_labels, dtype=np.int32)
+    _image.reached_components(*runs, grid.shape[1], grid.shape[2], linear, np.ascontiguousarray(aff[:3, 3]),
+                              np.ascontiguousarray(np.linalg.inv(linear)), pts, labs, float(radius), reached)
+    big = sizes >= min_voxels
+    missing = np.flatnonzero(big & ~reached)
+    missing = missing[np.argsort(comp_label[missing], kind="stable")]
+    return int(big.sum()), [[int(comp_label[c]), int(sizes[c])] for c in missing]
 
 
 def _smoothed_indicators(arr: np.ndarray, values: np.ndarray, sigma: float) -> np.ndarray:
@@ -601,10 +714,16 @@ def _calibrate_linear(grid: np.ndarray, values: np.ndarray, counts: np.ndarray):
     index = np.full(size, -1, np.int64)
     index[values] = np.arange(len(values))
     delta = 0.05 * CALIBRATION_LIMIT
+    pairs = None
+    if n >= PAIR_COUNTING_MIN_SAMPLES:
+        # two-label samples grouped by label pair for counting (see oracles._image), the rest as they are
+        *pairs, out_l, out_w = _image.pair_groups(out_l, out_w, size)
 
     def evaluate(b):
         c = fixed.copy()
         total = _kernels.calibration_counts(out_l, out_w, b, c)
+        if pairs is not None:
+            total = _image.pair_calibration_counts(*pairs, b, c) + total
         phi = total + float(fixed[values] @ b[values]) - float(target @ b[values])
         return phi, c[values] - target
 
@@ -616,10 +735,14 @@ def _calibrate_linear(grid: np.ndarray, values: np.ndarray, counts: np.ndarray):
     while iterations < CALIBRATION_ITERATIONS and np.abs(grad / target).max() > CALIBRATION_TOLERANCE:
         iterations += 1
         jac = np.zeros((len(values), len(values)))
+        if pairs is not None:
+            _image.pair_calibration_jacobian(*pairs[:6], bias, delta, index, jac)
         _kernels.calibration_jacobian(out_l, out_w, bias, delta, index, jac)
         hess = 0.5 * (jac + jac.T) / delta
         hess[np.diag_indices_from(hess)] += 1e-6 * max(float(np.abs(np.diag(hess)).max()), 1.0)
-        step = -np.linalg.solve(hess, grad)
+        # LAPACK for the few labels of most images (single-threaded there, the results as they
+        # were); many labels: see _image.solve_dense
+        step = -(np.linalg.solve(hess, grad) if len(values) <= SOLVE_LAPACK_MAX else _image.solve_dense(hess, grad))
         base = bias[values].copy()
         t = 1.0
         while True:
