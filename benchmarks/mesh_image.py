@@ -44,7 +44,7 @@ Pipelines (``--pipeline``):
   exude=False``;
 - ``exude`` (also ``--exude``): then sliver exudation in both, ours ``optimize=("exude",)``,
   CGAL ``exude=True`` (perturbation off in both);
-- ``default``: each mesher's default pipeline, ours ``optimize=("perturb", "exude")`` (passed
+- ``default``: each mesher's default pipeline, ours ``optimize=("perturb", "insert", "exude")`` (passed
   explicitly, whatever ``imgmesh.mesh``'s default is), CGAL ``perturb=True, exude=True``
   (pygalmesh's and Mesh_3's defaults, no time limit, sliver bound 0).
 
@@ -98,7 +98,9 @@ CASES = {
 MAX_LABEL_ROWS = 12
 #: The issue's volume target applies to labels of at least this many voxels.
 BIG_LABEL_VOXELS = 1000
-PIPELINES = {"refine": (), "exude": ("exude",), "default": ("perturb", "exude")}
+PIPELINES = {"refine": (), "exude": ("exude",), "default": ("perturb", "insert", "exude")}
+#: Ours only (no pygalmesh counterpart): left out of CGAL's pipeline, whose default is perturb+exude.
+OURS_ONLY = {"insert"}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -400,7 +402,7 @@ def worker_cgal(image_path: str, out: str, criteria: dict) -> dict:
     del array
     read_seconds = time.perf_counter() - t0
     spacing = tuple(float(s) for s in img.header.get_zooms()[:3])
-    optimize = set(criteria.get("optimize", ()))
+    optimize = set(criteria.get("optimize", ())) - OURS_ONLY
     unknown = optimize - {"perturb", "exude"}
     if unknown:
         raise ValueError(f"CGAL worker: optimizers {sorted(unknown)} have no pygalmesh counterpart here")
@@ -639,7 +641,7 @@ def main(argv=None) -> int:
     parser.add_argument("--image", help="label image (default: the case's; only with a single case)")
     parser.add_argument("--pipeline", choices=sorted(PIPELINES), default="refine",
                         help="refine: refinement only (default); exude: then exudation in both; "
-                             "default: ours optimize=('perturb', 'exude'), CGAL perturb=True, exude=True")
+                             "default: ours optimize=('perturb', 'insert', 'exude'), CGAL perturb=True, exude=True")
     parser.add_argument("--cgal-python", help="python interpreter with pygalmesh (default: $IMGMESH_CGAL_PYTHON, else this one if it has it)")
     parser.add_argument("--no-cgal", action="store_true", help="run ours only")
     parser.add_argument("--exude", action="store_true", help="same as --pipeline exude")
