@@ -326,6 +326,11 @@ class _Refiner:
         # is checked on the current triangulation every time, because later insertions can
         # remove the few tets that made a small component visible.
         faces, pairs = self._restricted_faces()[:2]
+        # only the faces at a seed still to check matter (a small fraction of them)
+        at_seed = np.zeros(self.tri.n_vertices, np.bool_)
+        at_seed[self.seed_ids[todo]] = True
+        near = at_seed[faces].any(axis=1)
+        faces, pairs = faces[near], pairs[near]
         top = int(max(self.seed_pairs.max(initial=0), pairs.max(initial=0))) + 1
         fv = faces.astype(np.int64).ravel()
         vertex_label = np.concatenate([fv * top + np.repeat(pairs[:, 0], 3), fv * top + np.repeat(pairs[:, 1], 3)])
