@@ -459,7 +459,7 @@ def relabel_region(tv, tn, tet_labels, created, removed, removed_labels, mark, s
 
 
 @njit(cache=True)
-def _triangle_min_angle(points, a, b, c):
+def triangle_min_angle(points, a, b, c):
     best = 180.0
     for r in range(3):
         if r == 0:
@@ -533,7 +533,7 @@ def vertex_interface(v, star, tv, tn, tet_labels, points, normal):
             elif lo != mine or hi != other:
                 mixed = True
             n += 1
-            ang = _triangle_min_angle(points, a, b, c)
+            ang = triangle_min_angle(points, a, b, c)
             if ang < best:
                 best = ang
     if mixed:
@@ -702,7 +702,7 @@ def relabel_region_flexible(tv, tn, tet_labels, created, removed, removed_labels
                     for dd in range(3):
                         T[i, dd] = _coord(points, u, v, old_point, dd)
                 r = _triangle_circumradius(T, 0, 1, 2)
-                ang = _triangle_min_angle(T, 0, 1, 2)
+                ang = triangle_min_angle(T, 0, 1, 2)
                 if r > old_max_r:
                     old_max_r = r
                 if ang < old_min_angle:
@@ -714,7 +714,7 @@ def relabel_region_flexible(tv, tn, tet_labels, created, removed, removed_labels
                 if not is_old:
                     if dims[a] > 2 or dims[b] > 2 or dims[c] > 2 or dims[a] < 0 or dims[b] < 0 or dims[c] < 0:
                         return RELABEL_LOST
-                    if _triangle_min_angle(points, a, b, c) < min(facet_floor, old_min_angle) - 1e-9:
+                    if triangle_min_angle(points, a, b, c) < min(facet_floor, old_min_angle) - 1e-9:
                         return RELABEL_ANGLE
                     if _triangle_circumradius(points, a, b, c) > 1.5 * old_max_r + 1e-300:
                         return RELABEL_SIZE

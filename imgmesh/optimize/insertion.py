@@ -298,7 +298,7 @@ class Inserter:
             self.stats["flips_refused_topology"] += 1
             return False
         pts = tri.points
-        angle = K._triangle_min_angle
+        angle = K.triangle_min_angle
         old = min(angle(pts, a, b, c), angle(pts, a, b, d))
         new = min(angle(pts, a, c, d), angle(pts, b, c, d))
         if new < min(facet_angle, old) - 1e-9:
