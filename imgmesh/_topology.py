@@ -394,6 +394,13 @@ def _protected(piece, n_piece, labels, orig, comp, comp_left):
 #   non-improving ones (when collecting them) as first steps of a compound move
 POOL_DELTA = 2
 
+# Non-literal constants for kernel calls: a literal argument (``-1``, ``False``, a counter that
+# starts at 0) makes numba compile the callee once more for that literal type.
+_NONE = np.int64(-1)
+_ONE = np.int64(1)
+_NO = np.bool_(False)
+_YES = np.bool_(True)
+
 
 @njit(cache=True)
 def _better(score, delta, row):
@@ -489,7 +496,7 @@ def _consider(piece, n_piece, target, mesh, state, scratch, sel, score_mode, col
                 continue
             improved = True
             score = vol if score_mode == 0 else vol / (-delta)
-            if _better(score, delta, best):
+            if _better(float(score), float(delta), best):
                 best[0] = score
                 best[1] = c
                 best[2] = n_piece
@@ -564,7 +571,7 @@ def _best_move(v, mesh, state, scratch, sel, score_mode, collect):
                 if roots[x] == q:
                     piece[n_piece] = star[x]
                     n_piece += 1
-            _consider(piece, n_piece, -1, mesh, state, scratch, sel, score_mode, collect)
+            _consider(piece, np.int64(n_piece), _NONE, mesh, state, scratch, sel, score_mode, collect)
     # bridges: from each piece, the shortest path through tets of other (non-zero) labels to
     # another piece of its label; the path's tets take the piece's label
     prev = np.empty(k, np.int64)
@@ -619,7 +626,7 @@ def _best_move(v, mesh, state, scratch, sel, score_mode, collect):
             piece[n_piece] = star[x]
             n_piece += 1
             x = prev[x]
-        _consider(piece, n_piece, a, mesh, state, scratch, sel, score_mode, collect)
+        _consider(piece, np.int64(n_piece), np.int64(a), mesh, state, scratch, sel, score_mode, collect)
     for q in range(k):
         tmark[star[q]] = -1
     return int(best[1])
@@ -636,7 +643,7 @@ def _best_among(verts, nv, skip, mesh, state, scratch, sel, near, score_mode):
         w = verts[q]
         if w == skip:
             continue
-        c = _best_move(w, mesh, state, scratch, sel, score_mode, False)
+        c = _best_move(w, mesh, state, scratch, sel, score_mode, _NO)
         if c >= 0 and _better(best[0], best[3], near_best):
             for x in range(4):
                 near_best[x] = best[x]
@@ -693,7 +700,7 @@ def _compound(v, mesh, state, scratch, sel, near, queue, log, score_mode, depth)
     log_t, log_old, log_n = log
     for s in range(pool.shape[0]):
         pool[s, 1] = -1.0
-    _best_move(v, mesh, state, scratch, sel, score_mode, True)
+    _best_move(v, mesh, state, scratch, sel, score_mode, _YES)
     order = np.argsort(pool[:, 3] * 1e30 + pool[:, 0])
     ring = np.empty(4 * log_t.shape[0], np.int64)
     single = np.empty(1, np.int64)
@@ -702,17 +709,17 @@ def _compound(v, mesh, state, scratch, sel, near, queue, log, score_mode, depth)
             continue
         log_n[0] = 0
         total = pool[s, 3]
-        _apply(pool_tets[s], int(pool[s, 2]), int(pool[s, 1]), -1, mesh, state, scratch, queue,
+        _apply(pool_tets[s], int(pool[s, 2]), int(pool[s, 1]), _NONE, mesh, state, scratch, queue,
                log)
         for _ in range(depth):
             if log_n[0] + pool_tets.shape[1] > log_t.shape[0]:
                 break
             nr = _piece_vertices(log_t, log_n[0], tets, vmark, ring)
-            c = _best_among(ring, nr, -1, mesh, state, scratch, sel, near, score_mode)
+            c = _best_among(ring, nr, _NONE, mesh, state, scratch, sel, near, score_mode)
             if c < 0:
                 break
             total += best[3]
-            _apply(best_piece, int(best[2]), c, -1, mesh, state, scratch, queue, log)
+            _apply(best_piece, int(best[2]), c, _NONE, mesh, state, scratch, queue, log)
             if total < 0:
                 break
         if total < 0:
@@ -723,7 +730,7 @@ def _compound(v, mesh, state, scratch, sel, near, queue, log, score_mode, depth)
         log_n[0] = -1
         for x in range(n_log - 1, -1, -1):
             single[0] = log_t[x]
-            _apply(single, 1, log_old[x], -1, mesh, state, scratch, queue, log)
+            _apply(single, _ONE, np.int64(log_old[x]), _NONE, mesh, state, scratch, queue, log)
     log_n[0] = -1
     return False
 
@@ -805,7 +812,7 @@ def repair(tets, neigh, labels, start, tet_of, volumes, orig, comp, n_comp, max_
         for q in range(ncur):
             v = cur[q]
             while phi[v] > 0:
-                c = _best_move(v, mesh, state, scratch, sel, score_mode, False)
+                c = _best_move(v, mesh, state, scratch, sel, score_mode, _NO)
                 if c < 0:
                     # no move in the star of v helps: try the moves at the other vertices of
                     # its star, whose stars overlap it
@@ -839,7 +846,7 @@ def repair(tets, neigh, labels, start, tet_of, volumes, orig, comp, n_comp, max_
             if labels[t] == orig[t]:
                 continue
             single[0] = t
-            nv = _piece_vertices(single, 1, tets, vmark, verts)
+            nv = _piece_vertices(single, _ONE, tets, vmark, verts)
             before = 0
             for x in range(nv):
                 before += phi[verts[x]]
@@ -848,7 +855,7 @@ def repair(tets, neigh, labels, start, tet_of, volumes, orig, comp, n_comp, max_
             after = _defect_sum(verts, nv, mesh, labels, work)
             labels[t] = now
             if after <= before:
-                _apply(single, 1, orig[t], -1, mesh, state, scratch, queue, log)
+                _apply(single, _ONE, np.int64(orig[t]), _NONE, mesh, state, scratch, queue, log)
                 restored += 1
                 again = True
     for q in range(counter[0]):

@@ -75,7 +75,7 @@ def _linear_cell(v0, v1, v2, ni, nj, nk):
     return True, int(f0), int(f1), int(f2), v0 - f0, v1 - f1, v2 - f2
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _load_cell(grid, i0, j0, k0, labs):
     """The 8 corner labels of a cell in corner order ``c = 4 di + 2 dj + dk`` (0 outside the
     image); returns True when all 8 are equal."""
@@ -99,7 +99,7 @@ def _load_cell(grid, i0, j0, k0, labs):
     return True
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _summed_weight(labs, ws, c):
     """The summed weight of the corners holding ``labs[c]`` (added in corner order), or -inf
     when that label already occurs at an earlier corner (it was counted there)."""
@@ -114,7 +114,7 @@ def _summed_weight(labs, ws, c):
     return s
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _decide(labs, fx, fy, fz, ws, bias):
     """Labelled-trilinear decision in a cell with corner labels ``labs``: each label's weight
     is the sum of its corners' trilinear weights (added in corner order) plus its offset
@@ -171,7 +171,7 @@ def _decide(labs, fx, fy, fz, ws, bias):
     return best
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _linear_at(grid, v0, v1, v2, labs, ws, bias):
     """Labelled trilinear: the label with the largest summed corner weight (plus its offset),
     ties to the smaller."""

@@ -6,6 +6,11 @@ Geometric Predicates* (1997): Two-Sum, Dekker's Split and Two-Product, Fast-Expa
 Scale-Expansion with zero elimination; and double-double sums and products with the error bounds
 stated in their docstrings (``u = 2**-53``).  Nothing here may be compiled with fast-math: every
 algorithm relies on IEEE round-to-nearest double arithmetic.
+
+None of these kernels is inlined at numba-IR level (``inline="always"``): numba would type and
+lower the body again at every call site (a cold start spent about 7 s of CPU compiling the
+double-double stage alone that way); LLVM inlines the small ones in the machine code anyway, with
+the same IEEE operations, so the results are the same.
 """
 from __future__ import annotations
 
@@ -44,7 +49,7 @@ def two_product(a, b):
     return x, alo * blo - err
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def dd_add(xh, xl, yh, yl):
     """Double-double sum.  Inputs normalized (``|xl| <= u |xh|``); the result is normalized and
     its absolute error is at most ``3 u^2 (|x| + |y|)`` (u = 2**-53)."""
@@ -53,7 +58,7 @@ def dd_add(xh, xl, yh, yl):
     return two_sum(s, e)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def dd_mul(xh, xl, yh, yl):
     """Double-double product.  Inputs normalized; the result is normalized and its absolute
     error is at most ``8 u^2 |x| |y|`` (dropped ``xl*yl``, three roundings in the cross terms)."""
@@ -62,7 +67,7 @@ def dd_mul(xh, xl, yh, yl):
     return two_sum(p, e)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def dd_minor2(ah, al, bh, bl, ch, cl, dh, dl):
     """``a * d - b * c`` in double-double."""
     ph, pl = dd_mul(ah, al, dh, dl)
@@ -70,7 +75,7 @@ def dd_minor2(ah, al, bh, bl, ch, cl, dh, dl):
     return dd_add(ph, pl, -qh, -ql)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def dd_minor3(x0h, x0l, x1h, x1l, x2h, x2l, m12h, m12l, m02h, m02l, m01h, m01l):
     """``x0 * m12 - x1 * m02 + x2 * m01`` in double-double."""
     ah, al = dd_mul(x0h, x0l, m12h, m12l)
@@ -80,7 +85,7 @@ def dd_minor3(x0h, x0l, x1h, x1l, x2h, x2l, m12h, m12l, m02h, m02l, m01h, m01l):
     return dd_add(sh, sl, ch, cl)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def dd_lift(xh, xl, yh, yl, zh, zl, wh, wl):
     """``x^2 + y^2 + z^2 - w`` in double-double."""
     ah, al = dd_mul(xh, xl, xh, xl)
@@ -91,7 +96,7 @@ def dd_lift(xh, xl, yh, yl, zh, zl, wh, wl):
     return dd_add(sh, sl, -wh, -wl)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def two_diff(a, b):
     x = a - b
     bv = a - x

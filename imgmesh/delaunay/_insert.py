@@ -112,7 +112,7 @@ def is_finite(tv, t):
     return tv[t, 0] >= 0 and tv[t, 1] >= 0 and tv[t, 2] >= 0 and tv[t, 3] >= 0
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _coord(pts, tv, t, i, f, px, py, pz):
     if i == f:
         return px, py, pz
@@ -120,20 +120,21 @@ def _coord(pts, tv, t, i, f, px, py, pz):
     return pts[u, 0], pts[u, 1], pts[u, 2]
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def orient_sub(pts, tv, t, f, px, py, pz):
     """orient3d of tetrahedron ``t`` with its vertex ``f`` replaced by ``p``.
 
-    The other three vertices must be finite.
+    The other three vertices must be finite. (``np.int64(i)``, not the literal ``i``: one
+    compilation of ``_coord`` instead of four.)
     """
-    ax, ay, az = _coord(pts, tv, t, 0, f, px, py, pz)
-    bx, by, bz = _coord(pts, tv, t, 1, f, px, py, pz)
-    cx, cy, cz = _coord(pts, tv, t, 2, f, px, py, pz)
-    dx, dy, dz = _coord(pts, tv, t, 3, f, px, py, pz)
+    ax, ay, az = _coord(pts, tv, t, np.int64(0), f, px, py, pz)
+    bx, by, bz = _coord(pts, tv, t, np.int64(1), f, px, py, pz)
+    cx, cy, cz = _coord(pts, tv, t, np.int64(2), f, px, py, pz)
+    dx, dy, dz = _coord(pts, tv, t, np.int64(3), f, px, py, pz)
     return orient3d(ax, ay, az, bx, by, bz, cx, cy, cz, dx, dy, dz)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def power_ids(pts, wts, rank, a, b, c, d, px, py, pz, pw, pid):
     """Perturbed power test of point ``p`` (perturbation rank ``pid``) against finite
     ``(a, b, c, d)``; ``rank[v]`` orders the perturbation of vertex ``v`` (read only on ties)."""
@@ -149,7 +150,7 @@ def power_ids(pts, wts, rank, a, b, c, d, px, py, pz, pw, pid):
                             dx, dy, dz, rank[d], px, py, pz, pid)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def sos_ids(pts, rank, a, b, c, d, px, py, pz, pid):
     """Perturbation tie-break (the unperturbed power test being zero) for finite tet ids."""
     return sos_perturbation(pts[a, 0], pts[a, 1], pts[a, 2], rank[a],
@@ -158,7 +159,7 @@ def sos_ids(pts, rank, a, b, c, d, px, py, pz, pid):
                             pts[d, 0], pts[d, 1], pts[d, 2], rank[d], px, py, pz, pid)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _inf_conflict(pts, wts, rank, tv, tn, t, px, py, pz, pw, pid):
     k = inf_index(tv, t)
     s = orient_sub(pts, tv, t, k, px, py, pz)
@@ -169,7 +170,7 @@ def _inf_conflict(pts, wts, rank, tv, tn, t, px, py, pz, pw, pid):
                      px, py, pz, pw, pid) > 0
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def in_conflict(pts, wts, rank, tv, tn, t, px, py, pz, pw, pid):
     """Whether point ``p`` (weight ``pw``, perturbation rank ``pid``) conflicts with tet ``t``."""
     a = tv[t, 0]

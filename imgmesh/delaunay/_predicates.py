@@ -47,6 +47,12 @@ Devillers & Teillaud, *Perturbations for Delaunay and weighted Delaunay 3D trian
 ``P`` is linear in each lifted coordinate, ``P = P_0 + sum_k (-1)^k delta_k O_k`` with ``O_k`` the
 orientation of the four other points, so the sign of the perturbed test is that of the first
 non-zero ``O_k`` in decreasing index order.  It is never zero when ``(a, b, c, d)`` is not flat.
+
+Compilation: no predicate is inlined at numba-IR level (``inline="always"``), so that each is
+typed and lowered once, not at every call site (see :mod:`imgmesh.delaunay._expansion`); LLVM
+inlines the filters into their callers. Measured on the 2-core machine: a cold start compiling
+the triangulation took 39.7 s of CPU with the IR-level inlining and 26.8 s without, the same
+triangulations in the same time warm (1.84 s for 300k uniform points either way).
 """
 from __future__ import annotations
 
@@ -95,7 +101,7 @@ _WS_POWER = 2048
 _DD_MIN_PERM = 1e-200  # keep double-double tails clear of underflow
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _lowbit(x):
     """Value of the least significant set bit of ``x`` (``inf`` for zero): every double is an
     integer multiple of it."""
@@ -198,7 +204,7 @@ def _orient3d_dd(ax, ay, az, bx, by, bz, cx, cy, cz, dx, dy, dz, perm):
     return 2
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def orient3d(ax, ay, az, bx, by, bz, cx, cy, cz, dx, dy, dz):
     """Exact sign (+1, 0, -1) of ``det[b - a, c - a, d - a]``.
 
@@ -233,7 +239,7 @@ def orient3d(ax, ay, az, bx, by, bz, cx, cy, cz, dx, dy, dz):
     return _orient3d_slow(ax, ay, az, bx, by, bz, cx, cy, cz, dx, dy, dz, det, perm)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def orient3d_filter(ax, ay, az, bx, by, bz, cx, cy, cz, dx, dy, dz):
     """The floating-point filter of :func:`orient3d` alone: +1 / -1 when it is certain,
     2 when the sign needs the exact stages."""
@@ -373,7 +379,7 @@ def _power_test_dd(ax, ay, az, aw, bx, by, bz, bw, cx, cy, cz, cw, dx, dy, dz, d
     return 2
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def power_test(ax, ay, az, aw, bx, by, bz, bw, cx, cy, cz, cw, dx, dy, dz, dw,
                ex, ey, ez, ew):
     """Exact unperturbed power test: +1 if ``e`` is in conflict with ``(a, b, c, d)``.

@@ -6,6 +6,7 @@ plain variants allocate as they go and always finish.  Conventions as in
 """
 from __future__ import annotations
 
+import numpy as np
 from numba import njit
 
 from ._expansion import (
@@ -95,7 +96,7 @@ def power_test_exact(ax, ay, az, aw, bx, by, bz, bw, cx, cy, cz, cw, dx, dy, dz,
 @njit(cache=True)
 def orient3d_exact_ws(ws, ax, ay, az, bx, by, bz, cx, cy, cz, dx, dy, dz):
     """orient3d by expansions in the workspace ``ws``; 2 if ``ws`` is too small."""
-    t = 0
+    t = np.int64(0)  # not the literal 0: one compilation of the w_* kernels
     uxo, uxn, t = w_diff(ws, t, bx, ax)
     uyo, uyn, t = w_diff(ws, t, by, ay)
     uzo, uzn, t = w_diff(ws, t, bz, az)
@@ -120,7 +121,7 @@ def power_test_exact_ws(ws, ax, ay, az, aw, bx, by, bz, bw, cx, cy, cz, cw, dx, 
                    ex, ey, ez, ew):
     """Unperturbed power test by expansions in the workspace ``ws``; 2 if ``ws`` is too
     small."""
-    t = 0
+    t = np.int64(0)  # not the literal 0: one compilation of the w_* kernels
     xao, xan, t = w_diff(ws, t, ax, ex)
     yao, yan, t = w_diff(ws, t, ay, ey)
     zao, zan, t = w_diff(ws, t, az, ez)

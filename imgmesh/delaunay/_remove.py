@@ -98,9 +98,10 @@ def triangulate_small(pts, wts, rank, weighted):
             k += 1
     out = rest.copy()
     no_log = np.zeros(0, dtype=np.int32)  # the small rebuild logs nothing
-    w = 64
+    # int64 values, not the literals 64 and 0: one compilation of _work and insert_many
+    w = np.int64(64)
     cav, bnd, newt, hkey, hval, hstamp = _work(w)
-    start = 0
+    start = np.int64(0)
     while start < rest.shape[0]:
         start, code = insert_many(pts, wts, rank, vstat, vtet, vmark, tv, tn, alive, mark, meta,
                                   cav, bnd, newt, hkey, hval, hstamp, rest, start, out, no_log)
