@@ -690,6 +690,25 @@ def _apply(piece, n_piece, c, v, mesh, state, scratch, queue, log):
 
 
 @njit(cache=True)
+def _pool_order(pool):
+    """The rows of ``pool`` by increasing ``delta * 1e30 + score``, as ``np.argsort`` orders
+    them: numba's quicksort is a stable insertion sort below 15 elements (the pool has 8 rows),
+    written here so that no float64 sort is compiled for eight numbers."""
+    keys = pool[:, 3] * 1e30 + pool[:, 0]
+    order = np.arange(keys.shape[0])
+    for i in range(1, keys.shape[0]):
+        k = order[i]
+        x = keys[k]
+        j = i
+        while j > 0 and (x < keys[order[j - 1]] or (np.isnan(keys[order[j - 1]]) and not np.isnan(x))):
+            order[j] = order[j - 1]
+            j -= 1
+        order[j] = k
+    return order
+
+
+# inlined into repair, its one caller: one compilation less of everything it calls
+@njit(cache=True, inline="always")
 def _compound(v, mesh, state, scratch, sel, near, queue, log, score_mode, depth):
     """Try the best few moves at ``v`` that do not lower the total defect, each followed by
     up to ``depth`` improving moves around the tets changed so far; keep the first sequence
@@ -701,7 +720,7 @@ def _compound(v, mesh, state, scratch, sel, near, queue, log, score_mode, depth)
     for s in range(pool.shape[0]):
         pool[s, 1] = -1.0
     _best_move(v, mesh, state, scratch, sel, score_mode, _YES)
-    order = np.argsort(pool[:, 3] * 1e30 + pool[:, 0])
+    order = _pool_order(pool)
     ring = np.empty(4 * log_t.shape[0], np.int64)
     single = np.empty(1, np.int64)
     for s in order:
@@ -782,6 +801,7 @@ def repair(tets, neigh, labels, start, tet_of, volumes, orig, comp, n_comp, max_
     scratch = (work, np.zeros(n, np.bool_), np.full(m, -1, np.int64), np.zeros(m, np.bool_),
                np.empty(4 * (depth + 1) * (big + 1), np.int64), np.empty(big + 1, np.int64),
                np.empty(big + 1, np.int32))
+    # a pool of 8 rows (fewer than 15: see _pool_order)
     sel = (np.zeros(4, np.float64), np.empty(big + 1, np.int64), np.zeros((8, 4), np.float64),
            np.empty((8, big + 1), np.int64))
     near = (np.zeros(4, np.float64), np.empty(big + 1, np.int64))

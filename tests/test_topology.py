@@ -342,3 +342,25 @@ def test_repair_kernel_reference():
     for c in components(tets, labels):
         ids = np.fromiter(c, np.int64)
         assert (new[ids] == labels[ids]).any()
+
+
+def test_pool_order_is_numba_argsort_order():
+    """``_topology._pool_order`` (written so that no float64 sort is compiled) orders the
+    8-row move pool exactly as ``np.argsort`` of the same keys does in numba, ties and NaN
+    included."""
+    from numba import njit
+
+    from imgmesh._topology import _pool_order
+
+    @njit
+    def reference(pool):
+        return np.argsort(pool[:, 3] * 1e30 + pool[:, 0])
+
+    rng = np.random.default_rng(0)
+    for it in range(3000):
+        pool = np.zeros((8, 4))
+        pool[:, 0] = rng.choice([0.0, 1.0, 2.5, 1e-3, np.nan], 8) if it % 3 == 0 else rng.random(8)
+        pool[:, 3] = rng.integers(0, 3, 8)
+        if it % 5 == 0:
+            pool[rng.integers(0, 8), 3] = np.nan
+        assert np.array_equal(_pool_order(pool), reference(pool))

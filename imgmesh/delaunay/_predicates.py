@@ -67,12 +67,10 @@ from ._expansion import (
     dd_minor2,
     dd_minor3,
     dd_mul,
-    diff_expansion,
-    exp_minor2,
-    exp_sign,
     two_diff,
 )
 from ._predicates_exact import (
+    orient2d_exact_ws,
     orient3d_exact_ws,
     power_test_exact_ws,
     orient3d_exact,
@@ -134,11 +132,12 @@ def orient2d_exact(ax, ay, bx, by, cx, cy):
         return 1
     if -det > bound:
         return -1
-    eux = diff_expansion(bx, ax)
-    euy = diff_expansion(by, ay)
-    evx = diff_expansion(cx, ax)
-    evy = diff_expansion(cy, ay)
-    return exp_sign(exp_minor2(eux, euy, evx, evy))
+    size = 64  # always enough for two-component differences; grown if it ever were not
+    while True:
+        r = orient2d_exact_ws(np.empty(size), ax, ay, bx, by, cx, cy)
+        if r != 2:
+            return r
+        size *= 16
 
 
 # --------------------------------------------------------------------------------------------
@@ -161,10 +160,14 @@ def _orient3d_slow(ax, ay, az, bx, by, bz, cx, cy, cz, dx, dy, dz, det, perm):
         s = _orient3d_dd(ax, ay, az, bx, by, bz, cx, cy, cz, dx, dy, dz, perm)
         if s != 2:
             return s
-    r = orient3d_exact_ws(np.empty(_WS_ORIENT), ax, ay, az, bx, by, bz, cx, cy, cz, dx, dy, dz)
-    if r != 2:
-        return r
-    return orient3d_exact(ax, ay, az, bx, by, bz, cx, cy, cz, dx, dy, dz)
+    # a larger workspace until it is enough (the allocating orient3d_exact gives the same sign;
+    # not calling it keeps it and the allocating expansion kernels out of every compilation)
+    size = _WS_ORIENT
+    while True:
+        r = orient3d_exact_ws(np.empty(size), ax, ay, az, bx, by, bz, cx, cy, cz, dx, dy, dz)
+        if r != 2:
+            return r
+        size *= 16
 
 
 @njit(cache=True)
@@ -297,16 +300,15 @@ def _power_test_slow(ax, ay, az, aw, bx, by, bz, bw, cx, cy, cz, cw, dx, dy, dz,
                            ex, ey, ez, ew, perm)
         if s != 2:
             return s
-    r = power_test_exact_ws(np.empty(_WS_POWER), ax, ay, az, aw, bx, by, bz, bw, cx, cy, cz, cw,
-                       dx, dy, dz, dw, ex, ey, ez, ew)
-    if r != 2:
-        return r
-    r = power_test_exact_ws(np.empty(16 * _WS_POWER), ax, ay, az, aw, bx, by, bz, bw, cx, cy, cz,
-                       cw, dx, dy, dz, dw, ex, ey, ez, ew)
-    if r != 2:
-        return r
-    return power_test_exact(ax, ay, az, aw, bx, by, bz, bw, cx, cy, cz, cw, dx, dy, dz, dw,
-                            ex, ey, ez, ew)
+    # a larger workspace until it is enough (as in _orient3d_slow: power_test_exact, which
+    # allocates, gives the same sign and stays out of the compilation)
+    size = _WS_POWER
+    while True:
+        r = power_test_exact_ws(np.empty(size), ax, ay, az, aw, bx, by, bz, bw, cx, cy, cz, cw,
+                                dx, dy, dz, dw, ex, ey, ez, ew)
+        if r != 2:
+            return r
+        size *= 16
 
 
 @njit(cache=True)

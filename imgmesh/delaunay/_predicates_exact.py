@@ -2,7 +2,9 @@
 
 ``*_ws`` variants work in one preallocated workspace and return 2 when it is too small; the
 plain variants allocate as they go and always finish.  Conventions as in
-:mod:`imgmesh.delaunay._predicates`.
+:mod:`imgmesh.delaunay._predicates`.  The predicates call only the ``*_ws`` variants (with a
+larger workspace when one is too small), so a run compiles neither the plain variants nor the
+allocating expansion kernels they use; those stay as an independent exact reference.
 """
 from __future__ import annotations
 
@@ -91,6 +93,22 @@ def power_test_exact(ax, ay, az, aw, bx, by, bz, bw, cx, cy, cz, cw, dx, dy, dz,
     pos = exp_sum(exp_mul(lb, m_acd), exp_mul(ld, m_abc))
     neg = exp_sum(exp_mul(la, m_bcd), exp_mul(lc, m_abd))
     return -exp_sign(exp_sum(pos, exp_neg(neg)))
+
+
+@njit(cache=True)
+def orient2d_exact_ws(ws, ax, ay, bx, by, cx, cy):
+    """Sign of ``det[b - a, c - a]`` in the plane by expansions in ``ws``; 2 if ``ws`` is too
+    small."""
+    t = np.int64(0)
+    uxo, uxn, t = w_diff(ws, t, bx, ax)
+    uyo, uyn, t = w_diff(ws, t, by, ay)
+    vxo, vxn, t = w_diff(ws, t, cx, ax)
+    vyo, vyn, t = w_diff(ws, t, cy, ay)
+    ro, rn, t = w_minor2(ws, uxo, uxn, uyo, uyn, vxo, vxn, vyo, vyn, t)  # ux*vy - uy*vx
+    if rn < 0:
+        return 2
+    top = ws[ro + rn - 1]
+    return 1 if top > 0.0 else (-1 if top < 0.0 else 0)
 
 
 @njit(cache=True)
