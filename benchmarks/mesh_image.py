@@ -368,6 +368,10 @@ def print_case(report: dict, args) -> None:
           + ("" if len(run["seconds_all_calls"]) < 2 else f", warm call {run['seconds']:.1f} s, identical "
              f"arrays: {run['runs_identical']}") + (", fresh numba cache" if args.fresh_numba_cache else "")
           + ("" if run["complete"] else f"; incomplete: {run['stop_reason']}"))
+    if len(run["seconds_all_calls"]) > 1:
+        print(f"ours: first call minus warm call (numba {'compilation' if args.fresh_numba_cache else 'loading'}) "
+              f"{run['seconds_first_call'] - run['seconds']:.1f} s wall, "
+              f"{run['cpu_seconds_first_call'] - run['cpu_seconds']:.1f} s CPU (load average now {os.getloadavg()[0]:.1f}: compare CPU seconds on a busy machine)")
     ratios = report["ours_over_cgal"]
     if ratios:
         print(f"ours / CGAL: time {ratios['time']:.2f} (CPU {ratios['cpu_time']:.2f}), "
