@@ -47,6 +47,12 @@ Devillers & Teillaud, *Perturbations for Delaunay and weighted Delaunay 3D trian
 ``P`` is linear in each lifted coordinate, ``P = P_0 + sum_k (-1)^k delta_k O_k`` with ``O_k`` the
 orientation of the four other points, so the sign of the perturbed test is that of the first
 non-zero ``O_k`` in decreasing index order.  It is never zero when ``(a, b, c, d)`` is not flat.
+
+Compilation: no predicate is inlined at numba-IR level (``inline="always"``), so that each is
+typed and lowered once, not at every call site (see :mod:`imgmesh.delaunay._expansion`); LLVM
+inlines the filters into their callers. Measured on the 2-core machine: a cold start compiling
+the triangulation took 39.7 s of CPU with the IR-level inlining and 26.8 s without, the same
+triangulations in the same time warm (1.84 s for 300k uniform points either way).
 """
 from __future__ import annotations
 
@@ -61,12 +67,10 @@ from ._expansion import (
     dd_minor2,
     dd_minor3,
     dd_mul,
-    diff_expansion,
-    exp_minor2,
-    exp_sign,
     two_diff,
 )
 from ._predicates_exact import (
+    orient2d_exact_ws,
     orient3d_exact_ws,
     power_test_exact_ws,
     orient3d_exact,
@@ -95,7 +99,7 @@ _WS_POWER = 2048
 _DD_MIN_PERM = 1e-200  # keep double-double tails clear of underflow
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _lowbit(x):
     """Value of the least significant set bit of ``x`` (``inf`` for zero): every double is an
     integer multiple of it."""
@@ -128,11 +132,12 @@ def orient2d_exact(ax, ay, bx, by, cx, cy):
         return 1
     if -det > bound:
         return -1
-    eux = diff_expansion(bx, ax)
-    euy = diff_expansion(by, ay)
-    evx = diff_expansion(cx, ax)
-    evy = diff_expansion(cy, ay)
-    return exp_sign(exp_minor2(eux, euy, evx, evy))
+    size = 64  # always enough for two-component differences; grown if it ever were not
+    while True:
+        r = orient2d_exact_ws(np.empty(size), ax, ay, bx, by, cx, cy)
+        if r != 2:
+            return r
+        size *= 16
 
 
 # --------------------------------------------------------------------------------------------
@@ -155,10 +160,14 @@ def _orient3d_slow(ax, ay, az, bx, by, bz, cx, cy, cz, dx, dy, dz, det, perm):
         s = _orient3d_dd(ax, ay, az, bx, by, bz, cx, cy, cz, dx, dy, dz, perm)
         if s != 2:
             return s
-    r = orient3d_exact_ws(np.empty(_WS_ORIENT), ax, ay, az, bx, by, bz, cx, cy, cz, dx, dy, dz)
-    if r != 2:
-        return r
-    return orient3d_exact(ax, ay, az, bx, by, bz, cx, cy, cz, dx, dy, dz)
+    # a larger workspace until it is enough (the allocating orient3d_exact gives the same sign;
+    # not calling it keeps it and the allocating expansion kernels out of every compilation)
+    size = _WS_ORIENT
+    while True:
+        r = orient3d_exact_ws(np.empty(size), ax, ay, az, bx, by, bz, cx, cy, cz, dx, dy, dz)
+        if r != 2:
+            return r
+        size *= 16
 
 
 @njit(cache=True)
@@ -198,7 +207,7 @@ def _orient3d_dd(ax, ay, az, bx, by, bz, cx, cy, cz, dx, dy, dz, perm):
     return 2
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def orient3d(ax, ay, az, bx, by, bz, cx, cy, cz, dx, dy, dz):
     """Exact sign (+1, 0, -1) of ``det[b - a, c - a, d - a]``.
 
@@ -233,7 +242,7 @@ def orient3d(ax, ay, az, bx, by, bz, cx, cy, cz, dx, dy, dz):
     return _orient3d_slow(ax, ay, az, bx, by, bz, cx, cy, cz, dx, dy, dz, det, perm)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def orient3d_filter(ax, ay, az, bx, by, bz, cx, cy, cz, dx, dy, dz):
     """The floating-point filter of :func:`orient3d` alone: +1 / -1 when it is certain,
     2 when the sign needs the exact stages."""
@@ -291,16 +300,15 @@ def _power_test_slow(ax, ay, az, aw, bx, by, bz, bw, cx, cy, cz, cw, dx, dy, dz,
                            ex, ey, ez, ew, perm)
         if s != 2:
             return s
-    r = power_test_exact_ws(np.empty(_WS_POWER), ax, ay, az, aw, bx, by, bz, bw, cx, cy, cz, cw,
-                       dx, dy, dz, dw, ex, ey, ez, ew)
-    if r != 2:
-        return r
-    r = power_test_exact_ws(np.empty(16 * _WS_POWER), ax, ay, az, aw, bx, by, bz, bw, cx, cy, cz,
-                       cw, dx, dy, dz, dw, ex, ey, ez, ew)
-    if r != 2:
-        return r
-    return power_test_exact(ax, ay, az, aw, bx, by, bz, bw, cx, cy, cz, cw, dx, dy, dz, dw,
-                            ex, ey, ez, ew)
+    # a larger workspace until it is enough (as in _orient3d_slow: power_test_exact, which
+    # allocates, gives the same sign and stays out of the compilation)
+    size = _WS_POWER
+    while True:
+        r = power_test_exact_ws(np.empty(size), ax, ay, az, aw, bx, by, bz, bw, cx, cy, cz, cw,
+                                dx, dy, dz, dw, ex, ey, ez, ew)
+        if r != 2:
+            return r
+        size *= 16
 
 
 @njit(cache=True)
@@ -373,7 +381,7 @@ def _power_test_dd(ax, ay, az, aw, bx, by, bz, bw, cx, cy, cz, cw, dx, dy, dz, d
     return 2
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def power_test(ax, ay, az, aw, bx, by, bz, bw, cx, cy, cz, cw, dx, dy, dz, dw,
                ex, ey, ez, ew):
     """Exact unperturbed power test: +1 if ``e`` is in conflict with ``(a, b, c, d)``.

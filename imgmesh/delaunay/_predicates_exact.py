@@ -2,10 +2,13 @@
 
 ``*_ws`` variants work in one preallocated workspace and return 2 when it is too small; the
 plain variants allocate as they go and always finish.  Conventions as in
-:mod:`imgmesh.delaunay._predicates`.
+:mod:`imgmesh.delaunay._predicates`.  The predicates call only the ``*_ws`` variants (with a
+larger workspace when one is too small), so a run compiles neither the plain variants nor the
+allocating expansion kernels they use; those stay as an independent exact reference.
 """
 from __future__ import annotations
 
+import numpy as np
 from numba import njit
 
 from ._expansion import (
@@ -93,9 +96,25 @@ def power_test_exact(ax, ay, az, aw, bx, by, bz, bw, cx, cy, cz, cw, dx, dy, dz,
 
 
 @njit(cache=True)
+def orient2d_exact_ws(ws, ax, ay, bx, by, cx, cy):
+    """Sign of ``det[b - a, c - a]`` in the plane by expansions in ``ws``; 2 if ``ws`` is too
+    small."""
+    t = np.int64(0)
+    uxo, uxn, t = w_diff(ws, t, bx, ax)
+    uyo, uyn, t = w_diff(ws, t, by, ay)
+    vxo, vxn, t = w_diff(ws, t, cx, ax)
+    vyo, vyn, t = w_diff(ws, t, cy, ay)
+    ro, rn, t = w_minor2(ws, uxo, uxn, uyo, uyn, vxo, vxn, vyo, vyn, t)  # ux*vy - uy*vx
+    if rn < 0:
+        return 2
+    top = ws[ro + rn - 1]
+    return 1 if top > 0.0 else (-1 if top < 0.0 else 0)
+
+
+@njit(cache=True)
 def orient3d_exact_ws(ws, ax, ay, az, bx, by, bz, cx, cy, cz, dx, dy, dz):
     """orient3d by expansions in the workspace ``ws``; 2 if ``ws`` is too small."""
-    t = 0
+    t = np.int64(0)  # not the literal 0: one compilation of the w_* kernels
     uxo, uxn, t = w_diff(ws, t, bx, ax)
     uyo, uyn, t = w_diff(ws, t, by, ay)
     uzo, uzn, t = w_diff(ws, t, bz, az)
@@ -120,7 +139,7 @@ def power_test_exact_ws(ws, ax, ay, az, aw, bx, by, bz, bw, cx, cy, cz, cw, dx, 
                    ex, ey, ez, ew):
     """Unperturbed power test by expansions in the workspace ``ws``; 2 if ``ws`` is too
     small."""
-    t = 0
+    t = np.int64(0)  # not the literal 0: one compilation of the w_* kernels
     xao, xan, t = w_diff(ws, t, ax, ex)
     yao, yan, t = w_diff(ws, t, ay, ey)
     zao, zan, t = w_diff(ws, t, az, ez)
