@@ -35,30 +35,6 @@ def interface_voxels(grid, out):
 
 
 @njit(cache=True)
-def _load_line(values, axis, p, q, line):
-    """``line[s] = values`` at position ``s`` along ``axis`` of the line ``(p, q)`` of the
-    other two axes (in increasing order)."""
-    for s in range(line.shape[0]):
-        if axis == 0:
-            line[s] = values[s, p, q]
-        elif axis == 1:
-            line[s] = values[p, s, q]
-        else:
-            line[s] = values[p, q, s]
-
-
-@njit(cache=True)
-def _store(out, axis, p, q, s, value):
-    """``out`` at position ``s`` along ``axis`` of the line ``(p, q)`` = ``value``."""
-    if axis == 0:
-        out[s, p, q] = value
-    elif axis == 1:
-        out[p, s, q] = value
-    else:
-        out[p, q, s] = value
-
-
-@njit(cache=True)
 def min_plus(values, axis, width, step2, out):
     """One pass of a bounded squared distance transform: ``out[s] = min over |d| <= width of
     values[s + d] + d^2 step2`` along ``axis`` (Saito and Toriwaki's separable transform, with
@@ -81,7 +57,13 @@ def min_plus(values, axis, width, step2, out):
     line = np.empty(length, np.float32)
     for p in range(n[a1]):
         for q in range(n[a2]):
-            _load_line(values, axis, p, q, line)
+            for s in range(length):
+                if axis == 0:
+                    line[s] = values[s, p, q]
+                elif axis == 1:
+                    line[s] = values[p, s, q]
+                else:
+                    line[s] = values[p, q, s]
             for s in range(length):
                 best = line[s]
                 for d in range(1, width + 1):
@@ -92,7 +74,12 @@ def min_plus(values, axis, width, step2, out):
                         best = line[s - d] + c
                     if s + d < length and line[s + d] + c < best:
                         best = line[s + d] + c
-                _store(out, axis, p, q, s, best)
+                if axis == 0:
+                    out[s, p, q] = best
+                elif axis == 1:
+                    out[p, s, q] = best
+                else:
+                    out[p, q, s] = best
 
 
 @njit(cache=True)
@@ -116,8 +103,16 @@ def run_max(grid, values, axis, width, out):
     line_g = np.empty(length, grid.dtype)
     for p in range(n[a1]):
         for q in range(n[a2]):
-            _load_line(values, axis, p, q, line_v)
-            _load_line(grid, axis, p, q, line_g)
+            for s in range(length):
+                if axis == 0:
+                    line_v[s] = values[s, p, q]
+                    line_g[s] = grid[s, p, q]
+                elif axis == 1:
+                    line_v[s] = values[p, s, q]
+                    line_g[s] = grid[p, s, q]
+                else:
+                    line_v[s] = values[p, q, s]
+                    line_g[s] = grid[p, q, s]
             start = 0
             while start < length:
                 stop = start + 1
@@ -130,7 +125,12 @@ def run_max(grid, values, axis, width, out):
                     for r in range(lo + 1, hi):
                         if line_v[r] > best:
                             best = line_v[r]
-                    _store(out, axis, p, q, s, best)
+                    if axis == 0:
+                        out[s, p, q] = best
+                    elif axis == 1:
+                        out[p, s, q] = best
+                    else:
+                        out[p, q, s] = best
                 start = stop
 
 
