@@ -143,7 +143,9 @@ def test_one_and_two_threads_give_identical_meshes(monkeypatch):
     the same circumspheres and oracle kernels): 1 thread (serial kernels only) against 2
     threads with every batch of a few hundred or more sent to the parallel forms."""
     image = LabeledImage.from_file(HEAD_2MM)
-    criteria = dict(facet_size=8.0, facet_distance=3.0, cell_size=10.0, optimize=())
+    # without the thin-structure sampling: at these sizes it refines every tissue (36,461 ->
+    # 98,735 vertices) with the same kernels, which would only double the test's time
+    criteria = dict(facet_size=8.0, facet_distance=3.0, cell_size=10.0, optimize=(), thin_structures=False)
     before = numba.get_num_threads()
     one = imgmesh.mesh(image, threads=1, **criteria)
     assert numba.get_num_threads() == before and one.info["threads"] == 1
