@@ -431,7 +431,6 @@ def mesh(
         label_values=values,
     )
     estimate = limits.check_sizes(oracle, criteria, max_vertices=int(max_vertices))
-    given = criteria
     thin = None
     if thin_structures:
         thin = thin_sizing(oracle, criteria, fallback_size=float(np.max(
@@ -456,7 +455,6 @@ def mesh(
         thin_state.setdefault("vertices_before", int(cx_now.triangulation.n_vertices))
         thin_state["relabelled"] = (cx_now, relabelled)
         changed = thin.escalate(errors)
-        thin_state["rounds"] = thin_state.get("rounds", 0) + bool(changed)
         thin_state["seconds"] = thin_state.get("seconds", 0.0) + time.perf_counter() - t0
         if not changed:
             return None
@@ -544,7 +542,7 @@ def mesh(
     final_audit = audit(result.points, result.tets, result.tet_labels, result.faces, result.face_patches, criteria)
     result.info["criteria_exceptions"] = _exceptions_report(final_audit, refinement, criteria)
     result.info["seconds"]["audit"] = time.perf_counter() - t0
-    result.info["thin_structures"] = thin_report(result, thin, given, thin_state)
+    result.info["thin_structures"] = thin_report(result, thin, criteria, thin_state)
     present = set(np.unique(result.tet_labels).tolist())
     lost = [int(v) for v in values if int(v) not in present]
     if lost:

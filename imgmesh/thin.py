@@ -79,6 +79,7 @@ class ThinSizing:
         self.size_floor = float(size_floor)
         self.distance_floor = float(distance_floor)
         self.field = None  # oracles.thickness.ThicknessField, once prepared
+        self._thin_labels = None  # thin_labels(), once computed
         self.levels: dict[int, int] = {}  # label -> index into THIN_LEVELS (labels refined)
         self.seconds = 0.0
 
@@ -91,10 +92,12 @@ class ThinSizing:
         return self.field
 
     def thin_labels(self) -> set[int]:
-        """Labels with a place thinner than the cap."""
-        field = self.prepare()
-        values = np.asarray(field.grid[field.thickness < field.cap], np.int64)
-        return set(np.flatnonzero(np.bincount(values)).tolist()) if values.size else set()
+        """Labels with a place thinner than the cap (one scan of the voxels, then kept)."""
+        if self._thin_labels is None:
+            field = self.prepare()
+            values = np.asarray(field.grid[field.thickness < field.cap], np.int64)
+            self._thin_labels = set(np.flatnonzero(np.bincount(values)).tolist()) if values.size else set()
+        return self._thin_labels
 
     @property
     def labels(self) -> list[int]:

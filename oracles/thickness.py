@@ -126,9 +126,3 @@ class ThicknessField:
         out = np.empty(len(pts))
         K.thickness_at(self.grid, self.thickness, self._minv, self._t, pts, labs, self.cap, out)
         return out
-
-    def thin_fraction(self) -> float:
-        """Fraction of the non-background voxels thinner than the cap."""
-        tissue = self.grid != 0
-        total = int(tissue.sum())
-        return float(((self.thickness < self.cap) & tissue).sum()) / total if total else 0.0

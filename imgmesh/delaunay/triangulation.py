@@ -430,11 +430,6 @@ class Triangulation:
         self.track_changes(True)
         return out
 
-    def mark_all_changed(self) -> None:
-        """Make the next :meth:`pop_changed` return every live tet (for a caller that
-        re-evaluates everything, e.g. refinement continuing under new criteria)."""
-        self._untracked()
-
     def _scratch(self) -> np.ndarray:
         """A False flag per tet slot, for kernels that leave it False."""
         if self._flags.shape[0] < self._tv.shape[0]:
