@@ -111,9 +111,15 @@ class ThinSizing:
         t = self.prepare()(points, labels)
         size = np.full(len(labels), np.inf)
         dist = np.full(len(labels), np.inf)
-        for lab, level in self.levels.items():
-            sel = (labels == lab) & (t < self.cap)
-            size[sel], dist[sel] = THIN_LEVELS[level]
+        if not self.levels:
+            return t, size, dist
+        # one lookup of each point's label among the refined ones, whatever their number
+        keys = np.asarray(self.labels, np.int64)
+        factors = np.asarray([THIN_LEVELS[self.levels[lab]] for lab in keys.tolist()])
+        at = np.minimum(np.searchsorted(keys, labels), len(keys) - 1)
+        sel = (keys[at] == labels) & (t < self.cap)
+        size[sel] = factors[at[sel], 0]
+        dist[sel] = factors[at[sel], 1]
         return t, size, dist
 
     def facet_size(self, points, labels) -> np.ndarray:
