@@ -58,7 +58,7 @@ CONDUCTIVITY = {1: 0.465, 2: 0.01, 3: 1.654, 4: 0.275, 5: 0.126}
 CRITERIA = {"facet_angle": 30.0, "facet_size": 4.0, "facet_distance": 1.0, "cell_radius_edge_ratio": 3.0,
             "cell_size": 6.0}
 COARSE = {"facet_angle": 30.0, "facet_size": 8.0, "facet_distance": 2.0, "cell_radius_edge_ratio": 3.0,
-          "cell_size": 10.0}
+          "cell_size": 10.0, "thin_structures": False}
 DIRECTIONS = {"anode": (-1.0, 0.0, 1.0), "cathode": (1.0, 0.0, 1.0)}
 
 
@@ -269,7 +269,9 @@ def main(argv=None) -> int:
     parser.add_argument("--cell-size", type=float, default=CRITERIA["cell_size"])
     parser.add_argument("--optimize", default="perturb,exude", help="imgmesh optimizers, or 'none'")
     parser.add_argument("--coarse", action="store_true",
-                        help=f"coarse criteria for a quick check ({COARSE}) and no optimizer")
+                        help=f"coarse criteria for a quick check ({COARSE}; at these sizes the "
+                        "thin-structure sampling would refine the CSF and skull to about 2.5x the vertices) and no "
+                        "optimizer")
     parser.add_argument("--json", action="store_true", help="print the figures as JSON")
     args = parser.parse_args(argv)
     if args.coarse:

@@ -2,11 +2,32 @@
 
 The kernels are compiled once (and cached on disk, ``cache=True``) before any test runs, so
 that tests which start the command line as a subprocess load them from the cache instead of
-each paying the compilation inside their time-outs.
+each paying the compilation inside their time-outs. When the session collects
+``test_compile``, its child process (a minute of compiling into an empty cache of its own) is
+started right after collection and the test runs last, so that the child compiles on the other
+core while the warm-up and the other tests run.
 """
 from __future__ import annotations
 
 import pytest
+
+
+def pytest_collection_modifyitems(session, config, items):
+    # the cold-start test last: its child (started below) compiles while the others run
+    items.sort(key=lambda item: item.path.name == "test_compile.py")
+
+
+def pytest_collection_finish(session):
+    if any(item.path.name == "test_compile.py" for item in session.items):
+        from _compile_child import CompileChild
+
+        session.config._imgmesh_compile_child = CompileChild()
+
+
+def pytest_unconfigure(config):
+    child = getattr(config, "_imgmesh_compile_child", None)
+    if child is not None:
+        child.stop()
 
 
 @pytest.fixture(scope="session", autouse=True)

@@ -525,8 +525,10 @@ def test_tet_slice_cross_sections():
 # End to end on the 2 mm sample head, coarse criteria (a few seconds of meshing)
 
 # Coarse sizes for the tests of the command's outputs; at these sizes several tissues of the head
-# lose volume, which the thin-structure sampling (tested in test_thin.py) would refine away.
-COARSE = ("--facet-size", "12", "--cell-size", "12", "--facet-distance", "4", "--no-thin-structures")
+# lose volume, which the thin-structure sampling (tested in test_thin.py) would refine away. No
+# optimizer: these tests are about the outputs (the optimizers have their own tests).
+COARSE = ("--facet-size", "12", "--cell-size", "12", "--facet-distance", "4", "--no-thin-structures",
+          "--optimize", "none")
 needs_head = pytest.mark.skipif(not HEAD_2MM.is_file() or not _mesher_available(),
                                 reason="sample head volume or imgmesh.api not available")
 
