@@ -56,14 +56,18 @@ class CompileChild:
         env = dict(os.environ)
         env["PYTHONPATH"] = str(REPO) + os.pathsep + env.get("PYTHONPATH", "")
         env["NUMBA_CACHE_DIR"] = self.cache
-        self.process = subprocess.Popen([sys.executable, "-c", CHILD], env=env, cwd=REPO,
-                                        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        # its output goes to files (a pipe nobody reads before the end could fill and block it)
+        self.out = Path(self.cache) / "stdout.txt"
+        self.err = Path(self.cache) / "stderr.txt"
+        with open(self.out, "w") as out, open(self.err, "w") as err:
+            self.process = subprocess.Popen([sys.executable, "-c", CHILD], env=env, cwd=REPO, stdout=out,
+                                            stderr=err, text=True)
 
     def result(self) -> tuple[int, str, str]:
         """``(returncode, stdout, stderr)`` once the child has ended; its cache is removed."""
         try:
-            out, err = self.process.communicate()
-            return self.process.returncode, out, err
+            code = self.process.wait()
+            return code, self.out.read_text(), self.err.read_text()
         finally:
             shutil.rmtree(self.cache, ignore_errors=True)
 
