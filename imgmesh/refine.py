@@ -325,25 +325,29 @@ class _Refiner:
         # restricted facet with that label on one side (so a tet of that label touches it). This
         # is checked on the current triangulation every time, because later insertions can
         # remove the few tets that made a small component visible.
-        faces, pairs = self._restricted_faces()[:2]
-        # only the faces at a seed still to check matter (a small fraction of them)
-        at_seed = np.zeros(self.tri.n_vertices, np.bool_)
-        at_seed[self.seed_ids[todo]] = True
-        near = at_seed[faces].any(axis=1)
-        faces, pairs = faces[near], pairs[near]
-        top = int(max(self.seed_pairs.max(initial=0), pairs.max(initial=0))) + 1
-        fv = faces.astype(np.int64).ravel()
-        vertex_label = np.concatenate([fv * top + np.repeat(pairs[:, 0], 3), fv * top + np.repeat(pairs[:, 1], 3)])
+        # only the faces at a seed still to check matter: those of the seeds' stars
+        tri = self.tri
+        todo_v = np.unique(self.seed_ids[todo])
+        which, star = tri.incident_tets_of(todo_v)
+        star = star.astype(np.int64)
+        star_v = todo_v[which]
+        tv = tri.tet_vertices[star]
+        on_face = self.restricted[star] & (tv != star_v[:, None])  # restricted faces through the vertex
+        k, i = np.nonzero(on_face)
+        lab_t = self.label[star[k]].astype(np.int64)
+        lab_n = self.label[tri.tet_neighbors[star[k], i]].astype(np.int64)
+        top = int(max(self.seed_pairs.max(initial=0), lab_t.max(initial=0), lab_n.max(initial=0))) + 1
+        vertex_label = np.concatenate([star_v[k] * top + lab_t, star_v[k] * top + lab_n])
         has = [np.isin(self.seed_ids * top + self.seed_pairs[:, c], vertex_label) | (self.seed_pairs[:, c] == 0)
                for c in (0, 1)]
         covered = has[0] & has[1]
         pending_mask = todo & ~covered
         if not pending_mask.any():
             return np.zeros(0, np.int64)
+        # the finite tets around each pending seed
         pending = np.unique(self.seed_ids[pending_mask])
-        want = np.zeros(self.tri.n_vertices, np.bool_)
-        want[pending] = True
-        verts, tets = K.incident_finite_tets(self.tri.tet_vertices, self.tri.tet_alive, want, self.cap)
+        finite = (tv >= 0).all(axis=1) & np.isin(star_v, pending)
+        verts, tets = star_v[finite], star[finite]
         radius = np.sqrt(self.r2[tets])
         # the largest radius around each pending seed
         order = np.lexsort((-radius, verts))

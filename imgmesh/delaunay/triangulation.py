@@ -799,6 +799,22 @@ class Triangulation:
                 return buf[:n].copy()
             buf = np.empty(2 * buf.shape[0], dtype=np.int32)
 
+    def incident_tets_of(self, vertices) -> tuple[np.ndarray, np.ndarray]:
+        """The stars of many vertices in one call: ``(which, tets)``, (K,) int64 index into
+        ``vertices`` and (K,) int32 live tet (infinite ones included), vertex by vertex in the
+        order of :meth:`incident_tets`. Hidden, duplicate or removed vertices have none."""
+        vs = np.asarray(vertices, dtype=np.int64).reshape(-1)
+        if vs.size and (vs.min() < 0 or vs.max() >= self._nv):
+            raise ValueError("vertices contains ids out of range")
+        size = max(64, 32 * vs.shape[0])
+        while True:
+            which = np.empty(size, dtype=np.int64)
+            tets = np.empty(size, dtype=np.int32)
+            n = _q.incident_tets_many(self._tv, self._tn, self._mark, self._meta, self._vtet, vs, which, tets)
+            if n >= 0:
+                return which[:n].copy(), tets[:n].copy()
+            size *= 2
+
     def _finite_tet_array(self, tets) -> np.ndarray:
         t = np.asarray(tets, dtype=np.int64).reshape(-1)
         if t.size and (t.min() < 0 or t.max() >= self._tv.shape[0]):
