@@ -38,7 +38,12 @@ MAX_SMOOTH_SIGMA = 10.0
 #: Largest table of smoothed indicators (``smooth``: one float32 volume per label, labels x
 #: voxels by construction), bytes; a whole-body map (110 labels, 52 M voxels) would need 23 GB.
 MAX_SMOOTH_BYTES = 2 << 30
-CALIBRATION_PARALLEL_VOXELS = 1 << 18  # grids at least this large are sampled on numba's threads
+#: Grids at least this large are sampled for the volume calibration on numba's threads (when it
+#: has more than one). Below, the parallel form does not pay for its compilation (about 5 s of CPU,
+#: once per machine): image loading with 1 / 2 threads (warm, 2-core machine) took 0.48 / 0.38 s
+#: on the 2 mm head (0.9 M voxels), 2.2-2.9 / 1.7-1.8 s on the 1 mm head (7.2 M) and 5.9 / 4.0 s
+#: on the whole-body case (52 M).
+CALIBRATION_PARALLEL_VOXELS = 1 << 22
 #: Newton systems of more labels are solved by ``_image.solve_dense``: right after the parallel
 #: sampling, numpy's BLAS threads and numba's spinning workers fight for the cores (17 solves of a
 #: 110 x 110 system took 3.6 s on a loaded 2-core machine, 2 ms alone).
