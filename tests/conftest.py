@@ -5,9 +5,14 @@ that tests which start the command line as a subprocess load them from the cache
 each paying the compilation inside their time-outs. When the session collects
 ``test_compile``, its child process (a minute of compiling into an empty cache of its own) is
 started right after collection and the test runs last, so that the child compiles on the other
-core while the warm-up and the other tests run.
+core while the warm-up and the other tests run; a second warm-up process
+(``_warm_up_more.py``) compiles the library paths the warm-up mesh does not reach, also beside it.
 """
 from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
 
@@ -35,10 +40,20 @@ def numba_warm_up():
     import imgmesh
     from oracles import phantoms
 
-    image = phantoms.nested_spheres(radii=(6.0, 12.0, 18.0)).rasterize(3.0)
-    imgmesh.mesh(image, facet_size=8.0, facet_distance=2.0, cell_size=8.0)
-    _warm_parallel_kernels(image)
-    yield
+    # the library paths this small mesh does not reach compile beside it, in a second process
+    # (tests/_warm_up_more.py); the tests do not wait for it: what it has not cached yet when a
+    # test needs it, the test compiles itself
+    more = subprocess.Popen([sys.executable, str(Path(__file__).with_name("_warm_up_more.py"))],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        image = phantoms.nested_spheres(radii=(6.0, 12.0, 18.0)).rasterize(3.0)
+        imgmesh.mesh(image, facet_size=8.0, facet_distance=2.0, cell_size=8.0)
+        _warm_parallel_kernels(image)
+        yield
+    finally:
+        if more.poll() is None:
+            more.kill()
+        more.wait()
 
 
 def _warm_parallel_kernels(image):
