@@ -903,12 +903,17 @@ def fan_problems(faces, patch, n_vertices):
     deg, inc = star_table(faces, n_vertices)
     n_groups = 0
     parent = np.empty(64, np.int64)
+    buf = np.empty(64, np.int64)
     for v in range(n_vertices):
         s, e = deg[v], deg[v + 1]
         m = e - s
         if m < 2:
             continue
-        local = inc[s:e].copy()
+        if buf.shape[0] < m:
+            buf = np.empty(2 * m, np.int64)
+        local = buf[:m]  # one buffer for every vertex (an allocation per vertex was half the time)
+        for x in range(m):
+            local[x] = inc[s + x]
         # sort the incident faces by patch (insertion sort: m is small)
         for a in range(1, m):
             x = local[a]

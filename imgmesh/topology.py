@@ -210,13 +210,14 @@ def non_manifold_faces(faces, pairs) -> np.ndarray:
     hi = edges.max(axis=1)
     owner = np.tile(np.arange(f), 3)
     key = (lo * nv + hi) * n_patch + patch[owner]
-    _, inv, counts = np.unique(key, return_inverse=True, return_counts=True)
-    bad_edge = counts[inv] > 2
+    # an edge of a patch in more than two faces: a key at least three times in the sorted keys
+    ordered = np.sort(key)
+    bad_keys = np.unique(ordered[2:][ordered[2:] == ordered[:-2]])
     next_group = 0
-    if bad_edge.any():
-        uniq, g = np.unique(inv[bad_edge], return_inverse=True)
-        group[owner[bad_edge]] = g
-        next_group = len(uniq)
+    if len(bad_keys):
+        bad_edge = np.isin(key, bad_keys)
+        group[owner[bad_edge]] = np.searchsorted(bad_keys, key[bad_edge])
+        next_group = len(bad_keys)
     fans = K.fan_problems(faces, patch, nv)
     sel = (fans >= 0) & (group < 0)
     group[sel] = fans[sel] + next_group

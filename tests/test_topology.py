@@ -364,3 +364,62 @@ def test_pool_order_is_numba_argsort_order():
         if it % 5 == 0:
             pool[rng.integers(0, 8), 3] = np.nan
         assert np.array_equal(_pool_order(pool), reference(pool))
+
+
+def _non_manifold_faces_reference(faces, pairs):
+    """Plain Python: edges of a patch in more than two faces (groups by sorted edge key; a face
+    carries its last bad edge's group, edges taken (0, 1) of every face, then (1, 2), then
+    (2, 0)), then (vertex, patch) places whose faces are not one edge-connected fan (vertices
+    ascending, patches ascending; faces not already in an edge group)."""
+    faces = [tuple(int(x) for x in f) for f in faces]
+    keys = sorted({(int(a), int(b)) for a, b in pairs})
+    patch = [keys.index((int(a), int(b))) for a, b in pairs]
+    group = [-1] * len(faces)
+    count = {}
+    order = []
+    for c0, c1 in ((0, 1), (1, 2), (2, 0)):
+        for k, f in enumerate(faces):
+            e = (min(f[c0], f[c1]), max(f[c0], f[c1]), patch[k])
+            count[e] = count.get(e, 0) + 1
+            order.append((e, k))
+    bad = sorted(e for e, n in count.items() if n > 2)
+    for e, k in order:
+        if e in bad:
+            group[k] = bad.index(e)
+    fan = [-1] * len(faces)
+    n_groups = 0
+    for v in sorted({u for f in faces for u in f}):
+        for p in sorted({patch[k] for k, f in enumerate(faces) if v in f}):
+            mine = [k for k, f in enumerate(faces) if v in f and patch[k] == p]
+            root = {k: k for k in mine}
+
+            def find(k):
+                while root[k] != k:
+                    k = root[k]
+                return k
+            for i, a in enumerate(mine):
+                for b in mine[i + 1:]:
+                    if set(faces[a]) & set(faces[b]) - {v}:
+                        root[find(b)] = find(a)
+            if len(mine) > 1 and len({find(k) for k in mine}) > 1:
+                for k in mine:
+                    fan[k] = n_groups
+                n_groups += 1
+    return np.array([g if g >= 0 else (fan[k] + len(bad) if fan[k] >= 0 else -1)
+                     for k, g in enumerate(group)], np.int64)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_non_manifold_faces_reference(seed):
+    from imgmesh.topology import non_manifold_faces
+
+    rng = np.random.default_rng(seed)
+    problems = 0
+    for _ in range(40):
+        n_vertices, n_faces = int(rng.integers(4, 14)), int(rng.integers(1, 40))
+        faces = np.array([rng.choice(n_vertices, 3, replace=False) for _ in range(n_faces)], np.int64)
+        pairs = np.sort(rng.integers(0, 3, (n_faces, 2)), axis=1)
+        got = non_manifold_faces(faces, pairs)
+        np.testing.assert_array_equal(got, _non_manifold_faces_reference(faces, pairs))
+        problems += int((got >= 0).any())
+    assert 5 <= problems < 40  # both manifold and non-manifold face sets were checked
