@@ -1,8 +1,9 @@
 """The cold-start check's child process (:mod:`test_compile`), started early.
 
 The child compiles every kernel a serial mesh uses into an empty numba cache, about a minute of
-one core. ``conftest.py`` starts it when the session collects ``test_compile`` (so that it runs
-beside the session's warm-up on the other core instead of after it) and the test waits for it.
+one core. When the session collects ``test_compile``, ``conftest.py`` starts it on the second core
+once the session's second warm-up has ended (so that it compiles beside the tests instead of after
+them) and the test, which runs last, waits for it.
 """
 from __future__ import annotations
 

@@ -3,15 +3,16 @@
 The kernels are compiled once (and cached on disk, ``cache=True``) before any test runs, so
 that tests which start the command line as a subprocess load them from the cache instead of
 each paying the compilation inside their time-outs. When the session collects
-``test_compile``, its child process (a minute of compiling into an empty cache of its own) is
-started right after collection and the test runs last, so that the child compiles on the other
-core while the warm-up and the other tests run; a second warm-up process
-(``_warm_up_more.py``) compiles the library paths the warm-up mesh does not reach, also beside it.
+``test_compile``, its child process (a minute of compiling into an empty cache of its own) runs
+on the second core and the test runs last, so that the child compiles while the other tests run.
+Before it, on that core, a second warm-up process (``_warm_up_more.py``) compiles the library
+paths the warm-up mesh does not reach, beside the warm-up.
 """
 from __future__ import annotations
 
 import subprocess
 import sys
+import threading
 from pathlib import Path
 
 import pytest
@@ -23,10 +24,8 @@ def pytest_collection_modifyitems(session, config, items):
 
 
 def pytest_collection_finish(session):
-    if any(item.path.name == "test_compile.py" for item in session.items):
-        from _compile_child import CompileChild
-
-        session.config._imgmesh_compile_child = CompileChild()
+    session.config._imgmesh_wants_compile_child = any(item.path.name == "test_compile.py"
+                                                      for item in session.items)
 
 
 def pytest_unconfigure(config):
@@ -36,24 +35,39 @@ def pytest_unconfigure(config):
 
 
 @pytest.fixture(scope="session", autouse=True)
-def numba_warm_up():
+def numba_warm_up(request):
     import imgmesh
     from oracles import phantoms
 
     # the library paths this small mesh does not reach compile beside it, in a second process
     # (tests/_warm_up_more.py); the tests do not wait for it: what it has not cached yet when a
-    # test needs it, the test compiles itself
+    # test needs it, the test compiles itself. After it, on the same core, the cold-start test's
+    # child (so that no more than two processes compile at once).
+    config = request.config
     more = subprocess.Popen([sys.executable, str(Path(__file__).with_name("_warm_up_more.py"))],
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    stopping = threading.Event()
+
+    def compile_child_after():
+        more.wait()
+        if getattr(config, "_imgmesh_wants_compile_child", False) and not stopping.is_set():
+            from _compile_child import CompileChild
+
+            config._imgmesh_compile_child = CompileChild()
+
+    config._imgmesh_compile_thread = threading.Thread(target=compile_child_after, daemon=True)
+    config._imgmesh_compile_thread.start()
     try:
         image = phantoms.nested_spheres(radii=(6.0, 12.0, 18.0)).rasterize(3.0)
         imgmesh.mesh(image, facet_size=8.0, facet_distance=2.0, cell_size=8.0)
         _warm_parallel_kernels(image)
         yield
     finally:
+        stopping.set()
         if more.poll() is None:
             more.kill()
         more.wait()
+        config._imgmesh_compile_thread.join()
 
 
 def _warm_parallel_kernels(image):

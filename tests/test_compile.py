@@ -10,7 +10,7 @@ meshes a small three-label image with numba limited to one thread (as ``imgmesh 
 default) and reads every kernel of ``imgmesh`` and ``oracles`` afterwards: each has at most one
 signature, and no ``parallel=True`` kernel has any. Which kernels compile depends only on which
 are called, not on the image's size. No timing is involved (the child compiles for about a
-minute; ``conftest.py`` starts it at collection, beside the session's warm-up).
+minute; ``conftest.py`` starts it on the second core after the session's second warm-up).
 """
 from __future__ import annotations
 
@@ -22,6 +22,9 @@ from _compile_child import CompileChild
 
 @pytest.mark.slow
 def test_serial_mesh_compiles_each_kernel_once_and_no_parallel_form(request):
+    thread = getattr(request.config, "_imgmesh_compile_thread", None)
+    if thread is not None:
+        thread.join()  # the child starts after the session's second warm-up (conftest.py)
     child = getattr(request.config, "_imgmesh_compile_child", None) or CompileChild()
     request.config._imgmesh_compile_child = None
     code, out, err = child.result()
