@@ -215,8 +215,9 @@ def non_manifold_faces(faces, pairs) -> np.ndarray:
     bad_keys = np.unique(ordered[2:][ordered[2:] == ordered[:-2]])
     next_group = 0
     if len(bad_keys):
-        bad_edge = np.isin(key, bad_keys)
-        group[owner[bad_edge]] = np.searchsorted(bad_keys, key[bad_edge])
+        at = np.minimum(np.searchsorted(bad_keys, key), len(bad_keys) - 1)
+        bad_edge = bad_keys[at] == key
+        group[owner[bad_edge]] = at[bad_edge]
         next_group = len(bad_keys)
     fans = K.fan_problems(faces, patch, nv)
     sel = (fans >= 0) & (group < 0)
