@@ -372,37 +372,3 @@ def collect_restricted_faces(restricted, tet_alive, tet_vertices, tet_neighbors,
             fi[k] = li
             k += 1
     return faces, pairs, fin, fi
-
-
-@njit(cache=True)
-def incident_finite_tets(tet_vertices, tet_alive, wanted, n_tets):
-    """All ``(vertex, tet)`` pairs of live finite tets around the vertices with ``wanted[v]``.
-
-    Returns
-    -------
-    vertices, tets : (K,) int64 arrays
-    """
-    count = 0
-    for t in range(n_tets):
-        if not tet_alive[t]:
-            continue
-        if tet_vertices[t, 0] < 0 or tet_vertices[t, 1] < 0 or tet_vertices[t, 2] < 0 or tet_vertices[t, 3] < 0:
-            continue
-        for c in range(4):
-            if wanted[tet_vertices[t, c]]:
-                count += 1
-    vs = np.empty(count, np.int64)
-    ts = np.empty(count, np.int64)
-    k = 0
-    for t in range(n_tets):
-        if not tet_alive[t]:
-            continue
-        if tet_vertices[t, 0] < 0 or tet_vertices[t, 1] < 0 or tet_vertices[t, 2] < 0 or tet_vertices[t, 3] < 0:
-            continue
-        for c in range(4):
-            v = tet_vertices[t, c]
-            if wanted[v]:
-                vs[k] = v
-                ts[k] = t
-                k += 1
-    return vs, ts

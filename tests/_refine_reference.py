@@ -136,17 +136,6 @@ def ref_collect_bad_cells(c_bad, c_stuck, tet_alive, n_tets):
     return np.flatnonzero(np.asarray(tet_alive)[:n_tets] & bad & ~np.asarray(c_stuck)[:n_tets]).astype(np.int64)
 
 
-def ref_incident_finite_tets(tri, wanted):
-    """``(vertex, tet)`` pairs from the public :meth:`Triangulation.incident_tets` walk."""
-    pairs = []
-    tv = tri.tet_vertices
-    for v in np.flatnonzero(wanted):
-        for t in tri.incident_tets(int(v)):
-            if not is_infinite_row(tv[t]):
-                pairs.append((int(v), int(t)))
-    return sorted(pairs)
-
-
 def ref_facet_segments_visit(table, tet_vertices, ids, labels):
     """What ``facet_segments`` must do for changed tets ``ids``.
 

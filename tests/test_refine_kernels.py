@@ -10,7 +10,7 @@ What is exact and what is floating point
 ----------------------------------------
 - Exact (``==`` / ``array_equal``): every id, index, mask and count (``pop_changed``,
   ``facet_segments`` rows and ``restricted`` updates, ``facet_shape`` vertices and
-  ``off_surface``, ``select_independent``'s choice, ``collect_*``, ``incident_finite_tets``);
+  ``off_surface``, ``select_independent``'s choice, ``collect_*``, ``incident_tets_of``);
   the copied circumcentres of ``facet_segments``; ``tet_geometry``'s ``min_edge2``, which is
   the minimum of the six squared edges evaluated in floating point the same way (for integer
   points it equals the exact minimum).
@@ -610,12 +610,14 @@ def test_collect_restricted_faces(kind_data, seed):
 
 @SETTINGS
 @given(point_sets, st.integers(0, 2**31))
-def test_incident_finite_tets(kind_data, seed):
+def test_incident_tets_of_many_vertices(kind_data, seed):
+    """``Triangulation.incident_tets_of`` (the refinement's seed coverage): each vertex's star
+    as :meth:`Triangulation.incident_tets` walks it, in order, vertex by vertex."""
     kind, data = kind_data
     tri = triangulate(points_from(kind, data))
     rng = np.random.default_rng(seed)
-    wanted = rng.random(tri.n_vertices) < 0.3
-    verts, tets = K.incident_finite_tets(tri.tet_vertices, tri.tet_alive, wanted, tri.capacity)
-    got = sorted(zip(verts.tolist(), tets.tolist()))
-    assert got == R.ref_incident_finite_tets(tri, wanted)
-    assert len(set(got)) == len(got)
+    vertices = np.flatnonzero(rng.random(tri.n_vertices) < 0.3)
+    which, tets = tri.incident_tets_of(vertices)
+    assert (np.diff(which) >= 0).all()
+    for k, v in enumerate(vertices.tolist()):
+        np.testing.assert_array_equal(tets[which == k], tri.incident_tets(v))

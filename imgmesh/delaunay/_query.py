@@ -51,39 +51,16 @@ def incident_tets(tv, tn, mark, meta, vtet, v, out):
 
 @njit(cache=True)
 def incident_tets_many(tv, tn, mark, meta, vtet, vs, out_v, out_t):
-    """Tetrahedra incident to each vertex ``vs[k]``: pairs ``(k, tet)`` into ``out_v``/``out_t``,
-    vertex by vertex, each star in the order of :func:`incident_tets`; returns the count, or
-    ``-1`` if the outputs are too small."""
+    """Tetrahedra incident to each vertex ``vs[k]`` (:func:`incident_tets`): pairs ``(k, tet)``
+    into ``out_v``/``out_t``, vertex by vertex; returns the count, or ``-1`` if the outputs are
+    too small."""
     n = 0
     for k in range(vs.shape[0]):
-        v = vs[k]
-        t0 = vtet[v]
-        if t0 < 0:
-            continue
-        stamp, ls = tet_stamp(meta, mark)
-        if n >= out_t.shape[0]:
+        c = incident_tets(tv, tn, mark, meta, vtet, vs[k], out_t[n:])
+        if c < 0:
             return -1
-        first = n
-        out_t[n] = t0
-        out_v[n] = k
-        mark[t0] = ls
-        n += 1
-        i = first
-        while i < n:
-            t = out_t[i]
-            i += 1
-            for j in range(4):
-                if tv[t, j] == v:
-                    continue
-                s = tn[t, j]
-                if mark[s] == ls:
-                    continue
-                mark[s] = ls
-                if n >= out_t.shape[0]:
-                    return -1
-                out_t[n] = s
-                out_v[n] = k
-                n += 1
+        out_v[n:n + c] = k
+        n += c
     return n
 
 
