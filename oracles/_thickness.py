@@ -10,14 +10,16 @@ from numba import njit
 
 
 @njit(cache=True)
-def interface_voxels(grid, out):
+def interface_voxels(grid, on, off, out):
     """Mark voxels that have a face neighbour of another label (the image's outside counts as
-    label 0, so non-zero voxels on the image border are marked too).
+    label 0, so non-zero voxels on the image border are marked too): ``out`` is ``on`` there
+    and ``off`` elsewhere.
 
     Parameters
     ----------
     grid : (I, J, K) integer labels
-    out : (I, J, K) bool, written
+    on, off : scalars of ``out``'s type
+    out : (I, J, K) array (bool, float32, ...), written
     """
     ni, nj, nk = grid.shape
     for i in range(ni):
@@ -31,21 +33,67 @@ def interface_voxels(grid, out):
                     edge = ((i > 0 and grid[i - 1, j, k] != g) or (i < ni - 1 and grid[i + 1, j, k] != g)
                             or (j > 0 and grid[i, j - 1, k] != g) or (j < nj - 1 and grid[i, j + 1, k] != g)
                             or (k > 0 and grid[i, j, k - 1] != g) or (k < nk - 1 and grid[i, j, k + 1] != g))
-                out[i, j, k] = edge
+                out[i, j, k] = on if edge else off
+
+
+#: Lines processed together by the line kernels: they are read and written a tile at a time
+#: along the image's last (contiguous) axis, so that lines across the other axes do not cost a
+#: cache miss per voxel.
+TILE = 16
 
 
 @njit(cache=True)
-def min_plus(values, axis, width, step2, out):
-    """One pass of a bounded squared distance transform: ``out[s] = min over |d| <= width of
-    values[s + d] + d^2 step2`` along ``axis`` (Saito and Toriwaki's separable transform, with
-    the offsets bounded so that each pass costs ``2 width + 1`` per voxel).
+def _load_tile(values, axis, p, q0, m, buf):
+    """``buf[t, s]`` = the value at position ``s`` of line ``(p, q0 + t)`` along ``axis``,
+    ``t < m``; lines are indexed by the two other axes in order, the second one contiguous
+    (the image's last axis, or its middle one for lines along the last)."""
+    length = values.shape[axis]
+    if axis == 0:
+        for s in range(length):
+            for t in range(m):
+                buf[t, s] = values[s, p, q0 + t]
+    elif axis == 1:
+        for s in range(length):
+            for t in range(m):
+                buf[t, s] = values[p, s, q0 + t]
+    else:
+        for t in range(m):
+            for s in range(length):
+                buf[t, s] = values[p, q0 + t, s]
+
+
+@njit(cache=True)
+def _store_tile(out, axis, p, q0, m, buf):
+    """The inverse of :func:`_load_tile`: writes ``buf`` into ``out``."""
+    length = out.shape[axis]
+    if axis == 0:
+        for s in range(length):
+            for t in range(m):
+                out[s, p, q0 + t] = buf[t, s]
+    elif axis == 1:
+        for s in range(length):
+            for t in range(m):
+                out[p, s, q0 + t] = buf[t, s]
+    else:
+        for t in range(m):
+            for s in range(length):
+                out[p, q0 + t, s] = buf[t, s]
+
+
+@njit(cache=True)
+def squared_distance(values, axis, step2, out):
+    """One pass of the separable squared Euclidean distance transform along ``axis``:
+    ``out[s] = min over r of values[r] + (s - r)^2 step2`` on each line (Saito and Toriwaki's
+    decomposition; each pass is the lower envelope of parabolas of Felzenszwalb and
+    Huttenlocher 2012, so it costs a few operations per voxel whatever the distances). Three
+    passes, starting from 0 on the interface voxels and a large value elsewhere, give the
+    squared distance to the nearest interface voxel centre.
 
     Parameters
     ----------
     values : (I, J, K) float32
         Squared distances so far (0 on the interface voxels before the first pass).
     axis : int, 0, 1 or 2
-    width : int, >= 0
     step2 : float
         Squared voxel spacing along ``axis``.
     out : (I, J, K) float32, written (may not be ``values``)
@@ -54,38 +102,54 @@ def min_plus(values, axis, width, step2, out):
     length = n[axis]
     a1 = 1 if axis == 0 else 0
     a2 = 2 if axis != 2 else 1
-    line = np.empty(length, np.float32)
+    tile = np.empty((TILE, length), np.float32)
+    f = np.empty(length, np.float64)
+    hull = np.empty(length, np.int64)  # abscissae of the parabolas of the lower envelope
+    cut = np.empty(length + 1, np.float64)  # where each envelope parabola starts
+    c = float(step2)
     for p in range(n[a1]):
-        for q in range(n[a2]):
-            for s in range(length):
-                if axis == 0:
-                    line[s] = values[s, p, q]
-                elif axis == 1:
-                    line[s] = values[p, s, q]
-                else:
-                    line[s] = values[p, q, s]
-            for s in range(length):
-                best = line[s]
-                for d in range(1, width + 1):
-                    c = np.float32(d * d * step2)
-                    if c >= best:
-                        break
-                    if s - d >= 0 and line[s - d] + c < best:
-                        best = line[s - d] + c
-                    if s + d < length and line[s + d] + c < best:
-                        best = line[s + d] + c
-                if axis == 0:
-                    out[s, p, q] = best
-                elif axis == 1:
-                    out[p, s, q] = best
-                else:
-                    out[p, q, s] = best
+        for q0 in range(0, n[a2], TILE):
+            m = min(TILE, n[a2] - q0)
+            _load_tile(values, axis, p, q0, m, tile)
+            for t in range(m):
+                for s in range(length):
+                    f[s] = tile[t, s]
+                k = 0
+                hull[0] = 0
+                cut[0] = -np.inf
+                cut[1] = np.inf
+                for r in range(1, length):
+                    fr = f[r] + c * r * r
+                    # drop the parabolas that the new one is below from where they start (the
+                    # first starts at -inf, so the loop ends there)
+                    v = hull[k]
+                    x = (fr - (f[v] + c * v * v)) / (2.0 * c * (r - v))
+                    while x <= cut[k]:
+                        k -= 1
+                        v = hull[k]
+                        x = (fr - (f[v] + c * v * v)) / (2.0 * c * (r - v))
+                    k += 1
+                    hull[k] = r
+                    cut[k] = x
+                    cut[k + 1] = np.inf
+                k = 0
+                for s in range(length):
+                    while cut[k + 1] < s:
+                        k += 1
+                    v = hull[k]
+                    tile[t, s] = np.float32(f[v] + c * (s - v) * (s - v))
+            _store_tile(out, axis, p, q0, m, tile)
 
 
 @njit(cache=True)
 def run_max(grid, values, axis, width, out):
     """Largest value within ``width`` voxels along ``axis`` among voxels of the same label
     reachable without crossing another label (runs of equal label along the axis).
+
+    Each run is cut into blocks of the window's length ``2 width + 1`` with running maxima
+    from each block's start and towards its end (van Herk 1992; Gil and Werman 1993): every
+    window then spans at most two blocks and its maximum is that of two of them, so the pass
+    costs a few operations per voxel whatever the width.
 
     Parameters
     ----------
@@ -99,39 +163,48 @@ def run_max(grid, values, axis, width, out):
     length = n[axis]
     a1 = 1 if axis == 0 else 0
     a2 = 2 if axis != 2 else 1
-    line_v = np.empty(length, np.float32)
-    line_g = np.empty(length, grid.dtype)
+    tile_v = np.empty((TILE, length), np.float32)
+    tile_g = np.empty((TILE, length), grid.dtype)
+    ahead = np.empty(length, np.float32)  # max from the block's start to here
+    behind = np.empty(length, np.float32)  # max from here to the block's end
+    block = 2 * width + 1
     for p in range(n[a1]):
-        for q in range(n[a2]):
-            for s in range(length):
-                if axis == 0:
-                    line_v[s] = values[s, p, q]
-                    line_g[s] = grid[s, p, q]
-                elif axis == 1:
-                    line_v[s] = values[p, s, q]
-                    line_g[s] = grid[p, s, q]
-                else:
-                    line_v[s] = values[p, q, s]
-                    line_g[s] = grid[p, q, s]
-            start = 0
-            while start < length:
-                stop = start + 1
-                while stop < length and line_g[stop] == line_g[start]:
-                    stop += 1
-                for s in range(start, stop):
-                    lo = max(start, s - width)
-                    hi = min(stop, s + width + 1)
-                    best = line_v[lo]
-                    for r in range(lo + 1, hi):
-                        if line_v[r] > best:
-                            best = line_v[r]
-                    if axis == 0:
-                        out[s, p, q] = best
-                    elif axis == 1:
-                        out[p, s, q] = best
-                    else:
-                        out[p, q, s] = best
-                start = stop
+        for q0 in range(0, n[a2], TILE):
+            m = min(TILE, n[a2] - q0)
+            _load_tile(values, axis, p, q0, m, tile_v)
+            _load_tile(grid, axis, p, q0, m, tile_g)
+            for t in range(m):
+                line_v = tile_v[t]
+                line_g = tile_g[t]
+                start = 0
+                while start < length:
+                    stop = start + 1
+                    while stop < length and line_g[stop] == line_g[start]:
+                        stop += 1
+                    b0 = start
+                    while b0 < stop:
+                        b1 = min(b0 + block, stop)
+                        ahead[b0] = line_v[b0]
+                        for s in range(b0 + 1, b1):
+                            ahead[s] = max(ahead[s - 1], line_v[s])
+                        behind[b1 - 1] = line_v[b1 - 1]
+                        for s in range(b1 - 2, b0 - 1, -1):
+                            behind[s] = max(behind[s + 1], line_v[s])
+                        b0 = b1
+                    for s in range(start, stop):
+                        lo = max(start, s - width)
+                        hi = min(stop - 1, s + width)
+                        # blocks are counted from the run's start; the window is at most one
+                        # block long, so lo and hi lie in the same block or in two adjacent ones
+                        blo = (lo - start) // block
+                        if blo != (hi - start) // block:
+                            line_v[s] = max(behind[lo], ahead[hi])
+                        elif lo == start + blo * block:
+                            line_v[s] = ahead[hi]  # from the block's start
+                        else:
+                            line_v[s] = behind[lo]  # to the block's end (the run's end)
+                    start = stop
+            _store_tile(out, axis, p, q0, m, tile_v)
 
 
 @njit(cache=True)

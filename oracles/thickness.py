@@ -8,15 +8,15 @@ label at once, up to a cap:
    is label 0);
 2. ``r`` = the Euclidean distance from each voxel centre to the nearest interface voxel centre
    (with the voxel spacing) plus half the smallest spacing: the distance to the interface,
-   which lies between voxel centres. Only distances up to half the cap matter, so this is the
-   separable squared-distance transform (Saito and Toriwaki 1994) with its offsets bounded by
-   that reach: three compiled passes of ``2 w + 1`` operations per voxel, exact up to the
-   reach (the test compares it with :func:`scipy.ndimage.distance_transform_edt`, which
-   computes the unbounded transform with a feature transform: 1.7 s and 20 bytes a voxel on
-   the 1 mm head against about 0.3 s and 4 bytes here);
+   which lies between voxel centres: the separable squared-distance transform (Saito and
+   Toriwaki 1994), each of its three compiled passes the lower envelope of parabolas of
+   Felzenszwalb and Huttenlocher (a few operations per voxel whatever the distances; the test
+   compares it with :func:`scipy.ndimage.distance_transform_edt`, which computes the
+   transform with a feature transform: 20 bytes a voxel against 4 here);
 3. the thickness at a voxel is twice the largest ``r`` of the voxels of its own label within
    ``cap / 2`` of it, found by three passes of a running maximum along the image axes that stop
-   at other labels (so a thin sheet never takes the value of a thick region across a gap of
+   at other labels (van Herk and Gil-Werman's block maxima: a few operations per voxel whatever
+   the width) (so a thin sheet never takes the value of a thick region across a gap of
    another label), and clipped to ``cap``.
 
 A ball of radius ``r(y)`` centred at a voxel ``y`` of the region lies in the region, and step
@@ -60,19 +60,18 @@ def local_thickness(grid, spacing, *, cap: float) -> np.ndarray:
     cap = float(cap)
     if not cap > 0:
         raise ValueError(f"cap must be positive, got {cap!r}")
-    n = grid.shape
-    interface = np.empty(n, np.bool_)
-    K.interface_voxels(grid, interface)
     half = 0.5 * float(sp.min())
     reach = 0.5 * cap  # distances beyond this make a thickness above the cap
-    # squared distance to the nearest interface voxel centre, exact up to ``reach`` (three
-    # bounded passes; beyond the reach only "far" matters)
+    # squared distance to the nearest interface voxel centre (three passes of the separable
+    # transform from 0 on the interface voxels; beyond the reach only "far" matters). The two
+    # buffers are the only large allocations: on a 52 M-voxel image every fresh array costs
+    # about as much as a pass.
     far = np.float32(reach * reach)
-    r = np.where(interface, np.float32(0.0), far).astype(np.float32)
-    del interface
+    r = np.empty(grid.shape, np.float32)
+    K.interface_voxels(grid, np.float32(0.0), far, r)
     out = np.empty_like(r)
     for axis in range(3):
-        K.min_plus(r, axis, int(math.ceil(reach / sp[axis])), float(sp[axis]) ** 2, out)
+        K.squared_distance(r, axis, float(sp[axis]) ** 2, out)
         r, out = out, r
     np.minimum(r, far, out=r)
     np.sqrt(r, out=r)
@@ -81,7 +80,8 @@ def local_thickness(grid, spacing, *, cap: float) -> np.ndarray:
         width = int(math.ceil(reach / sp[axis]))
         K.run_max(grid, r, axis, width, out)
         r, out = out, r
-    np.minimum(2.0 * r, cap, out=r)
+    r *= np.float32(2.0)
+    np.minimum(r, np.float32(cap), out=r)
     return r
 
 

@@ -70,12 +70,12 @@ def random_grid(shape_seed):
 def test_interface_voxels_match_reference(spec):
     grid = random_grid(spec)
     out = np.empty(grid.shape, bool)
-    K.interface_voxels(grid, out)
+    K.interface_voxels(grid, True, False, out)
     assert np.array_equal(out, interface_reference(grid))
 
 
 @settings(max_examples=60, deadline=None)
-@given(small_grids, st.integers(0, 4))
+@given(small_grids, st.integers(0, 6))
 def test_run_max_matches_reference(spec, width):
     grid = random_grid(spec)
     values = np.random.default_rng(spec[-1]).random(grid.shape).astype(np.float32)
@@ -86,25 +86,41 @@ def test_run_max_matches_reference(spec, width):
 
 
 @settings(max_examples=60, deadline=None)
-@given(small_grids, st.integers(1, 4))
-def test_bounded_distance_is_exact_within_its_reach(spec, reach):
-    """Three min-plus passes give the squared Euclidean distance to the nearest interface voxel
-    wherever it is at most reach^2 (whole numbers on a unit grid: exact in float32)."""
+@given(small_grids, st.sampled_from([1, 4, 1e6]),
+       st.tuples(st.integers(1, 3), st.integers(1, 3), st.integers(1, 3)))
+def test_squared_distance_is_exact(spec, far, spacing):
+    """Three passes of the lower envelope give the squared Euclidean distance to the nearest
+    interface voxel (against scipy's transform; whole numbers with integer spacings, so exact
+    in float32) wherever it is below the start value ``far``, and at least ``far`` elsewhere."""
     grid = random_grid(spec)
     interface = np.empty(grid.shape, bool)
-    K.interface_voxels(grid, interface)
+    K.interface_voxels(grid, True, False, interface)
     if not interface.any():
         return
-    far = np.float32(reach * reach)
+    far = np.float32(far)
     r = np.where(interface, 0.0, far).astype(np.float32)
     out = np.empty_like(r)
     for axis in range(3):
-        K.min_plus(r, axis, reach, 1.0, out)
+        K.squared_distance(r, axis, float(spacing[axis]) ** 2, out)
         r, out = out, r
-    exact = ndimage.distance_transform_edt(~interface) ** 2
-    near = exact <= reach * reach
-    assert np.array_equal(r[near], exact[near].astype(np.float32))
+    exact = ndimage.distance_transform_edt(~interface, sampling=spacing) ** 2
+    near = exact < far
+    assert np.array_equal(r[near], np.round(exact[near]).astype(np.float32))
     assert np.all(r[~near] >= far)
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(1, 40), st.floats(0.1, 3.0), st.integers(0, 2**31 - 1))
+def test_squared_distance_line_against_brute_force(length, step, seed):
+    """One pass on random values (not only 0 / far) is the brute-force minimum over the line."""
+    rng = np.random.default_rng(seed)
+    values = (rng.random((1, 1, length)) * 20).astype(np.float32)
+    values[0, 0, rng.random(length) < 0.3] = 0
+    out = np.empty_like(values)
+    K.squared_distance(values, 2, step * step, out)
+    s = np.arange(length)
+    brute = (values[0, 0][None, :].astype(np.float64) + (s[:, None] - s[None, :]) ** 2 * (step * step)).min(axis=1)
+    assert np.allclose(out[0, 0], brute.astype(np.float32), rtol=1e-6, atol=1e-6)
 
 
 def test_thickness_of_slabs_and_tubes():
