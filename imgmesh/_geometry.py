@@ -1,4 +1,5 @@
-"""Numba kernels of :mod:`imgmesh.geometry`: per-tet circumspheres of triangulation rows.
+"""Numba kernels of :mod:`imgmesh.geometry`: per-tet circumspheres of triangulation rows and
+signed volumes.
 
 :func:`tet_geometry_parallel` runs :func:`tet_geometry` on blocks of ``ids`` in parallel; each
 row is computed from its own vertices and written by one block, so the results are identical
@@ -80,3 +81,31 @@ def tet_geometry_parallel(tet_vertices, points, ids, cc, r2, min_edge2):
         lo = b * TET_BLOCK
         hi = min(total, lo + TET_BLOCK)
         tet_geometry(tet_vertices, points, ids[lo:hi], cc, r2, min_edge2)
+
+
+@njit(cache=True)
+def signed_volumes(points, tets, out):
+    """``out[m] = det[p1 - p0, p2 - p0, p3 - p0] / 6`` of tet ``tets[m]`` (the expression of
+    the plain-numpy reference: ``u . (v x w)``, no temporary per corner).
+
+    Parameters
+    ----------
+    points : (N, 3) float64
+    tets : (M, 4) int64
+    out : (M,) float64, written
+    """
+    for m in range(tets.shape[0]):
+        a = tets[m, 0]
+        b = tets[m, 1]
+        c = tets[m, 2]
+        d = tets[m, 3]
+        ux = points[b, 0] - points[a, 0]
+        uy = points[b, 1] - points[a, 1]
+        uz = points[b, 2] - points[a, 2]
+        vx = points[c, 0] - points[a, 0]
+        vy = points[c, 1] - points[a, 1]
+        vz = points[c, 2] - points[a, 2]
+        wx = points[d, 0] - points[a, 0]
+        wy = points[d, 1] - points[a, 1]
+        wz = points[d, 2] - points[a, 2]
+        out[m] = (ux * (vy * wz - vz * wy) + uy * (vz * wx - vx * wz) + uz * (vx * wy - vy * wx)) / 6.0

@@ -91,8 +91,9 @@ def signed_volumes(points, tets) -> np.ndarray:
         ``det[p1 - p0, p2 - p0, p3 - p0] / 6``.
     """
     points, tets = as_points_tets(points, tets)
-    u, v, w = _corner_vectors(points, tets)
-    return np.einsum("ij,ij->i", u, np.cross(v, w)) / 6.0
+    out = np.empty(len(tets))
+    _geometry.signed_volumes(np.ascontiguousarray(points), np.ascontiguousarray(tets), out)
+    return out
 
 
 def dihedral_angles(points, tets) -> np.ndarray:

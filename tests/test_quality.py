@@ -93,6 +93,24 @@ def test_right_corner_tet():
     assert q.radius_edge_ratio(CORNER, ONE)[0] == pytest.approx(math.sqrt(3) / 2)
 
 
+def test_signed_volumes_exact_on_integer_points():
+    """The compiled volumes against exact rational determinants (integer coordinates up to
+    2^10: the determinant is exact in float64 and the division by 6 rounds once, so the results
+    equal the correctly rounded exact volumes)."""
+    from fractions import Fraction
+
+    rng = np.random.default_rng(7)
+    points = rng.integers(-1024, 1024, size=(40, 3)).astype(np.float64)
+    tets = np.array([rng.choice(40, 4, replace=False) for _ in range(300)])
+    got = q.signed_volumes(points, tets.astype(np.int32))
+    for m, t in enumerate(tets):
+        p = [[Fraction(int(x)) for x in points[i]] for i in t]
+        u, v, w = ([p[k][j] - p[0][j] for j in range(3)] for k in (1, 2, 3))
+        det = (u[0] * (v[1] * w[2] - v[2] * w[1]) + u[1] * (v[2] * w[0] - v[0] * w[2])
+               + u[2] * (v[0] * w[1] - v[1] * w[0]))
+        assert got[m] == float(det / 6)  # the determinant is exact, the division rounds once
+
+
 def test_flat_tet():
     flat = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0]], float)
     assert q.signed_volumes(flat, ONE)[0] == 0
