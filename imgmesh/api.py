@@ -514,7 +514,7 @@ def mesh(
 
     unfinished = [(name, r["stop_reason"]) for name, r in passes.items() if not r.get("complete", True)]
     info = {key: refinement[key] for key in ("rounds", "seeds", "facet_insertions", "cell_insertions",
-                                             "manifold_insertions", "duplicates", "rounds_by_stage")}
+                                             "seed_insertions", "manifold_insertions", "duplicates", "rounds_by_stage")}
     info.update({
         "complete": not unfinished,
         "stop_reason": "; ".join(reason if name == "refine" else f"{name}: {reason}" for name, reason in unfinished)

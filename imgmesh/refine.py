@@ -65,6 +65,7 @@ class RefinementStats:
     seeds: int = 0
     facet_insertions: int = 0
     cell_insertions: int = 0
+    seed_insertions: int = 0
     manifold_insertions: int = 0
     duplicates: int = 0
     continued: int = 0
@@ -310,29 +311,34 @@ class _Refiner:
         return int((~dup).sum())
 
     def _seed_candidates(self) -> np.ndarray:
-        """Tets to refine so that every seed becomes a vertex of a restricted facet.
+        """Tets to refine so that every seed's interface is seen by restricted facets at it.
 
-        A seed that no restricted facet touches means its interface component is not yet seen
-        by Del|P(E) (a small blob, or a surface whose few seeds span no tet with a circumcentre
-        inside it). Inserting the circumcentre of the largest tet around such a seed shrinks its
-        Voronoi cell until the interface through the seed crosses a Voronoi edge. Seeds whose
-        surrounding tets are all below ``min_size`` are given up (and logged).
+        A seed whose star has no restricted facet with each label of its pair means its
+        interface component is not yet seen there by Del|P(E) (a small blob, or a surface whose
+        few seeds span no tet with a circumcentre inside it). Inserting the circumcentre of the
+        largest tet around such a seed shrinks its Voronoi cell until the interface through the
+        seed crosses a Voronoi edge. Seeds whose surrounding tets are all below ``min_size`` are
+        given up (and logged).
         """
         todo = ~self.seed_done
         if not todo.any():
             return np.zeros(0, np.int64)
-        # a seed is covered while, for each non-zero label of its pair, it is a vertex of a
-        # restricted facet with that label on one side (so a tet of that label touches it). This
-        # is checked on the current triangulation every time, because later insertions can
-        # remove the few tets that made a small component visible.
-        # only the faces at a seed still to check matter: those of the seeds' stars
+        # a seed is covered while, for each non-zero label of its pair, a restricted facet of its
+        # star (through the seed, or on the star's boundary: one tet away) has that label on one
+        # side, so a tet of that label touches the seed's star. Measured on the 2 mm head at
+        # facet_size 4, facet_distance 1, cell_size 4: requiring the facet through the seed
+        # itself made 74,905 vertices (3,538 inserted for coverage and about 5,000 more facet
+        # insertions around them), the star's facets 71,317 (2,177), no coverage at all 65,935
+        # with a component lost; every component is kept and the worst label volume is 1.67%
+        # against 1.51%. This is checked on the current triangulation every time, because later
+        # insertions can remove the few tets that made a small component visible.
         tri = self.tri
         todo_v = np.unique(self.seed_ids[todo])
         which, star = tri.incident_tets_of(todo_v)
         star = star.astype(np.int64)
         star_v = todo_v[which]
         tv = tri.tet_vertices[star]
-        on_face = self.restricted[star] & (tv != star_v[:, None])  # restricted faces through the vertex
+        on_face = self.restricted[star]  # restricted faces of the seed's star
         k, i = np.nonzero(on_face)
         lab_t = self.label[star[k]].astype(np.int64)
         lab_n = self.label[tri.tet_neighbors[star[k], i]].astype(np.int64)
@@ -368,8 +374,9 @@ class _Refiner:
             logger.info("%d seeds left uncovered at the resolution floor", int(hopeless.sum()))
         live = np.zeros(self.tri.n_vertices, np.bool_)
         live[self.seed_ids[pending_mask & ~hopeless]] = True
-        # shrink the seed's Voronoi cell: refine the tets around it nearly as large as the largest
-        pick = live[verts] & (radius >= 0.9 * largest[verts]) & (radius >= self.criteria.min_size)
+        # shrink the seed's Voronoi cell: refine its largest tet (all those within 0.9 of it, as
+        # before, made 71,746 vertices on the 2 mm head against 71,317, in fewer rounds)
+        pick = live[verts] & (radius >= largest[verts]) & (radius >= self.criteria.min_size)
         return np.unique(tets[pick]).astype(np.int64)
 
     def _refine_cells(self, cells, *, allow_encroachment: bool = True, kind: int = KIND_INTERIOR) -> int:
@@ -533,7 +540,7 @@ class _Refiner:
             if len(uncovered):
                 stage = "seeds"
                 n = self._refine_cells(uncovered, allow_encroachment=False, kind=KIND_INTERIOR)
-                self.stats.cell_insertions += n
+                self.stats.seed_insertions += n
                 self._tick("seed_coverage", t0)
                 self._report(stage, bad_facets=0, uncovered_seeds=len(uncovered), inserted=n)
                 continue
@@ -565,6 +572,7 @@ class _Refiner:
             "seeds": self.stats.seeds,
             "facet_insertions": self.stats.facet_insertions,
             "cell_insertions": self.stats.cell_insertions,
+            "seed_insertions": self.stats.seed_insertions,
             "manifold_insertions": self.stats.manifold_insertions,
             "duplicates": self.stats.duplicates,
             "continued": self.stats.continued,
@@ -612,7 +620,7 @@ def refine(oracle, criteria: Criteria, seeds, seed_pairs, *, relative_error: flo
     complex : LabelledComplex
         Every tet labelled by the oracle at its circumcentre (Del|P(E)).
     report : dict
-        ``rounds``, ``seeds``, ``facet_insertions``, ``cell_insertions``,
+        ``rounds``, ``seeds``, ``facet_insertions``, ``cell_insertions``, ``seed_insertions``,
         ``manifold_insertions``, ``duplicates``, ``complete``, ``stop_reason``, ``seconds``
         (per stage and ``total``), ``rounds_by_stage``.
 
