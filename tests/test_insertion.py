@@ -223,3 +223,71 @@ def test_insertion_time_limit(monkeypatch):
     assert not cut.info["complete"] and "insert: time limit" in cut.info["stop_reason"]
     assert np.all(Q.signed_volumes(cut.points, cut.tets) > 0)
     assert "insert" in OPTIMIZERS
+
+
+def test_fragments_take_a_neighbours_label():
+    """``try_fragment`` on single tets of label 2 put inside label 1 of a random complex: one
+    that touches label 2 at a vertex takes label 1 (then a point is inserted on that side) or
+    nothing changes; a lone one (a component of its own) is dropped only when it is below
+    ``FRAGMENT_VOLUME`` of a voxel, and nothing else moves."""
+    cx = _random_complex(3, n=400)
+    tri, lab = cx.triangulation, cx.tet_labels
+    inner = [int(r) for r in np.flatnonzero(cx.finite_mask()) if lab[r] == 1
+             and (lab[tri.tet_neighbors[r]] == 1).all() and (tri.tet_vertices[tri.tet_neighbors[r]] >= 0).all()]
+
+    def touches(row, label):
+        return any(((lab[tri.incident_tets(int(v))] == label) & (tri.incident_tets(int(v)) != row)).any()
+                   for v in tri.tet_vertices[row])
+
+    def volume2():
+        lt = cx.labelled_tets()
+        return Q.volume_by_label(imgmesh.Mesh.from_tets(lt.points, lt.tets, lt.labels)).get(2, 0.0)
+
+    attached = [r for r in inner if touches(r, 2)][:12]
+    assert attached
+    ins = I.Inserter(cx)
+    kept = 0
+    for row in attached:
+        quad = tri.tet_vertices[row].copy()
+        if not tri.tet_alive[row] or _row_of_quad(cx, quad) != row or (lab[tri.tet_neighbors[row]] != 1).any():
+            continue
+        v0 = volume2()
+        lab[row] = 2
+        state = _state(cx)
+        tet_volume = abs(float(Q.signed_volumes(tri.points, quad[None, :])[0]))
+        if ins.try_fragment(row, 0.0):
+            kept += 1
+            assert volume2() == pytest.approx(v0, rel=1e-9, abs=1e-12)  # its volume went back to label 1
+            assert tet_volume > 0
+        else:
+            assert _state(cx) == state
+            lab[_row_of_quad(cx, quad)] = 1
+    assert kept > 0 and ins.stats["fragments_with_insertion"] == kept and ins.stats["fragments_dropped"] == 0
+    cx.check()
+
+    class Resolution:  # the only oracle member the fragment rule reads when criteria are None
+        def __init__(self, h):
+            self.resolution = h
+
+    lone = [r for r in np.flatnonzero(cx.finite_mask()) if lab[r] == 1 and (lab[tri.tet_neighbors[r]] == 1).all()
+            and (tri.tet_vertices[tri.tet_neighbors[r]] >= 0).all() and not touches(r, 2)]
+    row = int(lone[0])
+    quad = tri.tet_vertices[row].copy()
+    tet_volume = abs(float(Q.signed_volumes(tri.points, quad[None, :])[0]))
+    lab[row] = 2
+    state = _state(cx)
+    v_lone = volume2()
+    small = I.Inserter(cx, oracle=Resolution((tet_volume / I.FRAGMENT_VOLUME) ** (1 / 3) * 0.9))
+    assert not small.try_fragment(row, 0.0) and small.stats["fragments_refused_component"] == 1
+    assert _state(cx) == state
+    assert not I.Inserter(cx).try_fragment(row, 0.0)  # no oracle: no voxel to compare with
+    large = I.Inserter(cx, oracle=Resolution((tet_volume / I.FRAGMENT_VOLUME) ** (1 / 3) * 1.1))
+    assert large.try_fragment(row, 0.0)
+    assert large.stats["fragments_dropped"] == 1
+    assert large.stats["fragments_dropped_volume"] == pytest.approx(tet_volume)
+    assert volume2() == pytest.approx(v_lone - tet_volume, rel=1e-9)
+    cx.check()
+
+
+def _row_of_quad(cx, quad):
+    return I._row_of(cx.triangulation, quad)

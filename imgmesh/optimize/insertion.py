@@ -39,8 +39,21 @@ and junctions are unchanged), the new triangles keep their smallest angle at lea
 ``min(facet_angle, the old ones')``, their circumcentres are within facet_distance of the
 interface along their normals (the oracle's bisection) and, when ``M`` is a label, the
 insertion succeeds; otherwise nothing changes. A flip moves the sliver's (tiny) volume from
-one label to the other. ``flip=False`` turns flips off: then every region stays exactly the
-same polyhedron.
+one label to the other.
+
+A sliver whose four neighbours all carry other labels (a piece of its label one tet big, found
+squeezed flat between two other labels at their junction, where its vertices are all junction
+vertices and no move or interior point helps) may likewise take the label ``M`` of some of its
+neighbours, then get a point on ``M``'s side (:meth:`Inserter.try_fragment`): kept only when
+the interface faces at its vertices have no more non-manifold places than before, its faces
+that become interface faces keep their smallest angle and lie within facet_distance of an
+interface between the labels around, and its own label has another tet at one of its
+vertices, or, when the sliver is a whole component of its label in the mesh, when it holds
+less than ``FRAGMENT_VOLUME`` of a voxel's volume (the trace of a one- or two-voxel island
+the sizes cannot carry; reported as ``fragments_dropped`` with their volume).
+
+``flip=False`` turns flips and fragments off: then every region stays exactly the same
+polyhedron.
 """
 from __future__ import annotations
 
@@ -50,7 +63,8 @@ import time
 import numpy as np
 
 from ..complex import KIND_INTERIOR, LabelledComplex
-from ..geometry import circumspheres_into, dihedral_angles
+from ..geometry import circumspheres_into, dihedral_angles, signed_volumes
+from ..topology import non_manifold_faces
 from . import _kernels as K
 from .perturbation import CELL_SLACK, labelled_quality
 
@@ -75,6 +89,14 @@ GOOD_ENOUGH = 20.0
 # by the oracle; without an oracle: when the sliver's smallest height is at most FLIP_THICKNESS
 # times facet_distance); then a point is inserted on that side.
 FLIP_THICKNESS = 0.25
+# A sliver whose four neighbours carry other labels may take one of theirs when its own label
+# has another tet at one of its vertices, or when it is a whole component of its label in the
+# mesh of less than this fraction of a voxel's volume (resolution^3): a flat tet that stands for
+# a one- or two-voxel island squeezed between two other labels (2 mm head: 24 of the 53
+# face-connected pieces of grey matter are single tets; the flattest, 0.095 mm^3 against 8 mm^3
+# voxels, was the mesh's worst tet at 4.1 degrees), which no vertex move or interior point can
+# improve.
+FRAGMENT_VOLUME = 0.05
 # Conflict regions larger than this are not considered (a far-reaching circumball).
 MAX_REGION = 200
 
@@ -125,7 +147,10 @@ class Inserter:
         self.stats = {"slivers_tried": 0, "candidates": 0, "points_inserted": 0, "rejected_labels": 0,
                       "rejected_quality": 0, "rejected_cells": 0, "reverted": 0, "flips_out": 0,
                       "flips_with_insertion": 0, "flips_refused_topology": 0, "flips_refused_angle": 0,
-                      "flips_refused_distance": 0}
+                      "flips_refused_distance": 0, "fragments_out": 0, "fragments_with_insertion": 0,
+                      "fragments_refused_component": 0, "fragments_refused_angle": 0,
+                      "fragments_refused_distance": 0, "fragments_refused_topology": 0,
+                      "fragments_refused_insertion": 0, "fragments_dropped": 0, "fragments_dropped_volume": 0.0}
 
     def _cell_badness(self, points, quads, labels) -> float:
         if self.criteria is None or len(quads) == 0:
@@ -321,9 +346,108 @@ class Inserter:
         lab[row] = own
         return False
 
-    def _near_interface(self, triangles, pair) -> bool:
+    def _local_interface(self, vertices):
+        """Interface faces (sorted vertex triples) with their label pairs among the tets at
+        ``vertices``: every face through one of them."""
+        tri, lab = self.tri, self.cx.tet_labels
+        tv, tn = tri.tet_vertices, tri.tet_neighbors
+        near = np.unique(np.concatenate([tri.incident_tets(int(v)) for v in vertices]))
+        faces, pairs = {}, []
+        for t in near.tolist():
+            for j in range(4):
+                other = int(lab[tn[t, j]])
+                mine = int(lab[t])
+                if mine == other:
+                    continue
+                key = tuple(sorted(int(x) for k, x in enumerate(tv[t]) if k != j))
+                if min(key) < 0 or key in faces:
+                    continue
+                faces[key] = (min(mine, other), max(mine, other))
+        if not faces:
+            return np.zeros((0, 3), np.int64), np.zeros((0, 2), np.int64)
+        return np.asarray(list(faces), np.int64), np.asarray(list(faces.values()), np.int64)
+
+    def _problems(self, vertices) -> int:
+        """Non-manifold places among the interface faces at ``vertices``."""
+        faces, pairs = self._local_interface(vertices)
+        groups = non_manifold_faces(faces, pairs)
+        return len(np.unique(groups[groups >= 0]))
+
+    def try_fragment(self, row, facet_angle: float) -> bool:
+        """For a sliver whose four neighbours all carry other labels (a piece of its label one
+        tet big, typically squeezed flat between two others at their junction, where no vertex
+        can move and no point fits): give it the label ``M`` of some neighbours and insert a
+        point on ``M``'s side (when ``M`` is the outside, it leaves the mesh). Kept only when its
+        label still has a tet at each of its four vertices (no component or vertex of that
+        label is lost), the interface faces at its vertices have no more non-manifold places
+        than before, its faces that become interface faces keep their smallest angle at least
+        ``min(facet_angle, the smallest of its four faces)`` and lie within facet_distance of
+        the interface between their labels, and, when ``M`` is a label, the insertion succeeds;
+        otherwise nothing changes. The sliver's (tiny) volume moves from its label to ``M``."""
+        tri, cx = self.tri, self.cx
+        tv, tn, lab = tri.tet_vertices, tri.tet_neighbors, cx.tet_labels
+        quad = tv[row].astype(np.int64)
+        own = int(lab[row])
+        around = lab[tn[row]].astype(np.int64)
+        if (around == own).any():
+            return False
+        attached = False
+        for v in quad.tolist():
+            star = tri.incident_tets(v)
+            attached |= bool(((lab[star] == own) & (star != row)).any())
+        volume = abs(float(signed_volumes(tri.points, quad[None, :])[0]))
+        lone = not attached  # the sliver is a whole component of its label in the mesh
+        if lone and (self.oracle is None or volume >= FRAGMENT_VOLUME * float(self.oracle.resolution) ** 3):
+            self.stats["fragments_refused_component"] += 1
+            return False
+        pts = tri.points
+        angle = K.triangle_min_angle
+        faces = [[int(x) for k, x in enumerate(quad) if k != j] for j in range(4)]
+        floor = min(facet_angle, min(angle(pts, *f) for f in faces))
+        before = self._problems(quad)
+        # the label across the larger faces first
+        area = [float(np.linalg.norm(np.cross(pts[f[1]] - pts[f[0]], pts[f[2]] - pts[f[0]]))) for f in faces]
+        choices = sorted(set(around.tolist()), key=lambda m: -sum(a for a, l in zip(area, around) if l == m))
+        for other in choices:
+            new = [(faces[j], int(around[j])) for j in range(4) if around[j] != other]
+            if any(angle(pts, *f) < floor - 1e-9 for f, _ in new):
+                self.stats["fragments_refused_angle"] += 1
+                continue
+            # (a lone fragment's faces replace the island's: they must lie near its interfaces)
+            if self.criteria is not None and not all(
+                    self._near_interface([f], (other, nb), among=(own, other, nb) if lone else None)
+                    for f, nb in new):
+                self.stats["fragments_refused_distance"] += 1
+                continue
+            lab[row] = other
+            if self._problems(quad) > before:
+                lab[row] = own
+                self.stats["fragments_refused_topology"] += 1
+                continue
+            if other == 0:
+                self.stats["fragments_out"] += 1
+                self._count_fragment(lone, volume)
+                return True
+            if self.try_sliver(row):
+                self.stats["fragments_with_insertion"] += 1
+                self._count_fragment(lone, volume)
+                return True
+            row = _row_of(tri, quad)
+            if row < 0:
+                raise RuntimeError("insertion: the relabelled sliver is gone after an insertion was taken back")
+            lab[row] = own
+            self.stats["fragments_refused_insertion"] += 1
+        return False
+
+    def _count_fragment(self, lone: bool, volume: float):
+        if lone:
+            self.stats["fragments_dropped"] += 1
+            self.stats["fragments_dropped_volume"] += volume
+
+    def _near_interface(self, triangles, pair, among=None) -> bool:
         """Whether each triangle's circumcentre is within facet_distance of the interface between
-        the labels ``pair``, along the triangle's normal (the oracle's bisection)."""
+        the labels ``pair``, along the triangle's normal (the oracle's bisection); with
+        ``among`` (labels), of an interface between any two of them."""
         pts = self.tri.points
         tris = np.asarray(triangles, np.int64)
         p0, p1, p2 = pts[tris[:, 0]], pts[tris[:, 1]], pts[tris[:, 2]]
@@ -345,8 +469,11 @@ class Inserter:
         on, la, lb = self.oracle.intersect(cc - limit * nrm, cc + limit * nrm, relative_error=self.relative_error)
         on = np.asarray(on, np.float64)
         ok = np.isfinite(on).all(axis=1)
-        ok &= ((np.asarray(la) == pair[0]) & (np.asarray(lb) == pair[1])) | \
-            ((np.asarray(la) == pair[1]) & (np.asarray(lb) == pair[0]))
+        la, lb = np.asarray(la), np.asarray(lb)
+        if among is None:
+            ok &= ((la == pair[0]) & (lb == pair[1])) | ((la == pair[1]) & (lb == pair[0]))
+        else:
+            ok &= np.isin(la, list(among)) & np.isin(lb, list(among)) & (la != lb)
         return bool(ok.all())
 
     def _revert(self, v, old_quads, label):
@@ -384,7 +511,9 @@ def insert(complex_: LabelledComplex, oracle=None, *, sliver_bound: float = 10.0
     flip : bool
         When no point can be inserted for a sliver carrying two interface triangles against
         one label, try the 2-2 flip of the interface there, then an insertion on the other
-        side (:meth:`Inserter.try_flip`). False: interface faces never change.
+        side (:meth:`Inserter.try_flip`); for a sliver whose four neighbours carry other labels,
+        give it one of theirs (:meth:`Inserter.try_fragment`). False: interface faces never
+        change.
     facet_angle : float
         A flip keeps the smallest angle of the new interface triangles at least
         ``min(facet_angle, the old ones')``.
@@ -406,6 +535,8 @@ def insert(complex_: LabelledComplex, oracle=None, *, sliver_bound: float = 10.0
     dict
         ``complete``, ``stop_reason``, ``iterations``, ``slivers_tried``, ``candidates``,
         ``points_inserted`` (also as ``moves_tried`` / ``moves_kept``), rejection counts,
+        flips and fragments (``fragments_dropped``: lone slivers that left their label, and
+        ``fragments_dropped_volume``),
         ``seconds``, ``min_dihedral_before``/``after``, ``slivers_before``/``after``.
     """
     if isinstance(max_iterations, bool) or not isinstance(max_iterations, (int, np.integer)) or max_iterations < 1:
@@ -438,6 +569,10 @@ def insert(complex_: LabelledComplex, oracle=None, *, sliver_bound: float = 10.0
             # (a candidate taken back may have moved the sliver to another row)
             row = _row_of(tri, quad)
             if flip and row >= 0 and ins.try_flip(row, facet_angle):
+                done += 1
+                continue
+            row = _row_of(tri, quad)
+            if flip and row >= 0 and ins.try_fragment(row, facet_angle):
                 done += 1
         ids, q = labelled_quality(complex_)
         if progress is not None:
