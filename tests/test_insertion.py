@@ -291,3 +291,30 @@ def test_fragments_take_a_neighbours_label():
 
 def _row_of_quad(cx, quad):
     return I._row_of(cx.triangulation, quad)
+
+
+def test_last_moves_never_lower_the_smallest_angle():
+    """With a bound no insertion can reach, the worst slivers left get a last vertex move
+    (interior vertices only without an oracle): some move, the smallest angle does not drop,
+    interface vertices and every patch's topology stay, and ``flip=False`` moves nothing."""
+    cx = _random_complex(4)
+    tri = cx.triangulation
+
+    def faces(cx):
+        lt = cx.labelled_tets()
+        f, p = imgmesh.geometry.interface_faces(lt.tets, lt.labels, neighbours=lt.neighbours)
+        return sorted(zip(map(tuple, np.sort(lt.vertex_ids[f], axis=1).tolist()), map(tuple, p.tolist())))
+
+    f0, q0, patches = faces(cx), I.labelled_quality(cx)[1].min(), _patches(cx)
+    p0 = tri.points[:400].copy()
+    still = insert(cx, sliver_bound=60.0, flip=False, max_iterations=1)
+    assert still["last_moves"] == 0
+    np.testing.assert_array_equal(tri.points[:400], p0)
+    p1 = tri.points[:400].copy()
+    report = insert(cx, sliver_bound=60.0, max_iterations=1)
+    assert report["last_moves"] > 0
+    assert I.labelled_quality(cx)[1].min() >= q0
+    interface = np.unique(np.asarray([f for f, _ in f0]))
+    np.testing.assert_array_equal(tri.points[interface], p1[interface])  # no oracle: interface vertices stay
+    assert _patches(cx) == patches  # (flips may change faces, never a patch's topology)
+    cx.check()

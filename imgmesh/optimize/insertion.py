@@ -52,8 +52,13 @@ vertices, or, when the sliver is a whole component of its label in the mesh, whe
 less than ``FRAGMENT_VOLUME`` of a voxel's volume (the trace of a one- or two-voxel island
 the sizes cannot carry; reported as ``fragments_dropped`` with their volume).
 
-``flip=False`` turns flips and fragments off: then every region stays exactly the same
-polyhedron.
+Last, the ``LAST_MOVES`` worst slivers left get one vertex move each, searched as hard as
+perturbation's last stages (:class:`imgmesh.optimize.perturbation.VertexMover`, with all its
+checks: labels, angles, facet angles, cell criteria, volume budget; interface vertices along
+their interface), then one more insertion try.
+
+``flip=False`` turns flips, fragments and the last moves off: then every region stays exactly
+the same polyhedron and no vertex moves.
 """
 from __future__ import annotations
 
@@ -66,7 +71,7 @@ from ..complex import KIND_INTERIOR, LabelledComplex
 from ..geometry import circumspheres_into, dihedral_angles, signed_volumes
 from ..topology import non_manifold_faces
 from . import _kernels as K
-from .perturbation import CELL_SLACK, labelled_quality
+from .perturbation import CELL_SLACK, DIM_INTERIOR, DIM_JUNCTION, DIM_SURFACE, HARD_EFFORT, VertexMover, labelled_quality
 
 logger = logging.getLogger(__name__)
 
@@ -97,6 +102,11 @@ FLIP_THICKNESS = 0.25
 # voxels, was the mesh's worst tet at 4.1 degrees), which no vertex move or interior point can
 # improve.
 FRAGMENT_VOLUME = 0.05
+# After the passes, the LAST_MOVES worst slivers left get one vertex move each, searched as
+# hard as perturbation's last stages (perturbation.HARD_EFFORT), then one more insertion try:
+# perturbation's hard stages take only its 200 worst tets, and the 1 mm head kept one tet of
+# 9.54 degrees that a move of one of its surface vertices then an insertion removed.
+LAST_MOVES = 20
 # Conflict regions larger than this are not considered (a far-reaching circumball).
 MAX_REGION = 200
 
@@ -512,8 +522,8 @@ def insert(complex_: LabelledComplex, oracle=None, *, sliver_bound: float = 10.0
         When no point can be inserted for a sliver carrying two interface triangles against
         one label, try the 2-2 flip of the interface there, then an insertion on the other
         side (:meth:`Inserter.try_flip`); for a sliver whose four neighbours carry other labels,
-        give it one of theirs (:meth:`Inserter.try_fragment`). False: interface faces never
-        change.
+        give it one of theirs (:meth:`Inserter.try_fragment`); and a last vertex move for the
+        worst slivers left. False: interface faces never change and no vertex moves.
     facet_angle : float
         A flip keeps the smallest angle of the new interface triangles at least
         ``min(facet_angle, the old ones')``.
@@ -536,7 +546,7 @@ def insert(complex_: LabelledComplex, oracle=None, *, sliver_bound: float = 10.0
         ``complete``, ``stop_reason``, ``iterations``, ``slivers_tried``, ``candidates``,
         ``points_inserted`` (also as ``moves_tried`` / ``moves_kept``), rejection counts,
         flips and fragments (``fragments_dropped``: lone slivers that left their label, and
-        ``fragments_dropped_volume``),
+        ``fragments_dropped_volume``), ``last_moves``,
         ``seconds``, ``min_dihedral_before``/``after``, ``slivers_before``/``after``.
     """
     if isinstance(max_iterations, bool) or not isinstance(max_iterations, (int, np.integer)) or max_iterations < 1:
@@ -581,9 +591,40 @@ def insert(complex_: LabelledComplex, oracle=None, *, sliver_bound: float = 10.0
                     q.min(initial=180.0))
         if stopped or done == 0:
             break
+    moved = 0
+    if flip and not stopped and (q < sliver_bound).any():
+        # the worst few left: a hard search for one vertex move each, then one more insertion
+        sel = q < sliver_bound
+        order = np.argsort(q[sel], kind="stable")[:LAST_MOVES]
+        mover = VertexMover(complex_, oracle, facet_angle=facet_angle, relative_error=relative_error,
+                            rng=np.random.default_rng(seed), criteria=criteria)
+        for quad in tri.tet_vertices[ids[sel][order]].astype(np.int64).copy():
+            if time_limit is not None and time.perf_counter() - start > time_limit:
+                stopped = True
+                break
+            if _row_of(tri, quad) < 0:
+                continue
+            # interior vertices first; interface vertices go back onto their interface through
+            # the oracle, so without one only interior vertices move
+            dims = (DIM_JUNCTION, DIM_SURFACE, DIM_INTERIOR) if oracle is not None else (DIM_INTERIOR,)
+            movable = sorted((int(x) for x in quad if mover.dims[x] in dims), key=lambda x: -int(mover.dims[x]))
+            for x in movable:
+                if mover.try_vertex(x, quad, HARD_EFFORT):
+                    moved += 1
+                    break
+        if moved:
+            ids, q = labelled_quality(complex_)
+            sel = q < sliver_bound
+            for quad in tri.tet_vertices[ids[sel][np.argsort(q[sel], kind="stable")]].astype(np.int64).copy():
+                row = _row_of(tri, quad)
+                if row >= 0 and complex_.tet_labels[row] != 0:
+                    ins.try_sliver(row)
+            ids, q = labelled_quality(complex_)
+        logger.info("insertion: %d of the %d worst slivers left moved; min dihedral %.3g", moved, len(order),
+                    q.min(initial=180.0))
     stats = {"complete": not stopped,
              "stop_reason": f"time limit of {time_limit:.3g} s reached" if stopped else "",
-             "iterations": it}
+             "iterations": it, "last_moves": moved}
     stats.update(ins.stats)
     stats.update({"moves_tried": ins.stats["slivers_tried"], "moves_kept": ins.stats["points_inserted"],
                   "seconds": time.perf_counter() - start, "min_dihedral_before": before[0],
