@@ -210,8 +210,7 @@ def _optimizer_plan(optimize) -> list[tuple[str, object, dict]]:
     for name, options in items:
         if name not in OPTIMIZERS:
             raise MeshingError(
-                f"optimize={optimize!r}: available optimizers are {tuple(OPTIMIZERS)}; "
-                "ODT and Lloyd are planned"
+                f"optimize={optimize!r}: available optimizers are {tuple(OPTIMIZERS)}"
             )
         if name in seen:
             raise MeshingError(f"optimize={optimize!r}: {name!r} is asked for twice")
@@ -322,7 +321,8 @@ def mesh(
         exactly as it is. A mapping gives each its options, e.g.
         ``{"perturb": {"sliver_bound": 12}, "exude": {"time_limit": 10}}``
         (``time_limit``, ``sliver_bound``, ``max_iterations``, and for ``perturb`` ``seed``).
-        ODT and Lloyd are planned.
+        ``"odt"`` and ``"lloyd"`` (:func:`imgmesh.optimize.odt`, :func:`imgmesh.optimize.lloyd`)
+        smooth the interior vertices on request, before perturbation.
     progress : callable, optional
         ``progress(info: dict)`` after each refinement round (keys ``stage``, ``round``,
         ``vertices``, ``bad_facets``, ``bad_cells``, ``inserted``) and during each optimizer

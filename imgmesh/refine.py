@@ -311,34 +311,33 @@ class _Refiner:
         return int((~dup).sum())
 
     def _seed_candidates(self) -> np.ndarray:
-        """Tets to refine so that every seed's interface is seen by restricted facets at it.
+        """Tets to refine so that every seed becomes a vertex of a restricted facet.
 
-        A seed whose star has no restricted facet with each label of its pair means its
-        interface component is not yet seen there by Del|P(E) (a small blob, or a surface whose
-        few seeds span no tet with a circumcentre inside it). Inserting the circumcentre of the
-        largest tet around such a seed shrinks its Voronoi cell until the interface through the
-        seed crosses a Voronoi edge. Seeds whose surrounding tets are all below ``min_size`` are
-        given up (and logged).
+        A seed that no restricted facet touches means its interface component is not yet seen
+        by Del|P(E) (a small blob, or a surface whose few seeds span no tet with a circumcentre
+        inside it). Inserting the circumcentre of the largest tet around such a seed shrinks its
+        Voronoi cell until the interface through the seed crosses a Voronoi edge. Seeds whose
+        surrounding tets are all below ``min_size`` are given up (and logged).
         """
         todo = ~self.seed_done
         if not todo.any():
             return np.zeros(0, np.int64)
-        # a seed is covered while, for each non-zero label of its pair, a restricted facet of its
-        # star (through the seed, or on the star's boundary: one tet away) has that label on one
-        # side, so a tet of that label touches the seed's star. Measured on the 2 mm head at
-        # facet_size 4, facet_distance 1, cell_size 4: requiring the facet through the seed
-        # itself made 74,905 vertices (3,538 inserted for coverage and about 5,000 more facet
-        # insertions around them), the star's facets 71,317 (2,177), no coverage at all 65,935
-        # with a component lost; every component is kept and the worst label volume is 1.67%
-        # against 1.51%. This is checked on the current triangulation every time, because later
-        # insertions can remove the few tets that made a small component visible.
+        # a seed is covered while, for each non-zero label of its pair, it is a vertex of a
+        # restricted facet with that label on one side (so a tet of that label touches it). This
+        # is checked on the current triangulation every time, because later insertions can
+        # remove the few tets that made a small component visible. (Tried: counting the facets
+        # of the seed's whole star, one tet away too: 2 mm head at 4 / 1 / 4 74,905 -> 71,317
+        # vertices with every component kept, but the coarse skull-only head mesh of
+        # tests/test_cli.py then kept a non-manifold edge that the manifold repair cannot
+        # remove, since it never grows a tissue into the outside.)
+        # only the faces at a seed still to check matter: those of the seeds' stars
         tri = self.tri
         todo_v = np.unique(self.seed_ids[todo])
         which, star = tri.incident_tets_of(todo_v)
         star = star.astype(np.int64)
         star_v = todo_v[which]
         tv = tri.tet_vertices[star]
-        on_face = self.restricted[star]  # restricted faces of the seed's star
+        on_face = self.restricted[star] & (tv != star_v[:, None])  # restricted faces through the vertex
         k, i = np.nonzero(on_face)
         lab_t = self.label[star[k]].astype(np.int64)
         lab_n = self.label[tri.tet_neighbors[star[k], i]].astype(np.int64)
@@ -374,9 +373,8 @@ class _Refiner:
             logger.info("%d seeds left uncovered at the resolution floor", int(hopeless.sum()))
         live = np.zeros(self.tri.n_vertices, np.bool_)
         live[self.seed_ids[pending_mask & ~hopeless]] = True
-        # shrink the seed's Voronoi cell: refine its largest tet (all those within 0.9 of it, as
-        # before, made 71,746 vertices on the 2 mm head against 71,317, in fewer rounds)
-        pick = live[verts] & (radius >= largest[verts]) & (radius >= self.criteria.min_size)
+        # shrink the seed's Voronoi cell: refine the tets around it nearly as large as the largest
+        pick = live[verts] & (radius >= 0.9 * largest[verts]) & (radius >= self.criteria.min_size)
         return np.unique(tets[pick]).astype(np.int64)
 
     def _refine_cells(self, cells, *, allow_encroachment: bool = True, kind: int = KIND_INTERIOR) -> int:

@@ -108,8 +108,8 @@ def test_exudation_keeps_the_labelled_complex_and_removes_slivers(junction_meshe
 
 def test_optimize_options():
     ph = phantoms.nested_spheres(radii=(5.0, 10.0, 15.0))
-    with pytest.raises(MeshingError, match="lloyd"):
-        imgmesh.mesh(ph, optimize=("exude", "lloyd"))
+    with pytest.raises(MeshingError, match="polish"):
+        imgmesh.mesh(ph, optimize=("exude", "polish"))
     seen = []
     m = imgmesh.mesh(ph, optimize="exude", facet_size=3.0, cell_size=3.0, progress=seen.append)
     ex = m.info["exudation"]
@@ -328,12 +328,42 @@ def smoothed():
     crit = dict(facet_size=3.0, facet_distance=0.3, cell_size=4.0)
     one = {"odt": {"max_iterations": 1}}
     return {name: imgmesh.mesh(ph, optimize=opt, **crit)
-            for name, opt in (("plain", ()), ("odt", one), ("odt+perturb", {**one, "perturb": {}}))}
+            for name, opt in (("plain", ()), ("odt", one), ("odt+perturb", {**one, "perturb": {}}),
+                              ("lloyd", {"lloyd": {"max_iterations": 1}}))}
 
 
-def test_odt_moves_interior_vertices_only_and_keeps_every_region(smoothed):
-    plain, odt = smoothed["plain"], smoothed["odt"]
-    info = odt.info["passes"]["odt"]
+def test_voronoi_centroid_matches_scipy():
+    """The centroid and volume of each bounded Voronoi cell, from the star's circumcentres,
+    against the convex hull of scipy's Voronoi vertices of the same points."""
+    from scipy.spatial import ConvexHull, Voronoi
+
+    from imgmesh.optimize.smoothing import voronoi_centroid
+
+    rng = np.random.default_rng(5)
+    pts = rng.uniform(0, 10, (200, 3))
+    tri = Triangulation.from_points(pts)
+    vor = Voronoi(pts)
+    checked = 0
+    for v in range(len(pts)):
+        region = vor.regions[vor.point_region[v]]
+        if -1 in region or not region:
+            continue  # a hull vertex: its cell is unbounded
+        centroid, volume = voronoi_centroid(tri, v)
+        hull = ConvexHull(vor.vertices[region])
+        c0 = hull.points[hull.vertices].mean(axis=0)
+        corners = hull.points[hull.simplices]  # (F, 3, 3)
+        vols = np.abs(np.einsum("ij,ij->i", corners[:, 0] - c0, np.cross(corners[:, 1] - c0, corners[:, 2] - c0))) / 6
+        ref = (vols[:, None] * (corners.sum(axis=1) + c0) / 4).sum(axis=0) / vols.sum()
+        assert volume == pytest.approx(vols.sum(), rel=1e-9)
+        np.testing.assert_allclose(centroid, ref, rtol=1e-9, atol=1e-9)
+        checked += 1
+    assert checked > 20
+
+
+@pytest.mark.parametrize("name", ["odt", "lloyd"])
+def test_smoothing_moves_interior_vertices_only_and_keeps_every_region(smoothed, name):
+    plain, odt = smoothed["plain"], smoothed[name]
+    info = odt.info["passes"][name]
     assert info["complete"] and info["moves_kept"] > 0.2 * info["interior_vertices"]
     # interface, junction and corner vertices stay exactly; interior ones move
     np.testing.assert_array_equal(odt.vertex_dim, plain.vertex_dim)
@@ -350,7 +380,7 @@ def test_odt_moves_interior_vertices_only_and_keeps_every_region(smoothed):
     q0 = Q.dihedral_angles(plain.points, plain.tets).min(axis=1)
     q1 = Q.dihedral_angles(odt.points, odt.tets).min(axis=1)
     assert q1.min() >= q0.min() - 1e-9
-    assert q1.mean() > q0.mean() + 0.5
+    assert q1.mean() > q0.mean() + (0.5 if name == "odt" else 0.0)
     assert info["mean_min_dihedral_after"] > info["mean_min_dihedral_before"]
 
 
@@ -370,3 +400,6 @@ def test_odt_time_limit_and_options(monkeypatch):
     with pytest.raises(Exception, match="max_iterations"):
         imgmesh.mesh(ph, optimize={"odt": {"max_iterations": 0}}, **crit)
     _check_own_time_limit(monkeypatch, ph, crit, "odt", "imgmesh.optimize.smoothing")
+    _check_own_time_limit(monkeypatch, ph, crit, "lloyd", "imgmesh.optimize.smoothing")
+    with pytest.raises(Exception, match="max_iterations"):
+        imgmesh.mesh(ph, optimize={"lloyd": {"max_iterations": 0}}, **crit)

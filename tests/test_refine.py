@@ -245,7 +245,7 @@ def test_progress_time_limit_and_label_selection():
 @pytest.mark.parametrize(
     "kwargs, error",
     [
-        ({"optimize": ("lloyd",)}, MeshingError),
+        ({"optimize": ("polish",)}, MeshingError),
         ({"facet_angle": 35}, CriteriaError),
         ({"cell_radius_edge_ratio": 1.5}, CriteriaError),
         ({"facet_size": -1.0}, CriteriaError),

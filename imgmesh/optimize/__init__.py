@@ -18,20 +18,22 @@ asked.
 
 - ``"odt"``: ODT smoothing of the interior vertices (:func:`odt`, module
   :mod:`imgmesh.optimize.smoothing`), on request, before perturbation.
+- ``"lloyd"``: Lloyd (CVT) smoothing of the interior vertices (:func:`lloyd`, same module), on
+  request, before perturbation.
 
-Lloyd smoothing is planned. Shared kernels are in ``_kernels``.
+Shared kernels are in ``_kernels``.
 """
 from __future__ import annotations
 
 from .exudation import exude
 from .insertion import insert
 from .perturbation import perturb
-from .smoothing import odt
+from .smoothing import lloyd, odt
 
-__all__ = ["DEFAULT", "OPTIMIZERS", "exude", "insert", "odt", "perturb"]
+__all__ = ["DEFAULT", "OPTIMIZERS", "exude", "insert", "lloyd", "odt", "perturb"]
 
 #: Optimizer name -> pass.
-OPTIMIZERS = {"perturb": perturb, "exude": exude, "odt": odt, "insert": insert}
+OPTIMIZERS = {"perturb": perturb, "exude": exude, "odt": odt, "lloyd": lloyd, "insert": insert}
 #: What ``imgmesh.mesh`` and ``imgmesh mesh`` run after refinement unless told otherwise:
 #: perturbation moves vertices (interface vertices along their interface) out of slivers,
 #: insertion removes most of what is left (the slivers against interfaces and at junctions that

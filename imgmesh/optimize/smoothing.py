@@ -1,4 +1,4 @@
-"""ODT smoothing: an optimizer pass over the labelled complex (:func:`odt`).
+"""ODT and Lloyd smoothing: optimizer passes over the labelled complex (:func:`odt`, :func:`lloyd`).
 
 Optimal Delaunay triangulation (Chen and Xu 2004; Alliez, Cohen-Steiner, Yvinec and Desbrun
 2005, "Variational tetrahedral meshing"; seeds/000 and seeds/002; CGAL Mesh_3's ``odt``):
@@ -6,6 +6,11 @@ each interior vertex moves to the volume-weighted mean of the circumcentres of i
 tets, the minimiser of the interpolation error of ``|x|^2`` over its star. It improves the
 average shape of the tets (fewer poorly shaped ones) rather than the worst one, which is why
 it runs on request before perturbation (``optimize=("odt", "perturb", "exude")``).
+
+Lloyd smoothing (centroidal Voronoi tessellation, Du, Faber and Gunzburger 1999; seeds/000;
+CGAL Mesh_3's ``lloyd``) moves each interior vertex to the centroid of its Voronoi cell
+instead, the minimiser of the CVT energy over the cell: it evens out the vertex spacing.
+The cell's centroid is exact (:func:`voronoi_centroid`, from the star's circumcentres).
 
 Only interior vertices (``vertex_dim`` 3) move: interface, junction and corner vertices stay,
 so every label's region, interface and volume is exactly kept. Each move is made by the exact
@@ -28,7 +33,7 @@ from .perturbation import DIM_INTERIOR, labelled_quality, VertexMover
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["odt"]
+__all__ = ["lloyd", "odt", "voronoi_centroid"]
 
 # Positions tried per vertex: the ODT point and the point half-way to it.
 RELAXATIONS = (1.0, 0.5)
@@ -52,9 +57,70 @@ def _odt_target(tri, v) -> np.ndarray | None:
     return (vol[:, None] * cc).sum(axis=0) / vol.sum()
 
 
+def _triangle_circumcentres(a, b, c):
+    """Circumcentres of the triangles ``(a[k], b[k], c[k])`` (each (K, 3)), in their planes."""
+    u, w = b - a, c - a
+    n = np.cross(u, w)
+    n2 = (n * n).sum(axis=1, keepdims=True)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return a + ((w * w).sum(axis=1, keepdims=True) * np.cross(n, u)
+                    + (u * u).sum(axis=1, keepdims=True) * np.cross(w, n)) / (2.0 * n2)
+
+
+def voronoi_centroid(tri, v):
+    """``(centroid, volume)`` of the Voronoi cell of vertex ``v`` (its finite star's dual), or
+    None when the star is not finite or degenerate.
+
+    Each star tet ``(v, x, y, z)`` (positively oriented) holds the part of the cell nearest to
+    its corner ``v``: the signed sum, over its three edges ``v x`` at ``v`` and the two faces
+    through each, of the tets ``(v, midpoint of v x, circumcentre of the face, circumcentre of
+    the tet)`` with the sign of the face's side. The signs make the sum exact for tets that do
+    not hold their circumcentre too (the parts outside cancel between neighbours), so the sum
+    over the star is the cell's volume and first moment (the test compares with
+    :class:`scipy.spatial.Voronoi`).
+    """
+    star = tri.incident_tets(v)
+    quads = tri.tet_vertices[star].astype(np.int64)
+    if len(star) == 0 or (quads < 0).any():
+        return None
+    pts = tri.points
+    others = np.array([q[q != v] for q in quads])  # (n, 3)
+    if others.shape[1] != 3:
+        return None
+    n = len(star)
+    full = np.column_stack([np.full(n, v), others])
+    flip = signed_volumes(pts, full) < 0
+    others[flip] = others[flip][:, [0, 2, 1]]
+    cc, r2, me2 = np.empty((n, 3)), np.empty(n), np.empty(n)
+    circumspheres_into(np.ascontiguousarray(np.column_stack([np.full(n, v), others]), dtype=np.int32), pts,
+                       np.arange(n, dtype=np.int64), cc, r2, me2)
+    p = pts[v]
+    P = np.broadcast_to(p, (n, 3))
+    volume, moment = 0.0, np.zeros(3)
+    for x, y, z in ((0, 1, 2), (1, 2, 0), (2, 0, 1)):
+        px, py, pz = pts[others[:, x]], pts[others[:, y]], pts[others[:, z]]
+        m = 0.5 * (P + px)
+        for face_other, sign in ((py, 1.0), (pz, -1.0)):
+            cf = _triangle_circumcentres(P, px, face_other)
+            e1, e2, e3 = m - P, cf - P, cc - P
+            vol = sign * np.einsum("ij,ij->i", e1, np.cross(e2, e3)) / 6.0
+            volume += vol.sum()
+            moment += (vol[:, None] * (P + m + cf + cc) / 4.0).sum(axis=0)
+    if not np.isfinite(volume) or not np.isfinite(moment).all() or volume <= 0:
+        return None
+    return moment / volume, volume
+
+
+def _lloyd_target(tri, v) -> np.ndarray | None:
+    """The centroid of ``v``'s Voronoi cell, or None."""
+    out = voronoi_centroid(tri, v)
+    return None if out is None else out[0]
+
+
 def odt(complex_: LabelledComplex, oracle=None, *, max_iterations: int = 3, facet_angle: float = 25.0,
         relative_error: float = 1e-3, criteria=None, time_limit=None, progress=None) -> dict:
-    """ODT smoothing of the interior vertices of a labelled complex, in place (module notes).
+    """ODT smoothing of the interior vertices of a labelled complex, in place (module notes):
+    each moves towards the volume-weighted mean of its star's circumcentres.
 
     Parameters
     ----------
@@ -81,6 +147,24 @@ def odt(complex_: LabelledComplex, oracle=None, *, max_iterations: int = 3, face
         ``moves_kept``, ``reverted``, rejection counts, ``seconds``, ``min_dihedral_before`` /
         ``after``, ``mean_min_dihedral_before`` / ``after`` (over labelled tets).
     """
+    return _sweep(complex_, oracle, _odt_target, "odt", max_iterations=max_iterations, facet_angle=facet_angle,
+                  relative_error=relative_error, criteria=criteria, time_limit=time_limit, progress=progress)
+
+
+def lloyd(complex_: LabelledComplex, oracle=None, *, max_iterations: int = 3, facet_angle: float = 25.0,
+          relative_error: float = 1e-3, criteria=None, time_limit=None, progress=None) -> dict:
+    """Lloyd (CVT) smoothing of the interior vertices of a labelled complex, in place: each
+    moves towards the centroid of its Voronoi cell (:func:`voronoi_centroid`), under the same
+    checks as :func:`odt` (same parameters and report)."""
+    return _sweep(complex_, oracle, _lloyd_target, "lloyd", max_iterations=max_iterations,
+                  facet_angle=facet_angle, relative_error=relative_error, criteria=criteria,
+                  time_limit=time_limit, progress=progress)
+
+
+def _sweep(complex_, oracle, target_of, name, *, max_iterations, facet_angle, relative_error, criteria,
+           time_limit, progress) -> dict:
+    """Sweeps moving each interior vertex towards ``target_of(tri, v)`` (and half-way), each move
+    kept under the perturber's checks."""
     if isinstance(max_iterations, bool) or not isinstance(max_iterations, (int, np.integer)) or max_iterations < 1:
         raise ValueError(f"max_iterations: expected a positive integer, got {max_iterations!r}")
     start = time.perf_counter()
@@ -102,7 +186,7 @@ def odt(complex_: LabelledComplex, oracle=None, *, max_iterations: int = 3, face
                 break
             if progress is not None and k % 1000 == 999:
                 progress({"iteration": it, "done": k + 1, "of": len(interior)})
-            target = _odt_target(tri, int(v))
+            target = target_of(tri, int(v))
             if target is None:
                 continue
             p = tri.points[v]
@@ -111,7 +195,7 @@ def odt(complex_: LabelledComplex, oracle=None, *, max_iterations: int = 3, face
                 kept += 1
         if progress is not None:
             progress({"iteration": it, "done": len(interior), "of": len(interior)})
-        logger.info("odt sweep %d: %d of %d interior vertices moved", it, kept, len(interior))
+        logger.info("%s sweep %d: %d of %d interior vertices moved", name, it, kept, len(interior))
         if stopped or kept < CONVERGED_FRACTION * max(len(interior), 1):
             break
     _, q = labelled_quality(complex_)
@@ -123,5 +207,5 @@ def odt(complex_: LabelledComplex, oracle=None, *, max_iterations: int = 3, face
                   "mean_min_dihedral_before": before[1], "min_dihedral_after": float(q.min(initial=180.0)),
                   "mean_min_dihedral_after": float(q.mean()) if len(q) else 180.0})
     if stopped:
-        logger.warning("odt stopped: %s", stats["stop_reason"])
+        logger.warning("%s stopped: %s", name, stats["stop_reason"])
     return stats
