@@ -63,6 +63,21 @@ def _load_tile(values, axis, p, q0, m, buf):
 
 
 @njit(cache=True)
+def _load_label_tile(grid, axis, p, q0, m, buf):
+    """:func:`_load_tile` for the label grid (its own kernel, so that each compiles for one
+    array type only)."""
+    length = grid.shape[axis]
+    if axis == 2:
+        for t in range(m):
+            for s in range(length):
+                buf[t, s] = grid[p, q0 + t, s]
+        return
+    for s in range(length):
+        for t in range(m):
+            buf[t, s] = grid[s, p, q0 + t] if axis == 0 else grid[p, s, q0 + t]
+
+
+@njit(cache=True)
 def _store_tile(out, axis, p, q0, m, buf):
     """The inverse of :func:`_load_tile`: writes ``buf`` into ``out``."""
     length = out.shape[axis]
@@ -172,7 +187,7 @@ def run_max(grid, values, axis, width, out):
         for q0 in range(0, n[a2], TILE):
             m = min(TILE, n[a2] - q0)
             _load_tile(values, axis, p, q0, m, tile_v)
-            _load_tile(grid, axis, p, q0, m, tile_g)
+            _load_label_tile(grid, axis, p, q0, m, tile_g)
             for t in range(m):
                 line_v = tile_v[t]
                 line_g = tile_g[t]

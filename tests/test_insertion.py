@@ -140,22 +140,24 @@ def test_an_insertion_taken_back_restores_the_triangulation_and_labels(monkeypat
     cx.check()
 
 
+def _interface_faces(cx):
+    """The complex's interface faces (sorted vertex ids) with their label pairs, sorted."""
+    lt = cx.labelled_tets()
+    f, p = imgmesh.geometry.interface_faces(lt.tets, lt.labels, neighbours=lt.neighbours)
+    return sorted(zip(map(tuple, np.sort(lt.vertex_ids[f], axis=1).tolist()), map(tuple, p.tolist())))
+
+
 def test_insertion_on_a_random_complex_keeps_labels_and_raises_angles():
     cx = _random_complex(1)
     tri = cx.triangulation
 
-    def faces(cx):
-        lt = cx.labelled_tets()
-        f, p = imgmesh.geometry.interface_faces(lt.tets, lt.labels, neighbours=lt.neighbours)
-        return sorted(zip(map(tuple, np.sort(lt.vertex_ids[f], axis=1).tolist()), map(tuple, p.tolist())))
-
-    f0 = faces(cx)
+    f0 = _interface_faces(cx)
     q0 = I.labelled_quality(cx)[1]
     report = insert(cx, sliver_bound=15.0, flip=False)
     q1 = I.labelled_quality(cx)[1]
     assert report["points_inserted"] > 0 and report["complete"]
     assert q1.min() >= q0.min() and (q1 < 15).sum() < (q0 < 15).sum()
-    assert faces(cx) == f0
+    assert _interface_faces(cx) == f0
     new = np.arange(400, tri.n_vertices)
     assert np.all(cx.vertex_kind[new][tri.vertex_status[new] == 0] == KIND_INTERIOR)
     cx.check()
@@ -300,12 +302,7 @@ def test_last_moves_never_lower_the_smallest_angle():
     cx = _random_complex(4)
     tri = cx.triangulation
 
-    def faces(cx):
-        lt = cx.labelled_tets()
-        f, p = imgmesh.geometry.interface_faces(lt.tets, lt.labels, neighbours=lt.neighbours)
-        return sorted(zip(map(tuple, np.sort(lt.vertex_ids[f], axis=1).tolist()), map(tuple, p.tolist())))
-
-    f0, q0, patches = faces(cx), I.labelled_quality(cx)[1].min(), _patches(cx)
+    f0, q0, patches = _interface_faces(cx), I.labelled_quality(cx)[1].min(), _patches(cx)
     p0 = tri.points[:400].copy()
     still = insert(cx, sliver_bound=60.0, flip=False, max_iterations=1)
     assert still["last_moves"] == 0

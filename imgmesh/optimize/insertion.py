@@ -97,10 +97,10 @@ FLIP_THICKNESS = 0.25
 # A sliver whose four neighbours carry other labels may take one of theirs when its own label
 # has another tet at one of its vertices, or when it is a whole component of its label in the
 # mesh of less than this fraction of a voxel's volume (resolution^3): a flat tet that stands for
-# a one- or two-voxel island squeezed between two other labels (2 mm head: 24 of the 53
-# face-connected pieces of grey matter are single tets; the flattest, 0.095 mm^3 against 8 mm^3
-# voxels, was the mesh's worst tet at 4.1 degrees), which no vertex move or interior point can
-# improve.
+# a one- or two-voxel island squeezed between two other labels (in a 2 mm head mesh of a
+# seed-coverage variant, benchmarks/README.md: 24 of the 53 face-connected pieces of grey matter
+# were single tets; the flattest, 0.095 mm^3 against 8 mm^3 voxels, was the mesh's worst tet at
+# 4.1 degrees), which no vertex move or interior point can improve.
 FRAGMENT_VOLUME = 0.05
 # After the passes, the LAST_MOVES worst slivers left get one vertex move each, searched as
 # hard as perturbation's last stages (perturbation.HARD_EFFORT), then one more insertion try:
