@@ -23,7 +23,7 @@ from __future__ import annotations
 import numpy as np
 
 from .criteria import Criteria
-from .geometry import circumspheres_into
+from .geometry import circumspheres_into, triangle_circumcentres
 
 __all__ = ["audit", "TOLERANCE"]
 
@@ -41,9 +41,9 @@ def _triangle_figures(points: np.ndarray, faces: np.ndarray):
     n2 = np.einsum("ij,ij->i", n, n)
     u2 = np.einsum("ij,ij->i", u, u)
     v2 = np.einsum("ij,ij->i", v, v)
+    centres = triangle_circumcentres(a, b, c)
     with np.errstate(divide="ignore", invalid="ignore"):
-        off = (u2[:, None] * np.cross(v, n) + v2[:, None] * np.cross(n, u)) / (2.0 * n2[:, None])
-        centres = a + off
+        off = centres - a
         radius = np.sqrt(np.einsum("ij,ij->i", off, off))
         normals = n / np.sqrt(n2)[:, None]
         w2 = np.einsum("ij,ij->i", c - b, c - b)

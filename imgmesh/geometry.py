@@ -47,6 +47,7 @@ __all__ = [
     "radius_edge_ratio",
     "radius_ratio",
     "signed_volumes",
+    "triangle_circumcentres",
     "vertex_dim",
 ]
 
@@ -124,6 +125,27 @@ def dihedral_angles(points, tets) -> np.ndarray:
             cos = np.einsum("ij,ij->i", n1, n2) / (np.linalg.norm(n1, axis=1) * np.linalg.norm(n2, axis=1))
         out[:, k] = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
     return out
+
+
+def triangle_circumcentres(a, b, c) -> np.ndarray:
+    """Circumcentres of the triangles ``(a[k], b[k], c[k])``, in their planes.
+
+    Parameters
+    ----------
+    a, b, c : (K, 3) float arrays
+        The corners.
+
+    Returns
+    -------
+    (K, 3) float64 array
+        NaN or infinite for degenerate (collinear) triangles.
+    """
+    u, w = b - a, c - a
+    n = np.cross(u, w)
+    n2 = np.einsum("ij,ij->i", n, n)[:, None]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return a + (np.einsum("ij,ij->i", u, u)[:, None] * np.cross(w, n)
+                    + np.einsum("ij,ij->i", w, w)[:, None] * np.cross(n, u)) / (2.0 * n2)
 
 
 def circumcenter_offsets(points, tets, weights=None) -> tuple[np.ndarray, np.ndarray]:

@@ -15,9 +15,9 @@ label at once, up to a cap:
    transform with a feature transform: 20 bytes a voxel against 4 here);
 3. the thickness at a voxel is twice the largest ``r`` of the voxels of its own label within
    ``cap / 2`` of it, found by three passes of a running maximum along the image axes that stop
-   at other labels (van Herk and Gil-Werman's block maxima: a few operations per voxel whatever
-   the width) (so a thin sheet never takes the value of a thick region across a gap of
-   another label), and clipped to ``cap``.
+   at other labels, so that a thin sheet never takes the value of a thick region across a gap
+   of another label (van Herk and Gil-Werman's block maxima: a few operations per voxel
+   whatever the width), and clipped to ``cap``.
 
 A ball of radius ``r(y)`` centred at a voxel ``y`` of the region lies in the region, and step
 3 gives each voxel the largest such ball centred within the cap's reach along axis-parallel

@@ -68,7 +68,7 @@ import time
 import numpy as np
 
 from ..complex import KIND_INTERIOR, LabelledComplex
-from ..geometry import circumspheres_into, dihedral_angles, signed_volumes
+from ..geometry import circumspheres_into, dihedral_angles, signed_volumes, triangle_circumcentres
 from ..topology import non_manifold_faces
 from . import _kernels as K
 from .perturbation import CELL_SLACK, DIM_INTERIOR, DIM_JUNCTION, DIM_SURFACE, HARD_EFFORT, VertexMover, labelled_quality
@@ -362,11 +362,11 @@ class Inserter:
         tri, lab = self.tri, self.cx.tet_labels
         tv, tn = tri.tet_vertices, tri.tet_neighbors
         near = np.unique(np.concatenate([tri.incident_tets(int(v)) for v in vertices]))
-        faces, pairs = {}, []
+        faces = {}
         for t in near.tolist():
+            mine = int(lab[t])
             for j in range(4):
                 other = int(lab[tn[t, j]])
-                mine = int(lab[t])
                 if mine == other:
                     continue
                 key = tuple(sorted(int(x) for k, x in enumerate(tv[t]) if k != j))
@@ -388,12 +388,15 @@ class Inserter:
         tet big, typically squeezed flat between two others at their junction, where no vertex
         can move and no point fits): give it the label ``M`` of some neighbours and insert a
         point on ``M``'s side (when ``M`` is the outside, it leaves the mesh). Kept only when its
-        label still has a tet at each of its four vertices (no component or vertex of that
-        label is lost), the interface faces at its vertices have no more non-manifold places
-        than before, its faces that become interface faces keep their smallest angle at least
-        ``min(facet_angle, the smallest of its four faces)`` and lie within facet_distance of
-        the interface between their labels, and, when ``M`` is a label, the insertion succeeds;
-        otherwise nothing changes. The sliver's (tiny) volume moves from its label to ``M``."""
+        label has another tet at one of its vertices, or, when the sliver is a whole component
+        of its label in the mesh, when it holds less than ``FRAGMENT_VOLUME`` of a voxel's
+        volume (then counted in ``fragments_dropped``); when the interface faces at its
+        vertices have no more non-manifold places than before; when its faces that become
+        interface faces keep their smallest angle at least ``min(facet_angle, the smallest of
+        its four faces)`` and lie within facet_distance of the interface between their labels
+        (of any two of the labels around, for a lone one); and, when ``M`` is a label, when the
+        insertion succeeds. Otherwise nothing changes. The sliver's (tiny) volume moves from
+        its label to ``M``."""
         tri, cx = self.tri, self.cx
         tv, tn, lab = tri.tet_vertices, tri.tet_neighbors, cx.tet_labels
         quad = tv[row].astype(np.int64)
@@ -466,9 +469,7 @@ class Inserter:
         n2 = (n * n).sum(axis=1)
         if np.any(n2 == 0):
             return False
-        # circumcentre of each triangle
-        cc = p0 + (np.cross(n, u) * (w * w).sum(axis=1, keepdims=True)
-                   - np.cross(n, w) * (u * u).sum(axis=1, keepdims=True)) / (2.0 * n2[:, None])
+        cc = triangle_circumcentres(p0, p1, p2)
         labels = np.array([pair[0], pair[1]])
         limit = np.min(self.criteria.facet_distance.evaluate_sides(np.vstack([cc, cc]), np.repeat(labels, len(cc))))
         if not np.isfinite(limit):
@@ -598,15 +599,15 @@ def insert(complex_: LabelledComplex, oracle=None, *, sliver_bound: float = 10.0
         order = np.argsort(q[sel], kind="stable")[:LAST_MOVES]
         mover = VertexMover(complex_, oracle, facet_angle=facet_angle, relative_error=relative_error,
                             rng=np.random.default_rng(seed), criteria=criteria)
+        # interior vertices first; interface vertices go back onto their interface through the
+        # oracle, so without one only interior vertices move
+        dims = (DIM_JUNCTION, DIM_SURFACE, DIM_INTERIOR) if oracle is not None else (DIM_INTERIOR,)
         for quad in tri.tet_vertices[ids[sel][order]].astype(np.int64).copy():
             if time_limit is not None and time.perf_counter() - start > time_limit:
                 stopped = True
                 break
             if _row_of(tri, quad) < 0:
                 continue
-            # interior vertices first; interface vertices go back onto their interface through
-            # the oracle, so without one only interior vertices move
-            dims = (DIM_JUNCTION, DIM_SURFACE, DIM_INTERIOR) if oracle is not None else (DIM_INTERIOR,)
             movable = sorted((int(x) for x in quad if mover.dims[x] in dims), key=lambda x: -int(mover.dims[x]))
             for x in movable:
                 if mover.try_vertex(x, quad, HARD_EFFORT):

@@ -28,7 +28,7 @@ import time
 import numpy as np
 
 from ..complex import KIND_FAR, LabelledComplex
-from ..geometry import circumspheres_into, signed_volumes
+from ..geometry import circumspheres_into, signed_volumes, triangle_circumcentres
 from .perturbation import DIM_INTERIOR, labelled_quality, VertexMover
 
 logger = logging.getLogger(__name__)
@@ -57,16 +57,6 @@ def _odt_target(tri, v) -> np.ndarray | None:
     return (vol[:, None] * cc).sum(axis=0) / vol.sum()
 
 
-def _triangle_circumcentres(a, b, c):
-    """Circumcentres of the triangles ``(a[k], b[k], c[k])`` (each (K, 3)), in their planes."""
-    u, w = b - a, c - a
-    n = np.cross(u, w)
-    n2 = (n * n).sum(axis=1, keepdims=True)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        return a + ((w * w).sum(axis=1, keepdims=True) * np.cross(n, u)
-                    + (u * u).sum(axis=1, keepdims=True) * np.cross(w, n)) / (2.0 * n2)
-
-
 def voronoi_centroid(tri, v):
     """``(centroid, volume)`` of the Voronoi cell of vertex ``v`` (its finite star's dual), or
     None when the star is not finite or degenerate.
@@ -90,10 +80,10 @@ def voronoi_centroid(tri, v):
     n = len(star)
     full = np.column_stack([np.full(n, v), others])
     flip = signed_volumes(pts, full) < 0
-    others[flip] = others[flip][:, [0, 2, 1]]
+    full[flip] = full[flip][:, [0, 1, 3, 2]]
+    others = full[:, 1:]
     cc, r2, me2 = np.empty((n, 3)), np.empty(n), np.empty(n)
-    circumspheres_into(np.ascontiguousarray(np.column_stack([np.full(n, v), others]), dtype=np.int32), pts,
-                       np.arange(n, dtype=np.int64), cc, r2, me2)
+    circumspheres_into(np.ascontiguousarray(full, dtype=np.int32), pts, np.arange(n, dtype=np.int64), cc, r2, me2)
     p = pts[v]
     P = np.broadcast_to(p, (n, 3))
     volume, moment = 0.0, np.zeros(3)
@@ -101,7 +91,7 @@ def voronoi_centroid(tri, v):
         px, py, pz = pts[others[:, x]], pts[others[:, y]], pts[others[:, z]]
         m = 0.5 * (P + px)
         for face_other, sign in ((py, 1.0), (pz, -1.0)):
-            cf = _triangle_circumcentres(P, px, face_other)
+            cf = triangle_circumcentres(P, px, face_other)
             e1, e2, e3 = m - P, cf - P, cc - P
             vol = sign * np.einsum("ij,ij->i", e1, np.cross(e2, e3)) / 6.0
             volume += vol.sum()
