@@ -386,7 +386,7 @@ def _protected(piece, n_piece, labels, orig, comp, comp_left):
 
 # A move is kept as (score, target, size, delta) in a float64 row, target < 0 for none, and
 # its tets in a row of an int64 array.
-# mesh = (tets, neigh, start, tet_of, volumes, orig, comp): fixed arrays
+# mesh = (tets, neigh, start, tet_of, volumes, orig, comp, growable): fixed arrays
 # state = (labels, phi, comp_left): labels, defect per vertex, tets left per input component
 # scratch = (work, vmark, tmark, pmark, verts, piece, saved): buffers, marks all clear between
 #   calls (vmark, pmark False; tmark -1)
@@ -417,7 +417,7 @@ def _consider(piece, n_piece, target, mesh, state, scratch, sel, score_mode, col
     The score is the relabelled volume (``score_mode`` 0) or the volume per unit of defect
     removed (1); ties go to the larger decrease.
     """
-    tets, neigh, volumes, orig, comp = mesh[0], mesh[1], mesh[4], mesh[5], mesh[6]
+    tets, neigh, volumes, orig, comp, growable = mesh[0], mesh[1], mesh[4], mesh[5], mesh[6], mesh[7]
     labels, phi, comp_left = state
     work, vmark, pmark, verts, saved = scratch[0], scratch[1], scratch[3], scratch[4], scratch[6]
     best, best_piece, pool, pool_tets = sel
@@ -426,7 +426,7 @@ def _consider(piece, n_piece, target, mesh, state, scratch, sel, score_mode, col
     vol = 0.0
     for q in range(n_piece):
         t = piece[q]
-        if labels[t] == 0:
+        if labels[t] == 0 and not growable[t]:
             return
         vol += volumes[t]
         saved[q] = labels[t]
@@ -513,7 +513,7 @@ def _best_move(v, mesh, state, scratch, sel, score_mode, collect):
     a non-manifold edge at ``v``, a face-connected piece of equal label of the star, or a
     bridge joining two pieces of one label. Returns the target label, -1 when no move lowers
     the total defect; the move is ``sel[0]`` and its tets ``sel[1][:sel[0][2]]``."""
-    tets, neigh, start, tet_of = mesh[0], mesh[1], mesh[2], mesh[3]
+    tets, neigh, start, tet_of, growable = mesh[0], mesh[1], mesh[2], mesh[3], mesh[7]
     labels = state[0]
     work, tmark, piece = scratch[0], scratch[2], scratch[5]
     best = sel[0]
@@ -572,8 +572,8 @@ def _best_move(v, mesh, state, scratch, sel, score_mode, collect):
                     piece[n_piece] = star[x]
                     n_piece += 1
             _consider(piece, np.int64(n_piece), _NONE, mesh, state, scratch, sel, score_mode, collect)
-    # bridges: from each piece, the shortest path through tets of other (non-zero) labels to
-    # another piece of its label; the path's tets take the piece's label
+    # bridges: from each piece, the shortest path through tets of other labels (non-zero, or
+    # growable) to another piece of its label; the path's tets take the piece's label
     prev = np.empty(k, np.int64)
     queue = np.empty(k, np.int64)
     for q in range(k):
@@ -608,7 +608,7 @@ def _best_move(v, mesh, state, scratch, sel, score_mode, collect):
                 if n < 0:
                     continue
                 qn = tmark[n]
-                if prev[qn] != -2 or labels[n] == 0:
+                if prev[qn] != -2 or (labels[n] == 0 and not growable[n]):
                     continue
                 if labels[n] == a:
                     if roots[qn] != q and roots[x] != q:
@@ -755,7 +755,7 @@ def _compound(v, mesh, state, scratch, sel, near, queue, log, score_mode, depth)
 
 
 @njit(cache=True)
-def repair(tets, neigh, labels, start, tet_of, volumes, orig, comp, n_comp, max_passes,
+def repair(tets, neigh, labels, start, tet_of, volumes, orig, comp, n_comp, growable, max_passes,
            score_mode, depth):
     """Greedy local repair: relabel tets while the total defect strictly decreases.
 
@@ -768,6 +768,9 @@ def repair(tets, neigh, labels, start, tet_of, volumes, orig, comp, n_comp, max_
     volumes : (M,) float64
     orig : (M,) int32 the labels before repair
     comp : (M,) int64, n_comp : from :func:`label_components` of ``orig``
+    growable : (M,) bool
+        Tets of label 0 that moves may give a tissue label (pieces and bridges); the other
+        tets of label 0 never change.
     max_passes : int
         Passes over the queue of vertices with a defect (each pass examines the vertices
         whose star the previous pass changed).
@@ -796,7 +799,7 @@ def repair(tets, neigh, labels, start, tet_of, volumes, orig, comp, n_comp, max_
     for t in range(m):
         if comp[t] >= 0:
             comp_left[comp[t]] += 1
-    mesh = (tets, neigh, start, tet_of, volumes, orig, comp)
+    mesh = (tets, neigh, start, tet_of, volumes, orig, comp, growable)
     state = (labels, phi, comp_left)
     scratch = (work, np.zeros(n, np.bool_), np.full(m, -1, np.int64), np.zeros(m, np.bool_),
                np.empty(4 * (depth + 1) * (big + 1), np.int64), np.empty(big + 1, np.int64),

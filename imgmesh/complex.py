@@ -106,8 +106,15 @@ class LabelledComplex:
         """(V,) bool: the corners of the enlarged box, never part of the mesh nor moved."""
         return self.vertex_kind[: self.triangulation.n_vertices] == KIND_FAR
 
-    def labelled_tets(self) -> LabelledTets:
+    def labelled_tets(self, *, margin: bool = False) -> LabelledTets:
         """The live finite tets with a non-zero label as a compact mesh.
+
+        Parameters
+        ----------
+        margin : bool
+            Also the live finite tets of label 0 that share a vertex with a labelled tet and
+            have no corner of the enlarged box (:meth:`far_vertices`): the outside layer around
+            the mesh, for passes that may grow it.
 
         Returns
         -------
@@ -119,7 +126,15 @@ class LabelledComplex:
         tri = self.triangulation
         cap = self.n_rows
         tv = tri.tet_vertices[:cap]
-        keep = np.flatnonzero(self.finite_mask() & (self.tet_labels[:cap] != 0))
+        finite = self.finite_mask()
+        labelled = finite & (self.tet_labels[:cap] != 0)
+        if margin:
+            tv_safe = np.where(tv >= 0, tv, 0)
+            on_mesh = np.zeros(tri.n_vertices, np.bool_)
+            on_mesh[tv[labelled].ravel()] = True
+            far = self.far_vertices()
+            labelled |= finite & on_mesh[tv_safe].any(axis=1) & ~far[tv_safe].any(axis=1)
+        keep = np.flatnonzero(labelled)
         used, tets = _compact(tri.n_vertices, tv[keep].astype(np.int64))
         return LabelledTets(keep, used, tri.points[used], tets, self.tet_labels[keep],
                             _kept_neighbours(tri.tet_neighbors[:cap], keep, cap))

@@ -11,10 +11,10 @@ face, and its surface Delaunay ball is centred where its dual Voronoi edge cross
 - Rule 2, once no facet is bad: circumcentres of bad tets of non-background labels (radius-edge
   ratio, size), unless the circumcentre falls inside the surface ball of a restricted facet, in
   which case that facet's centre is inserted instead;
-- once no tet is bad either, *seed coverage*: a seed (``oracle.seed_points()``) that is no
-  longer a vertex of restricted facets carrying both labels of its pair gets the circumcentres
-  of the largest tets around it inserted, so that small components are never lost (down to
-  ``min_size``);
+- once no tet is bad either, *seed coverage*: a seed (``oracle.seed_points()``) whose star
+  (the tets at it) no longer has restricted facets carrying each label of its pair gets the
+  circumcentres of the largest tets around it inserted, so that small components are never
+  lost (down to ``min_size``);
 - then, with ``facet_topology="manifold"``, surface-ball centres of the largest facets around
   non-manifold patch edges and vertices whose link in a patch is not a single fan, down to one
   voxel (``oracle.resolution``); what remains below is a property of the labeling itself and is
@@ -311,9 +311,9 @@ class _Refiner:
         return int((~dup).sum())
 
     def _seed_candidates(self) -> np.ndarray:
-        """Tets to refine so that every seed becomes a vertex of a restricted facet.
+        """Tets to refine so that every seed has restricted facets in its star.
 
-        A seed that no restricted facet touches means its interface component is not yet seen
+        A seed whose star has no restricted facet means its interface component is not yet seen
         by Del|P(E) (a small blob, or a surface whose few seeds span no tet with a circumcentre
         inside it). Inserting the circumcentre of the largest tet around such a seed shrinks its
         Voronoi cell until the interface through the seed crosses a Voronoi edge. Seeds whose
@@ -322,22 +322,22 @@ class _Refiner:
         todo = ~self.seed_done
         if not todo.any():
             return np.zeros(0, np.int64)
-        # a seed is covered while, for each non-zero label of its pair, it is a vertex of a
-        # restricted facet with that label on one side (so a tet of that label touches it). This
-        # is checked on the current triangulation every time, because later insertions can
-        # remove the few tets that made a small component visible. (Tried: counting the facets
-        # of the seed's whole star, one tet away too: 2 mm head at 4 / 1 / 4 74,905 -> 71,317
-        # vertices with every component kept, but the coarse skull-only head mesh of
-        # tests/test_cli.py then kept a non-manifold edge that the manifold repair cannot
-        # remove, since it never grows a tissue into the outside.)
-        # only the faces at a seed still to check matter: those of the seeds' stars
+        # a seed is covered while, for each non-zero label of its pair, a tet of its star has a
+        # restricted facet with that label on one side (through the seed or one tet away: the
+        # component is then seen by Del|P(E) right there). This is checked on the current
+        # triangulation every time, because later insertions can remove the few tets that made
+        # a small component visible. Requiring the facets to pass through the seed itself
+        # costs 4% more vertices on the 2 mm head at 4 / 1 / 4 (74,905 against 71,746) for no
+        # component more; the coarse skull-only head of tests/test_cli.py then needs the
+        # manifold repair to grow the skull by one tet (imgmesh.topology.repair's second
+        # attempt). Only the faces of the stars of the seeds still to check are read.
         tri = self.tri
         todo_v = np.unique(self.seed_ids[todo])
         which, star = tri.incident_tets_of(todo_v)
         star = star.astype(np.int64)
         star_v = todo_v[which]
         tv = tri.tet_vertices[star]
-        on_face = self.restricted[star] & (tv != star_v[:, None])  # restricted faces through the vertex
+        on_face = self.restricted[star]
         k, i = np.nonzero(on_face)
         lab_t = self.label[star[k]].astype(np.int64)
         lab_n = self.label[tri.tet_neighbors[star[k], i]].astype(np.int64)

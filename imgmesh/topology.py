@@ -31,7 +31,11 @@ by up to four improving moves around the tets changed so far, kept only if the n
 lowers the total defect (undone otherwise). Finally, relabelled tets get their input label back
 wherever that does not raise the total defect (pieces are relabelled whole where part of one
 could have done). The outside (label 0) is a target only when no tissue label is an improving
-one, and pieces of label 0 are never relabelled: the mesh cannot grow.
+one, and pieces of label 0 are relabelled only where the caller allows it (``growable``): by
+default the mesh cannot grow. :func:`repair` (the pass over a labelled complex) allows it only
+where the mesh's own tets cannot be relabelled into a manifold: its second attempt adds the
+outside tets at the mesh's vertices (a tissue shell that is one tet thin at a crossing of the
+partition must grow there, since shrinking it would cut it).
 
 No connected component is lost: each face-connected component of one label of the input keeps
 at least one of its tets with its label (a move that would relabel the last ones is not
@@ -100,7 +104,7 @@ def manifold_defects(points, tets, labels) -> dict:
     return {"non_manifold_edges": int(d[:, 3].sum()), "non_fan_vertices": int(d[:, 1].sum())}
 
 
-def repair_manifold(points, tets, labels, *, max_passes: int = 20, neighbours=None):
+def repair_manifold(points, tets, labels, *, max_passes: int = 20, neighbours=None, growable=None):
     """Relabel tets until every interface patch is a 2-manifold (see the module notes).
 
     Parameters
@@ -114,22 +118,35 @@ def repair_manifold(points, tets, labels, *, max_passes: int = 20, neighbours=No
     neighbours : (M, 4) int array, optional
         The tet across the face opposite each local vertex (-1 on the boundary), when the
         caller has it (a triangulation does); computed otherwise.
+    growable : (M,) bool array, optional
+        Tets of label 0 that the repair may give a tissue label (the mesh then grows there);
+        by default none: tets of label 0 never change.
 
     Returns
     -------
     labels : (M,) int32
         The repaired labels (a copy); tets relabelled 0 should be dropped by the caller.
     report : dict
-        ``relabelled_tets``, ``relabelled_volume``, ``passes``, ``remaining_edges`` (non-manifold
-        patch edges left), ``remaining_vertices`` (non-fan (vertex, patch) places left).
+        ``relabelled_tets``, ``relabelled_volume``, ``grown_tets`` and ``grown_volume`` (those
+        of them that had label 0), ``passes``, ``remaining_edges`` (non-manifold patch edges
+        left), ``remaining_vertices`` (non-fan (vertex, patch) places left).
     """
+    new, report = _repair(points, tets, labels, max_passes, neighbours, growable)
+    if report["remaining_edges"] or report["remaining_vertices"]:
+        logger.warning("manifold repair left %d non-manifold edges and %d non-fan vertices",
+                       report["remaining_edges"], report["remaining_vertices"])
+    return new, report
+
+
+def _repair(points, tets, labels, max_passes, neighbours, growable):
+    """:func:`repair_manifold` without the warning about what is left."""
     if isinstance(max_passes, bool) or not isinstance(max_passes, (int, np.integer)) or max_passes < 0:
         raise ValueError(f"max_passes must be a non-negative integer, got {max_passes!r}")
     points, tets, orig = _prepare(points, tets, labels)
     new = orig.copy()
     if len(tets) == 0:
-        return new, {"relabelled_tets": 0, "relabelled_volume": 0.0, "passes": 0,
-                     "remaining_edges": 0, "remaining_vertices": 0}
+        return new, {"relabelled_tets": 0, "relabelled_volume": 0.0, "grown_tets": 0,
+                     "grown_volume": 0.0, "passes": 0, "remaining_edges": 0, "remaining_vertices": 0}
     volumes = K.tet_volumes(points, tets)
     start, tet_of = K.star_table(tets, len(points))
     if neighbours is None:
@@ -138,9 +155,17 @@ def repair_manifold(points, tets, labels, *, max_passes: int = 20, neighbours=No
         neigh = np.ascontiguousarray(neighbours, dtype=np.int64)
         if neigh.shape != tets.shape:
             raise ValueError(f"neighbours must have shape {tets.shape}, got {neigh.shape}")
+    if growable is None:
+        grow = np.zeros(len(tets), np.bool_)
+    else:
+        grow = np.asarray(growable)
+        if grow.shape != (len(tets),) or grow.dtype != np.bool_:
+            raise ValueError(f"growable must be a boolean array of shape ({len(tets)},), got "
+                             f"{grow.dtype} {grow.shape}")
+        grow = grow & (orig == 0)
     comp, n_comp = K.label_components(neigh, orig)
     passes, moves, stuck, restored = K.repair(tets, neigh, new, start, tet_of, volumes, orig,
-                                              comp, n_comp, int(max_passes), _SCORE_MODE,
+                                              comp, n_comp, grow, int(max_passes), _SCORE_MODE,
                                               _COMPOUND_DEPTH)
     # the final figures come from every vertex, not only from those the repair looked at
     d = K.vertex_defects(tets, neigh, new, start, tet_of)
@@ -148,6 +173,8 @@ def repair_manifold(points, tets, labels, *, max_passes: int = 20, neighbours=No
     report = {
         "relabelled_tets": int(moved.sum()),
         "relabelled_volume": float(volumes[moved].sum()),
+        "grown_tets": int((moved & (orig == 0)).sum()),
+        "grown_volume": float(volumes[moved & (orig == 0)].sum()),
         "passes": int(passes),
         "remaining_edges": int(d[:, 3].sum()),
         "remaining_vertices": int(d[:, 1].sum()),
@@ -156,9 +183,6 @@ def repair_manifold(points, tets, labels, *, max_passes: int = 20, neighbours=No
         logger.info("manifold repair relabelled %d tets (%.3g volume units) in %d moves, %d "
                     "passes (%d tets given back)", report["relabelled_tets"],
                     report["relabelled_volume"], moves, passes, restored)
-    if report["remaining_edges"] or report["remaining_vertices"]:
-        logger.warning("manifold repair left %d non-manifold edges and %d non-fan vertices",
-                       report["remaining_edges"], report["remaining_vertices"])
     return new, report
 
 
@@ -166,18 +190,39 @@ def repair(complex_: LabelledComplex, *, max_passes: int = 20) -> dict:
     """The manifold repair as a pass over a labelled complex, in place (see the module notes).
 
     :func:`repair_manifold` on the complex's labelled tets; the tets it relabels get their new
-    label in ``complex_.tet_labels`` (those relabelled 0 leave the mesh).
+    label in ``complex_.tet_labels`` (those relabelled 0 leave the mesh). Where places are left
+    that no relabelling of the mesh's own tets removes (a tissue that must grow, not shrink, to
+    be a manifold there), a second repair runs on the labelled tets plus the outside tets at
+    their vertices (:meth:`~imgmesh.complex.LabelledComplex.labelled_tets` with
+    ``margin=True``), which may then take a tissue label: the mesh grows only there, by as
+    little volume as the moves need.
 
     Returns
     -------
     dict
-        The report of :func:`repair_manifold` plus ``seconds``.
+        The report of :func:`repair_manifold` (its ``grown_tets`` and ``grown_volume``: the
+        outside tets that joined the mesh) plus ``seconds``.
     """
     start = time.perf_counter()
     lt = complex_.labelled_tets()
-    new, report = repair_manifold(lt.points, lt.tets, lt.labels, max_passes=max_passes, neighbours=lt.neighbours)
+    new, report = _repair(lt.points, lt.tets, lt.labels, max_passes, lt.neighbours, None)
     if report["relabelled_tets"]:
         complex_.tet_labels[lt.ids] = new
+    if report["remaining_edges"] or report["remaining_vertices"]:
+        first = report
+        lt = complex_.labelled_tets(margin=True)
+        new, report = _repair(lt.points, lt.tets, lt.labels, max_passes, lt.neighbours, lt.labels == 0)
+        if report["relabelled_tets"]:
+            complex_.tet_labels[lt.ids] = new
+        for key in ("relabelled_tets", "relabelled_volume", "passes"):
+            report[key] += first[key]
+        logger.info("manifold repair with the outside tets at the mesh's vertices: %d joined the "
+                    "mesh (%.3g volume units), %d non-manifold edges and %d non-fan vertices left",
+                    report["grown_tets"], report["grown_volume"], report["remaining_edges"],
+                    report["remaining_vertices"])
+    if report["remaining_edges"] or report["remaining_vertices"]:
+        logger.warning("manifold repair left %d non-manifold edges and %d non-fan vertices",
+                       report["remaining_edges"], report["remaining_vertices"])
     report["seconds"] = time.perf_counter() - start
     return report
 

@@ -99,6 +99,36 @@ def test_passes_in_order_give_the_mesh_of_imgmesh_mesh():
     assert ref.info["volume_relabelled"] == rel["relabelled"]
 
 
+def test_repair_grows_the_mesh_only_where_it_must(refined):
+    """Two lone tets sharing only an edge: no relabelling of the mesh's own tets makes that
+    boundary a manifold (each is a whole component), so the repair's second attempt gives some
+    outside tets at their vertices their label; the margin holds those and no far corner."""
+    _, _, cx0, _ = refined
+    tri = cx0.triangulation
+    cx = LabelledComplex(tri, np.zeros_like(cx0.tet_labels), cx0.vertex_kind)
+    finite = np.flatnonzero(cx.finite_mask() & ~cx.far_vertices()[np.maximum(tri.tet_vertices[:cx.n_rows], 0)].any(axis=1))
+    a = finite[len(finite) // 2]
+    tv = tri.tet_vertices
+    share = (np.isin(tv[finite], tv[a]).sum(axis=1) == 2) & ~np.isin(finite, tri.tet_neighbors[a])
+    b = finite[np.flatnonzero(share)[0]]
+    cx.tet_labels[[a, b]] = 1
+    lt = cx.labelled_tets(margin=True)
+    on = np.isin(tv[lt.ids], tv[[a, b]]).any(axis=1)
+    assert on.all() and set(lt.ids[lt.labels == 1]) == {a, b}
+    assert not cx.far_vertices()[lt.vertex_ids].any()
+    assert len(cx.labelled_tets().ids) == 2
+    rep = repair(cx)
+    cx.check()
+    assert rep["remaining_edges"] == 0 and rep["remaining_vertices"] == 0
+    assert rep["grown_tets"] > 0 and rep["grown_volume"] > 0
+    assert cx.tet_labels[a] == 1 and cx.tet_labels[b] == 1
+    grown = np.flatnonzero(cx.tet_labels[:cx.n_rows] == 1)
+    assert len(grown) == 2 + rep["grown_tets"] and set(grown) <= set(lt.ids)
+    # a complex the first attempt repairs does not grow (the three-junction phantom's)
+    cx1 = LabelledComplex(tri, cx0.tet_labels.copy(), cx0.vertex_kind)
+    assert repair(cx1)["grown_tets"] == 0
+
+
 def test_check_finds_a_broken_complex(refined):
     _, _, cx, _ = refined
     tri = cx.triangulation

@@ -196,12 +196,18 @@ def test_unfixable_is_reported():
     assert report["relabelled_tets"] == 0
 
 
-@pytest.mark.parametrize("seed", range(4))
-def test_random_cube_labels(seed):
+def random_cubes(seed, outside):
+    """A 5^3 Kuhn lattice of cubes of random labels 1 to 3, a fraction ``outside`` of them 0."""
     rng = np.random.default_rng(seed)
     cube_labels = rng.integers(1, 4, size=(5, 5, 5))
-    cube_labels[rng.random((5, 5, 5)) < 0.15] = 0
+    cube_labels[rng.random((5, 5, 5)) < outside] = 0
     points, tets, labels, _ = kuhn((5, 5, 5), lambda i, j, k: int(cube_labels[i, j, k]))
+    return rng, points, tets, labels
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_random_cube_labels(seed):
+    rng, points, tets, labels = random_cubes(seed, 0.15)
     assert sum(quality_counts(tets, labels, len(points))) > 0
     new, report = repair_manifold(points, tets, labels)
     assert_repaired(points, tets, labels, new, report)
@@ -212,8 +218,56 @@ def test_no_problem_no_change():
     points, tets, labels, _ = kuhn((3, 3, 3), lambda i, j, k: 2 if (i, j, k) == (1, 1, 1) else 1)
     new, report = repair_manifold(points, tets, labels)
     assert (new == labels).all()
-    assert report == {"relabelled_tets": 0, "relabelled_volume": 0.0, "passes": 0,
+    assert report == {"relabelled_tets": 0, "relabelled_volume": 0.0, "grown_tets": 0,
+                      "grown_volume": 0.0, "passes": 0,
                       "remaining_edges": 0, "remaining_vertices": 0}
+
+
+def lone_tets_on_an_edge():
+    """A 4^3 Kuhn lattice of outside tets (label 0) but two single tets of label 1 that share
+    the edge x = y = 2 (z from 1 to 2) and nothing else: each is a whole component, so no
+    relabelling of the tissue can make the boundary patch a manifold there."""
+    points, tets, labels, cube = kuhn((4, 4, 4), lambda i, j, k: 0)
+    edge = np.array([(2 * 5 + 2) * 5 + 1, (2 * 5 + 2) * 5 + 2])
+    pick = []
+    for c in ((1, 1, 1), (2, 2, 1)):
+        ids = np.flatnonzero((cube == c).all(axis=1))
+        pick.append(ids[np.isin(tets[ids], edge).sum(axis=1) == 2][0])
+    labels[pick] = 1
+    shared = np.intersect1d(tets[pick[0]], tets[pick[1]])
+    assert sorted(shared) == sorted(edge)
+    return points, tets, labels, pick, edge
+
+
+def test_growth_fixes_what_shrinking_cannot():
+    points, tets, labels, pick, edge = lone_tets_on_an_edge()
+    assert quality_counts(tets, labels, len(points))[0] == 1
+    new, report = repair_manifold(points, tets, labels)
+    assert report["remaining_edges"] == 1 and report["grown_tets"] == 0
+    assert (new == labels).all()
+    # allowed to give outside tets the tissue's label, the repair bridges the two around their
+    # edge; both lone tets keep their label, only allowed tets change
+    growable = np.zeros(len(tets), np.bool_)
+    growable[np.isin(tets, edge).any(axis=1)] = True
+    new, report = repair_manifold(points, tets, labels, growable=growable)
+    assert_repaired(points, tets, labels, new, report)
+    moved = new != labels
+    assert (new[pick] == 1).all()
+    assert moved.any() and (growable[moved]).all() and (labels[moved] == 0).all()
+    assert report["grown_tets"] == report["relabelled_tets"] == int(moved.sum())
+    assert report["grown_volume"] == pytest.approx(moved.sum() / 6)
+    with pytest.raises(ValueError, match="growable"):
+        repair_manifold(points, tets, labels, growable=growable[:-1])
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_growth_only_where_allowed(seed):
+    rng, points, tets, labels = random_cubes(seed, 0.3)
+    growable = (labels == 0) & (rng.random(len(tets)) < 0.5)
+    new, report = repair_manifold(points, tets, labels, growable=growable)
+    assert_repaired(points, tets, labels, new, report)
+    assert (new[(labels == 0) & ~growable] == 0).all()
+    assert report["grown_tets"] == int(((new != 0) & (labels == 0)).sum())
 
 
 def test_validation():
@@ -329,7 +383,8 @@ def test_repair_kernel_reference():
     volumes = np.abs(np.einsum("ij,ij->i", P[:, 1] - P[:, 0],
                                np.cross(P[:, 2] - P[:, 0], P[:, 3] - P[:, 0]))) / 6.0
     new = labels.copy()
-    K.repair(tets, neigh, new, start, tet_of, volumes, labels, comp, n_comp, 20, 1, 4)
+    K.repair(tets, neigh, new, start, tet_of, volumes, labels, comp, n_comp,
+             np.zeros(len(tets), np.bool_), 20, 1, 4)
     total = reference_defects(tets, new, len(points))
     assert total[:, 0].sum() + total[:, 2].sum() < (
         lambda d: d[:, 0].sum() + d[:, 2].sum())(reference_defects(tets, labels, len(points)))
