@@ -207,7 +207,10 @@ def select_independent(cand_points, cand_tet, cand_facet, order, use_encroachmen
     ``claim_limit`` tets of its walk, and a candidate whose walk meets a claimed tet waits for the
     next round, at once (the rest of its region is not walked). With ``use_encroachment`` (cell
     candidates, Rule 2), a candidate inside the surface Delaunay ball of a restricted facet met on the way
-    is replaced by that facet's ball centre, or dropped when the facet is too small to refine.
+    is replaced by that facet's ball centre, or dropped when the facet is too small to refine;
+    and a candidate whose own tet lies in the walked conflict region of a point accepted before
+    it (marked ``-round_stamp`` in ``claim``) waits without a walk: that point's insertion
+    destroys the tet it would refine.
 
     Returns
     -------
@@ -230,6 +233,8 @@ def select_independent(cand_points, cand_tet, cand_facet, order, use_encroachmen
         py = cand_points[k, 1]
         pz = cand_points[k, 2]
         start = cand_tet[k]
+        if use_encroachment and claim[start] == -round_stamp:
+            continue
         replaced = False
         ok = True
         for attempt in range(2):
@@ -303,6 +308,10 @@ def select_independent(cand_points, cand_tet, cand_facet, order, use_encroachmen
         # hold back far-apart points whose large cavities merely touch, costing rounds.
         for h in range(min(top, claim_limit)):
             claim[stack[h]] = round_stamp
+        # every tet pushed was in conflict: the rest of the walk is doomed, not claimed
+        for h in range(claim_limit, top):
+            if claim[stack[h]] != round_stamp:
+                claim[stack[h]] = -round_stamp
         accepted[k] = True
         out_points[k, 0] = px
         out_points[k, 1] = py

@@ -236,10 +236,12 @@ def ref_select_independent(cand_points, cand_tet, order, use_encroachment, tet_v
     candidate and a new walk starts at that facet's tet. The candidate is accepted unless a tet
     it examined (the first ``claim_limit`` of the walk, or the whole region for a first walk
     with the encroachment test) is claimed; an accepted candidate claims the first
-    ``claim_limit`` tets of its walk.
+    ``claim_limit`` tets of its walk, and the rest of what its walk found is doomed: with the
+    encroachment test, a candidate whose own tet is doomed or claimed waits without a walk.
 
-    Returns accepted, out_points, out_facet, dropped, the number of walks, and per candidate
-    the claimed tets (accepted ones) or the examined tets (others).
+    Returns accepted, out_points, out_facet, dropped, the number of walks, per candidate the
+    claimed tets (accepted ones) or the examined tets (others), the doomed tets left unclaimed,
+    and the candidates that waited because their tet was doomed.
     """
     k_total = len(cand_points)
     accepted = np.zeros(k_total, bool)
@@ -247,12 +249,18 @@ def ref_select_independent(cand_points, cand_tet, order, use_encroachment, tet_v
     out_points = np.full((k_total, 3), np.nan)
     out_facet = np.full((k_total, 2), -1, np.int64)
     claimed = set(claimed)
+    doomed = set()
+    waited = set()
     examined = {}
     walks = 0
     for k in order:
         k = int(k)
         p = tuple(float(x) for x in cand_points[k])
         start = int(cand_tet[k])
+        if use_encroachment and start in doomed and start not in claimed:
+            examined[k] = [start]
+            waited.add(k)
+            continue
         limit = None if use_encroachment else claim_limit
         walk = conflict_walk(start, p, tet_vertices, tet_neighbors, cc, r2, limit)
         walks += 1
@@ -290,10 +298,11 @@ def ref_select_independent(cand_points, cand_tet, order, use_encroachment, tet_v
             continue
         mine = walk[:claim_limit]
         claimed.update(mine)
+        doomed.update(walk[claim_limit:])
         examined[k] = mine
         accepted[k] = True
         out_points[k] = p
-    return accepted, out_points, out_facet, dropped, walks, examined
+    return accepted, out_points, out_facet, dropped, walks, examined, doomed - claimed, waited
 
 
 def ref_collect_restricted_faces(table, tet_vertices, restricted, labels):

@@ -506,7 +506,7 @@ def test_select_independent_matches_greedy_reference(kind_data, seed, mode, clai
         points, start, np.zeros((len(points), 2), np.int64), order, use_enc, tv, tn, cc, r2, restricted,
         f_center, f_r2, f_refinable, visit, claim, stack, round_stamp, visit_stamp0, claim_limit)
 
-    e_acc, e_pts, e_fac, e_drop, walks, examined = R.ref_select_independent(
+    e_acc, e_pts, e_fac, e_drop, walks, examined, doomed, waited = R.ref_select_independent(
         points, start, order, use_enc, tv, tn, cc, r2, restricted, f_center, f_r2, f_refinable, claim_limit)
     np.testing.assert_array_equal(accepted, e_acc)
     np.testing.assert_array_equal(dropped, e_drop)
@@ -535,15 +535,22 @@ def test_select_independent_matches_greedy_reference(kind_data, seed, mode, clai
             else:
                 assert np.array_equal(out_points[k], points[k])
         elif not dropped[k]:
-            # it waits only because it clashes with a candidate accepted before it
+            # it waits only because it clashes with a candidate accepted before it, or (Rule 2)
+            # because such a candidate's conflict region holds its own tet
             earlier = [j for j in claimed_by if position[j] < position[k]]
+            if k in waited:
+                assert use_enc and any(int(start[k]) in R.conflict_walk(
+                    int(start[j]) if out_facet[j, 0] < 0 else int(out_facet[j, 0]), tuple(out_points[j]),
+                    tv, tn, cc, r2, None) for j in earlier), k
+                continue
             assert any(claimed_by[j] & set(examined[k]) for j in earlier), k
     if not use_enc:
         assert not dropped.any() and (out_facet == -1).all()
     union = set().union(*claimed_by.values()) if claimed_by else set()
     now = np.flatnonzero(claim == round_stamp)
     assert set(now.tolist()) == union
-    others = np.setdiff1d(np.arange(cap), now)
+    assert set(np.flatnonzero(claim == -round_stamp).tolist()) == doomed
+    others = np.setdiff1d(np.arange(cap), np.flatnonzero(np.abs(claim) == round_stamp))
     np.testing.assert_array_equal(claim[others], claim_before[others])
 
 
