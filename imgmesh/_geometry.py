@@ -109,3 +109,17 @@ def signed_volumes(points, tets, out):
         wy = points[d, 1] - points[a, 1]
         wz = points[d, 2] - points[a, 2]
         out[m] = (ux * (vy * wz - vz * wy) + uy * (vz * wx - vx * wz) + uz * (vx * wy - vy * wx)) / 6.0
+
+
+@njit(cache=True)
+def tet_centroids(tet_vertices, points, ids, out):
+    """Centroids of tet rows ``ids`` into ``out[k]``: ``(((p0 + p1) + p2) + p3) / 4`` per
+    coordinate, the order numpy's ``points[tets].mean(axis=1)`` adds them in."""
+    for k in range(ids.shape[0]):
+        t = ids[k]
+        for c in range(3):
+            acc = points[tet_vertices[t, 0], c]
+            acc += points[tet_vertices[t, 1], c]
+            acc += points[tet_vertices[t, 2], c]
+            acc += points[tet_vertices[t, 3], c]
+            out[k, c] = acc / 4.0

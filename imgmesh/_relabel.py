@@ -33,6 +33,17 @@ def _face_fits(points, a, b, c, max_r, sin_bound):
 
 
 @njit(cache=True)
+def mark_contacts(tet_vertices, ids, labels, n_labels, dense):
+    """Set ``dense[v * n_labels + labels[t]]`` for every vertex ``v`` of every tet row
+    ``t`` in ``ids`` (the (vertex, label) contact table of :func:`relabel_by_centroid`)."""
+    for k in range(ids.shape[0]):
+        t = ids[k]
+        lab = np.int64(labels[t])
+        for j in range(4):
+            dense[np.int64(tet_vertices[t, j]) * n_labels + lab] = True
+
+
+@njit(cache=True)
 def _touches(dense, keys, key):
     """Key lookup in the dense boolean table ``dense`` when it is not empty, else in the
     sorted int64 ``keys``."""

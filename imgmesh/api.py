@@ -471,7 +471,7 @@ def mesh(
     cx, refinement = refine(oracle, criteria, seeds, seed_pairs, relative_error=rel,
                             facet_topology=facet_topology, progress=progress,
                             time_limit=limits.refinement_budget(remaining()), max_vertices=max_vertices,
-                            followup=followup)
+                            followup=followup, expected_vertices=estimate["vertices"])
     refinement["seconds"]["seeds"] = seed_seconds
     if thin is not None:
         refinement["seconds"]["thin_structures"] = thin_state.get("seconds", 0.0)

@@ -509,6 +509,27 @@ def vertex_dim(tets, tet_labels, n_points: int, *, interfaces=None) -> np.ndarra
     return dim
 
 
+def centroids_of_rows(tet_vertices, points, ids) -> np.ndarray:
+    """Centroids of rows ``ids`` of a tet table (compiled; the same values as
+    ``points[tet_vertices[ids]].mean(axis=1)`` without its ``(K, 4, 3)`` gather).
+
+    Parameters
+    ----------
+    tet_vertices : (T, 4) int array
+        Vertex ids per tet row; the rows ``ids`` must be finite.
+    points : (N, 3) float64 array
+    ids : (K,) int array
+
+    Returns
+    -------
+    (K, 3) float64 array
+    """
+    ids = np.ascontiguousarray(ids, dtype=np.int64)
+    out = np.empty((len(ids), 3))
+    _geometry.tet_centroids(tet_vertices, np.ascontiguousarray(points, dtype=np.float64), ids, out)
+    return out
+
+
 def circumspheres_into(tet_vertices, points, ids, centres, r2, min_edge2) -> None:
     """Circumcentre, squared circumradius and squared shortest edge of rows ``ids`` of a tet
     table, written in place (compiled; the kernel behind the refinement's per-tet records).

@@ -56,6 +56,14 @@ __all__ = ["RefinementStats", "refine"]
 # _refine.select_independent). Measured on the 2 mm head: 16 gives the same vertex count as
 # claiming the whole region in 457 rather than 527 rounds (CPU 8.2 s rather than 9.5 s).
 CLAIM_LIMIT = 16
+# Initial tet capacity from an estimated vertex count (refine(expected_vertices=)): a Delaunay
+# tetrahedralisation has about 6.2 tets per vertex (6.1 to 6.3 on the 2 mm head, abdomen and
+# partition meshes), and the estimate can be low by a quarter (the abdomen phantom: 104,788
+# estimated, 112,796 made, the thin-structure sampling included), so 8 per vertex; growing from
+# 4096 by doubling copied the per-tet arrays eight times there (0.4 s of 13). The cap keeps a
+# wild estimate from allocating gigabytes at once.
+TETS_PER_VERTEX = 8.0
+PRESIZE_MAX_TETS = 1 << 22
 
 @dataclass
 class RefinementStats:
@@ -76,7 +84,7 @@ class RefinementStats:
 
 class _Refiner:
     def __init__(self, oracle, criteria: Criteria, *, relative_error: float, facet_topology: str,
-                 progress, time_limit, max_vertices):
+                 progress, time_limit, max_vertices, expected_vertices=None):
         self.oracle = oracle
         self.criteria = criteria
         self.relative_error = float(relative_error)
@@ -94,7 +102,10 @@ class _Refiner:
         self.stage_rounds: dict[str, int] = {}
         self.pending_facets: list[np.ndarray] = []  # keys t * 4 + i of facets found bad
         self._timers: dict[str, float] = {}
-        self.tri = Triangulation(capacity=4096)
+        capacity = 4096
+        if expected_vertices is not None and expected_vertices > 0:
+            capacity = int(min(max(capacity, TETS_PER_VERTEX * float(expected_vertices)), PRESIZE_MAX_TETS))
+        self.tri = Triangulation(capacity=capacity)
         self.tri.track_changes(True)
         self.cap = 0
         self.kind = np.zeros(0, np.int8)
@@ -583,7 +594,7 @@ class _Refiner:
 
 def refine(oracle, criteria: Criteria, seeds, seed_pairs, *, relative_error: float = 1e-3,
            facet_topology: str = "manifold", progress=None, time_limit=None,
-           max_vertices=None, followup=None) -> tuple[LabelledComplex, dict]:
+           max_vertices=None, followup=None, expected_vertices=None) -> tuple[LabelledComplex, dict]:
     """Run restricted Delaunay refinement of ``oracle`` under ``criteria`` from ``seeds``.
 
     Parameters
@@ -612,6 +623,11 @@ def refine(oracle, criteria: Criteria, seeds, seed_pairs, *, relative_error: flo
         triangulation, the tets of those labels and their neighbours judged again (the
         thin-structure sampling of :mod:`imgmesh.thin` uses it); None ends it. The report's ``continued``
         counts the continuations.
+    expected_vertices : int, optional
+        An estimate of the vertices refinement will make (:func:`imgmesh.limits.estimate_vertices`):
+        the tet arrays are then allocated for ``TETS_PER_VERTEX`` times as many tets at once
+        (at most ``PRESIZE_MAX_TETS``) instead of growing by doubling from a few thousand. The
+        mesh is the same either way.
 
     Returns
     -------
@@ -628,6 +644,7 @@ def refine(oracle, criteria: Criteria, seeds, seed_pairs, *, relative_error: flo
         ``seeds`` is empty: the oracle has no interface to mesh.
     """
     refiner = _Refiner(oracle, criteria, relative_error=relative_error, facet_topology=facet_topology,
-                       progress=progress, time_limit=time_limit, max_vertices=max_vertices)
+                       progress=progress, time_limit=time_limit, max_vertices=max_vertices,
+                       expected_vertices=expected_vertices)
     cx = refiner.run(seeds, seed_pairs, followup)
     return cx, refiner.report()

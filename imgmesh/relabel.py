@@ -26,7 +26,7 @@ import numpy as np
 from . import _relabel as K
 from .complex import KIND_FAR, LabelledComplex
 from .criteria import Criteria
-from .geometry import circumspheres_into, dihedral_angles
+from .geometry import centroids_of_rows, circumspheres_into, dihedral_angles
 
 logger = logging.getLogger(__name__)
 
@@ -73,10 +73,10 @@ def relabel(complex_: LabelledComplex, oracle, criteria: Criteria) -> dict:
 def _relabel(tri, tv, ids, finite, label, oracle, criteria) -> tuple[int, int]:
     if len(ids) == 0:
         return 0, 0
-    corners = tri.points[tv[ids]]
-    centroid_label = np.asarray(oracle.labels(corners.mean(axis=1)), np.int32)
+    centroid_label = np.asarray(oracle.labels(centroids_of_rows(tv, tri.points, ids)), np.int32)
     differ = centroid_label != label[ids]
-    cand, new, corners = ids[differ], centroid_label[differ], corners[differ]
+    cand, new = ids[differ], centroid_label[differ]
+    corners = tri.points[tv[cand]]
     # a tet that joins a tissue must meet that tissue's cell criteria
     tissue = new != 0
     if tissue.any():
@@ -107,12 +107,12 @@ def _relabel(tri, tv, ids, finite, label, oracle, criteria) -> tuple[int, int]:
     # (vertex, label) contacts of the circumcentre labels, infinite tets excluded
     n_labels = int(max(label.max(initial=0), new.max(initial=0))) + 1
     fin = np.flatnonzero(finite)
-    keys = (tv[fin].astype(np.int64) * n_labels + label[fin, None]).ravel()
     if tri.n_vertices * n_labels <= TOUCH_TABLE_MAX:
         dense = np.zeros(tri.n_vertices * n_labels, np.bool_)  # (vertex, label) table
-        dense[keys] = True
+        K.mark_contacts(tv, fin.astype(np.int64), label, np.int64(n_labels), dense)
         sorted_keys = np.zeros(0, np.int64)
     else:
+        keys = (tv[fin].astype(np.int64) * n_labels + label[fin, None]).ravel()
         dense, sorted_keys = np.zeros(0, np.bool_), np.unique(keys)
     # slivers among the candidates and their neighbours (see relabel_by_centroid)
     near = np.unique(np.concatenate([cand, nb.ravel()]))

@@ -198,11 +198,13 @@ def thin_sizing(oracle, criteria: Criteria, *, fallback_size: float) -> ThinSizi
 
 def label_volume_errors(complex_, oracle) -> dict[int, float]:
     """Relative volume error of each label of ``complex_`` against ``oracle.label_volumes()``."""
-    lt = complex_.labelled_tets()
-    vol = np.abs(signed_volumes(lt.points, lt.tets))
+    tri = complex_.triangulation
+    rows = np.flatnonzero(complex_.finite_mask() & (complex_.tet_labels[: complex_.n_rows] != 0))
+    labels = complex_.tet_labels[rows]
+    vol = np.abs(signed_volumes(tri.points, tri.tet_vertices[rows]))
     target = oracle.label_volumes()
-    top = int(max(max(target, default=0), lt.labels.max(initial=0))) + 1
-    made = np.bincount(lt.labels, weights=vol, minlength=top)
+    top = int(max(max(target, default=0), labels.max(initial=0))) + 1
+    made = np.bincount(labels, weights=vol, minlength=top)
     return {int(lab): float(made[lab] / v - 1.0) for lab, v in target.items() if v > 0}
 
 

@@ -111,6 +111,34 @@ def test_signed_volumes_exact_on_integer_points():
         assert got[m] == float(det / 6)  # the determinant is exact, the division rounds once
 
 
+def test_centroids_of_rows_equal_numpy_mean():
+    """The compiled centroids of tet rows are numpy's ``points[tets].mean(axis=1)``, bit for bit
+    (the same additions in the same order), on random rows of a larger table."""
+    from imgmesh.geometry import centroids_of_rows
+
+    rng = np.random.default_rng(3)
+    points = rng.normal(size=(50, 3)) * 10.0 ** rng.integers(-3, 4, size=(50, 1))
+    table = rng.integers(0, 50, size=(200, 4)).astype(np.int32)
+    ids = rng.choice(200, 120, replace=False)
+    np.testing.assert_array_equal(centroids_of_rows(table, points, ids), points[table[ids]].mean(axis=1))
+    assert centroids_of_rows(table, points, np.zeros(0, np.int64)).shape == (0, 3)
+
+
+def test_relabel_contact_table_reference():
+    """``_relabel.mark_contacts`` sets exactly the (vertex, label) keys of the rows given."""
+    from imgmesh import _relabel
+
+    rng = np.random.default_rng(4)
+    table = rng.integers(0, 30, size=(100, 4)).astype(np.int32)
+    labels = rng.integers(0, 5, size=100).astype(np.int32)
+    ids = np.flatnonzero(rng.random(100) < 0.6).astype(np.int64)
+    dense = np.zeros(30 * 5, np.bool_)
+    _relabel.mark_contacts(table, ids, labels, np.int64(5), dense)
+    want = np.zeros(30 * 5, np.bool_)
+    want[(table[ids].astype(np.int64) * 5 + labels[ids, None]).ravel()] = True
+    np.testing.assert_array_equal(dense, want)
+
+
 def test_flat_tet():
     flat = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0]], float)
     assert q.signed_volumes(flat, ONE)[0] == 0
