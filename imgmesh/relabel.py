@@ -81,10 +81,10 @@ def _relabel(tri, tv, ids, finite, label, oracle, criteria) -> tuple[int, int]:
     tissue = new != 0
     if tissue.any():
         joining = cand[tissue]
-        cap = tv.shape[0]
-        cc, r2, me2 = np.full((cap, 3), np.nan), np.full(cap, np.inf), np.full(cap, np.inf)
-        circumspheres_into(tri.tet_vertices, tri.points, joining.astype(np.int64), cc, r2, me2)
-        fits = criteria.cell_badness(cc[joining], r2[joining], me2[joining], new[tissue])[1] <= 1.0 + 1e-9
+        k = len(joining)
+        cc, r2, me2 = np.full((k, 3), np.nan), np.full(k, np.inf), np.full(k, np.inf)
+        circumspheres_into(np.ascontiguousarray(tv[joining]), tri.points, np.arange(k, dtype=np.int64), cc, r2, me2)
+        fits = criteria.cell_badness(cc, r2, me2, new[tissue])[1] <= 1.0 + 1e-9
         keep = np.ones(len(cand), np.bool_)
         keep[np.flatnonzero(tissue)[~fits]] = False
         cand, new, corners = cand[keep], new[keep], corners[keep]
