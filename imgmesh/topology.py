@@ -210,12 +210,18 @@ def repair(complex_: LabelledComplex, *, max_passes: int = 20) -> dict:
         complex_.tet_labels[lt.ids] = new
     if report["remaining_edges"] or report["remaining_vertices"]:
         first = report
+        before = complex_.tet_labels.copy()
+        before[lt.ids] = lt.labels  # the labels before the first attempt
         lt = complex_.labelled_tets(margin=True)
         new, report = _repair(lt.points, lt.tets, lt.labels, max_passes, lt.neighbours, lt.labels == 0)
         if report["relabelled_tets"]:
             complex_.tet_labels[lt.ids] = new
-        for key in ("relabelled_tets", "relabelled_volume", "passes"):
-            report[key] += first[key]
+        # the figures of both attempts together, against the labels before the first
+        moved = new != before[lt.ids]
+        volumes = np.abs(K.tet_volumes(lt.points, lt.tets[moved]))
+        report["relabelled_tets"] = int(moved.sum())
+        report["relabelled_volume"] = float(volumes.sum())
+        report["passes"] += first["passes"]
         logger.info("manifold repair with the outside tets at the mesh's vertices: %d joined the "
                     "mesh (%.3g volume units), %d non-manifold edges and %d non-fan vertices left",
                     report["grown_tets"], report["grown_volume"], report["remaining_edges"],

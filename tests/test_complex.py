@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 import imgmesh
+import imgmesh.geometry
 from imgmesh.api import default_sizes
 from imgmesh.complex import KIND_FAR, LabelledComplex
 from imgmesh.criteria import Criteria
@@ -117,8 +118,14 @@ def test_repair_grows_the_mesh_only_where_it_must(refined):
     assert on.all() and set(lt.ids[lt.labels == 1]) == {a, b}
     assert not cx.far_vertices()[lt.vertex_ids].any()
     assert len(cx.labelled_tets().ids) == 2
+    labels_before = cx.tet_labels.copy()
     rep = repair(cx)
     cx.check()
+    # the report counts both attempts together, against the labels before the first
+    changed = np.flatnonzero(cx.tet_labels != labels_before)
+    assert rep["relabelled_tets"] == len(changed)
+    assert rep["relabelled_volume"] == pytest.approx(
+        np.abs(imgmesh.geometry.signed_volumes(tri.points, tri.tet_vertices[changed])).sum())
     assert rep["remaining_edges"] == 0 and rep["remaining_vertices"] == 0
     assert rep["grown_tets"] > 0 and rep["grown_volume"] > 0
     assert cx.tet_labels[a] == 1 and cx.tet_labels[b] == 1
