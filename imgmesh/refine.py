@@ -101,6 +101,8 @@ class _Refiner:
         self.manifold_floor = max(criteria.min_size, 1.0 * float(oracle.resolution))
         self.stage_rounds: dict[str, int] = {}
         self.pending_facets: list[np.ndarray] = []  # keys t * 4 + i of facets found bad
+        # tets found bad since the last collection (None: scan every tet at the next one)
+        self.pending_cells: list[np.ndarray] | None = None
         self._timers: dict[str, float] = {}
         capacity = 4096
         if expected_vertices is not None and expected_vertices > 0:
@@ -218,6 +220,8 @@ class _Refiner:
             badness = np.where(has_far, 1e6 + r, badness)
             bad = ((badness > 1.0) | has_far) & (r >= self.criteria.min_size)
             self.c_bad[cells] = np.where(bad, badness, 0.0)
+            if self.pending_cells is not None:  # (None: the next collection scans every tet)
+                self.pending_cells.append(cells[bad])
         self._tick("cells", t0)
 
         # facets
@@ -292,6 +296,19 @@ class _Refiner:
                  & ~self.f_stuck[t, i] & (t < self.tri.tet_neighbors[t, i]))
         self.pending_facets = [keys[valid]]
         return t[valid], i[valid]
+
+    def _cell_candidates(self, cap: int) -> np.ndarray:
+        """Live bad tets not given up, ascending. A tet becomes bad only when it is judged
+        (:meth:`_update`), so after one scan of every tet the candidates are the previous ones
+        plus the tets found bad since, filtered by what is still true now."""
+        if self.pending_cells is None:
+            cells = K.collect_bad_cells(self.c_bad, self.c_stuck, self.tri.tet_alive, cap)
+        else:
+            keys = np.unique(np.concatenate(self.pending_cells)) if self.pending_cells else np.zeros(0, np.int64)
+            keys = keys[keys < cap]
+            cells = keys[self.tri.tet_alive[keys] & (self.c_bad[keys] > 0.0) & ~self.c_stuck[keys]]
+        self.pending_cells = [cells]
+        return cells
 
     def _select(self, points, start, badness, *, encroachment: bool):
         order = np.lexsort((np.arange(len(badness)), -badness)).astype(np.int64)
@@ -484,6 +501,7 @@ class _Refiner:
             self.f_stuck[:] = False
             self.c_stuck[:] = False
             self.pending_facets = []
+            self.pending_cells = None  # every tet bad under the old criteria may go again
             self.stats.continued += 1
             self._loop(start_time)
             self._update()
@@ -537,7 +555,7 @@ class _Refiner:
                     self.f_stuck[ft, fi] = True
                 continue
             cap = self.cap
-            cells = K.collect_bad_cells(self.c_bad, self.c_stuck, self.tri.tet_alive, cap)
+            cells = self._cell_candidates(cap)
             if len(cells):
                 stage = "cells"
                 n = self._refine_cells(cells.astype(np.int64))
