@@ -747,22 +747,16 @@ def _calibrate_linear(grid: np.ndarray, values: np.ndarray, counts: np.ndarray):
         hess[np.diag_indices_from(hess)] += 1e-6 * max(float(np.abs(np.diag(hess)).max()), 1.0)
         # LAPACK for the few labels of most images (single-threaded there, the results as they
         # were); many labels: see _image.solve_dense
-        newton = -(np.linalg.solve(hess, grad) if len(values) <= SOLVE_LAPACK_MAX else _image.solve_dense(hess, grad))
-        # the Newton step, and when it gives no descent (the clipped step of many small labels
-        # can fail so), the diagonal one: each label's own curvature
-        diagonal = -grad / np.maximum(np.diag(hess), 1e-12)
+        step = -(np.linalg.solve(hess, grad) if len(values) <= SOLVE_LAPACK_MAX else _image.solve_dense(hess, grad))
         base = bias[values].copy()
-        for step in (newton, diagonal):
-            t = 1.0
-            while True:
-                trial = bias.copy()
-                trial[values] = np.clip(base + t * step, -CALIBRATION_LIMIT, CALIBRATION_LIMIT)
-                phi_t, grad_t = evaluate(trial)
-                if phi_t <= phi + 1e-4 * t * float(grad @ step) or t < 1e-3:
-                    break
-                t *= 0.5
-            if phi_t <= phi:
+        t = 1.0
+        while True:
+            trial = bias.copy()
+            trial[values] = np.clip(base + t * step, -CALIBRATION_LIMIT, CALIBRATION_LIMIT)
+            phi_t, grad_t = evaluate(trial)
+            if phi_t <= phi + 1e-4 * t * float(grad @ step) or t < 1e-3:
                 break
+            t *= 0.5
         if phi_t > phi:  # no descent left at the sampling's granularity
             break
         moved = float(np.abs(trial - bias).max())

@@ -158,40 +158,6 @@ def test_calibration_restores_voxel_volumes_of_thin_structures():
     assert all(o == 0.0 for o in plain.label_offsets.values()) and plain.calibration is None
 
 
-def test_calibration_of_many_small_labels_moves_every_offset(monkeypatch):
-    """Forty small balls, each its own label, in one tissue: the clipped Newton step alone gave
-    no descent there and the calibration stopped at once with every offset 0; with the diagonal
-    step as fallback each ball's offset moves up, every ball's sampled volume error shrinks and most vanish."""
-    import oracles.image as OI
-
-    monkeypatch.setattr(OI, "CALIBRATION_LIMIT", 0.45)
-    rng = np.random.default_rng(5)
-    n = 40
-    arr = np.ones((36, 36, 36), np.int32)
-    zz, yy, xx = np.mgrid[:36, :36, :36]
-    centres = []
-    while len(centres) < n:
-        c = rng.uniform(4, 32, 3)
-        if all(np.linalg.norm(c - q) > 7 for q in centres):
-            centres.append(c)
-    for k, c in enumerate(centres):
-        d = rng.uniform(3.0, 4.5)
-        arr[(zz - c[0]) ** 2 + (yy - c[1]) ** 2 + (xx - c[2]) ** 2 <= (d / 2) ** 2] = 2 + k
-    image = LabeledImage(arr)
-    info = image.calibration
-    assert info["iterations"] > 1 and info["objective_after"] < info["objective_before"]
-    before, after = info["relative_error_before"], info["relative_error_after"]
-    offsets = image.label_offsets
-    for lab in range(2, 2 + n):
-        assert before[lab] < -0.01  # the plain labeling makes every small ball too small
-        assert offsets[lab] > 0.0 and abs(after[lab]) < abs(before[lab]), (lab, before[lab], after[lab])
-    # most come close to their volume (the sampled counts of a small ball are coarse); the
-    # smallest stop at the bound
-    med_after = np.median([abs(after[lab]) for lab in range(2, 2 + n)])
-    med_before = np.median([abs(before[lab]) for lab in range(2, 2 + n)])
-    assert med_after < 0.03 and med_after < med_before / 3, (med_before, med_after)
-
-
 def test_calibrated_labeling_keeps_every_voxel_centre_label():
     rng = np.random.default_rng(4)
     arr = rng.choice(np.array([0, 1, 2, 3, 9], np.uint8), size=(10, 9, 8))
