@@ -102,6 +102,10 @@ class LabelledComplex:
         cap = self.n_rows
         return tri.tet_alive[:cap] & (tri.tet_vertices[:cap] >= 0).all(axis=1)
 
+    def labelled_mask(self) -> np.ndarray:
+        """(T,) bool: live finite tets with a non-zero label (the mesh's tets)."""
+        return self.finite_mask() & (self.tet_labels[: self.n_rows] != 0)
+
     def far_vertices(self) -> np.ndarray:
         """(V,) bool: the corners of the enlarged box, never part of the mesh nor moved."""
         return self.vertex_kind[: self.triangulation.n_vertices] == KIND_FAR
@@ -126,14 +130,13 @@ class LabelledComplex:
         tri = self.triangulation
         cap = self.n_rows
         tv = tri.tet_vertices[:cap]
-        finite = self.finite_mask()
-        labelled = finite & (self.tet_labels[:cap] != 0)
+        labelled = self.labelled_mask()
         if margin:
             tv_safe = np.where(tv >= 0, tv, 0)
             on_mesh = np.zeros(tri.n_vertices, np.bool_)
             on_mesh[tv[labelled].ravel()] = True
             far = self.far_vertices()
-            labelled |= finite & on_mesh[tv_safe].any(axis=1) & ~far[tv_safe].any(axis=1)
+            labelled |= self.finite_mask() & on_mesh[tv_safe].any(axis=1) & ~far[tv_safe].any(axis=1)
         keep = np.flatnonzero(labelled)
         used, tets = _compact(tri.n_vertices, tv[keep].astype(np.int64))
         return LabelledTets(keep, used, tri.points[used], tets, self.tet_labels[keep],
@@ -200,7 +203,7 @@ class LabelledComplex:
         infinite = alive & (tv < 0).any(axis=1)
         if np.any(self.tet_labels[:cap][infinite] != 0):
             raise ValueError("an infinite tet carries a non-zero label")
-        labelled = self.finite_mask() & (self.tet_labels[:cap] != 0)
+        labelled = self.labelled_mask()
         if np.any(self.far_vertices()[tv[labelled]]):
             raise ValueError("a labelled tet uses a corner of the enlarged bounding box")
 

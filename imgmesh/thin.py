@@ -199,7 +199,7 @@ def thin_sizing(oracle, criteria: Criteria, *, fallback_size: float) -> ThinSizi
 def label_volume_errors(complex_, oracle) -> dict[int, float]:
     """Relative volume error of each label of ``complex_`` against ``oracle.label_volumes()``."""
     tri = complex_.triangulation
-    rows = np.flatnonzero(complex_.finite_mask() & (complex_.tet_labels[: complex_.n_rows] != 0))
+    rows = np.flatnonzero(complex_.labelled_mask())
     labels = complex_.tet_labels[rows]
     vol = np.abs(signed_volumes(tri.points, tri.tet_vertices[rows]))
     target = oracle.label_volumes()

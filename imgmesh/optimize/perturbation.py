@@ -398,8 +398,7 @@ def _volumes_by_label(points, quads, labels, n_labels, *, moved=None) -> np.ndar
 
 def labelled_quality(cx):
     tri = cx.triangulation
-    cap = cx.n_rows
-    ids = np.flatnonzero(cx.finite_mask() & (cx.tet_labels[:cap] != 0))
+    ids = np.flatnonzero(cx.labelled_mask())
     return ids, K.tets_min_dihedral(tri.points, tri.tet_vertices, ids.astype(np.int64))
 
 
