@@ -29,6 +29,9 @@ INTERPOLATIONS = ("nearest", "linear", "smooth")
 CALIBRATION_LIMIT = 0.1  # largest |offset|: voxel centres keep their labels while offsets differ by < 1
 CALIBRATION_SUBDIVISION = 2  # samples per mixed interpolation cell: q^3
 CALIBRATION_TOLERANCE = 2e-4  # stop once every label's sampled volume is this close (relative)
+#: A calibration step may leave a label's volume error up to this (relative) even where the
+#: plain labeling was closer (a bulk label that gives a thin one its volume back), never more.
+CALIBRATION_SLACK = 5e-3
 CALIBRATION_ITERATIONS = 30
 CALIBRATION_MAX_SAMPLES = 4_000_000  # undecided samples kept (48 bytes each) before falling back to q = 1
 CALIBRATION_TABLE_MAX = 1 << 20  # offsets live in a table indexed by label value
@@ -692,7 +695,10 @@ def _calibrate_linear(grid: np.ndarray, values: np.ndarray, counts: np.ndarray):
     ``phi``. It is minimised by damped Newton steps on the sampled integral (see
     ``oracles._kernels`` for the sampling), with the Hessian counted by finite differences
     (:func:`_kernels.calibration_jacobian`), a backtracking line search and the bound
-    ``CALIBRATION_LIMIT``. Background keeps offset 0. Returns the offset table (indexed by
+    ``CALIBRATION_LIMIT``; when the Newton step is refused, the diagonal step (each label's own
+    curvature) is tried. A step is taken only when it lowers ``phi`` and leaves every label's
+    volume error within the larger of its uncalibrated error and ``CALIBRATION_SLACK`` (0.5%):
+    calibration never makes a label's volume worse than the plain labeling's beyond that. Background keeps offset 0. Returns the offset table (indexed by
     label value) and the diagnostics of :attr:`LabeledImage.calibration`.
     """
     margin = 2.0 * CALIBRATION_LIMIT
@@ -736,6 +742,7 @@ def _calibrate_linear(grid: np.ndarray, values: np.ndarray, counts: np.ndarray):
     phi, grad = evaluate(bias)
     phi_before = phi
     before = grad / target
+    allowed = np.maximum(np.abs(before), CALIBRATION_SLACK) + 1e-12
     iterations = 0
     while iterations < CALIBRATION_ITERATIONS and np.abs(grad / target).max() > CALIBRATION_TOLERANCE:
         iterations += 1
@@ -747,17 +754,29 @@ def _calibrate_linear(grid: np.ndarray, values: np.ndarray, counts: np.ndarray):
         hess[np.diag_indices_from(hess)] += 1e-6 * max(float(np.abs(np.diag(hess)).max()), 1.0)
         # LAPACK for the few labels of most images (single-threaded there, the results as they
         # were); many labels: see _image.solve_dense
-        step = -(np.linalg.solve(hess, grad) if len(values) <= SOLVE_LAPACK_MAX else _image.solve_dense(hess, grad))
+        newton = -(np.linalg.solve(hess, grad) if len(values) <= SOLVE_LAPACK_MAX else _image.solve_dense(hess, grad))
+        # the Newton step, and when it is refused the diagonal one (each label's own curvature:
+        # with many small labels the clipped Newton step can give no descent at all)
+        diagonal = -grad / np.maximum(np.diag(hess), 1e-12)
         base = bias[values].copy()
-        t = 1.0
-        while True:
-            trial = bias.copy()
-            trial[values] = np.clip(base + t * step, -CALIBRATION_LIMIT, CALIBRATION_LIMIT)
-            phi_t, grad_t = evaluate(trial)
-            if phi_t <= phi + 1e-4 * t * float(grad @ step) or t < 1e-3:
+        accepted = False
+        for step in (newton, diagonal):
+            # a step must lower the objective and leave no label's volume error above both its
+            # uncalibrated one and CALIBRATION_SLACK (lowering the objective alone can trade one
+            # label's error for others'): backtracking until both hold
+            t = 1.0
+            while True:
+                trial = bias.copy()
+                trial[values] = np.clip(base + t * step, -CALIBRATION_LIMIT, CALIBRATION_LIMIT)
+                phi_t, grad_t = evaluate(trial)
+                admissible = bool(np.all(np.abs(grad_t / target) <= allowed))
+                if (admissible and phi_t <= phi + 1e-4 * t * float(grad @ step)) or t < 1e-3:
+                    break
+                t *= 0.5
+            if admissible and phi_t <= phi:
+                accepted = True
                 break
-            t *= 0.5
-        if phi_t > phi:  # no descent left at the sampling's granularity
+        if not accepted:  # no admissible descent left at the sampling's granularity
             break
         moved = float(np.abs(trial - bias).max())
         bias, phi, grad = trial, phi_t, grad_t

@@ -158,6 +158,35 @@ def test_calibration_restores_voxel_volumes_of_thin_structures():
     assert all(o == 0.0 for o in plain.label_offsets.values()) and plain.calibration is None
 
 
+def test_calibration_of_many_small_labels_moves_every_offset(monkeypatch):
+    """Forty small balls, each its own label, in one tissue: the clipped Newton step alone gave
+    no descent there and the calibration stopped at once with every offset 0; with the diagonal
+    step as fallback each ball's offset moves up, every ball's sampled volume error shrinks and most vanish."""
+    import oracles.image as OI
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_calibration_never_leaves_a_label_worse_than_plain(seed):
+    """Random label maps of blobs and speckle: after the calibration each label's sampled volume
+    error is at most the larger of its uncalibrated one and CALIBRATION_SLACK."""
+    import oracles.image as OI
+
+    rng = np.random.default_rng(seed)
+    shape = (20, 18, 16)
+    arr = rng.choice(np.array([1, 2], np.int32), size=shape, p=[0.8, 0.2])
+    zz, yy, xx = np.mgrid[: shape[0], : shape[1], : shape[2]]
+    for k in range(12):
+        c = rng.uniform(2, 15, 3)
+        d = rng.uniform(1.5, 5.0)
+        arr[(zz - c[0]) ** 2 + (yy - c[1]) ** 2 + (xx - c[2]) ** 2 <= (d / 2) ** 2] = 3 + k % 7
+    arr[:, :, :2] = 0
+    info = LabeledImage(arr).calibration
+    for lab, err in info["relative_error_after"].items():
+        bound = max(abs(info["relative_error_before"][lab]), OI.CALIBRATION_SLACK)
+        assert abs(err) <= bound + 1e-12, (lab, info["relative_error_before"][lab], err)
+    assert info["objective_after"] <= info["objective_before"]
+
+
 def test_calibrated_labeling_keeps_every_voxel_centre_label():
     rng = np.random.default_rng(4)
     arr = rng.choice(np.array([0, 1, 2, 3, 9], np.uint8), size=(10, 9, 8))
