@@ -686,6 +686,16 @@ def _smoothed_indicators(arr: np.ndarray, values: np.ndarray, sigma: float) -> n
     return np.ascontiguousarray(out)
 
 
+def _calibration_unsettled(offsets: np.ndarray, rel: np.ndarray) -> bool:
+    """Whether the calibration should go on: some label's relative volume error ``rel`` is above
+    ``CALIBRATION_TOLERANCE``, not counting labels whose offset sits at the bound with an error
+    that asks for more of the same (too small at ``+CALIBRATION_LIMIT``, too large at
+    ``-CALIBRATION_LIMIT``): they cannot improve, and counting them ran the abdomen phantom's
+    calibration to 12 iterations instead of 3, for changes of 1e-5 in the other labels."""
+    pinned = ((offsets >= CALIBRATION_LIMIT) & (rel < 0)) | ((offsets <= -CALIBRATION_LIMIT) & (rel > 0))
+    return bool(np.abs(rel[~pinned]).max(initial=0.0) > CALIBRATION_TOLERANCE)
+
+
 def _calibrate_linear(grid: np.ndarray, values: np.ndarray, counts: np.ndarray):
     """Per-label offsets that make the labelled-trilinear volumes equal the voxel volumes.
 
@@ -744,7 +754,7 @@ def _calibrate_linear(grid: np.ndarray, values: np.ndarray, counts: np.ndarray):
     before = grad / target
     allowed = np.maximum(np.abs(before), CALIBRATION_SLACK) + 1e-12
     iterations = 0
-    while iterations < CALIBRATION_ITERATIONS and np.abs(grad / target).max() > CALIBRATION_TOLERANCE:
+    while iterations < CALIBRATION_ITERATIONS and _calibration_unsettled(bias[values], grad / target):
         iterations += 1
         jac = np.zeros((len(values), len(values)))
         if pairs is not None:

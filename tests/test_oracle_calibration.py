@@ -187,6 +187,30 @@ def test_calibration_never_leaves_a_label_worse_than_plain(seed):
     assert info["objective_after"] <= info["objective_before"]
 
 
+def test_a_label_pinned_at_the_bound_does_not_keep_the_calibration_going():
+    """The staircase sheet of ``_strands`` needs more offset than the bound allows: once the other
+    labels are within the tolerance the calibration stops (it ran to the iteration cap, about
+    three times as long on the abdomen phantom, when the pinned label counted)."""
+    import oracles.image as OI
+
+    image = LabeledImage(_strands())
+    info = image.calibration
+    after = info["relative_error_after"]
+    assert image.label_offsets[2] == OI.CALIBRATION_LIMIT and after[2] < -OI.CALIBRATION_TOLERANCE
+    assert abs(after[1]) <= OI.CALIBRATION_TOLERANCE and abs(after[3]) <= OI.CALIBRATION_TOLERANCE
+    assert info["iterations"] < OI.CALIBRATION_ITERATIONS
+    # the rule itself
+    lim, tol = OI.CALIBRATION_LIMIT, OI.CALIBRATION_TOLERANCE
+    settled = OI._calibration_unsettled
+    assert not settled(np.array([0.01, lim]), np.array([tol / 2, -0.05]))  # pinned, short: done
+    assert settled(np.array([0.01, lim]), np.array([tol / 2, 0.05]))  # at the bound, too large: goes on
+    assert not settled(np.array([0.01, -lim]), np.array([-tol / 2, 0.05]))
+    assert settled(np.array([0.01, -lim]), np.array([-tol / 2, -0.05]))
+    assert settled(np.array([0.01, 0.5 * lim]), np.array([tol / 2, -0.05]))  # not at the bound
+    assert settled(np.array([0.01, lim]), np.array([3 * tol, -0.05]))  # another label still off
+    assert not settled(np.array([lim, -lim]), np.array([-0.1, 0.1]))  # every label pinned
+
+
 def test_calibrated_labeling_keeps_every_voxel_centre_label():
     rng = np.random.default_rng(4)
     arr = rng.choice(np.array([0, 1, 2, 3, 9], np.uint8), size=(10, 9, 8))
