@@ -198,12 +198,13 @@ def facet_shape(rows, tet_vertices, points, centers, vertex_kind, surface_kind):
 
 @njit(cache=True)
 def select_independent(cand_points, cand_tet, cand_facet, order, use_encroachment,
-                       tet_vertices, tet_neighbors, cc, r2, restricted, f_center, f_r2,
+                       tet_neighbors, cc, r2, restricted, f_center, f_r2,
                        f_refinable, visit, claim, stack, round_stamp, visit_stamp0, claim_limit):
     """Choose candidates whose conflict regions are pairwise disjoint, worst first.
 
     The conflict region of a point is found by a breadth-first walk from ``cand_tet`` over
-    finite tets whose circumball contains it; an accepted point claims the first
+    tets whose circumball contains it (``cc``, ``r2``: a ``nan`` centre, as infinite and flat
+    tets have, is never entered); an accepted point claims the first
     ``claim_limit`` tets of its walk, and a candidate whose walk meets a claimed tet waits for the
     next round, at once (the rest of its region is not walked). With ``use_encroachment`` (cell
     candidates, Rule 2), a candidate inside the surface Delaunay ball of a restricted facet met on the way
@@ -273,8 +274,7 @@ def select_independent(cand_points, cand_tet, cand_facet, order, use_encroachmen
                     n = tet_neighbors[t, i]
                     if n < 0 or visit[n] == vs:
                         continue
-                    if tet_vertices[n, 0] < 0 or tet_vertices[n, 1] < 0 or tet_vertices[n, 2] < 0 or tet_vertices[n, 3] < 0:
-                        continue
+                    # an infinite (or flat) tet has a nan centre: the test below is False for it
                     e0 = px - cc[n, 0]
                     e1 = py - cc[n, 1]
                     e2 = pz - cc[n, 2]

@@ -316,7 +316,7 @@ class _Refiner:
         accepted, out_points, out_facet, dropped, vs = K.select_independent(
             np.ascontiguousarray(points, dtype=np.float64), np.ascontiguousarray(start, np.int64),
             np.zeros((len(points), 2), np.int64), order, encroachment,
-            self.tri.tet_vertices, self.tri.tet_neighbors, self.cc, self.r2, self.restricted,
+            self.tri.tet_neighbors, self.cc, self.r2, self.restricted,
             self.f_center, self.f_r2, self.f_refinable, self.visit, self.claim, self.stack,
             self._round_stamp, self._visit_stamp, CLAIM_LIMIT)
         self._visit_stamp = int(vs)

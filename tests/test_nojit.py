@@ -193,7 +193,7 @@ def run_kernels(inp: dict) -> dict:
             stack = np.zeros(cap, np.int64)
             acc, pts, fac, drop, vs = _refine.select_independent(
                 np.ascontiguousarray(inp["sel_cc"][cells]), cells, np.zeros((len(cells), 2), np.int64),
-                inp["sel_order"], enc, inp["sel_tv"], inp["sel_tn"], inp["sel_cc"], inp["sel_r2"],
+                inp["sel_order"], enc, inp["sel_tn"], inp["sel_cc"], inp["sel_r2"],
                 inp["sel_restricted"], inp["sel_f_center"], inp["sel_f_r2"], inp["sel_f_refinable"],
                 visit, claim, stack, 1, 0, limit)
             key = f"sel_{int(enc)}_{limit}"

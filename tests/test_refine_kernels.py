@@ -503,7 +503,7 @@ def test_select_independent_matches_greedy_reference(kind_data, seed, mode, clai
     claim_before = claim.copy()
     stack = np.zeros(cap, np.int64)
     accepted, out_points, out_facet, dropped, vs = K.select_independent(
-        points, start, np.zeros((len(points), 2), np.int64), order, use_enc, tv, tn, cc, r2, restricted,
+        points, start, np.zeros((len(points), 2), np.int64), order, use_enc, tn, cc, r2, restricted,
         f_center, f_r2, f_refinable, visit, claim, stack, round_stamp, visit_stamp0, claim_limit)
 
     e_acc, e_pts, e_fac, e_drop, walks, examined, doomed, waited = R.ref_select_independent(
@@ -566,11 +566,11 @@ def test_select_independent_claims_block_within_a_round():
     args = (np.zeros((cap, 4, 3)), np.zeros((cap, 4)), none)
     visit, claim, stack = np.zeros(cap, np.int64), np.zeros(cap, np.int64), np.zeros(cap, np.int64)
     acc, pts, fac, drop, vs = K.select_independent(points, start, np.zeros((2, 2), np.int64),
-                                                   np.array([1, 0], np.int64), False, tv, tn, cc, r2, none,
+                                                   np.array([1, 0], np.int64), False, tn, cc, r2, none,
                                                    *args, visit, claim, stack, 1, 0, 16)
     assert acc.tolist() == [False, True] and vs == 2
     acc, _, _, _, vs = K.select_independent(points[:1], start[:1], np.zeros((1, 2), np.int64),
-                                            np.array([0], np.int64), False, tv, tn, cc, r2, none, *args,
+                                            np.array([0], np.int64), False, tn, cc, r2, none, *args,
                                             visit, claim, stack, 2, vs, 16)
     assert acc.tolist() == [True] and vs == 3
 
