@@ -179,11 +179,11 @@ class _RemappedOracle:
             return {}
         return {lab: t for lab, t in base().items() if 0 < lab < len(self._lut) and self._lut[lab] == lab}
 
-    def local_thickness(self, *, cap):
+    def local_thickness(self, *, cap, labels=None):
         """The base oracle's local thickness: a kept label's thickness is the same in the
         remapped partition (its interfaces with removed labels become interfaces with the
         background, and the background's own thickness is never used)."""
-        return self._base.local_thickness(cap=cap)
+        return self._base.local_thickness(cap=cap, labels=labels)
 
     def seed_points(self):
         pts, pairs = self._base.seed_points()

@@ -27,6 +27,7 @@ meshed at the given sizes.
 from __future__ import annotations
 
 import dataclasses
+import inspect
 import logging
 import math
 import time
@@ -79,25 +80,44 @@ class ThinSizing:
         self.size_floor = float(size_floor)
         self.distance_floor = float(distance_floor)
         self.field = None  # oracles.thickness.ThicknessField, once prepared
+        self.field_labels = None  # the labels it holds (None: all)
         self._thin_labels = None  # thin_labels(), once computed
         self.levels: dict[int, int] = {}  # label -> index into THIN_LEVELS (labels refined)
         self.seconds = 0.0
 
-    def prepare(self):
-        """Compute the local thickness (once); returns the field."""
-        if self.field is None:
+    def prepare(self, labels=None):
+        """Compute the local thickness (once, for ``labels``: all when None); returns the field.
+
+        With an oracle whose ``local_thickness`` takes ``labels`` (:class:`oracles.LabeledImage`)
+        it is computed on the box around those labels only; asked for labels the field does
+        not hold, it is computed again for all of them together.
+        """
+        held = None if self.field is None else self.field_labels
+        wanted = None if labels is None else {int(v) for v in labels}
+        if self.field is None or (held is not None and (wanted is None or not wanted <= held)):
             t0 = time.perf_counter()
-            self.field = self._oracle.local_thickness(cap=self.cap)
+            fn = self._oracle.local_thickness
+            if wanted is not None and "labels" in inspect.signature(fn).parameters:
+                union = wanted | (held or set())
+                self.field = fn(cap=self.cap, labels=sorted(union))
+                self.field_labels = union
+            else:
+                self.field = fn(cap=self.cap)
+                self.field_labels = None
+            self._thin_labels = None
             self.seconds += time.perf_counter() - t0
         return self.field
 
-    def thin_labels(self) -> set[int]:
-        """Labels with a place thinner than the cap (one scan of the voxels, then kept)."""
+    def thin_labels(self, labels=None) -> set[int]:
+        """Labels (among ``labels``, or all) with a place thinner than the cap (one scan of the
+        field's voxels, then kept)."""
+        field = self.prepare(labels)
         if self._thin_labels is None:
-            field = self.prepare()
             values = np.asarray(field.grid[field.thickness < field.cap], np.int64)
             self._thin_labels = set(np.flatnonzero(np.bincount(values)).tolist()) if values.size else set()
-        return self._thin_labels
+            if self.field_labels is not None:
+                self._thin_labels &= self.field_labels
+        return self._thin_labels if labels is None else self._thin_labels & {int(v) for v in labels}
 
     @property
     def labels(self) -> list[int]:
@@ -108,11 +128,11 @@ class ThinSizing:
         """Local thickness and this run's factors at each point: ``(t, size factor, distance
         factor)``, the factors ``inf`` where the label is not refined or the place not thin."""
         labels = np.asarray(labels, np.int64)
-        t = self.prepare()(points, labels)
         size = np.full(len(labels), np.inf)
         dist = np.full(len(labels), np.inf)
         if not self.levels:
-            return t, size, dist
+            return np.full(len(labels), self.cap), size, dist
+        t = self.prepare(self.labels)(points, labels)
         # one lookup of each point's label among the refined ones, whatever their number
         keys = np.asarray(self.labels, np.int64)
         factors = np.asarray([THIN_LEVELS[self.levels[lab]] for lab in keys.tolist()])
@@ -145,7 +165,7 @@ class ThinSizing:
         off = sorted(lab for lab, err in errors.items() if abs(err) > THIN_TOLERANCE)
         if not off:
             return []
-        thin = self.thin_labels()
+        thin = self.thin_labels(off)
         changed = []
         for lab in off:
             if lab not in thin:

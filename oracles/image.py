@@ -427,20 +427,45 @@ class LabeledImage(Oracle):
         volumes = self.label_volumes()
         return {v: 2.0 * volumes[v] / a for v, a in zip(volumes, area)}
 
-    def local_thickness(self, *, cap: float):
+    def local_thickness(self, *, cap: float, labels=None):
         """Local thickness of the labels, as a :class:`oracles.thickness.ThicknessField`.
 
         Parameters
         ----------
         cap : float
             Largest thickness of interest (world units); thicker places report ``cap``.
+        labels : iterable of int, optional
+            Only these labels' thickness is needed: it is computed on the box around their
+            voxels widened by the cap's reach (plus two voxels), where it is the same as on
+            the whole image; the field answers ``cap`` outside that box, and its
+            :attr:`~oracles.thickness.ThicknessField.labels` names the labels it holds.
+            Default: every label, on the whole image.
 
         See :func:`oracles.thickness.local_thickness` (one pass over the voxels for every label).
         """
         from .thickness import ThicknessField, local_thickness
 
-        thick = local_thickness(self._grid, self._spacing, cap=cap)
-        return ThicknessField(self._grid, self._affine, thick, cap)
+        grid, affine, held, box = self._grid, self._affine, None, True
+        if labels is not None:
+            held = sorted({int(v) for v in labels})
+            lut = np.zeros(int(self._label_values.max(initial=0)) + 1, np.bool_)
+            lut[[v for v in held if 0 <= v < len(lut)]] = True
+            box = _flagged_box(self._grid, lut)
+            if box is None:  # none of them is in the image: nothing is thin
+                grid = self._grid[:1, :1, :1]
+            else:
+                lo, hi = box
+                margin = np.ceil(0.5 * float(cap) / self._spacing).astype(np.int64) + 2
+                lo = np.maximum(lo - margin, 0)
+                hi = np.minimum(hi + 1 + margin, np.asarray(self._grid.shape))
+                if np.any(lo > 0) or np.any(hi < np.asarray(self._grid.shape)):
+                    grid = np.ascontiguousarray(self._grid[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]])
+                    affine = self._affine.copy()
+                    affine[:3, 3] = self._affine[:3, :3] @ lo + self._affine[:3, 3]
+        thick = local_thickness(grid, self._spacing, cap=cap)
+        if labels is not None and box is None:
+            thick[:] = np.float32(cap)
+        return ThicknessField(grid, affine, thick, cap, labels=held)
 
     def components(self, *, connectivity: int = 1) -> dict[int, np.ndarray]:
         """Connected components of each non-zero label.
@@ -541,6 +566,20 @@ class LabeledImage(Oracle):
             f"LabeledImage(shape={self.shape}, spacing={np.round(self._spacing, 6).tolist()}, "
             f"labels={self._label_values.tolist()}, interpolation={self._interpolation!r})"
         )
+
+
+def _flagged_box(grid: np.ndarray, lut: np.ndarray):
+    """``(lo, hi)``: the smallest and largest voxel index (inclusive, per axis) of the voxels
+    whose label ``lut`` flags, or None when there are none."""
+    mask = lut[grid]
+    lo, hi = [], []
+    for axis in range(3):
+        hit = np.flatnonzero(mask.any(axis=tuple(a for a in range(3) if a != axis)))
+        if len(hit) == 0:
+            return None
+        lo.append(hit[0])
+        hi.append(hit[-1])
+    return np.asarray(lo, np.int64), np.asarray(hi, np.int64)
 
 
 def _parallel(n: int, minimum: int) -> bool:

@@ -98,12 +98,17 @@ class ThicknessField:
         :func:`local_thickness` of ``grid``.
     cap : float
         The cap it was computed with: the value where nothing thinner is known.
+    labels : list of int, optional
+        The labels whose thickness it holds (``grid`` may then be a box of the image around
+        them; elsewhere, and for other labels near the box's sides, the values say nothing).
+        None: every label.
     """
 
-    def __init__(self, grid, affine, thickness, cap: float):
+    def __init__(self, grid, affine, thickness, cap: float, *, labels=None):
         self.grid = grid
         self.thickness = thickness
         self.cap = float(cap)
+        self.labels = None if labels is None else [int(v) for v in labels]
         aff = np.asarray(affine, np.float64)
         self._minv = np.ascontiguousarray(np.linalg.inv(aff[:3, :3]))
         self._t = np.ascontiguousarray(aff[:3, 3])

@@ -157,6 +157,34 @@ def test_thickness_at_reads_the_label_asked_for():
     assert t[3] == 6.0  # outside the image: the cap (nothing known)
 
 
+@settings(max_examples=12, deadline=None)
+@given(seed=st.integers(0, 10**6), cap=st.sampled_from([2.0, 4.0, 7.0]))
+def test_thickness_of_some_labels_is_that_of_the_whole_image(seed, cap):
+    """``local_thickness(labels=...)`` works on a box around those labels: at every point of
+    them it reads what the field of the whole image reads (anisotropic spacing, random blobs,
+    sheets and speckle); other labels far from the box read the cap."""
+    rng = np.random.default_rng(seed)
+    shape = (26, 22, 18)
+    grid = rng.choice(np.array([1, 2], np.int32), size=shape, p=[0.9, 0.1])
+    ii, jj, kk = np.indices(shape)
+    for k in range(6):
+        c = rng.uniform(0, 22, 3)
+        r = rng.uniform(0.8, 3.5)
+        grid[(ii - c[0]) ** 2 + (jj - c[1]) ** 2 + (kk - c[2]) ** 2 <= r * r] = 3 + k % 3
+    grid[int(rng.integers(0, 26)), 3:12, 2:9] = 6  # a one-voxel sheet
+    image = oracles.LabeledImage(grid, spacing=(0.8, 1.0, 1.5))
+    whole = image.local_thickness(cap=cap)
+    for labels in ([6], [3, 5], [4]):
+        part = image.local_thickness(cap=cap, labels=labels)
+        assert part.labels == sorted(labels)
+        sel = np.isin(grid, labels)
+        pts = image.index_to_world(np.argwhere(sel).astype(float) + rng.uniform(-0.45, 0.45, (int(sel.sum()), 3)))
+        labs = grid[sel]
+        np.testing.assert_array_equal(part(pts, labs), whole(pts, labs))
+    far = image.local_thickness(cap=cap, labels=[99])  # not in the image: nothing is thin
+    assert np.all(far(image.index_to_world(np.argwhere(grid == 1)[:50].astype(float)), np.ones(50, np.int64)) == cap)
+
+
 # ------------------------------------------------------------------------- thin sampling
 def _volume_errors(mesh, arr):
     p = mesh.points[mesh.tets]
