@@ -320,6 +320,31 @@ def select_independent(cand_points, cand_tet, cand_facet, order, use_encroachmen
 
 
 @njit(cache=True)
+def merge_bad_cells(a, b, tet_alive, c_bad, c_stuck, n_tets):
+    """The ids in ``a`` or ``b`` (each ascending, without repeats) of live tets below ``n_tets``
+    with a positive badness that are not given up: ascending, once each (a merge, no sort)."""
+    out = np.empty(a.shape[0] + b.shape[0], np.int64)
+    i = 0
+    j = 0
+    n = 0
+    last = -1
+    while i < a.shape[0] or j < b.shape[0]:
+        if j >= b.shape[0] or (i < a.shape[0] and a[i] <= b[j]):
+            x = a[i]
+            i += 1
+        else:
+            x = b[j]
+            j += 1
+        if x == last:
+            continue
+        last = x
+        if x < n_tets and tet_alive[x] and c_bad[x] > 0.0 and not c_stuck[x]:
+            out[n] = x
+            n += 1
+    return out[:n]
+
+
+@njit(cache=True)
 def collect_bad_cells(c_bad, c_stuck, tet_alive, n_tets):
     """Ids of live tets with a positive badness that are not given up."""
     count = 0

@@ -304,9 +304,12 @@ class _Refiner:
         if self.pending_cells is None:
             cells = K.collect_bad_cells(self.c_bad, self.c_stuck, self.tri.tet_alive, cap)
         else:
-            keys = np.unique(np.concatenate(self.pending_cells)) if self.pending_cells else np.zeros(0, np.int64)
-            keys = keys[keys < cap]
-            cells = keys[self.tri.tet_alive[keys] & (self.c_bad[keys] > 0.0) & ~self.c_stuck[keys]]
+            # each pending array is ascending without repeats (a previous candidate list, or
+            # the tets judged by one update): merged, not sorted again
+            cells = np.zeros(0, np.int64)
+            for more in self.pending_cells:
+                cells = K.merge_bad_cells(cells, np.asarray(more, np.int64), self.tri.tet_alive,
+                                          self.c_bad, self.c_stuck, cap)
         self.pending_cells = [cells]
         return cells
 

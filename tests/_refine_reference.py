@@ -136,6 +136,12 @@ def ref_collect_bad_cells(c_bad, c_stuck, tet_alive, n_tets):
     return np.flatnonzero(np.asarray(tet_alive)[:n_tets] & bad & ~np.asarray(c_stuck)[:n_tets]).astype(np.int64)
 
 
+def ref_merge_bad_cells(a, b, c_bad, c_stuck, tet_alive, n_tets):
+    """``merge_bad_cells``: the ids of ``a`` and ``b`` that ``collect_bad_cells`` would list."""
+    keys = np.union1d(np.asarray(a, np.int64), np.asarray(b, np.int64))
+    return np.intersect1d(keys, ref_collect_bad_cells(c_bad, c_stuck, tet_alive, n_tets)).astype(np.int64)
+
+
 def ref_facet_segments_visit(table, tet_vertices, ids, labels):
     """What ``facet_segments`` must do for changed tets ``ids``.
 

@@ -593,6 +593,25 @@ def test_collect_bad_cells(entries, n_tets):
 
 
 @SETTINGS
+@given(st.lists(st.tuples(finite_or_not, st.booleans(), st.booleans()), min_size=1, max_size=50),
+       st.integers(0, 60), st.integers(0, 2**31))
+def test_merge_bad_cells(entries, n_tets, seed):
+    """Two ascending id lists without repeats (ids up to the table, some beyond ``n_tets``, some
+    in both) merge into what the candidate collection lists, ascending, once each."""
+    c_bad = np.array([e[0] for e in entries], dtype=np.float64)
+    c_stuck = np.array([e[1] for e in entries], dtype=np.bool_)
+    alive = np.array([e[2] for e in entries], dtype=np.bool_)
+    n_tets = min(n_tets, len(entries))
+    rng = np.random.default_rng(seed)
+    a = np.flatnonzero(rng.random(len(entries)) < 0.5).astype(np.int64)
+    b = np.flatnonzero(rng.random(len(entries)) < 0.3).astype(np.int64)
+    got = K.merge_bad_cells(a, b, alive, c_bad, c_stuck, n_tets)
+    np.testing.assert_array_equal(got, R.ref_merge_bad_cells(a, b, c_bad, c_stuck, alive, n_tets))
+    assert got.dtype == np.int64
+    np.testing.assert_array_equal(K.merge_bad_cells(b, a, alive, c_bad, c_stuck, n_tets), got)
+
+
+@SETTINGS
 @given(point_sets, st.integers(0, 2**31))
 def test_collect_restricted_faces(kind_data, seed):
     kind, data = kind_data
