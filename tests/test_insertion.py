@@ -227,6 +227,53 @@ def test_insertion_time_limit(monkeypatch):
     assert "insert" in OPTIMIZERS
 
 
+def test_a_flat_fragment_may_stand_for_a_layer_thinner_than_the_sampling(monkeypatch):
+    """A fragment of label 2 (attached to label 2 at a vertex) between labels 1 and 3, with an
+    oracle that finds only interfaces of label 2 near its faces (its layer thinner than the
+    sampling: no 1|3 interface nearby). A fat fragment is refused on the distance; a flat one
+    (``FLIP_THICKNESS`` raised so that this tet counts as flat) passes that check, near an
+    interface of the labels around it (counted in ``fragments_flat``). Found on a 1 x 1 x 3 mm
+    head: flat grey-matter fragments between CSF and white matter, 1.68 degrees."""
+    from imgmesh.criteria import Criteria
+
+    cx = _random_complex(3, n=400)
+    tri, lab = cx.triangulation, cx.tet_labels
+
+    def touches(row, label):
+        return any(((lab[tri.incident_tets(int(v))] == label) & (tri.incident_tets(int(v)) != row)).any()
+                   for v in tri.tet_vertices[row])
+
+    rows = [int(r) for r in np.flatnonzero(cx.finite_mask()) if lab[r] == 1
+            and (lab[tri.tet_neighbors[r]] == 1).all() and (tri.tet_vertices[tri.tet_neighbors[r]] >= 0).all()
+            and touches(r, 2)]
+    assert rows
+    row = rows[0]
+    lab[tri.tet_neighbors[row][:2]] = 3
+    lab[row] = 2
+
+    class LayerOracle:  # every segment crosses an interface of label 2 (with label 1) at its middle
+        resolution = 1.0
+
+        def intersect(self, a, b, *, relative_error=1e-3):
+            n = len(a)
+            return 0.5 * (np.asarray(a) + np.asarray(b)), np.full(n, 2), np.full(n, 1)
+
+    crit = Criteria.build(facet_angle=None, facet_size=10.0, facet_distance=1.0, cell_radius_edge_ratio=None,
+                          cell_size=None, min_size=1e-3)
+    state = _state(cx)
+    fat = I.Inserter(cx, oracle=LayerOracle(), criteria=crit)
+    assert not fat.try_fragment(row, 0.0)
+    assert fat.stats["fragments_refused_distance"] > 0 and fat.stats["fragments_flat"] == 0
+    assert _state(cx) == state
+    monkeypatch.setattr(I, "FLIP_THICKNESS", 1e9)
+    flat = I.Inserter(cx, oracle=LayerOracle(), criteria=crit)
+    kept = flat.try_fragment(row, 0.0)
+    assert flat.stats["fragments_flat"] >= 1 and flat.stats["fragments_refused_distance"] == 0
+    if not kept:  # refused later (topology or insertion): nothing changed
+        assert _state(cx) == state
+    cx.check()
+
+
 def test_fragments_take_a_neighbours_label():
     """``try_fragment`` on single tets of label 2 put inside label 1 of a random complex: one
     that touches label 2 at a vertex takes label 1 (then a point is inserted on that side) or

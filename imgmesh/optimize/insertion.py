@@ -159,7 +159,7 @@ class Inserter:
                       "flips_with_insertion": 0, "flips_refused_topology": 0, "flips_refused_angle": 0,
                       "flips_refused_distance": 0, "fragments_out": 0, "fragments_with_insertion": 0,
                       "fragments_refused_component": 0, "fragments_refused_angle": 0,
-                      "fragments_refused_distance": 0, "fragments_refused_topology": 0,
+                      "fragments_refused_distance": 0, "fragments_flat": 0, "fragments_refused_topology": 0,
                       "fragments_refused_insertion": 0, "fragments_dropped": 0, "fragments_dropped_volume": 0.0}
 
     def _cell_badness(self, points, quads, labels) -> float:
@@ -426,12 +426,18 @@ class Inserter:
             if any(angle(pts, *f) < floor - 1e-9 for f, _ in new):
                 self.stats["fragments_refused_angle"] += 1
                 continue
-            # (a lone fragment's faces replace the island's: they must lie near its interfaces)
+            # (a lone fragment's faces replace the island's: they must lie near its interfaces; so
+            # must those of a flat attached one, which lie within its thickness of its own faces:
+            # where its label is thinner than the sampling, the interface of the two labels around
+            # it may not be near, one with its own label is)
             if self.criteria is not None and not all(
                     self._near_interface([f], (other, nb), among=(own, other, nb) if lone else None)
                     for f, nb in new):
-                self.stats["fragments_refused_distance"] += 1
-                continue
+                if lone or not self._flat(quad, (own, other)) or not all(
+                        self._near_interface([f], (other, nb), among=(own, other, nb)) for f, nb in new):
+                    self.stats["fragments_refused_distance"] += 1
+                    continue
+                self.stats["fragments_flat"] += 1
             lab[row] = other
             if self._problems(quad) > before:
                 lab[row] = own
@@ -456,6 +462,14 @@ class Inserter:
         if lone:
             self.stats["fragments_dropped"] += 1
             self.stats["fragments_dropped_volume"] += volume
+
+    def _flat(self, quad, pair) -> bool:
+        """Whether the tet ``quad`` is thinner than ``FLIP_THICKNESS`` of the facet_distance of
+        the labels ``pair`` at its centroid (always, where that distance is unconstrained)."""
+        pts = self.tri.points
+        c = pts[quad].mean(axis=0)[None, :]
+        limit = float(np.min(self.criteria.facet_distance.evaluate_sides(np.vstack([c, c]), np.asarray(pair))))
+        return not np.isfinite(limit) or _thickness(pts[quad]) <= FLIP_THICKNESS * limit
 
     def _near_interface(self, triangles, pair, among=None) -> bool:
         """Whether each triangle's circumcentre is within facet_distance of the interface between
