@@ -394,7 +394,8 @@ class Inserter:
         vertices have no more non-manifold places than before; when its faces that become
         interface faces keep their smallest angle at least ``min(facet_angle, the smallest of
         its four faces)`` and lie within facet_distance of the interface between their labels
-        (of any two of the labels around, for a lone one); and, when ``M`` is a label, when the
+        (of any two of the labels around, for a lone one, and for a flat one: thinner than
+        ``FLIP_THICKNESS`` of facet_distance, counted in ``fragments_flat``); and, when ``M`` is a label, when the
         insertion succeeds. Otherwise nothing changes. The sliver's (tiny) volume moves from
         its label to ``M``."""
         tri, cx = self.tri, self.cx
