@@ -44,8 +44,12 @@ __all__ = ["THIN_LEVELS", "THIN_TOLERANCE", "ThinSizing", "thin_sizing", "label_
 
 #: The bounds, gentlest first: ``(facet_size, facet_distance)`` at most these
 #: times the local thickness. A label that loses volume at the sizes given is refined at the
-#: first level where it is thin; one still off after that goes to the next level.
-THIN_LEVELS = ((2.0, 0.2), (1.0, 0.1), (1.0, 0.05), (0.7, 0.025))
+#: first level where it is thin; one still off after that goes to the next level. The first,
+#: gentlest level serves labels just past the tolerance: on a thick-slice head (1 x 1 x 3 mm,
+#: CSF 2.3% short) it keeps the volume with 34,876 added vertices where (2.0, 0.2) added 72,731;
+#: on the abdomen phantom and the whole-body case the meshes keep their vertex counts and volumes
+#: within 0.1% (benchmarks/README.md).
+THIN_LEVELS = ((3.0, 0.4), (2.0, 0.2), (1.0, 0.1), (1.0, 0.05), (0.7, 0.025))
 #: A structure is thin where it is thinner than this times the largest facet_size / cell_size
 #: given; the bounds apply there only.
 THIN_BELOW = 3.0
