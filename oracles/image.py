@@ -445,13 +445,14 @@ class LabeledImage(Oracle):
         """
         from .thickness import ThicknessField, local_thickness
 
-        grid, affine, held, box = self._grid, self._affine, None, True
+        grid, affine, held, empty = self._grid, self._affine, None, False
         if labels is not None:
             held = sorted({int(v) for v in labels})
             lut = np.zeros(int(self._label_values.max(initial=0)) + 1, np.bool_)
             lut[[v for v in held if 0 <= v < len(lut)]] = True
             box = _flagged_box(self._grid, lut)
-            if box is None:  # none of them is in the image: nothing is thin
+            empty = box is None
+            if empty:  # none of them is in the image: nothing is thin
                 grid = self._grid[:1, :1, :1]
             else:
                 lo, hi = box
@@ -463,7 +464,7 @@ class LabeledImage(Oracle):
                     affine = self._affine.copy()
                     affine[:3, 3] = self._affine[:3, :3] @ lo + self._affine[:3, 3]
         thick = local_thickness(grid, self._spacing, cap=cap)
-        if labels is not None and box is None:
+        if empty:
             thick[:] = np.float32(cap)
         return ThicknessField(grid, affine, thick, cap, labels=held)
 

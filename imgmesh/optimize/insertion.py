@@ -464,12 +464,18 @@ class Inserter:
             self.stats["fragments_dropped"] += 1
             self.stats["fragments_dropped_volume"] += volume
 
+    def _distance_limit(self, centres, pair) -> float:
+        """The smallest facet_distance of either label of ``pair`` at the points ``centres``
+        ((K, 3); ``inf`` where unconstrained)."""
+        labels = np.asarray(pair)
+        return float(np.min(self.criteria.facet_distance.evaluate_sides(
+            np.vstack([centres, centres]), np.repeat(labels, len(centres)))))
+
     def _flat(self, quad, pair) -> bool:
         """Whether the tet ``quad`` is thinner than ``FLIP_THICKNESS`` of the facet_distance of
         the labels ``pair`` at its centroid (always, where that distance is unconstrained)."""
         pts = self.tri.points
-        c = pts[quad].mean(axis=0)[None, :]
-        limit = float(np.min(self.criteria.facet_distance.evaluate_sides(np.vstack([c, c]), np.asarray(pair))))
+        limit = self._distance_limit(pts[quad].mean(axis=0)[None, :], pair)
         return not np.isfinite(limit) or _thickness(pts[quad]) <= FLIP_THICKNESS * limit
 
     def _near_interface(self, triangles, pair, among=None) -> bool:
@@ -485,8 +491,7 @@ class Inserter:
         if np.any(n2 == 0):
             return False
         cc = triangle_circumcentres(p0, p1, p2)
-        labels = np.array([pair[0], pair[1]])
-        limit = np.min(self.criteria.facet_distance.evaluate_sides(np.vstack([cc, cc]), np.repeat(labels, len(cc))))
+        limit = self._distance_limit(cc, pair)
         if not np.isfinite(limit):
             return True
         if self.oracle is None:
