@@ -362,3 +362,81 @@ def test_last_moves_never_lower_the_smallest_angle():
     np.testing.assert_array_equal(tri.points[interface], p1[interface])  # no oracle: interface vertices stay
     assert _patches(cx) == patches  # (flips may change faces, never a patch's topology)
     cx.check()
+
+
+def _refined_three_junction():
+    from imgmesh.criteria import Criteria
+    from imgmesh.api import default_sizes
+    from imgmesh.refine import refine
+
+    ph = phantoms.three_junction()
+    crit = Criteria.build(min_size=default_sizes(ph, per_label=False)["min_size"], label_values=ph.label_values,
+                          facet_angle=25.0, cell_radius_edge_ratio=3.0, **CRIT)
+    cx, _ = refine(ph, crit, *ph.seed_points())
+    return ph, crit, cx
+
+
+def test_mixed_insertion_keeps_the_complex_valid_and_raises_angles():
+    """``Inserter.try_mixed`` on the interface slivers of a refined three-junction phantom (each
+    tried directly, as if nothing else had treated it): some are removed; after each kept
+    insertion the smallest angle of the complex has not dropped, every new interface triangle
+    keeps the facet angle and lies within facet_distance of its pair's interface (or replaces
+    triangles that did not, of at least its area), the new vertex is on an interface, volumes
+    move within ``MIXED_VOLUME_BUDGET``, and no component, label or manifold place is lost or
+    made; a refused try changes nothing."""
+    ph, crit, cx = _refined_three_junction()
+    tri, lab = cx.triangulation, cx.tet_labels
+    ins = I.Inserter(cx, oracle=ph, criteria=crit)
+    m0 = cx.to_mesh()
+    assert Q.quality(m0)["non_manifold_patch_edges"] == 0
+    pieces, volumes = _label_pieces(m0), Q.volume_by_label(m0)
+    ids, q = I.labelled_quality(cx)
+    straddling = [int(r) for r in ids[np.argsort(q)] if (lab[tri.tet_neighbors[r]] != lab[r]).any()]
+    kept = 0
+    for quad in [tri.tet_vertices[r].copy() for r in straddling[:60]]:
+        row = I._row_of(tri, quad)
+        if row < 0:
+            continue
+        q_before = I.labelled_quality(cx)[1].min()
+        state, faces_before = _state(cx), set(_interface_faces(cx))
+        alive = set(np.flatnonzero(tri.vertex_status[:tri.n_vertices] == 0).tolist())
+        if not ins.try_mixed(row, 25.0):
+            assert _state(cx) == state
+            continue
+        kept += 1
+        assert I._row_of(tri, quad) < 0  # the sliver is gone
+        assert I.labelled_quality(cx)[1].min() >= q_before - 1e-9
+        faces_after = set(_interface_faces(cx))
+        new, gone = faces_after - faces_before, faces_before - faces_after
+        (v,) = set(np.flatnonzero(tri.vertex_status[:tri.n_vertices] == 0).tolist()) - alive
+        assert new and all(v in f for f, _ in new)  # the new interface is the point joined to edges
+        floor = min([25.0] + [I.K.triangle_min_angle(tri.points, *g) for g, _ in gone])
+        assert min(I.K.triangle_min_angle(tri.points, *f) for f, _ in new) >= floor - 1e-9
+        assert ins._no_farther(np.asarray([f for f, _ in new]), np.asarray([p for _, p in new]),
+                               np.asarray([f for f, _ in faces_before - faces_after]).reshape(-1, 3),
+                               np.asarray([p for _, p in faces_before - faces_after]).reshape(-1, 2))
+        cx.check()
+    assert kept > 0 and ins.stats["mixed_inserted"] == kept
+    m1 = cx.to_mesh()
+    assert Q.quality(m1)["non_manifold_patch_edges"] == 0
+    assert manifold_defects(m1.points, m1.tets, m1.tet_labels) == {"non_manifold_edges": 0, "non_fan_vertices": 0}
+    assert _label_pieces(m1) == pieces
+    for label, vol in Q.volume_by_label(m1).items():
+        assert abs(vol - volumes[label]) <= I.MIXED_VOLUME_BUDGET * volumes[label] + 1e-12
+    assert np.all(Q.signed_volumes(m1.points, m1.tets) > 0)
+
+
+def test_mixed_insertion_needs_an_oracle_and_takes_back_what_fails(monkeypatch):
+    ph, crit, cx = _refined_three_junction()
+    tri, lab = cx.triangulation, cx.tet_labels
+    ids, q = I.labelled_quality(cx)
+    rows = [int(r) for r in ids[np.argsort(q)] if (lab[tri.tet_neighbors[r]] != lab[r]).any()][:20]
+    state = _state(cx)
+    assert not any(I.Inserter(cx).try_mixed(r, 25.0) for r in rows)  # nothing to judge the faces by
+    # every insertion made is taken back when its new faces are farther from the interfaces
+    monkeypatch.setattr(I.Inserter, "_no_farther", lambda self, *args: False)
+    ins = I.Inserter(cx, oracle=ph, criteria=crit)
+    assert not any(ins.try_mixed(r, 25.0) for r in rows if I._row_of(tri, tri.tet_vertices[r]) >= 0)
+    assert ins.stats["mixed_refused_distance"] > 0 and ins.stats["reverted"] == ins.stats["mixed_refused_distance"]
+    assert _state(cx) == state
+    cx.check()

@@ -52,13 +52,26 @@ vertices, or, when the sliver is a whole component of its label in the mesh, whe
 less than ``FRAGMENT_VOLUME`` of a voxel's volume (the trace of a one- or two-voxel island
 the sizes cannot carry; reported as ``fragments_dropped`` with their volume).
 
+A sliver that none of these treats (in head meshes: a flat piece of white or grey matter at
+a place where the grey-matter layer is thinner than the sampling, its vertices corners and
+junction vertices of the CSF / grey / white junctions, labelled against the image there) may
+get a point whose conflict region holds tets of several labels (:meth:`Inserter.try_mixed`):
+each new tet takes the label of the region tet whose boundary face it stands on, so the
+region's boundary faces keep their labels on both sides and nothing outside the region
+changes; inside it the interface becomes the new point joined to the boundary edges where
+the label changes. Kept only when every label of the region keeps a tet there, the smallest
+angle rises, the new interface triangles keep the facet angle (or that of the triangles they
+replace) and lie within facet_distance of their pair's interface (or, where the replaced
+triangles did not, cover no more area away from it than they did), the cell criteria and a
+volume budget (``MIXED_VOLUME_BUDGET``) hold and no non-manifold place appears.
+
 Last, the ``LAST_MOVES`` worst slivers left get one vertex move each, searched as hard as
 perturbation's last stages (:class:`imgmesh.optimize.perturbation.VertexMover`, with all its
 checks: labels, angles, facet angles, cell criteria, volume budget; interface vertices along
 their interface), then one more insertion try.
 
-``flip=False`` turns flips, fragments and the last moves off: then every region stays exactly
-the same polyhedron and no vertex moves.
+``flip=False`` turns flips, fragments, mixed insertions and the last moves off: then every
+region stays exactly the same polyhedron and no vertex moves.
 """
 from __future__ import annotations
 
@@ -67,11 +80,12 @@ import time
 
 import numpy as np
 
-from ..complex import KIND_INTERIOR, LabelledComplex
+from ..complex import KIND_INTERIOR, KIND_SURFACE, LabelledComplex
 from ..geometry import circumspheres_into, dihedral_angles, signed_volumes, triangle_circumcentres
 from ..topology import non_manifold_faces
 from . import _kernels as K
-from .perturbation import CELL_SLACK, DIM_INTERIOR, DIM_JUNCTION, DIM_SURFACE, HARD_EFFORT, VertexMover, labelled_quality
+from .perturbation import (CELL_SLACK, DIM_INTERIOR, DIM_JUNCTION, DIM_SURFACE, HARD_EFFORT, VertexMover,
+                           _labels_by_quad, _volumes_by_label, labelled_quality)
 
 logger = logging.getLogger(__name__)
 
@@ -109,6 +123,14 @@ FRAGMENT_VOLUME = 0.05
 LAST_MOVES = 20
 # Conflict regions larger than this are not considered (a far-reaching circumball).
 MAX_REGION = 200
+# A sliver nothing else treats may get a point whose conflict region holds several labels
+# (Inserter.try_mixed): candidates are its circumcentre, the points along its largest face's
+# normal and MIXED_POINTS points drawn uniformly in its circumball; at most MIXED_TRIES of them,
+# best predicted first, are inserted and checked; the volumes these insertions move between
+# labels stay within MIXED_VOLUME_BUDGET of each label's volume in all.
+MIXED_POINTS = 64
+MIXED_TRIES = 8
+MIXED_VOLUME_BUDGET = 1e-4
 
 
 def _row_of(tri, quad, rows=None) -> int:
@@ -160,7 +182,13 @@ class Inserter:
                       "flips_refused_distance": 0, "fragments_out": 0, "fragments_with_insertion": 0,
                       "fragments_refused_component": 0, "fragments_refused_angle": 0,
                       "fragments_refused_distance": 0, "fragments_flat": 0, "fragments_refused_topology": 0,
-                      "fragments_refused_insertion": 0, "fragments_dropped": 0, "fragments_dropped_volume": 0.0}
+                      "fragments_refused_insertion": 0, "fragments_dropped": 0, "fragments_dropped_volume": 0.0,
+                      "mixed_tried": 0, "mixed_inserted": 0, "mixed_refused_distance": 0,
+                      "mixed_refused_topology": 0, "mixed_refused_volume": 0}
+        # points for try_mixed come from their own stream, so that the other candidates do not
+        # depend on how often it ran
+        self.mixed_rng = np.random.Generator(self.rng.bit_generator.jumped())
+        self.volume = self.drift = None
 
     def _cell_badness(self, points, quads, labels) -> float:
         if self.criteria is None or len(quads) == 0:
@@ -172,13 +200,16 @@ class Inserter:
         bad = self.criteria.cell_badness(cc, r2, me2, np.asarray(labels))[1]
         return float(np.nan_to_num(bad, nan=np.inf).max())
 
-    def _candidates(self, quad) -> np.ndarray:
+    def _ball_points(self, quad, rng, draws: int = RANDOM_DRAWS):
+        """``(fixed, random)``: the sliver's circumcentre and the points along the normal of its
+        largest face (``NORMAL_OFFSETS``), and ``draws`` points drawn (by ``rng``) uniformly in
+        its circumball; None for a flat or degenerate ball."""
         pts = self.tri.points
         cc, r2, me2 = np.empty((1, 3)), np.empty(1), np.empty(1)
         circumspheres_into(np.asarray([quad], np.int32), pts, np.zeros(1, np.int64), cc, r2, me2)
         c, r = cc[0], float(np.sqrt(r2[0]))
         if not (np.isfinite(c).all() and np.isfinite(r)) or r <= 0:
-            return np.zeros((0, 3))
+            return None
         p = pts[np.asarray(quad)]
         best, normal = -1.0, None
         for j in range(4):
@@ -188,10 +219,17 @@ class Inserter:
             if a > best:
                 best, normal = a, n / a if a > 0 else n
         out = np.asarray([c + s * r * normal for s in NORMAL_OFFSETS])
-        g = self.rng.normal(size=(RANDOM_DRAWS, 3))
-        g *= (r * self.rng.uniform(0.0, 1.0, size=(RANDOM_DRAWS, 1)) ** (1.0 / 3.0)
+        g = rng.normal(size=(draws, 3))
+        g *= (r * rng.uniform(0.0, 1.0, size=(draws, 1)) ** (1.0 / 3.0)
               / np.linalg.norm(g, axis=1, keepdims=True))
         g += c
+        return out, g
+
+    def _candidates(self, quad) -> np.ndarray:
+        ball = self._ball_points(quad, self.rng)
+        if ball is None:
+            return np.zeros((0, 3))
+        out, g = ball
         # tets of another label around the sliver: a point in one of their circumballs would
         # put it in the conflict region
         tri, cx = self.tri, self.cx
@@ -214,30 +252,72 @@ class Inserter:
         """``(q_new, q_old, new_quads, points, old_quads)`` for inserting ``p``: the new tets as
         quads into ``points`` (the region's vertices, then ``p``), or None when its conflict
         region is not made of finite tets of ``label`` containing ``row``."""
+        plan = self._region_plan(p, row)
+        if plan is None:
+            return None
+        if (plan["old_labels"] != label).any():
+            self.stats["rejected_labels"] += 1
+            return None
+        return plan["q_new"], plan["q_old"], plan["new"], plan["points"], plan["old"]
+
+    def _region_plan(self, p, row):
+        """What inserting ``p`` would make, when its conflict region consists of finite tets
+        and contains ``row``, else None: a dict with ``old`` (the region's quads),
+        ``old_labels``, ``new`` (the new tets as quads into ``points``: the region's vertices,
+        then ``p``), ``owners`` (each new tet's label: that of the region tet whose boundary face
+        it stands on), ``q_new`` / ``q_old`` (smallest dihedral angle of the new labelled tets /
+        of the region's labelled tets), ``faces`` and ``pairs`` (the new interface triangles,
+        into ``points``, and their label pairs: ``p`` joined to each boundary edge whose two
+        faces have different owners), ``removed`` (the region's interior interface triangles,
+        global vertex ids) and ``used`` (the global ids behind ``points[:-1]``)."""
         tri, cx = self.tri, self.cx
         region = tri.conflict_region(p, hint=int(row))
         if len(region) == 0 or len(region) > MAX_REGION or row not in region:
             return None
-        tv, tn = tri.tet_vertices, tri.tet_neighbors
+        tv, tn, lab = tri.tet_vertices, tri.tet_neighbors, cx.tet_labels
         quads = tv[region]
-        if (quads < 0).any() or (cx.tet_labels[region] != label).any():
+        if (quads < 0).any():
             self.stats["rejected_labels"] += 1
             return None
+        labels = lab[region]
         inside = np.isin(tn[region], region)
-        faces = []
+        faces, owners = [], []
         for j in range(4):
             sel = ~inside[:, j]
             if sel.any():
                 # the face opposite vertex j, oriented so that (face, p) is positive like the tet
                 # with p in place of vertex j
                 faces.append(np.where(np.arange(4)[None, :] == j, -1, quads[sel]))
+                owners.append(labels[sel])
         new = np.concatenate(faces)  # -1 marks p's place
+        owners = np.concatenate(owners).astype(np.int64)
         used = np.unique(quads)
         points = np.vstack([tri.points[used], p[None, :]])
         remap = np.full(new.shape, len(used), np.int64)
         remap[new >= 0] = np.searchsorted(used, new[new >= 0])
         old_local = np.searchsorted(used, quads)
-        return _min_dihedral(points, remap), _min_dihedral(points, old_local), remap, points, quads
+        plan = {"old": quads, "old_labels": labels, "new": remap, "owners": owners, "points": points, "used": used,
+                "q_new": _min_dihedral(points, remap[owners != 0]),
+                "q_old": _min_dihedral(points, old_local[labels != 0])}
+        if (labels == labels[0]).all():
+            plan["faces"], plan["removed"] = np.zeros((0, 3), np.int64), np.zeros((0, 3), np.int64)
+            plan["pairs"], plan["removed_pairs"] = np.zeros((0, 2), np.int64), np.zeros((0, 2), np.int64)
+            return plan
+        # boundary edges (each in two boundary faces) whose faces have different owners
+        tris = np.sort(remap, axis=1)[:, :3]  # p's index is the largest
+        edges = np.concatenate([tris[:, [0, 1]], tris[:, [0, 2]], tris[:, [1, 2]]])
+        who = np.tile(owners, 3)
+        order = np.lexsort((who, edges[:, 1], edges[:, 0]))
+        edges, who = edges[order], who[order]
+        first = np.flatnonzero((edges[0::2] == edges[1::2]).all(axis=1) & (who[0::2] != who[1::2])) * 2
+        plan["faces"] = np.column_stack([edges[first], np.full(len(first), len(used))])
+        plan["pairs"] = np.column_stack([who[first], who[first + 1]])
+        across = lab[tn[region]]
+        k, j = np.nonzero(inside & (across != labels[:, None]) & (labels[:, None] < across))  # each face once
+        plan["removed"] = np.asarray([[int(x) for i, x in enumerate(quads[a]) if i != b] for a, b in zip(k, j)],
+                                     np.int64).reshape(-1, 3)
+        plan["removed_pairs"] = np.column_stack([labels[k], across[k, j]]).astype(np.int64)
+        return plan
 
     def try_sliver(self, row) -> bool:
         """Insert the best admissible candidate point for the sliver at tet ``row``."""
@@ -277,15 +357,9 @@ class Inserter:
             if self._cell_badness(points, new_local, np.full(len(new_local), label)) > max(CELL_SLACK, old_bad) + 1e-9:
                 self.stats["rejected_cells"] += 1
                 return False
-        res = tri.insert(p, hint=int(row))
-        if res.status != "inserted":
+        res = self._insert_point(p, row, KIND_INTERIOR)
+        if res is None:
             return False
-        cx.fit()
-        if len(cx.vertex_kind) < tri.n_vertices:
-            kind = np.zeros(max(tri.n_vertices, 2 * len(cx.vertex_kind)), np.int8)
-            kind[: len(cx.vertex_kind)] = cx.vertex_kind
-            cx.vertex_kind = kind
-        cx.vertex_kind[res.vertex] = KIND_INTERIOR
         cx.tet_labels[res.created] = label
         # the insertion made exactly the predicted tets (the same exact conflict region): check
         created_q = _min_dihedral(tri.points, tri.tet_vertices[res.created].astype(np.int64))
@@ -295,6 +369,21 @@ class Inserter:
             return False
         self.stats["points_inserted"] += 1
         return True
+
+    def _insert_point(self, p, row, kind):
+        """Insert ``p`` into the triangulation (located from tet ``row``) as a vertex of
+        ``kind``; the insertion's result, or None when it did not insert."""
+        tri, cx = self.tri, self.cx
+        res = tri.insert(p, hint=int(row))
+        if res.status != "inserted":
+            return None
+        cx.fit()
+        if len(cx.vertex_kind) < tri.n_vertices:
+            grown = np.zeros(max(tri.n_vertices, 2 * len(cx.vertex_kind)), np.int8)
+            grown[: len(cx.vertex_kind)] = cx.vertex_kind
+            cx.vertex_kind = grown
+        cx.vertex_kind[res.vertex] = kind
+        return res
 
     def _edge_interface_faces(self, u, w) -> int:
         """The number of interface faces (any label pair) that contain edge ``uw``."""
@@ -459,6 +548,121 @@ class Inserter:
             self.stats["fragments_refused_insertion"] += 1
         return False
 
+    def try_mixed(self, row, facet_angle: float) -> bool:
+        """For a sliver that nothing else treats: insert a point whose conflict region holds
+        tets of several labels (the sliver's circumcentre, points along its largest face's
+        normal and ``MIXED_POINTS`` points drawn in its circumball), each new tet taking the
+        label of the region tet whose boundary face it stands on (:meth:`_region_plan`). The
+        region's boundary faces keep their labels on both sides, so the rest of the complex is
+        untouched; inside the region the interface becomes the point joined to the boundary
+        edges where the label changes. Candidates are taken best predicted first (the
+        smallest dihedral angle of the new labelled tets, which must exceed the region's), at
+        most ``MIXED_TRIES`` of them, and one is kept only when every label of the region
+        keeps a tet, the new interface triangles keep their smallest angle at least
+        ``min(facet_angle, that of the interface triangles they replace)`` and lie within
+        facet_distance of the interface of their label pair (the oracle's bisection along their
+        normals), no new tet exceeds its cell criteria by more than ``CELL_SLACK`` (nor more
+        than the region's tets did), the volumes moved between labels stay within
+        ``MIXED_VOLUME_BUDGET`` of each label's volume in all, and the interface faces at the
+        region's vertices have no more non-manifold places than before. Otherwise nothing
+        changes. Counted in ``mixed_inserted``. Needs an oracle and the criteria (else False)."""
+        tri, cx = self.tri, self.cx
+        if self.oracle is None or self.criteria is None:
+            return False  # nothing to judge the new interface triangles by
+        quad = tri.tet_vertices[row].astype(np.int64)
+        ball = self._ball_points(quad, self.mixed_rng, MIXED_POINTS)
+        if ball is None:
+            return False
+        self.stats["mixed_tried"] += 1
+        plans = []
+        angle = K.triangle_min_angle
+        for p in np.concatenate(ball):
+            plan = self._region_plan(p, row)
+            if plan is None or len(plan["faces"]) == 0 or plan["q_new"] <= plan["q_old"] + 1e-9:
+                continue
+            if set(plan["owners"].tolist()) != set(plan["old_labels"].tolist()):
+                continue  # a label of the region would lose its tets there
+            pts = tri.points
+            floor = min([facet_angle] + [angle(pts, *f) for f in plan["removed"]])
+            loc = plan["points"]
+            if min(angle(loc, *f) for f in plan["faces"]) < floor - 1e-9:
+                continue
+            plans.append((plan["q_new"], len(plans), p, plan))
+        plans.sort(key=lambda x: (-x[0], x[1]))
+        for _, _, p, plan in plans[:MIXED_TRIES]:
+            if self._mixed_insert(row, quad, p, plan):
+                self.stats["mixed_inserted"] += 1
+                return True
+            row = _row_of(tri, quad)
+            if row < 0:
+                raise RuntimeError("insertion: the sliver is gone after an insertion was taken back")
+        return False
+
+    def _mixed_insert(self, row, quad, p, plan) -> bool:
+        """Make the insertion ``plan`` of :meth:`try_mixed` and keep it if its checks pass."""
+        tri, cx = self.tri, self.cx
+        old, old_labels, owners = plan["old"], plan["old_labels"], plan["owners"]
+        if self.criteria is not None:
+            old_bad = self._cell_badness(tri.points, old, old_labels)
+            if self._cell_badness(plan["points"], plan["new"], owners) > max(CELL_SLACK, old_bad) + 1e-9:
+                self.stats["rejected_cells"] += 1
+                return False
+        n = int(max(cx.tet_labels.max(initial=0), owners.max(initial=0))) + 1
+        if self.volume is None or len(self.volume) < n:
+            lt = cx.labelled_tets()
+            self.volume = _volumes_by_label(lt.points, lt.tets, lt.labels, n)
+            self.drift = np.zeros(n) if self.drift is None else np.pad(self.drift, (0, n - len(self.drift)))
+        delta = (_volumes_by_label(plan["points"], plan["new"], owners, n)
+                 - _volumes_by_label(tri.points, old, old_labels, n))
+        drift = self.drift + delta
+        if np.any(np.abs(drift) > MIXED_VOLUME_BUDGET * self.volume + 1e-12):
+            self.stats["mixed_refused_volume"] += 1
+            return False
+        vertices = np.unique(old)
+        before = self._problems(vertices)
+        res = self._insert_point(p, row, KIND_SURFACE)
+        if res is None:
+            return False
+        v = int(res.vertex)
+        created = np.asarray(res.created, np.int64)
+        hidden = (tri.vertex_status[vertices] != 0).any()
+        if len(created) != len(plan["new"]) or hidden:
+            self._revert(v, old, old_labels)
+            return False
+        # each created tet stands on one boundary face of the region: its owner's label
+        used = plan["used"]
+        want = np.sort(np.where(plan["new"] < len(used), used[np.minimum(plan["new"], len(used) - 1)], v), axis=1)
+        cx.tet_labels[created] = _labels_by_quad(want, owners, tri.tet_vertices[created])
+        faces = np.where(plan["faces"] < len(used), used[np.minimum(plan["faces"], len(used) - 1)], v)
+        if not self._no_farther(faces, plan["pairs"], plan["removed"], plan["removed_pairs"]):
+            self.stats["mixed_refused_distance"] += 1
+            self._revert(v, old, old_labels)
+            return False
+        if self._problems(np.append(vertices, v)) > before:
+            self.stats["mixed_refused_topology"] += 1
+            self._revert(v, old, old_labels)
+            return False
+        self.drift = drift
+        return True
+
+    def _no_farther(self, faces, pairs, removed, removed_pairs) -> bool:
+        """Whether the interface triangles ``faces`` (with ``pairs``) that replace ``removed``
+        (with ``removed_pairs``) are at least as near the image's interfaces: every new one
+        lies within facet_distance of the interface of its pair (:meth:`_near_mask`), or the
+        area of those that do not is at most the area of the replaced ones that did not (where
+        the labels there are thinner than the sampling, the replaced triangles may already miss
+        it: a region labelled against the image)."""
+        near = self._near_mask(faces, pairs)
+        if near.all():
+            return True
+        pts = self.tri.points
+
+        def area(t):
+            return float(np.linalg.norm(np.cross(pts[t[:, 1]] - pts[t[:, 0]], pts[t[:, 2]] - pts[t[:, 0]]), axis=1).sum())
+
+        was_near = self._near_mask(removed, removed_pairs)
+        return area(faces[~near]) <= area(removed[~was_near]) + 1e-12
+
     def _count_fragment(self, lone: bool, volume: float):
         if lone:
             self.stats["fragments_dropped"] += 1
@@ -482,41 +686,57 @@ class Inserter:
         """Whether each triangle's circumcentre is within facet_distance of the interface between
         the labels ``pair``, along the triangle's normal (the oracle's bisection); with
         ``among`` (labels), of an interface between any two of them."""
-        pts = self.tri.points
-        tris = np.asarray(triangles, np.int64)
-        p0, p1, p2 = pts[tris[:, 0]], pts[tris[:, 1]], pts[tris[:, 2]]
-        u, w = p1 - p0, p2 - p0
-        n = np.cross(u, w)
-        n2 = (n * n).sum(axis=1)
-        if np.any(n2 == 0):
-            return False
-        cc = triangle_circumcentres(p0, p1, p2)
-        limit = self._distance_limit(cc, pair)
-        if not np.isfinite(limit):
-            return True
-        if self.oracle is None:
-            return _thickness(pts[np.unique(tris)]) <= FLIP_THICKNESS * limit
-        nrm = n / np.sqrt(n2)[:, None]
-        on, la, lb = self.oracle.intersect(cc - limit * nrm, cc + limit * nrm, relative_error=self.relative_error)
-        on = np.asarray(on, np.float64)
-        ok = np.isfinite(on).all(axis=1)
-        la, lb = np.asarray(la), np.asarray(lb)
-        if among is None:
-            ok &= ((la == pair[0]) & (lb == pair[1])) | ((la == pair[1]) & (lb == pair[0]))
-        else:
-            ok &= np.isin(la, list(among)) & np.isin(lb, list(among)) & (la != lb)
-        return bool(ok.all())
+        tris = np.asarray(triangles, np.int64).reshape(-1, 3)
+        return bool(self._near_mask(tris, np.tile(np.asarray(pair, np.int64), (len(tris), 1)), among=among).all())
 
-    def _revert(self, v, old_quads, label):
-        """Remove the inserted vertex: the tets before come back; give them ``label``."""
+    def _near_mask(self, tris, pairs, among=None) -> np.ndarray:
+        """:meth:`_near_interface` per triangle, each with its own label pair (rows of ``pairs``);
+        the facet_distance limit of each triangle is that of its pair at its circumcentre."""
+        pts = self.tri.points
+        p0, p1, p2 = pts[tris[:, 0]], pts[tris[:, 1]], pts[tris[:, 2]]
+        n = np.cross(p1 - p0, p2 - p0)
+        n2 = (n * n).sum(axis=1)
+        out = n2 > 0
+        if not out.any():
+            return out
+        cc = triangle_circumcentres(p0, p1, p2)
+        k = len(tris)
+        limit = self.criteria.facet_distance.evaluate_sides(np.vstack([cc, cc]), np.concatenate([pairs[:, 0], pairs[:, 1]]))
+        limit = np.minimum(limit[:k], limit[k:])
+        free = out & ~np.isfinite(limit)
+        check = out & np.isfinite(limit)
+        if self.oracle is None:
+            if check.any():
+                check &= _thickness(pts[np.unique(tris[check])]) <= FLIP_THICKNESS * limit.min(where=check, initial=np.inf)
+            return free | check
+        if check.any():
+            nrm = n[check] / np.sqrt(n2[check])[:, None]
+            reach = limit[check][:, None]
+            on, la, lb = self.oracle.intersect(cc[check] - reach * nrm, cc[check] + reach * nrm,
+                                               relative_error=self.relative_error)
+            ok = np.isfinite(np.asarray(on, np.float64)).all(axis=1)
+            la, lb = np.asarray(la), np.asarray(lb)
+            pa, pb = pairs[check, 0], pairs[check, 1]
+            if among is None:
+                ok &= ((la == pa) & (lb == pb)) | ((la == pb) & (lb == pa))
+            else:
+                ok &= np.isin(la, list(among)) & np.isin(lb, list(among)) & (la != lb)
+            check[check] = ok
+        return free | check
+
+    def _revert(self, v, old_quads, labels):
+        """Remove the inserted vertex: the tets before come back; give them ``labels`` (one
+        label, or one per row of ``old_quads``)."""
         tri, cx = self.tri, self.cx
         tri.remove(int(v))
         cx.fit()
-        want = {tuple(sorted(q)) for q in old_quads.tolist()}
+        labels = np.broadcast_to(np.asarray(labels), (len(old_quads),))
+        want = {tuple(sorted(q)): int(lab) for q, lab in zip(old_quads.tolist(), labels.tolist())}
         for u in np.unique(old_quads):
             for t in tri.incident_tets(int(u)):
-                if tuple(sorted(tri.tet_vertices[t].tolist())) in want:
-                    cx.tet_labels[t] = label
+                key = tuple(sorted(tri.tet_vertices[t].tolist()))
+                if key in want:
+                    cx.tet_labels[t] = want[key]
         cx.vertex_kind[v] = 0
         self.stats["reverted"] += 1
 
@@ -543,8 +763,10 @@ def insert(complex_: LabelledComplex, oracle=None, *, sliver_bound: float = 10.0
         When no point can be inserted for a sliver carrying two interface triangles against
         one label, try the 2-2 flip of the interface there, then an insertion on the other
         side (:meth:`Inserter.try_flip`); for a sliver whose four neighbours carry other labels,
-        give it one of theirs (:meth:`Inserter.try_fragment`); and a last vertex move for the
-        worst slivers left. False: interface faces never change and no vertex moves.
+        give it one of theirs (:meth:`Inserter.try_fragment`); failing these, a point whose
+        conflict region holds several labels (:meth:`Inserter.try_mixed`); and a last vertex
+        move for the worst slivers left. False: interface faces never change and no vertex
+        moves.
     facet_angle : float
         A flip keeps the smallest angle of the new interface triangles at least
         ``min(facet_angle, the old ones')``.
@@ -567,7 +789,8 @@ def insert(complex_: LabelledComplex, oracle=None, *, sliver_bound: float = 10.0
         ``complete``, ``stop_reason``, ``iterations``, ``slivers_tried``, ``candidates``,
         ``points_inserted`` (also as ``moves_tried`` / ``moves_kept``), rejection counts,
         flips and fragments (``fragments_dropped``: lone slivers that left their label, and
-        ``fragments_dropped_volume``), ``last_moves``,
+        ``fragments_dropped_volume``), mixed insertions (``mixed_tried``, ``mixed_inserted``,
+        ``mixed_refused_*``), ``last_moves``,
         ``seconds``, ``min_dihedral_before``/``after``, ``slivers_before``/``after``.
     """
     if isinstance(max_iterations, bool) or not isinstance(max_iterations, (int, np.integer)) or max_iterations < 1:
@@ -604,6 +827,10 @@ def insert(complex_: LabelledComplex, oracle=None, *, sliver_bound: float = 10.0
                 continue
             row = _row_of(tri, quad)
             if flip and row >= 0 and ins.try_fragment(row, facet_angle):
+                done += 1
+                continue
+            row = _row_of(tri, quad)
+            if flip and row >= 0 and ins.try_mixed(row, facet_angle):
                 done += 1
         ids, q = labelled_quality(complex_)
         if progress is not None:
