@@ -381,7 +381,8 @@ def test_mixed_insertion_keeps_the_complex_valid_and_raises_angles():
     tried directly, as if nothing else had treated it): some are removed; after each kept
     insertion the smallest angle of the complex has not dropped, every new interface triangle
     keeps the facet angle and lies within facet_distance of its pair's interface (or replaces
-    triangles that did not, of at least its area), the new vertex is on an interface, volumes
+    triangles that did not, of at least its area), the new vertex is a vertex of the new
+    interface (on the phantom's interface, within the tolerance, when put there), volumes
     move within ``MIXED_VOLUME_BUDGET``, and no component, label or manifold place is lost or
     made; a refused try changes nothing."""
     ph, crit, cx = _refined_three_junction()
@@ -392,7 +393,7 @@ def test_mixed_insertion_keeps_the_complex_valid_and_raises_angles():
     pieces, volumes = _label_pieces(m0), Q.volume_by_label(m0)
     ids, q = I.labelled_quality(cx)
     straddling = [int(r) for r in ids[np.argsort(q)] if (lab[tri.tet_neighbors[r]] != lab[r]).any()]
-    kept = 0
+    kept = on_interface = 0
     for quad in [tri.tet_vertices[r].copy() for r in straddling[:60]]:
         row = I._row_of(tri, quad)
         if row < 0:
@@ -412,11 +413,17 @@ def test_mixed_insertion_keeps_the_complex_valid_and_raises_angles():
         assert new and all(v in f for f, _ in new)  # the new interface is the point joined to edges
         floor = min([25.0] + [I.K.triangle_min_angle(tri.points, *g) for g, _ in gone])
         assert min(I.K.triangle_min_angle(tri.points, *f) for f, _ in new) >= floor - 1e-9
+        if cx.vertex_kind[v] == KIND_SURFACE:  # put on the interface: the phantom's labels change within the tolerance
+            on_interface += 1
+            step = 2e-3 * ph.resolution
+            around = tri.points[v] + step * np.vstack([np.eye(3), -np.eye(3)])
+            assert len(np.unique(ph.labels(around))) > 1
         assert ins._no_farther(np.asarray([f for f, _ in new]), np.asarray([p for _, p in new]),
                                np.asarray([f for f, _ in faces_before - faces_after]).reshape(-1, 3),
                                np.asarray([p for _, p in faces_before - faces_after]).reshape(-1, 2))
         cx.check()
     assert kept > 0 and ins.stats["mixed_inserted"] == kept
+    assert 0 < on_interface == ins.stats["mixed_on_interface"]
     m1 = cx.to_mesh()
     assert Q.quality(m1)["non_manifold_patch_edges"] == 0
     assert manifold_defects(m1.points, m1.tets, m1.tet_labels) == {"non_manifold_edges": 0, "non_fan_vertices": 0}

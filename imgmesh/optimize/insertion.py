@@ -157,6 +157,18 @@ def _thickness(p) -> float:
     return best
 
 
+def _largest_face_normal(p) -> np.ndarray:
+    """The unit normal of the largest face of the tet ``p`` (4, 3) (zero for a degenerate one)."""
+    best, normal = -1.0, np.zeros(3)
+    for j in range(4):
+        f = np.delete(p, j, axis=0)
+        n = np.cross(f[1] - f[0], f[2] - f[0])
+        a = float(np.linalg.norm(n))
+        if a > best:
+            best, normal = a, n / a if a > 0 else n
+    return normal
+
+
 def _min_dihedral(points, quads) -> float:
     if len(quads) == 0:
         return 180.0
@@ -183,7 +195,7 @@ class Inserter:
                       "fragments_refused_component": 0, "fragments_refused_angle": 0,
                       "fragments_refused_distance": 0, "fragments_flat": 0, "fragments_refused_topology": 0,
                       "fragments_refused_insertion": 0, "fragments_dropped": 0, "fragments_dropped_volume": 0.0,
-                      "mixed_tried": 0, "mixed_inserted": 0, "mixed_refused_distance": 0,
+                      "mixed_tried": 0, "mixed_inserted": 0, "mixed_on_interface": 0, "mixed_refused_distance": 0,
                       "mixed_refused_topology": 0, "mixed_refused_volume": 0}
         # points for try_mixed come from their own stream, so that the other candidates do not
         # depend on how often it ran
@@ -210,14 +222,7 @@ class Inserter:
         c, r = cc[0], float(np.sqrt(r2[0]))
         if not (np.isfinite(c).all() and np.isfinite(r)) or r <= 0:
             return None
-        p = pts[np.asarray(quad)]
-        best, normal = -1.0, None
-        for j in range(4):
-            f = np.delete(p, j, axis=0)
-            n = np.cross(f[1] - f[0], f[2] - f[0])
-            a = float(np.linalg.norm(n))
-            if a > best:
-                best, normal = a, n / a if a > 0 else n
+        normal = _largest_face_normal(pts[np.asarray(quad)])
         out = np.asarray([c + s * r * normal for s in NORMAL_OFFSETS])
         g = rng.normal(size=(draws, 3))
         g *= (r * rng.uniform(0.0, 1.0, size=(draws, 1)) ** (1.0 / 3.0)
@@ -565,7 +570,10 @@ class Inserter:
         than the region's tets did), the volumes moved between labels stay within
         ``MIXED_VOLUME_BUDGET`` of each label's volume in all, and the interface faces at the
         region's vertices have no more non-manifold places than before. Otherwise nothing
-        changes. Counted in ``mixed_inserted``. Needs an oracle and the criteria (else False)."""
+        changes. Candidates put on an interface first (each moved along the sliver's normal to
+        where the oracle's labels change, within the ball's radius), at most ``MIXED_TRIES`` of
+        them, then as many of the others. Counted in ``mixed_inserted`` (``mixed_on_interface``
+        for the first kind). Needs an oracle and the criteria (else False)."""
         tri, cx = self.tri, self.cx
         if self.oracle is None or self.criteria is None:
             return False  # nothing to judge the new interface triangles by
@@ -574,9 +582,18 @@ class Inserter:
         if ball is None:
             return False
         self.stats["mixed_tried"] += 1
+        points = np.concatenate(ball)
+        # the candidates put on an interface along the sliver's normal come first: the new
+        # vertex is then an interface vertex on the image's interface
+        normal = _largest_face_normal(tri.points[quad])
+        reach = np.linalg.norm(points - ball[0][0], axis=1).max(initial=0.0)
+        on, _, _ = self.oracle.intersect(points - reach * normal, points + reach * normal,
+                                         relative_error=self.relative_error)
+        on = np.asarray(on, np.float64)
+        on = on[np.isfinite(on).all(axis=1)]
         plans = []
         angle = K.triangle_min_angle
-        for p in np.concatenate(ball):
+        for k, p in enumerate(np.concatenate([on, points])):
             plan = self._region_plan(p, row)
             if plan is None or len(plan["faces"]) == 0 or plan["q_new"] <= plan["q_old"] + 1e-9:
                 continue
@@ -587,19 +604,22 @@ class Inserter:
             loc = plan["points"]
             if min(angle(loc, *f) for f in plan["faces"]) < floor - 1e-9:
                 continue
-            plans.append((plan["q_new"], len(plans), p, plan))
-        plans.sort(key=lambda x: (-x[0], x[1]))
-        for _, _, p, plan in plans[:MIXED_TRIES]:
-            if self._mixed_insert(row, quad, p, plan):
+            plans.append((k >= len(on), -plan["q_new"], k, p, plan))
+        plans.sort(key=lambda x: x[:3])
+        projected = [x for x in plans if not x[0]][:MIXED_TRIES]
+        for raw, _, _, p, plan in projected + [x for x in plans if x[0]][:MIXED_TRIES]:
+            if self._mixed_insert(row, quad, p, plan, KIND_INTERIOR if raw else KIND_SURFACE):
                 self.stats["mixed_inserted"] += 1
+                self.stats["mixed_on_interface"] += int(not raw)
                 return True
             row = _row_of(tri, quad)
             if row < 0:
                 raise RuntimeError("insertion: the sliver is gone after an insertion was taken back")
         return False
 
-    def _mixed_insert(self, row, quad, p, plan) -> bool:
-        """Make the insertion ``plan`` of :meth:`try_mixed` and keep it if its checks pass."""
+    def _mixed_insert(self, row, quad, p, plan, kind) -> bool:
+        """Make the insertion ``plan`` of :meth:`try_mixed` (the new vertex of ``kind``) and keep
+        it if its checks pass."""
         tri, cx = self.tri, self.cx
         old, old_labels, owners = plan["old"], plan["old_labels"], plan["owners"]
         if self.criteria is not None:
@@ -620,7 +640,7 @@ class Inserter:
             return False
         vertices = np.unique(old)
         before = self._problems(vertices)
-        res = self._insert_point(p, row, KIND_SURFACE)
+        res = self._insert_point(p, row, kind)
         if res is None:
             return False
         v = int(res.vertex)
