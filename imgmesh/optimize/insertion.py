@@ -85,7 +85,7 @@ from ..geometry import circumspheres_into, dihedral_angles, signed_volumes, tria
 from ..topology import non_manifold_faces
 from . import _kernels as K
 from .perturbation import (CELL_SLACK, DIM_INTERIOR, DIM_JUNCTION, DIM_SURFACE, HARD_EFFORT, VertexMover,
-                           _labels_by_quad, _volumes_by_label, labelled_quality)
+                           labels_by_quad, volumes_by_label, labelled_quality)
 
 logger = logging.getLogger(__name__)
 
@@ -630,10 +630,10 @@ class Inserter:
         n = int(max(cx.tet_labels.max(initial=0), owners.max(initial=0))) + 1
         if self.volume is None or len(self.volume) < n:
             lt = cx.labelled_tets()
-            self.volume = _volumes_by_label(lt.points, lt.tets, lt.labels, n)
+            self.volume = volumes_by_label(lt.points, lt.tets, lt.labels, n)
             self.drift = np.zeros(n) if self.drift is None else np.pad(self.drift, (0, n - len(self.drift)))
-        delta = (_volumes_by_label(plan["points"], plan["new"], owners, n)
-                 - _volumes_by_label(tri.points, old, old_labels, n))
+        delta = (volumes_by_label(plan["points"], plan["new"], owners, n)
+                 - volumes_by_label(tri.points, old, old_labels, n))
         drift = self.drift + delta
         if np.any(np.abs(drift) > MIXED_VOLUME_BUDGET * self.volume + 1e-12):
             self.stats["mixed_refused_volume"] += 1
@@ -652,7 +652,7 @@ class Inserter:
         # each created tet stands on one boundary face of the region: its owner's label
         used = plan["used"]
         want = np.sort(np.where(plan["new"] < len(used), used[np.minimum(plan["new"], len(used) - 1)], v), axis=1)
-        cx.tet_labels[created] = _labels_by_quad(want, owners, tri.tet_vertices[created])
+        cx.tet_labels[created] = labels_by_quad(want, owners, tri.tet_vertices[created])
         faces = np.where(plan["faces"] < len(used), used[np.minimum(plan["faces"], len(used) - 1)], v)
         if not self._no_farther(faces, plan["pairs"], plan["removed"], plan["removed_pairs"]):
             self.stats["mixed_refused_distance"] += 1

@@ -87,7 +87,7 @@ class VertexMover:
         self.criteria = criteria
         # every label's volume, and how far the moves kept so far have changed it
         lt = cx.labelled_tets()
-        self.volume = _volumes_by_label(lt.points, lt.tets, lt.labels, int(cx.tet_labels.max(initial=0)) + 1)
+        self.volume = volumes_by_label(lt.points, lt.tets, lt.labels, int(cx.tet_labels.max(initial=0)) + 1)
         self.drift = np.zeros_like(self.volume)
         self.dims = cx.vertex_dims()
         self.mark = np.zeros(self.tri.tet_vertices.shape[0], np.int64)
@@ -233,7 +233,7 @@ class VertexMover:
         # the forward move made hold none, and the forward move's own record comes first)
         quads = np.concatenate([res_forward.removed, back.removed])
         labels = np.concatenate([self.old_labels, self.cx.tet_labels[back.removed_rows]])
-        self.cx.tet_labels[back.created] = _labels_by_quad(quads, labels, self.tri.tet_vertices[back.created])
+        self.cx.tet_labels[back.created] = labels_by_quad(quads, labels, self.tri.tet_vertices[back.created])
         self.stats["reverted"] += 1
 
     def _restore_rebuilt(self, v, old_point, res_forward):
@@ -250,7 +250,7 @@ class VertexMover:
         tri.move(v, old_point)
         cx.fit()
         rows = np.flatnonzero(tri.tet_alive)
-        cx.tet_labels[rows] = _labels_by_quad(quads, labels, tri.tet_vertices[rows])
+        cx.tet_labels[rows] = labels_by_quad(quads, labels, tri.tet_vertices[rows])
         self.stats["reverted"] += 1
         self.stats["rebuilt"] = self.stats.get("rebuilt", 0) + 1
 
@@ -357,16 +357,16 @@ class VertexMover:
         """Per-label volume the move adds (created tets) minus what it removes (old geometry)."""
         n = len(self.volume)
         pts = self.tri.points
-        return (_volumes_by_label(pts, self.tri.tet_vertices[res.created], new_labels, n)
-                - _volumes_by_label(pts, res.removed, self.old_labels, n, moved=(v, old_point)))
+        return (volumes_by_label(pts, self.tri.tet_vertices[res.created], new_labels, n)
+                - volumes_by_label(pts, res.removed, self.old_labels, n, moved=(v, old_point)))
 
     def _restore_same(self, res):
         """A relocation that did not move (duplicate point): labels back by quad."""
-        self.cx.tet_labels[res.created] = _labels_by_quad(res.removed, self.old_labels,
+        self.cx.tet_labels[res.created] = labels_by_quad(res.removed, self.old_labels,
                                                           self.tri.tet_vertices[res.created])
 
 
-def _labels_by_quad(quads, labels, wanted):
+def labels_by_quad(quads, labels, wanted):
     """Labels of the tets ``wanted`` (K, 4) found by vertex set among ``quads`` (M, 4); where a
     vertex set stands more than once in ``quads``, its first row's label."""
     rows = np.sort(np.concatenate([quads, wanted]).astype(np.int64), axis=1)
@@ -377,11 +377,11 @@ def _labels_by_quad(quads, labels, wanted):
     table = np.where(first < len(quads), np.append(np.asarray(labels, np.int64), -1)[np.minimum(first, len(quads))], -1)
     out = table[group[len(quads):]]
     if np.any(out < 0):
-        raise RuntimeError("perturbation: a tet after moving a vertex back is not one of before")
+        raise RuntimeError("labels_by_quad: a tet asked for is not one of the quads given")
     return out.astype(np.int32)
 
 
-def _volumes_by_label(points, quads, labels, n_labels, *, moved=None) -> np.ndarray:
+def volumes_by_label(points, quads, labels, n_labels, *, moved=None) -> np.ndarray:
     """Volume of the tets ``quads`` with a non-zero label, summed per label (``n_labels``
     entries); ``moved=(v, point)`` reads vertex ``v`` at ``point`` instead."""
     labels = np.asarray(labels)
