@@ -56,13 +56,6 @@ __all__ = ["RefinementStats", "refine"]
 # _refine.select_independent). Measured on the 2 mm head: 16 gives the same vertex count as
 # claiming the whole region in 457 rather than 527 rounds (CPU 8.2 s rather than 9.5 s).
 CLAIM_LIMIT = 16
-# Rule 2 takes at most this many bad tets a round, the worst ones: the rest wait for the next
-# round, by which the worst ones' points have changed their neighbourhood (closer to refining
-# worst first, one at a time). Measured, refinement only (benchmarks/README.md, 2026-12-17):
-# abdomen phantom 113,001 -> 111,511 vertices and its Rule 2 time 2.4 -> 1.5 s (all of them:
-# 1.35 M candidates examined for 60,714 insertions); partition 29,907 -> 29,300; 2 mm and 1 mm
-# heads 0.3-0.5% fewer vertices, the same time.
-CELL_BATCH = 10_000
 # Initial tet capacity from an estimated vertex count (refine(expected_vertices=)): a Delaunay
 # tetrahedralisation has about 6.2 tets per vertex (6.1 to 6.3 on the 2 mm head, abdomen and
 # partition meshes), and the estimate can be low by a quarter (the abdomen phantom: 104,788
@@ -568,7 +561,7 @@ class _Refiner:
             cells = self._cell_candidates(cap)
             if len(cells):
                 stage = "cells"
-                n = self._refine_cells(_worst(cells.astype(np.int64), self.c_bad, CELL_BATCH))
+                n = self._refine_cells(cells.astype(np.int64))
                 self.stats.cell_insertions += n
                 self._tick("refine_cells", t0)
                 self._report(stage, bad_facets=0, bad_cells=len(cells), inserted=n)
@@ -618,18 +611,6 @@ class _Refiner:
             "seconds": dict(self.stats.seconds),
             "rounds_by_stage": dict(self.stage_rounds),
         }
-
-
-def _worst(ids, badness, k: int) -> np.ndarray:
-    """The ``k`` ids of largest ``badness[ids]`` (ties: the smaller ids), ascending; all of
-    ``ids`` (ascending) when there are at most ``k``."""
-    if len(ids) <= k:
-        return ids
-    bad = badness[ids]
-    kth = np.partition(bad, len(bad) - k)[len(bad) - k]  # the k-th largest value
-    above = np.flatnonzero(bad > kth)
-    tied = np.flatnonzero(bad == kth)[: k - len(above)]
-    return ids[np.sort(np.concatenate([above, tied]))]
 
 
 def refine(oracle, criteria: Criteria, seeds, seed_pairs, *, relative_error: float = 1e-3,

@@ -408,19 +408,3 @@ def test_default_sizes_refine_thin_labels_only():
     # (max_vertices also refuses criteria estimated beyond it: these make about 6,400)
     m = imgmesh.mesh(img, labels=[1], max_vertices=10_000, optimize=())
     assert m.info["criteria"]["facet_size"][1] == pytest.approx(2.0)
-
-
-@pytest.mark.parametrize("seed", range(6))
-def test_worst_cells_of_a_round_match_a_sort(seed):
-    """Rule 2's batch (``refine._worst``): the k largest badness values, ties to the smaller
-    ids, ascending, as a full sort by (-badness, id) gives them."""
-    from imgmesh.refine import _worst
-
-    rng = np.random.default_rng(seed)
-    n = int(rng.integers(1, 400))
-    badness = np.round(rng.uniform(0, 3, 500), 1)  # many ties
-    ids = np.sort(rng.choice(500, n, replace=False)).astype(np.int64)
-    for k in (1, 5, n // 2 + 1, n, n + 3):
-        order = np.lexsort((ids, -badness[ids]))
-        want = np.sort(ids[order[:k]])
-        np.testing.assert_array_equal(_worst(ids, badness, k), want)
