@@ -574,7 +574,7 @@ class Inserter:
         where the oracle's labels change, within the ball's radius), at most ``MIXED_TRIES`` of
         them, then as many of the others. Counted in ``mixed_inserted`` (``mixed_on_interface``
         for the first kind). Needs an oracle and the criteria (else False)."""
-        tri, cx = self.tri, self.cx
+        tri = self.tri
         if self.oracle is None or self.criteria is None:
             return False  # nothing to judge the new interface triangles by
         quad = tri.tet_vertices[row].astype(np.int64)
@@ -622,11 +622,10 @@ class Inserter:
         it if its checks pass."""
         tri, cx = self.tri, self.cx
         old, old_labels, owners = plan["old"], plan["old_labels"], plan["owners"]
-        if self.criteria is not None:
-            old_bad = self._cell_badness(tri.points, old, old_labels)
-            if self._cell_badness(plan["points"], plan["new"], owners) > max(CELL_SLACK, old_bad) + 1e-9:
-                self.stats["rejected_cells"] += 1
-                return False
+        old_bad = self._cell_badness(tri.points, old, old_labels)  # (try_mixed runs with criteria only)
+        if self._cell_badness(plan["points"], plan["new"], owners) > max(CELL_SLACK, old_bad) + 1e-9:
+            self.stats["rejected_cells"] += 1
+            return False
         n = int(max(cx.tet_labels.max(initial=0), owners.max(initial=0))) + 1
         if self.volume is None or len(self.volume) < n:
             lt = cx.labelled_tets()
@@ -688,18 +687,19 @@ class Inserter:
             self.stats["fragments_dropped"] += 1
             self.stats["fragments_dropped_volume"] += volume
 
-    def _distance_limit(self, centres, pair) -> float:
-        """The smallest facet_distance of either label of ``pair`` at the points ``centres``
-        ((K, 3); ``inf`` where unconstrained)."""
-        labels = np.asarray(pair)
-        return float(np.min(self.criteria.facet_distance.evaluate_sides(
-            np.vstack([centres, centres]), np.repeat(labels, len(centres)))))
+    def _distance_limits(self, centres, pairs) -> np.ndarray:
+        """(K,): the smaller facet_distance of the two labels of each row of ``pairs`` (K, 2)
+        at each of the points ``centres`` (K, 3); ``inf`` where unconstrained."""
+        k = len(centres)
+        limit = self.criteria.facet_distance.evaluate_sides(np.vstack([centres, centres]),
+                                                            np.concatenate([pairs[:, 0], pairs[:, 1]]))
+        return np.minimum(limit[:k], limit[k:])
 
     def _flat(self, quad, pair) -> bool:
         """Whether the tet ``quad`` is thinner than ``FLIP_THICKNESS`` of the facet_distance of
         the labels ``pair`` at its centroid (always, where that distance is unconstrained)."""
         pts = self.tri.points
-        limit = self._distance_limit(pts[quad].mean(axis=0)[None, :], pair)
+        limit = float(self._distance_limits(pts[quad].mean(axis=0)[None, :], np.asarray([pair], np.int64))[0])
         return not np.isfinite(limit) or _thickness(pts[quad]) <= FLIP_THICKNESS * limit
 
     def _near_interface(self, triangles, pair, among=None) -> bool:
@@ -707,11 +707,13 @@ class Inserter:
         the labels ``pair``, along the triangle's normal (the oracle's bisection); with
         ``among`` (labels), of an interface between any two of them."""
         tris = np.asarray(triangles, np.int64).reshape(-1, 3)
-        return bool(self._near_mask(tris, np.tile(np.asarray(pair, np.int64), (len(tris), 1)), among=among).all())
+        pairs = np.tile(np.asarray(pair, np.int64), (len(tris), 1))
+        return bool(self._near_mask(tris, pairs, among=among, shared=True).all())
 
-    def _near_mask(self, tris, pairs, among=None) -> np.ndarray:
+    def _near_mask(self, tris, pairs, among=None, shared=False) -> np.ndarray:
         """:meth:`_near_interface` per triangle, each with its own label pair (rows of ``pairs``);
-        the facet_distance limit of each triangle is that of its pair at its circumcentre."""
+        the facet_distance limit of each triangle is that of its pair at its circumcentre, or,
+        with ``shared``, the smallest of those limits for every triangle."""
         pts = self.tri.points
         p0, p1, p2 = pts[tris[:, 0]], pts[tris[:, 1]], pts[tris[:, 2]]
         n = np.cross(p1 - p0, p2 - p0)
@@ -720,9 +722,9 @@ class Inserter:
         if not out.any():
             return out
         cc = triangle_circumcentres(p0, p1, p2)
-        k = len(tris)
-        limit = self.criteria.facet_distance.evaluate_sides(np.vstack([cc, cc]), np.concatenate([pairs[:, 0], pairs[:, 1]]))
-        limit = np.minimum(limit[:k], limit[k:])
+        limit = self._distance_limits(cc, pairs)
+        if shared:
+            limit = np.full(len(limit), limit.min())
         free = out & ~np.isfinite(limit)
         check = out & np.isfinite(limit)
         if self.oracle is None:
