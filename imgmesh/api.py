@@ -23,12 +23,13 @@ from . import limits
 from .audit import audit
 from .criteria import Criteria
 from .errors import MeshingError
+from .fit import fit_volumes as fit_volumes_pass, fitted_volume_errors
 from .optimize import DEFAULT as DEFAULT_OPTIMIZE, OPTIMIZERS
 from .parallel import DEFAULT_THREADS, check_threads, limited_threads
 from .refine import refine
 from .relabel import relabel
 from .result import Mesh
-from .thin import label_volume_errors, thin_criteria, thin_report, thin_sizing
+from .thin import THIN_TOLERANCE, label_volume_errors, thin_criteria, thin_report, thin_sizing
 from .topology import repair
 
 logger = logging.getLogger(__name__)
@@ -265,6 +266,7 @@ def mesh(
     max_vertices: int | None = None,
     threads: int | None = None,
     thin_structures: bool = True,
+    fit_volumes: bool = True,
 ) -> Mesh:
     """Mesh the partition described by ``oracle`` into labelled tetrahedra.
 
@@ -353,6 +355,16 @@ def mesh(
         keeps its volume (:mod:`imgmesh.thin`; oracles with ``local_thickness``, i.e.
         :class:`oracles.LabeledImage`). ``mesh.info["thin_structures"]`` says how many vertices
         lie where that made the mesh finer, by label and where. False meshes at the sizes given.
+    fit_volumes : bool, default True
+        The last pass (:func:`imgmesh.fit.fit_volumes`): interface vertices move a little
+        along their normals so that every connected piece of every label has the volume of the
+        image component it stands for (a mesh inscribed in a curved interface loses the volume
+        between its chords and the surface: most on structures a few samples across). Bounded
+        per vertex and held back wherever a tet or an interface triangle would lose angle or
+        break a criterion it met; ``mesh.info["volume_fit"]`` reports groups, errors before and
+        after and the largest displacement. Oracles without ``components_at`` fit whole labels
+        to ``label_volumes()``; oracles with neither are left as they are. False keeps every
+        surface vertex on the oracle's interface.
 
     Defaults for sizes not given: see :func:`default_sizes`.
 
@@ -394,6 +406,8 @@ def mesh(
         raise MeshingError("progress must be callable")
     if not isinstance(thin_structures, (bool, np.bool_)):
         raise MeshingError(f"thin_structures must be True or False, got {thin_structures!r}")
+    if not isinstance(fit_volumes, (bool, np.bool_)):
+        raise MeshingError(f"fit_volumes must be True or False, got {fit_volumes!r}")
     try:
         rel = float(relative_error)
     except (TypeError, ValueError):
@@ -454,6 +468,16 @@ def mesh(
         thin_state.setdefault("errors_before", errors)
         thin_state.setdefault("vertices_before", int(cx_now.triangulation.n_vertices))
         thin_state["relabelled"] = (cx_now, relabelled)
+        if fit_volumes and any(abs(e) > THIN_TOLERANCE for e in errors.values()):
+            # the volume fit mends what it can at the end: of the labels off, refine only those
+            # it leaves off, as a whole or in a piece of 8 voxels or more
+            fitted = fitted_volume_errors(cx_now, oracle, criteria,
+                                          labels=[lab for lab, e in errors.items() if abs(e) > THIN_TOLERANCE])
+            if fitted is not None:
+                after, uneven = fitted
+                thin_state.setdefault("errors_after_fit", after)
+                errors = {lab: (err if abs(after.get(lab, err)) > THIN_TOLERANCE or lab in uneven else 0.0)
+                          for lab, err in errors.items()}
         changed = thin.escalate(errors)
         thin_state["seconds"] = thin_state.get("seconds", 0.0) + time.perf_counter() - t0
         if not changed:
@@ -537,7 +561,13 @@ def mesh(
     info["estimated_vertices"] = estimate["vertices"]
     info["max_vertices"] = int(max_vertices)
     info["threads"] = int(numba.get_num_threads())
-    result = cx.to_mesh(info=info)
+    result, neighbours = cx.to_mesh(info=info, return_neighbours=True)
+    if fit_volumes:
+        points, fit_report = fit_volumes_pass(result.points, result.tets, result.tet_labels, result.faces,
+                                              result.face_patches, oracle, criteria, neighbours=neighbours)
+        result.points = points
+        result.info["volume_fit"] = fit_report
+        result.info["seconds"]["volume_fit"] = fit_report["seconds"]
     t0 = time.perf_counter()
     final_audit = audit(result.points, result.tets, result.tet_labels, result.faces, result.face_patches, criteria)
     result.info["criteria_exceptions"] = _exceptions_report(final_audit, refinement, criteria)

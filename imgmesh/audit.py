@@ -25,7 +25,7 @@ import numpy as np
 from .criteria import Criteria
 from .geometry import circumspheres_into, triangle_circumcentres
 
-__all__ = ["audit", "TOLERANCE"]
+__all__ = ["audit", "element_figures", "TOLERANCE"]
 
 # Relative slack before a value counts as breaking its bound (floating-point noise of the
 # criteria's own evaluation).
@@ -67,6 +67,60 @@ def _entry(values: np.ndarray, bounds: np.ndarray, floor: np.ndarray) -> dict:
             "worst_ratio": float(ratio[bad].max()) if bad.any() else None}
 
 
+def element_figures(points, tets, tet_labels, faces, face_patches, criteria: Criteria) -> dict:
+    """What the criteria measure on each element, as ratios to their bounds.
+
+    Parameters
+    ----------
+    points : (N, 3) float array
+    tets : (T, 4) int array
+        Every tet given is measured (the caller leaves out tets labelled 0).
+    tet_labels : (T,) int array
+    faces : (F, 3) int array
+        Interface triangles.
+    face_patches : (F, 2) int array
+        The two labels on either side of each face.
+    criteria : Criteria
+
+    Returns
+    -------
+    dict of arrays
+        ``facet_size`` (F,) circumradius over the facet_size bound (the smaller of the two
+        sides'), ``facet_angle`` (F,) smallest angle in degrees (0 for a degenerate triangle),
+        ``facet_radius`` (F,) circumradius; ``cell_size`` (T,) circumradius over the cell_size
+        bound, ``cell_radius_edge_ratio`` (T,) radius-edge ratio over its bound (0 when
+        unbounded), ``cell_radius`` (T,) circumradius.
+    """
+    points = np.asarray(points, np.float64)
+    tets = np.asarray(tets, np.int64).reshape(-1, 4)
+    labels = np.asarray(tet_labels, np.int64).reshape(-1)
+    faces = np.asarray(faces, np.int64).reshape(-1, 3)
+    pairs = np.asarray(face_patches, np.int64).reshape(-1, 2)
+    centres, radius, _, angle = _triangle_figures(points, faces)
+    if len(faces):
+        size_bound = np.minimum(criteria.facet_size.evaluate_sides(centres, pairs[:, 0]),
+                                criteria.facet_size.evaluate_sides(centres, pairs[:, 1]))
+    else:
+        size_bound = np.zeros(0)
+    out = {"facet_radius": radius, "facet_angle": angle}
+    with np.errstate(divide="ignore", invalid="ignore"):
+        out["facet_size"] = radius / size_bound
+    n = len(tets)
+    cc, r2, me2 = np.empty((n, 3)), np.empty(n), np.empty(n)
+    if n:
+        circumspheres_into(np.ascontiguousarray(tets, dtype=np.int32), points, np.arange(n, dtype=np.int64),
+                           cc, r2, me2)  # one compiled pass
+    rc = np.sqrt(r2)
+    out["cell_radius"] = rc
+    with np.errstate(divide="ignore", invalid="ignore"):
+        out["cell_size"] = rc / criteria.cell_size.evaluate(cc, labels) if n else np.zeros(0)
+        if np.isfinite(criteria.cell_radius_edge_ratio):
+            out["cell_radius_edge_ratio"] = np.sqrt(r2 / me2) / criteria.cell_radius_edge_ratio
+        else:
+            out["cell_radius_edge_ratio"] = np.zeros(n)
+    return out
+
+
 def audit(points, tets, tet_labels, faces, face_patches, criteria: Criteria) -> dict:
     """Elements that break ``criteria``.
 
@@ -91,28 +145,21 @@ def audit(points, tets, tet_labels, faces, face_patches, criteria: Criteria) -> 
         refining them), ``worst_ratio`` (value over bound; for ``facet_angle`` bound over
         value). Plus ``faces`` and ``tets`` (how many were audited).
     """
-    points = np.asarray(points, np.float64)
     tets = np.asarray(tets, np.int64).reshape(-1, 4)
     labels = np.asarray(tet_labels, np.int64).reshape(-1)
-    faces = np.asarray(faces, np.int64).reshape(-1, 3)
-    pairs = np.asarray(face_patches, np.int64).reshape(-1, 2)
     keep = labels != 0
     tets, labels = tets[keep], labels[keep]
     floor = criteria.min_size * (1.0 + TOLERANCE)
-    out: dict = {"faces": int(len(faces)), "tets": int(len(tets))}
-
-    centres, radius, _, angle = _triangle_figures(points, faces)
-    at_floor = radius <= floor
-    if len(faces):
-        size_bound = np.minimum(criteria.facet_size.evaluate_sides(centres, pairs[:, 0]),
-                                criteria.facet_size.evaluate_sides(centres, pairs[:, 1]))
-    else:
-        size_bound = np.zeros(0)
-    out["facet_size"] = _entry(radius, size_bound, at_floor)
+    fig = element_figures(points, tets, labels, faces, face_patches, criteria)
+    n_faces = len(fig["facet_angle"])
+    out: dict = {"faces": int(n_faces), "tets": int(len(tets))}
+    at_floor = fig["facet_radius"] <= floor
+    out["facet_size"] = _entry(fig["facet_size"], np.ones(n_faces), at_floor)
     if criteria.facet_angle > 0:
+        angle = fig["facet_angle"]
         with np.errstate(divide="ignore"):
             inverse = np.where(angle > 0, criteria.facet_angle / angle, np.inf)
-        entry = _entry(inverse, np.ones(len(faces)), at_floor)
+        entry = _entry(inverse, np.ones(n_faces), at_floor)
         # an angle of 0 (a degenerate triangle) is an exception too
         zero = angle <= 0
         entry["exceptions"] += int(zero.sum())
@@ -120,19 +167,12 @@ def audit(points, tets, tet_labels, faces, face_patches, criteria: Criteria) -> 
         out["facet_angle"] = entry
     else:
         out["facet_angle"] = {"exceptions": 0, "at_min_size": 0, "worst_ratio": None}
-
     if len(tets):
-        n = len(tets)
-        cc, r2, me2 = np.empty((n, 3)), np.empty(n), np.empty(n)
-        circumspheres_into(np.ascontiguousarray(tets, dtype=np.int32), points, np.arange(n, dtype=np.int64),
-                           cc, r2, me2)  # one compiled pass
-        rc = np.sqrt(r2)
-        cell_floor = rc <= floor
-        out["cell_size"] = _entry(rc, criteria.cell_size.evaluate(cc, labels), cell_floor)
+        cell_floor = fig["cell_radius"] <= floor
+        ones = np.ones(len(tets))
+        out["cell_size"] = _entry(fig["cell_size"], ones, cell_floor)
         if np.isfinite(criteria.cell_radius_edge_ratio):
-            with np.errstate(divide="ignore", invalid="ignore"):
-                ratio = np.sqrt(r2 / me2)
-            out["cell_radius_edge_ratio"] = _entry(ratio, np.full(n, criteria.cell_radius_edge_ratio), cell_floor)
+            out["cell_radius_edge_ratio"] = _entry(fig["cell_radius_edge_ratio"], ones, cell_floor)
         else:
             out["cell_radius_edge_ratio"] = {"exceptions": 0, "at_min_size": 0, "worst_ratio": None}
     else:

@@ -429,6 +429,7 @@ def _mesh_command(args) -> int:
                 max_vertices=options["max_vertices"],
                 threads=options["threads"],
                 thin_structures=not args.no_thin_structures,
+                fit_volumes=not args.no_volume_fit,
             )
     except (MeshingError, CriteriaError, OracleError) as exc:
         raise UsageError(str(exc)) from exc
@@ -612,6 +613,10 @@ def build_parser() -> argparse.ArgumentParser:
     mesh.add_argument("--no-thin-structures", action="store_true",
                       help="mesh at the sizes given even where a label that loses volume is thinner than "
                            "the sampling (by default such places are sampled more finely)")
+    mesh.add_argument("--no-volume-fit", action="store_true",
+                      help="keep every surface vertex on the image's interface (by default interface "
+                           "vertices move a little along their normals so that every piece of every "
+                           "label has its voxel volume)")
     mesh.add_argument("--time-limit", metavar="SECONDS",
                       help="bound the whole run, reading to writing (a run stopped by it exits 3 and "
                            "writes nothing unless --allow-partial)")

@@ -173,17 +173,19 @@ class LabelledComplex:
         out[lt.vertex_ids] = dims
         return out
 
-    def to_mesh(self, *, info: dict | None = None) -> Mesh:
+    def to_mesh(self, *, info: dict | None = None, return_neighbours: bool = False):
         """The plain-array :class:`imgmesh.Mesh` of the labelled tets.
 
         Vertices are those the labelled tets use, in triangulation order; tets keep their row
         order; faces and ``vertex_dim`` come from the labels (interfaces between different
-        labels, the outside counting as label 0).
+        labels, the outside counting as label 0). ``return_neighbours=True`` returns
+        ``(mesh, neighbours)``, the (M, 4) tet of the mesh across each face (-1: none).
         """
         lt = self.labelled_tets()
         faces, pairs = interface_faces(lt.tets, lt.labels, neighbours=lt.neighbours)
         dims = vertex_dim(lt.tets, lt.labels, len(lt.points), interfaces=(faces, pairs))
-        return Mesh(lt.points, lt.tets, lt.labels, faces, pairs, dims, info=dict(info or {}))
+        mesh = Mesh(lt.points, lt.tets, lt.labels, faces, pairs, dims, info=dict(info or {}))
+        return (mesh, lt.neighbours) if return_neighbours else mesh
 
     def check(self) -> None:
         """Check what every pass must leave true; raises ``ValueError`` naming the first breach.

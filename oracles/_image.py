@@ -289,6 +289,71 @@ def reached_components(row_start, k0, k1, lab, comp, nj, nk, linear, t, minv, po
                             break
 
 
+
+@njit(cache=True)
+def components_near(row_start, k0, k1, lab, comp, nj, nk, linear, t, minv, points, point_labels, radius, out):
+    """The component of its own label that each point lies in or next to.
+
+    ``out[p]`` is the component (:func:`run_components`) of the voxel that ``points[p]`` lies in
+    when that voxel has the label ``point_labels[p]``; otherwise of the voxel of that label whose
+    centre is nearest among those closer than ``radius`` (world units, Euclidean; ties to the
+    first in C order); -1 when there is none.
+    The arguments are those of :func:`reached_components`; ``out`` is (P,) int64.
+    """
+    nrow = row_start.shape[0] - 1
+    ni = nrow // nj
+    r2 = radius * radius
+    half = np.empty(3)
+    for d in range(3):
+        half[d] = radius * np.sqrt(minv[d, 0] ** 2 + minv[d, 1] ** 2 + minv[d, 2] ** 2)
+    for p in range(points.shape[0]):
+        x, y, z = points[p, 0], points[p, 1], points[p, 2]
+        want = point_labels[p]
+        dx, dy, dz = x - t[0], y - t[1], z - t[2]
+        v0 = minv[0, 0] * dx + minv[0, 1] * dy + minv[0, 2] * dz
+        v1 = minv[1, 0] * dx + minv[1, 1] * dy + minv[1, 2] * dz
+        v2 = minv[2, 0] * dx + minv[2, 1] * dy + minv[2, 2] * dz
+        i_lo = max(0, int(np.ceil(v0 - half[0])) - 1)
+        i_hi = min(ni - 1, int(np.floor(v0 + half[0])) + 1)
+        j_lo = max(0, int(np.ceil(v1 - half[1])) - 1)
+        j_hi = min(nj - 1, int(np.floor(v1 + half[1])) + 1)
+        k_lo = max(0, int(np.ceil(v2 - half[2])) - 1)
+        k_hi = min(nk - 1, int(np.floor(v2 + half[2])) + 1)
+        best = r2
+        found = -1
+        # the voxel the point lies in, when it has the point's label (the usual case)
+        ci, cj, ck = int(np.floor(v0 + 0.5)), int(np.floor(v1 + 0.5)), int(np.floor(v2 + 0.5))
+        if 0 <= ci < ni and 0 <= cj < nj and 0 <= ck < nk:
+            row = ci * nj + cj
+            lo, hi = row_start[row], row_start[row + 1]
+            while lo < hi:  # the first run ending at or after ck
+                mid = (lo + hi) // 2
+                if k1[mid] < ck:
+                    lo = mid + 1
+                else:
+                    hi = mid
+            if lo < row_start[row + 1] and k0[lo] <= ck and lab[lo] == want:
+                out[p] = comp[lo]
+                continue
+        for i in range(i_lo, i_hi + 1):
+            for j in range(j_lo, j_hi + 1):
+                row = i * nj + j
+                for r in range(row_start[row], row_start[row + 1]):
+                    if k0[r] > k_hi:
+                        break
+                    if k1[r] < k_lo or lab[r] != want:
+                        continue
+                    for k in range(max(k0[r], k_lo), min(k1[r], k_hi) + 1):
+                        wx = linear[0, 0] * i + linear[0, 1] * j + linear[0, 2] * k + t[0] - x
+                        wy = linear[1, 0] * i + linear[1, 1] * j + linear[1, 2] * k + t[1] - y
+                        wz = linear[2, 0] * i + linear[2, 1] * j + linear[2, 2] * k + t[2] - z
+                        d2 = wx * wx + wy * wy + wz * wz
+                        if d2 < best:
+                            best = d2
+                            found = comp[r]
+        out[p] = found
+
+
 # Volume calibration (oracles.image._calibrate_linear): the stored samples whose three best
 # labels are only two, grouped by their ordered label pair (a, b) (a the better without offsets)
 # and sorted by d = w_a - w_b within each group. With offsets B, b wins a sample iff

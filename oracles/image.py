@@ -185,6 +185,7 @@ class LabeledImage(Oracle):
         # the kernels read a compact copy when labels fit in a byte (4x less memory traffic)
         self._grid = arr.astype(np.uint8) if values[-1] <= np.iinfo(np.uint8).max else np.array(arr)
         self._smoothed = None
+        self._runs = {}  # connectivity -> the component runs of the array (components_at), once asked
         if interpolation == "smooth":
             self._smoothed = _smoothed_indicators(arr, values, sigma)
         if preserve_volumes is not None and not isinstance(preserve_volumes, (bool, np.bool_)):
@@ -484,6 +485,54 @@ class LabeledImage(Oracle):
         One pass over the voxels for all labels (:func:`label_components`).
         """
         return label_components(self._array, connectivity=connectivity)
+
+    def components_at(self, points, labels, *, radius: float | None = None,
+                      connectivity: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The connected component of its own label that each point lies in or next to.
+
+        Parameters
+        ----------
+        points : (P, 3) float64
+            World points (e.g. tet centroids).
+        labels : (P,) int
+            The label each point stands for.
+        radius : float, optional
+            A point takes the component of the nearest voxel of its label whose centre is
+            closer than this (world units); default 1.5 times the longest voxel axis.
+        connectivity : {1, 2, 3}
+            1: voxels sharing a face (default), 2: also an edge, 3: also a corner.
+
+        Returns
+        -------
+        ids : (P,) int64
+            Component of each point, -1 where no voxel of its label is within ``radius``.
+        voxels : (C,) int64
+            Voxel count of every component.
+        volumes : (C,) float64
+            Volume of every component (voxels times the voxel volume).
+        component_labels : (C,) int32
+            Label of every component.
+
+        One pass over the voxels for all labels (the components of :func:`label_components`).
+        """
+        connectivity = _check_connectivity(connectivity)
+        pts = as_points(points)
+        labs = np.ascontiguousarray(labels, dtype=np.int32).reshape(-1)
+        if len(labs) != len(pts):
+            raise OracleError(f"components_at: {len(pts)} points but {len(labs)} labels")
+        if radius is None:
+            radius = 1.5 * float(np.linalg.norm(self._affine[:3, :3], axis=0).max())
+        grid = self._array
+        if connectivity not in self._runs:  # the array is read-only: its components never change
+            self._runs[connectivity] = _component_runs(grid, connectivity)
+        runs, comp_label, sizes = self._runs[connectivity]
+        linear = np.ascontiguousarray(self._affine[:3, :3], dtype=np.float64)
+        out = np.empty(len(pts), np.int64)
+        _image.components_near(*runs, grid.shape[1], grid.shape[2], linear,
+                               np.ascontiguousarray(self._affine[:3, 3], dtype=np.float64),
+                               np.ascontiguousarray(np.linalg.inv(linear)), pts, labs, float(radius), out)
+        voxel = float(np.prod(self._spacing))
+        return out, sizes, sizes.astype(np.float64) * voxel, comp_label
 
     # -- selecting, merging, cropping -----------------------------------------------------------
 

@@ -195,14 +195,18 @@ def _volume_errors(mesh, arr):
 
 def test_one_voxel_sheets_keep_their_volume():
     """Sheets one voxel thick (flat, tilted, wavy) within 10% at the default sizes; without
-    the thin-structure sampling the tilted and wavy ones lose about a fifth."""
+    the thin-structure sampling the tilted and wavy ones lose about a fifth. The sampling alone
+    (no volume fit) keeps them; with the fit too (the default), as well."""
     arr = sheets()
     image = oracles.LabeledImage(arr)
-    plain = imgmesh.mesh(image, optimize=(), thin_structures=False)
-    thin = imgmesh.mesh(image, optimize=())
+    plain = imgmesh.mesh(image, optimize=(), thin_structures=False, fit_volumes=False)
+    thin = imgmesh.mesh(image, optimize=(), fit_volumes=False)
+    both = imgmesh.mesh(image, optimize=())
     before, after = _volume_errors(plain, arr), _volume_errors(thin, arr)
     assert min(before.values()) < -0.10  # the case is a real one
     assert all(abs(e) <= 0.10 for e in after.values()), after
+    assert all(abs(e) <= 0.10 for e in _volume_errors(both, arr).values())
+    assert both.info["thin_structures"]["vertices_added"] <= thin.info["thin_structures"]["vertices_added"]
     report = thin.info["thin_structures"]
     assert report["enabled"] and set(report["labels"]) >= {2, 3}
     # the same refinement up to the volume check, then the added vertices (the meshes leave
@@ -219,10 +223,12 @@ def test_one_voxel_sheets_keep_their_volume():
 def test_vessel_tree_keeps_its_volume_at_three_times_the_smallest_radius():
     """Tubes of radius 1 to 3 voxels: within 3% at facet_size 3 (three times the smallest radius)."""
     arr = vessel_tree()
-    mesh = imgmesh.mesh(oracles.LabeledImage(arr), facet_size=3.0, optimize=())
-    (error,) = _volume_errors(mesh, arr).values()
-    assert abs(error) <= 0.03, error
-    plain = imgmesh.mesh(oracles.LabeledImage(arr), facet_size=3.0, optimize=(), thin_structures=False)
+    for fit in (False, True):  # the sampling alone, and with the volume fit (the default)
+        mesh = imgmesh.mesh(oracles.LabeledImage(arr), facet_size=3.0, optimize=(), fit_volumes=fit)
+        (error,) = _volume_errors(mesh, arr).values()
+        assert abs(error) <= 0.03, (fit, error)
+    plain = imgmesh.mesh(oracles.LabeledImage(arr), facet_size=3.0, optimize=(), thin_structures=False,
+                         fit_volumes=False)
     assert _volume_errors(plain, arr)[1] < -0.05
 
 

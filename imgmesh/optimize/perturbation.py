@@ -396,6 +396,13 @@ def volumes_by_label(points, quads, labels, n_labels, *, moved=None) -> np.ndarr
     return np.bincount(np.minimum(labels[sel], n_labels - 1), weights=vol, minlength=n_labels)[:n_labels]
 
 
+def min_dihedral_of(points, tets, ids) -> np.ndarray:
+    """Smallest dihedral angle in degrees ``(K,)`` of the tets ``tets[ids]`` (``tets`` (M, 4)
+    int64, ``ids`` (K,) int64), one compiled pass; 0 for a degenerate tet (an inverted tet has
+    the angles of its mirror image: check the orientation apart)."""
+    return K.tets_min_dihedral(points, tets, ids)
+
+
 def labelled_quality(cx):
     tri = cx.triangulation
     ids = np.flatnonzero(cx.labelled_mask())

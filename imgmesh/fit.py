@@ -1,0 +1,465 @@
+"""Volume fitting: the last pass of :func:`imgmesh.mesh` (:func:`fit_volumes`).
+
+A mesh whose interface vertices lie on a curved interface is a polyhedron inscribed in it:
+every triangle is a chord, so each structure loses the volume between its triangles and its
+surface. On thick structures that is a fraction of a percent; on structures only a few
+samples across it is not (a tube with 6 vertices around keeps 83% of its cross-section, a
+ball meshed as an octahedron 32% of its volume), and refining until the chords are short
+enough costs vertices everywhere on such a structure.
+
+This pass moves interface vertices a little along the interface normals so that every
+connected piece of every label gets the volume of the image component(s) it stands for.
+Each piece (tets of one label joined through faces) gets an offset ``lambda``; an interface
+triangle between pieces ``a`` and ``b`` is asked to move by ``lambda_a - lambda_b`` along its
+normal from ``a`` into ``b`` (the outside and pieces without a reference stay put), and each
+vertex takes the displacement that fits the offsets of its triangles best in least squares
+(weighted by area, slightly regularised: a surface vertex moves along its normal, a junction
+vertex so that every sheet through it moves by its own offset). The volume change is linear
+in the offsets to first order; the offsets solve that sparse system, then the exact volumes
+correct it (a few Newton steps with the same matrix).
+
+Nothing else changes: the tets, their labels, the interface faces and patches, the vertex
+dimensions. Each displacement is bounded by ``EDGE_FRACTION`` of the vertex's shortest edge,
+and a vertex moves less (halved, up to ``BACKOFF_ROUNDS`` times, then not at all) where a tet
+at it would fall below ``min(its smallest dihedral angle before, ANGLE_FLOOR)`` or flip, or an
+interface triangle at it below ``min(its smallest angle before, facet_angle)``, or where an
+element would exceed a size criterion (facet_size, cell_size, radius-edge ratio) it met
+before. So the pass never lowers the smallest angle of the mesh, never breaks a criterion
+that held, and where it cannot give a piece its volume it reports so.
+
+References: the reference volume of a piece is that of the voxels of its label nearest to its
+tets' centroids (:meth:`oracles.LabeledImage.components_at`, face-connected components);
+pieces and components that share voxels or tets are fitted together as one group. An oracle
+with only ``label_volumes()`` fits whole labels; an oracle with neither is not fitted.
+Surface vertices then lie off the oracle's interface by at most ``EDGE_FRACTION`` of their
+shortest edge (``mesh.info["volume_fit"]["max_displacement"]`` says how far they went).
+"""
+from __future__ import annotations
+
+import logging
+import time
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.csgraph import connected_components
+from scipy.sparse.linalg import splu
+
+from .audit import TOLERANCE, element_figures
+from .geometry import group_rows, interface_faces, signed_volumes
+from .optimize.perturbation import min_dihedral_of
+
+logger = logging.getLogger(__name__)
+
+__all__ = ["fit_volumes", "fitted_volume_errors", "ANGLE_FLOOR", "EDGE_FRACTION"]
+
+#: Groups whose volume is off by more than this (relative) are fitted.
+ACTIVE_ERROR = 5e-3
+#: Groups that lost more than this share of their volume are not (the mesh hardly has them).
+MAX_DEFICIT = 0.5
+#: Newton steps on the offsets at most.
+ITERATIONS = 5
+#: A group counts as fitted when its volume is within this relative error of its reference.
+FIT_TOLERANCE = 1e-3
+#: The steps stop when one removes less than this share of the volume still missing (summed
+#: over the groups): what is left is held back by the bounds.
+STALL = 0.8
+#: Largest displacement of a vertex, as a fraction of its shortest interface edge.
+EDGE_FRACTION = 0.35
+#: A tet's smallest dihedral angle may fall to this (degrees), never below its value before
+#: when that was lower.
+ANGLE_FLOOR = 12.0
+#: A tet below ANGLE_FLOOR may keep this share of its smallest dihedral angle (not less than the
+#: mesh's smallest).
+LOSS = 0.75
+#: Halvings of a vertex's displacement before it is left where it was.
+BACKOFF_ROUNDS = 6
+#: Tikhonov weight of the per-vertex least squares (relative to the vertex's triangle area).
+REGULARIZATION = 0.02
+
+# vertex positions of face j of a tet: the three others
+_FACE = np.array([[1, 2, 3], [0, 2, 3], [0, 1, 3], [0, 1, 2]])
+
+
+def _neighbours(tets: np.ndarray) -> np.ndarray:
+    """(M, 4) tet across face j (the face without vertex j), -1 on the boundary."""
+    m = len(tets)
+    rows = np.sort(tets[:, _FACE].reshape(-1, 3), axis=1)
+    order, starts, counts = group_rows(rows)
+    nb = np.full(4 * m, -1, np.int64)
+    two = starts[counts == 2]
+    a, b = order[two], order[two + 1]
+    nb[a], nb[b] = b // 4, a // 4
+    return nb.reshape(m, 4)
+
+
+def _groups(points, tets, tet_labels, nb, oracle, subset):
+    """The groups fitted, each with one reference volume: ``(group of each tet (-1: none),
+    reference volume, voxel count and label of each group, kind of reference)``; kind None
+    when the oracle gives no reference. Only tets of ``subset`` ((M,) bool) join a group.
+
+    With ``components_at``: each tet takes the image component of its label at its centroid
+    (tets farther than the oracle's radius from any voxel of their label take that of a
+    face neighbour of their label, sweeping until none changes); components that face-adjacent
+    tets of one label join are one group (a piece of the mesh spanning several components).
+    With ``label_volumes`` only: one group per label."""
+    m = len(tets)
+    components_at = getattr(oracle, "components_at", None)
+    if callable(components_at):
+        ids = np.full(m, -1, np.int64)
+        rows = np.flatnonzero(subset)
+        got, comp_voxels, comp_volumes, _ = components_at(points[tets[rows]].mean(axis=1), tet_labels[rows])
+        ids[rows] = np.asarray(got, np.int64)
+        t = np.repeat(np.arange(m), 4)
+        s = nb.reshape(-1)
+        pair = (s >= 0) & (s > t)
+        t, s = t[pair], s[pair]
+        same = subset[t] & subset[s] & (tet_labels[t] == tet_labels[s])
+        t, s = t[same], s[same]
+        for _ in range(64):  # tets without a component take a neighbour's
+            a = (ids[t] < 0) & (ids[s] >= 0)
+            b = (ids[s] < 0) & (ids[t] >= 0)
+            if not a.any() and not b.any():
+                break
+            ids[t[a]] = ids[s[a]]
+            ids[s[b]] = ids[t[b]]
+        n_comp = len(comp_volumes)
+        join = (ids[t] >= 0) & (ids[s] >= 0) & (ids[t] != ids[s])
+        graph = sp.coo_matrix((np.ones(int(join.sum())), (ids[t][join], ids[s][join])), shape=(n_comp, n_comp))
+        _, comp_root = connected_components(graph, directed=False)
+        reached = np.zeros(n_comp, np.bool_)
+        reached[ids[ids >= 0]] = True
+        used, comp_group = np.unique(np.where(reached, comp_root, -1), return_inverse=True)
+        if len(used) and used[0] == -1:  # the unreached components: no group
+            comp_group = comp_group - 1
+            used = used[1:]
+        n_groups = len(used)
+        ok = comp_group >= 0
+        target = np.bincount(comp_group[ok], weights=np.asarray(comp_volumes, np.float64)[ok], minlength=n_groups)
+        voxels = np.bincount(comp_group[ok], weights=np.asarray(comp_voxels, np.float64)[ok],
+                             minlength=n_groups).astype(np.int64)
+        tet_group = np.where(ids >= 0, comp_group[np.maximum(ids, 0)], -1)
+        group_label = np.zeros(n_groups, np.int64)
+        group_label[tet_group[tet_group >= 0]] = tet_labels[tet_group >= 0]
+        return tet_group, target, voxels, group_label, "components"
+    label_volumes = getattr(oracle, "label_volumes", None)
+    if callable(label_volumes):
+        ref = {int(k): float(v) for k, v in label_volumes().items()}
+        counts = getattr(oracle, "voxel_counts", None)
+        counts = {int(k): int(v) for k, v in counts().items()} if callable(counts) else {}
+        values = np.array(sorted(ref), np.int64)
+        pos = np.minimum(np.searchsorted(values, tet_labels), max(len(values) - 1, 0))
+        known = (values[pos] == tet_labels) & subset if len(values) else np.zeros(m, np.bool_)
+        tet_group = np.where(known, pos, -1)
+        target = np.array([ref[int(v)] for v in values])
+        voxels = np.array([counts.get(int(v), -1) for v in values], np.int64)
+        return tet_group, target, voxels, values, "labels"
+    return None, None, None, None, None
+
+
+def fit_volumes(points, tets, tet_labels, faces, face_patches, oracle, criteria, *, neighbours=None,
+                progress=None, groups: bool = False, only=None) -> tuple[np.ndarray, dict]:
+    """Move interface vertices so that every piece of every label has its reference volume.
+
+    Parameters
+    ----------
+    points : (N, 3) float64
+    tets : (M, 4) int
+        Positively oriented.
+    tet_labels : (M,) int
+        Non-zero labels.
+    faces : (F, 3) int
+        The mesh's interface triangles and ``face_patches (F, 2)`` their label pairs (the
+        facet criteria are kept on them).
+    oracle : LabelOracle
+        With ``components_at`` (image oracles) or ``label_volumes``; otherwise nothing moves.
+    criteria : imgmesh.criteria.Criteria
+        The criteria an element that met them must keep meeting.
+    neighbours : (M, 4) int, optional
+        Tet across face j (-1: none); computed when not given.
+    progress : callable, optional
+        Called with a dict (``iteration``, ``worst_error``) after each step.
+    only : iterable of int, optional
+        Fit the pieces of these labels only (the others stay as they are).
+    groups : bool
+        Also return ``report["group_table"]``: per group, ``label``, ``voxels`` (-1: unknown),
+        ``reference`` volume, ``error_before`` and ``error_after`` (arrays).
+
+    Returns
+    -------
+    points : (N, 3) float64
+        The new positions (a new array).
+    report : dict
+        ``fitted`` (bool), ``reference`` ("components", "labels" or None), ``groups``,
+        ``groups_fitted`` (within ``FIT_TOLERANCE``), ``worst_error_before`` / ``after``
+        (relative, signed, of the group farthest from its reference), ``moved`` (vertices),
+        ``held_back`` (vertices moved less than asked), ``max_displacement`` (world units) and
+        ``max_displacement_edges`` (in shortest edges), ``iterations``, ``seconds``.
+    """
+    start = time.perf_counter()
+    points = np.ascontiguousarray(points, dtype=np.float64)
+    tets = np.ascontiguousarray(tets, dtype=np.int64).reshape(-1, 4)
+    labels = np.asarray(tet_labels, np.int64).reshape(-1)
+    faces = np.asarray(faces, np.int64).reshape(-1, 3)
+    pairs = np.asarray(face_patches, np.int64).reshape(-1, 2)
+    n, m = len(points), len(tets)
+    report = {"fitted": False, "reference": None, "groups": 0, "groups_fitted": 0, "worst_error_before": None,
+              "worst_error_after": None, "moved": 0, "held_back": 0, "max_displacement": 0.0,
+              "max_displacement_edges": 0.0, "iterations": 0}
+    if m == 0:
+        report["seconds"] = time.perf_counter() - start
+        return points.copy(), report
+    nb = _neighbours(tets) if neighbours is None else np.asarray(neighbours, np.int64).reshape(m, 4)
+    subset = np.ones(m, np.bool_) if only is None else np.isin(labels, np.asarray(list(only), np.int64))
+    tet_group, target, group_voxels, group_label, kind = _groups(points, tets, labels, nb, oracle, subset)
+    if kind is None:
+        report["reason"] = "the oracle gives no reference volume (components_at or label_volumes)"
+        report["seconds"] = time.perf_counter() - start
+        return points.copy(), report
+    report["reference"] = kind
+    n_groups = len(target)
+
+    grouped = np.flatnonzero(tet_group >= 0)  # the tets of the groups: only these are measured
+    grouped_tets, grouped_of = tets[grouped], tet_group[grouped]
+
+    def group_volumes(pts):
+        return np.bincount(grouped_of, weights=signed_volumes(pts, grouped_tets), minlength=n_groups)
+
+    current = group_volumes(points)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        err0 = np.where(target > 0, current / target - 1.0, 0.0)
+    reachable = (target > 0) & (err0 > -MAX_DEFICIT)
+    worst0 = int(np.argmax(np.where(reachable, np.abs(err0), -1.0)))
+    report["worst_error_before"] = float(err0[worst0]) if reachable.any() else 0.0
+    # groups off by more than ACTIVE_ERROR are fitted; those that lost most of their volume
+    # (the mesh hardly has them) are not
+    active = (target > 0) & (np.abs(err0) > ACTIVE_ERROR) & (err0 > -MAX_DEFICIT)
+    report["groups"] = int((target > 0).sum())
+    report["groups_off"] = int(active.sum())
+    report["groups_out_of_reach"] = int(((target > 0) & (err0 <= -MAX_DEFICIT)).sum())
+
+    # interface faces between groups (each once, from the side of the lower tet row of a group;
+    # the outside, pieces without a reference and groups not fitted count as fixed), outward of
+    # the first side's tet
+    t_idx = np.repeat(grouped, 4)
+    j_idx = np.tile(np.arange(4), len(grouped))
+    s_idx = nb[grouped].reshape(-1)
+    g_t = tet_group[t_idx]
+    g_s = np.where(s_idx >= 0, tet_group[np.maximum(s_idx, 0)], -1)
+    g_t = np.where((g_t >= 0) & active[np.maximum(g_t, 0)], g_t, -1)
+    g_s = np.where((g_s >= 0) & active[np.maximum(g_s, 0)], g_s, -1)
+    once = (s_idx < 0) | (s_idx > t_idx) | (tet_group[np.maximum(s_idx, 0)] < 0)  # s not iterated
+    differ = (g_t != g_s) & once
+    differ &= (g_t >= 0) | (g_s >= 0)
+    ft, fj, fa, fb = t_idx[differ], j_idx[differ], g_t[differ], g_s[differ]
+    fv = tets[ft[:, None], _FACE[fj]]  # (F', 3)
+    def table(err_after):
+        if not groups:
+            return
+        report["group_table"] = {"label": group_label, "voxels": group_voxels, "reference": target,
+                                 "error_before": err0, "error_after": err_after}
+
+    if len(fv) == 0 or not active.any():
+        report.update(fitted=True, worst_error_after=report["worst_error_before"], groups_off_after=report["groups_off"])
+        table(err0)
+        report["seconds"] = time.perf_counter() - start
+        return points.copy(), report
+    p0, p1, p2 = points[fv[:, 0]], points[fv[:, 1]], points[fv[:, 2]]
+    cross = np.cross(p1 - p0, p2 - p0)
+    opposite = points[tets[ft, fj]]
+    flip = np.einsum("ij,ij->i", cross, opposite - p0) > 0
+    cross[flip] *= -1.0
+    area = 0.5 * np.linalg.norm(cross, axis=1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        normal = np.where(area[:, None] > 0, cross / (2.0 * area[:, None]), 0.0)
+    nf = len(fv)
+
+    # per-vertex least squares: G_v d = sum_f A_f n_f s_f, G_v = sum_f A_f n_f n_f^T + mu A_v I
+    moving = np.unique(fv)
+    local = np.full(n, -1, np.int64)
+    local[moving] = np.arange(len(moving))
+    lv = local[fv]  # (F', 3)
+    nv = len(moving)
+    flat = lv.reshape(-1)
+    gram = np.empty((nv, 3, 3))
+    for i in range(3):
+        for j in range(i, 3):
+            gram[:, i, j] = gram[:, j, i] = np.bincount(flat, weights=np.repeat(area * normal[:, i] * normal[:, j], 3),
+                                                        minlength=nv)
+    av = np.bincount(flat, weights=np.repeat(area, 3), minlength=nv)
+    gram += REGULARIZATION * av[:, None, None] * np.eye(3)[None]
+    ginv = np.linalg.inv(gram)
+    # D (3V x F'): displacement of the moving vertices per unit offset of each face
+    rows, cols, vals = [], [], []
+    for k in range(3):
+        w = np.einsum("vij,vj->vi", ginv[lv[:, k]], normal * area[:, None])  # (F', 3)
+        for c in range(3):
+            rows.append(3 * lv[:, k] + c)
+            cols.append(np.arange(nf))
+            vals.append(w[:, c])
+    D = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                      shape=(3 * len(moving), nf))
+    # B (F' x G): offset of each face from the group offsets (+ first side, - second side)
+    act = np.flatnonzero(active)
+    col = np.full(n_groups, -1, np.int64)
+    col[act] = np.arange(len(act))
+    ra, rb = fa >= 0, fb >= 0
+    B = sp.csr_matrix((np.concatenate([np.ones(int(ra.sum())), -np.ones(int(rb.sum()))]),
+                       (np.concatenate([np.flatnonzero(ra), np.flatnonzero(rb)]),
+                        np.concatenate([col[fa[ra]], col[fb[rb]]]))), shape=(nf, len(act)))
+    # Q (F' x 3V): first-order volume swept by each face per displacement of its vertices
+    qrows = np.repeat(np.arange(nf), 9)
+    qcols = (3 * lv[:, :, None] + np.arange(3)[None, None, :]).reshape(nf, 9).reshape(-1)
+    qvals = np.repeat((area / 3.0)[:, None, None] * normal[:, None, :], 3, axis=1).reshape(-1)
+    Q = sp.csr_matrix((qvals, (qrows, qcols)), shape=(nf, 3 * len(moving)))
+    DB = (D @ B).tocsr()
+    J = (B.T @ (Q @ DB)).tocsc()
+    J = J + sp.identity(len(act), format="csc") * (1e-12 * max(float(abs(J).max()), 1e-300))
+    solve = splu(J).solve
+
+    # bounds: the shortest interface edge at each moving vertex (the checks below guard the rest)
+    ends = np.concatenate([fv[:, 0], fv[:, 1], fv[:, 2], fv[:, 1], fv[:, 2], fv[:, 0]])
+    other = np.concatenate([fv[:, 1], fv[:, 2], fv[:, 0], fv[:, 0], fv[:, 1], fv[:, 2]])
+    lengths = np.linalg.norm(points[ends] - points[other], axis=1)
+    order = np.argsort(ends, kind="stable")
+    ends, lengths = ends[order], lengths[order]
+    first = np.flatnonzero(np.r_[True, ends[1:] != ends[:-1]])
+    shortest = np.full(n, np.inf)
+    shortest[ends[first]] = np.minimum.reduceat(lengths, first)
+    touch = np.zeros(n, np.bool_)
+    touch[moving] = True
+    near_tets = np.flatnonzero(touch[tets].any(axis=1))
+    reach = EDGE_FRACTION * shortest[moving]
+
+    # the elements a moving vertex touches, and what they must keep
+    near_faces = np.flatnonzero(touch[faces].any(axis=1)) if len(faces) else np.zeros(0, np.int64)
+    sub_tets, sub_labels = tets[near_tets], labels[near_tets]
+    sub_faces, sub_pairs = faces[near_faces], pairs[near_faces]
+
+    def figures(pts, tsel, fsel):
+        fig = element_figures(pts, sub_tets[tsel], sub_labels[tsel], sub_faces[fsel], sub_pairs[fsel], criteria)
+        fig["angle"] = min_dihedral_of(pts, sub_tets, tsel)
+        fig["volume"] = signed_volumes(pts, sub_tets[tsel])
+        return fig
+
+    all_t = np.arange(len(sub_tets), dtype=np.int64)
+    all_f = np.arange(len(sub_faces), dtype=np.int64)
+    state = figures(points, all_t, all_f)  # figures of the elements at the points last evaluated
+    # a tet may lose angle down to ANGLE_FLOOR, one below it a quarter of its angle, none below
+    # the smallest angle of the mesh's tets (so the mesh's smallest angle never falls)
+    old_angle = np.nan_to_num(state["angle"], nan=0.0)
+    lowest = float(np.nanmin(old_angle, initial=180.0))  # of the tets at moving vertices
+    tet_floor = np.minimum(old_angle, np.maximum(lowest, np.minimum(ANGLE_FLOOR, LOSS * old_angle))) - 1e-9
+    face_floor = np.minimum(state["facet_angle"], criteria.facet_angle) - 1e-9
+    slack = 1.0 + TOLERANCE
+
+    def ceiling(x):
+        return np.maximum(np.nan_to_num(x, nan=np.inf, posinf=np.inf), slack)
+
+    limits = {key: ceiling(state[key]) for key in ("facet_size", "cell_size", "cell_radius_edge_ratio")}
+    evaluated = points.copy()
+
+    def broken(pts):
+        """(tets, faces) of the neighbourhood that the points ``pts`` break; only the elements
+        at vertices that moved since the last call are measured again."""
+        changed = np.zeros(n, np.bool_)
+        changed[moving] = (pts[moving] != evaluated[moving]).any(axis=1)
+        tsel = np.flatnonzero(changed[sub_tets].any(axis=1))
+        fsel = np.flatnonzero(changed[sub_faces].any(axis=1)) if len(sub_faces) else all_f
+        if len(tsel) or len(fsel):
+            fig = figures(pts, tsel, fsel)
+            for key in ("angle", "volume", "cell_size", "cell_radius_edge_ratio"):
+                state[key][tsel] = fig[key]
+            for key in ("facet_angle", "facet_size"):
+                state[key][fsel] = fig[key]
+            evaluated[moving] = pts[moving]
+        bad_t = ~(state["volume"] > 0) | ~(state["angle"] >= tet_floor)
+        bad_t |= state["cell_size"] > limits["cell_size"]
+        bad_t |= state["cell_radius_edge_ratio"] > limits["cell_radius_edge_ratio"]
+        bad_f = ~(state["facet_angle"] >= face_floor) | (state["facet_size"] > limits["facet_size"])
+        return bad_t, bad_f
+
+    scale = np.ones(len(moving))
+    lam = np.zeros(len(act))
+    new = points.copy()
+    err = err0
+    it = 0
+    last_total = np.inf
+    for it in range(1, ITERATIONS + 1):
+        residual = target[act] - group_volumes(new)[act] if it > 1 else \
+            target[act] - current[act]
+        lam = lam + solve(residual)
+        d = (DB @ lam).reshape(-1, 3)
+        size = np.linalg.norm(d, axis=1)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            d *= np.where(size > reach, reach / size, 1.0)[:, None]
+        for round_ in range(BACKOFF_ROUNDS + 2):
+            trial = points.copy()
+            trial[moving] += scale[:, None] * d
+            bad_t, bad_f = broken(trial)
+            if not bad_t.any() and not bad_f.any():
+                break
+            hit = np.zeros(n, np.bool_)
+            hit[sub_tets[bad_t].ravel()] = True
+            hit[sub_faces[bad_f].ravel()] = True
+            lh = local[np.flatnonzero(hit)]
+            lh = lh[lh >= 0]
+            scale[lh] = 0.0 if round_ >= BACKOFF_ROUNDS else 0.5 * scale[lh]
+        new = trial
+        vol = group_volumes(new)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            err = np.where(target > 0, vol / target - 1.0, 0.0)
+        worst = float(np.abs(err[active]).max(initial=0.0))
+        if progress is not None:
+            progress({"iteration": it, "worst_error": worst})
+        total = float(np.abs(target[act] - vol[act]).sum())
+        if worst <= FIT_TOLERANCE or (it > 1 and total > STALL * last_total):
+            break
+        last_total = total
+    shift = np.linalg.norm(new[moving] - points[moving], axis=1)
+    worst = int(np.argmax(np.where(reachable, np.abs(err), -1.0)))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        rel = np.where(shortest[moving] > 0, shift / shortest[moving], 0.0)
+    report.update({
+        "fitted": True,
+        "groups_fitted": int((active & (np.abs(err) <= FIT_TOLERANCE)).sum()),
+        "groups_off_after": int(((target > 0) & (np.abs(err) > ACTIVE_ERROR) & (err0 > -MAX_DEFICIT)).sum()),
+        "worst_error_after": float(err[worst]) if reachable.any() else 0.0,
+        "moved": int((shift > 0).sum()),
+        "held_back": int((scale < 1.0).sum()),
+        "max_displacement": float(shift.max(initial=0.0)),
+        "max_displacement_edges": float(rel.max(initial=0.0)),
+        "iterations": it,
+        "seconds": time.perf_counter() - start,
+    })
+    table(err)
+    logger.info("volume fit: %d groups, worst error %.3g%% -> %.3g%%, %d vertices moved (at most %.3g, %.2f edges)",
+                report["groups"], 100 * report["worst_error_before"], 100 * report["worst_error_after"],
+                report["moved"], report["max_displacement"], report["max_displacement_edges"])
+    return new, report
+
+
+def fitted_volume_errors(complex_, oracle, criteria, *, labels=None, min_voxels: int = 8, tolerance: float = 0.03):
+    """What :func:`fit_volumes` would leave of the volume errors of ``complex_`` (whose
+    positions are not changed), fitting the pieces of ``labels`` only (default all):
+    ``(errors, uneven)``, ``errors`` the relative volume error of each label against
+    ``oracle.label_volumes()`` after the fit and ``uneven`` the labels with a
+    group of at least ``min_voxels`` voxels still off by more than ``tolerance``; None when the
+    oracle gives no reference. The thin-structure sampling (:mod:`imgmesh.thin`) asks this, so
+    that it refines only the labels the fit cannot mend."""
+    label_volumes = getattr(oracle, "label_volumes", None)
+    if not callable(label_volumes):
+        return None
+    lt = complex_.labelled_tets()
+    faces, pairs = interface_faces(lt.tets, lt.labels, neighbours=lt.neighbours)
+    points, report = fit_volumes(lt.points, lt.tets, lt.labels, faces, pairs, oracle, criteria,
+                                 neighbours=lt.neighbours, groups=True, only=labels)
+    if not report["fitted"]:
+        return None
+    target = {int(k): float(v) for k, v in label_volumes().items()}
+    tet_labels = np.asarray(lt.labels, np.int64)
+    top = int(max(max(target, default=0), tet_labels.max(initial=0))) + 1
+    made = np.bincount(tet_labels, weights=signed_volumes(points, lt.tets), minlength=top)
+    errors = {lab: float(made[lab] / v - 1.0) for lab, v in target.items() if v > 0}
+    table = report["group_table"]
+    off = (table["voxels"] >= min_voxels) & (np.abs(table["error_after"]) > tolerance)
+    return errors, set(np.unique(table["label"][off]).tolist())

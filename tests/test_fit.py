@@ -1,0 +1,237 @@
+"""The volume fit (imgmesh.fit): every piece of every label gets the volume of its voxels,
+without losing angle or breaking a criterion; and LabeledImage.components_at, its reference."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import scipy.ndimage as ndi
+from hypothesis import given, settings, strategies as st
+
+import imgmesh
+from imgmesh.fit import ANGLE_FLOOR, EDGE_FRACTION, LOSS
+from imgmesh.geometry import dihedral_angles, signed_volumes
+from oracles import LabeledImage
+
+
+def _blob_image(n_blobs: int, size: int, seed: int) -> np.ndarray:
+    """Label 1 filling the box but a two-voxel margin; balls of label 2, 3 to 6 voxels across,
+    at least two voxels apart."""
+    rng = np.random.default_rng(seed)
+    vol = np.zeros((size, size, size), np.int32)
+    vol[2:-2, 2:-2, 2:-2] = 1
+    zz, yy, xx = np.mgrid[:size, :size, :size]
+    placed = []
+    for _ in range(100 * n_blobs):
+        if len(placed) == n_blobs:
+            break
+        d = rng.uniform(3.0, 6.0)
+        c = rng.uniform(5.0, size - 5.0, 3)
+        if any(np.linalg.norm(c - p) < (d + q) / 2 + 2 for p, q in placed):
+            continue
+        placed.append((c, d))
+    for c, d in placed:
+        vol[(zz - c[0]) ** 2 + (yy - c[1]) ** 2 + (xx - c[2]) ** 2 <= (d / 2) ** 2] = 2
+    return vol
+
+
+def _blob_errors(vol, mesh):
+    """Relative volume error of each blob (face-connected component of label 2): its label-2
+    tets by the blob nearest their centroids, against its voxels (1 mm voxels at the origin)."""
+    comp, n = ndi.label(vol == 2)
+    voxels = ndi.sum(np.ones_like(comp), comp, np.arange(1, n + 1))
+    sel = mesh.tet_labels == 2
+    tets = mesh.tets[sel]
+    centroid = mesh.points[tets].mean(axis=1)
+    volume = signed_volumes(mesh.points, tets)
+    ijk = np.clip(np.round(centroid).astype(int), 0, np.array(vol.shape) - 1)
+    _, nearest = ndi.distance_transform_edt(comp == 0, return_indices=True)
+    owner = comp[tuple(nearest[a][tuple(ijk.T)] for a in range(3))]
+    made = np.bincount(owner, weights=volume, minlength=n + 1)[1:]
+    return made / voxels - 1.0
+
+
+@pytest.fixture(scope="module")
+def blob_meshes():
+    vol = _blob_image(20, 32, 2)
+    image = LabeledImage(vol, spacing=1.0)
+    out = {}
+    for pipeline, options in (("default", {}), ("refine", {"optimize": ()})):
+        # with the fit, the thin-structure sampling leaves alone what the fit mends: the meshes
+        # differ before the fit; without the sampling they are the same but for the fit
+        out[pipeline] = {"plain": imgmesh.mesh(image, fit_volumes=False, **options),
+                         "fitted": imgmesh.mesh(image, **options),
+                         "plain_fixed": imgmesh.mesh(image, fit_volumes=False, thin_structures=False, **options),
+                         "fitted_fixed": imgmesh.mesh(image, thin_structures=False, **options)}
+    return vol, out
+
+
+@pytest.mark.parametrize("pipeline", ["default", "refine"])
+def test_blobs_keep_their_volume_at_the_default_sizes(blob_meshes, pipeline):
+    vol, meshes = blob_meshes
+    plain, fitted = meshes[pipeline]["plain"], meshes[pipeline]["fitted"]
+    before, after = _blob_errors(vol, plain), _blob_errors(vol, fitted)
+    assert len(after) == 20
+    assert np.abs(before).max() > 0.1  # the chords of 3-voxel balls lose that much
+    assert np.abs(after).max() <= 0.05, after
+    report = fitted.info["volume_fit"]
+    assert report["fitted"] and report["reference"] == "components"
+    assert abs(report["worst_error_after"]) < abs(report["worst_error_before"])
+    # every label's volume too
+    ref = LabeledImage(vol, spacing=1.0).label_volumes()
+    made = {lab: signed_volumes(fitted.points, fitted.tets[fitted.tet_labels == lab]).sum() for lab in ref}
+    assert all(abs(made[lab] / ref[lab] - 1.0) <= 0.01 for lab in ref), made
+
+
+@pytest.mark.parametrize("pipeline", ["default", "refine"])
+def test_the_fit_moves_interface_vertices_only_and_keeps_angles_and_criteria(blob_meshes, pipeline):
+    _, meshes = blob_meshes
+    plain, fitted = meshes[pipeline]["plain_fixed"], meshes[pipeline]["fitted_fixed"]
+    assert fitted.info["volume_fit"]["moved"] > 0
+    # the same mesh but for the positions (refinement and the optimizers are deterministic)
+    for name in ("tets", "tet_labels", "faces", "face_patches", "vertex_dim"):
+        assert np.array_equal(getattr(plain, name), getattr(fitted, name)), name
+    moved = np.flatnonzero((plain.points != fitted.points).any(axis=1))
+    assert len(moved) > 0
+    assert np.isin(moved, plain.faces).all()  # interface vertices only
+    # each within EDGE_FRACTION of its shortest interface edge
+    f = plain.faces
+    edges = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    length = np.linalg.norm(plain.points[edges[:, 0]] - plain.points[edges[:, 1]], axis=1)
+    shortest = np.full(len(plain.points), np.inf)
+    np.minimum.at(shortest, edges.ravel(), np.repeat(length, 2))
+    shift = np.linalg.norm(fitted.points - plain.points, axis=1)
+    assert np.all(shift[moved] <= EDGE_FRACTION * shortest[moved] * (1 + 1e-9))
+    # no tet flips; none loses angle below min(its angle, max(the mesh's smallest, min(floor, LOSS x its angle)))
+    assert np.all(signed_volumes(fitted.points, fitted.tets) > 0)
+    q0 = np.nanmin(dihedral_angles(plain.points, plain.tets), axis=1)
+    q1 = np.nanmin(dihedral_angles(fitted.points, fitted.tets), axis=1)
+    floor = np.minimum(q0, np.maximum(q0.min(), np.minimum(ANGLE_FLOOR, LOSS * q0)))
+    assert np.all(q1 >= floor - 1e-6)
+    assert q1.min() >= q0.min() - 1e-6
+    # interface triangles keep min(their smallest angle, facet_angle)
+    def tri_angle(p):
+        a, b, c = p[f[:, 0]], p[f[:, 1]], p[f[:, 2]]
+        out = []
+        for u, v, w in ((a, b, c), (b, c, a), (c, a, b)):
+            x, y = v - u, w - u
+            cos = np.einsum("ij,ij->i", x, y) / np.linalg.norm(x, axis=1) / np.linalg.norm(y, axis=1)
+            out.append(np.degrees(np.arccos(np.clip(cos, -1, 1))))
+        return np.min(out, axis=0)
+    facet_angle = fitted.info["criteria"]["facet_angle"]
+    assert np.all(tri_angle(fitted.points) >= np.minimum(tri_angle(plain.points), facet_angle) - 1e-6)
+    # no criterion breaks that held before
+    for key in ("facet_angle", "facet_size", "cell_size", "cell_radius_edge_ratio"):
+        assert fitted.info["criteria_exceptions"][key]["exceptions"] <= \
+            plain.info["criteria_exceptions"][key]["exceptions"], key
+
+
+def test_the_fit_is_off_without_a_reference_and_by_the_switch():
+    vol = _blob_image(4, 20, 1)
+    image = LabeledImage(vol, spacing=1.0)
+
+    class NoVolumes:  # an oracle that knows no volumes
+        def __init__(self, base):
+            self._base = base
+            self.bbox, self.resolution, self.label_values = base.bbox, base.resolution, base.label_values
+
+        def labels(self, points):
+            return self._base.labels(points)
+
+        def intersect(self, a, b, *, relative_error=1e-3):
+            return self._base.intersect(a, b, relative_error=relative_error)
+
+        def seed_points(self):
+            return self._base.seed_points()
+
+    plain = imgmesh.mesh(image, optimize=(), fit_volumes=False)
+    other = imgmesh.mesh(NoVolumes(image), optimize=(), thin_structures=False)
+    assert other.info["volume_fit"]["fitted"] is False and "reason" in other.info["volume_fit"]
+    assert "volume_fit" not in plain.info
+    with pytest.raises(imgmesh.MeshingError, match="fit_volumes"):
+        imgmesh.mesh(image, fit_volumes="yes")
+
+
+def test_labels_only_reference_fits_whole_labels():
+    """An oracle with label_volumes() but no components_at: each label is one group (two balls
+    of label 2 here, fitted together)."""
+    vol = np.zeros((28, 28, 28), np.int32)
+    vol[2:-2, 2:-2, 2:-2] = 1
+    zz, yy, xx = np.mgrid[:28, :28, :28]
+    vol[(zz - 9) ** 2 + (yy - 9) ** 2 + (xx - 10) ** 2 <= 16] = 2
+    vol[(zz - 18) ** 2 + (yy - 17) ** 2 + (xx - 17) ** 2 <= 25] = 2
+    image = LabeledImage(vol, spacing=1.0)
+
+    class LabelsOnly:
+        def __init__(self, base):
+            self._base = base
+            self.bbox, self.resolution, self.label_values = base.bbox, base.resolution, base.label_values
+
+        def labels(self, points):
+            return self._base.labels(points)
+
+        def intersect(self, a, b, *, relative_error=1e-3):
+            return self._base.intersect(a, b, relative_error=relative_error)
+
+        def seed_points(self):
+            return self._base.seed_points()
+
+        def label_volumes(self):
+            return self._base.label_volumes()
+
+    mesh = imgmesh.mesh(LabelsOnly(image), optimize=(), thin_structures=False)
+    report = mesh.info["volume_fit"]
+    assert report["reference"] == "labels" and report["groups"] == 2
+    assert abs(report["worst_error_before"]) > 0.01
+    ref = image.label_volumes()
+    for lab, v in ref.items():
+        assert abs(signed_volumes(mesh.points, mesh.tets[mesh.tet_labels == lab]).sum() / v - 1.0) <= 0.01
+
+
+def _components_at_reference(grid, points, labels, radius):
+    """Plain numpy: the face-connected component (numbered as LabeledImage.components_at does,
+    compared through the voxel sets) of the voxel each point lies in if it has the point's
+    label, else of the nearest voxel centre of that label within radius; -1 if none."""
+    out = []
+    for p, lab in zip(points, labels):
+        ijk = np.floor(p + 0.5).astype(int)
+        if np.all(ijk >= 0) and np.all(ijk < grid.shape) and grid[tuple(ijk)] == lab:
+            out.append(tuple(ijk))
+            continue
+        idx = np.argwhere(grid == lab)
+        if len(idx) == 0:
+            out.append(None)
+            continue
+        d2 = ((idx - p) ** 2).sum(axis=1)
+        k = int(np.argmin(d2))  # argwhere is in C order: ties to the first
+        out.append(tuple(idx[k]) if d2[k] < radius ** 2 else None)
+    return out
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(0, 2 ** 31 - 1))
+def test_components_at_against_a_reference(seed):
+    rng = np.random.default_rng(seed)
+    shape = tuple(int(x) for x in rng.integers(2, 7, 3))
+    grid = rng.integers(0, 4, shape).astype(np.int32)
+    grid[rng.random(shape) < 0.3] = 0
+    if not grid.any():
+        grid[0, 0, 0] = 1
+    image = LabeledImage(grid, spacing=1.0)
+    points = rng.uniform(-1.0, np.array(shape, float), (30, 3))
+    labels = rng.integers(1, 4, 30)
+    radius = float(rng.uniform(0.5, 2.5))
+    ids, voxels, volumes, comp_labels = image.components_at(points, labels, radius=radius)
+    want = _components_at_reference(grid, points, labels, radius)
+    # components: ndimage's face-connected labelling of each label, matched through voxel sets
+    for p, (cid, voxel) in enumerate(zip(ids, want)):
+        if voxel is None:
+            assert cid == -1
+            continue
+        assert cid >= 0
+        lab = grid[voxel]
+        comp, _ = ndi.label(grid == lab)
+        size = int((comp == comp[voxel]).sum())
+        assert comp_labels[cid] == lab and voxels[cid] == size and volumes[cid] == size
+    # a component's volume is its voxel count (spacing 1); every component of every label listed
+    n_total = sum(ndi.label(grid == lab)[1] for lab in np.unique(grid) if lab != 0)
+    assert len(volumes) == n_total
