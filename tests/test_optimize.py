@@ -82,7 +82,8 @@ def _interfaces(quads, labels):
 def junction_meshes():
     image = LabeledImage.from_file(Path(__file__).resolve().parents[1] / "sample_volumes"
                                    / "phantom_three_junction_1mm.nii.gz")
-    return {opt: imgmesh.mesh(image, optimize=opt) for opt in ((), ("exude",))}
+    # without the volume fit, which moves interface vertices after the optimizers
+    return {opt: imgmesh.mesh(image, optimize=opt, fit_volumes=False) for opt in ((), ("exude",))}
 
 
 def test_exudation_keeps_the_labelled_complex_and_removes_slivers(junction_meshes):
