@@ -53,7 +53,7 @@ logger = logging.getLogger(__name__)
 __all__ = ["fit_volumes", "fitted_volume_errors", "ANGLE_FLOOR", "EDGE_FRACTION"]
 
 #: Groups whose volume is off by more than this (relative) are fitted.
-ACTIVE_ERROR = 5e-3
+ACTIVE_ERROR = 0.01
 #: Groups that lost more than this share of their volume are not (the mesh hardly has them).
 MAX_DEFICIT = 0.5
 #: Newton steps on the offsets at most.
@@ -107,7 +107,9 @@ def _groups(points, tets, tet_labels, nb, oracle, subset):
     if callable(components_at):
         ids = np.full(m, -1, np.int64)
         rows = np.flatnonzero(subset)
-        got, comp_voxels, comp_volumes, _ = components_at(points[tets[rows]].mean(axis=1), tet_labels[rows])
+        sub = tets[rows]
+        centroids = (((points[sub[:, 0]] + points[sub[:, 1]]) + points[sub[:, 2]]) + points[sub[:, 3]]) / 4.0
+        got, comp_voxels, comp_volumes, _ = components_at(centroids, tet_labels[rows])
         ids[rows] = np.asarray(got, np.int64)
         t = np.repeat(np.arange(m), 4)
         s = nb.reshape(-1)
@@ -237,21 +239,23 @@ def fit_volumes(points, tets, tet_labels, faces, face_patches, oracle, criteria,
     report["groups_off"] = int(active.sum())
     report["groups_out_of_reach"] = int(((target > 0) & (err0 <= -MAX_DEFICIT)).sum())
 
-    # interface faces between groups (each once, from the side of the lower tet row of a group;
-    # the outside, pieces without a reference and groups not fitted count as fixed), outward of
-    # the first side's tet
-    t_idx = np.repeat(grouped, 4)
-    j_idx = np.tile(np.arange(4), len(grouped))
-    s_idx = nb[grouped].reshape(-1)
+    # the faces that move: between a fitted group and anything else, found from the fitted
+    # groups' tets (each face once: from the lower tet row when both sides are fitted), oriented
+    # outward of the tet they are found from; the outside, pieces without a reference and
+    # groups not fitted stay put
+    tet_active = np.zeros(m + 1, np.bool_)  # the extra entry stands for "no tet" (-1)
+    tet_active[grouped] = active[grouped_of]
+    rows = np.flatnonzero(tet_active[:m])
+    t_idx = np.repeat(rows, 4)
+    j_idx = np.tile(np.arange(4), len(rows))
+    s_idx = nb[rows].reshape(-1)
     g_t = tet_group[t_idx]
-    g_s = np.where(s_idx >= 0, tet_group[np.maximum(s_idx, 0)], -1)
-    g_t = np.where((g_t >= 0) & active[np.maximum(g_t, 0)], g_t, -1)
-    g_s = np.where((g_s >= 0) & active[np.maximum(g_s, 0)], g_s, -1)
-    once = (s_idx < 0) | (s_idx > t_idx) | (tet_group[np.maximum(s_idx, 0)] < 0)  # s not iterated
-    differ = (g_t != g_s) & once
-    differ &= (g_t >= 0) | (g_s >= 0)
+    s_on = tet_active[s_idx]  # s_idx == -1 reads the extra entry
+    g_s = np.where(s_on, tet_group[np.maximum(s_idx, 0)], -1)
+    differ = (g_t != g_s) & (~s_on | (s_idx > t_idx))
     ft, fj, fa, fb = t_idx[differ], j_idx[differ], g_t[differ], g_s[differ]
     fv = tets[ft[:, None], _FACE[fj]]  # (F', 3)
+
     def table(err_after):
         if not groups:
             return
