@@ -56,6 +56,8 @@ __all__ = ["fit_volumes", "fitted_volume_errors", "ANGLE_FLOOR", "EDGE_FRACTION"
 ACTIVE_ERROR = 0.01
 #: Groups that lost more than this share of their volume are not (the mesh hardly has them).
 MAX_DEFICIT = 0.5
+#: Rounds that add the groups a fit pushed off their volume (beyond ACTIVE_ERROR) to those fitted.
+PUSHED_ROUNDS = 2
 #: Newton steps on the offsets at most.
 ITERATIONS = 5
 #: A group counts as fitted when its volume is within this relative error of its reference.
@@ -198,6 +200,28 @@ def fit_volumes(points, tets, tet_labels, faces, face_patches, oracle, criteria,
         ``max_displacement_edges`` (in shortest edges), ``iterations``, ``seconds``.
     """
     start = time.perf_counter()
+    tets = np.ascontiguousarray(tets, dtype=np.int64).reshape(-1, 4)
+    nb = _neighbours(tets) if neighbours is None else np.asarray(neighbours, np.int64).reshape(-1, 4)
+    force = None
+    rounds = 0
+    for rounds in range(1, PUSHED_ROUNDS + 2):
+        new, report, pushed = _fit_once(points, tets, tet_labels, faces, face_patches, oracle, criteria,
+                                        neighbours=nb, progress=progress, groups=groups, only=only, force=force)
+        if pushed is None or not pushed.any():
+            break
+        # groups the fitted ones pushed off their volume are fitted too
+        force = pushed if force is None else force | pushed
+    report["rounds"] = rounds
+    report["seconds"] = time.perf_counter() - start
+    return new, report
+
+
+def _fit_once(points, tets, tet_labels, faces, face_patches, oracle, criteria, *, neighbours, progress, groups,
+              only, force):
+    """One fit of the groups off (and of ``force``, a bool per group); returns ``(points,
+    report, pushed)``, ``pushed`` the groups not fitted that the fit moved off their volume
+    (None when nothing was fitted)."""
+    start = time.perf_counter()
     points = np.ascontiguousarray(points, dtype=np.float64)
     tets = np.ascontiguousarray(tets, dtype=np.int64).reshape(-1, 4)
     labels = np.asarray(tet_labels, np.int64).reshape(-1)
@@ -209,14 +233,14 @@ def fit_volumes(points, tets, tet_labels, faces, face_patches, oracle, criteria,
               "max_displacement_edges": 0.0, "iterations": 0}
     if m == 0:
         report["seconds"] = time.perf_counter() - start
-        return points.copy(), report
-    nb = _neighbours(tets) if neighbours is None else np.asarray(neighbours, np.int64).reshape(m, 4)
+        return points.copy(), report, None
+    nb = neighbours
     subset = np.ones(m, np.bool_) if only is None else np.isin(labels, np.asarray(list(only), np.int64))
     tet_group, target, group_voxels, group_label, kind = _groups(points, tets, labels, nb, oracle, subset)
     if kind is None:
         report["reason"] = "the oracle gives no reference volume (components_at or label_volumes)"
         report["seconds"] = time.perf_counter() - start
-        return points.copy(), report
+        return points.copy(), report, None
     report["reference"] = kind
     n_groups = len(target)
 
@@ -235,6 +259,8 @@ def fit_volumes(points, tets, tet_labels, faces, face_patches, oracle, criteria,
     # groups off by more than ACTIVE_ERROR are fitted; those that lost most of their volume
     # (the mesh hardly has them) are not
     active = (target > 0) & (np.abs(err0) > ACTIVE_ERROR) & (err0 > -MAX_DEFICIT)
+    if force is not None:
+        active |= force & (target > 0)
     report["groups"] = int((target > 0).sum())
     report["groups_off"] = int(active.sum())
     report["groups_out_of_reach"] = int(((target > 0) & (err0 <= -MAX_DEFICIT)).sum())
@@ -266,7 +292,7 @@ def fit_volumes(points, tets, tet_labels, faces, face_patches, oracle, criteria,
         report.update(fitted=True, worst_error_after=report["worst_error_before"], groups_off_after=report["groups_off"])
         table(err0)
         report["seconds"] = time.perf_counter() - start
-        return points.copy(), report
+        return points.copy(), report, None
     p0, p1, p2 = points[fv[:, 0]], points[fv[:, 1]], points[fv[:, 2]]
     cross = np.cross(p1 - p0, p2 - p0)
     opposite = points[tets[ft, fj]]
@@ -436,10 +462,11 @@ def fit_volumes(points, tets, tet_labels, faces, face_patches, oracle, criteria,
         "seconds": time.perf_counter() - start,
     })
     table(err)
+    pushed = ~active & reachable & (np.abs(err) > ACTIVE_ERROR) & (np.abs(err) > np.abs(err0))
     logger.info("volume fit: %d groups, worst error %.3g%% -> %.3g%%, %d vertices moved (at most %.3g, %.2f edges)",
                 report["groups"], 100 * report["worst_error_before"], 100 * report["worst_error_after"],
                 report["moved"], report["max_displacement"], report["max_displacement_edges"])
-    return new, report
+    return new, report, pushed
 
 
 def fitted_volume_errors(complex_, oracle, criteria, *, labels=None, min_voxels: int = 8, tolerance: float = 0.03):
