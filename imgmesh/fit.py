@@ -9,30 +9,35 @@ enough costs vertices everywhere on such a structure.
 
 This pass moves interface vertices a little along the interface normals so that every
 connected piece of every label gets the volume of the image component(s) it stands for.
-Each piece (tets of one label joined through faces) gets an offset ``lambda``; an interface
-triangle between pieces ``a`` and ``b`` is asked to move by ``lambda_a - lambda_b`` along its
-normal from ``a`` into ``b`` (the outside and pieces without a reference stay put), and each
-vertex takes the displacement that fits the offsets of its triangles best in least squares
-(weighted by area, slightly regularised: a surface vertex moves along its normal, a junction
-vertex so that every sheet through it moves by its own offset). The volume change is linear
-in the offsets to first order; the offsets solve that sparse system, then the exact volumes
-correct it (a few Newton steps with the same matrix).
+Pieces off by more than ``ACTIVE_ERROR`` (and not short of more than ``MAX_DEFICIT``: the
+mesh hardly has those) are fitted; each gets an offset ``lambda``; an interface triangle
+between pieces ``a`` and ``b`` is asked to move by ``lambda_a - lambda_b`` along its normal
+from ``a`` into ``b`` (the outside, pieces without a reference and pieces not fitted count as
+0), and each vertex takes the displacement that fits the offsets of its triangles best in
+least squares (weighted by area, slightly regularised: a surface vertex moves along its
+normal, a junction vertex so that every sheet through it moves by its own offset). The volume
+change is linear in the offsets to first order; the offsets solve that sparse system, then the
+exact volumes correct it (Newton steps with the same matrix, at most ``ITERATIONS``, until a
+step removes less than ``1 - STALL`` of what is missing). Pieces that the fit pushes off their
+volume by more than ``ACTIVE_ERROR`` are fitted too (``PUSHED_ROUNDS`` more rounds at most).
 
 Nothing else changes: the tets, their labels, the interface faces and patches, the vertex
-dimensions. Each displacement is bounded by ``EDGE_FRACTION`` of the vertex's shortest edge,
-and a vertex moves less (halved, up to ``BACKOFF_ROUNDS`` times, then not at all) where a tet
-at it would fall below ``min(its smallest dihedral angle before, ANGLE_FLOOR)`` or flip, or an
-interface triangle at it below ``min(its smallest angle before, facet_angle)``, or where an
-element would exceed a size criterion (facet_size, cell_size, radius-edge ratio) it met
-before. So the pass never lowers the smallest angle of the mesh, never breaks a criterion
-that held, and where it cannot give a piece its volume it reports so.
+dimensions. Each displacement is bounded by ``EDGE_FRACTION`` of the vertex's shortest
+interface edge, and a vertex moves less (halved, up to ``BACKOFF_ROUNDS`` times, then not at
+all) where a tet at it would flip or fall below ``min(a, max(m, min(ANGLE_FLOOR, LOSS * a)))``
+(``a`` its smallest dihedral angle before, ``m`` the smallest of the tets at the moving
+vertices), or an interface triangle at it below ``min(its smallest angle before,
+facet_angle)``, or where an element would exceed a size criterion (facet_size, cell_size,
+radius-edge ratio) it met before. So the pass never lowers the smallest angle of the mesh,
+never breaks a criterion that held, and where it cannot give a piece its volume it reports so.
 
-References: the reference volume of a piece is that of the voxels of its label nearest to its
-tets' centroids (:meth:`oracles.LabeledImage.components_at`, face-connected components);
-pieces and components that share voxels or tets are fitted together as one group. An oracle
-with only ``label_volumes()`` fits whole labels; an oracle with neither is not fitted.
+References: the reference volume of a piece is that of the voxels of its label at (or nearest
+to) its tets' centroids (:meth:`oracles.LabeledImage.components_at`, face-connected
+components); pieces and components that share tets are fitted together as one group. An
+oracle with only ``label_volumes()`` fits whole labels; an oracle with neither is not fitted.
 Surface vertices then lie off the oracle's interface by at most ``EDGE_FRACTION`` of their
-shortest edge (``mesh.info["volume_fit"]["max_displacement"]`` says how far they went).
+shortest interface edge (``mesh.info["volume_fit"]["max_displacement"]`` says how far they
+went).
 """
 from __future__ import annotations
 
@@ -193,11 +198,14 @@ def fit_volumes(points, tets, tet_labels, faces, face_patches, oracle, criteria,
     points : (N, 3) float64
         The new positions (a new array).
     report : dict
-        ``fitted`` (bool), ``reference`` ("components", "labels" or None), ``groups``,
-        ``groups_fitted`` (within ``FIT_TOLERANCE``), ``worst_error_before`` / ``after``
-        (relative, signed, of the group farthest from its reference), ``moved`` (vertices),
-        ``held_back`` (vertices moved less than asked), ``max_displacement`` (world units) and
-        ``max_displacement_edges`` (in shortest edges), ``iterations``, ``seconds``.
+        ``fitted`` (bool), ``reference`` ("components", "labels" or None; with ``reason``
+        when None), ``groups`` (with a reference), ``groups_off`` (fitted: off by more than
+        ``ACTIVE_ERROR``), ``groups_out_of_reach`` (short of more than ``MAX_DEFICIT``, not
+        fitted), ``groups_fitted`` (within ``FIT_TOLERANCE`` after), ``groups_off_after``,
+        ``worst_error_before`` / ``after`` (relative, signed, of the group within reach
+        farthest from its reference), ``moved`` (vertices), ``held_back`` (vertices moved less
+        than asked), ``max_displacement`` (world units) and ``max_displacement_edges`` (in
+        shortest interface edges), ``iterations`` (of the last round), ``rounds``, ``seconds``.
     """
     start = time.perf_counter()
     tets = np.ascontiguousarray(tets, dtype=np.int64).reshape(-1, 4)

@@ -248,8 +248,9 @@ def thin_report(mesh, sizing: ThinSizing | None, given: Criteria, state: dict) -
     -------
     dict
         ``enabled`` (the oracle knows its local thickness and voxel volumes); ``labels`` (those refined further: their volume was off by more than
-        ``THIN_TOLERANCE`` at the sizes given); ``volume_error_before`` per such label
-        (relative, after the volume relabelling); ``vertices_added`` (vertices the further
+        ``THIN_TOLERANCE`` at the sizes given, and the volume fit could not mend them);
+        ``volume_error_before`` per such label (relative, after the volume relabelling) and
+        ``volume_error_after_fit`` (what a trial fit left of it at the first check); ``vertices_added`` (vertices the further
         refinement inserted); ``vertices`` (vertices of tets where the thin bounds are below the
         sizes given), ``by_label`` and ``bbox_by_label`` (where they are); ``seconds`` (the volume
         check, and the local thickness when it was needed), ``thickness_seconds``.
@@ -261,6 +262,9 @@ def thin_report(mesh, sizing: ThinSizing | None, given: Criteria, state: dict) -
     out = {"enabled": True, "labels": labels, "levels": {lab: sizing.levels[lab] for lab in labels},
            "tolerance": THIN_TOLERANCE,
            "volume_error_before": {lab: state["errors_before"][lab] for lab in labels},
+           # what the trial volume fit left of it at the first check (absent without the fit)
+           "volume_error_after_fit": {lab: state["errors_after_fit"][lab] for lab in labels
+                                      if lab in state.get("errors_after_fit", {})},
            "vertices_added": int(state.get("vertices_after", 0)) - int(state.get("vertices_before", 0)),
            "vertices": 0, "by_label": {}, "bbox_by_label": {},
            "seconds": state.get("seconds", 0.0), "thickness_seconds": sizing.seconds}
