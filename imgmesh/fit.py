@@ -324,7 +324,8 @@ def _fit_once(points, tets, tet_labels, faces, face_patches, oracle, criteria, *
             gram[:, i, j] = gram[:, j, i] = np.bincount(flat, weights=np.repeat(area * normal[:, i] * normal[:, j], 3),
                                                         minlength=nv)
     av = np.bincount(flat, weights=np.repeat(area, 3), minlength=nv)
-    gram += REGULARIZATION * av[:, None, None] * np.eye(3)[None]
+    # (the tiny term keeps a vertex whose triangles all have zero area solvable: it then stays)
+    gram += (REGULARIZATION * av + 1e-300)[:, None, None] * np.eye(3)[None]
     ginv = np.linalg.inv(gram)
     # D (3V x F'): displacement of the moving vertices per unit offset of each face
     rows, cols, vals = [], [], []
