@@ -468,11 +468,11 @@ def mesh(
         thin_state.setdefault("errors_before", errors)
         thin_state.setdefault("vertices_before", int(cx_now.triangulation.n_vertices))
         thin_state["relabelled"] = (cx_now, relabelled)
-        if fit_volumes and any(abs(e) > THIN_TOLERANCE for e in errors.values()):
+        off = [lab for lab, e in errors.items() if abs(e) > THIN_TOLERANCE]
+        if fit_volumes and off:
             # the volume fit mends what it can at the end: of the labels off, refine only those
             # it leaves off, as a whole or in a piece of 8 voxels or more
-            fitted = fitted_volume_errors(cx_now, oracle, criteria,
-                                          labels=[lab for lab, e in errors.items() if abs(e) > THIN_TOLERANCE])
+            fitted = fitted_volume_errors(cx_now, oracle, criteria, labels=off)
             if fitted is not None:
                 after, uneven = fitted
                 thin_state.setdefault("errors_after_fit", after)

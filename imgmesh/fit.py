@@ -50,8 +50,10 @@ from scipy.sparse.csgraph import connected_components
 from scipy.sparse.linalg import splu
 
 from .audit import TOLERANCE, element_figures
-from .geometry import group_rows, interface_faces, signed_volumes
+from ._topology import face_neighbours
+from .geometry import OUTWARD_FACES, interface_faces, signed_volumes
 from .optimize.perturbation import min_dihedral_of
+from .thin import volume_errors
 
 logger = logging.getLogger(__name__)
 
@@ -83,20 +85,6 @@ BACKOFF_ROUNDS = 6
 #: Tikhonov weight of the per-vertex least squares (relative to the vertex's triangle area).
 REGULARIZATION = 0.02
 
-# vertex positions of face j of a tet: the three others
-_FACE = np.array([[1, 2, 3], [0, 2, 3], [0, 1, 3], [0, 1, 2]])
-
-
-def _neighbours(tets: np.ndarray) -> np.ndarray:
-    """(M, 4) tet across face j (the face without vertex j), -1 on the boundary."""
-    m = len(tets)
-    rows = np.sort(tets[:, _FACE].reshape(-1, 3), axis=1)
-    order, starts, counts = group_rows(rows)
-    nb = np.full(4 * m, -1, np.int64)
-    two = starts[counts == 2]
-    a, b = order[two], order[two + 1]
-    nb[a], nb[b] = b // 4, a // 4
-    return nb.reshape(m, 4)
 
 
 def _groups(points, tets, tet_labels, nb, oracle, subset):
@@ -209,7 +197,7 @@ def fit_volumes(points, tets, tet_labels, faces, face_patches, oracle, criteria,
     """
     start = time.perf_counter()
     tets = np.ascontiguousarray(tets, dtype=np.int64).reshape(-1, 4)
-    nb = _neighbours(tets) if neighbours is None else np.asarray(neighbours, np.int64).reshape(-1, 4)
+    nb = face_neighbours(tets) if neighbours is None else np.asarray(neighbours, np.int64).reshape(-1, 4)
     force = None
     rounds = 0
     for rounds in range(1, PUSHED_ROUNDS + 2):
@@ -242,9 +230,8 @@ def _fit_once(points, tets, tet_labels, faces, face_patches, oracle, criteria, *
     if m == 0:
         report["seconds"] = time.perf_counter() - start
         return points.copy(), report, None
-    nb = neighbours
     subset = np.ones(m, np.bool_) if only is None else np.isin(labels, np.asarray(list(only), np.int64))
-    tet_group, target, group_voxels, group_label, kind = _groups(points, tets, labels, nb, oracle, subset)
+    tet_group, target, group_voxels, group_label, kind = _groups(points, tets, labels, neighbours, oracle, subset)
     if kind is None:
         report["reason"] = "the oracle gives no reference volume (components_at or label_volumes)"
         report["seconds"] = time.perf_counter() - start
@@ -282,13 +269,13 @@ def _fit_once(points, tets, tet_labels, faces, face_patches, oracle, criteria, *
     rows = np.flatnonzero(tet_active[:m])
     t_idx = np.repeat(rows, 4)
     j_idx = np.tile(np.arange(4), len(rows))
-    s_idx = nb[rows].reshape(-1)
+    s_idx = neighbours[rows].reshape(-1)
     g_t = tet_group[t_idx]
     s_on = tet_active[s_idx]  # s_idx == -1 reads the extra entry
     g_s = np.where(s_on, tet_group[np.maximum(s_idx, 0)], -1)
     differ = (g_t != g_s) & (~s_on | (s_idx > t_idx))
     ft, fj, fa, fb = t_idx[differ], j_idx[differ], g_t[differ], g_s[differ]
-    fv = tets[ft[:, None], _FACE[fj]]  # (F', 3)
+    fv = tets[ft[:, None], OUTWARD_FACES[fj]]  # (F', 3): the face opposite vertex fj
 
     def table(err_after):
         if not groups:
@@ -420,13 +407,11 @@ def _fit_once(points, tets, tet_labels, faces, face_patches, oracle, criteria, *
     scale = np.ones(len(moving))
     lam = np.zeros(len(act))
     new = points.copy()
-    err = err0
+    vol, err = current, err0
     it = 0
     last_total = np.inf
     for it in range(1, ITERATIONS + 1):
-        residual = target[act] - group_volumes(new)[act] if it > 1 else \
-            target[act] - current[act]
-        lam = lam + solve(residual)
+        lam = lam + solve(target[act] - vol[act])
         d = (DB @ lam).reshape(-1, 3)
         size = np.linalg.norm(d, axis=1)
         with np.errstate(divide="ignore", invalid="ignore"):
@@ -495,11 +480,7 @@ def fitted_volume_errors(complex_, oracle, criteria, *, labels=None, min_voxels:
                                  neighbours=lt.neighbours, groups=True, only=labels)
     if not report["fitted"]:
         return None
-    target = {int(k): float(v) for k, v in label_volumes().items()}
-    tet_labels = np.asarray(lt.labels, np.int64)
-    top = int(max(max(target, default=0), tet_labels.max(initial=0))) + 1
-    made = np.bincount(tet_labels, weights=signed_volumes(points, lt.tets), minlength=top)
-    errors = {lab: float(made[lab] / v - 1.0) for lab, v in target.items() if v > 0}
+    errors = volume_errors(points, lt.tets, lt.labels, oracle)
     table = report["group_table"]
     off = (table["voxels"] >= min_voxels) & (np.abs(table["error_after"]) > tolerance)
     return errors, set(np.unique(table["label"][off]).tolist())

@@ -39,7 +39,7 @@ from .geometry import signed_volumes
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["THIN_LEVELS", "THIN_TOLERANCE", "ThinSizing", "thin_sizing", "label_volume_errors",
+__all__ = ["THIN_LEVELS", "THIN_TOLERANCE", "ThinSizing", "thin_sizing", "label_volume_errors", "volume_errors",
            "thin_criteria", "thin_report"]
 
 #: The bounds, gentlest first: ``(facet_size, facet_distance)`` at most these
@@ -220,16 +220,22 @@ def thin_sizing(oracle, criteria: Criteria, *, fallback_size: float) -> ThinSizi
     return ThinSizing(oracle, THIN_BELOW * top, THIN_SIZE_FLOOR * h, THIN_DISTANCE_FLOOR * coarse)
 
 
-def label_volume_errors(complex_, oracle) -> dict[int, float]:
-    """Relative volume error of each label of ``complex_`` against ``oracle.label_volumes()``."""
-    tri = complex_.triangulation
-    rows = np.flatnonzero(complex_.labelled_mask())
-    labels = complex_.tet_labels[rows]
-    vol = np.abs(signed_volumes(tri.points, tri.tet_vertices[rows]))
+def volume_errors(points, tets, tet_labels, oracle) -> dict[int, float]:
+    """Relative volume error of each label of the tets ``tets`` (M, 4) labelled ``tet_labels``
+    (M,) at ``points`` against ``oracle.label_volumes()``."""
+    labels = np.asarray(tet_labels, np.int64)
+    vol = np.abs(signed_volumes(points, tets))
     target = oracle.label_volumes()
     top = int(max(max(target, default=0), labels.max(initial=0))) + 1
     made = np.bincount(labels, weights=vol, minlength=top)
     return {int(lab): float(made[lab] / v - 1.0) for lab, v in target.items() if v > 0}
+
+
+def label_volume_errors(complex_, oracle) -> dict[int, float]:
+    """Relative volume error of each label of ``complex_`` against ``oracle.label_volumes()``."""
+    tri = complex_.triangulation
+    rows = np.flatnonzero(complex_.labelled_mask())
+    return volume_errors(tri.points, tri.tet_vertices[rows], complex_.tet_labels[rows], oracle)
 
 
 def thin_criteria(criteria: Criteria, sizing: ThinSizing) -> Criteria:

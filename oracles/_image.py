@@ -228,6 +228,42 @@ def run_components(row_start, k0, k1, lab, nj, connectivity):
     return number_sets(parent)
 
 
+@njit(cache=True, inline="always")
+def _half_box(minv, radius):
+    """Half widths, in index units along each axis, of the box around a ball of ``radius``."""
+    half = np.empty(3)
+    for d in range(3):
+        half[d] = radius * np.sqrt(minv[d, 0] ** 2 + minv[d, 1] ** 2 + minv[d, 2] ** 2)
+    return half
+
+
+@njit(cache=True, inline="always")
+def _index_box(x, y, z, t, minv, half, ni, nj, nk):
+    """Continuous voxel index ``(v0, v1, v2)`` of world point ``(x, y, z)`` and the index box
+    ``i_lo, i_hi, j_lo, j_hi, k_lo, k_hi`` (inclusive, clipped to the grid) of the voxels
+    whose centres may lie within the ball of half widths ``half`` around it."""
+    dx, dy, dz = x - t[0], y - t[1], z - t[2]
+    v0 = minv[0, 0] * dx + minv[0, 1] * dy + minv[0, 2] * dz
+    v1 = minv[1, 0] * dx + minv[1, 1] * dy + minv[1, 2] * dz
+    v2 = minv[2, 0] * dx + minv[2, 1] * dy + minv[2, 2] * dz
+    i_lo = max(0, int(np.ceil(v0 - half[0])) - 1)
+    i_hi = min(ni - 1, int(np.floor(v0 + half[0])) + 1)
+    j_lo = max(0, int(np.ceil(v1 - half[1])) - 1)
+    j_hi = min(nj - 1, int(np.floor(v1 + half[1])) + 1)
+    k_lo = max(0, int(np.ceil(v2 - half[2])) - 1)
+    k_hi = min(nk - 1, int(np.floor(v2 + half[2])) + 1)
+    return v0, v1, v2, i_lo, i_hi, j_lo, j_hi, k_lo, k_hi
+
+
+@njit(cache=True, inline="always")
+def _centre_d2(linear, t, i, j, k, x, y, z):
+    """Squared world distance from the centre of voxel ``(i, j, k)`` to ``(x, y, z)``."""
+    wx = linear[0, 0] * i + linear[0, 1] * j + linear[0, 2] * k + t[0] - x
+    wy = linear[1, 0] * i + linear[1, 1] * j + linear[1, 2] * k + t[1] - y
+    wz = linear[2, 0] * i + linear[2, 1] * j + linear[2, 2] * k + t[2] - z
+    return wx * wx + wy * wy + wz * wz
+
+
 @njit(cache=True)
 def reached_components(row_start, k0, k1, lab, comp, nj, nk, linear, t, minv, points, point_labels,
                        radius, reached):
@@ -256,22 +292,11 @@ def reached_components(row_start, k0, k1, lab, comp, nj, nk, linear, t, minv, po
     nrow = row_start.shape[0] - 1
     ni = nrow // nj
     r2 = radius * radius
-    half = np.empty(3)
-    for d in range(3):
-        half[d] = radius * np.sqrt(minv[d, 0] ** 2 + minv[d, 1] ** 2 + minv[d, 2] ** 2)
+    half = _half_box(minv, radius)
     for p in range(points.shape[0]):
         x, y, z = points[p, 0], points[p, 1], points[p, 2]
         want = point_labels[p]
-        dx, dy, dz = x - t[0], y - t[1], z - t[2]
-        v0 = minv[0, 0] * dx + minv[0, 1] * dy + minv[0, 2] * dz
-        v1 = minv[1, 0] * dx + minv[1, 1] * dy + minv[1, 2] * dz
-        v2 = minv[2, 0] * dx + minv[2, 1] * dy + minv[2, 2] * dz
-        i_lo = max(0, int(np.ceil(v0 - half[0])) - 1)
-        i_hi = min(ni - 1, int(np.floor(v0 + half[0])) + 1)
-        j_lo = max(0, int(np.ceil(v1 - half[1])) - 1)
-        j_hi = min(nj - 1, int(np.floor(v1 + half[1])) + 1)
-        k_lo = max(0, int(np.ceil(v2 - half[2])) - 1)
-        k_hi = min(nk - 1, int(np.floor(v2 + half[2])) + 1)
+        v0, v1, v2, i_lo, i_hi, j_lo, j_hi, k_lo, k_hi = _index_box(x, y, z, t, minv, half, ni, nj, nk)
         for i in range(i_lo, i_hi + 1):
             for j in range(j_lo, j_hi + 1):
                 row = i * nj + j
@@ -281,10 +306,7 @@ def reached_components(row_start, k0, k1, lab, comp, nj, nk, linear, t, minv, po
                     if k1[r] < k_lo or lab[r] != want or reached[comp[r]]:
                         continue
                     for k in range(max(k0[r], k_lo), min(k1[r], k_hi) + 1):
-                        wx = linear[0, 0] * i + linear[0, 1] * j + linear[0, 2] * k + t[0] - x
-                        wy = linear[1, 0] * i + linear[1, 1] * j + linear[1, 2] * k + t[1] - y
-                        wz = linear[2, 0] * i + linear[2, 1] * j + linear[2, 2] * k + t[2] - z
-                        if wx * wx + wy * wy + wz * wz < r2:
+                        if _centre_d2(linear, t, i, j, k, x, y, z) < r2:
                             reached[comp[r]] = True
                             break
 
@@ -303,22 +325,11 @@ def components_near(row_start, k0, k1, lab, comp, nj, nk, linear, t, minv, point
     nrow = row_start.shape[0] - 1
     ni = nrow // nj
     r2 = radius * radius
-    half = np.empty(3)
-    for d in range(3):
-        half[d] = radius * np.sqrt(minv[d, 0] ** 2 + minv[d, 1] ** 2 + minv[d, 2] ** 2)
+    half = _half_box(minv, radius)
     for p in range(points.shape[0]):
         x, y, z = points[p, 0], points[p, 1], points[p, 2]
         want = point_labels[p]
-        dx, dy, dz = x - t[0], y - t[1], z - t[2]
-        v0 = minv[0, 0] * dx + minv[0, 1] * dy + minv[0, 2] * dz
-        v1 = minv[1, 0] * dx + minv[1, 1] * dy + minv[1, 2] * dz
-        v2 = minv[2, 0] * dx + minv[2, 1] * dy + minv[2, 2] * dz
-        i_lo = max(0, int(np.ceil(v0 - half[0])) - 1)
-        i_hi = min(ni - 1, int(np.floor(v0 + half[0])) + 1)
-        j_lo = max(0, int(np.ceil(v1 - half[1])) - 1)
-        j_hi = min(nj - 1, int(np.floor(v1 + half[1])) + 1)
-        k_lo = max(0, int(np.ceil(v2 - half[2])) - 1)
-        k_hi = min(nk - 1, int(np.floor(v2 + half[2])) + 1)
+        v0, v1, v2, i_lo, i_hi, j_lo, j_hi, k_lo, k_hi = _index_box(x, y, z, t, minv, half, ni, nj, nk)
         best = r2
         found = -1
         # the voxel the point lies in, when it has the point's label (the usual case)
@@ -344,10 +355,7 @@ def components_near(row_start, k0, k1, lab, comp, nj, nk, linear, t, minv, point
                     if k1[r] < k_lo or lab[r] != want:
                         continue
                     for k in range(max(k0[r], k_lo), min(k1[r], k_hi) + 1):
-                        wx = linear[0, 0] * i + linear[0, 1] * j + linear[0, 2] * k + t[0] - x
-                        wy = linear[1, 0] * i + linear[1, 1] * j + linear[1, 2] * k + t[1] - y
-                        wz = linear[2, 0] * i + linear[2, 1] * j + linear[2, 2] * k + t[2] - z
-                        d2 = wx * wx + wy * wy + wz * wz
+                        d2 = _centre_d2(linear, t, i, j, k, x, y, z)
                         if d2 < best:
                             best = d2
                             found = comp[r]

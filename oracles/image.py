@@ -526,11 +526,9 @@ class LabeledImage(Oracle):
         if connectivity not in self._runs:  # the array is read-only: its components never change
             self._runs[connectivity] = _component_runs(grid, connectivity)
         runs, comp_label, sizes = self._runs[connectivity]
-        linear = np.ascontiguousarray(self._affine[:3, :3], dtype=np.float64)
         out = np.empty(len(pts), np.int64)
-        _image.components_near(*runs, grid.shape[1], grid.shape[2], linear,
-                               np.ascontiguousarray(self._affine[:3, 3], dtype=np.float64),
-                               np.ascontiguousarray(np.linalg.inv(linear)), pts, labs, float(radius), out)
+        _image.components_near(*runs, grid.shape[1], grid.shape[2], np.ascontiguousarray(self._affine[:3, :3]),
+                               self._t, self._minv, pts, labs, float(radius), out)
         voxel = float(np.prod(self._spacing))
         return out, sizes, sizes.astype(np.float64) * voxel, comp_label
 

@@ -2,6 +2,9 @@
 without losing angle or breaking a criterion; and LabeledImage.components_at, its reference."""
 from __future__ import annotations
 
+import importlib.util
+from pathlib import Path
+
 import numpy as np
 import pytest
 import scipy.ndimage as ndi
@@ -12,47 +15,48 @@ from imgmesh.fit import ANGLE_FLOOR, EDGE_FRACTION, LOSS
 from imgmesh.geometry import dihedral_angles, signed_volumes
 from oracles import LabeledImage
 
-
-def _blob_image(n_blobs: int, size: int, seed: int) -> np.ndarray:
-    """Label 1 filling the box but a two-voxel margin; balls of label 2, 3 to 6 voxels across,
-    at least two voxels apart."""
-    rng = np.random.default_rng(seed)
-    vol = np.zeros((size, size, size), np.int32)
-    vol[2:-2, 2:-2, 2:-2] = 1
-    zz, yy, xx = np.mgrid[:size, :size, :size]
-    placed = []
-    for _ in range(100 * n_blobs):
-        if len(placed) == n_blobs:
-            break
-        d = rng.uniform(3.0, 6.0)
-        c = rng.uniform(5.0, size - 5.0, 3)
-        if any(np.linalg.norm(c - p) < (d + q) / 2 + 2 for p, q in placed):
-            continue
-        placed.append((c, d))
-    for c, d in placed:
-        vol[(zz - c[0]) ** 2 + (yy - c[1]) ** 2 + (xx - c[2]) ** 2 <= (d / 2) ** 2] = 2
-    return vol
+ROOT = Path(__file__).resolve().parents[1]
 
 
-def _blob_errors(vol, mesh):
-    """Relative volume error of each blob (face-connected component of label 2): its label-2
-    tets by the blob nearest their centroids, against its voxels (1 mm voxels at the origin)."""
-    comp, n = ndi.label(vol == 2)
-    voxels = ndi.sum(np.ones_like(comp), comp, np.arange(1, n + 1))
-    sel = mesh.tet_labels == 2
-    tets = mesh.tets[sel]
-    centroid = mesh.points[tets].mean(axis=1)
-    volume = signed_volumes(mesh.points, tets)
-    ijk = np.clip(np.round(centroid).astype(int), 0, np.array(vol.shape) - 1)
-    _, nearest = ndi.distance_transform_edt(comp == 0, return_indices=True)
-    owner = comp[tuple(nearest[a][tuple(ijk.T)] for a in range(3))]
-    made = np.bincount(owner, weights=volume, minlength=n + 1)[1:]
-    return made / voxels - 1.0
+def _load_blobs_benchmark():
+    """benchmarks/blobs.py: its blob image (label 1 filling the box but a two-voxel margin; balls
+    of label 2, 3 to 6 voxels across, at least two voxels apart) and its per-blob volume errors."""
+    spec = importlib.util.spec_from_file_location("blobs_benchmark", ROOT / "benchmarks" / "blobs.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+BLOBS = _load_blobs_benchmark()
+
+
+class _NoVolumes:
+    """An oracle that knows no volumes: the label queries of an image, nothing else."""
+
+    def __init__(self, base):
+        self._base = base
+        self.bbox, self.resolution, self.label_values = base.bbox, base.resolution, base.label_values
+
+    def labels(self, points):
+        return self._base.labels(points)
+
+    def intersect(self, a, b, *, relative_error=1e-3):
+        return self._base.intersect(a, b, relative_error=relative_error)
+
+    def seed_points(self):
+        return self._base.seed_points()
+
+
+class _LabelsOnly(_NoVolumes):
+    """An oracle with label_volumes() but no components_at."""
+
+    def label_volumes(self):
+        return self._base.label_volumes()
 
 
 @pytest.fixture(scope="module")
 def blob_meshes():
-    vol = _blob_image(20, 32, 2)
+    vol = BLOBS.blob_image(20, 32, 2)
     image = LabeledImage(vol, spacing=1.0)
     out = {}
     for pipeline, options in (("default", {}), ("refine", {"optimize": ()})):
@@ -69,7 +73,7 @@ def blob_meshes():
 def test_blobs_keep_their_volume_at_the_default_sizes(blob_meshes, pipeline):
     vol, meshes = blob_meshes
     plain, fitted = meshes[pipeline]["plain"], meshes[pipeline]["fitted"]
-    before, after = _blob_errors(vol, plain), _blob_errors(vol, fitted)
+    before, after = BLOBS.blob_errors(vol, plain)[1], BLOBS.blob_errors(vol, fitted)[1]
     assert len(after) == 20
     assert np.abs(before).max() > 0.1  # the chords of 3-voxel balls lose that much
     assert np.abs(after).max() <= 0.05, after
@@ -126,25 +130,11 @@ def test_the_fit_moves_interface_vertices_only_and_keeps_angles_and_criteria(blo
 
 
 def test_the_fit_is_off_without_a_reference_and_by_the_switch():
-    vol = _blob_image(4, 20, 1)
+    vol = BLOBS.blob_image(4, 20, 1)
     image = LabeledImage(vol, spacing=1.0)
 
-    class NoVolumes:  # an oracle that knows no volumes
-        def __init__(self, base):
-            self._base = base
-            self.bbox, self.resolution, self.label_values = base.bbox, base.resolution, base.label_values
-
-        def labels(self, points):
-            return self._base.labels(points)
-
-        def intersect(self, a, b, *, relative_error=1e-3):
-            return self._base.intersect(a, b, relative_error=relative_error)
-
-        def seed_points(self):
-            return self._base.seed_points()
-
     plain = imgmesh.mesh(image, optimize=(), fit_volumes=False)
-    other = imgmesh.mesh(NoVolumes(image), optimize=(), thin_structures=False)
+    other = imgmesh.mesh(_NoVolumes(image), optimize=(), thin_structures=False)
     assert other.info["volume_fit"]["fitted"] is False and "reason" in other.info["volume_fit"]
     assert "volume_fit" not in plain.info
     with pytest.raises(imgmesh.MeshingError, match="fit_volumes"):
@@ -161,24 +151,7 @@ def test_labels_only_reference_fits_whole_labels():
     vol[(zz - 18) ** 2 + (yy - 17) ** 2 + (xx - 17) ** 2 <= 25] = 2
     image = LabeledImage(vol, spacing=1.0)
 
-    class LabelsOnly:
-        def __init__(self, base):
-            self._base = base
-            self.bbox, self.resolution, self.label_values = base.bbox, base.resolution, base.label_values
-
-        def labels(self, points):
-            return self._base.labels(points)
-
-        def intersect(self, a, b, *, relative_error=1e-3):
-            return self._base.intersect(a, b, relative_error=relative_error)
-
-        def seed_points(self):
-            return self._base.seed_points()
-
-        def label_volumes(self):
-            return self._base.label_volumes()
-
-    mesh = imgmesh.mesh(LabelsOnly(image), optimize=(), thin_structures=False)
+    mesh = imgmesh.mesh(_LabelsOnly(image), optimize=(), thin_structures=False)
     report = mesh.info["volume_fit"]
     assert report["reference"] == "labels" and report["groups"] == 2
     assert abs(report["worst_error_before"]) > 0.01
