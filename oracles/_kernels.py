@@ -102,6 +102,28 @@ def _load_cell(grid, i0, j0, k0, labs):
 
 
 @njit(cache=True)
+def _column_labels(grid, i0, j0, col):
+    """For the cells of row ``(i0, j0)`` (lower corners ``k0 = -1 .. nk - 1``): ``col[k + 1]``
+    is the label of the 4 voxels ``(i0 + di, j0 + dj, k)``, ``k = -1 .. nk``, when they are one
+    label (0 outside the image), else -1. A cell ``k0`` is uniform exactly when
+    ``col[k0 + 1] == col[k0 + 2] >= 0``: one pass of 4 reads per voxel column instead of 8 per
+    cell."""
+    ni, nj, nk = grid.shape
+    col[0] = 0
+    col[nk + 1] = 0
+    ii0 = i0 >= 0
+    ii1 = i0 + 1 < ni
+    jj0 = j0 >= 0
+    jj1 = j0 + 1 < nj
+    for k in range(nk):
+        a = np.int64(grid[i0, j0, k]) if ii0 and jj0 else 0
+        b = np.int64(grid[i0, j0 + 1, k]) if ii0 and jj1 else 0
+        c = np.int64(grid[i0 + 1, j0, k]) if ii1 and jj0 else 0
+        d = np.int64(grid[i0 + 1, j0 + 1, k]) if ii1 and jj1 else 0
+        col[k + 1] = a if (a == b and a == c and a == d) else -1
+
+
+@njit(cache=True)
 def _summed_weight(labs, ws, c):
     """The summed weight of the corners holding ``labs[c]`` (added in corner order), or -inf
     when that label already occurs at an earlier corner (it was counted there)."""
@@ -583,18 +605,39 @@ R3_B = 0.6710436067037893
 R3_C = 0.5497004779019703
 
 
-@njit(cache=True, inline="always")
-def _top3(labs, ws, out_l, out_w):
+@njit(cache=True)
+def _cell_table(labs, dl, idx):
+    """The distinct labels of a cell's corners in first-corner order (``dl[:nd]``) and each
+    corner's place among them (``idx[c]``); returns ``nd``."""
+    nd = 0
+    for c in range(8):
+        lab = labs[c]
+        r = 0
+        while r < nd and dl[r] != lab:
+            r += 1
+        if r == nd:
+            dl[nd] = lab
+            nd += 1
+        idx[c] = r
+    return nd
+
+
+@njit(cache=True)
+def _top3(dl, idx, nd, ws, sums, out_l, out_w):
     """The three best distinct labels of a cell sample and their summed weights (label -1,
-    weight -inf when fewer), best first, ties to the smaller label."""
+    weight -inf when fewer), best first, ties to the smaller label. Each label's weight is
+    the sum of its corners' weights added in corner order (as ``_summed_weight`` adds them),
+    its labels taken in first-corner order (``_cell_table``)."""
+    for r in range(nd):
+        sums[r] = 0.0
+    for c in range(8):
+        sums[idx[c]] += ws[c]
     for r in range(3):
         out_l[r] = -1
         out_w[r] = -np.inf
-    for c in range(8):
-        s = _summed_weight(labs, ws, c)
-        if s == -np.inf:
-            continue
-        lab = labs[c]
+    for k in range(nd):
+        s = sums[k]
+        lab = dl[k]
         # insert (lab, s) into the sorted top three
         r = 3
         while r > 0 and (s > out_w[r - 1] or (s == out_w[r - 1] and lab < out_l[r - 1])):
@@ -608,17 +651,22 @@ def _top3(labs, ws, out_l, out_w):
 
 
 @njit(cache=True, inline="always")
-def _calibration_slab(grid, q, margin, i0, seq, m, fixed, store, out_l, out_w, labs, ws, tl, tw):
+def _calibration_slab(grid, q, margin, i0, seq, m, fixed, store, out_l, out_w, labs, ws, tl, tw, dl, idx, sums,
+                      col):
     """The cells of slab ``i0`` (all j0, k0) of :func:`linear_calibration_samples`, from sample
     number ``seq`` and stored row ``m``; returns both after the slab."""
     ni, nj, nk = grid.shape
     q3 = q * q * q
     for j0 in range(-1, nj):
+        _column_labels(grid, i0, j0, col)
         for k0 in range(-1, nk):
-            if _load_cell(grid, i0, j0, k0, labs):
-                if labs[0] != 0 and not store:
-                    fixed[labs[0]] += q3
+            u = col[k0 + 1]
+            if u >= 0 and u == col[k0 + 2]:
+                if u != 0 and not store:
+                    fixed[u] += q3
                 continue
+            _load_cell(grid, i0, j0, k0, labs)
+            nd = _cell_table(labs, dl, idx)
             for a in range(q):
                 for b in range(q):
                     for c in range(q):
@@ -626,9 +674,13 @@ def _calibration_slab(grid, q, margin, i0, seq, m, fixed, store, out_l, out_w, l
                         # the regular sub-grid the summed weights take few values, and the
                         # volumes would jump in steps of the offsets instead of varying
                         seq += 1
-                        fx = (a + (0.5 + seq * R3_A) % 1.0) / q
-                        fy = (b + (0.5 + seq * R3_B) % 1.0) / q
-                        fz = (c + (0.5 + seq * R3_C) % 1.0) / q
+                        # (x - floor(x) is x % 1.0 exactly for these positive x, and cheaper)
+                        ux = 0.5 + seq * R3_A
+                        uy = 0.5 + seq * R3_B
+                        uz = 0.5 + seq * R3_C
+                        fx = (a + (ux - np.floor(ux))) / q
+                        fy = (b + (uy - np.floor(uy))) / q
+                        fz = (c + (uz - np.floor(uz))) / q
                         if (i0 + fx < -0.5 or i0 + fx >= ni - 0.5 or j0 + fy < -0.5
                                 or j0 + fy >= nj - 0.5 or k0 + fz < -0.5 or k0 + fz >= nk - 0.5):
                             continue
@@ -636,12 +688,11 @@ def _calibration_slab(grid, q, margin, i0, seq, m, fixed, store, out_l, out_w, l
                         for di in range(2):
                             wx = fx if di == 1 else 1.0 - fx
                             for dj in range(2):
-                                wy = fy if dj == 1 else 1.0 - fy
-                                for dk in range(2):
-                                    wz = fz if dk == 1 else 1.0 - fz
-                                    ws[cc] = wx * wy * wz
-                                    cc += 1
-                        _top3(labs, ws, tl, tw)
+                                wxy = wx * (fy if dj == 1 else 1.0 - fy)
+                                ws[cc] = wxy * (1.0 - fz)
+                                ws[cc + 1] = wxy * fz
+                                cc += 2
+                        _top3(dl, idx, nd, ws, sums, tl, tw)
                         if tl[1] < 0 or tw[0] - tw[1] >= margin:
                             if not store and tl[0] != 0:
                                 fixed[tl[0]] += 1.0
@@ -669,10 +720,15 @@ def linear_calibration_samples(grid, q, margin, fixed, store, out_l, out_w):
     ws = np.empty(8, np.float64)
     tl = np.empty(3, np.int64)
     tw = np.empty(3, np.float64)
+    dl = np.empty(8, np.int64)
+    idx = np.empty(8, np.int64)
+    sums = np.empty(8, np.float64)
+    col = np.empty(grid.shape[2] + 2, np.int64)
     m = 0
     seq = 0
     for i0 in range(-1, ni):
-        seq, m = _calibration_slab(grid, q, margin, i0, seq, m, fixed, store, out_l, out_w, labs, ws, tl, tw)
+        seq, m = _calibration_slab(grid, q, margin, i0, seq, m, fixed, store, out_l, out_w, labs, ws, tl, tw,
+                                   dl, idx, sums, col)
     return m
 
 
@@ -682,11 +738,13 @@ def _mixed_cells_per_slab(grid):
     ni, nj, nk = grid.shape
     mixed = np.zeros(ni + 1, np.int64)
     for s in prange(ni + 1):
-        labs = np.empty(8, np.int64)
+        col = np.empty(nk + 2, np.int64)
         count = 0
         for j0 in range(-1, nj):
+            _column_labels(grid, s - 1, j0, col)
             for k0 in range(-1, nk):
-                if not _load_cell(grid, s - 1, j0, k0, labs):
+                u = col[k0 + 1]
+                if not (u >= 0 and u == col[k0 + 2]):
                     count += 1
         mixed[s] = count
     return mixed
@@ -725,10 +783,14 @@ def linear_calibration_samples_parallel(grid, q, margin, fixed, store, out_l, ou
         ws = np.empty(8, np.float64)
         tl = np.empty(3, np.int64)
         tw = np.empty(3, np.float64)
+        dl = np.empty(8, np.int64)
+        idx = np.empty(8, np.int64)
+        sums = np.empty(8, np.float64)
+        col = np.empty(grid.shape[2] + 2, np.int64)
         mine = table[c]
         for s in range(c * per, min(nslab, (c + 1) * per)):
             seq, m = _calibration_slab(grid, q, margin, s - 1, seq0[s], m0[s], mine, store, out_l, out_w,
-                                       labs, ws, tl, tw)
+                                       labs, ws, tl, tw, dl, idx, sums, col)
             if not store:
                 slab_counts[s] = m - m0[s]
     total = 0
