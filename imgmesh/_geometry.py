@@ -123,3 +123,77 @@ def tet_centroids(tet_vertices, points, ids, out):
             acc += points[tet_vertices[t, 2], c]
             acc += points[tet_vertices[t, 3], c]
             out[k, c] = acc / 4.0
+
+
+@njit(cache=True)
+def triangle_figures(points, faces, centres, radius, angle):
+    """Circumcentre, circumradius and smallest angle (degrees) of each triangle ``faces[k]``
+    (the expressions of ``imgmesh.geometry.triangle_circumcentres`` and of the audit's plain
+    reference: the centre ``a + (|u|^2 (w x n) + |w|^2 (n x u)) / (2 |n|^2)``, ``u = b - a``,
+    ``w = c - a``, ``n = u x w``; the smallest angle's sine ``|n| / (e1 e2)`` with ``e1 <= e2``
+    the two longer edges, clipped to [0, 1]). A degenerate triangle gets a NaN or infinite
+    centre and radius and angle 0.
+
+    Parameters
+    ----------
+    points : (N, 3) float64
+    faces : (F, 3) int64
+    centres : (F, 3) float64, radius : (F,) float64, angle : (F,) float64, written
+    """
+    to_degrees = 180.0 / np.pi
+    for k in range(faces.shape[0]):
+        a = faces[k, 0]
+        b = faces[k, 1]
+        c = faces[k, 2]
+        ax = points[a, 0]
+        ay = points[a, 1]
+        az = points[a, 2]
+        ux = points[b, 0] - ax
+        uy = points[b, 1] - ay
+        uz = points[b, 2] - az
+        wx = points[c, 0] - ax
+        wy = points[c, 1] - ay
+        wz = points[c, 2] - az
+        nx = uy * wz - uz * wy
+        ny = uz * wx - ux * wz
+        nz = ux * wy - uy * wx
+        n2 = nx * nx + ny * ny + nz * nz
+        u2 = ux * ux + uy * uy + uz * uz
+        w2 = wx * wx + wy * wy + wz * wz
+        # |u|^2 (w x n) + |w|^2 (n x u)
+        px = u2 * (wy * nz - wz * ny) + w2 * (ny * uz - nz * uy)
+        py = u2 * (wz * nx - wx * nz) + w2 * (nz * ux - nx * uz)
+        pz = u2 * (wx * ny - wy * nx) + w2 * (nx * uy - ny * ux)
+        d = 2.0 * n2
+        if d == 0.0:
+            ox = np.nan
+            oy = np.nan
+            oz = np.nan
+        else:
+            ox = px / d
+            oy = py / d
+            oz = pz / d
+        centres[k, 0] = ax + ox
+        centres[k, 1] = ay + oy
+        centres[k, 2] = az + oz
+        radius[k] = np.sqrt(ox * ox + oy * oy + oz * oz)
+        vx = points[c, 0] - points[b, 0]
+        vy = points[c, 1] - points[b, 1]
+        vz = points[c, 2] - points[b, 2]
+        e0 = np.sqrt(u2)
+        e1 = np.sqrt(w2)
+        e2 = np.sqrt(vx * vx + vy * vy + vz * vz)
+        # the two longer edges
+        if e0 <= e1 and e0 <= e2:
+            p, q = e1, e2
+        elif e1 <= e2:
+            p, q = e0, e2
+        else:
+            p, q = e0, e1
+        pq = p * q
+        s = np.sqrt(n2) / pq if pq > 0.0 else 0.0
+        if not s > 0.0:  # (NaN from a NaN coordinate)
+            s = 0.0
+        elif s > 1.0:
+            s = 1.0
+        angle[k] = np.arcsin(s) * to_degrees

@@ -56,6 +56,24 @@ def star_table(tets, n_points):
 
 
 @njit(cache=True)
+def rows_touching(rows, mark):
+    """Indices (ascending) of the rows of ``rows (M, k) int64`` with a vertex ``v`` where
+    ``mark[v]`` is True: ``np.flatnonzero(mark[rows].any(axis=1))`` without the (M, k)
+    temporary."""
+    m = rows.shape[0]
+    k = rows.shape[1]
+    out = np.empty(m, np.int64)
+    n = 0
+    for r in range(m):
+        for j in range(k):
+            if mark[rows[r, j]]:
+                out[n] = r
+                n += 1
+                break
+    return out[:n].copy()
+
+
+@njit(cache=True)
 def _face_slot(tets, t, j, mask):
     a = tets[t, (j + 1) % 4]
     b = tets[t, (j + 2) % 4]

@@ -23,7 +23,8 @@ from __future__ import annotations
 import numpy as np
 
 from .criteria import Criteria
-from .geometry import circumspheres_into, triangle_circumcentres
+from . import _geometry
+from .geometry import circumspheres_into
 
 __all__ = ["audit", "element_figures", "TOLERANCE"]
 
@@ -33,27 +34,15 @@ TOLERANCE = 1e-3
 
 
 def _triangle_figures(points: np.ndarray, faces: np.ndarray):
-    """Circumcentres (F, 3), circumradii (F,), unit normals (F, 3) and smallest angles
-    (degrees, (F,)) of triangles; degenerate ones get NaN centres and a 0 angle."""
-    a, b, c = (points[faces[:, k]] for k in range(3))
-    u, v = b - a, c - a
-    n = np.cross(u, v)
-    n2 = np.einsum("ij,ij->i", n, n)
-    u2 = np.einsum("ij,ij->i", u, u)
-    v2 = np.einsum("ij,ij->i", v, v)
-    centres = triangle_circumcentres(a, b, c)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        off = centres - a
-        radius = np.sqrt(np.einsum("ij,ij->i", off, off))
-        normals = n / np.sqrt(n2)[:, None]
-        w2 = np.einsum("ij,ij->i", c - b, c - b)
-        edges = np.stack([np.sqrt(u2), np.sqrt(v2), np.sqrt(w2)], axis=1)
-        # the smallest angle is opposite the shortest edge: sin = 2 area / (product of the others)
-        area2 = np.sqrt(n2)
-        e = np.sort(edges, axis=1)
-        sin_min = np.clip(area2 / (e[:, 1] * e[:, 2]), 0.0, 1.0)
-    angle = np.degrees(np.arcsin(np.nan_to_num(sin_min)))
-    return centres, radius, normals, angle
+    """Circumcentres (F, 3), circumradii (F,) and smallest angles (degrees, (F,)) of
+    triangles, in one compiled pass (:func:`imgmesh._geometry.triangle_figures`); degenerate
+    ones get NaN (or infinite) centres and a 0 angle."""
+    n = len(faces)
+    centres, radius, angle = np.empty((n, 3)), np.empty(n), np.empty(n)
+    if n:
+        _geometry.triangle_figures(np.ascontiguousarray(points, dtype=np.float64),
+                                   np.ascontiguousarray(faces, dtype=np.int64), centres, radius, angle)
+    return centres, radius, angle
 
 
 def _entry(values: np.ndarray, bounds: np.ndarray, floor: np.ndarray) -> dict:
@@ -96,7 +85,7 @@ def element_figures(points, tets, tet_labels, faces, face_patches, criteria: Cri
     labels = np.asarray(tet_labels, np.int64).reshape(-1)
     faces = np.asarray(faces, np.int64).reshape(-1, 3)
     pairs = np.asarray(face_patches, np.int64).reshape(-1, 2)
-    centres, radius, _, angle = _triangle_figures(points, faces)
+    centres, radius, angle = _triangle_figures(points, faces)
     if len(faces):
         size_bound = np.minimum(criteria.facet_size.evaluate_sides(centres, pairs[:, 0]),
                                 criteria.facet_size.evaluate_sides(centres, pairs[:, 1]))

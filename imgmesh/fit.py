@@ -50,7 +50,7 @@ from scipy.sparse.csgraph import connected_components
 from scipy.sparse.linalg import splu
 
 from .audit import TOLERANCE, element_figures
-from ._topology import face_neighbours
+from ._topology import face_neighbours, rows_touching
 from .geometry import OUTWARD_FACES, interface_faces, signed_volumes
 from .optimize.perturbation import min_dihedral_of
 from .thin import volume_errors
@@ -200,9 +200,11 @@ def fit_volumes(points, tets, tet_labels, faces, face_patches, oracle, criteria,
     nb = face_neighbours(tets) if neighbours is None else np.asarray(neighbours, np.int64).reshape(-1, 4)
     force = None
     rounds = 0
+    grouping = None  # the groups are those of the unmoved mesh: found once for every round
     for rounds in range(1, PUSHED_ROUNDS + 2):
-        new, report, pushed = _fit_once(points, tets, tet_labels, faces, face_patches, oracle, criteria,
-                                        neighbours=nb, progress=progress, groups=groups, only=only, force=force)
+        new, report, pushed, grouping = _fit_once(points, tets, tet_labels, faces, face_patches, oracle, criteria,
+                                                  neighbours=nb, progress=progress, groups=groups, only=only,
+                                                  force=force, grouping=grouping)
         if pushed is None or not pushed.any():
             break
         # groups the fitted ones pushed off their volume are fitted too
@@ -213,10 +215,11 @@ def fit_volumes(points, tets, tet_labels, faces, face_patches, oracle, criteria,
 
 
 def _fit_once(points, tets, tet_labels, faces, face_patches, oracle, criteria, *, neighbours, progress, groups,
-              only, force):
+              only, force, grouping=None):
     """One fit of the groups off (and of ``force``, a bool per group); returns ``(points,
-    report, pushed)``, ``pushed`` the groups not fitted that the fit moved off their volume
-    (None when nothing was fitted)."""
+    report, pushed, grouping)``, ``pushed`` the groups not fitted that the fit moved off their
+    volume (None when nothing was fitted), ``grouping`` what :func:`_groups` gave (pass it back
+    for another round on the same mesh)."""
     start = time.perf_counter()
     points = np.ascontiguousarray(points, dtype=np.float64)
     tets = np.ascontiguousarray(tets, dtype=np.int64).reshape(-1, 4)
@@ -229,13 +232,15 @@ def _fit_once(points, tets, tet_labels, faces, face_patches, oracle, criteria, *
               "max_displacement_edges": 0.0, "iterations": 0}
     if m == 0:
         report["seconds"] = time.perf_counter() - start
-        return points.copy(), report, None
-    subset = np.ones(m, np.bool_) if only is None else np.isin(labels, np.asarray(list(only), np.int64))
-    tet_group, target, group_voxels, group_label, kind = _groups(points, tets, labels, neighbours, oracle, subset)
+        return points.copy(), report, None, grouping
+    if grouping is None:
+        subset = np.ones(m, np.bool_) if only is None else np.isin(labels, np.asarray(list(only), np.int64))
+        grouping = _groups(points, tets, labels, neighbours, oracle, subset)
+    tet_group, target, group_voxels, group_label, kind = grouping
     if kind is None:
         report["reason"] = "the oracle gives no reference volume (components_at or label_volumes)"
         report["seconds"] = time.perf_counter() - start
-        return points.copy(), report, None
+        return points.copy(), report, None, grouping
     report["reference"] = kind
     n_groups = len(target)
 
@@ -287,7 +292,7 @@ def _fit_once(points, tets, tet_labels, faces, face_patches, oracle, criteria, *
         report.update(fitted=True, worst_error_after=report["worst_error_before"], groups_off_after=report["groups_off"])
         table(err0)
         report["seconds"] = time.perf_counter() - start
-        return points.copy(), report, None
+        return points.copy(), report, None, grouping
     p0, p1, p2 = points[fv[:, 0]], points[fv[:, 1]], points[fv[:, 2]]
     cross = np.cross(p1 - p0, p2 - p0)
     opposite = points[tets[ft, fj]]
@@ -384,13 +389,26 @@ def _fit_once(points, tets, tet_labels, faces, face_patches, oracle, criteria, *
     limits = {key: ceiling(state[key]) for key in ("facet_size", "cell_size", "cell_radius_edge_ratio")}
     evaluated = points.copy()
 
+    def tet_breaks(sel):
+        bad = ~(state["volume"][sel] > 0) | ~(state["angle"][sel] >= tet_floor[sel])
+        bad |= state["cell_size"][sel] > limits["cell_size"][sel]
+        bad |= state["cell_radius_edge_ratio"][sel] > limits["cell_radius_edge_ratio"][sel]
+        return bad
+
+    def face_breaks(sel):
+        return ~(state["facet_angle"][sel] >= face_floor[sel]) | (state["facet_size"][sel] > limits["facet_size"][sel])
+
+    # what the elements break at the points last evaluated (updated where they move)
+    bad_t = tet_breaks(all_t)
+    bad_f = face_breaks(all_f)
+
     def broken(pts):
         """(tets, faces) of the neighbourhood that the points ``pts`` break; only the elements
         at vertices that moved since the last call are measured again."""
         changed = np.zeros(n, np.bool_)
         changed[moving] = (pts[moving] != evaluated[moving]).any(axis=1)
-        tsel = np.flatnonzero(changed[sub_tets].any(axis=1))
-        fsel = np.flatnonzero(changed[sub_faces].any(axis=1)) if len(sub_faces) else all_f
+        tsel = rows_touching(sub_tets, changed)
+        fsel = rows_touching(sub_faces, changed)
         if len(tsel) or len(fsel):
             fig = figures(pts, tsel, fsel)
             for key in ("angle", "volume", "cell_size", "cell_radius_edge_ratio"):
@@ -398,10 +416,8 @@ def _fit_once(points, tets, tet_labels, faces, face_patches, oracle, criteria, *
             for key in ("facet_angle", "facet_size"):
                 state[key][fsel] = fig[key]
             evaluated[moving] = pts[moving]
-        bad_t = ~(state["volume"] > 0) | ~(state["angle"] >= tet_floor)
-        bad_t |= state["cell_size"] > limits["cell_size"]
-        bad_t |= state["cell_radius_edge_ratio"] > limits["cell_radius_edge_ratio"]
-        bad_f = ~(state["facet_angle"] >= face_floor) | (state["facet_size"] > limits["facet_size"])
+            bad_t[tsel] = tet_breaks(tsel)
+            bad_f[fsel] = face_breaks(fsel)
         return bad_t, bad_f
 
     scale = np.ones(len(moving))
@@ -460,7 +476,7 @@ def _fit_once(points, tets, tet_labels, faces, face_patches, oracle, criteria, *
     logger.info("volume fit: %d groups, worst error %.3g%% -> %.3g%%, %d vertices moved (at most %.3g, %.2f edges)",
                 report["groups"], 100 * report["worst_error_before"], 100 * report["worst_error_after"],
                 report["moved"], report["max_displacement"], report["max_displacement_edges"])
-    return new, report, pushed
+    return new, report, pushed, grouping
 
 
 def fitted_volume_errors(complex_, oracle, criteria, *, labels=None, min_voxels: int = 8, tolerance: float = 0.03):

@@ -70,3 +70,52 @@ def test_mesh_reports_exceptions_and_refinement_alone_has_none():
     again = audit(m.points, m.tets, m.tet_labels, m.faces, m.face_patches, crit)
     for key in ("facet_angle", "facet_size", "cell_size", "cell_radius_edge_ratio"):
         assert again[key]["exceptions"] == report[key]["exceptions"]
+
+
+def _triangle_figures_reference(points, faces):
+    """Plain-numpy circumcentres, circumradii and smallest angles (degrees) of triangles."""
+    a, b, c = (points[faces[:, k]] for k in range(3))
+    u, w = b - a, c - a
+    n = np.cross(u, w)
+    n2 = np.einsum("ij,ij->i", n, n)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        centres = a + (np.einsum("ij,ij->i", u, u)[:, None] * np.cross(w, n)
+                       + np.einsum("ij,ij->i", w, w)[:, None] * np.cross(n, u)) / (2.0 * n2[:, None])
+        radius = np.linalg.norm(centres - a, axis=1)
+        edges = np.sort(np.stack([np.linalg.norm(u, axis=1), np.linalg.norm(w, axis=1),
+                                  np.linalg.norm(c - b, axis=1)], axis=1), axis=1)
+        sin_min = np.clip(np.sqrt(n2) / (edges[:, 1] * edges[:, 2]), 0.0, 1.0)
+    return centres, radius, np.degrees(np.arcsin(np.nan_to_num(sin_min)))
+
+
+def test_triangle_figures_kernel_matches_the_numpy_reference():
+    from imgmesh import _geometry
+
+    rng = np.random.default_rng(7)
+    points = rng.normal(size=(60, 3))
+    points[50:] = points[40:50] * 1.0  # coincident corners: degenerate triangles
+    faces = rng.integers(0, 60, size=(400, 3))
+    faces[:5] = [[1, 1, 2], [3, 3, 3], [40, 50, 4], [5, 6, 7], [8, 9, 10]]
+    points[7] = 0.5 * (points[5] + points[6])  # collinear
+    n = len(faces)
+    centres, radius, angle = np.empty((n, 3)), np.empty(n), np.empty(n)
+    _geometry.triangle_figures(points, faces, centres, radius, angle)
+    rc, rr, ra = _triangle_figures_reference(points, faces)
+    fine = np.isfinite(rr) & (rr < 1e6)
+    assert fine.sum() > 350
+    np.testing.assert_allclose(centres[fine], rc[fine], rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(radius[fine], rr[fine], rtol=1e-9)
+    np.testing.assert_allclose(angle, ra, rtol=1e-9, atol=1e-9)
+    assert angle[0] == 0.0 and angle[1] == 0.0 and angle[2] == 0.0 and angle[3] < 1e-6
+    assert not np.isfinite(radius[1])
+
+
+def test_rows_touching_matches_numpy():
+    from imgmesh._topology import rows_touching
+
+    rng = np.random.default_rng(3)
+    for k in (3, 4):
+        rows = rng.integers(0, 200, size=(500, k))
+        mark = rng.random(200) < 0.05
+        np.testing.assert_array_equal(rows_touching(rows, mark), np.flatnonzero(mark[rows].any(axis=1)))
+    assert len(rows_touching(np.zeros((0, 3), np.int64), np.zeros(4, np.bool_))) == 0

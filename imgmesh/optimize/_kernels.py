@@ -806,9 +806,15 @@ def relabel_region_flexible(tv, tn, tet_labels, created, removed, removed_labels
 def tets_min_dihedral(points, tv, ids):
     """Smallest dihedral angle (degrees) of each tet row ``ids`` of ``tv``."""
     out = np.empty(ids.shape[0])
+    P = np.empty((4, 3))  # (min_dihedral's corner table, allocated once)
     for k in range(ids.shape[0]):
         t = ids[k]
-        out[k] = min_dihedral(points, tv[t, 0], tv[t, 1], tv[t, 2], tv[t, 3])
+        for i in range(4):
+            u = tv[t, i]
+            P[i, 0] = points[u, 0]
+            P[i, 1] = points[u, 1]
+            P[i, 2] = points[u, 2]
+        out[k] = _min_dihedral_xyz(P)
     return out
 
 
