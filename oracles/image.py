@@ -56,6 +56,14 @@ SOLVE_LAPACK_MAX = 16
 #: on the whole-body benchmark 55 passes over 2.2 M samples took 0.04 s instead of 7.7 s). Below
 #: it the few passes over the samples cost less than the sort (and the kernels' compilation).
 PAIR_COUNTING_MIN_SAMPLES = 1 << 20
+#: Voxels around a component that the thickness field's lookups read (the interpolation cell
+#: around a point, else the 27 voxels around the nearest centre; see oracles._thickness).
+THICKNESS_QUERY_VOXELS = 2
+#: Largest number of component boxes the local thickness of some labels is computed on one
+#: by one (more: on the box around them all), and the largest ratio of their voxels together to
+#: the voxels of the box around them all (larger: that box).
+THICKNESS_MAX_BOXES = 512
+THICKNESS_BOX_RATIO = 1.0
 
 
 class LabeledImage(Oracle):
@@ -436,38 +444,88 @@ class LabeledImage(Oracle):
         cap : float
             Largest thickness of interest (world units); thicker places report ``cap``.
         labels : iterable of int, optional
-            Only these labels' thickness is needed: it is computed on the box around their
-            voxels widened by the cap's reach (plus two voxels), where it is the same as on
-            the whole image; the field answers ``cap`` outside that box, and its
-            :attr:`~oracles.thickness.ThicknessField.labels` names the labels it holds.
+            Only these labels' thickness is needed: it is computed around each of their
+            face-connected components, on the component's bounding box widened by
+            ``THICKNESS_QUERY_VOXELS`` (the field's lookups) plus one voxel. That gives the
+            component's voxels the values of the whole image: the running maximum at a voxel
+            reads only voxels of its own component (it stops at other labels), and the nearest
+            interface voxel of a voxel of the component is never farther than the component's
+            own boundary, which lies in its bounding box (so the box's sides, read as the
+            image's outside, are never nearer). A voxel of another component inside the box may
+            read less there, so each voxel keeps the largest value its boxes give (its own
+            box's). When the components'
+            boxes together are larger than the box around them all widened the same way
+            (``THICKNESS_BOX_RATIO``), or they are more than ``THICKNESS_MAX_BOXES``, that one
+            box is used. The field covers
+            the components' boxes (plus the lookups' margin) and answers ``cap`` elsewhere;
+            its :attr:`~oracles.thickness.ThicknessField.labels` names the labels it holds.
             Default: every label, on the whole image.
 
         See :func:`oracles.thickness.local_thickness` (one pass over the voxels for every label).
         """
         from .thickness import ThicknessField, local_thickness
 
-        grid, affine, held, empty = self._grid, self._affine, None, False
-        if labels is not None:
-            held = sorted({int(v) for v in labels})
-            lut = np.zeros(int(self._label_values.max(initial=0)) + 1, np.bool_)
-            lut[[v for v in held if 0 <= v < len(lut)]] = True
-            box = _flagged_box(self._grid, lut)
-            empty = box is None
-            if empty:  # none of them is in the image: nothing is thin
-                grid = self._grid[:1, :1, :1]
-            else:
-                lo, hi = box
-                margin = np.ceil(0.5 * float(cap) / self._spacing).astype(np.int64) + 2
-                lo = np.maximum(lo - margin, 0)
-                hi = np.minimum(hi + 1 + margin, np.asarray(self._grid.shape))
-                if np.any(lo > 0) or np.any(hi < np.asarray(self._grid.shape)):
-                    grid = np.ascontiguousarray(self._grid[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]])
-                    affine = self._affine.copy()
-                    affine[:3, 3] = self._affine[:3, :3] @ lo + self._affine[:3, 3]
-        thick = local_thickness(grid, self._spacing, cap=cap)
-        if empty:
-            thick[:] = np.float32(cap)
+        cap = float(cap)
+        if labels is None:
+            return ThicknessField(self._grid, self._affine, local_thickness(self._grid, self._spacing, cap=cap), cap)
+        held = sorted({int(v) for v in labels})
+        lo, hi = self._component_boxes(held)
+        if len(lo) == 0:  # none of them is in the image: nothing is thin
+            grid = self._grid[:1, :1, :1]
+            return ThicknessField(grid, self._affine, np.full(grid.shape, np.float32(cap)), cap, labels=held)
+        shape = np.asarray(self._grid.shape, np.int64)
+        core_lo = np.maximum(lo - THICKNESS_QUERY_VOXELS, 0)
+        core_hi = np.minimum(hi + 1 + THICKNESS_QUERY_VOXELS, shape)
+        box_lo = np.maximum(core_lo - 1, 0)
+        box_hi = np.minimum(core_hi + 1, shape)
+        f_lo, f_hi = core_lo.min(axis=0), core_hi.max(axis=0)
+        u_lo, u_hi = box_lo.min(axis=0), box_hi.max(axis=0)
+
+        def block(a, b):
+            return np.ascontiguousarray(self._grid[a[0]:b[0], a[1]:b[1], a[2]:b[2]])
+
+        grid = block(f_lo, f_hi)
+        affine = self._affine.copy()
+        affine[:3, 3] = self._affine[:3, :3] @ f_lo + self._affine[:3, 3]
+        boxes = int(np.prod(box_hi - box_lo, axis=1).sum())
+        if len(lo) <= THICKNESS_MAX_BOXES and boxes < THICKNESS_BOX_RATIO * float(np.prod(u_hi - u_lo)):
+            thick = np.full(grid.shape, np.float32(-1.0))
+            for c in range(len(lo)):
+                t = local_thickness(block(box_lo[c], box_hi[c]), self._spacing, cap=cap)
+                a, b = core_lo[c] - box_lo[c], core_hi[c] - box_lo[c]
+                x, y = core_lo[c] - f_lo, core_hi[c] - f_lo
+                view = thick[x[0]:y[0], x[1]:y[1], x[2]:y[2]]
+                np.maximum(view, t[a[0]:b[0], a[1]:b[1], a[2]:b[2]], out=view)
+            thick[thick < 0] = np.float32(cap)
+        else:
+            t = local_thickness(block(u_lo, u_hi), self._spacing, cap=cap)
+            a, b = f_lo - u_lo, f_hi - u_lo
+            thick = np.ascontiguousarray(t[a[0]:b[0], a[1]:b[1], a[2]:b[2]])
         return ThicknessField(grid, affine, thick, cap, labels=held)
+
+    def _component_boxes(self, labels) -> tuple[np.ndarray, np.ndarray]:
+        """Bounding boxes of the face-connected components of ``labels``: ``(lo, hi)``, (C, 3)
+        int64 each, the smallest and largest voxel index per axis (inclusive), from the runs of
+        :meth:`components_at` (found once per image)."""
+        if 1 not in self._runs:
+            self._runs[1] = _component_runs(self._array, 1)
+        (row_start, k0, k1, _, comp), comp_label, _ = self._runs[1]
+        want = np.isin(comp_label, np.asarray(labels, np.int64))
+        if not want.any():
+            return np.zeros((0, 3), np.int64), np.zeros((0, 3), np.int64)
+        runs = np.flatnonzero(want[comp])
+        c = comp[runs]
+        order = np.argsort(c, kind="stable")
+        runs, c = runs[order], c[order]
+        first = np.flatnonzero(np.r_[True, c[1:] != c[:-1]])
+        rows = np.searchsorted(row_start, runs, side="right") - 1
+        nj = self._grid.shape[1]
+        ii, jj = rows // nj, rows % nj
+        lo = np.stack([np.minimum.reduceat(ii, first), np.minimum.reduceat(jj, first),
+                       np.minimum.reduceat(k0[runs].astype(np.int64), first)], axis=1)
+        hi = np.stack([np.maximum.reduceat(ii, first), np.maximum.reduceat(jj, first),
+                       np.maximum.reduceat(k1[runs].astype(np.int64), first)], axis=1)
+        return lo, hi
 
     def components(self, *, connectivity: int = 1) -> dict[int, np.ndarray]:
         """Connected components of each non-zero label.
@@ -614,20 +672,6 @@ class LabeledImage(Oracle):
             f"LabeledImage(shape={self.shape}, spacing={np.round(self._spacing, 6).tolist()}, "
             f"labels={self._label_values.tolist()}, interpolation={self._interpolation!r})"
         )
-
-
-def _flagged_box(grid: np.ndarray, lut: np.ndarray):
-    """``(lo, hi)``: the smallest and largest voxel index (inclusive, per axis) of the voxels
-    whose label ``lut`` flags, or None when there are none."""
-    mask = lut[grid]
-    lo, hi = [], []
-    for axis in range(3):
-        hit = np.flatnonzero(mask.any(axis=tuple(a for a in range(3) if a != axis)))
-        if len(hit) == 0:
-            return None
-        lo.append(hit[0])
-        hi.append(hit[-1])
-    return np.asarray(lo, np.int64), np.asarray(hi, np.int64)
 
 
 def _parallel(n: int, minimum: int) -> bool:

@@ -160,9 +160,10 @@ def test_thickness_at_reads_the_label_asked_for():
 @settings(max_examples=12, deadline=None)
 @given(seed=st.integers(0, 10**6), cap=st.sampled_from([2.0, 4.0, 7.0]))
 def test_thickness_of_some_labels_is_that_of_the_whole_image(seed, cap):
-    """``local_thickness(labels=...)`` works on a box around those labels: at every point of
-    them it reads what the field of the whole image reads (anisotropic spacing, random blobs,
-    sheets and speckle); other labels far from the box read the cap."""
+    """``local_thickness(labels=...)`` works on boxes around those labels' components, or one
+    box around them all: at every point of them it reads what the field of the whole image
+    reads (anisotropic spacing, random blobs, sheets and speckle: label 2 has hundreds of
+    components whose boxes overlap); other labels far from the boxes read the cap."""
     rng = np.random.default_rng(seed)
     shape = (26, 22, 18)
     grid = rng.choice(np.array([1, 2], np.int32), size=shape, p=[0.9, 0.1])
@@ -174,13 +175,21 @@ def test_thickness_of_some_labels_is_that_of_the_whole_image(seed, cap):
     grid[int(rng.integers(0, 26)), 3:12, 2:9] = 6  # a one-voxel sheet
     image = oracles.LabeledImage(grid, spacing=(0.8, 1.0, 1.5))
     whole = image.local_thickness(cap=cap)
-    for labels in ([6], [3, 5], [4]):
-        part = image.local_thickness(cap=cap, labels=labels)
-        assert part.labels == sorted(labels)
+    import oracles.image as oi
+
+    limit, ratio = oi.THICKNESS_MAX_BOXES, oi.THICKNESS_BOX_RATIO
+    for labels in ([6], [3, 5], [4], [2, 6]):
         sel = np.isin(grid, labels)
         pts = image.index_to_world(np.argwhere(sel).astype(float) + rng.uniform(-0.45, 0.45, (int(sel.sum()), 3)))
         labs = grid[sel]
-        np.testing.assert_array_equal(part(pts, labs), whole(pts, labs))
+        try:
+            # one box per component (however much they overlap), the box around them all
+            for oi.THICKNESS_MAX_BOXES, oi.THICKNESS_BOX_RATIO in ((10**6, np.inf), (0, ratio)):
+                part = image.local_thickness(cap=cap, labels=labels)
+                assert part.labels == sorted(labels)
+                np.testing.assert_array_equal(part(pts, labs), whole(pts, labs))
+        finally:
+            oi.THICKNESS_MAX_BOXES, oi.THICKNESS_BOX_RATIO = limit, ratio
     far = image.local_thickness(cap=cap, labels=[99])  # not in the image: nothing is thin
     assert np.all(far(image.index_to_world(np.argwhere(grid == 1)[:50].astype(float)), np.ones(50, np.int64)) == cap)
 
@@ -246,3 +255,44 @@ def test_nothing_changes_where_every_label_keeps_its_volume():
 def test_thin_structures_option_is_checked_before_work():
     with pytest.raises(imgmesh.MeshingError, match="thin_structures"):
         imgmesh.mesh(oracles.LabeledImage(np.ones((4, 4, 4), np.int32)), thin_structures="yes")
+
+
+def test_thickness_of_some_labels_on_component_boxes(monkeypatch):
+    """Small structures far apart: their thickness is computed on one box per component (one
+    computation each, none on the whole image) and is the whole image's at every point of
+    them; with the boxes refused (``THICKNESS_MAX_BOXES = 0``) the box around them all gives
+    the same."""
+    import oracles.image as oi
+    import oracles.thickness as th
+
+    rng = np.random.default_rng(11)
+    shape = (70, 64, 40)
+    grid = np.ones(shape, np.int32)
+    grid[:, :, 30:] = 2
+    ii, jj, kk = np.indices(shape)
+    for c in ([8, 8, 10], [60, 10, 12], [35, 55, 20], [10, 50, 8]):
+        grid[(ii - c[0]) ** 2 + (jj - c[1]) ** 2 + (kk - c[2]) ** 2 <= 4] = 3
+    grid[20:50, 30, 5:9] = 4  # a one-voxel sheet
+    image = oracles.LabeledImage(grid, spacing=(0.8, 1.0, 1.5))
+    cap = 4.0
+    whole = image.local_thickness(cap=cap)
+    sizes = []
+    real = th.local_thickness
+
+    def counted(g, spacing, *, cap):
+        sizes.append(g.size)
+        return real(g, spacing, cap=cap)
+
+    monkeypatch.setattr(th, "local_thickness", counted)
+    sel = np.isin(grid, [3, 4])
+    pts = image.index_to_world(np.argwhere(sel).astype(float) + rng.uniform(-0.45, 0.45, (int(sel.sum()), 3)))
+    labs = grid[sel]
+    part = image.local_thickness(cap=cap, labels=[3, 4])
+    assert len(sizes) == 5 and sum(sizes) < grid.size / 4
+    np.testing.assert_array_equal(part(pts, labs), whole(pts, labs))
+    assert part.thickness[part.grid == 4].max() < cap  # the sheet is thin
+    monkeypatch.setattr(oi, "THICKNESS_MAX_BOXES", 0)
+    sizes.clear()
+    union = image.local_thickness(cap=cap, labels=[3, 4])
+    assert len(sizes) == 1
+    np.testing.assert_array_equal(union(pts, labs), whole(pts, labs))
