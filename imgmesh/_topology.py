@@ -905,26 +905,29 @@ def repair(tets, neigh, labels, start, tet_of, volumes, orig, comp, n_comp, grow
 
 
 @njit(cache=True)
-def fan_problems(faces, patch, n_vertices):
-    """Flag (vertex, patch) places whose faces around the vertex are not one edge-connected fan.
+def _star_problems(faces, patch, n_vertices, edges):
+    """The non-manifold places found around each vertex ``v``, patch by patch.
 
-    Parameters
-    ----------
-    faces : (F, 3) int64 vertex ids
-    patch : (F,) int64 patch index of each face
-    n_vertices : int
-
-    Returns
-    -------
-    (F,) int64: a group id per problem place for the faces of that place, else -1
-    (a face in several problem places carries the last one).
+    Returns ``(fans, bad)``: ``fans (F,) int64``, a group id per (vertex, patch) place whose
+    faces around the vertex are not one edge-connected fan, for the faces of that place, else
+    -1 (a face in several such places carries the last one, in vertex then patch order); with
+    ``edges``, ``bad``, the sorted keys ``(lo * n_vertices + hi) * n_patch + patch`` of the
+    patch edges ``(lo, hi)`` in more than two faces of their patch (found at ``v = lo``: every
+    face of such an edge is in ``lo``'s star), else empty.
     """
     f = faces.shape[0]
     group = np.full(f, -1, np.int64)
     deg, inc = star_table(faces, n_vertices)
+    n_patch = 0
+    for x in range(f):
+        if patch[x] + 1 > n_patch:
+            n_patch = patch[x] + 1
     n_groups = 0
     parent = np.empty(64, np.int64)
     buf = np.empty(64, np.int64)
+    ends = np.empty(128, np.int64)
+    bad = np.empty(16, np.int64)
+    n_bad = 0
     for v in range(n_vertices):
         s, e = deg[v], deg[v + 1]
         m = e - s
@@ -945,6 +948,8 @@ def fan_problems(faces, patch, n_vertices):
             local[b + 1] = x
         if parent.shape[0] < m:
             parent = np.empty(2 * m, np.int64)
+        if ends.shape[0] < 2 * m:
+            ends = np.empty(4 * m, np.int64)
         a = 0
         while a < m:
             b = a
@@ -982,5 +987,93 @@ def fan_problems(faces, patch, n_vertices):
                 for x in range(a, b):
                     group[local[x]] = n_groups
                 n_groups += 1
+            if edges and b - a > 2:
+                # the other ends u > v of the group's edges at v, sorted: a run of 3 or more is
+                # an edge of this patch in more than two faces
+                ne = 0
+                for x in range(a, b):
+                    for c in range(3):
+                        u = faces[local[x], c]
+                        if u > v:
+                            y = ne
+                            while y > 0 and ends[y - 1] > u:
+                                ends[y] = ends[y - 1]
+                                y -= 1
+                            ends[y] = u
+                            ne += 1
+                x = 0
+                while x < ne:
+                    y = x
+                    while y < ne and ends[y] == ends[x]:
+                        y += 1
+                    if y - x > 2:
+                        if n_bad == bad.shape[0]:
+                            grown = np.empty(2 * n_bad, np.int64)
+                            grown[:n_bad] = bad
+                            bad = grown
+                        bad[n_bad] = (v * n_vertices + ends[x]) * n_patch + patch[local[a]]
+                        n_bad += 1
+                    x = y
             a = b
+    return group, np.sort(bad[:n_bad])
+
+
+@njit(cache=True)
+def fan_problems(faces, patch, n_vertices):
+    """Flag (vertex, patch) places whose faces around the vertex are not one edge-connected fan.
+
+    Parameters
+    ----------
+    faces : (F, 3) int64 vertex ids
+    patch : (F,) int64 patch index of each face
+    n_vertices : int
+
+    Returns
+    -------
+    (F,) int64: a group id per problem place for the faces of that place, else -1
+    (a face in several problem places carries the last one).
+    """
+    return _star_problems(faces, patch, n_vertices, False)[0]
+
+
+@njit(cache=True)
+def manifold_groups(faces, patch, n_vertices):
+    """Group id of a non-manifold place for each interface face touching one, else -1: first
+    the patch edges in more than two faces of their patch (ids in the order of their keys
+    ``(lo * n_vertices + hi) * n_patch + patch``; a face with several carries that of its last
+    edge in the order (0, 1), (1, 2), (2, 0)), then, for faces in none of those, the fan
+    problems of :func:`fan_problems` (ids after the edges').
+
+    Parameters
+    ----------
+    faces : (F, 3) int64, vertex ids below ``n_vertices``
+    patch : (F,) int64, dense patch index of each face
+    n_vertices : int
+
+    Returns
+    -------
+    (F,) int64
+    """
+    fans, bad = _star_problems(faces, patch, n_vertices, True)
+    f = faces.shape[0]
+    group = np.full(f, -1, np.int64)
+    nb = bad.shape[0]
+    if nb:
+        n_patch = 0
+        for x in range(f):
+            if patch[x] + 1 > n_patch:
+                n_patch = patch[x] + 1
+        for x in range(f):
+            for c in range(3):
+                p = faces[x, c]
+                q = faces[x, (c + 1) % 3]
+                lo = p if p < q else q
+                hi = q if p < q else p
+                key = (lo * n_vertices + hi) * n_patch + patch[x]
+                at = np.searchsorted(bad, key)
+                if at < nb and bad[at] == key:
+                    group[x] = at
+    for x in range(f):
+        if fans[x] >= 0 and group[x] < 0:
+            group[x] = fans[x] + nb
     return group

@@ -248,29 +248,9 @@ def non_manifold_faces(faces, pairs) -> np.ndarray:
     A place is a patch edge used by more than two faces of its patch, or a (vertex, patch)
     whose faces around the vertex do not form a single edge-connected fan.
     """
-    faces = np.asarray(faces, np.int64)
-    f = len(faces)
-    group = np.full(f, -1, np.int64)
-    if f == 0:
-        return group
-    patch = _patch_ids(pairs)
-    n_patch = int(patch.max()) + 1
-    nv = int(faces.max()) + 1
-    edges = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
-    lo = edges.min(axis=1)
-    hi = edges.max(axis=1)
-    owner = np.tile(np.arange(f), 3)
-    key = (lo * nv + hi) * n_patch + patch[owner]
-    # an edge of a patch in more than two faces: a key at least three times in the sorted keys
-    ordered = np.sort(key)
-    bad_keys = np.unique(ordered[2:][ordered[2:] == ordered[:-2]])
-    next_group = 0
-    if len(bad_keys):
-        at = np.minimum(np.searchsorted(bad_keys, key), len(bad_keys) - 1)
-        bad_edge = bad_keys[at] == key
-        group[owner[bad_edge]] = at[bad_edge]
-        next_group = len(bad_keys)
-    fans = K.fan_problems(faces, patch, nv)
-    sel = (fans >= 0) & (group < 0)
-    group[sel] = fans[sel] + next_group
-    return group
+    faces = np.ascontiguousarray(faces, dtype=np.int64).reshape(-1, 3)
+    if len(faces) == 0:
+        return np.full(0, -1, np.int64)
+    # (one compiled pass over the vertices' stars: the patch edges in more than two faces,
+    # then the fans; ids as the sort of every edge key gave them)
+    return K.manifold_groups(faces, _patch_ids(pairs), int(faces.max()) + 1)
