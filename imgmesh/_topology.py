@@ -911,7 +911,8 @@ def _star_problems(faces, patch, n_vertices, edges):
     Returns ``(fans, bad)``: ``fans (F,) int64``, a group id per (vertex, patch) place whose
     faces around the vertex are not one edge-connected fan, for the faces of that place, else
     -1 (a face in several such places carries the last one, in vertex then patch order); with
-    ``edges``, ``bad``, the sorted keys ``(lo * n_vertices + hi) * n_patch + patch`` of the
+    ``edges``, ``bad``, the keys ``(lo * n_vertices + hi) * n_patch + patch`` (by vertex, not
+    sorted) of the
     patch edges ``(lo, hi)`` in more than two faces of their patch (found at ``v = lo``: every
     face of such an edge is in ``lo``'s star), else empty.
     """
@@ -1009,13 +1010,14 @@ def _star_problems(faces, patch, n_vertices, edges):
                     if y - x > 2:
                         if n_bad == bad.shape[0]:
                             grown = np.empty(2 * n_bad, np.int64)
-                            grown[:n_bad] = bad
+                            for z in range(n_bad):  # (a loop: slice assignment compiles its error message)
+                                grown[z] = bad[z]
                             bad = grown
                         bad[n_bad] = (v * n_vertices + ends[x]) * n_patch + patch[local[a]]
                         n_bad += 1
                     x = y
             a = b
-    return group, np.sort(bad[:n_bad])
+    return group, bad[:n_bad]
 
 
 @njit(cache=True)
@@ -1037,24 +1039,24 @@ def fan_problems(faces, patch, n_vertices):
 
 
 @njit(cache=True)
-def manifold_groups(faces, patch, n_vertices):
+def edge_groups(faces, patch, n_vertices, bad, fans):
     """Group id of a non-manifold place for each interface face touching one, else -1: first
-    the patch edges in more than two faces of their patch (ids in the order of their keys
-    ``(lo * n_vertices + hi) * n_patch + patch``; a face with several carries that of its last
-    edge in the order (0, 1), (1, 2), (2, 0)), then, for faces in none of those, the fan
-    problems of :func:`fan_problems` (ids after the edges').
+    the patch edges of ``bad`` (the sorted keys of :func:`_star_problems`; ids in that order; a
+    face with several carries that of its last edge in the order (0, 1), (1, 2), (2, 0)), then,
+    for faces in none of those, the fan problems ``fans`` (ids after the edges').
 
     Parameters
     ----------
     faces : (F, 3) int64, vertex ids below ``n_vertices``
     patch : (F,) int64, dense patch index of each face
     n_vertices : int
+    bad : (B,) int64, sorted
+    fans : (F,) int64
 
     Returns
     -------
     (F,) int64
     """
-    fans, bad = _star_problems(faces, patch, n_vertices, True)
     f = faces.shape[0]
     group = np.full(f, -1, np.int64)
     nb = bad.shape[0]
@@ -1070,9 +1072,16 @@ def manifold_groups(faces, patch, n_vertices):
                 lo = p if p < q else q
                 hi = q if p < q else p
                 key = (lo * n_vertices + hi) * n_patch + patch[x]
-                at = np.searchsorted(bad, key)
-                if at < nb and bad[at] == key:
-                    group[x] = at
+                a = 0  # binary search (bad is short)
+                b = nb
+                while a < b:
+                    mid = (a + b) // 2
+                    if bad[mid] < key:
+                        a = mid + 1
+                    else:
+                        b = mid
+                if a < nb and bad[a] == key:
+                    group[x] = a
     for x in range(f):
         if fans[x] >= 0 and group[x] < 0:
             group[x] = fans[x] + nb

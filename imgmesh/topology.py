@@ -251,6 +251,9 @@ def non_manifold_faces(faces, pairs) -> np.ndarray:
     faces = np.ascontiguousarray(faces, dtype=np.int64).reshape(-1, 3)
     if len(faces) == 0:
         return np.full(0, -1, np.int64)
-    # (one compiled pass over the vertices' stars: the patch edges in more than two faces,
-    # then the fans; ids as the sort of every edge key gave them)
-    return K.manifold_groups(faces, _patch_ids(pairs), int(faces.max()) + 1)
+    # one compiled pass over the vertices' stars finds the fans and the patch edges in more
+    # than two faces (ids in the order of the edges' keys, as a sort of every edge key gave)
+    patch = _patch_ids(pairs)
+    nv = int(faces.max()) + 1
+    fans, bad = K._star_problems(faces, patch, nv, True)
+    return K.edge_groups(faces, patch, nv, np.sort(bad), fans)
