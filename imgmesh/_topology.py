@@ -905,7 +905,7 @@ def repair(tets, neigh, labels, start, tet_of, volumes, orig, comp, n_comp, grow
 
 
 @njit(cache=True)
-def _star_problems(faces, patch, n_vertices, edges):
+def star_problems(faces, patch, n_vertices, edges):
     """The non-manifold places found around each vertex ``v``, patch by patch.
 
     Returns ``(fans, bad)``: ``fans (F,) int64``, a group id per (vertex, patch) place whose
@@ -1035,13 +1035,13 @@ def fan_problems(faces, patch, n_vertices):
     (F,) int64: a group id per problem place for the faces of that place, else -1
     (a face in several problem places carries the last one).
     """
-    return _star_problems(faces, patch, n_vertices, False)[0]
+    return star_problems(faces, patch, n_vertices, False)[0]
 
 
 @njit(cache=True)
 def edge_groups(faces, patch, n_vertices, bad, fans):
     """Group id of a non-manifold place for each interface face touching one, else -1: first
-    the patch edges of ``bad`` (the sorted keys of :func:`_star_problems`; ids in that order; a
+    the patch edges of ``bad`` (the sorted keys of :func:`star_problems`; ids in that order; a
     face with several carries that of its last edge in the order (0, 1), (1, 2), (2, 0)), then,
     for faces in none of those, the fan problems ``fans`` (ids after the edges').
 

@@ -255,5 +255,5 @@ def non_manifold_faces(faces, pairs) -> np.ndarray:
     # than two faces (ids in the order of the edges' keys, as a sort of every edge key gave)
     patch = _patch_ids(pairs)
     nv = int(faces.max()) + 1
-    fans, bad = K._star_problems(faces, patch, nv, True)
+    fans, bad = K.star_problems(faces, patch, nv, True)
     return K.edge_groups(faces, patch, nv, np.sort(bad), fans)
