@@ -100,8 +100,8 @@ class ThicknessField:
         The cap it was computed with: the value where nothing thinner is known.
     labels : list of int, optional
         The labels whose thickness it holds (``grid`` may then be a box of the image around
-        them; elsewhere, and for other labels near the box's sides, the values say nothing).
-        None: every label.
+        them, and ``thickness`` the cap away from their components: the values of other
+        labels say nothing). None: every label.
     """
 
     def __init__(self, grid, affine, thickness, cap: float, *, labels=None):
