@@ -126,12 +126,41 @@ def tet_centroids(tet_vertices, points, ids, out):
 
 
 @njit(cache=True)
+def triangle_shape(ux, uy, uz, vx, vy, vz, wx, wy, wz):
+    """Circumcentre offset and smallest angle of a triangle ``(a, b, c)`` from its edge vectors
+    ``u = b - a``, ``v = c - a``, ``w = c - b``: returns ``(ox, oy, oz, sin_min, n2)``, the
+    circumcentre minus ``a``, ``(|u|^2 (v x n) + |v|^2 (n x u)) / (2 |n|^2)`` with ``n = u x v``,
+    the sine of the smallest angle ``|n| / (product of the two longer edges)`` (the angle
+    opposite the shortest edge) and ``|n|^2``; a degenerate triangle (``n2 == 0``) gets NaN
+    offsets and sine 0. The refinement's facet records and the audit's triangle figures both
+    take it from here."""
+    nx = uy * vz - uz * vy
+    ny = uz * vx - ux * vz
+    nz = ux * vy - uy * vx
+    n2 = nx * nx + ny * ny + nz * nz
+    if n2 == 0.0:
+        return np.nan, np.nan, np.nan, 0.0, n2
+    u2 = ux * ux + uy * uy + uz * uz
+    v2 = vx * vx + vy * vy + vz * vz
+    w2 = wx * wx + wy * wy + wz * wz
+    inv = 0.5 / n2
+    ox = (u2 * (vy * nz - vz * ny) + v2 * (ny * uz - nz * uy)) * inv
+    oy = (u2 * (vz * nx - vx * nz) + v2 * (nz * ux - nx * uz)) * inv
+    oz = (u2 * (vx * ny - vy * nx) + v2 * (nx * uy - ny * ux)) * inv
+    area2 = np.sqrt(n2)
+    if u2 <= v2 and u2 <= w2:
+        s = area2 / np.sqrt(v2 * w2)
+    elif v2 <= u2 and v2 <= w2:
+        s = area2 / np.sqrt(u2 * w2)
+    else:
+        s = area2 / np.sqrt(u2 * v2)
+    return ox, oy, oz, s, n2
+
+
+@njit(cache=True)
 def triangle_figures(points, faces, centres, radius, angle):
     """Circumcentre, circumradius and smallest angle (degrees) of each triangle ``faces[k]``
-    (the expressions of ``imgmesh.geometry.triangle_circumcentres`` and of the audit's plain
-    reference: the centre ``a + (|u|^2 (w x n) + |w|^2 (n x u)) / (2 |n|^2)``, ``u = b - a``,
-    ``w = c - a``, ``n = u x w``; the smallest angle's sine ``|n| / (e1 e2)`` with ``e1 <= e2``
-    the two longer edges, clipped to [0, 1]). A degenerate triangle gets a NaN or infinite
+    (:func:`triangle_shape`; the sine clipped to [0, 1]). A degenerate triangle gets a NaN
     centre and radius and angle 0.
 
     Parameters
@@ -145,53 +174,15 @@ def triangle_figures(points, faces, centres, radius, angle):
         a = faces[k, 0]
         b = faces[k, 1]
         c = faces[k, 2]
-        ax = points[a, 0]
-        ay = points[a, 1]
-        az = points[a, 2]
-        ux = points[b, 0] - ax
-        uy = points[b, 1] - ay
-        uz = points[b, 2] - az
-        wx = points[c, 0] - ax
-        wy = points[c, 1] - ay
-        wz = points[c, 2] - az
-        nx = uy * wz - uz * wy
-        ny = uz * wx - ux * wz
-        nz = ux * wy - uy * wx
-        n2 = nx * nx + ny * ny + nz * nz
-        u2 = ux * ux + uy * uy + uz * uz
-        w2 = wx * wx + wy * wy + wz * wz
-        # |u|^2 (w x n) + |w|^2 (n x u)
-        px = u2 * (wy * nz - wz * ny) + w2 * (ny * uz - nz * uy)
-        py = u2 * (wz * nx - wx * nz) + w2 * (nz * ux - nx * uz)
-        pz = u2 * (wx * ny - wy * nx) + w2 * (nx * uy - ny * ux)
-        d = 2.0 * n2
-        if d == 0.0:
-            ox = np.nan
-            oy = np.nan
-            oz = np.nan
-        else:
-            ox = px / d
-            oy = py / d
-            oz = pz / d
-        centres[k, 0] = ax + ox
-        centres[k, 1] = ay + oy
-        centres[k, 2] = az + oz
+        ox, oy, oz, s, _ = triangle_shape(points[b, 0] - points[a, 0], points[b, 1] - points[a, 1],
+                                          points[b, 2] - points[a, 2], points[c, 0] - points[a, 0],
+                                          points[c, 1] - points[a, 1], points[c, 2] - points[a, 2],
+                                          points[c, 0] - points[b, 0], points[c, 1] - points[b, 1],
+                                          points[c, 2] - points[b, 2])
+        centres[k, 0] = points[a, 0] + ox
+        centres[k, 1] = points[a, 1] + oy
+        centres[k, 2] = points[a, 2] + oz
         radius[k] = np.sqrt(ox * ox + oy * oy + oz * oz)
-        vx = points[c, 0] - points[b, 0]
-        vy = points[c, 1] - points[b, 1]
-        vz = points[c, 2] - points[b, 2]
-        e0 = np.sqrt(u2)
-        e1 = np.sqrt(w2)
-        e2 = np.sqrt(vx * vx + vy * vy + vz * vz)
-        # the two longer edges
-        if e0 <= e1 and e0 <= e2:
-            p, q = e1, e2
-        elif e1 <= e2:
-            p, q = e0, e2
-        else:
-            p, q = e0, e1
-        pq = p * q
-        s = np.sqrt(n2) / pq if pq > 0.0 else 0.0
         if not s > 0.0:  # (NaN from a NaN coordinate)
             s = 0.0
         elif s > 1.0:

@@ -12,6 +12,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from ._geometry import triangle_shape
+
 
 # Local vertex indices of the face opposite local vertex i. Kernels that need a face's
 # orientation compute it from the opposite vertex, so the order here carries no convention.
@@ -155,44 +157,17 @@ def facet_shape(rows, tet_vertices, points, centers, vertex_kind, surface_kind):
         d1 = centers[k, 1] - pa[1]
         d2 = centers[k, 2] - pa[2]
         rf2[k] = d0 * d0 + d1 * d1 + d2 * d2
-        ux, uy, uz = pb[0] - pa[0], pb[1] - pa[1], pb[2] - pa[2]
-        vx, vy, vz = pc[0] - pa[0], pc[1] - pa[1], pc[2] - pa[2]
-        wx, wy, wz = pc[0] - pb[0], pc[1] - pb[1], pc[2] - pb[2]
-        nx = uy * vz - uz * vy
-        ny = uz * vx - ux * vz
-        nz = ux * vy - uy * vx
-        n2 = nx * nx + ny * ny + nz * nz
-        u2 = ux * ux + uy * uy + uz * uz
-        v2 = vx * vx + vy * vy + vz * vz
-        w2 = wx * wx + wy * wy + wz * wz
+        ox, oy, oz, s, n2 = triangle_shape(pb[0] - pa[0], pb[1] - pa[1], pb[2] - pa[2],
+                                           pc[0] - pa[0], pc[1] - pa[1], pc[2] - pa[2],
+                                           pc[0] - pb[0], pc[1] - pb[1], pc[2] - pb[2])
+        sin_min[k] = s
         if n2 == 0.0:
             dist[k] = np.inf
-            sin_min[k] = 0.0
             continue
-        # circumcentre of the triangle: pa + (u2 (v x n) + v2 (n x u)) / (2 |n|^2)
-        vxn0 = vy * nz - vz * ny
-        vxn1 = vz * nx - vx * nz
-        vxn2 = vx * ny - vy * nx
-        nxu0 = ny * uz - nz * uy
-        nxu1 = nz * ux - nx * uz
-        nxu2 = nx * uy - ny * ux
-        inv = 0.5 / n2
-        ccx = pa[0] + (u2 * vxn0 + v2 * nxu0) * inv
-        ccy = pa[1] + (u2 * vxn1 + v2 * nxu1) * inv
-        ccz = pa[2] + (u2 * vxn2 + v2 * nxu2) * inv
-        e0 = centers[k, 0] - ccx
-        e1 = centers[k, 1] - ccy
-        e2 = centers[k, 2] - ccz
+        e0 = centers[k, 0] - (pa[0] + ox)
+        e1 = centers[k, 1] - (pa[1] + oy)
+        e2 = centers[k, 2] - (pa[2] + oz)
         dist[k] = np.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
-        # smallest angle is opposite the shortest edge: sin = |n| / (product of the two other edges)
-        area2 = np.sqrt(n2)
-        if u2 <= v2 and u2 <= w2:
-            s = area2 / np.sqrt(v2 * w2)
-        elif v2 <= u2 and v2 <= w2:
-            s = area2 / np.sqrt(u2 * w2)
-        else:
-            s = area2 / np.sqrt(u2 * v2)
-        sin_min[k] = s
     return rf2, dist, sin_min, off, verts
 
 
