@@ -37,6 +37,21 @@ def run(*args, cwd=None):
                           text=True, timeout=600, cwd=cwd)
 
 
+@pytest.fixture
+def here(capsys):
+    """:func:`run` in this process (``cli.main``, the code ``python -m imgmesh.cli`` runs), for
+    the many usage-error cases: the same exit code, stdout and stderr without starting an
+    interpreter each time (a few seconds per case); :func:`test_usage_errors_of_a_real_process`
+    checks the same errors end to end."""
+    def call(*args):
+        capsys.readouterr()
+        code = cli.main([str(a) for a in args])
+        out, err = capsys.readouterr()
+        return subprocess.CompletedProcess(["imgmesh", *map(str, args)], code, out, err)
+
+    return call
+
+
 def assert_usage_error(result, *fragments):
     assert result.returncode == 2, (result.returncode, result.stderr)
     lines = result.stderr.strip().splitlines()
@@ -113,16 +128,16 @@ def test_info_on_the_sample_head():
         int(v): int(c) for v, c in zip(*np.unique(array, return_counts=True)) if v != 0}
 
 
-def test_info_errors(tmp_path):
-    assert_usage_error(run("info", tmp_path / "missing.nii.gz"), "missing.nii.gz", "no such file")
+def test_info_errors(tmp_path, here):
+    assert_usage_error(here("info", tmp_path / "missing.nii.gz"), "missing.nii.gz", "no such file")
     bad = tmp_path / "labels.txt"
     bad.write_text("1 2 3")
-    assert_usage_error(run("info", bad), "labels.txt")
+    assert_usage_error(here("info", bad), "labels.txt")
     truncated = tmp_path / "cut.nii.gz"
     truncated.write_bytes(b"\x1f\x8b\x08\x00garbage")
-    assert_usage_error(run("info", truncated), "cut.nii.gz")
-    assert_usage_error(run("info"), "INPUT")
-    assert_usage_error(run("frobnicate"), "frobnicate")
+    assert_usage_error(here("info", truncated), "cut.nii.gz")
+    assert_usage_error(here("info"), "INPUT")
+    assert_usage_error(here("frobnicate"), "frobnicate")
 
 
 def test_help_and_version():
@@ -171,28 +186,37 @@ BAD_MESH_LABELS = [
 
 @pytest.mark.parametrize("options, fragments", BAD_MESH_OPTIONS + BAD_MESH_LABELS,
                          ids=[" ".join(o) for o, _ in BAD_MESH_OPTIONS + BAD_MESH_LABELS])
-def test_mesh_bad_options(image_path, tmp_path, options, fragments):
+def test_mesh_bad_options(image_path, tmp_path, options, fragments, here):
     existing = tmp_path / "existing.vtu"
     existing.write_bytes(b"previous")
-    assert_usage_error(run("mesh", image_path, existing, *options), *fragments)
+    assert_usage_error(here("mesh", image_path, existing, *options), *fragments)
     assert existing.read_bytes() == b"previous"
     assert os.listdir(tmp_path) == ["existing.vtu"]
 
 
-def test_mesh_bad_paths(image_path, tmp_path):
-    assert_usage_error(run("mesh", tmp_path / "nope.nii.gz", tmp_path / "out.vtu"), "INPUT", "nope.nii.gz")
-    assert_usage_error(run("mesh", image_path, tmp_path / "out.stl"), "OUTPUT", "out.stl", "unknown mesh format")
-    assert_usage_error(run("mesh", image_path, tmp_path / "no" / "out.vtu"), "OUTPUT", "does not exist")
-    assert_usage_error(run("mesh", image_path, tmp_path), "is a directory")
+def test_mesh_bad_paths(image_path, tmp_path, here):
+    assert_usage_error(here("mesh", tmp_path / "nope.nii.gz", tmp_path / "out.vtu"), "INPUT", "nope.nii.gz")
+    assert_usage_error(here("mesh", image_path, tmp_path / "out.stl"), "OUTPUT", "out.stl", "unknown mesh format")
+    assert_usage_error(here("mesh", image_path, tmp_path / "no" / "out.vtu"), "OUTPUT", "does not exist")
+    assert_usage_error(here("mesh", image_path, tmp_path), "is a directory")
     blocker = tmp_path / "file"
     blocker.write_text("x")
-    assert_usage_error(run("mesh", image_path, tmp_path / "out.vtu", "--surfaces", blocker),
+    assert_usage_error(here("mesh", image_path, tmp_path / "out.vtu", "--surfaces", blocker),
                        "--surfaces", "not a directory")
-    assert_usage_error(run("mesh", image_path), "OUTPUT")
+    assert_usage_error(here("mesh", image_path), "OUTPUT")
     bad = tmp_path / "bad.nii.gz"
     bad.write_bytes(b"not an image")
-    assert_usage_error(run("mesh", bad, tmp_path / "out.vtu"), "INPUT", "bad.nii.gz")
+    assert_usage_error(here("mesh", bad, tmp_path / "out.vtu"), "INPUT", "bad.nii.gz")
     assert sorted(os.listdir(tmp_path)) == ["bad.nii.gz", "file"]
+
+
+def test_usage_errors_of_a_real_process(image_path, tmp_path):
+    """Usage errors end to end, in a new interpreter: refused by the parser, by the library
+    before any meshing, and a bad input path; exit code 2, one line on stderr, nothing written."""
+    for options, fragments in (BAD_MESH_OPTIONS[1], BAD_MESH_LABELS[3]):
+        assert_usage_error(run("mesh", image_path, tmp_path / "out.vtu", *options), *fragments)
+    assert_usage_error(run("info", tmp_path / "missing.nii.gz"), "missing.nii.gz", "no such file")
+    assert os.listdir(tmp_path) == []
 
 
 # --------------------------------------------------------------------------------------------
@@ -376,14 +400,14 @@ def test_report_writes_json_and_figures(image_path, tmp_path):
     assert (tmp_path / "m_report" / "quality.json").is_file()
 
 
-def test_report_errors(tmp_path, image_path):
-    assert_usage_error(run("report", tmp_path / "none.vtu"), "MESH", "none.vtu")
+def test_report_errors(tmp_path, image_path, here):
+    assert_usage_error(here("report", tmp_path / "none.vtu"), "MESH", "none.vtu")
     bad = tmp_path / "m.stl"
     bad.write_text("solid")
-    assert_usage_error(run("report", bad), "MESH", "unknown mesh format")
+    assert_usage_error(here("report", bad), "MESH", "unknown mesh format")
     garbage = tmp_path / "g.vtu"
     garbage.write_text("garbage")
-    assert_usage_error(run("report", garbage, "--out", tmp_path / "r"), "MESH", "g.vtu")
+    assert_usage_error(here("report", garbage, "--out", tmp_path / "r"), "MESH", "g.vtu")
     assert not (tmp_path / "r").exists()
 
 
@@ -413,10 +437,10 @@ def test_phantom_writes_a_label_map(tmp_path, name):
     np.testing.assert_allclose(img.header.get_zooms()[:3], 6.0)
 
 
-def test_phantom_errors(tmp_path):
-    assert_usage_error(run("phantom", "teapot", tmp_path / "t.nii.gz"), "teapot", "nested_spheres")
-    assert_usage_error(run("phantom", "torus", tmp_path / "t.nii.gz", "--spacing", "0"), "--spacing")
-    assert_usage_error(run("phantom", "torus", tmp_path / "t.vtu"), "NIfTI")
+def test_phantom_errors(tmp_path, here):
+    assert_usage_error(here("phantom", "teapot", tmp_path / "t.nii.gz"), "teapot", "nested_spheres")
+    assert_usage_error(here("phantom", "torus", tmp_path / "t.nii.gz", "--spacing", "0"), "--spacing")
+    assert_usage_error(here("phantom", "torus", tmp_path / "t.vtu"), "NIfTI")
     assert os.listdir(tmp_path) == []
 
 
