@@ -31,6 +31,11 @@ __all__ = [
 ]
 
 INT32_MAX = np.iinfo(np.int32).max
+#: Volumes of at least this many voxels are copied to C order by tiles (``oracles._image``).
+TILED_COPY_VOXELS = 1 << 20
+#: The dtypes the tiled copy takes (native byte order; others are copied by numpy).
+_TILED_DTYPES = frozenset(np.dtype(t) for t in (np.bool_, np.uint8, np.int8, np.uint16, np.int16, np.uint32,
+                                                np.int32, np.uint64, np.int64, np.float32, np.float64))
 #: Bisection never runs more steps than this (a double has a 53-bit mantissa; 128 halvings
 #: of any finite segment are far below its spacing).
 MAX_BISECTION_STEPS = 128
@@ -149,6 +154,14 @@ def as_label_array(data, name: str = "array", *, allow_empty: bool = False) -> n
         raise OracleError(f"{name}: label {hi} does not fit in int32 (max {INT32_MAX})")
     if hi == 0 and not allow_empty:
         raise OracleError(f"{name}: the volume holds only background (label 0)")
+    if (arr.size >= TILED_COPY_VOXELS and arr.flags.f_contiguous and not arr.flags.c_contiguous
+            and arr.dtype in _TILED_DTYPES):
+        # NIfTI volumes come Fortran-ordered: a tiled copy instead of numpy's strided one
+        from . import _image
+
+        out = np.empty(arr.shape, np.int32)
+        _image.to_c_order(arr, out)
+        return out
     return np.ascontiguousarray(arr, dtype=np.int32)
 
 

@@ -424,3 +424,32 @@ def test_calibration_by_label_pair_gives_the_same_offsets(arr):
         image.PAIR_COUNTING_MIN_SAMPLES = saved
     assert paired.label_offsets == direct.label_offsets
     assert paired.calibration["iterations"] == direct.calibration["iterations"]
+
+
+@settings(max_examples=30, deadline=None)
+@given(shape=st.tuples(st.integers(1, 70), st.integers(1, 5), st.integers(1, 70)),
+       dtype=st.sampled_from(["uint8", "int16", "uint16", "int32", "int64", "float32", "bool"]),
+       seed=st.integers(0, 2**16))
+def test_tiled_copy_to_c_order_is_numpys_copy(shape, dtype, seed):
+    """``_image.to_c_order`` (the label volumes' Fortran -> C copy) gives numpy's copy exactly,
+    for shapes that are not multiples of the tile and for every dtype a label file holds."""
+    src = np.asfortranarray(np.random.default_rng(seed).integers(0, 200, shape).astype(dtype))
+    out = np.full(shape, -1, np.int32)
+    _image.to_c_order(src, out)
+    np.testing.assert_array_equal(out, np.ascontiguousarray(src, dtype=np.int32))
+
+
+def test_large_fortran_volumes_take_the_tiled_copy(tmp_path):
+    """A volume of TILED_COPY_VOXELS or more in Fortran order (as nibabel reads NIfTI, a memmap
+    included) comes out of ``as_label_array`` as the same C-ordered int32 grid; a big-endian
+    one (numpy's copy) too."""
+    from oracles.base import TILED_COPY_VOXELS, as_label_array
+
+    arr = np.random.default_rng(3).integers(0, 40, (131, 67, 129)).astype(np.uint8)
+    assert arr.size >= TILED_COPY_VOXELS
+    mapped = np.memmap(tmp_path / "labels.raw", dtype=np.uint8, mode="w+", shape=arr.shape, order="F")
+    mapped[...] = arr
+    for src in (np.asfortranarray(arr), np.asfortranarray(arr.astype(">i2")), arr.T.copy().T, mapped):
+        out = as_label_array(src)
+        assert out.dtype == np.int32 and out.flags.c_contiguous
+        np.testing.assert_array_equal(out, arr)
