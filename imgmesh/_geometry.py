@@ -16,6 +16,44 @@ PARALLEL_TETS = 16384
 
 
 @njit(cache=True)
+def _circumsphere(points, v0, v1, v2, v3):
+    """Circumsphere of tet ``(v0, v1, v2, v3)``: ``(x, y, z, r2, min_edge2, det)``, the
+    circumcentre minus ``points[v0]`` (NaN for a flat tet, ``r2`` then infinite), the squared
+    circumradius, the squared shortest edge and ``det[p1 - p0, p2 - p0, p3 - p0]``."""
+    ax, ay, az = points[v0, 0], points[v0, 1], points[v0, 2]
+    bx, by, bz = points[v1, 0] - ax, points[v1, 1] - ay, points[v1, 2] - az
+    cx, cy, cz = points[v2, 0] - ax, points[v2, 1] - ay, points[v2, 2] - az
+    dx, dy, dz = points[v3, 0] - ax, points[v3, 1] - ay, points[v3, 2] - az
+    b2 = bx * bx + by * by + bz * bz
+    c2 = cx * cx + cy * cy + cz * cz
+    d2 = dx * dx + dy * dy + dz * dz
+    # Cramer's rule on [b; c; d] x = 0.5 [b2, c2, d2].
+    det = bx * (cy * dz - cz * dy) - by * (cx * dz - cz * dx) + bz * (cx * dy - cy * dx)
+    if det == 0.0:
+        x = y = z = np.nan
+        rr = np.inf
+    else:
+        inv = 0.5 / det
+        x = (b2 * (cy * dz - cz * dy) - by * (c2 * dz - cz * d2) + bz * (c2 * dy - cy * d2)) * inv
+        y = (bx * (c2 * dz - cz * d2) - b2 * (cx * dz - cz * dx) + bz * (cx * d2 - c2 * dx)) * inv
+        z = (bx * (cy * d2 - c2 * dy) - by * (cx * d2 - c2 * dx) + b2 * (cx * dy - cy * dx)) * inv
+        rr = x * x + y * y + z * z
+    m = b2
+    if c2 < m:
+        m = c2
+    if d2 < m:
+        m = d2
+    for p, q in ((v1, v2), (v1, v3), (v2, v3)):
+        ex = points[p, 0] - points[q, 0]
+        ey = points[p, 1] - points[q, 1]
+        ez = points[p, 2] - points[q, 2]
+        e2 = ex * ex + ey * ey + ez * ez
+        if e2 < m:
+            m = e2
+    return x, y, z, rr, m, det
+
+
+@njit(cache=True)
 def tet_geometry(tet_vertices, points, ids, cc, r2, min_edge2):
     """Circumcentre, squared circumradius and squared shortest edge of tets ``ids``.
 
@@ -34,41 +72,11 @@ def tet_geometry(tet_vertices, points, ids, cc, r2, min_edge2):
             r2[t] = np.inf
             min_edge2[t] = np.inf
             continue
-        ax, ay, az = points[v0, 0], points[v0, 1], points[v0, 2]
-        bx, by, bz = points[v1, 0] - ax, points[v1, 1] - ay, points[v1, 2] - az
-        cx, cy, cz = points[v2, 0] - ax, points[v2, 1] - ay, points[v2, 2] - az
-        dx, dy, dz = points[v3, 0] - ax, points[v3, 1] - ay, points[v3, 2] - az
-        b2 = bx * bx + by * by + bz * bz
-        c2 = cx * cx + cy * cy + cz * cz
-        d2 = dx * dx + dy * dy + dz * dz
-        # Cramer's rule on [b; c; d] x = 0.5 [b2, c2, d2].
-        det = bx * (cy * dz - cz * dy) - by * (cx * dz - cz * dx) + bz * (cx * dy - cy * dx)
-        if det == 0.0:
-            cc[t, 0] = np.nan
-            cc[t, 1] = np.nan
-            cc[t, 2] = np.nan
-            r2[t] = np.inf
-        else:
-            inv = 0.5 / det
-            x = (b2 * (cy * dz - cz * dy) - by * (c2 * dz - cz * d2) + bz * (c2 * dy - cy * d2)) * inv
-            y = (bx * (c2 * dz - cz * d2) - b2 * (cx * dz - cz * dx) + bz * (cx * d2 - c2 * dx)) * inv
-            z = (bx * (cy * d2 - c2 * dy) - by * (cx * d2 - c2 * dx) + b2 * (cx * dy - cy * dx)) * inv
-            cc[t, 0] = ax + x
-            cc[t, 1] = ay + y
-            cc[t, 2] = az + z
-            r2[t] = x * x + y * y + z * z
-        m = b2
-        if c2 < m:
-            m = c2
-        if d2 < m:
-            m = d2
-        for p, q in ((v1, v2), (v1, v3), (v2, v3)):
-            ex = points[p, 0] - points[q, 0]
-            ey = points[p, 1] - points[q, 1]
-            ez = points[p, 2] - points[q, 2]
-            e2 = ex * ex + ey * ey + ez * ez
-            if e2 < m:
-                m = e2
+        x, y, z, rr, m, _ = _circumsphere(points, np.int64(v0), np.int64(v1), np.int64(v2), np.int64(v3))
+        cc[t, 0] = points[v0, 0] + x  # (NaN for a flat tet)
+        cc[t, 1] = points[v0, 1] + y
+        cc[t, 2] = points[v0, 2] + z
+        r2[t] = rr
         min_edge2[t] = m
 
 
@@ -188,3 +196,60 @@ def triangle_figures(points, faces, centres, radius, angle):
         elif s > 1.0:
             s = 1.0
         angle[k] = np.arcsin(s) * to_degrees
+
+
+@njit(cache=True)
+def tet_shapes(points, tets, rows, cc, r2, min_edge2, volume, angle):
+    """Circumsphere, signed volume and smallest dihedral angle of tets ``tets[rows]`` in one
+    pass, written at ``k`` for ``rows[k]``: ``cc`` (K, 3), ``r2``, ``min_edge2`` as
+    :func:`tet_geometry` (the same arithmetic), ``volume`` as :func:`signed_volumes` (the same
+    determinant, over 6), ``angle`` in degrees (0 for a flat tet).
+
+    The dihedral angles come from the four face normals, ``n_d = b x c``, ``n_c = d x b``,
+    ``n_b = c x d`` and ``n_a = -(n_b + n_c + n_d)`` (with ``b, c, d`` the edges from vertex
+    ``a``): the interior angle at the edge of faces ``p`` and ``q`` has cosine
+    ``-n_p . n_q / (|n_p| |n_q|)``. It agrees with the optimizers' per-edge formula
+    (``imgmesh.optimize``'s ``tets_min_dihedral``) to about 1e-11 degrees (tested).
+
+    Parameters
+    ----------
+    points : (N, 3) float64
+    tets : (M, 4) int64
+    rows : (K,) int64
+    cc : (K, 3) float64, r2, min_edge2, volume, angle : (K,) float64, written
+    """
+    to_degrees = 180.0 / np.pi
+    for k in range(rows.shape[0]):
+        t = rows[k]
+        v0, v1, v2, v3 = tets[t, 0], tets[t, 1], tets[t, 2], tets[t, 3]
+        x, y, z, rr, m, det = _circumsphere(points, v0, v1, v2, v3)
+        ax, ay, az = points[v0, 0], points[v0, 1], points[v0, 2]
+        cc[k, 0] = ax + x
+        cc[k, 1] = ay + y
+        cc[k, 2] = az + z
+        r2[k] = rr
+        min_edge2[k] = m
+        volume[k] = det / 6.0
+        bx, by, bz = points[v1, 0] - ax, points[v1, 1] - ay, points[v1, 2] - az
+        cx, cy, cz = points[v2, 0] - ax, points[v2, 1] - ay, points[v2, 2] - az
+        dx, dy, dz = points[v3, 0] - ax, points[v3, 1] - ay, points[v3, 2] - az
+        ndx, ndy, ndz = by * cz - bz * cy, bz * cx - bx * cz, bx * cy - by * cx
+        ncx, ncy, ncz = dy * bz - dz * by, dz * bx - dx * bz, dx * by - dy * bx
+        nbx, nby, nbz = cy * dz - cz * dy, cz * dx - cx * dz, cx * dy - cy * dx
+        nax, nay, naz = -(nbx + ncx + ndx), -(nby + ncy + ndy), -(nbz + ncz + ndz)
+        la = np.sqrt(nax * nax + nay * nay + naz * naz)
+        lb = np.sqrt(nbx * nbx + nby * nby + nbz * nbz)
+        lc = np.sqrt(ncx * ncx + ncy * ncy + ncz * ncz)
+        ld = np.sqrt(ndx * ndx + ndy * ndy + ndz * ndz)
+        if la == 0.0 or lb == 0.0 or lc == 0.0 or ld == 0.0:
+            angle[k] = 0.0
+            continue
+        best = -(nax * nbx + nay * nby + naz * nbz) / (la * lb)
+        best = max(best, -(nax * ncx + nay * ncy + naz * ncz) / (la * lc))
+        best = max(best, -(nax * ndx + nay * ndy + naz * ndz) / (la * ld))
+        best = max(best, -(nbx * ncx + nby * ncy + nbz * ncz) / (lb * lc))
+        best = max(best, -(nbx * ndx + nby * ndy + nbz * ndz) / (lb * ld))
+        best = max(best, -(ncx * ndx + ncy * ndy + ncz * ndz) / (lc * ld))
+        if best > 1.0:
+            best = 1.0
+        angle[k] = np.arccos(best) * to_degrees

@@ -56,7 +56,8 @@ def _entry(values: np.ndarray, bounds: np.ndarray, floor: np.ndarray) -> dict:
             "worst_ratio": float(ratio[bad].max()) if bad.any() else None}
 
 
-def element_figures(points, tets, tet_labels, faces, face_patches, criteria: Criteria) -> dict:
+def element_figures(points, tets, tet_labels, faces, face_patches, criteria: Criteria, *, tet_rows=None,
+                    face_rows=None) -> dict:
     """What the criteria measure on each element, as ratios to their bounds.
 
     Parameters
@@ -70,6 +71,12 @@ def element_figures(points, tets, tet_labels, faces, face_patches, criteria: Cri
     face_patches : (F, 2) int array
         The two labels on either side of each face.
     criteria : Criteria
+    tet_rows : (K,) int array, optional
+        Measure only the tets ``tets[tet_rows]`` (labels ``tet_labels[tet_rows]``), in one
+        compiled pass (:func:`imgmesh._geometry.tet_shapes`) that also gives their ``volume``
+        (signed) and ``angle`` (smallest dihedral angle, degrees; 0 for a flat tet).
+    face_rows : (L,) int array, optional
+        Measure only the faces ``faces[face_rows]``.
 
     Returns
     -------
@@ -78,13 +85,16 @@ def element_figures(points, tets, tet_labels, faces, face_patches, criteria: Cri
         sides'), ``facet_angle`` (F,) smallest angle in degrees (0 for a degenerate triangle),
         ``facet_radius`` (F,) circumradius; ``cell_size`` (T,) circumradius over the cell_size
         bound, ``cell_radius_edge_ratio`` (T,) radius-edge ratio over its bound (0 when
-        unbounded), ``cell_radius`` (T,) circumradius.
+        unbounded), ``cell_radius`` (T,) circumradius; with ``tet_rows``, ``volume`` and
+        ``angle`` (T,) too. ``F`` and ``T`` are the faces and tets measured.
     """
     points = np.asarray(points, np.float64)
     tets = np.asarray(tets, np.int64).reshape(-1, 4)
     labels = np.asarray(tet_labels, np.int64).reshape(-1)
     faces = np.asarray(faces, np.int64).reshape(-1, 3)
     pairs = np.asarray(face_patches, np.int64).reshape(-1, 2)
+    if face_rows is not None:
+        faces, pairs = faces[face_rows], pairs[face_rows]
     centres, radius, angle = _triangle_figures(points, faces)
     if len(faces):
         size_bound = np.minimum(criteria.facet_size.evaluate_sides(centres, pairs[:, 0]),
@@ -94,11 +104,21 @@ def element_figures(points, tets, tet_labels, faces, face_patches, criteria: Cri
     out = {"facet_radius": radius, "facet_angle": angle}
     with np.errstate(divide="ignore", invalid="ignore"):
         out["facet_size"] = radius / size_bound
-    n = len(tets)
-    cc, r2, me2 = np.empty((n, 3)), np.empty(n), np.empty(n)
-    if n:
-        circumspheres_into(np.ascontiguousarray(tets, dtype=np.int32), points, np.arange(n, dtype=np.int64),
-                           cc, r2, me2)  # one compiled pass
+    if tet_rows is None:
+        n = len(tets)
+        cc, r2, me2 = np.empty((n, 3)), np.empty(n), np.empty(n)
+        if n:
+            circumspheres_into(np.ascontiguousarray(tets, dtype=np.int32), points, np.arange(n, dtype=np.int64),
+                               cc, r2, me2)  # one compiled pass
+    else:
+        rows = np.ascontiguousarray(tet_rows, dtype=np.int64)
+        n = len(rows)
+        cc, r2, me2, volume, angle = np.empty((n, 3)), np.empty(n), np.empty(n), np.empty(n), np.empty(n)
+        if n:
+            _geometry.tet_shapes(np.ascontiguousarray(points), np.ascontiguousarray(tets), rows, cc, r2, me2,
+                                 volume, angle)
+        out["volume"], out["angle"] = volume, angle
+        labels = labels[rows]
     rc = np.sqrt(r2)
     out["cell_radius"] = rc
     with np.errstate(divide="ignore", invalid="ignore"):

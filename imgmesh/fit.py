@@ -52,7 +52,6 @@ from scipy.sparse.linalg import splu
 from .audit import TOLERANCE, element_figures
 from ._topology import face_neighbours, rows_touching
 from .geometry import OUTWARD_FACES, interface_faces, signed_volumes
-from .optimize.perturbation import min_dihedral_of
 from .thin import volume_errors
 
 logger = logging.getLogger(__name__)
@@ -366,11 +365,9 @@ def _fit_once(points, tets, tet_labels, faces, face_patches, oracle, criteria, *
     sub_tets, sub_labels = tets[near_tets], labels[near_tets]
     sub_faces, sub_pairs = faces[near_faces], pairs[near_faces]
 
-    def figures(pts, tsel, fsel):
-        fig = element_figures(pts, sub_tets[tsel], sub_labels[tsel], sub_faces[fsel], sub_pairs[fsel], criteria)
-        fig["angle"] = min_dihedral_of(pts, sub_tets, tsel)
-        fig["volume"] = signed_volumes(pts, sub_tets[tsel])
-        return fig
+    def figures(pts, tsel, fsel):  # (one compiled pass over the tets: sizes, volumes and angles)
+        return element_figures(pts, sub_tets, sub_labels, sub_faces, sub_pairs, criteria, tet_rows=tsel,
+                               face_rows=fsel)
 
     all_t = np.arange(len(sub_tets), dtype=np.int64)
     all_f = np.arange(len(sub_faces), dtype=np.int64)

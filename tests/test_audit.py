@@ -119,3 +119,68 @@ def test_rows_touching_matches_numpy():
         mark = rng.random(200) < 0.05
         np.testing.assert_array_equal(rows_touching(rows, mark), np.flatnonzero(mark[rows].any(axis=1)))
     assert len(rows_touching(np.zeros((0, 3), np.int64), np.zeros(4, np.bool_))) == 0
+
+
+def _tet_shapes_reference(points, tets):
+    """Plain numpy: circumcentres and squared radii (solving the 3x3 systems), squared shortest
+    edges, signed volumes and smallest dihedral angles (the angles between face normals)."""
+    p = points[tets]
+    e = p[:, 1:] - p[:, :1]
+    rhs = 0.5 * (e ** 2).sum(axis=2)
+    det = np.linalg.det(e)
+    flat = det == 0.0
+    sol = np.full((len(tets), 3), np.nan)
+    sol[~flat] = np.linalg.solve(e[~flat], rhs[~flat][..., None])[..., 0]
+    r2 = np.where(flat, np.inf, (sol ** 2).sum(axis=1))
+    pairs = [(0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3)]
+    me2 = np.min([((p[:, i] - p[:, j]) ** 2).sum(axis=1) for i, j in pairs], axis=0)
+    angles = []
+    for i, j in pairs:  # the edge ij, between the faces opposite the two other corners
+        k, m = [c for c in range(4) if c not in (i, j)]
+        edge = p[:, j] - p[:, i]
+        n1 = np.cross(edge, p[:, k] - p[:, i])
+        n2 = np.cross(edge, p[:, m] - p[:, i])
+        den = np.linalg.norm(n1, axis=1) * np.linalg.norm(n2, axis=1)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            cos = np.where(den > 0, (n1 * n2).sum(axis=1) / den, 1.0)
+        angles.append(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
+    return p[:, 0] + sol, r2, me2, det / 6.0, np.min(angles, axis=0)
+
+
+def test_tet_shapes_kernel_matches_the_numpy_reference():
+    """imgmesh._geometry.tet_shapes (the volume fit's one pass) against plain numpy on random
+    tets of both orientations, a flat one and one with coincident corners; the same
+    circumspheres and volumes as the kernels they share arithmetic with, bit for bit."""
+    from imgmesh import _geometry
+    from imgmesh.optimize.perturbation import min_dihedral_of
+
+    rng = np.random.default_rng(11)
+    points = rng.normal(size=(80, 3))
+    tets = np.array([rng.choice(80, 4, replace=False) for _ in range(500)], np.int64)
+    points[79] = (points[0] + points[1] + points[2]) / 3.0  # on the plane of 0, 1, 2 (nearly flat)
+    points[78] = points[3]  # coincident with 3
+    tets[:3] = [[0, 1, 2, 79], [3, 78, 5, 6], [0, 1, 2, 3]]
+    rows = np.r_[np.arange(500), [0, 2, 499]].astype(np.int64)
+    k = len(rows)
+    cc, r2, me2, vol, ang = np.empty((k, 3)), np.empty(k), np.empty(k), np.empty(k), np.empty(k)
+    _geometry.tet_shapes(points, tets, rows, cc, r2, me2, vol, ang)
+    rc, rr2, rme2, rvol, rang = (a[rows] for a in _tet_shapes_reference(points, tets))
+    fine = np.isfinite(rr2) & np.isfinite(r2) & (rr2 < 1e6)  # (the nearly flat one is left out)
+    assert fine.sum() > 480 and (rvol > 0).any() and (rvol < 0).any()
+    assert np.isnan(cc[1]).all() and r2[1] == np.inf
+    np.testing.assert_allclose(cc[fine], rc[fine], rtol=1e-7, atol=1e-9)
+    np.testing.assert_allclose(r2[fine], rr2[fine], rtol=1e-7)
+    np.testing.assert_allclose(me2, rme2, rtol=1e-12)
+    np.testing.assert_allclose(vol, rvol, rtol=1e-9, atol=1e-15)
+    np.testing.assert_allclose(ang, rang, atol=1e-6)
+    assert ang[1] == 0.0  # coincident corners
+    np.testing.assert_allclose(ang, min_dihedral_of(points, tets, rows), atol=1e-9)
+    # bit for bit: circumspheres as imgmesh.geometry's kernel, volumes as signed_volumes
+    from imgmesh.geometry import circumspheres_into, signed_volumes
+
+    gc, g2, gm = np.empty((500, 3)), np.empty(500), np.empty(500)
+    circumspheres_into(tets.astype(np.int32), points, np.arange(500, dtype=np.int64), gc, g2, gm)
+    np.testing.assert_array_equal(cc, gc[rows])
+    np.testing.assert_array_equal(r2, g2[rows])
+    np.testing.assert_array_equal(me2, gm[rows])
+    np.testing.assert_array_equal(vol, signed_volumes(points, tets[rows]))
