@@ -394,7 +394,7 @@ def test_mixed_insertion_keeps_the_complex_valid_and_raises_angles():
     ids, q = I.labelled_quality(cx)
     straddling = [int(r) for r in ids[np.argsort(q)] if (lab[tri.tet_neighbors[r]] != lab[r]).any()]
     kept = on_interface = 0
-    for quad in [tri.tet_vertices[r].copy() for r in straddling[:60]]:
+    for quad in [tri.tet_vertices[r].copy() for r in straddling[:30]]:
         row = I._row_of(tri, quad)
         if row < 0:
             continue

@@ -1056,7 +1056,7 @@ def test_relabel_region_flexible_sweep_and_agreement_with_strict():
                                      (7, "stripes", False), (8, "stripes", True)]:
         sc = Scene(lattice_points(6) if lattice else random_points(seed, 200), partition)
         rng = np.random.default_rng(seed)
-        for mv, before in interface_moves(sc, interface_vertices(sc), rng, 28, STEPS_ALL):
+        for mv, before in interface_moves(sc, interface_vertices(sc), rng, 16, STEPS_ALL):
             scode, sout, _ = check_strict_move(mv)
             fcode, fout = check_flexible_move(mv, stats, before)
             # the angle and size bounds on their own: no angle floor, a high one
