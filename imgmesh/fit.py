@@ -347,14 +347,11 @@ def _fit_once(points, tets, tet_labels, faces, face_patches, oracle, criteria, *
     solve = splu(J).solve
 
     # bounds: the shortest interface edge at each moving vertex (the checks below guard the rest)
-    ends = np.concatenate([fv[:, 0], fv[:, 1], fv[:, 2], fv[:, 1], fv[:, 2], fv[:, 0]])
-    other = np.concatenate([fv[:, 1], fv[:, 2], fv[:, 0], fv[:, 0], fv[:, 1], fv[:, 2]])
-    lengths = np.linalg.norm(points[ends] - points[other], axis=1)
-    order = np.argsort(ends, kind="stable")
-    ends, lengths = ends[order], lengths[order]
-    first = np.flatnonzero(np.r_[True, ends[1:] != ends[:-1]])
+    turned = fv[:, [1, 2, 0]]
+    lengths = np.linalg.norm(points[turned] - points[fv], axis=2).reshape(-1)  # edges 01, 12, 20 of each face
     shortest = np.full(n, np.inf)
-    shortest[ends[first]] = np.minimum.reduceat(lengths, first)
+    np.minimum.at(shortest, fv.reshape(-1), lengths)  # (a minimum: the same whatever the order)
+    np.minimum.at(shortest, turned.reshape(-1), lengths)
     touch = np.zeros(n, np.bool_)
     touch[moving] = True
     near_tets = np.flatnonzero(touch[tets].any(axis=1))
