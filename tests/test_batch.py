@@ -336,16 +336,24 @@ def test_bad_options_are_refused_before_any_work(tmp_path, options, error, fragm
     assert not (tmp_path / "out").exists()
 
 
-def test_cli_usage_errors_exit_2(tmp_path):
+def test_cli_usage_errors_exit_2(tmp_path, capsys):
+    """The first case in a new interpreter (end to end), the others through ``cli.main`` in this
+    process (the same code, exit code and stderr, without an interpreter start each)."""
+    from imgmesh import cli
+
     manifest = tmp_path / "m.csv"
     manifest.write_text("input,output\na.nii.gz,a.vtu\na.nii.gz,a.vtu\n")
-    for extra, fragment in (([], "also the output of line 2"), (["--workers", "x"], "--workers"),
-                            (["--facet-size", "big"], "--facet-size"), (["--optimize", "polish"], "polish")):
-        result = subprocess.run([sys.executable, "-m", "imgmesh.cli", "batch", os.fspath(manifest),
-                                 os.fspath(tmp_path / "out"), *extra], capture_output=True, text=True,
-                                env=_env(), timeout=300)
-        assert result.returncode == 2, result.stderr
-        assert result.stderr.startswith("imgmesh: error: ") and fragment in result.stderr, result.stderr
+    args = ["batch", os.fspath(manifest), os.fspath(tmp_path / "out")]
+    result = subprocess.run([sys.executable, "-m", "imgmesh.cli", *args], capture_output=True, text=True,
+                            env=_env(), timeout=300)
+    assert result.returncode == 2, result.stderr
+    assert result.stderr.startswith("imgmesh: error: ") and "also the output of line 2" in result.stderr, result.stderr
+    for extra, fragment in ((["--workers", "x"], "--workers"), (["--facet-size", "big"], "--facet-size"),
+                            (["--optimize", "polish"], "polish")):
+        capsys.readouterr()
+        assert cli.main([*args, *extra]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("imgmesh: error: ") and fragment in err, err
     assert not (tmp_path / "out").exists()
 
 
