@@ -374,15 +374,12 @@ class _Refiner:
         lab_n = self.label[tri.tet_neighbors[star[k], i]].astype(np.int64)
         top = int(max(self.seed_pairs.max(initial=0), lab_t.max(initial=0), lab_n.max(initial=0))) + 1
         vertex_label = np.concatenate([star_v[k] * top + lab_t, star_v[k] * top + lab_n])
-        # (only the seeds still to check are looked up)
-        idx = np.flatnonzero(todo)
-        ids_todo, pairs_todo = self.seed_ids[idx], self.seed_pairs[idx]
-        has = [np.isin(ids_todo * top + pairs_todo[:, c], vertex_label) | (pairs_todo[:, c] == 0) for c in (0, 1)]
-        pend = idx[~(has[0] & has[1])]
-        if len(pend) == 0:
+        has = [np.isin(self.seed_ids * top + self.seed_pairs[:, c], vertex_label) | (self.seed_pairs[:, c] == 0)
+               for c in (0, 1)]
+        covered = has[0] & has[1]
+        pending_mask = todo & ~covered
+        if not pending_mask.any():
             return np.zeros(0, np.int64)
-        pending_mask = np.zeros(len(todo), np.bool_)
-        pending_mask[pend] = True
         # the finite tets around each pending seed
         pending = np.unique(self.seed_ids[pending_mask])
         finite = (tv >= 0).all(axis=1) & np.isin(star_v, pending)
@@ -399,11 +396,9 @@ class _Refiner:
         # oracle), so only the resolution floor can hide it: give up below min_size, or after
         # many attempts as a safeguard against a labeling that keeps changing under refinement
         self.seed_attempts[pending_mask] += 1
-        ids_pend = self.seed_ids[pend]
-        too_small = np.isin(ids_pend, seed_v[seed_r < self.criteria.min_size])
-        no_tets = ~np.isin(ids_pend, seed_v)
-        hopeless = np.zeros(len(todo), np.bool_)
-        hopeless[pend] = too_small | no_tets | (self.seed_attempts[pend] > self.max_seed_attempts)
+        too_small = np.isin(self.seed_ids, seed_v[seed_r < self.criteria.min_size])
+        no_tets = ~np.isin(self.seed_ids, seed_v)
+        hopeless = pending_mask & (too_small | no_tets | (self.seed_attempts > self.max_seed_attempts))
         if hopeless.any():
             self.seed_done |= hopeless
             logger.info("%d seeds left uncovered at the resolution floor", int(hopeless.sum()))
