@@ -209,7 +209,8 @@ def tet_shapes(points, tets, rows, cc, r2, min_edge2, volume, angle):
     ``n_b = c x d`` and ``n_a = -(n_b + n_c + n_d)`` (with ``b, c, d`` the edges from vertex
     ``a``): the interior angle at the edge of faces ``p`` and ``q`` has cosine
     ``-n_p . n_q / (|n_p| |n_q|)``. It agrees with the optimizers' per-edge formula
-    (``imgmesh.optimize``'s ``tets_min_dihedral``) to about 1e-11 degrees (tested).
+    (``imgmesh.optimize``'s ``tets_min_dihedral``) within 1e-9 degrees (tested; about 4e-12 on
+    the whole-body mesh).
 
     Parameters
     ----------

@@ -33,9 +33,10 @@ __all__ = [
 INT32_MAX = np.iinfo(np.int32).max
 #: Volumes of at least this many voxels are copied to C order by tiles (``oracles._image``).
 TILED_COPY_VOXELS = 1 << 20
-#: The dtypes the tiled copy takes (native byte order; others are copied by numpy).
-_TILED_DTYPES = frozenset(np.dtype(t) for t in (np.bool_, np.uint8, np.int8, np.uint16, np.int16, np.uint32,
-                                                np.int32, np.uint64, np.int64, np.float32, np.float64))
+#: The dtypes the tiled copy takes (native byte order; others are copied by numpy; boolean
+#: volumes are converted before, see :func:`as_label_array`).
+_TILED_DTYPES = frozenset(np.dtype(t) for t in (np.uint8, np.int8, np.uint16, np.int16, np.uint32, np.int32,
+                                                np.uint64, np.int64, np.float32, np.float64))
 #: Bisection never runs more steps than this (a double has a 53-bit mantissa; 128 halvings
 #: of any finite segment are far below its spacing).
 MAX_BISECTION_STEPS = 128
