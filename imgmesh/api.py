@@ -471,12 +471,27 @@ def mesh(
         off = [lab for lab, e in errors.items() if abs(e) > THIN_TOLERANCE]
         if fit_volumes and off:
             # the volume fit mends what it can at the end: of the labels off, refine only those
-            # it leaves off, as a whole or in a piece of 8 voxels or more
-            fitted = fitted_volume_errors(cx_now, oracle, criteria, labels=off)
+            # it leaves off, as a whole or in a piece of 8 voxels or more. A label that an
+            # earlier trial fit mended and whose volume has not changed since (the same error:
+            # refinement did not touch its tets) counts as mended again; the trial fits the
+            # others only
+            mended = thin_state.setdefault("mended", {})  # label -> its error when mended
+            ask = [lab for lab in off if mended.get(lab) != errors[lab]]
+            fitted = fitted_volume_errors(cx_now, oracle, criteria, labels=ask) if ask else ({}, set())
             if fitted is not None:
                 after, uneven = fitted
-                thin_state.setdefault("errors_after_fit", after)
-                errors = {lab: (err if abs(after.get(lab, err)) > THIN_TOLERANCE or lab in uneven else 0.0)
+                if ask:
+                    thin_state.setdefault("errors_after_fit", after)
+                fixed = {lab for lab in ask if abs(after.get(lab, errors[lab])) <= THIN_TOLERANCE and lab not in uneven}
+                for lab in ask:
+                    if lab in fixed:
+                        mended[lab] = errors[lab]
+                    else:
+                        mended.pop(lab, None)
+                thin_state["trial_fits"] = thin_state.get("trial_fits", 0) + bool(ask)
+                thin_state["trial_fitted_labels"] = thin_state.get("trial_fitted_labels", 0) + len(ask)
+                errors = {lab: (0.0 if lab in mended and mended[lab] == err
+                                else err if abs(after.get(lab, err)) > THIN_TOLERANCE or lab in uneven else 0.0)
                           for lab, err in errors.items()}
         changed = thin.escalate(errors)
         thin_state["seconds"] = thin_state.get("seconds", 0.0) + time.perf_counter() - t0

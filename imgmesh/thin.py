@@ -259,11 +259,14 @@ def thin_report(mesh, sizing: ThinSizing | None, given: Criteria, state: dict) -
         ``volume_error_after_fit`` (what a trial fit left of it at the first check); ``vertices_added`` (vertices the further
         refinement inserted); ``vertices`` (vertices of tets where the thin bounds are below the
         sizes given), ``by_label`` and ``bbox_by_label`` (where they are); ``seconds`` (the volume
-        check, and the local thickness when it was needed), ``thickness_seconds``.
+        check, and the local thickness when it was needed), ``thickness_seconds``; ``trial_fits``
+        (volume checks that ran a trial fit) and ``trial_fitted_labels`` (the labels they fitted,
+        summed over the checks: a label an earlier check found mended and whose volume has not
+        changed since is not fitted again).
     """
     if sizing is None:
         return {"enabled": False, "labels": [], "vertices_added": 0, "vertices": 0, "by_label": {},
-                "bbox_by_label": {}}
+                "bbox_by_label": {}, "trial_fits": 0, "trial_fitted_labels": 0}
     labels = sizing.labels
     out = {"enabled": True, "labels": labels, "levels": {lab: sizing.levels[lab] for lab in labels},
            "tolerance": THIN_TOLERANCE,
@@ -273,7 +276,8 @@ def thin_report(mesh, sizing: ThinSizing | None, given: Criteria, state: dict) -
                                       if lab in state.get("errors_after_fit", {})},
            "vertices_added": int(state.get("vertices_after", 0)) - int(state.get("vertices_before", 0)),
            "vertices": 0, "by_label": {}, "bbox_by_label": {},
-           "seconds": state.get("seconds", 0.0), "thickness_seconds": sizing.seconds}
+           "seconds": state.get("seconds", 0.0), "thickness_seconds": sizing.seconds,
+           "trial_fits": int(state.get("trial_fits", 0)), "trial_fitted_labels": int(state.get("trial_fitted_labels", 0))}
     if not labels:
         out["vertices_added"] = 0
         return out

@@ -296,3 +296,50 @@ def test_thickness_of_some_labels_on_component_boxes(monkeypatch):
     union = image.local_thickness(cap=cap, labels=[3, 4])
     assert len(sizes) == 1
     np.testing.assert_array_equal(union(pts, labs), whole(pts, labs))
+
+
+def test_later_volume_checks_fit_only_the_labels_that_changed(monkeypatch):
+    """A label a trial fit mended is not fitted again while its volume stays the same: three
+    sheets and a bar that the fit mends, and a rod one voxel thick that it cannot, which the
+    thin-structure sampling refines over several checks."""
+    import imgmesh.api as api
+
+    arr = sheets()
+    arr[10, 6:42, 30] = 4  # the rod
+    arr[30:32, 6:42, 28:30] = 5  # a bar two voxels thick
+    calls = []
+    fit, errors_of = api.fitted_volume_errors, api.label_volume_errors
+
+    def recording_fit(cx, oracle, criteria, *, labels=None, **kw):
+        out = fit(cx, oracle, criteria, labels=labels, **kw)
+        calls.append(("fit", list(labels), out))
+        return out
+
+    def recording_errors(cx, oracle):
+        out = errors_of(cx, oracle)
+        calls.append(("errors", out))
+        return out
+
+    monkeypatch.setattr(api, "fitted_volume_errors", recording_fit)
+    monkeypatch.setattr(api, "label_volume_errors", recording_errors)
+    mesh = imgmesh.mesh(oracles.LabeledImage(arr), optimize=())
+    checks = [(calls[k][1], calls[k + 1]) for k in range(len(calls) - 1)
+              if calls[k][0] == "errors" and calls[k + 1][0] == "fit"]
+    assert len(checks) >= 3
+    mended = {}  # the rule: label -> its error when a trial fit mended it
+    for errors, (_, asked, (after, uneven)) in checks:
+        off = [lab for lab, e in errors.items() if abs(e) > 0.02]
+        assert asked == [lab for lab in off if mended.get(lab) != errors[lab]]
+        for lab in asked:
+            if abs(after[lab]) <= 0.02 and lab not in uneven:
+                mended[lab] = errors[lab]
+            else:
+                mended.pop(lab, None)
+    assert set(checks[0][1][1]) == {1, 2, 3, 4, 5}  # every label off at first
+    assert all(set(asked) == {4} for _, (_, asked, _) in checks[1:])  # then the rod only
+    report = mesh.info["thin_structures"]
+    assert report["labels"] == [4] and report["trial_fits"] == len(checks)
+    assert report["trial_fitted_labels"] == sum(len(asked) for _, (_, asked, _) in checks)
+    # the final fit mends the labels that were not fitted again
+    final = _volume_errors(mesh, arr)
+    assert all(abs(final[lab]) <= 0.03 for lab in (1, 2, 3, 5)), final
