@@ -518,49 +518,63 @@ def pair_calibration_jacobian(gstart, ga, gb, d, wa, wb, bias, delta, index, jac
                 jac[ib, ia] -= n_ba
 
 
+_DIGIT_BITS = 8  # pair_order's radix digits: eight passes over 64-bit keys (11 bits measured slower)
+_DIGIT_VALUES = 1 << _DIGIT_BITS
+
+
 @njit(cache=True)
 def pair_order(a, b, d, size):
-    """Order of the two-label samples by label pair ``(a, b)``, then by ``d`` (counting sorts by
-    ``b`` then ``a``, labels below ``size``; a sort of ``d`` within each pair).
+    """Order of the two-label samples by label pair ``(a, b)``, then by ``d``, ties in sample
+    order (``np.lexsort((d, a * size + b))``): a stable radix sort of ``d`` (its float64 bits
+    turned into unsigned keys that sort as the numbers do, ``-0.0`` as ``0.0``; passes of 8
+    bits, keys moved with the samples, a pass skipped where every key has the same digit), then
+    stable counting sorts by ``b`` and by ``a`` (labels below ``size``).
 
     Returns
     -------
     order : (M,) int64
     """
     m = a.shape[0]
+    keys = (d + 0.0).view(np.uint64)  # a new array (+ 0.0 makes -0.0 into 0.0), its bits
+    top = np.uint64(1) << np.uint64(63)
+    for n in range(m):
+        u = keys[n]
+        keys[n] = ~u if u & top else u | top
+    order = np.arange(m)
     tmp = np.empty(m, np.int64)
-    order = np.empty(m, np.int64)
+    tmp_keys = np.empty(m, np.uint64)
+    count = np.empty(_DIGIT_VALUES + 1, np.int64)
+    mask = np.uint64(_DIGIT_VALUES - 1)
+    for shift in range(0, 64, _DIGIT_BITS):
+        sh = np.uint64(shift)
+        count[:] = 0
+        for n in range(m):
+            count[np.int64((keys[n] >> sh) & mask) + 1] += 1
+        if m == 0 or count[np.int64((keys[0] >> sh) & mask) + 1] == m:
+            continue  # every key has this digit: the order stays
+        for v in range(_DIGIT_VALUES):
+            count[v + 1] += count[v]
+        for n in range(m):
+            c = np.int64((keys[n] >> sh) & mask)
+            tmp[count[c]] = order[n]
+            tmp_keys[count[c]] = keys[n]
+            count[c] += 1
+        order, tmp = tmp, order
+        keys, tmp_keys = tmp_keys, keys
     start = np.zeros(size + 1, np.int64)
-    for n in range(m):
-        start[b[n] + 1] += 1
-    for v in range(size):
-        start[v + 1] += start[v]
-    for n in range(m):
-        tmp[start[b[n]]] = n
-        start[b[n]] += 1
-    start[:] = 0
-    for n in range(m):
-        start[a[n] + 1] += 1
-    for v in range(size):
-        start[v + 1] += start[v]
-    for n in range(m):
-        s = tmp[n]
-        order[start[a[s]]] = s
-        start[a[s]] += 1
-    g0 = 0
-    while g0 < m:
-        g1 = g0 + 1
-        while g1 < m and a[order[g1]] == a[order[g0]] and b[order[g1]] == b[order[g0]]:
-            g1 += 1
-        if g1 - g0 > 1:
-            part = order[g0:g1].copy()
-            keys = np.empty(g1 - g0)
-            for n in range(g1 - g0):
-                keys[n] = d[part[n]]
-            idx = np.argsort(keys, kind="mergesort")
-            for n in range(g1 - g0):
-                order[g0 + n] = part[idx[n]]
-        g0 = g1
+    lab = np.empty(m, np.int64)
+    for labels in (b, a):
+        for n in range(m):
+            lab[n] = labels[order[n]]
+        start[:] = 0
+        for n in range(m):
+            start[lab[n] + 1] += 1
+        for v in range(size):
+            start[v + 1] += start[v]
+        for n in range(m):
+            tmp[start[lab[n]]] = order[n]
+            start[lab[n]] += 1
+        order, tmp = tmp, order
     return order
 
 
@@ -624,6 +638,8 @@ def pair_groups(out_l, out_w, size):
     a = np.empty(n2, np.int64)
     b = np.empty(n2, np.int64)
     d = np.empty(n2)
+    w0 = np.empty(n2)  # the two weights, compact (the gathers below read these, not out_w)
+    w1 = np.empty(n2)
     rest_l = np.empty((m - n2, 3), np.int64)
     rest_w = np.empty((m - n2, 3))
     p = 0
@@ -632,6 +648,8 @@ def pair_groups(out_l, out_w, size):
         if out_l[n, 2] < 0:
             a[p] = out_l[n, 0]
             b[p] = out_l[n, 1]
+            w0[p] = out_w[n, 0]
+            w1[p] = out_w[n, 1]
             d[p] = out_w[n, 0] - out_w[n, 1]
             p += 1
         else:
@@ -639,35 +657,35 @@ def pair_groups(out_l, out_w, size):
                 rest_l[r, c] = out_l[n, c]
                 rest_w[r, c] = out_w[n, c]
             r += 1
-    two = np.empty(n2, np.int64)
-    p = 0
-    for n in range(m):
-        if out_l[n, 2] < 0:
-            two[p] = n
-            p += 1
     order = pair_order(a, b, d, size)
     ds = np.empty(n2)
     wa = np.empty(n2)
     wb = np.empty(n2)
     sa = np.zeros(n2 + 1)
     sb = np.zeros(n2 + 1)
+    first = np.zeros(n2, np.bool_)  # where a pair's group starts
     ngroup = 0
+    last_a = -1
+    last_b = -1
     for p in range(n2):
         o = order[p]
         ds[p] = d[o]
-        wa[p] = out_w[two[o], 0]
-        wb[p] = out_w[two[o], 1]
+        wa[p] = w0[o]
+        wb[p] = w1[o]
         sa[p + 1] = sa[p] + wa[p]
         sb[p + 1] = sb[p] + wb[p]
-        if p == 0 or a[o] != a[order[p - 1]] or b[o] != b[order[p - 1]]:
+        if p == 0 or a[o] != last_a or b[o] != last_b:
+            first[p] = True
             ngroup += 1
+        last_a = a[o]
+        last_b = b[o]
     gstart = np.empty(ngroup + 1, np.int64)
     ga = np.empty(ngroup, np.int64)
     gb = np.empty(ngroup, np.int64)
     g = 0
     for p in range(n2):
-        o = order[p]
-        if p == 0 or a[o] != a[order[p - 1]] or b[o] != b[order[p - 1]]:
+        if first[p]:
+            o = order[p]
             gstart[g] = p
             ga[g] = a[o]
             gb[g] = b[o]

@@ -456,17 +456,15 @@ def bisect_smooth_parallel(smoothed, label_ids, minv, t, lo, hi, la, lb, steps):
 @njit(cache=True, inline="always")
 def _slab_faces(grid, i, axis, lower, index, f):
     """Number the faces whose lower voxel lies in slab ``i`` (from face ``f``, in linear order
-    of the lower voxel, then axis) into ``axis``/``lower`` and ``index[i % 2, d, j, k]``;
-    returns the next face number."""
+    of the lower voxel, then axis) into ``axis``/``lower`` and ``index[i % 3, d, j, k]``;
+    returns the next face number. Only the entries of faces that exist are written: an entry
+    is read only where a label change says that its face exists."""
     ni, nj, nk = grid.shape
-    slot = i % 2
+    slot = i % 3
     for j in range(nj):
         for k in range(nk):
             lab = grid[i, j, k]
             lin = (i * nj + j) * nk + k
-            index[slot, 0, j, k] = -1
-            index[slot, 1, j, k] = -1
-            index[slot, 2, j, k] = -1
             if i + 1 < ni and grid[i + 1, j, k] != lab:
                 axis[f] = 0
                 lower[f] = lin
@@ -487,9 +485,66 @@ def _slab_faces(grid, i, axis, lower, index, f):
 
 @njit(cache=True, inline="always")
 def _face_at(index, d, i, j, k):
-    """Face number of the face normal to ``d`` whose lower voxel is ``(i, j, k)`` (slab ``i``
-    or ``i + 1`` of the rolling index), -1 when there is none."""
-    return index[i % 2, d, j, k]
+    """Face number of the face normal to ``d`` whose lower voxel is ``(i, j, k)`` (slab ``i - 1``,
+    ``i`` or ``i + 1`` of the rolling index; the face must exist)."""
+    return index[i % 3, d, j, k]
+
+
+@njit(cache=True)
+def _join_at_edge(grid, index, parent, e, i, j, k, role):
+    """Join the two faces around the grid edge along ``e`` at voxel ``v0 = (i, j, k)`` when the
+    four voxels around it, ``v0``, ``v1 = v0 + u``, ``v2 = v0 + u + w`` and ``v3 = v0 + w``
+    (``u = e + 1``, ``w = e + 2`` mod 3), form exactly two arcs of labels.
+
+    ``role`` says which of the edge's faces asks: 0 the face normal to ``u`` at ``v0``, 1 the
+    face normal to ``w`` at ``v0``, 2 the face normal to ``w`` at ``v1``. The edge is joined
+    from the first of these that it has, so once whatever the faces that ask."""
+    ni, nj, nk = grid.shape
+    u = (e + 1) % 3
+    w = (e + 2) % 3
+    cu = i if u == 0 else (j if u == 1 else k)
+    cw = i if w == 0 else (j if w == 1 else k)
+    nu = ni if u == 0 else (nj if u == 1 else nk)
+    nw = ni if w == 0 else (nj if w == 1 else nk)
+    if cu + 1 >= nu or cw + 1 >= nw:
+        return
+    i1 = i + (1 if u == 0 else 0)
+    j1 = j + (1 if u == 1 else 0)
+    k1 = k + (1 if u == 2 else 0)
+    i3 = i + (1 if w == 0 else 0)
+    j3 = j + (1 if w == 1 else 0)
+    k3 = k + (1 if w == 2 else 0)
+    l0 = grid[i, j, k]
+    l1 = grid[i1, j1, k1]
+    l2 = grid[i1 + i3 - i, j1 + j3 - j, k1 + k3 - k]
+    l3 = grid[i3, j3, k3]
+    c01 = l0 != l1
+    c12 = l1 != l2
+    c23 = l2 != l3
+    c30 = l3 != l0
+    if int(c01) + int(c12) + int(c23) + int(c30) != 2:
+        return
+    if (role >= 1 and c01) or (role == 2 and c30):
+        return  # joined from the face that has the earlier role
+    first = -1
+    second = -1
+    if c01:
+        first = _face_at(index, u, i, j, k)
+    if c12:
+        g = _face_at(index, w, i1, j1, k1)
+        if first < 0:
+            first = g
+        else:
+            second = g
+    if c23:
+        g = _face_at(index, u, i3, j3, k3)
+        if first < 0:
+            first = g
+        else:
+            second = g
+    if c30:
+        second = _face_at(index, w, i, j, k)
+    union_roots(parent, first, second)
 
 
 @njit(cache=True)
@@ -502,9 +557,14 @@ def interface_face_components(grid):
     each side of the edge: a manifold edge of a two-label interface). Junction edges (three
     or four arcs) join nothing, which can only split a component, never merge two.
 
-    One pass over the voxels, whatever the number of labels; besides the faces, memory is a
-    rolling index of two slabs (the edges of slab ``i`` only meet faces of slabs ``i`` and
-    ``i + 1``).
+    One pass over the voxels to count the faces and one to number them, whatever the number
+    of labels; the edges are then looked at from the faces, not from every voxel: an edge
+    with two label changes around it has two of its four faces, and among them the face
+    normal to ``u`` or to ``w`` at ``v0`` or the face normal to ``w`` at ``v0 + u`` (see
+    :func:`_join_at_edge`), so the three edges each face is such a face of cover them all
+    (each joined once, from the first of those faces it has). Besides the faces,
+    memory is a rolling index of three slabs (the faces of slab ``i`` meet, through their
+    edges, faces of slabs ``i - 1`` to ``i + 1`` only).
 
     Returns
     -------
@@ -529,63 +589,34 @@ def interface_face_components(grid):
                     nf += 1
     axis = np.empty(nf, np.int8)
     lower = np.empty(nf, np.int64)
-    index = np.empty((2, 3, nj, nk), np.int32)
+    index = np.empty((3, 3, nj, nk), np.int32)
     parent = np.arange(nf).astype(np.int32)
     f = _slab_faces(grid, 0, axis, lower, index, 0)
+    first = 0  # the faces of slab i are first .. last - 1
     for i in range(ni):
+        last = f
         if i + 1 < ni:
             f = _slab_faces(grid, i + 1, axis, lower, index, f)
-        for e in range(3):
-            u = (e + 1) % 3
-            w = (e + 2) % 3
-            # the edge along e at voxel v0 = (i, j, k) is surrounded by v0, v1 = v0 + u,
-            # v2 = v0 + u + w and v3 = v0 + w
-            for j in range(nj):
-                for k in range(nk):
-                    c0 = i
-                    c1 = j
-                    c2 = k
-                    cu = c0 if u == 0 else (c1 if u == 1 else c2)
-                    cw = c0 if w == 0 else (c1 if w == 1 else c2)
-                    nu = ni if u == 0 else (nj if u == 1 else nk)
-                    nw = ni if w == 0 else (nj if w == 1 else nk)
-                    if cu + 1 >= nu or cw + 1 >= nw:
-                        continue
-                    i1 = i + (1 if u == 0 else 0)
-                    j1 = j + (1 if u == 1 else 0)
-                    k1 = k + (1 if u == 2 else 0)
-                    i3 = i + (1 if w == 0 else 0)
-                    j3 = j + (1 if w == 1 else 0)
-                    k3 = k + (1 if w == 2 else 0)
-                    l0 = grid[i, j, k]
-                    l1 = grid[i1, j1, k1]
-                    l2 = grid[i1 + i3 - i, j1 + j3 - j, k1 + k3 - k]
-                    l3 = grid[i3, j3, k3]
-                    c01 = l0 != l1
-                    c12 = l1 != l2
-                    c23 = l2 != l3
-                    c30 = l3 != l0
-                    if int(c01) + int(c12) + int(c23) + int(c30) != 2:
-                        continue
-                    first = -1
-                    second = -1
-                    if c01:
-                        first = _face_at(index, u, i, j, k)
-                    if c12:
-                        g = _face_at(index, w, i1, j1, k1)
-                        if first < 0:
-                            first = g
-                        else:
-                            second = g
-                    if c23:
-                        g = _face_at(index, u, i3, j3, k3)
-                        if first < 0:
-                            first = g
-                        else:
-                            second = g
-                    if c30:
-                        second = _face_at(index, w, i, j, k)
-                    union_roots(parent, first, second)
+        for x in range(first, last):
+            d = np.int64(axis[x])
+            r = lower[x] // nk
+            k = lower[x] - r * nk
+            j = r % nj
+            # the face is the face normal to u at v0 of the edge along d - 1, the face normal
+            # to w at v0 of the edge along d + 1, and the face normal to w at v0 + u of the
+            # edge along d + 1 at v0 = its voxel - e_u (u = d + 2)
+            _join_at_edge(grid, index, parent, (d + 2) % 3, i, j, k, 0)
+            _join_at_edge(grid, index, parent, (d + 1) % 3, i, j, k, 1)
+            u = (d + 2) % 3
+            if u == 0:
+                if i > 0:
+                    _join_at_edge(grid, index, parent, (d + 1) % 3, i - 1, j, k, 2)
+            elif u == 1:
+                if j > 0:
+                    _join_at_edge(grid, index, parent, (d + 1) % 3, i, j - 1, k, 2)
+            elif k > 0:
+                _join_at_edge(grid, index, parent, (d + 1) % 3, i, j, k - 1, 2)
+        first = last
     comp, ncomp = number_sets(parent)
     return axis, lower, comp, ncomp
 

@@ -248,9 +248,14 @@ def components_ref(grid):
 
 
 def test_interface_components_match_reference():
+    """Padded grids, and grids whose labels reach the sides (edges along the sides, faces of
+    the first and last slabs), thin ones included."""
     rng = np.random.default_rng(4)
-    for trial in range(6):
-        grid = np.pad(rng.choice([0, 1, 2], size=(5, 6, 4), p=[0.5, 0.3, 0.2]).astype(np.int32), 1)
+    grids = [np.pad(rng.choice([0, 1, 2], size=(5, 6, 4), p=[0.5, 0.3, 0.2]).astype(np.int32), 1)
+             for _ in range(6)]
+    grids += [rng.choice([0, 1, 2, 3], size=shape).astype(np.int32)
+              for shape in ((4, 5, 6), (1, 5, 4), (5, 1, 3), (3, 4, 1), (2, 2, 2), (6, 3, 5))]
+    for grid in grids:
         axis, lower, comp, ncomp = K.interface_face_components(grid)
         ref = components_ref(grid)
         got = {(int(a), *np.unravel_index(int(lo), grid.shape)): int(c) for a, lo, c in zip(axis, lower, comp)}

@@ -385,7 +385,9 @@ def test_pair_order_is_lexicographic(seed):
     rng = np.random.default_rng(seed)
     m, size = int(rng.integers(0, 3000)), int(rng.integers(1, 40))
     a, b = rng.integers(0, size, m), rng.integers(0, size, m)
-    d = np.round(rng.random(m) * rng.choice([4, 1000])) / 7  # with ties
+    d = np.round((rng.random(m) - 0.5) * rng.choice([4, 1000])) / 7  # with ties, negative numbers
+    d[rng.random(m) < 0.1] = -0.0  # equal to 0.0: sorted as ties (in sample order)
+    d[rng.random(m) < 0.05] = rng.choice([np.inf, -np.inf, 1e-310, -1e-310, 1e300])
     np.testing.assert_array_equal(_image.pair_order(a, b, d, size), np.lexsort((d, a * size + b)))
 
 
