@@ -682,10 +682,12 @@ def _top3(dl, idx, nd, ws, sums, out_l, out_w):
 
 
 @njit(cache=True, inline="always")
-def _calibration_slab(grid, q, margin, i0, seq, m, fixed, store, out_l, out_w, labs, ws, tl, tw, dl, idx, sums,
-                      col):
+def _calibration_slab(grid, q, margin, i0, seq, m, fixed, count, store, out_l, out_w, labs, ws, tl, tw, dl, idx,
+                      sums, col):
     """The cells of slab ``i0`` (all j0, k0) of :func:`linear_calibration_samples`, from sample
-    number ``seq`` and stored row ``m``; returns both after the slab."""
+    number ``seq`` and stored row ``m``; returns both after the slab. With ``count`` the samples
+    no offset can change are added to ``fixed``; with ``store`` the others are written to
+    ``out_l``/``out_w`` (which must have room for them)."""
     ni, nj, nk = grid.shape
     q3 = q * q * q
     for j0 in range(-1, nj):
@@ -693,7 +695,7 @@ def _calibration_slab(grid, q, margin, i0, seq, m, fixed, store, out_l, out_w, l
         for k0 in range(-1, nk):
             u = col[k0 + 1]
             if u >= 0 and u == col[k0 + 2]:
-                if u != 0 and not store:
+                if u != 0 and count:
                     fixed[u] += q3
                 continue
             _load_cell(grid, i0, j0, k0, labs)
@@ -725,7 +727,7 @@ def _calibration_slab(grid, q, margin, i0, seq, m, fixed, store, out_l, out_w, l
                                 cc += 2
                         _top3(dl, idx, nd, ws, sums, tl, tw)
                         if tl[1] < 0 or tw[0] - tw[1] >= margin:
-                            if not store and tl[0] != 0:
+                            if count and tl[0] != 0:
                                 fixed[tl[0]] += 1.0
                             continue
                         if store:
@@ -737,16 +739,29 @@ def _calibration_slab(grid, q, margin, i0, seq, m, fixed, store, out_l, out_w, l
 
 
 @njit(cache=True)
-def linear_calibration_samples(grid, q, margin, fixed, store, out_l, out_w):
-    """Sample the mixed interpolation cells of ``grid`` for the volume calibration.
+def linear_calibration_samples(grid, q, margin, fixed, max_rows):
+    """Sample the mixed interpolation cells of ``grid`` for the volume calibration, in one pass.
 
     ``fixed`` (max label + 1,) float64 receives, per label, the number of samples (in units of
     1 / q^3 cell) that no offsets smaller than ``margin`` can change, uniform cells included.
-    With ``store`` False only the number of the other samples is returned; with ``store`` True
-    their three best labels and weights are written to ``out_l (M, 3) int64`` and ``out_w (M, 3)
-    float64``. Returns that number M.
+    The other samples are stored: their three best labels and weights (best first; label -1
+    where fewer).
+
+    Parameters
+    ----------
+    max_rows : int
+        Stop once more than this many samples are stored (negative: no limit); ``fixed`` is then
+        incomplete.
+
+    Returns
+    -------
+    m : int
+        The number of samples stored (more than ``max_rows`` when stopped).
+    out_l : (R, 3) int64
+    out_w : (R, 3) float64
+        Rows ``[:m]`` are the samples (``R >= m``: the buffers grow by slabs while they fill).
     """
-    ni = grid.shape[0]
+    ni, nj, nk = grid.shape
     labs = np.empty(8, np.int64)
     ws = np.empty(8, np.float64)
     tl = np.empty(3, np.int64)
@@ -754,13 +769,27 @@ def linear_calibration_samples(grid, q, margin, fixed, store, out_l, out_w):
     dl = np.empty(8, np.int64)
     idx = np.empty(8, np.int64)
     sums = np.empty(8, np.float64)
-    col = np.empty(grid.shape[2] + 2, np.int64)
+    col = np.empty(nk + 2, np.int64)
+    slab = (nj + 1) * (nk + 1) * q * q * q  # the most samples one slab can store
+    out_l = np.empty((slab, 3), np.int64)
+    out_w = np.empty((slab, 3))
     m = 0
     seq = 0
     for i0 in range(-1, ni):
-        seq, m = _calibration_slab(grid, q, margin, i0, seq, m, fixed, store, out_l, out_w, labs, ws, tl, tw,
+        if m + slab > out_l.shape[0]:
+            size = max(2 * out_l.shape[0], m + slab)
+            if max_rows >= 0:
+                size = min(size, max_rows + 1 + slab)  # (room for the slab that passes the limit)
+            grown_l = np.empty((size, 3), np.int64)
+            grown_w = np.empty((size, 3))
+            grown_l[:m] = out_l[:m]
+            grown_w[:m] = out_w[:m]
+            out_l, out_w = grown_l, grown_w
+        seq, m = _calibration_slab(grid, q, margin, i0, seq, m, fixed, True, True, out_l, out_w, labs, ws, tl, tw,
                                    dl, idx, sums, col)
-    return m
+        if 0 <= max_rows < m:
+            break
+    return m, out_l, out_w
 
 
 @njit(cache=True, parallel=True)
@@ -820,7 +849,7 @@ def linear_calibration_samples_parallel(grid, q, margin, fixed, store, out_l, ou
         col = np.empty(grid.shape[2] + 2, np.int64)
         mine = table[c]
         for s in range(c * per, min(nslab, (c + 1) * per)):
-            seq, m = _calibration_slab(grid, q, margin, s - 1, seq0[s], m0[s], mine, store, out_l, out_w,
+            seq, m = _calibration_slab(grid, q, margin, s - 1, seq0[s], m0[s], mine, not store, store, out_l, out_w,
                                        labs, ws, tl, tw, dl, idx, sums, col)
             if not store:
                 slab_counts[s] = m - m0[s]

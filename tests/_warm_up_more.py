@@ -44,7 +44,7 @@ def oracle_paths() -> None:
         with limited_threads(2):
             slabs = np.zeros(g.shape[0] + 1, np.int64)
             OK.linear_calibration_samples_parallel(g, 2, 0.2, np.zeros(size), False, dummy_l, dummy_w, slabs)
-        OK.linear_calibration_samples(g, 2, 0.2, np.zeros(size), False, dummy_l, dummy_w)
+        OK.linear_calibration_samples(g, 2, 0.2, np.zeros(size), -1)
 
 
 def triangulation_paths() -> None:

@@ -235,9 +235,8 @@ def run_kernels(inp: dict) -> dict:
     res["vox_reached"] = reached
     # the calibration's pair counting on the grid's own samples
     size = 4
-    n = OK.linear_calibration_samples(grid, 2, 0.2, np.zeros(size), False, np.zeros((0, 3), np.int64), np.zeros((0, 3)))
-    out_l, out_w = np.empty((n, 3), np.int64), np.empty((n, 3))
-    OK.linear_calibration_samples(grid, 2, 0.2, np.zeros(size), True, out_l, out_w)
+    n, out_l, out_w = OK.linear_calibration_samples(grid, 2, 0.2, np.zeros(size), -1)
+    out_l, out_w = out_l[:n], out_w[:n]
     groups = _image.pair_groups(out_l, out_w, size)
     pc = np.zeros(size)
     res["pair_total"] = np.asarray(_image.pair_calibration_counts(*groups[:8], bias, pc))

@@ -89,10 +89,9 @@ def counts_ref(out_l, out_w, bias, size):
 def _kernel_samples(grid, q, margin):
     size = int(grid.max()) + 1
     fixed = np.zeros(size)
-    n = K.linear_calibration_samples(grid, q, margin, fixed, False, np.zeros((0, 3), np.int64), np.zeros((0, 3)))
-    out_l, out_w = np.empty((n, 3), np.int64), np.empty((n, 3))
-    assert K.linear_calibration_samples(grid, q, margin, np.zeros(size), True, out_l, out_w) == n
-    return fixed, out_l, out_w
+    n, out_l, out_w = K.linear_calibration_samples(grid, q, margin, fixed, -1)
+    assert len(out_l) == len(out_w) >= n
+    return fixed, out_l[:n], out_w[:n]
 
 
 def test_sampling_and_counting_kernels_match_references():
@@ -112,6 +111,26 @@ def test_sampling_and_counting_kernels_match_references():
             total = K.calibration_counts(out_l, out_w, bias, counts)
             np.testing.assert_array_equal(counts, counts_ref(out_l, out_w, bias, 6))
             assert np.isfinite(total)
+
+
+def test_sampling_in_one_pass_grows_its_buffers_and_stops_past_the_limit():
+    """Many slabs of mixed cells: the stored rows outgrow the first buffers (one slab's worth)
+    and are those of the reference; with a limit the kernel stops once past it, the rows
+    stored up to then the same."""
+    rng = np.random.default_rng(5)
+    grid = rng.choice(np.array([0, 1, 2], np.uint8), size=(14, 4, 3), p=[0.4, 0.3, 0.3])
+    f_ref, l_ref, w_ref = sampling_ref(grid, 2, 0.2)
+    fixed = np.zeros(3)
+    n, out_l, out_w = K.linear_calibration_samples(grid, 2, 0.2, fixed, -1)
+    assert n == len(l_ref) > 2 * 5 * 4 * 8  # more than the first buffer's rows
+    np.testing.assert_array_equal(fixed, f_ref)
+    np.testing.assert_array_equal(out_l[:n], l_ref)
+    np.testing.assert_array_equal(out_w[:n], w_ref)
+    for limit in (0, 7, n // 2, n - 1, n):
+        m, part_l, part_w = K.linear_calibration_samples(grid, 2, 0.2, np.zeros(3), limit)
+        assert (m > limit) if limit < n else (m == n)
+        np.testing.assert_array_equal(part_l[:min(m, n)], l_ref[:min(m, n)])
+        np.testing.assert_array_equal(part_w[:min(m, n)], w_ref[:min(m, n)])
 
 
 def _strands(n=24):

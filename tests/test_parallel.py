@@ -213,9 +213,8 @@ def test_parallel_calibration_sampling_equals_serial(q):
     margin = 0.2
     dummy_l, dummy_w = np.zeros((0, 3), np.int64), np.zeros((0, 3))
     fixed = np.zeros(size)
-    n = OK.linear_calibration_samples(grid, q, margin, fixed, False, dummy_l, dummy_w)
-    out_l, out_w = np.empty((n, 3), np.int64), np.empty((n, 3))
-    OK.linear_calibration_samples(grid, q, margin, np.zeros(size), True, out_l, out_w)
+    n, out_l, out_w = OK.linear_calibration_samples(grid, q, margin, fixed, -1)
+    out_l, out_w = out_l[:n], out_w[:n]
     assert n > 1000 and fixed.sum() > 0
     for threads in (1, 2):
         with limited_threads(threads):
