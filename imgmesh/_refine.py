@@ -295,6 +295,27 @@ def select_independent(cand_points, cand_tet, cand_facet, order, use_encroachmen
 
 
 @njit(cache=True)
+def merge_unique(a, b):
+    """The values of ``a`` (ascending, without repeats) and ``b`` (ascending), ascending and
+    once each (``np.unique(np.concatenate((a, b)))`` by a merge)."""
+    out = np.empty(a.shape[0] + b.shape[0], np.int64)
+    i = 0
+    j = 0
+    n = 0
+    while i < a.shape[0] or j < b.shape[0]:
+        if j >= b.shape[0] or (i < a.shape[0] and a[i] <= b[j]):
+            x = a[i]
+            i += 1
+        else:
+            x = b[j]
+            j += 1
+        if n == 0 or x != out[n - 1]:
+            out[n] = x
+            n += 1
+    return out[:n]
+
+
+@njit(cache=True)
 def merge_bad_cells(a, b, tet_alive, c_bad, c_stuck, n_tets):
     """The ids in ``a`` or ``b`` (each ascending, without repeats) of live tets below ``n_tets``
     with a positive badness that are not given up: ascending, once each (a merge, no sort)."""

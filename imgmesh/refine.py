@@ -100,7 +100,8 @@ class _Refiner:
         self.sin_bound = criteria.sin_bound
         self.manifold_floor = max(criteria.min_size, 1.0 * float(oracle.resolution))
         self.stage_rounds: dict[str, int] = {}
-        self.pending_facets: list[np.ndarray] = []  # keys t * 4 + i of facets found bad
+        self.pending_facets: list[np.ndarray] = []  # keys t * 4 + i of facets found bad since the last collection
+        self.facet_keys = np.zeros(0, np.int64)  # the candidates of the last collection (ascending)
         # tets found bad since the last collection (None: scan every tet at the next one)
         self.pending_cells: list[np.ndarray] | None = None
         self._timers: dict[str, float] = {}
@@ -290,11 +291,13 @@ class _Refiner:
         Only facets re-evaluated since the last call can have become bad, so the candidates are
         the previous ones plus those, filtered by what is still true now.
         """
-        keys = np.unique(np.concatenate(self.pending_facets)) if self.pending_facets else np.zeros(0, np.int64)
+        new = np.sort(np.concatenate(self.pending_facets)) if self.pending_facets else np.zeros(0, np.int64)
+        keys = K.merge_unique(self.facet_keys, new)  # (ascending, once each: as np.unique of both)
         t, i = keys // 4, keys % 4
         valid = (self.tri.tet_alive[t] & self.restricted[t, i] & (self.f_bad[t, i] > 0)
                  & ~self.f_stuck[t, i] & (t < self.tri.tet_neighbors[t, i]))
-        self.pending_facets = [keys[valid]]
+        self.facet_keys = keys[valid]
+        self.pending_facets = []
         return t[valid], i[valid]
 
     def _cell_candidates(self, cap: int) -> np.ndarray:
@@ -504,6 +507,7 @@ class _Refiner:
             self.f_stuck[:] = False
             self.c_stuck[:] = False
             self.pending_facets = []
+            self.facet_keys = np.zeros(0, np.int64)
             self.pending_cells = None  # every tet bad under the old criteria may go again
             self.stats.continued += 1
             self._loop(start_time)

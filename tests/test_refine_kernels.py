@@ -612,6 +612,18 @@ def test_merge_bad_cells(entries, n_tets, seed):
 
 
 @SETTINGS
+@given(st.lists(st.integers(-5, 40), max_size=40, unique=True), st.lists(st.integers(-5, 40), max_size=60))
+def test_merge_unique_is_numpys_unique(a, b):
+    """The facet candidates' merge: an ascending list without repeats and an ascending one with
+    repeats give what np.unique of both gives."""
+    a = np.sort(np.array(a, np.int64))
+    b = np.sort(np.array(b, np.int64))
+    got = K.merge_unique(a, b)
+    np.testing.assert_array_equal(got, np.unique(np.concatenate((a, b))))
+    assert got.dtype == np.int64
+
+
+@SETTINGS
 @given(point_sets, st.integers(0, 2**31))
 def test_collect_restricted_faces(kind_data, seed):
     kind, data = kind_data
