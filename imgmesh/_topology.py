@@ -918,11 +918,33 @@ def star_problems(faces, patch, n_vertices, edges):
     """
     f = faces.shape[0]
     group = np.full(f, -1, np.int64)
-    deg, inc = star_table(faces, n_vertices)
     n_patch = 0
     for x in range(f):
         if patch[x] + 1 > n_patch:
             n_patch = patch[x] + 1
+    # the incidences (v, face) in vertex order, faces ascending (a counting sort), each with
+    # the face's patch and its two other vertices: the loop below then reads them in order
+    # instead of looking each face up
+    start = np.zeros(n_vertices + 1, np.int64)
+    for x in range(f):
+        for c in range(3):
+            start[faces[x, c] + 1] += 1
+    for v in range(n_vertices):
+        start[v + 1] += start[v]
+    fill = start[:-1].copy()
+    inc_f = np.empty(3 * f, np.int64)
+    inc_p = np.empty(3 * f, np.int64)
+    inc_a = np.empty(3 * f, np.int64)
+    inc_b = np.empty(3 * f, np.int64)
+    for x in range(f):
+        for c in range(3):
+            v = faces[x, c]
+            s = fill[v]
+            fill[v] += 1
+            inc_f[s] = x
+            inc_p[s] = patch[x]
+            inc_a[s] = faces[x, (c + 1) % 3]
+            inc_b[s] = faces[x, (c + 2) % 3]
     n_groups = 0
     parent = np.empty(64, np.int64)
     buf = np.empty(64, np.int64)
@@ -930,7 +952,7 @@ def star_problems(faces, patch, n_vertices, edges):
     bad = np.empty(16, np.int64)
     n_bad = 0
     for v in range(n_vertices):
-        s, e = deg[v], deg[v + 1]
+        s, e = start[v], start[v + 1]
         m = e - s
         if m < 2:
             continue
@@ -938,12 +960,12 @@ def star_problems(faces, patch, n_vertices, edges):
             buf = np.empty(2 * m, np.int64)
         local = buf[:m]  # one buffer for every vertex (an allocation per vertex was half the time)
         for x in range(m):
-            local[x] = inc[s + x]
-        # sort the incident faces by patch (insertion sort: m is small)
+            local[x] = s + x
+        # the incidences by patch (insertion sort: m is small)
         for a in range(1, m):
             x = local[a]
             b = a - 1
-            while b >= 0 and patch[local[b]] > patch[x]:
+            while b >= 0 and inc_p[local[b]] > inc_p[x]:
                 local[b + 1] = local[b]
                 b -= 1
             local[b + 1] = x
@@ -954,24 +976,18 @@ def star_problems(faces, patch, n_vertices, edges):
         a = 0
         while a < m:
             b = a
-            while b < m and patch[local[b]] == patch[local[a]]:
+            while b < m and inc_p[local[b]] == inc_p[local[a]]:
                 b += 1
             # faces local[a:b] share vertex v and patch; union those sharing another vertex
             for x in range(a, b):
                 parent[x] = x
             for x in range(a, b):
-                fx = local[x]
+                ux = inc_a[local[x]]
+                wx = inc_b[local[x]]
                 for y in range(x + 1, b):
-                    fy = local[y]
-                    shared = 0
-                    for c in range(3):
-                        u = faces[fx, c]
-                        if u == v:
-                            continue
-                        for d in range(3):
-                            if faces[fy, d] == u:
-                                shared += 1
-                    if shared > 0:
+                    uy = inc_a[local[y]]
+                    wy = inc_b[local[y]]
+                    if ux == uy or ux == wy or wx == uy or wx == wy:
                         rx = x
                         while parent[rx] != rx:
                             rx = parent[rx]
@@ -986,15 +1002,15 @@ def star_problems(faces, patch, n_vertices, edges):
                     roots += 1
             if roots > 1:
                 for x in range(a, b):
-                    group[local[x]] = n_groups
+                    group[inc_f[local[x]]] = n_groups
                 n_groups += 1
             if edges and b - a > 2:
                 # the other ends u > v of the group's edges at v, sorted: a run of 3 or more is
                 # an edge of this patch in more than two faces
                 ne = 0
                 for x in range(a, b):
-                    for c in range(3):
-                        u = faces[local[x], c]
+                    for c in range(2):
+                        u = inc_a[local[x]] if c == 0 else inc_b[local[x]]
                         if u > v:
                             y = ne
                             while y > 0 and ends[y - 1] > u:
@@ -1013,7 +1029,7 @@ def star_problems(faces, patch, n_vertices, edges):
                             for z in range(n_bad):  # (a loop: slice assignment compiles its error message)
                                 grown[z] = bad[z]
                             bad = grown
-                        bad[n_bad] = (v * n_vertices + ends[x]) * n_patch + patch[local[a]]
+                        bad[n_bad] = (v * n_vertices + ends[x]) * n_patch + inc_p[local[a]]
                         n_bad += 1
                     x = y
             a = b
