@@ -605,17 +605,20 @@ def interface_face_components(grid):
             # the face is the face normal to u at v0 of the edge along d - 1, the face normal
             # to w at v0 of the edge along d + 1, and the face normal to w at v0 + u of the
             # edge along d + 1 at v0 = its voxel - e_u (u = d + 2)
-            _join_at_edge(grid, index, parent, (d + 2) % 3, i, j, k, 0)
-            _join_at_edge(grid, index, parent, (d + 1) % 3, i, j, k, 1)
             u = (d + 2) % 3
-            if u == 0:
-                if i > 0:
-                    _join_at_edge(grid, index, parent, (d + 1) % 3, i - 1, j, k, 2)
-            elif u == 1:
-                if j > 0:
-                    _join_at_edge(grid, index, parent, (d + 1) % 3, i, j - 1, k, 2)
-            elif k > 0:
-                _join_at_edge(grid, index, parent, (d + 1) % 3, i, j, k - 1, 2)
+            for role in range(3):  # (one call site, the role a variable: one compilation)
+                e = (d + 2) % 3 if role == 0 else (d + 1) % 3
+                i0, j0, k0 = i, j, k
+                if role == 2:
+                    if u == 0:
+                        i0 -= 1
+                    elif u == 1:
+                        j0 -= 1
+                    else:
+                        k0 -= 1
+                    if i0 < 0 or j0 < 0 or k0 < 0:
+                        continue
+                _join_at_edge(grid, index, parent, e, i0, j0, k0, role)
         first = last
     comp, ncomp = number_sets(parent)
     return axis, lower, comp, ncomp
@@ -782,8 +785,10 @@ def linear_calibration_samples(grid, q, margin, fixed, max_rows):
                 size = min(size, max_rows + 1 + slab)  # (room for the slab that passes the limit)
             grown_l = np.empty((size, 3), np.int64)
             grown_w = np.empty((size, 3))
-            grown_l[:m] = out_l[:m]
-            grown_w[:m] = out_w[:m]
+            for r in range(m):  # (loops: a slice assignment compiles numba's shape-error message)
+                for c in range(3):
+                    grown_l[r, c] = out_l[r, c]
+                    grown_w[r, c] = out_w[r, c]
             out_l, out_w = grown_l, grown_w
         seq, m = _calibration_slab(grid, q, margin, i0, seq, m, fixed, True, True, out_l, out_w, labs, ws, tl, tw,
                                    dl, idx, sums, col)
