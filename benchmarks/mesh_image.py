@@ -9,8 +9,8 @@ Usage::
 Each mesher runs in its own subprocess (pygalmesh usually lives in another virtual
 environment, see ``benchmarks/README.md``), times its meshing call (writing the result excluded;
 for ours the oracle's construction, i.e. its volume calibration, is included) and, separately,
-reading the file (for CGAL also renumbering the labels 1..n for pygalmesh), so that the time from
-file to mesh is their sum; records its own peak resident memory (``VmHWM`` of
+reading the file (for CGAL, labels that do not fit in uint8 renumbered 1..n, which pygalmesh
+needs; uint8 label maps go to it as they are), so that the time from file to mesh is their sum; records its own peak resident memory (``VmHWM`` of
 ``/proc/self/status`` on Linux: ``ru_maxrss`` of a worker would include its parent's, see
 ``_peak_rss_mb``) and writes a ``.vtu``. This script then measures both files with the same code:
 :func:`imgmesh.quality` with the label image as oracle (per-label volume against voxel
@@ -391,14 +391,22 @@ def worker_cgal(image_path: str, out: str, criteria: dict) -> dict:
     t0 = time.perf_counter()
     img = nib.load(image_path)
     array = np.asarray(img.dataobj)
-    values = np.unique(array)
-    values = values[values != 0]
-    if len(values) > 255:
-        raise ValueError(f"{image_path}: {len(values)} labels do not fit in uint8")
-    # Labels renumbered 1..n in increasing order (CGAL reports them back as medit:ref), in one
-    # pass (a pass per label costs minutes on a whole-body volume).
-    vol = (np.searchsorted(values, array) + 1).astype(np.uint8)
-    vol[array == 0] = 0
+    values = None  # set when the labels are renumbered: the image's label of each number
+    if array.dtype == np.uint8:
+        vol = array  # as a user would pass it: pygalmesh takes uint8 labels as they are
+    else:
+        values = np.unique(array)
+        values = values[values != 0]
+        if len(values) > 255:
+            raise ValueError(f"{image_path}: {len(values)} labels do not fit in uint8")
+        if values.min() > 0 and values.max() <= 255:
+            vol = array.astype(np.uint8)
+            values = None
+        else:
+            # renumbered 1..n in increasing order, in one pass (a pass per label costs minutes
+            # on a whole-body volume)
+            vol = (np.searchsorted(values, array) + 1).astype(np.uint8)
+            vol[array == 0] = 0
     del array
     read_seconds = time.perf_counter() - t0
     spacing = tuple(float(s) for s in img.header.get_zooms()[:3])
@@ -418,6 +426,11 @@ def worker_cgal(image_path: str, out: str, criteria: dict) -> dict:
     seconds, cpu = time.perf_counter() - t0, time.process_time() - c0
     tets = np.concatenate([b.data for b in mesh.cells if b.type == "tetra"])
     refs = np.concatenate([mesh.cell_data["medit:ref"][i] for i, b in enumerate(mesh.cells) if b.type == "tetra"])
+    # pygalmesh numbers the labels it meshes 1..n in increasing order (medit:ref; checked on
+    # labels 2, 9, 50, 200 laid out in another order): back to the image's labels, after the timing
+    if values is None:
+        values = np.unique(vol)
+        values = values[values != 0].astype(np.int64)
     labels = values[refs.astype(np.int64) - 1].astype(np.int32)
     # CGAL works in voxel-index coordinates scaled by the spacing (voxel centre i at i * spacing);
     # map to the image's world coordinates.
