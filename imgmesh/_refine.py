@@ -319,25 +319,13 @@ def merge_unique(a, b):
 def merge_bad_cells(a, b, tet_alive, c_bad, c_stuck, n_tets):
     """The ids in ``a`` or ``b`` (each ascending, without repeats) of live tets below ``n_tets``
     with a positive badness that are not given up: ascending, once each (a merge, no sort)."""
-    out = np.empty(a.shape[0] + b.shape[0], np.int64)
-    i = 0
-    j = 0
+    ids = merge_unique(a, b)
     n = 0
-    last = -1
-    while i < a.shape[0] or j < b.shape[0]:
-        if j >= b.shape[0] or (i < a.shape[0] and a[i] <= b[j]):
-            x = a[i]
-            i += 1
-        else:
-            x = b[j]
-            j += 1
-        if x == last:
-            continue
-        last = x
+    for x in ids:
         if x < n_tets and tet_alive[x] and c_bad[x] > 0.0 and not c_stuck[x]:
-            out[n] = x
+            ids[n] = x
             n += 1
-    return out[:n]
+    return ids[:n]
 
 
 @njit(cache=True)

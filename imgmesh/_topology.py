@@ -922,26 +922,17 @@ def star_problems(faces, patch, n_vertices, edges):
     for x in range(f):
         if patch[x] + 1 > n_patch:
             n_patch = patch[x] + 1
-    # the incidences (v, face) in vertex order, faces ascending (a counting sort), each with
-    # the face's patch and its two other vertices: the loop below then reads them in order
-    # instead of looking each face up
-    start = np.zeros(n_vertices + 1, np.int64)
-    for x in range(f):
-        for c in range(3):
-            start[faces[x, c] + 1] += 1
-    for v in range(n_vertices):
-        start[v + 1] += start[v]
-    fill = start[:-1].copy()
-    inc_f = np.empty(3 * f, np.int64)
+    # the incidences (v, face) in vertex order, faces ascending (the star table), each with the
+    # face's patch and its two other vertices: the loop below then reads them in order instead
+    # of looking each face up
+    start, inc_f = star_table(faces, n_vertices)
     inc_p = np.empty(3 * f, np.int64)
     inc_a = np.empty(3 * f, np.int64)
     inc_b = np.empty(3 * f, np.int64)
-    for x in range(f):
-        for c in range(3):
-            v = faces[x, c]
-            s = fill[v]
-            fill[v] += 1
-            inc_f[s] = x
+    for v in range(n_vertices):
+        for s in range(start[v], start[v + 1]):
+            x = inc_f[s]
+            c = 0 if faces[x, 0] == v else (1 if faces[x, 1] == v else 2)
             inc_p[s] = patch[x]
             inc_a[s] = faces[x, (c + 1) % 3]
             inc_b[s] = faces[x, (c + 2) % 3]
