@@ -19,7 +19,9 @@ normal, a junction vertex so that every sheet through it moves by its own offset
 change is linear in the offsets to first order; the offsets solve that sparse system, then the
 exact volumes correct it (Newton steps with the same matrix, at most ``ITERATIONS``, until a
 step removes less than ``1 - STALL`` of what is missing). Pieces that the fit pushes off their
-volume by more than ``ACTIVE_ERROR`` are fitted too (``PUSHED_ROUNDS`` more rounds at most).
+volume by more than ``ACTIVE_ERROR`` are fitted too (``PUSHED_ROUNDS`` more rounds at most): a
+round stops at the step that pushes one off, and the next goes on from its offsets with that
+piece added, rather than starting over.
 
 Nothing else changes: the tets, their labels, the interface faces and patches, the vertex
 dimensions. Each displacement is bounded by ``EDGE_FRACTION`` of the vertex's shortest
@@ -62,7 +64,8 @@ __all__ = ["fit_volumes", "fitted_volume_errors", "ANGLE_FLOOR", "EDGE_FRACTION"
 ACTIVE_ERROR = 0.01
 #: Groups that lost more than this share of their volume are not (the mesh hardly has them).
 MAX_DEFICIT = 0.5
-#: Rounds that add the groups a fit pushed off their volume (beyond ACTIVE_ERROR) to those fitted.
+#: Rounds that add the groups a fit pushed off their volume (beyond ACTIVE_ERROR) to those fitted
+#: (each going on from the offsets the last one reached).
 PUSHED_ROUNDS = 2
 #: Newton steps on the offsets at most.
 ITERATIONS = 5
@@ -200,10 +203,11 @@ def fit_volumes(points, tets, tet_labels, faces, face_patches, oracle, criteria,
     force = None
     rounds = 0
     grouping = None  # the groups are those of the unmoved mesh: found once for every round
+    warm = None  # where the last round stopped: the next one goes on from there
     for rounds in range(1, PUSHED_ROUNDS + 2):
-        new, report, pushed, grouping = _fit_once(points, tets, tet_labels, faces, face_patches, oracle, criteria,
-                                                  neighbours=nb, progress=progress, groups=groups, only=only,
-                                                  force=force, grouping=grouping)
+        new, report, pushed, grouping, warm = _fit_once(
+            points, tets, tet_labels, faces, face_patches, oracle, criteria, neighbours=nb, progress=progress,
+            groups=groups, only=only, force=force, grouping=grouping, warm=warm, more_rounds=rounds <= PUSHED_ROUNDS)
         if pushed is None or not pushed.any():
             break
         # groups the fitted ones pushed off their volume are fitted too
@@ -214,11 +218,13 @@ def fit_volumes(points, tets, tet_labels, faces, face_patches, oracle, criteria,
 
 
 def _fit_once(points, tets, tet_labels, faces, face_patches, oracle, criteria, *, neighbours, progress, groups,
-              only, force, grouping=None):
+              only, force, grouping=None, warm=None, more_rounds=False):
     """One fit of the groups off (and of ``force``, a bool per group); returns ``(points,
-    report, pushed, grouping)``, ``pushed`` the groups not fitted that the fit moved off their
-    volume (None when nothing was fitted), ``grouping`` what :func:`_groups` gave (pass it back
-    for another round on the same mesh)."""
+    report, pushed, grouping, warm)``, ``pushed`` the groups not fitted that the fit moved off
+    their volume (None when nothing was fitted), ``grouping`` what :func:`_groups` gave and
+    ``warm`` the offsets per group and step scales per vertex reached (pass both back for another
+    round on the same mesh, which then goes on from there). With ``more_rounds`` the steps stop
+    as soon as a group is pushed off (another round fits it), instead of going on."""
     start = time.perf_counter()
     points = np.ascontiguousarray(points, dtype=np.float64)
     tets = np.ascontiguousarray(tets, dtype=np.int64).reshape(-1, 4)
@@ -231,7 +237,7 @@ def _fit_once(points, tets, tet_labels, faces, face_patches, oracle, criteria, *
               "max_displacement_edges": 0.0, "iterations": 0}
     if m == 0:
         report["seconds"] = time.perf_counter() - start
-        return points.copy(), report, None, grouping
+        return points.copy(), report, None, grouping, None
     if grouping is None:
         subset = np.ones(m, np.bool_) if only is None else np.isin(labels, np.asarray(list(only), np.int64))
         grouping = _groups(points, tets, labels, neighbours, oracle, subset)
@@ -239,7 +245,7 @@ def _fit_once(points, tets, tet_labels, faces, face_patches, oracle, criteria, *
     if kind is None:
         report["reason"] = "the oracle gives no reference volume (components_at or label_volumes)"
         report["seconds"] = time.perf_counter() - start
-        return points.copy(), report, None, grouping
+        return points.copy(), report, None, grouping, None
     report["reference"] = kind
     n_groups = len(target)
 
@@ -291,7 +297,7 @@ def _fit_once(points, tets, tet_labels, faces, face_patches, oracle, criteria, *
         report.update(fitted=True, worst_error_after=report["worst_error_before"], groups_off_after=report["groups_off"])
         table(err0)
         report["seconds"] = time.perf_counter() - start
-        return points.copy(), report, None, grouping
+        return points.copy(), report, None, grouping, None
     p0, p1, p2 = points[fv[:, 0]], points[fv[:, 1]], points[fv[:, 2]]
     cross = np.cross(p1 - p0, p2 - p0)
     opposite = points[tets[ft, fj]]
@@ -414,14 +420,9 @@ def _fit_once(points, tets, tet_labels, faces, face_patches, oracle, criteria, *
             bad_f[fsel] = face_breaks(fsel)
         return bad_t, bad_f
 
-    scale = np.ones(len(moving))
-    lam = np.zeros(len(act))
-    new = points.copy()
-    vol, err = current, err0
-    it = 0
-    last_total = np.inf
-    for it in range(1, ITERATIONS + 1):
-        lam = lam + solve(target[act] - vol[act])
+    def place(lam, scale):
+        """The points for offsets ``lam``, each vertex's step scaled down (``scale``, in place)
+        where an element it touches would break what it must keep."""
         d = (DB @ lam).reshape(-1, 3)
         size = np.linalg.norm(d, axis=1)
         with np.errstate(divide="ignore", invalid="ignore"):
@@ -438,7 +439,28 @@ def _fit_once(points, tets, tet_labels, faces, face_patches, oracle, criteria, *
             lh = local[np.flatnonzero(hit)]
             lh = lh[lh >= 0]
             scale[lh] = 0.0 if round_ >= BACKOFF_ROUNDS else 0.5 * scale[lh]
-        new = trial
+        return trial
+
+    def pushed_off(err):  # groups not fitted that the fit moved off their volume
+        return ~active & reachable & (np.abs(err) > ACTIVE_ERROR) & (np.abs(err) > np.abs(err0))
+
+    scale = np.ones(len(moving))
+    lam = np.zeros(len(act))
+    new = points.copy()
+    vol, err = current, err0
+    if warm is not None:
+        # go on from the offsets and step scales the previous round reached (the groups added
+        # since start at offset 0): that round's steps are not taken again
+        lam = warm[0][act].copy()
+        scale = warm[1][moving].copy()
+        if lam.any():
+            new = place(lam, scale)
+            vol = group_volumes(new)
+    it = 0
+    last_total = np.inf
+    for it in range(1, ITERATIONS + 1):
+        lam = lam + solve(target[act] - vol[act])
+        new = place(lam, scale)
         vol = group_volumes(new)
         with np.errstate(divide="ignore", invalid="ignore"):
             err = np.where(target > 0, vol / target - 1.0, 0.0)
@@ -448,6 +470,8 @@ def _fit_once(points, tets, tet_labels, faces, face_patches, oracle, criteria, *
         total = float(np.abs(target[act] - vol[act]).sum())
         if worst <= FIT_TOLERANCE or (it > 1 and total > STALL * last_total):
             break
+        if more_rounds and pushed_off(err).any():
+            break  # the next round fits these too, from here
         last_total = total
     shift = np.linalg.norm(new[moving] - points[moving], axis=1)
     worst = int(np.argmax(np.where(reachable, np.abs(err), -1.0)))
@@ -466,11 +490,15 @@ def _fit_once(points, tets, tet_labels, faces, face_patches, oracle, criteria, *
         "seconds": time.perf_counter() - start,
     })
     table(err)
-    pushed = ~active & reachable & (np.abs(err) > ACTIVE_ERROR) & (np.abs(err) > np.abs(err0))
+    pushed = pushed_off(err)
     logger.info("volume fit: %d groups, worst error %.3g%% -> %.3g%%, %d vertices moved (at most %.3g, %.2f edges)",
                 report["groups"], 100 * report["worst_error_before"], 100 * report["worst_error_after"],
                 report["moved"], report["max_displacement"], report["max_displacement_edges"])
-    return new, report, pushed, grouping
+    lam_g = np.zeros(n_groups)
+    lam_g[act] = lam
+    scale_v = np.ones(n)
+    scale_v[moving] = scale
+    return new, report, pushed, grouping, (lam_g, scale_v)
 
 
 def fitted_volume_errors(complex_, oracle, criteria, *, labels=None, min_voxels: int = 8, tolerance: float = 0.03):

@@ -208,3 +208,32 @@ def test_components_at_against_a_reference(seed):
     # a component's volume is its voxel count (spacing 1); every component of every label listed
     n_total = sum(ndi.label(grid == lab)[1] for lab in np.unique(grid) if lab != 0)
     assert len(volumes) == n_total
+
+
+def test_a_round_goes_on_from_where_the_last_one_stopped(blob_meshes, monkeypatch):
+    """Rounds that add the groups a fit pushed off their volume go on from the offsets and step
+    scales the last round reached: with no step of its own, such a round gives the last round's
+    points exactly (it does not start over from the unmoved mesh)."""
+    import imgmesh.fit as fit
+    from imgmesh.criteria import Criteria
+
+    vol, meshes = blob_meshes
+    plain = meshes["default"]["plain"]
+    image = LabeledImage(vol, spacing=1.0)
+    c = plain.info["criteria"]
+    criteria = Criteria.build(**{k: c[k] for k in ("facet_angle", "facet_size", "facet_distance",
+                                                    "cell_radius_edge_ratio", "cell_size", "min_size")})
+    args = (plain.points, plain.tets, plain.tet_labels, plain.faces, plain.face_patches, image, criteria)
+    options = dict(neighbours=fit.face_neighbours(np.ascontiguousarray(plain.tets, np.int64)), progress=None,
+                   groups=False, only=None, force=None)
+    first, report, _, grouping, warm = fit._fit_once(*args, **options)
+    assert report["moved"] > 0 and warm[0].any()
+    monkeypatch.setattr(fit, "ITERATIONS", 0)
+    again, _, _, _, warm_again = fit._fit_once(*args, **options, grouping=grouping, warm=warm)
+    np.testing.assert_array_equal(again, first)
+    np.testing.assert_array_equal(warm_again[0], warm[0])
+    monkeypatch.undo()
+    # the rounds together (this mesh needs two): every blob within 5%, as the whole mesh call
+    points, full = fit.fit_volumes(*args, neighbours=options["neighbours"], groups=True)
+    assert full["rounds"] >= 2
+    assert np.abs(full["group_table"]["error_after"]).max() <= 0.05
