@@ -742,6 +742,32 @@ def _calibration_slab(grid, q, margin, i0, seq, m, fixed, count, store, out_l, o
 
 
 @njit(cache=True)
+def _copy_rows(src_l, src_w, start, count, dst_l, dst_w, at):
+    """``dst[at:at + count] = src[start:start + count]`` for the (R, 3) sample rows (loops: a
+    slice assignment compiles numba's shape-error message)."""
+    for r in range(count):
+        for c in range(3):
+            dst_l[at + r, c] = src_l[start + r, c]
+            dst_w[at + r, c] = src_w[start + r, c]
+
+
+@njit(cache=True)
+def _room_for(out_l, out_w, m, more, max_rows):
+    """The sample buffers (rows ``[:m]`` kept) with room for ``more`` rows after ``m``: the
+    same ones when they have it, else grown to twice their size or to what is needed, but not
+    beyond ``max_rows`` (when not negative) and the ``more`` rows that pass it."""
+    if m + more <= out_l.shape[0]:
+        return out_l, out_w
+    size = max(2 * out_l.shape[0], m + more)
+    if max_rows >= 0:
+        size = min(size, max(max_rows + 1 + more, m + more))
+    grown_l = np.empty((size, 3), np.int64)
+    grown_w = np.empty((size, 3))
+    _copy_rows(out_l, out_w, 0, m, grown_l, grown_w, 0)
+    return grown_l, grown_w
+
+
+@njit(cache=True)
 def linear_calibration_samples(grid, q, margin, fixed, max_rows):
     """Sample the mixed interpolation cells of ``grid`` for the volume calibration, in one pass.
 
@@ -779,17 +805,7 @@ def linear_calibration_samples(grid, q, margin, fixed, max_rows):
     m = 0
     seq = 0
     for i0 in range(-1, ni):
-        if m + slab > out_l.shape[0]:
-            size = max(2 * out_l.shape[0], m + slab)
-            if max_rows >= 0:
-                size = min(size, max_rows + 1 + slab)  # (room for the slab that passes the limit)
-            grown_l = np.empty((size, 3), np.int64)
-            grown_w = np.empty((size, 3))
-            for r in range(m):  # (loops: a slice assignment compiles numba's shape-error message)
-                for c in range(3):
-                    grown_l[r, c] = out_l[r, c]
-                    grown_w[r, c] = out_w[r, c]
-            out_l, out_w = grown_l, grown_w
+        out_l, out_w = _room_for(out_l, out_w, m, slab, max_rows)
         seq, m = _calibration_slab(grid, q, margin, i0, seq, m, fixed, True, True, out_l, out_w, labs, ws, tl, tw,
                                    dl, idx, sums, col)
         if 0 <= max_rows < m:
@@ -817,55 +833,75 @@ def _mixed_cells_per_slab(grid):
 
 #: Largest (chunks x labels) table of per-chunk counts in the parallel calibration sampling.
 CALIBRATION_CHUNK_TABLE = 1 << 22
+#: Rows of the parallel calibration sampling's window: the slabs sampled together in parallel
+#: write into a buffer with room for every sample of their mixed cells (48 bytes a row).
+CALIBRATION_WINDOW_ROWS = 1 << 20
 
 
 @njit(cache=True, parallel=True)
-def linear_calibration_samples_parallel(grid, q, margin, fixed, store, out_l, out_w, slab_counts):
-    """:func:`linear_calibration_samples` on slabs in parallel, with identical results.
+def linear_calibration_samples_parallel(grid, q, margin, fixed, max_rows):
+    """:func:`linear_calibration_samples` on slabs in parallel, in one pass, with identical
+    results (the same arguments and returns; stopped past ``max_rows``, at the end of a window
+    instead of a slab: ``m`` and ``fixed`` are then those of more slabs).
 
-    ``slab_counts (ni + 1,) int64``: with ``store`` False it receives the number of stored
-    samples of each slab; with ``store`` True it must hold them (from the call with ``store``
-    False on the same grid, q and margin) and gives each slab its first row. Each slab starts its
-    sample numbers where the serial kernel would (``q^3`` per mixed cell before it); the counts
-    of ``fixed`` are whole numbers summed per chunk of slabs, so their sum is exact in any order.
+    The slabs are taken in windows of about ``CALIBRATION_WINDOW_ROWS`` possible samples (``q^3``
+    per mixed cell; at least one slab). The slabs of a window are sampled in parallel, each into
+    its own rows of the window's buffer and from the sample number the serial kernel would give
+    it (``q^3`` per mixed cell before it); then the window's rows are appended in slab order, so
+    the stored rows are the serial kernel's. The counts of ``fixed`` are whole numbers summed
+    per slab, exact in any order. Memory beyond the output: the window's buffer.
     """
-    ni = grid.shape[0]
+    ni, nj, nk = grid.shape
     q3 = q * q * q
     nslab = ni + 1
     mixed = _mixed_cells_per_slab(grid)
-    seq0 = np.zeros(nslab, np.int64)
-    for s in range(1, nslab):
-        seq0[s] = seq0[s - 1] + q3 * mixed[s - 1]
-    m0 = np.zeros(nslab, np.int64)
-    if store:
-        for s in range(1, nslab):
-            m0[s] = m0[s - 1] + slab_counts[s - 1]
-    chunks = max(1, min(nslab, CALIBRATION_CHUNK_TABLE // fixed.shape[0]))
-    per = (nslab + chunks - 1) // chunks
-    table = np.zeros((chunks, 1 if store else fixed.shape[0]))
-    for c in prange(chunks):
-        labs = np.empty(8, np.int64)
-        ws = np.empty(8, np.float64)
-        tl = np.empty(3, np.int64)
-        tw = np.empty(3, np.float64)
-        dl = np.empty(8, np.int64)
-        idx = np.empty(8, np.int64)
-        sums = np.empty(8, np.float64)
-        col = np.empty(grid.shape[2] + 2, np.int64)
-        mine = table[c]
-        for s in range(c * per, min(nslab, (c + 1) * per)):
-            seq, m = _calibration_slab(grid, q, margin, s - 1, seq0[s], m0[s], mine, not store, store, out_l, out_w,
-                                       labs, ws, tl, tw, dl, idx, sums, col)
-            if not store:
-                slab_counts[s] = m - m0[s]
-    total = 0
+    seq0 = np.zeros(nslab + 1, np.int64)
     for s in range(nslab):
-        total += slab_counts[s]
-    if not store:
-        for c in range(chunks):
-            for lab in range(fixed.shape[0]):
-                fixed[lab] += table[c, lab]
-    return total
+        seq0[s + 1] = seq0[s] + q3 * mixed[s]
+    nlab = fixed.shape[0]
+    per_window = max(1, min(nslab, CALIBRATION_CHUNK_TABLE // nlab))  # slabs a window may hold
+    slab = (nj + 1) * (nk + 1) * q3  # the most samples one slab can store
+    out_l = np.empty((slab, 3), np.int64)
+    out_w = np.empty((slab, 3))
+    m = 0
+    s = 0
+    while s < nslab:
+        e = s + 1
+        while e < nslab and e - s < per_window and seq0[e + 1] - seq0[s] <= CALIBRATION_WINDOW_ROWS:
+            e += 1
+        nw = e - s
+        rows = seq0[e] - seq0[s]
+        win_l = np.empty((rows, 3), np.int64)
+        win_w = np.empty((rows, 3))
+        counts = np.zeros(nw, np.int64)
+        table = np.zeros((nw, nlab))
+        for i in prange(nw):
+            labs = np.empty(8, np.int64)
+            ws = np.empty(8, np.float64)
+            tl = np.empty(3, np.int64)
+            tw = np.empty(3, np.float64)
+            dl = np.empty(8, np.int64)
+            idx = np.empty(8, np.int64)
+            sums = np.empty(8, np.float64)
+            col = np.empty(nk + 2, np.int64)
+            first = seq0[s + i] - seq0[s]
+            _, mm = _calibration_slab(grid, q, margin, s + i - 1, seq0[s + i], first, table[i], True, True,
+                                      win_l, win_w, labs, ws, tl, tw, dl, idx, sums, col)
+            counts[i] = mm - first
+        for i in range(nw):
+            for lab in range(nlab):
+                fixed[lab] += table[i, lab]
+        stored = 0
+        for i in range(nw):
+            stored += counts[i]
+        out_l, out_w = _room_for(out_l, out_w, m, stored, max_rows)
+        for i in range(nw):
+            _copy_rows(win_l, win_w, seq0[s + i] - seq0[s], counts[i], out_l, out_w, m)
+            m += counts[i]
+        s = e
+        if 0 <= max_rows < m:
+            break
+    return m, out_l, out_w
 
 
 @njit(cache=True, inline="always")

@@ -844,29 +844,17 @@ def _calibrate_linear(grid: np.ndarray, values: np.ndarray, counts: np.ndarray):
     """
     margin = 2.0 * CALIBRATION_LIMIT
     size = int(values[-1]) + 1
-    # the same samples either way: serially in one pass (the buffers grow), or on large grids
-    # with several threads by slabs in parallel (a pass to count each slab's samples, then one to
-    # store them)
-    if _parallel(grid.size, CALIBRATION_PARALLEL_VOXELS):
-        slabs = np.zeros(grid.shape[0] + 1, np.int64)
-        dummy_l, dummy_w = np.zeros((0, 3), np.int64), np.zeros((0, 3))
-        for q in (CALIBRATION_SUBDIVISION, 1):
-            fixed = np.zeros(size)
-            n = _kernels.linear_calibration_samples_parallel(grid, q, margin, fixed, False, dummy_l, dummy_w, slabs)
-            if n <= CALIBRATION_MAX_SAMPLES:
-                break  # else one sample per mixed cell: memory stays bounded on large images
-        out_l = np.empty((n, 3), np.int64)
-        out_w = np.empty((n, 3))
-        _kernels.linear_calibration_samples_parallel(grid, q, margin, np.zeros(size), True, out_l, out_w, slabs)
-    else:
-        for q in (CALIBRATION_SUBDIVISION, 1):
-            fixed = np.zeros(size)
-            n, out_l, out_w = _kernels.linear_calibration_samples(
-                grid, q, margin, fixed, CALIBRATION_MAX_SAMPLES if q > 1 else -1)
-            if n <= CALIBRATION_MAX_SAMPLES or q == 1:
-                break  # (stopped past the limit: one sample per mixed cell, memory bounded)
-        # the stored rows (a copy when the buffers have much room left)
-        out_l, out_w = (out_l[:n].copy(), out_w[:n].copy()) if len(out_l) > 1.25 * n else (out_l[:n], out_w[:n])
+    # the same samples either way, in one pass (the buffers grow): serially, or on large grids
+    # with several threads by windows of slabs in parallel
+    kernel = (_kernels.linear_calibration_samples_parallel if _parallel(grid.size, CALIBRATION_PARALLEL_VOXELS)
+              else _kernels.linear_calibration_samples)
+    for q in (CALIBRATION_SUBDIVISION, 1):
+        fixed = np.zeros(size)
+        n, out_l, out_w = kernel(grid, q, margin, fixed, CALIBRATION_MAX_SAMPLES if q > 1 else -1)
+        if n <= CALIBRATION_MAX_SAMPLES or q == 1:
+            break  # (stopped past the limit: one sample per mixed cell, memory bounded)
+    # the stored rows (a copy when the buffers have much room left)
+    out_l, out_w = (out_l[:n].copy(), out_w[:n].copy()) if len(out_l) > 1.25 * n else (out_l[:n], out_w[:n])
     target = counts.astype(np.float64) * q ** 3  # a voxel is one cell: q^3 samples
     index = np.full(size, -1, np.int64)
     index[values] = np.arange(len(values))

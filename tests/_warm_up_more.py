@@ -39,11 +39,9 @@ def oracle_paths() -> None:
                     img.seed_points()
     # the calibration's parallel sampling (used on large images with several threads)
     size = int(grid.max()) + 1
-    dummy_l, dummy_w = np.zeros((0, 3), np.int64), np.zeros((0, 3))
     for g in (grid.astype(np.uint8), grid.astype(np.int32)):
         with limited_threads(2):
-            slabs = np.zeros(g.shape[0] + 1, np.int64)
-            OK.linear_calibration_samples_parallel(g, 2, 0.2, np.zeros(size), False, dummy_l, dummy_w, slabs)
+            OK.linear_calibration_samples_parallel(g, 2, 0.2, np.zeros(size), -1)
         OK.linear_calibration_samples(g, 2, 0.2, np.zeros(size), -1)
 
 

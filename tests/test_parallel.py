@@ -206,27 +206,32 @@ def test_cli_threads_option(tmp_path, monkeypatch, capsys):
 
 @TWO
 @pytest.mark.parametrize("q", [1, 2])
-def test_parallel_calibration_sampling_equals_serial(q):
+def test_parallel_calibration_sampling_equals_serial(q, monkeypatch):
     image = LabeledImage.from_file(HEAD_2MM, preserve_volumes=False)
     grid = np.ascontiguousarray(image.array[20:70, 10:90, 15:80]).astype(np.uint8)
     size = int(grid.max()) + 1
     margin = 0.2
-    dummy_l, dummy_w = np.zeros((0, 3), np.int64), np.zeros((0, 3))
     fixed = np.zeros(size)
     n, out_l, out_w = OK.linear_calibration_samples(grid, q, margin, fixed, -1)
     out_l, out_w = out_l[:n], out_w[:n]
     assert n > 1000 and fixed.sum() > 0
     for threads in (1, 2):
+        # the compiled kernel (one window here), and its Python form with windows of one or a
+        # few slabs (the window size is a compile-time constant of the compiled one)
+        for window in (1 << 20, 5000):
+            monkeypatch.setattr(OK, "CALIBRATION_WINDOW_ROWS", window)
+            with limited_threads(threads):
+                fixed_p = np.zeros(size)
+                got_n, got_l, got_w = OK.linear_calibration_samples_parallel.py_func(grid, q, margin, fixed_p, -1) \
+                    if window != 1 << 20 else OK.linear_calibration_samples_parallel(grid, q, margin, fixed_p, -1)
+            assert got_n == n
+            np.testing.assert_array_equal(fixed_p, fixed)
+            np.testing.assert_array_equal(got_l[:n], out_l)
+            np.testing.assert_array_equal(got_w[:n], out_w)
+        # stopped past a limit: more rows than the limit, as the serial kernel
         with limited_threads(threads):
-            slabs = np.zeros(grid.shape[0] + 1, np.int64)
-            fixed_p = np.zeros(size)
-            assert OK.linear_calibration_samples_parallel(grid, q, margin, fixed_p, False, dummy_l, dummy_w,
-                                                          slabs) == n
-            got_l, got_w = np.full((n, 3), -9, np.int64), np.full((n, 3), -9.0)
-            OK.linear_calibration_samples_parallel(grid, q, margin, np.zeros(size), True, got_l, got_w, slabs)
-        np.testing.assert_array_equal(fixed_p, fixed)
-        np.testing.assert_array_equal(got_l, out_l)
-        np.testing.assert_array_equal(got_w, out_w)
+            stop_n = OK.linear_calibration_samples_parallel(grid, q, margin, np.zeros(size), n // 3)[0]
+        assert n // 3 < stop_n <= n
 
 
 @TWO
