@@ -763,7 +763,8 @@ def _room_for(out_l, out_w, m, more, max_rows):
         size = min(size, max(max_rows + 1 + more, m + more))
     grown_l = np.empty((size, 3), np.int64)
     grown_w = np.empty((size, 3))
-    _copy_rows(out_l, out_w, 0, m, grown_l, grown_w, 0)
+    zero = np.int64(0)  # (not the literal 0: one compilation of _copy_rows)
+    _copy_rows(out_l, out_w, zero, m, grown_l, grown_w, zero)
     return grown_l, grown_w
 
 
@@ -802,7 +803,7 @@ def linear_calibration_samples(grid, q, margin, fixed, max_rows):
     slab = (nj + 1) * (nk + 1) * q * q * q  # the most samples one slab can store
     out_l = np.empty((slab, 3), np.int64)
     out_w = np.empty((slab, 3))
-    m = 0
+    m = np.int64(0)  # (a literal 0 would compile _room_for once more)
     seq = 0
     for i0 in range(-1, ni):
         out_l, out_w = _room_for(out_l, out_w, m, slab, max_rows)
@@ -863,7 +864,7 @@ def linear_calibration_samples_parallel(grid, q, margin, fixed, max_rows):
     slab = (nj + 1) * (nk + 1) * q3  # the most samples one slab can store
     out_l = np.empty((slab, 3), np.int64)
     out_w = np.empty((slab, 3))
-    m = 0
+    m = np.int64(0)  # (a literal 0 would compile _room_for once more)
     s = 0
     while s < nslab:
         e = s + 1
