@@ -15,7 +15,7 @@ TET_BLOCK = 4096
 PARALLEL_TETS = 16384
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def _circumsphere(points, v0, v1, v2, v3):
     """Circumsphere of tet ``(v0, v1, v2, v3)``: ``(x, y, z, r2, min_edge2, det)``, the
     circumcentre minus ``points[v0]`` (NaN for a flat tet, ``r2`` then infinite), the squared
@@ -133,7 +133,7 @@ def tet_centroids(tet_vertices, points, ids, out):
             out[k, c] = acc / 4.0
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def triangle_shape(ux, uy, uz, vx, vy, vz, wx, wy, wz):
     """Circumcentre offset and smallest angle of a triangle ``(a, b, c)`` from its edge vectors
     ``u = b - a``, ``v = c - a``, ``w = c - b``: returns ``(ox, oy, oz, sin_min, n2)``, the

@@ -20,7 +20,7 @@ from ._geometry import triangle_shape
 FACE_VERTICES = np.array([[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]], dtype=np.int64)
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def _mirror_index(tet_neighbors, n, t):
     for j in range(4):
         if tet_neighbors[n, j] == t:

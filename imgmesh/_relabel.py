@@ -11,7 +11,7 @@ from numba import njit
 FACE_VERTICES = np.array([[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]], dtype=np.int64)
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def _face_fits(points, a, b, c, max_r, sin_bound):
     """True when triangle ``abc`` has circumradius <= ``max_r`` and smallest angle's sine >=
     ``sin_bound`` (the facet criteria a restricted facet is refined to)."""
@@ -43,7 +43,7 @@ def mark_contacts(tet_vertices, ids, labels, n_labels, dense):
             dense[np.int64(tet_vertices[t, j]) * n_labels + lab] = True
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def _touches(dense, keys, key):
     """Key lookup in the dense boolean table ``dense`` when it is not empty, else in the
     sorted int64 ``keys``."""

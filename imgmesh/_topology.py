@@ -73,7 +73,7 @@ def rows_touching(rows, mark):
     return out[:n].copy()
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def _face_slot(tets, t, j, mask):
     a = tets[t, (j + 1) % 4]
     b = tets[t, (j + 2) % 4]
@@ -127,7 +127,7 @@ def face_neighbours(tets):
     return neigh
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def _find(parent, x):
     while parent[x] != x:
         parent[x] = parent[parent[x]]
@@ -170,14 +170,14 @@ def label_components(neigh, labels):
     return comp, n_comp
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def _patch_key(a, b):
     lo = min(a, b)
     hi = max(a, b)
     return (np.int64(lo) << 32) | (np.int64(hi) & _MASK32)
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def _vertex_defect(v, tets, neigh, labels, start, tet_of, work):
     """Defect of vertex ``v`` (see the module notes).
 
@@ -282,7 +282,7 @@ def _vertex_defect(v, tets, neigh, labels, start, tet_of, work):
     return extra, places, bad, bad_up
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def _largest_star(start):
     big = 0
     for v in range(start.shape[0] - 1):
@@ -290,7 +290,7 @@ def _largest_star(start):
     return big
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def _work(start):
     return np.empty((8, 3 * _largest_star(start) + 3), np.int64)
 
@@ -316,7 +316,7 @@ def tet_volumes(points, tets):
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def _on_interface(tets, neigh, labels, n_points):
     """Vertices of at least one interface face (the only ones that can have a defect)."""
     mark = np.zeros(n_points, np.bool_)
@@ -357,7 +357,7 @@ def vertex_defects(tets, neigh, labels, start, tet_of):
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def _defect_sum(verts, nv, mesh, labels, work):
     tets, neigh, start, tet_of = mesh[0], mesh[1], mesh[2], mesh[3]
     total = 0
@@ -367,7 +367,7 @@ def _defect_sum(verts, nv, mesh, labels, work):
     return total
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def _piece_vertices(piece, n_piece, tets, vmark, verts):
     """Distinct vertices of the tets ``piece[:n_piece]`` into ``verts``; returns their number."""
     nv = 0
@@ -384,7 +384,7 @@ def _piece_vertices(piece, n_piece, tets, vmark, verts):
     return nv
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def _protected(piece, n_piece, labels, orig, comp, comp_left):
     """Whether relabelling ``piece`` would take the last tets of an input component that
     still carry its label."""
@@ -420,12 +420,12 @@ _NO = np.bool_(False)
 _YES = np.bool_(True)
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def _better(score, delta, row):
     return row[1] < -0.5 or score < row[0] or (score == row[0] and delta < row[3])
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def _consider(piece, n_piece, target, mesh, state, scratch, sel, score_mode, collect):
     """Evaluate relabelling the tets ``piece[:n_piece]`` to ``target``, or (``target`` < 0; the
     piece then has one label) to each label the piece borders, the outside only when no other
@@ -525,7 +525,7 @@ def _consider(piece, n_piece, target, mesh, state, scratch, sel, score_mode, col
             break
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def _best_move(v, mesh, state, scratch, sel, score_mode, collect):
     """Find the best move at ``v`` (see :mod:`imgmesh.topology`): a run of equal label around
     a non-manifold edge at ``v``, a face-connected piece of equal label of the star, or a
@@ -650,7 +650,7 @@ def _best_move(v, mesh, state, scratch, sel, score_mode, collect):
     return int(best[1])
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def _best_among(verts, nv, skip, mesh, state, scratch, sel, near, score_mode):
     """The best move of :func:`_best_move` over the vertices ``verts[:nv]`` other than
     ``skip``; same return convention."""
@@ -674,7 +674,7 @@ def _best_among(verts, nv, skip, mesh, state, scratch, sel, near, score_mode):
     return int(best[1])
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def _apply(piece, n_piece, c, v, mesh, state, scratch, queue, log):
     """Relabel ``piece[:n_piece]`` to ``c``, update the defects and component counts, queue the
     vertices (other than ``v``) left with a defect, and append the old labels to ``log``
@@ -726,7 +726,7 @@ def _pool_order(pool):
 
 
 # inlined into repair, its one caller: one compilation less of everything it calls
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", no_cpython_wrapper=True)
 def _compound(v, mesh, state, scratch, sel, near, queue, log, score_mode, depth):
     """Try the best few moves at ``v`` that do not lower the total defect, each followed by
     up to ``depth`` improving moves around the tets changed so far; keep the first sequence

@@ -33,7 +33,7 @@ SEGMENT_BLOCK = 512
 PARALLEL_POINTS = 32768
 PARALLEL_SEGMENTS = 4096
 
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", no_cpython_wrapper=True)
 def _to_index(minv, t, x, y, z):
     dx = x - t[0]
     dy = y - t[1]
@@ -44,7 +44,7 @@ def _to_index(minv, t, x, y, z):
     return v0, v1, v2
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", no_cpython_wrapper=True)
 def _nearest_at(grid, v0, v1, v2):
     ni, nj, nk = grid.shape
     w0 = v0 + 0.5
@@ -56,7 +56,7 @@ def _nearest_at(grid, v0, v1, v2):
     return 0
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", no_cpython_wrapper=True)
 def _in_box(v0, v1, v2, ni, nj, nk):
     """The image's box ``-0.5 <= v < n - 0.5`` (False for NaN). Outside it every labeling is 0;
     the labelled-trilinear rule alone gives that only without offsets (half a voxel out, the
@@ -64,7 +64,7 @@ def _in_box(v0, v1, v2, ni, nj, nk):
     return v0 >= -0.5 and v0 < ni - 0.5 and v1 >= -0.5 and v1 < nj - 0.5 and v2 >= -0.5 and v2 < nk - 0.5
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", no_cpython_wrapper=True)
 def _linear_cell(v0, v1, v2, ni, nj, nk):
     """Lower corner ``(i0, j0, k0)`` and fractions of the interpolation cell; ``ok`` is False
     when all 8 corners are outside the image (or a coordinate is NaN)."""
@@ -77,7 +77,7 @@ def _linear_cell(v0, v1, v2, ni, nj, nk):
     return True, int(f0), int(f1), int(f2), v0 - f0, v1 - f1, v2 - f2
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def _load_cell(grid, i0, j0, k0, labs):
     """The 8 corner labels of a cell in corner order ``c = 4 di + 2 dj + dk`` (0 outside the
     image); returns True when all 8 are equal."""
@@ -101,7 +101,7 @@ def _load_cell(grid, i0, j0, k0, labs):
     return True
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def _column_labels(grid, i0, j0, col):
     """For the cells of row ``(i0, j0)`` (lower corners ``k0 = -1 .. nk - 1``): ``col[k + 1]``
     is the label of the 4 voxels ``(i0 + di, j0 + dj, k)``, ``k = -1 .. nk``, when they are one
@@ -123,7 +123,7 @@ def _column_labels(grid, i0, j0, col):
         col[k + 1] = a if (a == b and a == c and a == d) else -1
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def _summed_weight(labs, ws, c):
     """The summed weight of the corners holding ``labs[c]`` (added in corner order), or -inf
     when that label already occurs at an earlier corner (it was counted there)."""
@@ -138,7 +138,7 @@ def _summed_weight(labs, ws, c):
     return s
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def _decide(labs, fx, fy, fz, ws, bias):
     """Labelled-trilinear decision in a cell with corner labels ``labs``: each label's weight
     is the sum of its corners' trilinear weights (added in corner order) plus its offset
@@ -195,7 +195,7 @@ def _decide(labs, fx, fy, fz, ws, bias):
     return best
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def _linear_at(grid, v0, v1, v2, labs, ws, bias):
     """Labelled trilinear: the label with the largest summed corner weight (plus its offset),
     ties to the smaller."""
@@ -210,7 +210,7 @@ def _linear_at(grid, v0, v1, v2, labs, ws, bias):
     return _decide(labs, fx, fy, fz, ws, bias)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", no_cpython_wrapper=True)
 def _smooth_at(smoothed, label_ids, v0, v1, v2, vals):
     """Argmax of trilinearly interpolated smoothed indicators; background = 1 - sum."""
     ni, nj, nk, nl = smoothed.shape
@@ -393,7 +393,7 @@ def bisect_smooth(smoothed, label_ids, minv, t, lo, hi, la, lb, steps):
         lb[n] = lab_b
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", no_cpython_wrapper=True)
 def _block(b, size, total):
     lo = b * size
     return lo, min(total, lo + size)
@@ -453,7 +453,7 @@ def bisect_smooth_parallel(smoothed, label_ids, minv, t, lo, hi, la, lb, steps):
         bisect_smooth(smoothed, label_ids, minv, t, lo[i:j], hi[i:j], la[i:j], lb[i:j], steps[i:j])
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", no_cpython_wrapper=True)
 def _slab_faces(grid, i, axis, lower, index, f):
     """Number the faces whose lower voxel lies in slab ``i`` (from face ``f``, in linear order
     of the lower voxel, then axis) into ``axis``/``lower`` and ``index[i % 3, d, j, k]``;
@@ -483,14 +483,14 @@ def _slab_faces(grid, i, axis, lower, index, f):
     return f
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", no_cpython_wrapper=True)
 def _face_at(index, d, i, j, k):
     """Face number of the face normal to ``d`` whose lower voxel is ``(i, j, k)`` (slab ``i - 1``,
     ``i`` or ``i + 1`` of the rolling index; the face must exist)."""
     return index[i % 3, d, j, k]
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def _join_at_edge(grid, index, parent, e, i, j, k, role):
     """Join the two faces around the grid edge along ``e`` at voxel ``v0 = (i, j, k)`` when the
     four voxels around it, ``v0``, ``v1 = v0 + u``, ``v2 = v0 + u + w`` and ``v3 = v0 + w``
@@ -639,7 +639,7 @@ R3_B = 0.6710436067037893
 R3_C = 0.5497004779019703
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def _cell_table(labs, dl, idx):
     """The distinct labels of a cell's corners in first-corner order (``dl[:nd]``) and each
     corner's place among them (``idx[c]``); returns ``nd``."""
@@ -656,7 +656,7 @@ def _cell_table(labs, dl, idx):
     return nd
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def _top3(dl, idx, nd, ws, sums, out_l, out_w):
     """The three best distinct labels of a cell sample and their summed weights (label -1,
     weight -inf when fewer), best first, ties to the smaller label. Each label's weight is
@@ -684,7 +684,7 @@ def _top3(dl, idx, nd, ws, sums, out_l, out_w):
             out_w[r] = s
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", no_cpython_wrapper=True)
 def _calibration_slab(grid, q, margin, i0, seq, m, fixed, count, store, out_l, out_w, labs, ws, tl, tw, dl, idx,
                       sums, col):
     """The cells of slab ``i0`` (all j0, k0) of :func:`linear_calibration_samples`, from sample
@@ -741,7 +741,7 @@ def _calibration_slab(grid, q, margin, i0, seq, m, fixed, count, store, out_l, o
     return seq, m
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def _copy_rows(src_l, src_w, start, count, dst_l, dst_w, at):
     """``dst[at:at + count] = src[start:start + count]`` for the (R, 3) sample rows (loops: a
     slice assignment compiles numba's shape-error message)."""
@@ -751,7 +751,7 @@ def _copy_rows(src_l, src_w, start, count, dst_l, dst_w, at):
             dst_w[at + r, c] = src_w[start + r, c]
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def _room_for(out_l, out_w, m, more, max_rows):
     """The sample buffers (rows ``[:m]`` kept) with room for ``more`` rows after ``m``: the
     same ones when they have it, else grown to twice their size or to what is needed, but not
@@ -814,7 +814,7 @@ def linear_calibration_samples(grid, q, margin, fixed, max_rows):
     return m, out_l, out_w
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, parallel=True, no_cpython_wrapper=True)
 def _mixed_cells_per_slab(grid):
     """Number of interpolation cells holding several labels in each slab ``i0 = -1 .. ni - 1``."""
     ni, nj, nk = grid.shape
@@ -840,12 +840,12 @@ CALIBRATION_WINDOW_ROWS = 1 << 20
 
 
 @njit(cache=True, parallel=True)
-def linear_calibration_samples_parallel(grid, q, margin, fixed, max_rows):
+def linear_calibration_samples_parallel(grid, q, margin, fixed, max_rows, window_rows=CALIBRATION_WINDOW_ROWS):
     """:func:`linear_calibration_samples` on slabs in parallel, in one pass, with identical
     results (the same arguments and returns; stopped past ``max_rows``, at the end of a window
     instead of a slab: ``m`` and ``fixed`` are then those of more slabs).
 
-    The slabs are taken in windows of about ``CALIBRATION_WINDOW_ROWS`` possible samples (``q^3``
+    The slabs are taken in windows of about ``window_rows`` possible samples (``q^3``
     per mixed cell; at least one slab). The slabs of a window are sampled in parallel, each into
     its own rows of the window's buffer and from the sample number the serial kernel would give
     it (``q^3`` per mixed cell before it); then the window's rows are appended in slab order, so
@@ -868,7 +868,7 @@ def linear_calibration_samples_parallel(grid, q, margin, fixed, max_rows):
     s = 0
     while s < nslab:
         e = s + 1
-        while e < nslab and e - s < per_window and seq0[e + 1] - seq0[s] <= CALIBRATION_WINDOW_ROWS:
+        while e < nslab and e - s < per_window and seq0[e + 1] - seq0[s] <= window_rows:
             e += 1
         nw = e - s
         rows = seq0[e] - seq0[s]
@@ -905,7 +905,7 @@ def linear_calibration_samples_parallel(grid, q, margin, fixed, max_rows):
     return m, out_l, out_w
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", no_cpython_wrapper=True)
 def _sample_winner(out_l, out_w, bias, m):
     """Label and weight plus offset that win stored sample ``m`` (ties to the smaller label)."""
     best = out_l[m, 0]

@@ -42,7 +42,7 @@ def interface_voxels(grid, on, off, out):
 TILE = 16
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def _load_tile(values, axis, p, q0, m, buf):
     """``buf[t, s]`` = the value at position ``s`` of line ``(p, q0 + t)`` along ``axis``,
     ``t < m``; lines are indexed by the two other axes in order, the second one contiguous
@@ -62,7 +62,7 @@ def _load_tile(values, axis, p, q0, m, buf):
                 buf[t, s] = values[p, q0 + t, s]
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def _load_label_tile(grid, axis, p, q0, m, buf):
     """:func:`_load_tile` for the label grid (its own kernel, so that each compiles for one
     array type only)."""
@@ -77,7 +77,7 @@ def _load_label_tile(grid, axis, p, q0, m, buf):
             buf[t, s] = grid[s, p, q0 + t] if axis == 0 else grid[p, s, q0 + t]
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def _store_tile(out, axis, p, q0, m, buf):
     """The inverse of :func:`_load_tile`: writes ``buf`` into ``out``."""
     length = out.shape[axis]

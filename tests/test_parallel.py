@@ -206,7 +206,7 @@ def test_cli_threads_option(tmp_path, monkeypatch, capsys):
 
 @TWO
 @pytest.mark.parametrize("q", [1, 2])
-def test_parallel_calibration_sampling_equals_serial(q, monkeypatch):
+def test_parallel_calibration_sampling_equals_serial(q):
     image = LabeledImage.from_file(HEAD_2MM, preserve_volumes=False)
     grid = np.ascontiguousarray(image.array[20:70, 10:90, 15:80]).astype(np.uint8)
     size = int(grid.max()) + 1
@@ -216,14 +216,10 @@ def test_parallel_calibration_sampling_equals_serial(q, monkeypatch):
     out_l, out_w = out_l[:n], out_w[:n]
     assert n > 1000 and fixed.sum() > 0
     for threads in (1, 2):
-        # the compiled kernel (one window here), and its Python form with windows of one or a
-        # few slabs (the window size is a compile-time constant of the compiled one)
-        for window in (1 << 20, 5000):
-            monkeypatch.setattr(OK, "CALIBRATION_WINDOW_ROWS", window)
+        for window in (1 << 20, 5000):  # (5000: windows of one or a few slabs, so many windows)
             with limited_threads(threads):
                 fixed_p = np.zeros(size)
-                got_n, got_l, got_w = OK.linear_calibration_samples_parallel.py_func(grid, q, margin, fixed_p, -1) \
-                    if window != 1 << 20 else OK.linear_calibration_samples_parallel(grid, q, margin, fixed_p, -1)
+                got_n, got_l, got_w = OK.linear_calibration_samples_parallel(grid, q, margin, fixed_p, -1, window)
             assert got_n == n
             np.testing.assert_array_equal(fixed_p, fixed)
             np.testing.assert_array_equal(got_l[:n], out_l)

@@ -23,7 +23,7 @@ _SPLITTER = 134217729.0  # 2**27 + 1
 # --------------------------------------------------------------------------------------------
 # Error-free transformations and expansion arithmetic (Shewchuk 1997, sections 2.4-2.8)
 # --------------------------------------------------------------------------------------------
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def two_sum(a, b):
     x = a + b
     bv = x - a
@@ -38,7 +38,7 @@ def split(a):
     return hi, a - hi
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def two_product(a, b):
     x = a * b
     ahi, alo = split(a)
@@ -49,7 +49,7 @@ def two_product(a, b):
     return x, alo * blo - err
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def dd_add(xh, xl, yh, yl):
     """Double-double sum.  Inputs normalized (``|xl| <= u |xh|``); the result is normalized and
     its absolute error is at most ``3 u^2 (|x| + |y|)`` (u = 2**-53)."""
@@ -58,7 +58,7 @@ def dd_add(xh, xl, yh, yl):
     return two_sum(s, e)
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def dd_mul(xh, xl, yh, yl):
     """Double-double product.  Inputs normalized; the result is normalized and its absolute
     error is at most ``8 u^2 |x| |y|`` (dropped ``xl*yl``, three roundings in the cross terms)."""
@@ -67,7 +67,7 @@ def dd_mul(xh, xl, yh, yl):
     return two_sum(p, e)
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def dd_minor2(ah, al, bh, bl, ch, cl, dh, dl):
     """``a * d - b * c`` in double-double."""
     ph, pl = dd_mul(ah, al, dh, dl)
@@ -75,7 +75,7 @@ def dd_minor2(ah, al, bh, bl, ch, cl, dh, dl):
     return dd_add(ph, pl, -qh, -ql)
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def dd_minor3(x0h, x0l, x1h, x1l, x2h, x2l, m12h, m12l, m02h, m02l, m01h, m01l):
     """``x0 * m12 - x1 * m02 + x2 * m01`` in double-double."""
     ah, al = dd_mul(x0h, x0l, m12h, m12l)
@@ -85,7 +85,7 @@ def dd_minor3(x0h, x0l, x1h, x1l, x2h, x2l, m12h, m12l, m02h, m02l, m01h, m01l):
     return dd_add(sh, sl, ch, cl)
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def dd_lift(xh, xl, yh, yl, zh, zl, wh, wl):
     """``x^2 + y^2 + z^2 - w`` in double-double."""
     ah, al = dd_mul(xh, xl, xh, xl)
@@ -96,7 +96,7 @@ def dd_lift(xh, xl, yh, yl, zh, zl, wh, wl):
     return dd_add(sh, sl, -wh, -wl)
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def two_diff(a, b):
     x = a - b
     bv = a - x
@@ -104,7 +104,7 @@ def two_diff(a, b):
     return x, (a - av) + (bv - b)
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def diff_expansion(a, b):
     """Exact ``a - b`` as a zero-eliminated expansion (increasing magnitude)."""
     x = a - b
@@ -121,7 +121,7 @@ def diff_expansion(a, b):
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def exp_sum(e, f):
     """Exact ``e + f`` of two nonoverlapping expansions (Fast-Expansion-Sum, zero elimination)."""
     ne = e.shape[0]
@@ -154,7 +154,7 @@ def exp_sum(e, f):
     return h[:n]
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def exp_scale(e, b):
     """Exact ``e * b`` for an expansion ``e`` and a double ``b`` (Scale-Expansion, zero elim.)."""
     ne = e.shape[0]
@@ -180,7 +180,7 @@ def exp_scale(e, b):
     return h[:n]
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def exp_mul(e, f):
     """Exact product of two expansions: sum of ``e * f_j`` over the components of ``f``."""
     acc = exp_scale(e, f[0])
@@ -189,12 +189,12 @@ def exp_mul(e, f):
     return acc
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def exp_neg(e):
     return -e
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def exp_sign(e):
     top = e[e.shape[0] - 1]
     if top > 0.0:
@@ -204,13 +204,13 @@ def exp_sign(e):
     return 0
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def exp_minor2(a, b, c, d):
     """Exact ``a * d - b * c`` for expansions."""
     return exp_sum(exp_mul(a, d), exp_neg(exp_mul(b, c)))
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def exp_minor3(x0, x1, x2, m12, m02, m01):
     """Exact ``x0 * m12 - x1 * m02 + x2 * m01``."""
     s = exp_sum(exp_mul(x0, m12), exp_neg(exp_mul(x1, m02)))
@@ -222,7 +222,7 @@ def exp_minor3(x0, x1, x2, m12, m02, m01):
 # An expansion is a (start, length) slice of ``ws``; each operation writes its result at
 # ``top`` and returns ``(start, length, new_top)``, or length -1 when ``ws`` is too small.
 # --------------------------------------------------------------------------------------------
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def w_diff(ws, top, a, b):
     if top + 2 > ws.shape[0]:
         return top, -1, top
@@ -235,7 +235,7 @@ def w_diff(ws, top, a, b):
     return top, 1, top + 1
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def w_sum(ws, eo, ne, fo, nf, top):
     """Fast-Expansion-Sum with zero elimination of ``ws[eo:eo+ne]`` and ``ws[fo:fo+nf]``."""
     if ne < 0 or nf < 0 or top + ne + nf > ws.shape[0]:
@@ -266,7 +266,7 @@ def w_sum(ws, eo, ne, fo, nf, top):
     return top, n, top + n
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def w_scale(ws, eo, ne, b, top):
     """Scale-Expansion with zero elimination of ``ws[eo:eo+ne]`` by ``b``."""
     if ne < 0 or top + 2 * ne > ws.shape[0]:
@@ -292,7 +292,7 @@ def w_scale(ws, eo, ne, b, top):
     return top, n, top + n
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def w_mul(ws, eo, ne, fo, nf, top):
     """Product of two expansions (sum of ``e * f_j``); uses ``ws`` beyond the result as
     scratch."""
@@ -311,13 +311,13 @@ def w_mul(ws, eo, ne, fo, nf, top):
     return ao, na, ao + na
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def w_neg(ws, o, n):
     for i in range(o, o + n):
         ws[i] = -ws[i]
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def w_minor2(ws, ao, na, bo, nb, co, nc, do, nd, top):
     """``a * d - b * c``."""
     po, npp, t = w_mul(ws, ao, na, do, nd, top)
@@ -328,7 +328,7 @@ def w_minor2(ws, ao, na, bo, nb, co, nc, do, nd, top):
     return w_sum(ws, po, npp, qo, nq, t)
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def w_minor3(ws, x0o, n0, x1o, n1, x2o, n2, m12o, m12n, m02o, m02n, m01o, m01n, top):
     """``x0 * m12 - x1 * m02 + x2 * m01``."""
     ao, na, t = w_mul(ws, x0o, n0, m12o, m12n, top)
@@ -341,7 +341,7 @@ def w_minor3(ws, x0o, n0, x1o, n1, x2o, n2, m12o, m12n, m02o, m02n, m01o, m01n, 
     return w_sum(ws, so, ns, co, nc, t)
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def w_lift(ws, xo, nx, yo, ny, zo, nz, wo, nw, top):
     """``x^2 + y^2 + z^2 - w``."""
     ao, na, t = w_mul(ws, xo, nx, xo, nx, top)

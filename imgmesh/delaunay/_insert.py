@@ -86,7 +86,7 @@ def new_meta():
     return meta
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def tet_stamp(meta, mark):
     """A fresh stamp: returns ``(stamp, local)``; ``local`` (for ``mark``) stays in int32."""
     stamp = meta[M_STAMP] + 2
@@ -99,7 +99,7 @@ def tet_stamp(meta, mark):
     return stamp, local
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def inf_index(tv, t):
     for i in range(4):
         if tv[t, i] < 0:
@@ -107,12 +107,12 @@ def inf_index(tv, t):
     return -1
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def is_finite(tv, t):
     return tv[t, 0] >= 0 and tv[t, 1] >= 0 and tv[t, 2] >= 0 and tv[t, 3] >= 0
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", no_cpython_wrapper=True)
 def _coord(pts, tv, t, i, f, px, py, pz):
     if i == f:
         return px, py, pz
@@ -120,7 +120,7 @@ def _coord(pts, tv, t, i, f, px, py, pz):
     return pts[u, 0], pts[u, 1], pts[u, 2]
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", no_cpython_wrapper=True)
 def orient_sub(pts, tv, t, f, px, py, pz):
     """orient3d of tetrahedron ``t`` with its vertex ``f`` replaced by ``p``.
 
@@ -134,7 +134,7 @@ def orient_sub(pts, tv, t, f, px, py, pz):
     return orient3d(ax, ay, az, bx, by, bz, cx, cy, cz, dx, dy, dz)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", no_cpython_wrapper=True)
 def power_ids(pts, wts, rank, a, b, c, d, px, py, pz, pw, pid):
     """Perturbed power test of point ``p`` (perturbation rank ``pid``) against finite
     ``(a, b, c, d)``; ``rank[v]`` orders the perturbation of vertex ``v`` (read only on ties)."""
@@ -150,7 +150,7 @@ def power_ids(pts, wts, rank, a, b, c, d, px, py, pz, pw, pid):
                             dx, dy, dz, rank[d], px, py, pz, pid)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", no_cpython_wrapper=True)
 def sos_ids(pts, rank, a, b, c, d, px, py, pz, pid):
     """Perturbation tie-break (the unperturbed power test being zero) for finite tet ids."""
     return sos_perturbation(pts[a, 0], pts[a, 1], pts[a, 2], rank[a],
@@ -159,7 +159,7 @@ def sos_ids(pts, rank, a, b, c, d, px, py, pz, pid):
                             pts[d, 0], pts[d, 1], pts[d, 2], rank[d], px, py, pz, pid)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", no_cpython_wrapper=True)
 def _inf_conflict(pts, wts, rank, tv, tn, t, px, py, pz, pw, pid):
     k = inf_index(tv, t)
     s = orient_sub(pts, tv, t, k, px, py, pz)
@@ -170,7 +170,7 @@ def _inf_conflict(pts, wts, rank, tv, tn, t, px, py, pz, pw, pid):
                      px, py, pz, pw, pid) > 0
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", no_cpython_wrapper=True)
 def in_conflict(pts, wts, rank, tv, tn, t, px, py, pz, pw, pid):
     """Whether point ``p`` (weight ``pw``, perturbation rank ``pid``) conflicts with tet ``t``."""
     a = tv[t, 0]
@@ -182,7 +182,7 @@ def in_conflict(pts, wts, rank, tv, tn, t, px, py, pz, pw, pid):
     return _inf_conflict(pts, wts, rank, tv, tn, t, px, py, pz, pw, pid)
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def any_alive(alive, meta):
     for t in range(meta[M_USED]):
         if alive[t]:
@@ -279,7 +279,7 @@ def locate(pts, tv, tn, alive, meta, px, py, pz, hint):
 # --------------------------------------------------------------------------------------------
 # cavity search (no mutation of the triangulation)
 # --------------------------------------------------------------------------------------------
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def find_cavity(pts, wts, rank, tv, tn, alive, mark, meta, cav, bnd, px, py, pz, pw, pid, t):
     """Breadth-first conflict search from ``t`` (which must be in conflict).
 
@@ -371,7 +371,7 @@ def find_cavity(pts, wts, rank, tv, tn, alive, mark, meta, cav, bnd, px, py, pz,
     return ncav, nb
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def _classify(pts, wts, rank, vstat, tv, tn, alive, meta, px, py, pz, pw, pid, hint):
     """Locate ``p`` and classify it: returns ``(status, t)`` with status ``R_INSERTED`` (``t`` in
     conflict), ``R_DUPLICATE`` (``t`` = the existing vertex) or ``R_HIDDEN``."""
@@ -402,7 +402,7 @@ def conflict_region(pts, wts, rank, vstat, tv, tn, alive, mark, meta, cav, bnd,
 # --------------------------------------------------------------------------------------------
 # insertion
 # --------------------------------------------------------------------------------------------
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def alloc_tet(tn, alive, meta):
     f = meta[M_FREE]
     if f >= 0:
@@ -416,7 +416,7 @@ def alloc_tet(tn, alive, meta):
     return t
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def release_tet(tn, alive, meta, t):
     alive[t] = False
     tn[t, 0] = meta[M_FREE]
@@ -429,12 +429,12 @@ def free_slots(tv, meta):
     return meta[M_NFREE] + tv.shape[0] - meta[M_USED]
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", no_cpython_wrapper=True)
 def _edge_hash(key, mask):
     return ((key * 0x9E3779B1) ^ (key >> 29)) & mask
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def fill_cavity(tv, tn, alive, meta, vstat, vtet, vmark, cav, ncav, bnd, nb, newt,
                 hkey, hval, hstamp, v):
     """Bowyer-Watson: replace the cavity ``cav[:ncav]`` (boundary ``bnd[:nb]``) by the cone from

@@ -99,7 +99,7 @@ _WS_POWER = 2048
 _DD_MIN_PERM = 1e-200  # keep double-double tails clear of underflow
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def _lowbit(x):
     """Value of the least significant set bit of ``x`` (``inf`` for zero): every double is an
     integer multiple of it."""
@@ -110,7 +110,7 @@ def _lowbit(x):
     return math.ldexp(float(mi & -mi), e - 53)
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def _is_int(x):
     return x == np.floor(x)
 
@@ -143,7 +143,7 @@ def orient2d_exact(ax, ay, bx, by, cx, cy):
 # --------------------------------------------------------------------------------------------
 # orient3d
 # --------------------------------------------------------------------------------------------
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def _orient3d_slow(ax, ay, az, bx, by, bz, cx, cy, cz, dx, dy, dz, det, perm):
     """Integer stage, then the exact stage, when the filter cannot decide."""
     if perm < _INT_LIMIT and (
@@ -170,7 +170,7 @@ def _orient3d_slow(ax, ay, az, bx, by, bz, cx, cy, cz, dx, dy, dz, det, perm):
         size *= 16
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def _orient3d_dd(ax, ay, az, bx, by, bz, cx, cy, cz, dx, dy, dz, perm):
     """Double-double orient3d with a rigorous bound; 2 if undecided, 0 only when certified.
 
@@ -242,7 +242,7 @@ def orient3d(ax, ay, az, bx, by, bz, cx, cy, cz, dx, dy, dz):
     return _orient3d_slow(ax, ay, az, bx, by, bz, cx, cy, cz, dx, dy, dz, det, perm)
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def orient3d_filter(ax, ay, az, bx, by, bz, cx, cy, cz, dx, dy, dz):
     """The floating-point filter of :func:`orient3d` alone: +1 / -1 when it is certain,
     2 when the sign needs the exact stages."""
@@ -278,7 +278,7 @@ def orient3d_filter(ax, ay, az, bx, by, bz, cx, cy, cz, dx, dy, dz):
 # --------------------------------------------------------------------------------------------
 # power test (insphere on lifted weighted points)
 # --------------------------------------------------------------------------------------------
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def _power_test_slow(ax, ay, az, aw, bx, by, bz, bw, cx, cy, cz, cw, dx, dy, dz, dw,
                      ex, ey, ez, ew, det, perm):
     """Integer stage, double-double stage, then the exact stage, when the filter cannot
@@ -470,7 +470,7 @@ def insphere(ax, ay, az, bx, by, bz, cx, cy, cz, dx, dy, dz, ex, ey, ez):
                       ex, ey, ez, 0.0)
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def _orient_skip(k, ax, ay, az, bx, by, bz, cx, cy, cz, dx, dy, dz, ex, ey, ez):
     """orient3d of the four points of ``(a, b, c, d, e)`` other than position ``k``, in order."""
     if k == 0:
@@ -484,7 +484,7 @@ def _orient_skip(k, ax, ay, az, bx, by, bz, cx, cy, cz, dx, dy, dz, ex, ey, ez):
     return orient3d(ax, ay, az, bx, by, bz, cx, cy, cz, dx, dy, dz)
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def sos_perturbation(ax, ay, az, ia, bx, by, bz, ib, cx, cy, cz, ic, dx, dy, dz, id_,
                      ex, ey, ez, ie):
     """Sign of the perturbed power test when the unperturbed one is zero.

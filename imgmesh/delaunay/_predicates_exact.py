@@ -95,7 +95,7 @@ def power_test_exact(ax, ay, az, aw, bx, by, bz, bw, cx, cy, cz, cw, dx, dy, dz,
     return -exp_sign(exp_sum(pos, exp_neg(neg)))
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def orient2d_exact_ws(ws, ax, ay, bx, by, cx, cy):
     """Sign of ``det[b - a, c - a]`` in the plane by expansions in ``ws``; 2 if ``ws`` is too
     small."""
@@ -111,7 +111,7 @@ def orient2d_exact_ws(ws, ax, ay, bx, by, cx, cy):
     return 1 if top > 0.0 else (-1 if top < 0.0 else 0)
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def orient3d_exact_ws(ws, ax, ay, az, bx, by, bz, cx, cy, cz, dx, dy, dz):
     """orient3d by expansions in the workspace ``ws``; 2 if ``ws`` is too small."""
     t = np.int64(0)  # not the literal 0: one compilation of the w_* kernels
@@ -134,7 +134,7 @@ def orient3d_exact_ws(ws, ax, ay, az, bx, by, bz, cx, cy, cz, dx, dy, dz):
     return 1 if top > 0.0 else (-1 if top < 0.0 else 0)
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def power_test_exact_ws(ws, ax, ay, az, aw, bx, by, bz, bw, cx, cy, cz, cw, dx, dy, dz, dw,
                    ex, ey, ez, ew):
     """Unperturbed power test by expansions in the workspace ``ws``; 2 if ``ws`` is too

@@ -43,7 +43,7 @@ RM_DEGENERATE = 3  # caller must rebuild from scratch
 RM_NOT_VERTEX = 4
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def _grow_tets(tv, tn, alive, mark):
     cap = tv.shape[0]
     tv2 = np.full((2 * cap, 4), -2, dtype=np.int32)
@@ -57,7 +57,7 @@ def _grow_tets(tv, tn, alive, mark):
     return tv2, tn2, alive2, mark2
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def _work(w):
     h = 16
     while h < 8 * w + 32:
@@ -67,7 +67,7 @@ def _work(w):
             np.zeros(h, dtype=np.int32), np.zeros(h, dtype=np.int64))
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def triangulate_small(pts, wts, rank, weighted):
     """Regular triangulation of a few points inserted in index order.
 
@@ -116,7 +116,7 @@ def triangulate_small(pts, wts, rank, weighted):
     return True, tv, tn, alive, meta, vstat
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def _parity(x, y):
     """+1 if tuple ``x`` is an even permutation of ``y`` (same elements), -1 if odd."""
     perm = np.empty(4, dtype=np.int64)

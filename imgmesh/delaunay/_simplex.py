@@ -52,7 +52,7 @@ def find_simplex(pts, cand):
     return res
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def link_brute(tv, tn, tets):
     """Set the neighbours among the tetrahedra ``tets`` by comparing faces (small sets only)."""
     m = tets.shape[0]

@@ -21,7 +21,7 @@ PLAN_SHAPE = 4  # the predicted star is not a proper cone (inverted tet, open li
 PLAN_INTERFACE = 5  # an interface face would change
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", no_cpython_wrapper=True)
 def _dihedral_cos(ax, ay, az, bx, by, bz, cx, cy, cz, dx, dy, dz):
     """Cosine of the dihedral angle at edge ab between faces abc and abd."""
     ex, ey, ez = bx - ax, by - ay, bz - az
@@ -35,7 +35,7 @@ def _dihedral_cos(ax, ay, az, bx, by, bz, cx, cy, cz, dx, dy, dz):
     return (n1x * n2x + n1y * n2y + n1z * n2z) / den
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def _min_dihedral_xyz(P):
     best = 1.0
     for e in range(6):
@@ -69,7 +69,7 @@ def min_dihedral(points, a, b, c, d):
     return _min_dihedral_xyz(P)
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def _signed6(points, a, b, c, d):
     ax, ay, az = points[a, 0], points[a, 1], points[a, 2]
     bx, by, bz = points[b, 0] - ax, points[b, 1] - ay, points[b, 2] - az
@@ -78,7 +78,7 @@ def _signed6(points, a, b, c, d):
     return bx * (cy * dz - cz * dy) - by * (cx * dz - cz * dx) + bz * (cx * dy - cy * dx)
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def _power_to_orthosphere(points, weights, tv, t, px, py, pz, w):
     """Power distance of the weighted point ``(p, w)`` to the orthosphere of tet ``t``
     (negative: in conflict); +inf for a flat tet."""
@@ -320,7 +320,7 @@ def region_min_dihedral(points, quads, labels):
     return q_min
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", no_cpython_wrapper=True)
 def _sorted3(a, b, c):
     if a > b:
         a, b = b, a
@@ -331,7 +331,7 @@ def _sorted3(a, b, c):
     return a, b, c
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def _find_face(keys, n, a, b, c):
     for k in range(n):
         if keys[k, 0] == a and keys[k, 1] == b and keys[k, 2] == c:
@@ -339,7 +339,7 @@ def _find_face(keys, n, a, b, c):
     return -1
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def _position(ids, x):
     """Index of ``x`` in the short array ``ids`` (-1 if absent)."""
     for q in range(ids.shape[0]):
@@ -348,7 +348,7 @@ def _position(ids, x):
     return -1
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def _old_faces(removed, removed_labels):
     """Faces of the removed tets: sorted triples, the label on one side (and the other side's
     when two removed tets share the face), and how many removed tets have it; ``n`` used rows."""
@@ -542,7 +542,7 @@ def vertex_interface(v, star, tv, tn, tet_labels, points, normal):
     return n, lo, hi, best
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def _orient(ax, ay, az, bx, by, bz, cx, cy, cz, dx, dy, dz):
     bx, by, bz = bx - ax, by - ay, bz - az
     cx, cy, cz = cx - ax, cy - ay, cz - az
@@ -550,12 +550,12 @@ def _orient(ax, ay, az, bx, by, bz, cx, cy, cz, dx, dy, dz):
     return bx * (cy * dz - cz * dy) - by * (cx * dz - cz * dx) + bz * (cx * dy - cy * dx)
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def _coord(points, u, v, old, d):
     return old[d] if u == v else points[u, d]
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def _triangle_circumradius(points, a, b, c):
     ux, uy, uz = points[b, 0] - points[a, 0], points[b, 1] - points[a, 1], points[b, 2] - points[a, 2]
     wx, wy, wz = points[c, 0] - points[a, 0], points[c, 1] - points[a, 1], points[c, 2] - points[a, 2]
