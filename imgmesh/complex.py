@@ -98,9 +98,7 @@ class LabelledComplex:
 
     def finite_mask(self) -> np.ndarray:
         """(T,) bool: live tets with four finite vertices."""
-        tri = self.triangulation
-        cap = self.n_rows
-        return tri.tet_alive[:cap] & (tri.tet_vertices[:cap] >= 0).all(axis=1)
+        return self.triangulation.finite_mask(self.n_rows)
 
     def labelled_mask(self) -> np.ndarray:
         """(T,) bool: live finite tets with a non-zero label (the mesh's tets)."""

@@ -152,6 +152,13 @@ def test_locate_and_centers():
     inc = tri.incident_tets(7)
     assert np.all(np.any(tri.tet_vertices[inc] == 7, axis=1))
     assert inc.size == np.sum(np.any(tri.tet_vertices[tri.tet_alive] == 7, axis=1))
+    # the finite mask of any number of rows, against numpy
+    tri.remove(3)  # (dead rows among the live ones)
+    reference = tri.tet_alive & (tri.tet_vertices >= 0).all(axis=1)
+    assert not reference[tri.finite_tet_ids().max() + 1:].any()
+    for rows in (tri.capacity, tri.finite_tet_ids().max() + 1, 17, 0):
+        np.testing.assert_array_equal(tri.finite_mask(rows), reference[:rows])
+    np.testing.assert_array_equal(np.flatnonzero(tri.finite_mask()), tri.finite_tet_ids())
 
 
 def test_pending_degenerate_start():

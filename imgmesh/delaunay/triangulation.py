@@ -776,8 +776,19 @@ class Triangulation:
 
     def finite_tet_ids(self) -> np.ndarray:
         """(M,) int32 ids of the live finite tets."""
+        return np.flatnonzero(self.finite_mask()).astype(np.int32)
+
+    def finite_mask(self, rows: int | None = None) -> np.ndarray:
+        """(rows,) bool: which of the first ``rows`` tet rows (default: the rows in use) are live
+        tets with four finite vertices (one compiled pass; rows past those in use are False)."""
         used = int(self._meta[_k.M_USED])
-        return np.flatnonzero(_q.finite_mask(self._tv, self._alive, used)).astype(np.int32)
+        mask = _q.finite_mask(self._tv, self._alive, used)
+        if rows is None or rows == used:
+            return mask
+        out = np.zeros(rows, np.bool_)
+        k = min(rows, used)
+        out[:k] = mask[:k]
+        return out
 
     def finite_tets(self) -> np.ndarray:
         """(M, 4) int32 vertex ids of the live finite tets, positively oriented."""
