@@ -75,6 +75,19 @@ def exit_code_for_signal(signum: int) -> int:
     return 128 + int(signum)
 
 
+#: Seconds after which a signal that arrived inside a finaliser is raised again.
+FINALIZER_RETRY = 0.005
+
+
+def _in_finalizer(frame) -> bool:
+    """Whether ``frame`` or a frame below it (its callers) is a ``__del__`` method."""
+    while frame is not None:
+        if frame.f_code.co_name == "__del__":
+            return True
+        frame = frame.f_back
+    return False
+
+
 class SignalGuard:
     """Handlers that turn SIGINT, SIGTERM, SIGHUP (and SIGALRM, the hard time limit) into
     :class:`Interrupted`, restored on exit. Only in the main thread; elsewhere it does nothing.
@@ -93,6 +106,13 @@ class SignalGuard:
     def _handler(self, signum, frame):
         if self.received is None:
             self.received = signum
+        if _in_finalizer(frame) and hasattr(signal, "setitimer") and signal.SIGALRM in self._old:
+            # Python prints and ignores an exception raised in a finaliser (numba and llvmlite
+            # free compiler objects in theirs): the run would go on and stderr would carry a
+            # traceback. Ask again just after, outside it (``received`` keeps this signal)
+            signal.setitimer(signal.ITIMER_REAL, FINALIZER_RETRY)
+            self._armed = True
+            return
         raise Interrupted(signum, signal_name(signum))
 
     def __enter__(self) -> "SignalGuard":

@@ -155,6 +155,35 @@ def test_a_signal_swallowed_below_is_raised_again(volume, tmp_path, monkeypatch,
     assert "interrupted (SIGTERM)" in capsys.readouterr().err
 
 
+def test_a_signal_inside_a_finaliser_is_raised_just_after_it(volume, tmp_path, monkeypatch, capsys):
+    """Python prints and ignores an exception raised in a ``__del__`` (numba and llvmlite free
+    compiler objects in theirs, so a hard time limit firing while a kernel compiles lands there):
+    the handler asks again just outside it, and stderr carries the one-line message only."""
+    ignored = []
+    monkeypatch.setattr(sys, "unraisablehook", lambda info: ignored.append(info))
+
+    class Finalised:
+        def __del__(self):
+            os.kill(os.getpid(), signal.SIGTERM)
+            deadline = time.monotonic() + 0.2
+            while time.monotonic() < deadline:  # (the handler runs here, inside __del__)
+                pass
+
+    reached = []
+
+    def finalising(oracle, *, progress, **kwargs):
+        Finalised()  # collected at once: its __del__ runs in this frame's callee
+        time.sleep(5)  # the signal is raised again here
+        reached.append(True)
+        raise AssertionError("not reached")
+
+    monkeypatch.setattr(imgmesh.api, "mesh", finalising)
+    assert cli.main(["mesh", str(volume), str(tmp_path / "o.vtu"), "--quiet"]) == 143
+    assert reached == [] and ignored == []
+    assert capsys.readouterr().err.strip() == "imgmesh: interrupted (SIGTERM); no output written"
+    assert not safety._in_finalizer(sys._getframe())
+
+
 # --------------------------------------------------------------------------------------------
 # 3: output = input
 
