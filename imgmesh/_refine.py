@@ -295,6 +295,68 @@ def select_independent(cand_points, cand_tet, cand_facet, order, use_encroachmen
 
 
 @njit(cache=True)
+def seeds_covered(seed_ids, seed_pairs, todo, todo_v, which, star, restricted, labels, tet_neighbors):
+    """Which seeds still to check (``todo``) have, for each non-zero label of their pair, a
+    restricted facet in their vertex's star with that label on one side.
+
+    Parameters
+    ----------
+    seed_ids : (S,) int64 vertex of each seed; seed_pairs : (S, 2) int64 its label pair
+    todo : (S,) bool
+    todo_v : (V,) int64, sorted, the vertices of the seeds to check
+    which, star : (K,) int64, the stars of ``todo_v`` (``Triangulation.incident_tets_of``)
+    restricted : (T, 4) bool; labels : (T,) int32; tet_neighbors : (T, 4) int32
+
+    Returns
+    -------
+    (S,) bool, False where not ``todo``. (A neighbour index of -1 reads the last row, as numpy's
+    indexing did in the code this replaces.)
+    """
+    nv = todo_v.shape[0]
+    nt = labels.shape[0]
+    start = np.zeros(nv + 1, np.int64)
+    for q in range(star.shape[0]):
+        t = star[q]
+        for i in range(4):
+            if restricted[t, i]:
+                start[which[q] + 1] += 2
+    for w in range(nv):
+        start[w + 1] += start[w]
+    sides = np.empty(start[nv], np.int64)
+    pos = start[:nv].copy()
+    for q in range(star.shape[0]):
+        t = star[q]
+        w = which[q]
+        for i in range(4):
+            if restricted[t, i]:
+                n = tet_neighbors[t, i]
+                sides[pos[w]] = labels[t]
+                sides[pos[w] + 1] = labels[n if n >= 0 else n + nt]
+                pos[w] += 2
+    covered = np.zeros(seed_ids.shape[0], np.bool_)
+    for s in range(seed_ids.shape[0]):
+        if not todo[s]:
+            continue
+        v = seed_ids[s]
+        w = np.searchsorted(todo_v, v)
+        found = w < nv and todo_v[w] == v
+        ok = True
+        for c in range(2):
+            p = seed_pairs[s, c]
+            if p == 0:
+                continue
+            seen = False
+            if found:
+                for x in range(start[w], start[w + 1]):
+                    if sides[x] == p:
+                        seen = True
+                        break
+            ok = ok and seen
+        covered[s] = ok
+    return covered
+
+
+@njit(cache=True)
 def merge_unique(a, b):
     """The values of ``a`` (ascending, without repeats) and ``b`` (ascending), ascending and
     once each (``np.unique(np.concatenate((a, b)))`` by a merge)."""

@@ -369,20 +369,13 @@ class _Refiner:
         todo_v = np.unique(self.seed_ids[todo])
         which, star = tri.incident_tets_of(todo_v)
         star = star.astype(np.int64)
-        star_v = todo_v[which]
-        tv = tri.tet_vertices[star]
-        on_face = self.restricted[star]
-        k, i = np.nonzero(on_face)
-        lab_t = self.label[star[k]].astype(np.int64)
-        lab_n = self.label[tri.tet_neighbors[star[k], i]].astype(np.int64)
-        top = int(max(self.seed_pairs.max(initial=0), lab_t.max(initial=0), lab_n.max(initial=0))) + 1
-        vertex_label = np.concatenate([star_v[k] * top + lab_t, star_v[k] * top + lab_n])
-        has = [np.isin(self.seed_ids * top + self.seed_pairs[:, c], vertex_label) | (self.seed_pairs[:, c] == 0)
-               for c in (0, 1)]
-        covered = has[0] & has[1]
+        covered = K.seeds_covered(self.seed_ids, self.seed_pairs, todo, todo_v, which, star, self.restricted,
+                                  self.label, tri.tet_neighbors)
         pending_mask = todo & ~covered
         if not pending_mask.any():
             return np.zeros(0, np.int64)
+        star_v = todo_v[which]
+        tv = tri.tet_vertices[star]
         # the finite tets around each pending seed
         pending = np.unique(self.seed_ids[pending_mask])
         finite = (tv >= 0).all(axis=1) & np.isin(star_v, pending)

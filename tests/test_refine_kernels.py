@@ -659,3 +659,38 @@ def test_incident_tets_of_many_vertices(kind_data, seed):
     assert (np.diff(which) >= 0).all()
     for k, v in enumerate(vertices.tolist()):
         np.testing.assert_array_equal(tets[which == k], tri.incident_tets(v))
+
+
+def _seeds_covered_reference(seed_ids, seed_pairs, todo, todo_v, which, star, restricted, labels, tet_neighbors):
+    """The numpy form the refinement used (keys vertex * top + label, np.isin)."""
+    star_v = todo_v[which]
+    k, i = np.nonzero(restricted[star])
+    lab_t = labels[star[k]].astype(np.int64)
+    lab_n = labels[tet_neighbors[star[k], i]].astype(np.int64)
+    top = int(max(seed_pairs.max(initial=0), lab_t.max(initial=0), lab_n.max(initial=0))) + 1
+    keys = np.concatenate([star_v[k] * top + lab_t, star_v[k] * top + lab_n])
+    has = [np.isin(seed_ids * top + seed_pairs[:, c], keys) | (seed_pairs[:, c] == 0) for c in (0, 1)]
+    return todo & has[0] & has[1]
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_seeds_covered_matches_the_numpy_form(seed):
+    """Seed coverage (a restricted facet with each non-zero label of the seed's pair in its
+    vertex's star) against the numpy code it replaces, on a random triangulation with random
+    labels, restricted facets and seeds (some of label 0, some not to check)."""
+    rng = np.random.default_rng(seed)
+    tri = Triangulation.from_points(rng.random((300, 3)))
+    n_tets = tri.capacity
+    labels = rng.integers(0, 4, n_tets).astype(np.int32)
+    restricted = rng.random((n_tets, 4)) < 0.02
+    seed_ids = rng.choice(tri.n_vertices, 80, replace=False).astype(np.int64)
+    seed_pairs = np.sort(rng.integers(0, 4, (80, 2)), axis=1).astype(np.int64)
+    todo = rng.random(80) < 0.8
+    todo_v = np.unique(seed_ids[todo])
+    which, star = tri.incident_tets_of(todo_v)
+    star = star.astype(np.int64)
+    args = (seed_ids, seed_pairs, todo, todo_v, which, star, restricted, labels, tri.tet_neighbors)
+    got = K.seeds_covered(*args)
+    want = _seeds_covered_reference(*args)
+    np.testing.assert_array_equal(got, want)
+    assert 0 < want.sum() < todo.sum()  # (both outcomes occur)
