@@ -234,10 +234,17 @@ def repair(complex_: LabelledComplex, *, max_passes: int = 20) -> dict:
 
 
 def _patch_ids(pairs) -> np.ndarray:
-    """Dense patch index of each face from its (F, 2) label pair."""
+    """Dense patch index of each face from its (F, 2) label pair: the rank of its pair among
+    the pairs present, in key order (as ``np.unique(key, return_inverse=True)`` numbers them;
+    by a table of the keys when they are few, as label values are, else by that sort)."""
     pairs = np.asarray(pairs, np.int64)
     key = pairs[:, 0] * (int(pairs[:, 1].max()) + 1 if len(pairs) else 1) + pairs[:, 1]
-    return np.unique(key, return_inverse=True)[1].reshape(-1).astype(np.int64)
+    top = int(key.max()) + 1 if len(key) else 0
+    if len(key) == 0 or key.min() < 0 or top > 4 * len(key) + (1 << 16):
+        return np.unique(key, return_inverse=True)[1].reshape(-1).astype(np.int64)
+    present = np.zeros(top, np.bool_)
+    present[key] = True
+    return (np.cumsum(present) - 1)[key].astype(np.int64)
 
 
 def non_manifold_faces(faces, pairs) -> np.ndarray:

@@ -478,3 +478,16 @@ def test_non_manifold_faces_reference(seed):
         np.testing.assert_array_equal(got, _non_manifold_faces_reference(faces, pairs))
         problems += int((got >= 0).any())
     assert 5 <= problems < 40  # both manifold and non-manifold face sets were checked
+
+
+@pytest.mark.parametrize("top", [3, 200, 2**20])
+def test_patch_ids_are_the_ranks_of_the_pairs(top):
+    """Dense patch ids (by a table of the keys, or by a sort when the label values are huge)
+    number the pairs present as np.unique does."""
+    from imgmesh.topology import _patch_ids
+
+    rng = np.random.default_rng(top % 97)
+    pairs = np.sort(rng.integers(0, top, (500, 2)), axis=1)
+    key = pairs[:, 0] * (int(pairs[:, 1].max()) + 1) + pairs[:, 1]
+    np.testing.assert_array_equal(_patch_ids(pairs), np.unique(key, return_inverse=True)[1])
+    assert len(_patch_ids(np.zeros((0, 2), np.int64))) == 0
