@@ -48,8 +48,8 @@ def facet_segments(ids, changed_mark, tet_vertices, tet_neighbors, labels, cc, p
     """
     cap = ids.shape[0] * 4
     rows = np.empty((cap, 4), np.int64)
-    a = np.empty((cap, 3))
-    b = np.empty((cap, 3))
+    a = np.empty((cap, 3), np.float64)
+    b = np.empty((cap, 3), np.float64)
     r = 0
     diag = 0.0
     for c in range(3):
@@ -131,9 +131,9 @@ def facet_shape(rows, tet_vertices, points, centers, vertex_kind, surface_kind):
     vertices : (R, 3) int64, the facet's vertex ids
     """
     m = rows.shape[0]
-    rf2 = np.empty(m)
-    dist = np.empty(m)
-    sin_min = np.empty(m)
+    rf2 = np.empty(m, np.float64)
+    dist = np.empty(m, np.float64)
+    sin_min = np.empty(m, np.float64)
     off = np.zeros(m, np.bool_)
     verts = np.empty((m, 3), np.int64)
     for k in range(m):
@@ -200,7 +200,7 @@ def select_independent(cand_points, cand_tet, cand_facet, order, use_encroachmen
     k_total = cand_points.shape[0]
     accepted = np.zeros(k_total, np.bool_)
     dropped = np.zeros(k_total, np.bool_)
-    out_points = np.empty((k_total, 3))
+    out_points = np.empty((k_total, 3), np.float64)
     out_facet = np.full((k_total, 2), -1, np.int64)
     vs = visit_stamp0
     for oi in range(order.shape[0]):
@@ -294,6 +294,21 @@ def select_independent(cand_points, cand_tet, cand_facet, order, use_encroachmen
     return accepted, out_points, out_facet, dropped, vs
 
 
+@njit(cache=True, no_cpython_wrapper=True)
+def sorted_position(a, x):
+    """``np.searchsorted(a, x)`` for an ascending 1-D ``a`` (the first index with ``a[i] >= x``),
+    written out: numba's searchsorted is several kernels more to compile on a first run."""
+    lo = 0
+    hi = a.shape[0]
+    while lo < hi:
+        mid = (lo + hi) >> 1
+        if a[mid] < x:
+            lo = mid + 1
+        else:
+            hi = mid
+    return lo
+
+
 @njit(cache=True)
 def seeds_covered(seed_ids, seed_pairs, todo, todo_v, which, star, restricted, labels, tet_neighbors):
     """Which seeds still to check (``todo``) have, for each non-zero label of their pair, a
@@ -338,7 +353,7 @@ def seeds_covered(seed_ids, seed_pairs, todo, todo_v, which, star, restricted, l
         if not todo[s]:
             continue
         v = seed_ids[s]
-        w = np.searchsorted(todo_v, v)
+        w = sorted_position(todo_v, v)
         found = w < nv and todo_v[w] == v
         ok = True
         for c in range(2):

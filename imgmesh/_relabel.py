@@ -6,6 +6,8 @@ import math
 import numpy as np
 from numba import njit
 
+from ._refine import sorted_position
+
 # Faces of a positively oriented tet, face k opposite local vertex k, normals outward (the
 # same table as imgmesh.geometry.OUTWARD_FACES).
 FACE_VERTICES = np.array([[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]], dtype=np.int64)
@@ -49,7 +51,7 @@ def _touches(dense, keys, key):
     sorted int64 ``keys``."""
     if dense.shape[0] > 0:
         return dense[key]
-    pos = np.searchsorted(keys, key)
+    pos = sorted_position(keys, key)
     return pos < keys.shape[0] and keys[pos] == key
 
 

@@ -236,7 +236,7 @@ def run_components(row_start, k0, k1, lab, nj, connectivity):
 @njit(cache=True, inline="always", no_cpython_wrapper=True)
 def _half_box(minv, radius):
     """Half widths, in index units along each axis, of the box around a ball of ``radius``."""
-    half = np.empty(3)
+    half = np.empty(3, np.float64)
     for d in range(3):
         half[d] = radius * np.sqrt(minv[d, 0] ** 2 + minv[d, 1] ** 2 + minv[d, 2] ** 2)
     return half
@@ -637,11 +637,11 @@ def pair_groups(out_l, out_w, size):
             n2 += 1
     a = np.empty(n2, np.int64)
     b = np.empty(n2, np.int64)
-    d = np.empty(n2)
-    w0 = np.empty(n2)  # the two weights, compact (the gathers below read these, not out_w)
-    w1 = np.empty(n2)
+    d = np.empty(n2, np.float64)
+    w0 = np.empty(n2, np.float64)  # the two weights, compact (the gathers below read these, not out_w)
+    w1 = np.empty(n2, np.float64)
     rest_l = np.empty((m - n2, 3), np.int64)
-    rest_w = np.empty((m - n2, 3))
+    rest_w = np.empty((m - n2, 3), np.float64)
     p = 0
     r = 0
     for n in range(m):
@@ -658,11 +658,11 @@ def pair_groups(out_l, out_w, size):
                 rest_w[r, c] = out_w[n, c]
             r += 1
     order = pair_order(a, b, d, size)
-    ds = np.empty(n2)
-    wa = np.empty(n2)
-    wb = np.empty(n2)
-    sa = np.zeros(n2 + 1)
-    sb = np.zeros(n2 + 1)
+    ds = np.empty(n2, np.float64)
+    wa = np.empty(n2, np.float64)
+    wb = np.empty(n2, np.float64)
+    sa = np.zeros(n2 + 1, np.float64)
+    sb = np.zeros(n2 + 1, np.float64)
     first = np.zeros(n2, np.bool_)  # where a pair's group starts
     ngroup = 0
     last_a = -1

@@ -762,7 +762,7 @@ def _room_for(out_l, out_w, m, more, max_rows):
     if max_rows >= 0:
         size = min(size, max(max_rows + 1 + more, m + more))
     grown_l = np.empty((size, 3), np.int64)
-    grown_w = np.empty((size, 3))
+    grown_w = np.empty((size, 3), np.float64)
     zero = np.int64(0)  # (not the literal 0: one compilation of _copy_rows)
     _copy_rows(out_l, out_w, zero, m, grown_l, grown_w, zero)
     return grown_l, grown_w
@@ -802,7 +802,7 @@ def linear_calibration_samples(grid, q, margin, fixed, max_rows):
     col = np.empty(nk + 2, np.int64)
     slab = (nj + 1) * (nk + 1) * q * q * q  # the most samples one slab can store
     out_l = np.empty((slab, 3), np.int64)
-    out_w = np.empty((slab, 3))
+    out_w = np.empty((slab, 3), np.float64)
     m = np.int64(0)  # (a literal 0 would compile _room_for once more)
     seq = 0
     for i0 in range(-1, ni):
@@ -863,7 +863,7 @@ def linear_calibration_samples_parallel(grid, q, margin, fixed, max_rows, window
     per_window = max(1, min(nslab, CALIBRATION_CHUNK_TABLE // nlab))  # slabs a window may hold
     slab = (nj + 1) * (nk + 1) * q3  # the most samples one slab can store
     out_l = np.empty((slab, 3), np.int64)
-    out_w = np.empty((slab, 3))
+    out_w = np.empty((slab, 3), np.float64)
     m = np.int64(0)  # (a literal 0 would compile _room_for once more)
     s = 0
     while s < nslab:
@@ -873,9 +873,9 @@ def linear_calibration_samples_parallel(grid, q, margin, fixed, max_rows, window
         nw = e - s
         rows = seq0[e] - seq0[s]
         win_l = np.empty((rows, 3), np.int64)
-        win_w = np.empty((rows, 3))
+        win_w = np.empty((rows, 3), np.float64)
         counts = np.zeros(nw, np.int64)
-        table = np.zeros((nw, nlab))
+        table = np.zeros((nw, nlab), np.float64)
         for i in prange(nw):
             labs = np.empty(8, np.int64)
             ws = np.empty(8, np.float64)

@@ -328,6 +328,11 @@ def test_relabel_kernel_matches_reference():
         n = relabel_by_centroid(cand, new, max_r, tv, tn, points, work, sin_bound, dense, np.zeros(0, np.int64),
                                 n_labels, sliver)
         np.testing.assert_array_equal(work, ref)
+        # the same with the sorted keys instead of the dense table (the binary search of _touches)
+        by_keys = label.copy()
+        relabel_by_centroid(cand, new, max_r, tv, tn, points, by_keys, sin_bound, np.zeros(0, np.bool_), touching,
+                            n_labels, sliver)
+        np.testing.assert_array_equal(by_keys, ref)
         sparse = label.copy()  # the sorted-keys lookup gives the same
         relabel_by_centroid(cand, new, max_r, tv, tn, points, sparse, sin_bound, np.zeros(0, np.bool_), touching,
                             n_labels, sliver)

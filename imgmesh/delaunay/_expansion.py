@@ -112,11 +112,11 @@ def diff_expansion(a, b):
     av = x + bv
     y = (a - av) + (bv - b)
     if y != 0.0:
-        out = np.empty(2)
+        out = np.empty(2, np.float64)
         out[0] = y
         out[1] = x
         return out
-    out = np.empty(1)
+    out = np.empty(1, np.float64)
     out[0] = x
     return out
 
@@ -126,7 +126,7 @@ def exp_sum(e, f):
     """Exact ``e + f`` of two nonoverlapping expansions (Fast-Expansion-Sum, zero elimination)."""
     ne = e.shape[0]
     nf = f.shape[0]
-    h = np.empty(ne + nf)
+    h = np.empty(ne + nf, np.float64)
     i = 0
     j = 0
     # Take the components in order of increasing magnitude (a merge).
@@ -158,7 +158,7 @@ def exp_sum(e, f):
 def exp_scale(e, b):
     """Exact ``e * b`` for an expansion ``e`` and a double ``b`` (Scale-Expansion, zero elim.)."""
     ne = e.shape[0]
-    h = np.empty(2 * ne)
+    h = np.empty(2 * ne, np.float64)
     n = 0
     q, low = two_product(e[0], b)
     if low != 0.0:

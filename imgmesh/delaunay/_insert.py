@@ -535,7 +535,7 @@ def fill_cavity(tv, tn, alive, meta, vstat, vtet, vmark, cav, ncav, bnd, nb, new
     meta[M_NALIVE] += nb - ncav
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def insert_vertex(pts, wts, rank, vstat, vtet, vmark, tv, tn, alive, mark, meta,
                   cav, bnd, newt, hkey, hval, hstamp, v, hint):
     """Insert vertex ``v`` (coordinates already in ``pts[v]``).

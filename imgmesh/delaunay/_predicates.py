@@ -134,7 +134,7 @@ def orient2d_exact(ax, ay, bx, by, cx, cy):
         return -1
     size = 64  # always enough for two-component differences; grown if it ever were not
     while True:
-        r = orient2d_exact_ws(np.empty(size), ax, ay, bx, by, cx, cy)
+        r = orient2d_exact_ws(np.empty(size, np.float64), ax, ay, bx, by, cx, cy)
         if r != 2:
             return r
         size *= 16
@@ -164,7 +164,7 @@ def _orient3d_slow(ax, ay, az, bx, by, bz, cx, cy, cz, dx, dy, dz, det, perm):
     # not calling it keeps it and the allocating expansion kernels out of every compilation)
     size = _WS_ORIENT
     while True:
-        r = orient3d_exact_ws(np.empty(size), ax, ay, az, bx, by, bz, cx, cy, cz, dx, dy, dz)
+        r = orient3d_exact_ws(np.empty(size, np.float64), ax, ay, az, bx, by, bz, cx, cy, cz, dx, dy, dz)
         if r != 2:
             return r
         size *= 16
@@ -304,7 +304,7 @@ def _power_test_slow(ax, ay, az, aw, bx, by, bz, bw, cx, cy, cz, cw, dx, dy, dz,
     # allocates, gives the same sign and stays out of the compilation)
     size = _WS_POWER
     while True:
-        r = power_test_exact_ws(np.empty(size), ax, ay, az, aw, bx, by, bz, bw, cx, cy, cz, cw,
+        r = power_test_exact_ws(np.empty(size, np.float64), ax, ay, az, aw, bx, by, bz, bw, cx, cy, cz, cw,
                                 dx, dy, dz, dw, ex, ey, ez, ew)
         if r != 2:
             return r

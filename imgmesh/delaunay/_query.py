@@ -78,9 +78,11 @@ def relabel_tets(tv, meta, base, rank, ids, n_ids):
 
 
 @njit(cache=True)
-def distinct_sorted(ids, n, seen, alive_only, alive):
-    """The distinct values of ``ids[:n]`` in ascending order (those with ``alive[t]`` when
-    ``alive_only``); ``seen`` is a False scratch array over tet slots, left False."""
+def distinct(ids, n, seen, alive_only, alive):
+    """The distinct values of ``ids[:n]`` in the order they first occur (those with
+    ``alive[t]`` when ``alive_only``); ``seen`` is a False scratch array over tet slots, left
+    False. (Callers sort the result with numpy: numba's sort would be a few seconds more to
+    compile on a first run.)"""
     out = np.empty(n, np.int64)
     k = 0
     for q in range(n):
@@ -89,10 +91,9 @@ def distinct_sorted(ids, n, seen, alive_only, alive):
             seen[t] = True
             out[k] = t
             k += 1
-    out = np.sort(out[:k])
     for q in range(k):
         seen[out[q]] = False
-    return out
+    return out[:k]
 
 
 @njit(cache=True)

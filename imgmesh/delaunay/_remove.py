@@ -182,8 +182,8 @@ def remove_vertex(pts, wts, rank, vstat, vtet, vmark, tv, tn, alive, mark, meta,
     lk = np.sort(lk[:nl])
     if nl < 4:
         return RM_DEGENERATE
-    lp = np.empty((nl, 3))
-    lw = np.empty(nl)
+    lp = np.empty((nl, 3), np.float64)
+    lw = np.empty(nl, np.float64)
     lrank = np.empty(nl, dtype=np.int64)
     for a in range(nl):
         u = lk[a]

@@ -33,7 +33,7 @@ def hilbert_keys(points, lo, hi):
     n = points.shape[0]
     keys = np.empty(n, dtype=np.int64)
     side = (1 << _BITS) - 1
-    scale = np.empty(3)
+    scale = np.empty(3, np.float64)
     for d in range(3):
         ext = hi[d] - lo[d]
         scale[d] = side / ext if ext > 0.0 else 0.0

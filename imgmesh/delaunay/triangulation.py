@@ -375,7 +375,7 @@ class Triangulation:
         res = self._insert_ids(seq, log)
         n_log = int(self._meta[_k.M_NLOG]) if log.shape[0] else -1
         # a slot can be made, killed and made again within the batch: each row once
-        created = (_q.distinct_sorted(log, n_log, self._scratch(), False, self._alive).astype(np.int32)
+        created = (np.sort(_q.distinct(log, n_log, self._scratch(), False, self._alive)).astype(np.int32)
                    if n_log >= 0 else _NO_LOG)
         # relabel internal id base + j -> final id base + order[j]
         rank = self._rank
@@ -426,7 +426,7 @@ class Triangulation:
         else:
             ids = (self._track_logs[0] if len(self._track_logs) == 1 else np.concatenate(self._track_logs)) \
                 if self._track_logs else _NO_LOG
-            out = _q.distinct_sorted(ids, len(ids), self._scratch(), True, self._alive)
+            out = np.sort(_q.distinct(ids, len(ids), self._scratch(), True, self._alive))
         self.track_changes(True)
         return out
 

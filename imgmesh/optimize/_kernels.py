@@ -63,7 +63,7 @@ def _min_dihedral_xyz(P):
 @njit(cache=True)
 def min_dihedral(points, a, b, c, d):
     """Smallest dihedral angle (degrees) of tet ``abcd`` (0 for a degenerate one)."""
-    P = np.empty((4, 3))
+    P = np.empty((4, 3), np.float64)
     for i, u in enumerate((a, b, c, d)):
         P[i, 0], P[i, 1], P[i, 2] = points[u, 0], points[u, 1], points[u, 2]
     return _min_dihedral_xyz(P)
@@ -283,8 +283,8 @@ def star_quality(points, quads, labels, v, cand):
     the labelled tets of ``quads`` (its star, ``labels != 0``) with ``v`` moved there and the
     star's combinatorics kept; -1 when a tet of the star would be inverted or flat."""
     n = quads.shape[0]
-    out = np.empty(cand.shape[0])
-    P = np.empty((4, 3))
+    out = np.empty(cand.shape[0], np.float64)
+    P = np.empty((4, 3), np.float64)
     for c in range(cand.shape[0]):
         q_min = 180.0
         ok = True
@@ -629,7 +629,7 @@ def relabel_region_flexible(tv, tn, tet_labels, created, removed, removed_labels
             q0, q1, q2, q3 = removed[d, 0], removed[d, 1], removed[d, 2], removed[d, 3]
             if q0 < 0 or q1 < 0 or q2 < 0 or q3 < 0:
                 continue
-            P = np.empty((4, 3))
+            P = np.empty((4, 3), np.float64)
             for i in range(4):
                 for dd in range(3):
                     P[i, dd] = _coord(points, removed[d, i], v, old_point, dd)
@@ -696,7 +696,7 @@ def relabel_region_flexible(tv, tn, tet_labels, created, removed, removed_labels
             lo, hi = (la, lb) if la < lb else (lb, la)
             if side == 0:
                 # old geometry: v at its old point
-                T = np.empty((3, 3))
+                T = np.empty((3, 3), np.float64)
                 for i in range(3):
                     u = a if i == 0 else (b if i == 1 else c)
                     for dd in range(3):
@@ -805,8 +805,8 @@ def relabel_region_flexible(tv, tn, tet_labels, created, removed, removed_labels
 @njit(cache=True)
 def tets_min_dihedral(points, tv, ids):
     """Smallest dihedral angle (degrees) of each tet row ``ids`` of ``tv``."""
-    out = np.empty(ids.shape[0])
-    P = np.empty((4, 3))  # (min_dihedral's corner table, allocated once)
+    out = np.empty(ids.shape[0], np.float64)
+    P = np.empty((4, 3), np.float64)  # (min_dihedral's corner table, allocated once)
     for k in range(ids.shape[0]):
         t = ids[k]
         for i in range(4):
@@ -844,7 +844,7 @@ def insertion_plan(points, tv, tn, tet_labels, region, label, px, py, pz, mark, 
     q_old = 180.0
     q_new = 180.0
     m = 0
-    P = np.empty((4, 3))
+    P = np.empty((4, 3), np.float64)
     for k in range(n):
         t = region[k]
         q = min_dihedral(points, tv[t, 0], tv[t, 1], tv[t, 2], tv[t, 3])
