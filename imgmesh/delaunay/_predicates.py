@@ -200,8 +200,16 @@ def _orient3d_dd(ax, ay, az, bx, by, bz, cx, cy, cz, dx, dy, dz, perm):
     # determinant is a multiple of q**3; if that exceeds the error bound it must be zero.
     if (uxl == 0.0 and uyl == 0.0 and uzl == 0.0 and vxl == 0.0 and vyl == 0.0
             and vzl == 0.0 and wxl == 0.0 and wyl == 0.0 and wzl == 0.0):
-        q = min(_lowbit(uxh), _lowbit(uyh), _lowbit(uzh), _lowbit(vxh), _lowbit(vyh),
-                _lowbit(vzh), _lowbit(wxh), _lowbit(wyh), _lowbit(wzh))
+        # (two arguments at a time: numba compiles min once per argument count and types)
+        q = _lowbit(uxh)
+        q = min(q, _lowbit(uyh))
+        q = min(q, _lowbit(uzh))
+        q = min(q, _lowbit(vxh))
+        q = min(q, _lowbit(vyh))
+        q = min(q, _lowbit(vzh))
+        q = min(q, _lowbit(wxh))
+        q = min(q, _lowbit(wyh))
+        q = min(q, _lowbit(wzh))
         if q < np.inf and 2.0 * bound < q * q * q:
             return 0
     return 2
@@ -370,10 +378,23 @@ def _power_test_dd(ax, ay, az, aw, bx, by, bz, bw, cx, cy, cz, cw, dx, dy, dz, d
     if (xal == 0.0 and yal == 0.0 and zal == 0.0 and xbl == 0.0 and ybl == 0.0 and zbl == 0.0
             and xcl == 0.0 and ycl == 0.0 and zcl == 0.0 and xdl == 0.0 and ydl == 0.0
             and zdl == 0.0 and wal == 0.0 and wbl == 0.0 and wcl == 0.0 and wdl == 0.0):
-        q = min(_lowbit(xah), _lowbit(yah), _lowbit(zah), _lowbit(xbh), _lowbit(ybh),
-                _lowbit(zbh), _lowbit(xch), _lowbit(ych), _lowbit(zch), _lowbit(xdh),
-                _lowbit(ydh), _lowbit(zdh))
-        qw = min(_lowbit(wah), _lowbit(wbh), _lowbit(wch), _lowbit(wdh))
+        # (two arguments at a time, as in _orient3d_dd)
+        q = _lowbit(xah)
+        q = min(q, _lowbit(yah))
+        q = min(q, _lowbit(zah))
+        q = min(q, _lowbit(xbh))
+        q = min(q, _lowbit(ybh))
+        q = min(q, _lowbit(zbh))
+        q = min(q, _lowbit(xch))
+        q = min(q, _lowbit(ych))
+        q = min(q, _lowbit(zch))
+        q = min(q, _lowbit(xdh))
+        q = min(q, _lowbit(ydh))
+        q = min(q, _lowbit(zdh))
+        qw = _lowbit(wah)
+        qw = min(qw, _lowbit(wbh))
+        qw = min(qw, _lowbit(wch))
+        qw = min(qw, _lowbit(wdh))
         if q < np.inf:
             quantum = min(q * q, qw) * q * q * q
             if 2.0 * bound < quantum:

@@ -170,14 +170,14 @@ def power_test_exact_ws(ws, ax, ay, az, aw, bx, by, bz, bw, cx, cy, cz, cw, dx, 
     m2o, m2n, t = w_minor3(ws, xao, xan, xco, xcn, xdo, xdn, cdo, cdn, ado, adn, aco, acn, t)
     m3o, m3n, t = w_minor3(ws, xao, xan, xbo, xbn, xdo, xdn, bdo, bdn, ado, adn, abo, abn, t)
     m4o, m4n, t = w_minor3(ws, xao, xan, xbo, xbn, xco, xcn, bco, bcn, aco, acn, abo, abn, t)
-    if min(lan, lbn, lcn, ldn, m1n, m2n, m3n, m4n) < 0:
+    if lan < 0 or lbn < 0 or lcn < 0 or ldn < 0 or m1n < 0 or m2n < 0 or m3n < 0 or m4n < 0:
         return 2
     # P = lb*M(acd) + ld*M(abc) - la*M(bcd) - lc*M(abd); the test is -sign(P).
     p1o, p1n, t = w_mul(ws, lbo, lbn, m2o, m2n, t)
     p2o, p2n, t = w_mul(ws, ldo, ldn, m4o, m4n, t)
     n1o, n1n, t = w_mul(ws, lao, lan, m1o, m1n, t)
     n2o, n2n, t = w_mul(ws, lco, lcn, m3o, m3n, t)
-    if min(p1n, p2n, n1n, n2n) < 0:
+    if p1n < 0 or p2n < 0 or n1n < 0 or n2n < 0:
         return 2
     po, pn, t = w_sum(ws, p1o, p1n, p2o, p2n, t)
     no, nn, t = w_sum(ws, n1o, n1n, n2o, n2n, t)
