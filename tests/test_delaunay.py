@@ -278,3 +278,64 @@ def test_insert_validation():
     n = tri.n_vertices
     assert tri.insert([0.3, 0.3, 0.3], hint=np.int64(tri.finite_tet_ids()[0])).vertex == n
     tri.check()
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.tuples(*(st.integers(-2, 2),) * 3), min_size=0, max_size=14),
+       st.sampled_from([1.0, 0.1, 2.0**-30, 3.0]), st.booleans())
+def test_first_simplex_in_numpy_equals_the_kernel(coords, scale, free_slots):
+    """A triangulation starts itself in numpy (``triangulation._first_simplex``,
+    ``_build_simplex``: no kernel to compile for four points); vertex removal uses the kernels
+    ``_simplex.find_simplex`` / ``make_simplex``. Both pick the same positions on degenerate
+    sets (repeated, collinear, coplanar points; scaled lattices whose filters cannot decide) and
+    build the same slots, rows and links, the free list included."""
+    from imgmesh.delaunay import _insert as K
+    from imgmesh.delaunay import _simplex
+    from imgmesh.delaunay.triangulation import _build_simplex, _first_simplex
+
+    pts = np.array(coords, dtype=np.float64).reshape(-1, 3) * scale + 0.25 * scale
+    cand = np.arange(len(pts), dtype=np.int64)
+    got = _first_simplex(pts, cand)
+    want = _simplex.find_simplex(pts, cand)
+    np.testing.assert_array_equal(got, want)
+    if got[3] < 0:
+        return
+    first = cand[got]
+    arrays = []
+    for build in ("numpy", "kernel"):
+        tri = Triangulation(capacity=16)
+        tri._pts = np.ascontiguousarray(pts)
+        tri._vstat = np.full(len(pts), K.V_PENDING, tri._vstat.dtype)
+        tri._vtet = np.full(len(pts), -1, tri._vtet.dtype)
+        if free_slots:  # two slots released before the start: reused first
+            for t in (3, 1):
+                tri._alive[t] = False
+                tri._tn[t, 0] = tri._meta[K.M_FREE]
+                tri._meta[K.M_FREE] = t
+                tri._meta[K.M_NFREE] += 1
+            tri._meta[K.M_USED] = 4
+        if build == "numpy":
+            _build_simplex(tri, *[int(u) for u in first])
+        else:
+            _simplex.make_simplex(tri._pts, tri._vstat, tri._vtet, tri._tv, tri._tn, tri._alive, tri._meta,
+                                  *[int(u) for u in first])
+        arrays.append((tri._tv.copy(), tri._tn.copy(), tri._alive.copy(), tri._meta.copy(), tri._vstat.copy(),
+                       tri._vtet.copy()))
+    for x, y in zip(*arrays):
+        np.testing.assert_array_equal(x, y)
+
+
+def test_first_simplex_decides_nearly_collinear_points_exactly():
+    """Points a hair off a line (below the floating-point filter's reach) count as
+    non-collinear, as the kernel's exact stage says; a later point the filter certifies is
+    not preferred to them."""
+    from imgmesh.delaunay import _simplex
+    from imgmesh.delaunay.triangulation import _first_simplex
+
+    for k in range(1, 40):
+        pts = np.array([[0.5, 0.5, 0.5], [12.0, 12.0, 12.0], [24.0, 24.0, 24.0 + k * 2.0**-48],
+                        [0.0, 5.0, 1.0], [1.0, 2.0, 7.0]])
+        cand = np.arange(5, dtype=np.int64)
+        got = _first_simplex(pts, cand)
+        np.testing.assert_array_equal(got, _simplex.find_simplex(pts, cand))
+        assert got[2] == 2

@@ -1,5 +1,11 @@
 """Numba kernels that start a triangulation: the first affinely independent points and the
-first tet with its four infinite neighbours (state layout as in :mod:`imgmesh.delaunay._insert`)."""
+first tet with its four infinite neighbours (state layout as in :mod:`imgmesh.delaunay._insert`).
+
+Vertex removal (:mod:`imgmesh.delaunay._remove`) starts the small triangulations of a hole with
+them inside compiled code; a :class:`~imgmesh.delaunay.Triangulation` starts itself with their
+numpy forms (``triangulation._first_simplex`` and ``_build_simplex``: the same positions, slots
+and links), so that a first run compiles neither these two kernels nor the exact 2-D predicate
+just to place four points (``tests/test_delaunay.py`` checks that both forms agree)."""
 from __future__ import annotations
 
 import numpy as np

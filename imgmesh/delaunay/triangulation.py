@@ -47,12 +47,13 @@ from __future__ import annotations
 
 import logging
 import math
+from fractions import Fraction
 from typing import NamedTuple
 
 import numpy as np
 
 from . import _insert as _k
-from . import _simplex as _i
+from . import _predicates
 from . import _query as _q
 from . import _remove as _r
 
@@ -146,6 +147,113 @@ def _as_weights(weights, n, name="weights") -> np.ndarray:
 
 def _pow2(n: int) -> int:
     return 1 << max(4, int(n - 1).bit_length())
+
+
+# the floating-point filter bound of the 2-D orientation (as in _predicates.orient2d_exact)
+_O2D_FILTER = 8.0 * 2.0**-53
+
+
+def _orient2d_sign(a, b, c) -> int:
+    """Exact sign of ``det[b - a, c - a]`` for 2-D points (rational arithmetic)."""
+    ax, ay = Fraction(a[0]), Fraction(a[1])
+    det = (Fraction(b[0]) - ax) * (Fraction(c[1]) - ay) - (Fraction(b[1]) - ay) * (Fraction(c[0]) - ax)
+    return (det > 0) - (det < 0)
+
+
+def _first_simplex(pts: np.ndarray, cand: np.ndarray) -> np.ndarray:
+    """Positions ``(i0, i1, i2, i3)`` in ``cand`` of the first four affinely independent points
+    (in ``cand`` order), or ``-1`` entries if the points are degenerate.
+
+    The same positions as :func:`imgmesh.delaunay._simplex.find_simplex`, the kernel that
+    vertex removal uses inside compiled code; this one runs once per triangulation, in numpy
+    with exact arithmetic where a floating-point filter cannot decide, so that a first run does
+    not compile that kernel and the exact 2-D predicate (about 3 s of CPU) for four points.
+    """
+    res = np.full(4, -1, dtype=np.int64)
+    n = cand.shape[0]
+    if n == 0:
+        return res
+    p = pts[cand]
+    res[0] = 0
+    other = np.flatnonzero((p[1:] != p[0]).any(axis=1))
+    if len(other) == 0:
+        return res
+    i1 = int(other[0]) + 1
+    res[1] = i1
+    a, b = p[0], p[i1]
+    # collinear with a and b unless a projection on a coordinate plane has a non-zero area;
+    # the filter certifies non-zero areas (bound as orient2d_exact's), the others are exact
+    u = b - a
+    v = p[i1 + 1:] - a
+    certain = np.zeros(len(v), np.bool_)
+    for x, y in ((0, 1), (1, 2), (0, 2)):
+        det = u[x] * v[:, y] - u[y] * v[:, x]
+        perm = np.abs(u[x] * v[:, y]) + np.abs(u[y] * v[:, x])
+        certain |= np.abs(det) > _O2D_FILTER * perm
+    first = int(np.argmax(certain)) if certain.any() else len(v)
+    i2 = -1
+    for k in range(first):
+        c = p[i1 + 1 + k]
+        if any(_orient2d_sign(a[[x, y]], b[[x, y]], c[[x, y]]) != 0 for x, y in ((0, 1), (1, 2), (0, 2))):
+            i2 = i1 + 1 + k
+            break
+    if i2 < 0:
+        if first == len(v):
+            return res
+        i2 = i1 + 1 + first
+    res[2] = i2
+    c = p[i2]
+    for k in range(i2 + 1, n):  # the compiled exact orient3d (typically one call)
+        d = p[k]
+        if _predicates.orient3d(a[0], a[1], a[2], b[0], b[1], b[2], c[0], c[1], c[2], d[0], d[1], d[2]) != 0:
+            res[3] = k
+            break
+    return res
+
+
+def _build_simplex(tri, a: int, b: int, c: int, d: int) -> None:
+    """The first tet on vertices ``a, b, c, d`` (affinely independent) and its four infinite
+    neighbours, in the arrays of ``tri``: the same slots, rows and links as
+    :func:`imgmesh.delaunay._simplex.make_simplex` (the kernel vertex removal uses), in numpy."""
+    pts, meta = tri._pts, tri._meta
+    if _predicates.orient3d(*pts[a], *pts[b], *pts[c], *pts[d]) < 0:
+        c, d = d, c
+    tets = []
+    for _ in range(5):  # as _insert.alloc_tet: the free list first, then new slots
+        f = int(meta[_k.M_FREE])
+        if f >= 0:
+            meta[_k.M_FREE] = tri._tn[f, 0]
+            meta[_k.M_NFREE] -= 1
+            t = f
+        else:
+            t = int(meta[_k.M_USED])
+            meta[_k.M_USED] = t + 1
+        tri._alive[t] = True
+        tets.append(t)
+    first = np.array([a, b, c, d], dtype=tri._tv.dtype)
+    tri._tv[tets[0]] = first
+    for j in range(4):
+        row = first.copy()
+        row[j] = _k.INF
+        # flip the orientation: swap the first two positions other than j
+        p0 = 0 if j != 0 else 1
+        p1 = p0 + 1 if p0 + 1 != j else p0 + 2
+        row[p0], row[p1] = row[p1], row[p0]
+        tri._tv[tets[j + 1]] = row
+    # neighbours: the face of tet t opposite position i is shared with the tet holding its
+    # three vertices (each face of the five is shared by exactly two of them)
+    for t in tets:
+        for i in range(4):
+            face = set(tri._tv[t, [k for k in range(4) if k != i]].tolist())
+            for s in tets:
+                if s != t and face <= set(tri._tv[s].tolist()):
+                    tri._tn[t, i] = s
+                    break
+    for u in (a, b, c, d):
+        tri._vtet[u] = tets[0]
+        tri._vstat[u] = _k.V_IN
+    meta[_k.M_LAST] = tets[0]
+    meta[_k.M_NALIVE] = 5
 
 
 class Triangulation:
@@ -444,13 +552,12 @@ class Triangulation:
     def _start(self, cand: np.ndarray) -> np.ndarray:
         """Build the first tet from the first four affinely independent vertices of ``cand``;
         returns the vertices still to insert (all of ``cand`` stay pending if degenerate)."""
-        sel = _i.find_simplex(self._pts, cand)
+        sel = _first_simplex(self._pts, cand)
         if sel[3] < 0:
             self._pending = [int(u) for u in cand]
             return cand[:0]
         first = cand[sel]
-        _i.make_simplex(self._pts, self._vstat, self._vtet, self._tv, self._tn, self._alive,
-                        self._meta, *[int(u) for u in first])
+        _build_simplex(self, *[int(u) for u in first])
         if np.any(self._wts[first] != 0.0):
             self._meta[_k.M_WEIGHTED] = 1
         keep = np.ones(cand.shape[0], dtype=bool)
