@@ -295,27 +295,6 @@ def _work(start):
     return np.empty((8, 3 * _largest_star(start) + 3), np.int64)
 
 
-@njit(cache=True)
-def tet_volumes(points, tets):
-    """Unsigned volume of each tet, (M,) float64."""
-    m = tets.shape[0]
-    out = np.empty(m, np.float64)
-    for t in range(m):
-        a = tets[t, 0]
-        ux = points[tets[t, 1], 0] - points[a, 0]
-        uy = points[tets[t, 1], 1] - points[a, 1]
-        uz = points[tets[t, 1], 2] - points[a, 2]
-        vx = points[tets[t, 2], 0] - points[a, 0]
-        vy = points[tets[t, 2], 1] - points[a, 1]
-        vz = points[tets[t, 2], 2] - points[a, 2]
-        wx = points[tets[t, 3], 0] - points[a, 0]
-        wy = points[tets[t, 3], 1] - points[a, 1]
-        wz = points[tets[t, 3], 2] - points[a, 2]
-        out[t] = abs(ux * (vy * wz - vz * wy) - uy * (vx * wz - vz * wx)
-                     + uz * (vx * wy - vy * wx)) / 6.0
-    return out
-
-
 @njit(cache=True, no_cpython_wrapper=True)
 def _on_interface(tets, neigh, labels, n_points):
     """Vertices of at least one interface face (the only ones that can have a defect)."""
