@@ -339,3 +339,20 @@ def test_first_simplex_decides_nearly_collinear_points_exactly():
         got = _first_simplex(pts, cand)
         np.testing.assert_array_equal(got, _simplex.find_simplex(pts, cand))
         assert got[2] == 2
+
+
+def test_first_simplex_after_a_long_degenerate_prefix():
+    """Candidates collinear (then coplanar) beyond the numpy start's window: the kernel's
+    positions, found in linear time; all degenerate: -1 entries."""
+    from imgmesh.delaunay import _simplex
+    from imgmesh.delaunay.triangulation import FIRST_SIMPLEX_WINDOW, _first_simplex
+
+    n = 3 * FIRST_SIMPLEX_WINDOW
+    line = np.c_[np.arange(n, dtype=np.float64), 2.0 * np.arange(n), 3.0 * np.arange(n)]
+    plane = np.c_[np.arange(n, dtype=np.float64), np.arange(n) % 7, np.zeros(n)]
+    for pts in (np.r_[line, [[1.0, 0.0, 0.0], [0.0, 0.0, 5.0]]], np.r_[plane, [[0.0, 0.0, 1.0]]], line, plane):
+        cand = np.arange(len(pts), dtype=np.int64)
+        got = _first_simplex(pts, cand)
+        np.testing.assert_array_equal(got, _simplex.find_simplex(pts, cand))
+    assert _first_simplex(line, np.arange(n, dtype=np.int64))[2] == -1
+    assert _first_simplex(np.r_[line, [[1.0, 0.0, 0.0], [0.0, 0.0, 5.0]]], np.arange(n + 2, dtype=np.int64))[3] == n + 1

@@ -5,7 +5,9 @@ Vertex removal (:mod:`imgmesh.delaunay._remove`) starts the small triangulations
 them inside compiled code; a :class:`~imgmesh.delaunay.Triangulation` starts itself with their
 numpy forms (``triangulation._first_simplex`` and ``_build_simplex``: the same positions, slots
 and links), so that a first run compiles neither these two kernels nor the exact 2-D predicate
-just to place four points (``tests/test_delaunay.py`` checks that both forms agree)."""
+just to place four points; only a degenerate input whose first
+``triangulation.FIRST_SIMPLEX_WINDOW`` candidates are all collinear or coplanar is searched by
+:func:`find_simplex` (``tests/test_delaunay.py`` checks that both forms agree)."""
 from __future__ import annotations
 
 import numpy as np

@@ -54,6 +54,7 @@ import numpy as np
 
 from . import _insert as _k
 from . import _predicates
+from . import _simplex as _i
 from . import _query as _q
 from . import _remove as _r
 
@@ -160,15 +161,33 @@ def _orient2d_sign(a, b, c) -> int:
     return (det > 0) - (det < 0)
 
 
+# candidates the numpy start looks at; a degenerate prefix longer than this goes to the kernel
+FIRST_SIMPLEX_WINDOW = 64
+
+
 def _first_simplex(pts: np.ndarray, cand: np.ndarray) -> np.ndarray:
     """Positions ``(i0, i1, i2, i3)`` in ``cand`` of the first four affinely independent points
     (in ``cand`` order), or ``-1`` entries if the points are degenerate.
 
     The same positions as :func:`imgmesh.delaunay._simplex.find_simplex`, the kernel that
-    vertex removal uses inside compiled code; this one runs once per triangulation, in numpy
-    with exact arithmetic where a floating-point filter cannot decide, so that a first run does
-    not compile that kernel and the exact 2-D predicate (about 3 s of CPU) for four points.
+    vertex removal uses inside compiled code. A triangulation starts once, usually from a few
+    points in general position (refinement: the eight corners of its box), so the first
+    ``FIRST_SIMPLEX_WINDOW`` candidates are searched in numpy, exactly
+    (:func:`_first_simplex_of`): a first run then compiles neither that kernel nor the exact 2-D
+    predicate (about 3 s of CPU) for four points. Only when those candidates are all collinear
+    or coplanar (a degenerate input) does the compiled kernel search them all, in linear time.
+    The positions only depend on the candidates up to the fourth one found, so both give the
+    kernel's answer.
     """
+    head = _first_simplex_of(pts, cand[:FIRST_SIMPLEX_WINDOW])
+    if head[3] >= 0 or cand.shape[0] <= FIRST_SIMPLEX_WINDOW:
+        return head
+    return _i.find_simplex(pts, cand)
+
+
+def _first_simplex_of(pts: np.ndarray, cand: np.ndarray) -> np.ndarray:
+    """:func:`_first_simplex` in numpy, for a few candidates: a floating-point filter, rational
+    arithmetic where it cannot decide, the compiled exact orient3d for the fourth point."""
     res = np.full(4, -1, dtype=np.int64)
     n = cand.shape[0]
     if n == 0:
