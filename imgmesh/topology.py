@@ -52,6 +52,7 @@ import numpy as np
 
 from . import _topology as K
 from .complex import LabelledComplex
+from .geometry import signed_volumes
 
 logger = logging.getLogger(__name__)
 
@@ -62,18 +63,6 @@ __all__ = ["non_manifold_faces", "repair", "repair_manifold", "manifold_defects"
 _SCORE_MODE = 1
 # Improving moves allowed after a non-improving first one in a compound move.
 _COMPOUND_DEPTH = 4
-
-
-def _tet_volumes(points, tets) -> np.ndarray:
-    """Unsigned volume of each tet, (M,) float64 (numpy: one call per repair, not worth a
-    kernel's compilation on a first run; the operations in the order the kernel it replaces
-    used, so the same bits)."""
-    a = points[tets[:, 0]]
-    u = points[tets[:, 1]] - a
-    v = points[tets[:, 2]] - a
-    w = points[tets[:, 3]] - a
-    return np.abs(u[:, 0] * (v[:, 1] * w[:, 2] - v[:, 2] * w[:, 1]) - u[:, 1] * (v[:, 0] * w[:, 2] - v[:, 2] * w[:, 0])
-                  + u[:, 2] * (v[:, 0] * w[:, 1] - v[:, 1] * w[:, 0])) / 6.0
 
 
 def _prepare(points, tets, labels):
@@ -159,7 +148,7 @@ def _repair(points, tets, labels, max_passes, neighbours, growable):
     if len(tets) == 0:
         return new, {"relabelled_tets": 0, "relabelled_volume": 0.0, "grown_tets": 0,
                      "grown_volume": 0.0, "passes": 0, "remaining_edges": 0, "remaining_vertices": 0}
-    volumes = _tet_volumes(points, tets)
+    volumes = np.abs(signed_volumes(points, tets))
     start, tet_of = K.star_table(tets, len(points))
     if neighbours is None:
         neigh = K.face_neighbours(tets)
@@ -230,7 +219,7 @@ def repair(complex_: LabelledComplex, *, max_passes: int = 20) -> dict:
             complex_.tet_labels[lt.ids] = new
         # the figures of both attempts together, against the labels before the first
         moved = new != before[lt.ids]
-        volumes = _tet_volumes(lt.points, lt.tets[moved])
+        volumes = np.abs(signed_volumes(lt.points, lt.tets[moved]))
         report["relabelled_tets"] = int(moved.sum())
         report["relabelled_volume"] = float(volumes.sum())
         report["passes"] += first["passes"]

@@ -90,7 +90,7 @@ __all__ = [
 _EPS = 2.0**-53
 _O3D_BOUND = 12.0 * _EPS
 _POW_BOUND = 20.0 * _EPS
-_O2D_BOUND = 8.0 * _EPS
+ORIENT2D_BOUND = 8.0 * _EPS  # the 2-D filter's bound (also triangulation._first_simplex's)
 _INT_LIMIT = 2.0**53
 _DD_BOUND = 128.0 * 2.0**-106
 _DD_BOUND_O3D = 64.0 * 2.0**-106
@@ -127,7 +127,7 @@ def orient2d_exact(ax, ay, bx, by, cx, cy):
     vy = cy - ay
     det = ux * vy - uy * vx
     perm = abs(ux * vy) + abs(uy * vx)
-    bound = _O2D_BOUND * perm
+    bound = ORIENT2D_BOUND * perm
     if det > bound:
         return 1
     if -det > bound:

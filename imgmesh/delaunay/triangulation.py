@@ -150,10 +150,6 @@ def _pow2(n: int) -> int:
     return 1 << max(4, int(n - 1).bit_length())
 
 
-# the floating-point filter bound of the 2-D orientation (as in _predicates.orient2d_exact)
-_O2D_FILTER = 8.0 * 2.0**-53
-
-
 def _orient2d_sign(a, b, c) -> int:
     """Exact sign of ``det[b - a, c - a]`` for 2-D points (rational arithmetic)."""
     ax, ay = Fraction(a[0]), Fraction(a[1])
@@ -208,7 +204,7 @@ def _first_simplex_of(pts: np.ndarray, cand: np.ndarray) -> np.ndarray:
     for x, y in ((0, 1), (1, 2), (0, 2)):
         det = u[x] * v[:, y] - u[y] * v[:, x]
         perm = np.abs(u[x] * v[:, y]) + np.abs(u[y] * v[:, x])
-        certain |= np.abs(det) > _O2D_FILTER * perm
+        certain |= np.abs(det) > _predicates.ORIENT2D_BOUND * perm
     first = int(np.argmax(certain)) if certain.any() else len(v)
     i2 = -1
     for k in range(first):
