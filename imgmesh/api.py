@@ -552,7 +552,8 @@ def mesh(
         passes[name] = report
 
     unfinished = [(name, r["stop_reason"]) for name, r in passes.items() if not r.get("complete", True)]
-    info = {key: refinement[key] for key in ("rounds", "seeds", "facet_insertions", "cell_insertions",
+    info = {key: refinement[key] for key in ("rounds", "seeds", "seeds_deferred", "deferred_seeds_inserted",
+                                             "facet_insertions", "cell_insertions",
                                              "seed_insertions", "manifold_insertions", "duplicates", "rounds_by_stage")}
     info.update({
         "complete": not unfinished,

@@ -259,8 +259,9 @@ def _fit_once(points, tets, tet_labels, faces, face_patches, oracle, criteria, *
     with np.errstate(divide="ignore", invalid="ignore"):
         err0 = np.where(target > 0, current / target - 1.0, 0.0)
     reachable = (target > 0) & (err0 > -MAX_DEFICIT)
-    worst0 = int(np.argmax(np.where(reachable, np.abs(err0), -1.0)))
-    report["worst_error_before"] = float(err0[worst0]) if reachable.any() else 0.0
+    # (no group at all when the labels asked have no tets left: nothing to fit)
+    worst0 = int(np.argmax(np.where(reachable, np.abs(err0), -1.0))) if reachable.any() else -1
+    report["worst_error_before"] = float(err0[worst0]) if worst0 >= 0 else 0.0
     # groups off by more than ACTIVE_ERROR are fitted; those that lost most of their volume
     # (the mesh hardly has them) are not
     active = (target > 0) & (np.abs(err0) > ACTIVE_ERROR) & (err0 > -MAX_DEFICIT)

@@ -14,7 +14,10 @@ face, and its surface Delaunay ball is centred where its dual Voronoi edge cross
 - once no tet is bad either, *seed coverage*: a seed (``oracle.seed_points()``) whose star
   (the tets at it) no longer has restricted facets carrying each label of its pair gets the
   circumcentres of the largest tets around it inserted, so that small components are never
-  lost (down to ``min_size``);
+  lost (down to ``min_size``). A seed within ``SEED_SPACING`` facet sizes of a seed inserted
+  before it is *deferred*: it is not inserted at the start, and the first time refinement runs
+  out of facets and tets it is inserted (and from then on covered like the others) unless its
+  pair's labels are already seen in the star of that nearby seed;
 - then, with ``facet_topology="manifold"``, surface-ball centres of the largest facets around
   non-manifold patch edges and vertices whose link in a patch is not a single fan, down to one
   voxel (``oracle.resolution``); what remains below is a property of the labeling itself and is
@@ -64,6 +67,15 @@ CLAIM_LIMIT = 16
 # wild estimate from allocating gigabytes at once.
 TETS_PER_VERTEX = 8.0
 PRESIZE_MAX_TETS = 1 << 22
+# Seeds closer than this fraction of the local facet_size to a seed inserted before them are
+# deferred (see _space_seeds). Seeds of neighbouring interface components lie a voxel apart
+# along every junction of three labels (the grouping of crossings splits components there), and
+# vertices that close make facets far below facet_size, which the facet_angle rule then grades
+# out over many more facets: on a 42-label crop of the whole-body volume around the liver
+# (facet_size 6, facet_distance 2, facet_angle 30) the liver-body interface had 1,383 facets of
+# circumradius below 2 (CGAL: 1), at a median 1.4 mm from a junction, and 1.7 times CGAL's
+# vertices.
+SEED_SPACING = 0.5
 
 @dataclass
 class RefinementStats:
@@ -71,6 +83,8 @@ class RefinementStats:
 
     rounds: int = 0
     seeds: int = 0
+    seeds_deferred: int = 0
+    deferred_inserted: int = 0
     facet_insertions: int = 0
     cell_insertions: int = 0
     seed_insertions: int = 0
@@ -404,6 +418,41 @@ class _Refiner:
         pick = live[verts] & (radius >= 0.9 * largest[verts]) & (radius >= self.criteria.min_size)
         return np.unique(tets[pick]).astype(np.int64)
 
+    def _release_deferred(self) -> int:
+        """Insert the deferred seeds whose interface is not seen near them; returns how many.
+
+        A deferred seed lies within ``SEED_SPACING`` facet sizes of a kept seed (its anchor). It
+        counts as seen while the anchor's star has, for each non-zero label of the deferred
+        seed's pair, a restricted facet with that label on one side (the rule of
+        :meth:`_seed_candidates`, at the anchor). Checked every time refinement runs out of
+        facets and tets to refine, since later insertions can change what the star sees; a seed
+        not seen is inserted and from then on is an ordinary seed (kept covered by
+        :meth:`_seed_candidates`), so no interface component is lost for being deferred.
+        """
+        n = len(self.deferred_points)
+        if n == 0:
+            return 0
+        tri = self.tri
+        anchors = self.deferred_anchor
+        todo_v = np.unique(anchors)
+        which, star = tri.incident_tets_of(todo_v)
+        seen = K.seeds_covered(anchors, self.deferred_pairs, np.ones(n, np.bool_), todo_v, which,
+                               star.astype(np.int64), self.restricted, self.label, tri.tet_neighbors)
+        out = np.flatnonzero(~seen)
+        points, pairs = self.deferred_points[out], self.deferred_pairs[out]
+        self.deferred_points = self.deferred_points[:0]  # each is checked once
+        self.deferred_pairs = self.deferred_pairs[:0]
+        self.deferred_anchor = self.deferred_anchor[:0]
+        if len(out) == 0:
+            return 0
+        ids, dup = self._insert(points, KIND_SURFACE)
+        fresh = ~dup
+        self.seed_ids = np.concatenate([self.seed_ids, ids[fresh]])
+        self.seed_pairs = np.concatenate([self.seed_pairs, pairs[fresh]])
+        self.seed_done = np.concatenate([self.seed_done, np.zeros(int(fresh.sum()), np.bool_)])
+        self.seed_attempts = np.concatenate([self.seed_attempts, np.zeros(int(fresh.sum()), np.int64)])
+        return int(fresh.sum())
+
     def _refine_cells(self, cells, *, allow_encroachment: bool = True, kind: int = KIND_INTERIOR) -> int:
         badness = self.c_bad[cells] if allow_encroachment else self.r2[cells]
         points = self.cc[cells]
@@ -473,18 +522,30 @@ class _Refiner:
         if len(seeds) == 0:
             raise MeshingError("the oracle returned no seed points: it has no interface to mesh")
         t0 = time.perf_counter()
-        seed_ids, seed_dup = self._insert(seeds, KIND_SURFACE)
+        seed_pairs = np.sort(np.asarray(seed_pairs, np.int64).reshape(-1, 2), axis=1)
+        keep, anchor = _space_seeds(seeds, seed_pairs, self.criteria)
+        kept = np.flatnonzero(keep)
+        seed_ids, seed_dup = self._insert(seeds[kept], KIND_SURFACE)
         self.seed_ids = seed_ids[~seed_dup]
-        self.seed_pairs = np.sort(np.asarray(seed_pairs, np.int64).reshape(-1, 2), axis=1)[~seed_dup]
+        self.seed_pairs = seed_pairs[kept][~seed_dup]
         self.seed_done = np.zeros(len(self.seed_ids), np.bool_)  # given up
         self.seed_attempts = np.zeros(len(self.seed_ids), np.int64)
+        # the deferred seeds, each with the vertex of the kept seed it is near (see _release_deferred)
+        vertex_of = np.full(len(seeds), -1, np.int64)
+        vertex_of[kept] = seed_ids
+        later = np.flatnonzero(~keep)
+        self.deferred_points = seeds[later]
+        self.deferred_pairs = seed_pairs[later]
+        self.deferred_anchor = vertex_of[anchor[later]]
+        self.stats.seeds_deferred = len(later)
         # a safeguard, not the floor (min_size is): shrinking the Voronoi cell of a seed from
         # the size of the box down to a one-voxel component takes rounds in proportion to
         # log(box / min_size) (a single voxel in a 30^3 image needs 42)
         self.max_seed_attempts = 40 + int(16 * math.log2(max(self.diag / crit.min_size, 2.0)))
         self._tick("insert", t0)
         self.stats.seeds = len(seeds)
-        logger.info("seeded %d interface points", len(seeds))
+        logger.info("seeded %d interface points (%d more deferred: within %g facet sizes of one before them)",
+                    len(kept), len(later), SEED_SPACING)
         self._report("seeds", seeds=len(seeds))
         self._loop(start_time)
         self._update()  # the labels of the last batch's tets
@@ -563,6 +624,13 @@ class _Refiner:
                 self._tick("refine_cells", t0)
                 self._report(stage, bad_facets=0, bad_cells=len(cells), inserted=n)
                 continue
+            released = self._release_deferred()
+            if released:
+                stage = "seeds"
+                self.stats.deferred_inserted += released
+                self._tick("seed_coverage", t0)
+                self._report(stage, bad_facets=0, deferred_seeds=released, inserted=released)
+                continue
             uncovered = self._seed_candidates()
             if len(uncovered):
                 stage = "seeds"
@@ -597,6 +665,8 @@ class _Refiner:
         return {
             "rounds": self.stats.rounds,
             "seeds": self.stats.seeds,
+            "seeds_deferred": self.stats.seeds_deferred,
+            "deferred_seeds_inserted": self.stats.deferred_inserted,
             "facet_insertions": self.stats.facet_insertions,
             "cell_insertions": self.stats.cell_insertions,
             "seed_insertions": self.stats.seed_insertions,
@@ -608,6 +678,37 @@ class _Refiner:
             "seconds": dict(self.stats.seconds),
             "rounds_by_stage": dict(self.stage_rounds),
         }
+
+
+def _space_seeds(seeds: np.ndarray, pairs: np.ndarray, criteria: Criteria) -> tuple[np.ndarray, np.ndarray]:
+    """Which seeds to insert at the start: ``(keep (S,) bool, anchor (S,) int64)``.
+
+    In the given order, a seed is kept unless it lies within ``SEED_SPACING`` times the
+    facet_size at a kept seed (the smaller of its pair's two sides) of that kept seed, which
+    is then its ``anchor`` (-1 for the kept ones). Where facet_size is unbounded nothing is
+    deferred. Deterministic: the order and a fixed radius per kept seed decide.
+    """
+    n = len(seeds)
+    keep = np.ones(n, np.bool_)
+    anchor = np.full(n, -1, np.int64)
+    if n < 2:
+        return keep, anchor
+    size = np.minimum(criteria.facet_size.evaluate_sides(seeds, pairs[:, 0]),
+                      criteria.facet_size.evaluate_sides(seeds, pairs[:, 1]))
+    radius = np.where(np.isfinite(size), SEED_SPACING * size, 0.0)
+    if not (radius > 0).any():
+        return keep, anchor
+    from scipy.spatial import cKDTree
+
+    near = cKDTree(seeds).query_ball_point(seeds, radius)
+    for i in range(n):
+        if not keep[i]:
+            continue
+        for j in near[i]:
+            if j > i and keep[j]:
+                keep[j] = False
+                anchor[j] = i
+    return keep, anchor
 
 
 def refine(oracle, criteria: Criteria, seeds, seed_pairs, *, relative_error: float = 1e-3,
@@ -652,9 +753,10 @@ def refine(oracle, criteria: Criteria, seeds, seed_pairs, *, relative_error: flo
     complex : LabelledComplex
         Every tet labelled by the oracle at its circumcentre (Del|P(E)).
     report : dict
-        ``rounds``, ``seeds``, ``facet_insertions``, ``cell_insertions``, ``seed_insertions``,
-        ``manifold_insertions``, ``duplicates``, ``complete``, ``stop_reason``, ``seconds``
-        (per stage and ``total``), ``rounds_by_stage``.
+        ``rounds``, ``seeds`` (given), ``seeds_deferred`` (not inserted at the start),
+        ``deferred_seeds_inserted`` (of those, inserted later: not seen), ``facet_insertions``,
+        ``cell_insertions``, ``seed_insertions``, ``manifold_insertions``, ``duplicates``,
+        ``complete``, ``stop_reason``, ``seconds`` (per stage and ``total``), ``rounds_by_stage``.
 
     Raises
     ------

@@ -413,3 +413,60 @@ def test_default_sizes_refine_thin_labels_only():
     # (max_vertices also refuses criteria estimated beyond it: these make about 6,400)
     m = imgmesh.mesh(img, labels=[1], max_vertices=10_000, optimize=())
     assert m.info["criteria"]["facet_size"][1] == pytest.approx(2.0)
+
+
+def test_space_seeds_defers_seeds_near_an_earlier_kept_one():
+    from imgmesh.criteria import Criteria, make_sizing
+    from imgmesh.refine import SEED_SPACING, _space_seeds
+
+    crit = Criteria(facet_angle=30.0, facet_size=make_sizing("facet_size", 4.0), facet_distance=make_sizing(
+        "facet_distance", 1.0), cell_radius_edge_ratio=3.0, cell_size=make_sizing("cell_size", 4.0), min_size=0.1)
+    radius = SEED_SPACING * 4.0
+    seeds = np.array([[x, 0.0, 0.0] for x in range(8)] + [[0.0, 10.0, 0.0]])
+    pairs = np.array([[0, 1]] * 8 + [[1, 2]])
+    keep, anchor = _space_seeds(seeds, pairs, crit)
+    # greedy in the given order: a kept seed defers every later one within its radius
+    expected_keep = []
+    for i, p in enumerate(seeds):
+        near = [j for j in expected_keep if np.linalg.norm(seeds[j] - p) <= radius]
+        expected_keep.append(i) if not near else None
+        if near:
+            assert anchor[i] == near[0]
+    assert np.flatnonzero(keep).tolist() == expected_keep == [0, 3, 6, 8]
+    assert (anchor[keep] == -1).all()
+    # an unbounded facet_size defers nothing
+    free = Criteria(facet_angle=30.0, facet_size=make_sizing("facet_size", None), facet_distance=crit.facet_distance,
+                    cell_radius_edge_ratio=3.0, cell_size=crit.cell_size, min_size=0.1)
+    keep, anchor = _space_seeds(seeds, pairs, free)
+    assert keep.all() and (anchor == -1).all()
+
+
+def test_a_deferred_seed_whose_component_is_not_seen_is_inserted(monkeypatch):
+    """A 2-voxel blob whose only seed lies within the seed spacing of a seed of the cube next to
+    it, and comes after it: the blob's seed is deferred, not seen at its anchor, inserted; the
+    blob is meshed. Without the release the blob is lost."""
+    import imgmesh.refine as R
+
+    a = np.zeros((40, 40, 40), np.int32)
+    a[6:30, 6:34, 6:34] = 1
+    a[32:34, 18:20, 18:20] = 2  # 2 x 2 x 2 voxels, 2 voxels off the cube's face
+
+    class FaceSeedFirst(LabeledImage):
+        def seed_points(self, **kw):
+            pts, pairs = super().seed_points(**kw)
+            face, _, _ = self.intersect(np.array([[29.0, 18.5, 18.5]]), np.array([[30.0, 18.5, 18.5]]))
+            blob = (pairs == 2).any(axis=1)
+            assert blob.sum() == 1 and np.linalg.norm(pts[blob] - face) < R.SEED_SPACING * 8.0
+            order = np.r_[np.flatnonzero(blob), np.flatnonzero(~blob)]
+            return np.r_[face, pts[order]], np.r_[[[0, 1]], pairs[order]].astype(np.int32)
+
+    image = FaceSeedFirst(a)
+    m = imgmesh.mesh(image, facet_size=8, facet_distance=2, cell_size=8, optimize=())
+    assert m.info["seeds_deferred"] >= 1 and m.info["deferred_seeds_inserted"] >= 1
+    volumes = Q.volume_by_label(m)
+    assert abs(volumes[2] / 8.0 - 1) < 0.05, volumes
+    # without the release the blob is lost, and said so (the thin-structure check's trial fit
+    # of a label with no tets left once raised a numpy ValueError here)
+    monkeypatch.setattr(R._Refiner, "_release_deferred", lambda self: 0)
+    with pytest.raises(MeshingError, match="no tetrahedron of label 2"):
+        imgmesh.mesh(image, facet_size=8, facet_distance=2, cell_size=8, optimize=())
