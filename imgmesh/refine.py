@@ -129,6 +129,8 @@ class _Refiner:
         self._visit_stamp = 0
         self._round_stamp = 0
         self._forced = None  # tets to judge again at the next update (continuations)
+        self._star_cache = None  # the seed links of the last coverage check (see _seed_candidates)
+        self.vertex_dirty = np.zeros(0, np.bool_)  # vertices of tets judged since that check
 
     # ------------------------------------------------------------------ storage
     def _ensure_capacity(self) -> None:
@@ -213,6 +215,12 @@ class _Refiner:
             self._forced = None
         if len(changed) == 0:
             return
+        if len(self.vertex_dirty) < tri.n_vertices:
+            grown = np.zeros(max(tri.n_vertices, 2 * len(self.vertex_dirty)), np.bool_)
+            grown[: len(self.vertex_dirty)] = self.vertex_dirty
+            self.vertex_dirty = grown
+        judged = tv[changed].reshape(-1)
+        self.vertex_dirty[judged[judged >= 0]] = True  # (for _unchanged_stars)
         points = tri.points
         circumspheres_into(tv, points, changed, self.cc, self.r2, self.min_edge2)
         finite = np.isfinite(self.cc[changed, 0])
@@ -378,13 +386,19 @@ class _Refiner:
         # costs 4% more vertices on the 2 mm head at 4 / 1 / 4 (74,905 against 71,746) for no
         # component more; the coarse skull-only head of tests/test_cli.py then needs the
         # manifold repair to grow the skull by one tet (imgmesh.topology.repair's second
-        # attempt). Only the faces of the stars of the seeds still to check are read.
+        # attempt). Only the faces of the stars of the seeds still to check are read, and a seed
+        # covered at the last check whose star, and every face neighbour of its star, is unchanged
+        # since (see _unchanged_stars) is covered still: what the
+        # check reads (restricted facets, labels) changes only where tets are judged.
         tri = self.tri
-        todo_v = np.unique(self.seed_ids[todo])
+        check = todo & ~(self.seed_covered & self._unchanged_stars(self.seed_ids))
+        todo_v = np.unique(self.seed_ids[check])
         which, star = tri.incident_tets_of(todo_v)
         star = star.astype(np.int64)
-        covered = K.seeds_covered(self.seed_ids, self.seed_pairs, todo, todo_v, which, star, self.restricted,
-                                  self.label, tri.tet_neighbors)
+        covered = K.seeds_covered(self.seed_ids, self.seed_pairs, check, todo_v, which, star, self.restricted,
+                                  self.label, tri.tet_neighbors) | (todo & ~check)
+        self.seed_covered = covered
+        self._cache_stars(todo_v, which, star)
         pending_mask = todo & ~covered
         if not pending_mask.any():
             return np.zeros(0, np.int64)
@@ -417,6 +431,43 @@ class _Refiner:
         # shrink the seed's Voronoi cell: refine the tets around it nearly as large as the largest
         pick = live[verts] & (radius >= 0.9 * largest[verts]) & (radius >= self.criteria.min_size)
         return np.unique(tets[pick]).astype(np.int64)
+
+    def _unchanged_stars(self, vertices) -> np.ndarray:
+        """For each of ``vertices``: whether its link at the last coverage check is cached and
+        none of its vertices (itself included) is a vertex of a tet judged since.
+
+        What the coverage check reads at a seed (the tets of its star, their restricted facets
+        and their face neighbours' labels) changes only where a tet is created or judged again:
+        a star losing tets gains new ones at the seed itself, and a new face neighbour of a star
+        tet has the three vertices of the face it shares, all in the seed's link.
+        """
+        out = np.zeros(len(vertices), np.bool_)
+        if self._star_cache is None or len(self._star_cache[0]) == 0:
+            return out
+        cv, cwhich, clink = self._star_cache
+        stale = np.bincount(cwhich, weights=self.vertex_dirty[clink], minlength=len(cv)) > 0
+        pos = np.minimum(np.searchsorted(cv, vertices), len(cv) - 1)
+        return (cv[pos] == vertices) & ~stale[pos]
+
+    def _cache_stars(self, todo_v, which, star) -> None:
+        """Keep the links of the stars just read (``todo_v``, ``which``, ``star`` as
+        ``incident_tets_of`` gives them) and the cached ones still unchanged, for the next
+        coverage check; from here on ``vertex_dirty`` marks what is judged after this check."""
+        tv = self.tri.tet_vertices[star]
+        entry = np.repeat(np.asarray(which, np.int64), 4)
+        link = tv.reshape(-1).astype(np.int64)
+        finite = link >= 0
+        key = np.unique(entry[finite] * (self.tri.n_vertices + 1) + link[finite])  # each link vertex once
+        entry_v, link = todo_v[key // (self.tri.n_vertices + 1)], key % (self.tri.n_vertices + 1)
+        if self._star_cache is not None and len(self._star_cache[0]):
+            cv, cwhich, clink = self._star_cache
+            keep_v = self._unchanged_stars(cv) & ~np.isin(cv, todo_v)
+            kept = keep_v[cwhich]
+            entry_v = np.concatenate([cv[cwhich][kept], entry_v])
+            link = np.concatenate([clink[kept], link])
+            todo_v = np.union1d(cv[keep_v], todo_v)
+        self._star_cache = (np.asarray(todo_v, np.int64), np.searchsorted(todo_v, entry_v), link)
+        self.vertex_dirty[:] = False
 
     def _release_deferred(self) -> int:
         """Insert the deferred seeds whose interface is not seen near them; returns how many.
@@ -451,6 +502,7 @@ class _Refiner:
         self.seed_pairs = np.concatenate([self.seed_pairs, pairs[fresh]])
         self.seed_done = np.concatenate([self.seed_done, np.zeros(int(fresh.sum()), np.bool_)])
         self.seed_attempts = np.concatenate([self.seed_attempts, np.zeros(int(fresh.sum()), np.int64)])
+        self.seed_covered = np.concatenate([self.seed_covered, np.zeros(int(fresh.sum()), np.bool_)])
         return int(fresh.sum())
 
     def _refine_cells(self, cells, *, seed_coverage: bool = False) -> int:
@@ -540,6 +592,7 @@ class _Refiner:
         self.seed_pairs = seed_pairs[kept][~seed_dup]
         self.seed_done = np.zeros(len(self.seed_ids), np.bool_)  # given up
         self.seed_attempts = np.zeros(len(self.seed_ids), np.int64)
+        self.seed_covered = np.zeros(len(self.seed_ids), np.bool_)  # at the last coverage check
         # the deferred seeds, each with the vertex of the kept seed it is near (see _release_deferred)
         vertex_of = np.full(len(seeds), -1, np.int64)
         vertex_of[kept] = seed_ids

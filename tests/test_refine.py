@@ -470,3 +470,56 @@ def test_a_deferred_seed_whose_component_is_not_seen_is_inserted(monkeypatch):
     monkeypatch.setattr(R._Refiner, "_release_deferred", lambda self: 0)
     with pytest.raises(MeshingError, match="no tetrahedron of label 2"):
         imgmesh.mesh(image, facet_size=8, facet_distance=2, cell_size=8, optimize=())
+
+
+def test_coverage_check_skips_only_seeds_still_covered(monkeypatch):
+    """The coverage check re-reads only seeds whose link has changed since the last check. At
+    every check, each seed it takes as unchanged has the same star, the same face neighbours of
+    it, restricted facets and labels as at the check before, and the mesh is the one the full
+    check at every round gives."""
+    import imgmesh.refine as R
+
+    rng = np.random.default_rng(7)
+    a = np.zeros((36, 36, 36), np.int32)
+    a[4:32, 4:32, 4:20] = 1
+    a[4:32, 4:32, 20:32] = 2
+    for lab in (3, 4, 5):  # small blobs, on the interface and inside each side
+        for _ in range(4):
+            i, j, k = rng.integers(6, 28, 3)
+            a[i:i + 2, j:j + 2, k:k + rng.integers(1, 3)] = lab
+    image = LabeledImage(a)
+    kw = dict(facet_size=5, facet_distance=1, cell_size=5, optimize=(), thin_structures=False)
+
+    def signature(ref, v):  # what the check reads at vertex v
+        tri = ref.tri
+        out = []
+        for t in tri.incident_tets(int(v)):
+            row = [tuple(sorted(tri.tet_vertices[t])), int(ref.label[t])]
+            for i in range(4):
+                n = tri.tet_neighbors[t, i]
+                row.append((bool(ref.restricted[t, i]), tuple(sorted(tri.tet_vertices[n])) if n >= 0 else None,
+                            int(ref.label[n]) if n >= 0 else None))
+            out.append(tuple(row))
+        return sorted(out)
+
+    original = R._Refiner._seed_candidates
+    seen = {"taken": 0}
+
+    def checked(self):
+        if "before" in seen:
+            same = self._unchanged_stars(self.seed_ids)
+            for v in np.unique(self.seed_ids[same]):
+                assert signature(self, v) == seen["before"][int(v)]
+                seen["taken"] += 1
+        out = original(self)
+        seen["before"] = {int(v): signature(self, v) for v in np.unique(self.seed_ids)}
+        return out
+
+    monkeypatch.setattr(R._Refiner, "_seed_candidates", checked)
+    m = imgmesh.mesh(image, **kw)
+    assert seen["taken"] > 0  # the shortcut was taken
+    monkeypatch.setattr(R._Refiner, "_seed_candidates", original)
+    monkeypatch.setattr(R._Refiner, "_unchanged_stars", lambda self, vertices: np.zeros(len(vertices), np.bool_))
+    full = imgmesh.mesh(image, **kw)
+    assert np.array_equal(m.points, full.points) and np.array_equal(m.tets, full.tets)
+    assert np.array_equal(m.tet_labels, full.tet_labels)
