@@ -475,10 +475,12 @@ class _Refiner:
         A deferred seed lies within ``SEED_SPACING`` facet sizes of a kept seed (its anchor). It
         counts as seen while the anchor's star has, for each non-zero label of the deferred
         seed's pair, a restricted facet with that label on one side (the rule of
-        :meth:`_seed_candidates`, at the anchor). Checked every time refinement runs out of
-        facets and tets to refine, since later insertions can change what the star sees; a seed
-        not seen is inserted and from then on is an ordinary seed (kept covered by
-        :meth:`_seed_candidates`), so no interface component is lost for being deferred.
+        :meth:`_seed_candidates`, at the anchor). Checked once, the first time refinement runs
+        out of facets and tets to refine (checking again after later refinement released a seed
+        or two at a time on the whole-body volume, each costing another cycle of rounds and
+        manifold checks: 1.2 s); a seed not seen is inserted and from then on is an ordinary seed
+        (kept covered by :meth:`_seed_candidates`), so no interface component is lost for being
+        deferred.
         """
         n = len(self.deferred_points)
         if n == 0:
