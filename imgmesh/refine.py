@@ -507,25 +507,15 @@ class _Refiner:
         self.seed_covered = np.concatenate([self.seed_covered, np.zeros(int(fresh.sum()), np.bool_)])
         return int(fresh.sum())
 
-    def _refine_cells(self, cells, *, seed_coverage: bool = False) -> int:
-        """Insert circumcentres of ``cells`` (Rule 2), worst first; returns how many.
-
-        A circumcentre inside the surface ball of a restricted facet met on its conflict walk is
-        replaced by that facet's centre (on the interface: a vertex there makes no facet with a
-        vertex off the interfaces, which Rule 1 would then refine far below facet_size). With
-        ``seed_coverage`` the cells are those around uncovered seeds, largest first, and a
-        circumcentre inside the ball of a facet too small to refine is inserted as it is (the
-        seed's Voronoi cell must shrink); otherwise such a cell waits until its neighbourhood
-        changes.
-        """
-        badness = self.r2[cells] if seed_coverage else self.c_bad[cells]
+    def _refine_cells(self, cells, *, allow_encroachment: bool = True, kind: int = KIND_INTERIOR) -> int:
+        badness = self.c_bad[cells] if allow_encroachment else self.r2[cells]
         points = self.cc[cells]
-        accepted, out_points, out_facet, dropped = self._select(points, cells, badness, encroachment=True)
-        if seed_coverage:
-            # (a dropped candidate's conflict region was not claimed: it goes in beside the others)
-            out_points[dropped] = points[dropped]
-            accepted = accepted | dropped
-            dropped = np.zeros_like(dropped)
+        accepted, out_points, out_facet, dropped = self._select(points, cells, badness,
+                                                                encroachment=allow_encroachment)
+        if not allow_encroachment:
+            sel = np.flatnonzero(accepted)
+            _, dup = self._insert(out_points[sel], kind)
+            return int((~dup).sum())
         if not accepted.any():
             # every candidate encroaches a facet too small to refine: give up on them
             self.c_stuck[cells] = True
@@ -699,7 +689,7 @@ class _Refiner:
             uncovered = self._seed_candidates()
             if len(uncovered):
                 stage = "seeds"
-                n = self._refine_cells(uncovered, seed_coverage=True)
+                n = self._refine_cells(uncovered, allow_encroachment=False, kind=KIND_INTERIOR)
                 self.stats.seed_insertions += n
                 self._tick("seed_coverage", t0)
                 self._report(stage, bad_facets=0, uncovered_seeds=len(uncovered), inserted=n)
