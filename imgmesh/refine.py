@@ -387,9 +387,8 @@ class _Refiner:
         # component more; the coarse skull-only head of tests/test_cli.py then needs the
         # manifold repair to grow the skull by one tet (imgmesh.topology.repair's second
         # attempt). Only the faces of the stars of the seeds still to check are read, and a seed
-        # covered at the last check whose star, and every face neighbour of its star, is unchanged
-        # since (see _unchanged_stars) is covered still: what the
-        # check reads (restricted facets, labels) changes only where tets are judged.
+        # covered at the last check whose link is unchanged since (_unchanged_stars: no vertex of
+        # it is a vertex of a tet judged since) is covered still, without reading its star again.
         tri = self.tri
         check = todo & ~(self.seed_covered & self._unchanged_stars(self.seed_ids))
         todo_v = np.unique(self.seed_ids[check])
@@ -740,8 +739,8 @@ def _space_seeds(seeds: np.ndarray, pairs: np.ndarray, criteria: Criteria) -> tu
 
     In the given order, a seed is kept unless it lies within ``SEED_SPACING`` times the
     facet_size at a kept seed (the smaller of its pair's two sides) of that kept seed, which
-    is then its ``anchor`` (-1 for the kept ones). Where facet_size is unbounded nothing is
-    deferred. Deterministic: the order and a fixed radius per kept seed decide.
+    is then its ``anchor`` (-1 for the kept ones). A kept seed where facet_size is unbounded
+    defers nothing. Deterministic: the order and a fixed radius per kept seed decide.
     """
     n = len(seeds)
     keep = np.ones(n, np.bool_)
