@@ -130,7 +130,7 @@ class _Refiner:
         self._round_stamp = 0
         self._forced = None  # tets to judge again at the next update (continuations)
         self._star_cache = None  # the seed links of the last coverage check (see _seed_candidates)
-        self.vertex_dirty = np.zeros(0, np.bool_)  # vertices of tets judged since that check
+        self._dirty = None  # during a check: the vertices of tets judged since the last one
 
     # ------------------------------------------------------------------ storage
     def _ensure_capacity(self) -> None:
@@ -158,6 +158,7 @@ class _Refiner:
             self.f_refinable = np.zeros((cap, 4), np.bool_)
             self.f_stuck = np.zeros((cap, 4), np.bool_)
             self.changed_mark = np.zeros(cap, np.bool_)
+            self.tet_new = np.zeros(cap, np.bool_)  # judged since the last seed coverage check
             self.visit = np.zeros(cap, np.int64)
             self.claim = np.zeros(cap, np.int64)
             self.stack = np.zeros(cap, np.int64)
@@ -175,6 +176,7 @@ class _Refiner:
             self.f_refinable = grow(self.f_refinable, False)
             self.f_stuck = grow(self.f_stuck, False)
             self.changed_mark = grow(self.changed_mark, False)
+            self.tet_new = grow(self.tet_new, False)
             self.visit = grow(self.visit, 0)
             self.claim = grow(self.claim, 0)
             self.stack = np.zeros(cap, np.int64)
@@ -215,12 +217,7 @@ class _Refiner:
             self._forced = None
         if len(changed) == 0:
             return
-        if len(self.vertex_dirty) < tri.n_vertices:
-            grown = np.zeros(max(tri.n_vertices, 2 * len(self.vertex_dirty)), np.bool_)
-            grown[: len(self.vertex_dirty)] = self.vertex_dirty
-            self.vertex_dirty = grown
-        judged = tv[changed].reshape(-1)
-        self.vertex_dirty[judged[judged >= 0]] = True  # (for _unchanged_stars)
+        self.tet_new[changed] = True  # (for _unchanged_stars)
         points = tri.points
         circumspheres_into(tv, points, changed, self.cc, self.r2, self.min_edge2)
         finite = np.isfinite(self.cc[changed, 0])
@@ -390,6 +387,7 @@ class _Refiner:
         # covered at the last check whose link is unchanged since (_unchanged_stars: no vertex of
         # it is a vertex of a tet judged since) is covered still, without reading its star again.
         tri = self.tri
+        self._dirty = self._judged_vertices()
         check = todo & ~(self.seed_covered & self._unchanged_stars(self.seed_ids))
         todo_v = np.unique(self.seed_ids[check])
         which, star = tri.incident_tets_of(todo_v)
@@ -431,9 +429,21 @@ class _Refiner:
         pick = live[verts] & (radius >= 0.9 * largest[verts]) & (radius >= self.criteria.min_size)
         return np.unique(tets[pick]).astype(np.int64)
 
+    def _judged_vertices(self) -> np.ndarray:
+        """(n_vertices,) bool: the vertices of the live tets judged since the last coverage
+        check, which are all the vertices of tets judged since (a tet destroyed since leaves its
+        vertices in the tets that replaced it; refinement removes no vertex)."""
+        tri = self.tri
+        judged = np.flatnonzero(self.tet_new[: self.cap] & tri.tet_alive[: self.cap])
+        out = np.zeros(tri.n_vertices, np.bool_)
+        ends = tri.tet_vertices[judged].reshape(-1)
+        out[ends[ends >= 0]] = True
+        return out
+
     def _unchanged_stars(self, vertices) -> np.ndarray:
         """For each of ``vertices``: whether its link at the last coverage check is cached and
-        none of its vertices (itself included) is a vertex of a tet judged since.
+        none of its vertices (itself included) is a vertex of a tet judged since (``_dirty``,
+        from :meth:`_judged_vertices` at the start of this check).
 
         What the coverage check reads at a seed (the tets of its star, their restricted facets
         and their face neighbours' labels) changes only where a tet is created or judged again:
@@ -444,14 +454,14 @@ class _Refiner:
         if self._star_cache is None or len(self._star_cache[0]) == 0:
             return out
         cv, cwhich, clink = self._star_cache
-        stale = np.bincount(cwhich, weights=self.vertex_dirty[clink], minlength=len(cv)) > 0
+        stale = np.bincount(cwhich, weights=self._dirty[clink], minlength=len(cv)) > 0
         pos = np.minimum(np.searchsorted(cv, vertices), len(cv) - 1)
         return (cv[pos] == vertices) & ~stale[pos]
 
     def _cache_stars(self, todo_v, which, star) -> None:
         """Keep the links of the stars just read (``todo_v``, ``which``, ``star`` as
         ``incident_tets_of`` gives them) and the cached ones still unchanged, for the next
-        coverage check; from here on ``vertex_dirty`` marks what is judged after this check."""
+        coverage check; from here on ``tet_new`` marks what is judged after this check."""
         tv = self.tri.tet_vertices[star]
         entry = np.repeat(np.asarray(which, np.int64), 4)
         link = tv.reshape(-1).astype(np.int64)
@@ -466,7 +476,7 @@ class _Refiner:
             link = np.concatenate([clink[kept], link])
             todo_v = np.union1d(cv[keep_v], todo_v)
         self._star_cache = (np.asarray(todo_v, np.int64), np.searchsorted(todo_v, entry_v), link)
-        self.vertex_dirty[:] = False
+        self.tet_new[:] = False
 
     def _release_deferred(self) -> int:
         """Insert the deferred seeds whose interface is not seen near them; returns how many.

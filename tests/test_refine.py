@@ -507,6 +507,7 @@ def test_coverage_check_skips_only_seeds_still_covered(monkeypatch):
 
     def checked(self):
         if "before" in seen:
+            self._dirty = self._judged_vertices()  # (as the check itself starts)
             same = self._unchanged_stars(self.seed_ids)
             for v in np.unique(self.seed_ids[same]):
                 assert signature(self, v) == seen["before"][int(v)]
