@@ -130,7 +130,6 @@ class _Refiner:
         self._round_stamp = 0
         self._forced = None  # tets to judge again at the next update (continuations)
         self._star_cache = None  # the seed links of the last coverage check (see _seed_candidates)
-        self._dirty = None  # during a check: the vertices of tets judged since the last one
 
     # ------------------------------------------------------------------ storage
     def _ensure_capacity(self) -> None:
@@ -217,7 +216,7 @@ class _Refiner:
             self._forced = None
         if len(changed) == 0:
             return
-        self.tet_new[changed] = True  # (for _unchanged_stars)
+        self.tet_new[changed] = True  # (for _unchanged_links)
         points = tri.points
         circumspheres_into(tv, points, changed, self.cc, self.r2, self.min_edge2)
         finite = np.isfinite(self.cc[changed, 0])
@@ -384,18 +383,18 @@ class _Refiner:
         # component more; the coarse skull-only head of tests/test_cli.py then needs the
         # manifold repair to grow the skull by one tet (imgmesh.topology.repair's second
         # attempt). Only the faces of the stars of the seeds still to check are read, and a seed
-        # covered at the last check whose link is unchanged since (_unchanged_stars: no vertex of
+        # covered at the last check whose link is unchanged since (_unchanged_links: no vertex of
         # it is a vertex of a tet judged since) is covered still, without reading its star again.
         tri = self.tri
-        self._dirty = self._judged_vertices()
-        check = todo & ~(self.seed_covered & self._unchanged_stars(self.seed_ids))
+        unchanged = self._unchanged_links(self._judged_vertices())
+        check = todo & ~(self.seed_covered & self._in_cache(self.seed_ids, unchanged))
         todo_v = np.unique(self.seed_ids[check])
         which, star = tri.incident_tets_of(todo_v)
         star = star.astype(np.int64)
         covered = K.seeds_covered(self.seed_ids, self.seed_pairs, check, todo_v, which, star, self.restricted,
                                   self.label, tri.tet_neighbors) | (todo & ~check)
         self.seed_covered = covered
-        self._cache_stars(todo_v, which, star)
+        self._cache_stars(todo_v, which, star, unchanged)
         pending_mask = todo & ~covered
         if not pending_mask.any():
             return np.zeros(0, np.int64)
@@ -440,28 +439,33 @@ class _Refiner:
         out[ends[ends >= 0]] = True
         return out
 
-    def _unchanged_stars(self, vertices) -> np.ndarray:
-        """For each of ``vertices``: whether its link at the last coverage check is cached and
-        none of its vertices (itself included) is a vertex of a tet judged since (``_dirty``,
-        from :meth:`_judged_vertices` at the start of this check).
+    def _unchanged_links(self, judged) -> np.ndarray:
+        """``(C,) bool`` for the ``C`` seed vertices cached at the last coverage check: whether
+        no vertex of its link (itself included) is ``judged`` (:meth:`_judged_vertices`).
 
         What the coverage check reads at a seed (the tets of its star, their restricted facets
         and their face neighbours' labels) changes only where a tet is created or judged again:
         a star losing tets gains new ones at the seed itself, and a new face neighbour of a star
         tet has the three vertices of the face it shares, all in the seed's link.
         """
-        out = np.zeros(len(vertices), np.bool_)
-        if self._star_cache is None or len(self._star_cache[0]) == 0:
-            return out
+        if self._star_cache is None:
+            return np.zeros(0, np.bool_)
         cv, cwhich, clink = self._star_cache
-        stale = np.bincount(cwhich, weights=self._dirty[clink], minlength=len(cv)) > 0
-        pos = np.minimum(np.searchsorted(cv, vertices), len(cv) - 1)
-        return (cv[pos] == vertices) & ~stale[pos]
+        return ~(np.bincount(cwhich, weights=judged[clink], minlength=len(cv)) > 0)
 
-    def _cache_stars(self, todo_v, which, star) -> None:
+    def _in_cache(self, vertices, unchanged) -> np.ndarray:
+        """For each of ``vertices``: cached at the last check and ``unchanged`` there."""
+        if self._star_cache is None or len(self._star_cache[0]) == 0:
+            return np.zeros(len(vertices), np.bool_)
+        cv = self._star_cache[0]
+        pos = np.minimum(np.searchsorted(cv, vertices), len(cv) - 1)
+        return (cv[pos] == vertices) & unchanged[pos]
+
+    def _cache_stars(self, todo_v, which, star, unchanged) -> None:
         """Keep the links of the stars just read (``todo_v``, ``which``, ``star`` as
-        ``incident_tets_of`` gives them) and the cached ones still unchanged, for the next
-        coverage check; from here on ``tet_new`` marks what is judged after this check."""
+        ``incident_tets_of`` gives them) and the cached ones still ``unchanged``
+        (:meth:`_unchanged_links`), for the next coverage check; from here on ``tet_new`` marks
+        what is judged after this check."""
         tv = self.tri.tet_vertices[star]
         entry = np.repeat(np.asarray(which, np.int64), 4)
         link = tv.reshape(-1).astype(np.int64)
@@ -470,7 +474,7 @@ class _Refiner:
         entry_v, link = todo_v[key // (self.tri.n_vertices + 1)], key % (self.tri.n_vertices + 1)
         if self._star_cache is not None and len(self._star_cache[0]):
             cv, cwhich, clink = self._star_cache
-            keep_v = self._unchanged_stars(cv) & ~np.isin(cv, todo_v)
+            keep_v = unchanged & ~np.isin(cv, todo_v)
             kept = keep_v[cwhich]
             entry_v = np.concatenate([cv[cwhich][kept], entry_v])
             link = np.concatenate([clink[kept], link])
@@ -508,13 +512,18 @@ class _Refiner:
         if len(out) == 0:
             return 0
         ids, dup = self._insert(points, KIND_SURFACE)
-        fresh = ~dup
-        self.seed_ids = np.concatenate([self.seed_ids, ids[fresh]])
-        self.seed_pairs = np.concatenate([self.seed_pairs, pairs[fresh]])
-        self.seed_done = np.concatenate([self.seed_done, np.zeros(int(fresh.sum()), np.bool_)])
-        self.seed_attempts = np.concatenate([self.seed_attempts, np.zeros(int(fresh.sum()), np.int64)])
-        self.seed_covered = np.concatenate([self.seed_covered, np.zeros(int(fresh.sum()), np.bool_)])
-        return int(fresh.sum())
+        self._add_seeds(ids[~dup], pairs[~dup])
+        return int((~dup).sum())
+
+    def _add_seeds(self, ids, pairs) -> None:
+        """Append seeds (vertex ids, sorted label pairs) to those kept covered, with their
+        per-seed state: not given up, no attempt yet, not covered at the last check."""
+        k = len(ids)
+        self.seed_ids = np.concatenate([self.seed_ids, ids])
+        self.seed_pairs = np.concatenate([self.seed_pairs, pairs])
+        self.seed_done = np.concatenate([self.seed_done, np.zeros(k, np.bool_)])  # given up
+        self.seed_attempts = np.concatenate([self.seed_attempts, np.zeros(k, np.int64)])
+        self.seed_covered = np.concatenate([self.seed_covered, np.zeros(k, np.bool_)])  # at the last check
 
     def _refine_cells(self, cells, *, allow_encroachment: bool = True, kind: int = KIND_INTERIOR) -> int:
         badness = self.c_bad[cells] if allow_encroachment else self.r2[cells]
@@ -589,11 +598,10 @@ class _Refiner:
         keep, anchor = _space_seeds(seeds, seed_pairs, self.criteria)
         kept = np.flatnonzero(keep)
         seed_ids, seed_dup = self._insert(seeds[kept], KIND_SURFACE)
-        self.seed_ids = seed_ids[~seed_dup]
-        self.seed_pairs = seed_pairs[kept][~seed_dup]
-        self.seed_done = np.zeros(len(self.seed_ids), np.bool_)  # given up
-        self.seed_attempts = np.zeros(len(self.seed_ids), np.int64)
-        self.seed_covered = np.zeros(len(self.seed_ids), np.bool_)  # at the last coverage check
+        self.seed_ids, self.seed_pairs = np.zeros(0, np.int64), np.zeros((0, 2), np.int64)
+        self.seed_done, self.seed_attempts = np.zeros(0, np.bool_), np.zeros(0, np.int64)
+        self.seed_covered = np.zeros(0, np.bool_)
+        self._add_seeds(seed_ids[~seed_dup], seed_pairs[kept][~seed_dup])
         # the deferred seeds, each with the vertex of the kept seed it is near (see _release_deferred)
         vertex_of = np.full(len(seeds), -1, np.int64)
         vertex_of[kept] = seed_ids

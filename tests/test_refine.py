@@ -507,8 +507,7 @@ def test_coverage_check_skips_only_seeds_still_covered(monkeypatch):
 
     def checked(self):
         if "before" in seen:
-            self._dirty = self._judged_vertices()  # (as the check itself starts)
-            same = self._unchanged_stars(self.seed_ids)
+            same = self._in_cache(self.seed_ids, self._unchanged_links(self._judged_vertices()))  # as the check
             for v in np.unique(self.seed_ids[same]):
                 assert signature(self, v) == seen["before"][int(v)]
                 seen["taken"] += 1
@@ -520,7 +519,7 @@ def test_coverage_check_skips_only_seeds_still_covered(monkeypatch):
     m = imgmesh.mesh(image, **kw)
     assert seen["taken"] > 0  # the shortcut was taken
     monkeypatch.setattr(R._Refiner, "_seed_candidates", original)
-    monkeypatch.setattr(R._Refiner, "_unchanged_stars", lambda self, vertices: np.zeros(len(vertices), np.bool_))
+    monkeypatch.setattr(R._Refiner, "_in_cache", lambda self, vertices, unchanged: np.zeros(len(vertices), np.bool_))
     full = imgmesh.mesh(image, **kw)
     assert np.array_equal(m.points, full.points) and np.array_equal(m.tets, full.tets)
     assert np.array_equal(m.tet_labels, full.tet_labels)
