@@ -27,7 +27,7 @@ from .fit import fit_volumes as fit_volumes_pass, fitted_volume_errors
 from .optimize import DEFAULT as DEFAULT_OPTIMIZE, OPTIMIZERS
 from .parallel import DEFAULT_THREADS, check_threads, limited_threads
 from .refine import refine
-from .relabel import relabel
+from .relabel import RelabelCache, relabel
 from .result import Mesh
 from .thin import THIN_TOLERANCE, label_volume_errors, thin_criteria, thin_report, thin_sizing
 from .topology import repair
@@ -458,11 +458,14 @@ def mesh(
     # thin-structure sampling: once refinement at the sizes given completes, labels that lost
     # volume (after the volume relabelling) and have thin places are refined further there
     thin_state = {}
+    # the thin-structure checks relabel the same triangulation after every continuation: what
+    # one relabelling measured on tets still there is not measured again
+    relabel_cache = RelabelCache() if thin is not None else None
 
     def followup(cx_now):
         if thin is None:
             return None
-        relabelled = relabel(cx_now, oracle, criteria) if labeling == "volume" else None
+        relabelled = relabel(cx_now, oracle, criteria, cache=relabel_cache) if labeling == "volume" else None
         t0 = time.perf_counter()
         errors = label_volume_errors(cx_now, oracle)
         thin_state.setdefault("errors_before", errors)
@@ -525,7 +528,7 @@ def mesh(
         cx, passes["relabel"] = thin_state["relabelled"]
         seconds["volume_relabel"] = passes["relabel"]["seconds"]
     elif labeling == "volume":
-        passes["relabel"] = relabel(cx, oracle, criteria)
+        passes["relabel"] = relabel(cx, oracle, criteria, cache=relabel_cache)
         seconds["volume_relabel"] = passes["relabel"]["seconds"]
     if facet_topology == "manifold":
         passes["repair"] = repair(cx)

@@ -372,9 +372,21 @@ def interface_faces(tets, tet_labels, *, neighbours=None) -> tuple[np.ndarray, n
 
 
 def _sorted_by_patch(tri, pairs):
-    """Sort by patch, then by the face's sorted vertex ids, for a deterministic layout."""
-    key = np.sort(tri, axis=1)
-    sort = np.lexsort((key[:, 2], key[:, 1], key[:, 0], pairs[:, 1], pairs[:, 0]))
+    """Sort by patch, then by the face's sorted vertex ids, for a deterministic layout.
+
+    The order of ``np.lexsort`` on the five columns (ties by row), from two stable sorts of
+    single int64 keys when the vertex ids and the labels fit them (a five-key lexsort was most
+    of the time of finding a mesh's interface)."""
+    key = np.sort(tri, axis=1).astype(np.int64)
+    pairs = np.asarray(pairs)
+    n = int(key.max()) + 1 if len(key) else 1
+    top = int(pairs[:, 1].max()) + 1 if len(pairs) else 1
+    if n ** 3 < 2 ** 62 and len(pairs) and pairs.min() >= 0 and top ** 2 < 2 ** 62:
+        sort = np.argsort((key[:, 0] * n + key[:, 1]) * n + key[:, 2], kind="stable")
+        patch = pairs[:, 0].astype(np.int64) * top + pairs[:, 1]
+        sort = sort[np.argsort(patch[sort], kind="stable")]
+    else:
+        sort = np.lexsort((key[:, 2], key[:, 1], key[:, 0], pairs[:, 1], pairs[:, 0]))
     return tri[sort].astype(np.int32), pairs[sort].astype(np.int32)
 
 

@@ -30,7 +30,7 @@ from .geometry import centroids_of_rows, circumspheres_into, dihedral_angles
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["relabel"]
+__all__ = ["RelabelCache", "relabel"]
 
 # Largest (vertices x labels) table of vertex-label contacts kept dense; above it the contacts
 # are sorted keys (searched).
@@ -40,7 +40,71 @@ TOUCH_TABLE_MAX = 1 << 26
 SLIVER_ANGLE = 10.0
 
 
-def relabel(complex_: LabelledComplex, oracle, criteria: Criteria) -> dict:
+class RelabelCache:
+    """What :func:`relabel` measured per tet row of one triangulation, for the next call on it.
+
+    The thin-structure sampling relabels the complex after every continuation of refinement,
+    which changes a few percent of the tets: the oracle's label at each tet's centroid and the
+    tet's smallest dihedral angle (its sliver test) are kept per row and read again where the
+    row holds the same four vertices, in the same order, as when they were measured. Valid only
+    while no vertex moves (refinement inserts vertices, it never moves one); the results are the
+    same as without the cache.
+    """
+
+    def __init__(self):
+        self.triangulation = None
+        self.vertices = np.zeros((0, 4), np.int64)  # the rows at the last call
+        self.label = np.zeros(0, np.int32)  # centroid label per row, -1: not measured
+        self.angle = np.zeros(0, np.float64)  # smallest dihedral angle per row, NaN: not measured
+
+    def sync(self, tri, tv) -> None:
+        """Forget what was measured on rows whose vertices changed since the last call."""
+        n = len(tv)
+        if self.triangulation is not tri:
+            self.triangulation = tri
+            self.vertices = np.zeros((0, 4), tv.dtype)
+            self.label = np.zeros(0, np.int32)
+            self.angle = np.zeros(0, np.float64)
+        k = min(n, len(self.vertices))
+        changed = ~_rows_equal(self.vertices[:k], tv[:k])
+        self.label[:k][changed] = -1
+        self.angle[:k][changed] = np.nan
+        if n > len(self.label):
+            self.label = np.concatenate([self.label, np.full(n - len(self.label), -1, np.int32)])
+            self.angle = np.concatenate([self.angle, np.full(n - len(self.angle), np.nan)])
+        self.vertices = tv.copy()
+
+    def centroid_labels(self, tri, tv, rows, oracle) -> np.ndarray:
+        """The oracle's label at the centroid of tets ``rows`` (finite), measured where not known."""
+        out = self.label[rows]
+        todo = out < 0
+        if todo.any():
+            out[todo] = np.asarray(oracle.labels(centroids_of_rows(tv, tri.points, rows[todo])), np.int32)
+            self.label[rows[todo]] = out[todo]
+        return out
+
+    def smallest_angles(self, tri, tv, rows) -> np.ndarray:
+        """The smallest dihedral angle (degrees, NaN for a flat tet) of finite tets ``rows``."""
+        out = self.angle[rows]
+        todo = np.isnan(out)
+        if todo.any():
+            out[todo] = dihedral_angles(tri.points, tv[rows[todo]]).min(axis=1)
+            self.angle[rows[todo]] = out[todo]
+        return out
+
+
+def _rows_equal(a, b) -> np.ndarray:
+    """Whether rows ``a[i]`` and ``b[i]`` of two (K, 4) integer arrays are equal (as 8-byte
+    words when the rows are 16 contiguous bytes: a quarter of the comparisons)."""
+    if a.dtype == b.dtype == np.int32 and a.flags.c_contiguous and b.flags.c_contiguous:
+        a, b = a.view(np.int64), b.view(np.int64)
+    same = a[:, 0] == b[:, 0]
+    for c in range(1, a.shape[1]):
+        same &= a[:, c] == b[:, c]
+    return same
+
+
+def relabel(complex_: LabelledComplex, oracle, criteria: Criteria, *, cache: RelabelCache | None = None) -> dict:
     """Relabel the tets of ``complex_`` whose centroid lies in another label, in place.
 
     Parameters
@@ -51,6 +115,9 @@ def relabel(complex_: LabelledComplex, oracle, criteria: Criteria) -> dict:
         The oracle it was refined from.
     criteria : Criteria
         Its criteria (facet_size, facet_angle and the cell criteria bound the change).
+    cache : RelabelCache, optional
+        Kept between calls on complexes of the same triangulation (whose vertices have not
+        moved): what an earlier call measured on tets still there is not measured again.
 
     Returns
     -------
@@ -65,15 +132,20 @@ def relabel(complex_: LabelledComplex, oracle, criteria: Criteria) -> dict:
     tv = tri.tet_vertices[: complex_.n_rows]
     ids = np.flatnonzero(finite)
     ids = ids[~(complex_.vertex_kind[tv[ids]] == KIND_FAR).any(axis=1)]
-    n, n_cand = _relabel(tri, tv, ids, finite, label, oracle, criteria)
+    if cache is not None:
+        cache.sync(tri, tv)
+    n, n_cand = _relabel(tri, tv, ids, finite, label, oracle, criteria, cache)
     logger.info("volume labeling: %d of %d tets with a different centroid label relabelled", n, n_cand)
     return {"relabelled": int(n), "candidates": int(n_cand), "seconds": time.perf_counter() - start}
 
 
-def _relabel(tri, tv, ids, finite, label, oracle, criteria) -> tuple[int, int]:
+def _relabel(tri, tv, ids, finite, label, oracle, criteria, cache) -> tuple[int, int]:
     if len(ids) == 0:
         return 0, 0
-    centroid_label = np.asarray(oracle.labels(centroids_of_rows(tv, tri.points, ids)), np.int32)
+    if cache is None:
+        centroid_label = np.asarray(oracle.labels(centroids_of_rows(tv, tri.points, ids)), np.int32)
+    else:
+        centroid_label = cache.centroid_labels(tri, tv, ids, oracle)
     differ = centroid_label != label[ids]
     cand, new = ids[differ], centroid_label[differ]
     corners = tri.points[tv[cand]]
@@ -118,7 +190,8 @@ def _relabel(tri, tv, ids, finite, label, oracle, criteria) -> tuple[int, int]:
     near = np.unique(np.concatenate([cand, nb.ravel()]))
     near = near[(tv[near] >= 0).all(axis=1)]
     sliver = np.zeros(tri.tet_vertices.shape[0], np.bool_)
-    sliver[near] = np.nan_to_num(dihedral_angles(tri.points, tv[near]).min(axis=1), nan=0.0) < SLIVER_ANGLE
+    angles = dihedral_angles(tri.points, tv[near]).min(axis=1) if cache is None else cache.smallest_angles(tri, tv, near)
+    sliver[near] = np.nan_to_num(angles, nan=0.0) < SLIVER_ANGLE
     work = label.astype(np.int32)
     n = K.relabel_by_centroid(cand.astype(np.int64), new.astype(np.int32), np.ascontiguousarray(max_r),
                               tri.tet_vertices, tri.tet_neighbors, tri.points, work, criteria.sin_bound,

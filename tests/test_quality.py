@@ -12,6 +12,7 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
+from hypothesis import given, settings, strategies as st
 
 from imgmesh import metrics as q
 from imgmesh.io import write_mesh
@@ -195,6 +196,23 @@ def test_interface_faces_two_tets():
     # From label 1 (the tet holding vertex 0) to label 2 (the tet holding vertex 4).
     assert np.dot(normal, points[4] - points[0]) > 0
     assert q.faces_in_more_than_two_tets(mesh.tets) == 0
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(0, 2 ** 31), st.integers(1, 300), st.integers(3, 40), st.integers(1, 6))
+def test_faces_sorted_by_patch_as_a_five_key_lexsort(seed, n, n_vertices, n_labels):
+    """The interface's layout (by pair, then sorted vertex ids, ties by row) is the order of
+    the five-column lexsort it replaced, repeated faces included."""
+    from imgmesh.geometry import _sorted_by_patch
+
+    rng = np.random.default_rng(seed)
+    tri = rng.integers(0, n_vertices, (n, 3))
+    tri[n // 2:] = tri[: n - n // 2]  # repeated rows: the ties
+    pairs = np.sort(rng.integers(0, n_labels, (n, 2)), axis=1)
+    key = np.sort(tri, axis=1)
+    ref = np.lexsort((key[:, 2], key[:, 1], key[:, 0], pairs[:, 1], pairs[:, 0]))
+    faces, patches = _sorted_by_patch(tri, pairs)
+    assert np.array_equal(faces, tri[ref]) and np.array_equal(patches, pairs[ref])
 
 
 def _assert_oriented_from_a_to_b(mesh):

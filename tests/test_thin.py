@@ -343,3 +343,35 @@ def test_later_volume_checks_fit_only_the_labels_that_changed(monkeypatch):
     # the final fit mends the labels that were not fitted again
     final = _volume_errors(mesh, arr)
     assert all(abs(final[lab]) <= 0.03 for lab in (1, 2, 3, 5)), final
+
+
+def test_relabelling_after_each_check_reads_what_it_measured_before(monkeypatch):
+    """The volume relabelling after each thin-structure check keeps what it measured on tets
+    still there (their centroid labels and smallest angles, imgmesh.relabel.RelabelCache): the
+    same arrays as measuring every tet each time, with fewer tets measured after the first."""
+    import imgmesh.api as api
+    import imgmesh.relabel as relabel_module
+
+    arr = sheets()
+    arr[10, 6:42, 30] = 4  # a rod one voxel thick: refined over several checks
+    measured = []
+
+    class Counting(relabel_module.RelabelCache):
+        def centroid_labels(self, tri, tv, rows, oracle):
+            measured.append((int((self.label[rows] < 0).sum()), len(rows)))
+            return super().centroid_labels(tri, tv, rows, oracle)
+
+    class Forgetting(relabel_module.RelabelCache):
+        def sync(self, tri, tv):
+            self.triangulation = None  # a new cache at every call: every tet measured
+            super().sync(tri, tv)
+
+    image = oracles.LabeledImage(arr)
+    monkeypatch.setattr(api, "RelabelCache", Counting)
+    kept = imgmesh.mesh(image, optimize=())
+    monkeypatch.setattr(api, "RelabelCache", Forgetting)
+    fresh = imgmesh.mesh(image, optimize=())
+    assert len(measured) >= 3
+    assert measured[0][0] == measured[0][1] and all(new < total for new, total in measured[1:])
+    for name in ("points", "tets", "tet_labels"):
+        assert np.array_equal(getattr(kept, name), getattr(fresh, name)), name
