@@ -431,7 +431,8 @@ class Oracle(abc.ABC):
         """
         from ._kernels import interface_face_components
 
-        grid = np.ascontiguousarray(grid, dtype=np.int32)
+        # (byte grids as they are: the kernel only compares labels)
+        grid = np.ascontiguousarray(grid, dtype=np.uint8 if grid.dtype == np.uint8 else np.int32)
         axis, lower, comp, ncomp = interface_face_components(grid)
         if ncomp == 0:
             return np.empty((0, 3)), np.empty((0, 2), dtype=np.int32)

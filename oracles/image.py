@@ -400,8 +400,10 @@ class LabeledImage(Oracle):
         pairs : (S, 2) int32
             Label pairs ``(a, b)`` with ``a < b`` on the two sides of each seed.
         """
-        padded = np.zeros(tuple(n + 2 for n in self._array.shape), np.int32)
-        padded[1:-1, 1:-1, 1:-1] = self._array
+        # in the compact grid's type (a byte per voxel when the labels fit: a quarter of the
+        # copy and of the component pass's reads)
+        padded = np.zeros(tuple(n + 2 for n in self._grid.shape), self._grid.dtype)
+        padded[1:-1, 1:-1, 1:-1] = self._grid
         aff = self._affine.copy()
         aff[:3, 3] = self._affine[:3, 3] - self._affine[:3, :3] @ np.ones(3)
         return self._seeds_from_grid(padded, aff, max_per_component=max_per_component)
