@@ -170,7 +170,11 @@ class LabeledImage(Oracle):
             interpolation = "smooth"
         elif interpolation == "smooth":
             sigma = 1.0
-        values, counts, faces = label_statistics(arr)
+        # the kernels read a compact copy when labels fit in a byte (4x less memory traffic),
+        # the label statistics' pass too
+        byte = arr.size > 0 and 0 <= int(arr.min()) and int(arr.max()) <= np.iinfo(np.uint8).max
+        compact = arr.astype(np.uint8) if byte else None
+        values, counts, faces = label_statistics(arr if compact is None else compact)
         if values.size == 0:
             raise OracleError("array: the volume holds only background (label 0)")
         if interpolation == "smooth" and 4 * arr.size * values.size > MAX_SMOOTH_BYTES:
@@ -190,8 +194,7 @@ class LabeledImage(Oracle):
         self._faces = faces
         self._interpolation = interpolation
         self._sigma = sigma
-        # the kernels read a compact copy when labels fit in a byte (4x less memory traffic)
-        self._grid = arr.astype(np.uint8) if values[-1] <= np.iinfo(np.uint8).max else np.array(arr)
+        self._grid = compact if compact is not None else np.array(arr)
         self._smoothed = None
         self._runs = {}  # connectivity -> the component runs of the array (components_at), once asked
         if interpolation == "smooth":
@@ -692,8 +695,8 @@ def label_statistics(array: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndar
 
     Parameters
     ----------
-    array : (I, J, K) int32
-        Label grid (0 = background), C-contiguous.
+    array : (I, J, K) int32 or uint8
+        Label grid (0 = background), C-contiguous (other integer types are converted to int32).
 
     Returns
     -------
@@ -705,8 +708,8 @@ def label_statistics(array: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndar
         ``faces[d, m]``: voxel faces normal to axis ``d`` between label ``values[m]`` and another
         label or the outside of the image.
     """
-    grid = np.ascontiguousarray(array, dtype=np.int32)
-    hi = int(grid.max())
+    grid = np.ascontiguousarray(array, dtype=np.uint8 if np.asarray(array).dtype == np.uint8 else np.int32)
+    hi = int(grid.max()) if grid.size else 0
     if hi < LABEL_TABLE_MAX:
         counts = np.zeros(hi + 1, np.int64)
         faces = np.zeros((3, hi + 1), np.int64)
