@@ -108,11 +108,13 @@ def _groups(points, tets, tet_labels, nb, oracle, subset):
         centroids = (((points[sub[:, 0]] + points[sub[:, 1]]) + points[sub[:, 2]]) + points[sub[:, 3]]) / 4.0
         got, comp_voxels, comp_volumes, _ = components_at(centroids, tet_labels[rows])
         ids[rows] = np.asarray(got, np.int64)
-        t = np.repeat(np.arange(m), 4)
-        s = nb.reshape(-1)
+        # the face-adjacent pairs t < s of subset tets of one label, by t then face (read from
+        # the subset's rows only: a trial fit of a few labels does not scan every tet)
+        t = np.repeat(rows, 4)
+        s = nb[rows].reshape(-1)
         pair = (s >= 0) & (s > t)
         t, s = t[pair], s[pair]
-        same = subset[t] & subset[s] & (tet_labels[t] == tet_labels[s])
+        same = subset[s] & (tet_labels[t] == tet_labels[s])
         t, s = t[same], s[same]
         for _ in range(64):  # tets without a component take a neighbour's
             a = (ids[t] < 0) & (ids[s] >= 0)
@@ -514,7 +516,8 @@ def fitted_volume_errors(complex_, oracle, criteria, *, labels=None, min_voxels:
     if not callable(label_volumes):
         return None
     lt = complex_.labelled_tets()
-    faces, pairs = interface_faces(lt.tets, lt.labels, neighbours=lt.neighbours)
+    # (the fit reads the faces one by one, never their order: unsorted)
+    faces, pairs = interface_faces(lt.tets, lt.labels, neighbours=lt.neighbours, sort=False)
     points, report = fit_volumes(lt.points, lt.tets, lt.labels, faces, pairs, oracle, criteria,
                                  neighbours=lt.neighbours, groups=True, only=labels)
     if not report["fitted"]:

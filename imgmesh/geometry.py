@@ -318,7 +318,7 @@ def faces_in_more_than_two_tets(tets) -> int:
     return int((counts > 2).sum())
 
 
-def interface_faces(tets, tet_labels, *, neighbours=None) -> tuple[np.ndarray, np.ndarray]:
+def interface_faces(tets, tet_labels, *, neighbours=None, sort: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """Faces between tets of different labels, label 0 standing for the outside.
 
     Parameters
@@ -330,6 +330,9 @@ def interface_faces(tets, tet_labels, *, neighbours=None) -> tuple[np.ndarray, n
         The tet across the face opposite each local vertex, -1 on the boundary, for a valid
         mesh whose caller has it (a triangulation does): the faces are then found without
         sorting all of them. The result is the same.
+    sort : bool
+        Lay the faces out by patch (below). False (only with ``neighbours``): the same faces
+        and pairs in the order the tets give them, for callers that do not depend on it.
 
     Returns
     -------
@@ -347,7 +350,7 @@ def interface_faces(tets, tet_labels, *, neighbours=None) -> tuple[np.ndarray, n
     :func:`faces_in_more_than_two_tets` counts them.
     """
     if neighbours is not None:
-        return _interface_faces_from_neighbours(tets, tet_labels, neighbours)
+        return _interface_faces_from_neighbours(tets, tet_labels, neighbours, sort=sort)
     faces, owner, order, starts, counts = _tet_faces(tets, tet_labels)
     if len(starts) == 0:
         return np.zeros((0, 3), np.int32), np.zeros((0, 2), np.int32)
@@ -390,8 +393,9 @@ def _sorted_by_patch(tri, pairs):
     return tri[sort].astype(np.int32), pairs[sort].astype(np.int32)
 
 
-def _interface_faces_from_neighbours(tets, tet_labels, neighbours):
-    """:func:`interface_faces` of a valid mesh with known face neighbours."""
+def _interface_faces_from_neighbours(tets, tet_labels, neighbours, *, sort: bool = True):
+    """:func:`interface_faces` of a valid mesh with known face neighbours (``sort`` False: in
+    the order of the tets and their faces)."""
     tets = np.asarray(tets, dtype=np.int64).reshape(-1, 4)
     labels = np.asarray(tet_labels).reshape(-1).astype(np.int64)
     neigh = np.asarray(neighbours, dtype=np.int64)
@@ -408,6 +412,8 @@ def _interface_faces_from_neighbours(tets, tet_labels, neighbours):
     flip = boundary[t, k]
     tri[flip] = tri[flip][:, ::-1]
     pairs = np.sort(np.stack([labels[t], other[t, k]], axis=1), axis=1)
+    if not sort:
+        return tri.astype(np.int32), pairs.astype(np.int32)
     return _sorted_by_patch(tri, pairs)
 
 

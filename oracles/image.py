@@ -695,8 +695,8 @@ def label_statistics(array: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndar
 
     Parameters
     ----------
-    array : (I, J, K) int32 or uint8
-        Label grid (0 = background), C-contiguous (other integer types are converted to int32).
+    array : (I, J, K) integer array
+        Label grid (0 = background); read as bytes when every label fits in one, else as int32.
 
     Returns
     -------
@@ -708,7 +708,10 @@ def label_statistics(array: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndar
         ``faces[d, m]``: voxel faces normal to axis ``d`` between label ``values[m]`` and another
         label or the outside of the image.
     """
-    grid = np.ascontiguousarray(array, dtype=np.uint8 if np.asarray(array).dtype == np.uint8 else np.int32)
+    grid = np.asarray(array)
+    if grid.dtype != np.uint8 and grid.size and 0 <= int(grid.min()) and int(grid.max()) <= np.iinfo(np.uint8).max:
+        grid = grid.astype(np.uint8)  # labels in a byte: a quarter of the pass's reads (one compilation)
+    grid = np.ascontiguousarray(grid, dtype=np.uint8 if grid.dtype == np.uint8 else np.int32)
     hi = int(grid.max()) if grid.size else 0
     if hi < LABEL_TABLE_MAX:
         counts = np.zeros(hi + 1, np.int64)
