@@ -139,8 +139,9 @@ class _Refiner:
         old = self.cap
 
         def grow(arr, fill):
-            new = np.full((cap,) + arr.shape[1:], fill, dtype=arr.dtype)
+            new = np.empty((cap,) + arr.shape[1:], dtype=arr.dtype)  # (each entry written once)
             new[:old] = arr[:old]
+            new[old:] = fill
             return new
 
         if old == 0:
