@@ -330,12 +330,15 @@ class Triangulation:
 
     def _alloc_tets(self, cap: int) -> None:
         old = getattr(self, "_tv", None)
-        tv = np.full((cap, 4), -2, dtype=np.int32)
-        tn = np.full((cap, 4), -1, dtype=np.int32)
+        n = 0 if old is None else old.shape[0]
+        # (the old rows copied, the new ones filled: each entry written once)
+        tv = np.empty((cap, 4), dtype=np.int32)
+        tn = np.empty((cap, 4), dtype=np.int32)
+        tv[n:] = -2
+        tn[n:] = -1
         alive = np.zeros(cap, dtype=np.bool_)
         mark = np.zeros(cap, dtype=np.int32)
         if old is not None:
-            n = old.shape[0]
             tv[:n] = self._tv
             tn[:n] = self._tn
             alive[:n] = self._alive
