@@ -172,8 +172,9 @@ class LabeledImage(Oracle):
             sigma = 1.0
         # the kernels read a compact copy when labels fit in a byte (4x less memory traffic),
         # the label statistics' pass too
-        byte = arr.size > 0 and 0 <= int(arr.min()) and int(arr.max()) <= np.iinfo(np.uint8).max
-        compact = arr.astype(np.uint8) if byte else None
+        compact = _byte_labels(arr)
+        if compact is arr:
+            compact = arr.copy()  # (a writable copy of its own, as the kernels have always been given)
         values, counts, faces = label_statistics(arr if compact is None else compact)
         if values.size == 0:
             raise OracleError("array: the volume holds only background (label 0)")
@@ -690,6 +691,17 @@ def _parallel(n: int, minimum: int) -> bool:
 LABEL_TABLE_MAX = 1 << 20
 
 
+def _byte_labels(array: np.ndarray) -> np.ndarray | None:
+    """``array`` as C-contiguous uint8 when every label fits in a byte (itself when it already is
+    one), else None."""
+    array = np.asarray(array)
+    if array.dtype == np.uint8:
+        return np.ascontiguousarray(array)
+    if array.size and 0 <= int(array.min()) and int(array.max()) <= np.iinfo(np.uint8).max:
+        return array.astype(np.uint8)
+    return None
+
+
 def label_statistics(array: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Non-zero labels, their voxel counts and interface face counts, in one pass over the voxels.
 
@@ -709,9 +721,8 @@ def label_statistics(array: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndar
         label or the outside of the image.
     """
     grid = np.asarray(array)
-    if grid.dtype != np.uint8 and grid.size and 0 <= int(grid.min()) and int(grid.max()) <= np.iinfo(np.uint8).max:
-        grid = grid.astype(np.uint8)  # labels in a byte: a quarter of the pass's reads (one compilation)
-    grid = np.ascontiguousarray(grid, dtype=np.uint8 if grid.dtype == np.uint8 else np.int32)
+    compact = _byte_labels(grid)  # (a quarter of the pass's reads; one compilation of it)
+    grid = compact if compact is not None else np.ascontiguousarray(grid, dtype=np.int32)
     hi = int(grid.max()) if grid.size else 0
     if hi < LABEL_TABLE_MAX:
         counts = np.zeros(hi + 1, np.int64)
