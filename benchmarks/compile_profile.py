@@ -57,7 +57,7 @@ class CompileProfile:
             name = _name(d)
             row = self.rows[name]
             row["signatures"].append([str(a) for a in event.data["args"]])
-            row["parallel"] = bool(d.targetoptions.get("parallel"))
+            row["parallel"] = bool(getattr(d, "targetoptions", {}).get("parallel"))  # (object-mode blocks have none)
             self.stack.append([name, time.perf_counter(), time.process_time(), 0.0, 0.0])
         else:
             self.llvm_stack.append(time.process_time())

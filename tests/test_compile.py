@@ -8,8 +8,8 @@ a child process (so that no other test's calls count) with an empty numba cache 
 from the cache does not load the kernels it calls, so only a compilation shows them all), this
 meshes a small three-label image with numba limited to one thread (as ``imgmesh mesh`` runs by
 default) and reads every kernel of ``imgmesh`` and ``oracles`` afterwards: each has at most one
-signature, and no ``parallel=True`` kernel has any. Which kernels compile depends only on which
-are called, not on the image's size. No timing is involved (the child compiles for about a
+signature, no ``parallel=True`` kernel has any, nor the predicates' expansion stage (compiled
+on first use). Which kernels compile depends only on which are called, not on the image's size. No timing is involved (the child compiles for about a
 minute; ``conftest.py`` starts it on the second core after the session's second warm-up).
 """
 from __future__ import annotations
@@ -36,6 +36,12 @@ def test_serial_mesh_compiles_each_kernel_once_and_no_parallel_form(request):
     assert not several, f"kernels compiled more than once: {several}"
     parallel = [r["kernel"] for r in used if r["parallel"]]
     assert not parallel, f"parallel forms compiled in a serial run: {parallel}"
+    # the predicates' expansion stage is compiled on first use only (object mode): the far
+    # corners in general position and the zero rules keep a run on a voxel grid out of it
+    rare = {r["kernel"]: r["signatures"] for r in rows
+            if r["kernel"].rsplit(".", 1)[-1] in ("orient3d_expansion", "power_test_expansion")}
+    assert len(rare) == 2, rare
+    assert not any(rare.values()), f"the expansion stage was compiled: {rare}"
 
 
 # ----------------------------------------------------------------------------- Python wrappers

@@ -266,3 +266,47 @@ def test_double_double_stage_on_sphere_points():
     assert _power_test_dd(*_args(cube * 5.0, np.zeros(5)), 1.0) == 0
     odd = cube * 0.8 - 120.3  # exact ties, but differences too fine-grained to certify
     assert _power_test_dd(*_args(odd, np.zeros(5)), 1e8) in (2, ref_power(odd, np.zeros(5)))
+
+
+# ------------------------------------------------------------- zero rules, stage compiled late
+_any_coordinate = st.floats(-1e3, 1e3, allow_nan=False, allow_infinity=False, allow_subnormal=False)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.lists(st.tuples(_any_coordinate, _any_coordinate, _any_coordinate), min_size=4, max_size=4), st.integers(0, 2),
+       st.sampled_from(["plane", "pair", "none"]), st.integers(0, 3), st.integers(0, 3))
+def test_orient3d_zero_rules_against_fractions(points, axis, kind, i, j):
+    """Four points sharing one coordinate exactly (an axis-aligned plane), or two points equal,
+    give 0 (the zero rules before the double-double stage); anything else the exact sign."""
+    pts = [list(p) for p in points]
+    if kind == "plane":
+        for p in pts:
+            p[axis] = pts[0][axis]
+    elif kind == "pair" and i != j:
+        pts[j] = list(pts[i])
+    a, b, c, d = pts
+    assert orient3d(*a, *b, *c, *d) == ref_orient3d(a, b, c, d)
+
+
+def test_expansion_stage_through_object_mode_against_fractions():
+    """Inputs that only the expansion stage decides (non-dyadic, cospherical or coplanar to the
+    last bit, not caught by the zero rules): compiled code reaches it through object mode, and
+    it decides them exactly."""
+    from imgmesh.delaunay import _predicates as P
+
+    assert orient3d(0.0, 0.0, 0.0, 0.3, 0.1, 0.7, 0.6, 0.2, 1.4, 0.1, 0.5, 0.2) == ref_orient3d(
+        (0.0, 0.0, 0.0), (0.3, 0.1, 0.7), (0.6, 0.2, 1.4), (0.1, 0.5, 0.2))
+    assert P.orient3d_expansion.signatures  # (the stage ran, compiled on first use)
+    rng = np.random.default_rng(7)
+    base = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [1.0, 1.0, 1.0]])
+    for _ in range(40):
+        s = float(rng.uniform(0.1, 10.0))  # (not a power of two: the dd certificate fails)
+        shift = rng.uniform(-50, 50, 3)
+        pts = [list(p * s + shift) for p in base]
+        a, b, c, d, e = pts
+        assert orient3d(*a, *b, *c, *d) == ref_orient3d(a, b, c, d)
+        if ref_orient3d(a, b, c, d) > 0:  # (the unit cube's corner (1, 1, 1) is on the orthosphere)
+            assert power_test(*_args(pts, np.zeros(5))) == ref_power(pts, np.zeros(5)) == 0
+        # and a midpoint: coplanar with a face, non-dyadic
+        m = [(a[k] + b[k]) / 2 for k in range(3)]
+        assert orient3d(*a, *b, *c, *m) == ref_orient3d(a, b, c, m)

@@ -26,7 +26,9 @@ Three predicates are provided, each in three stages:
    formed exactly as a two-component expansion (Two-Diff), products by Scale-Expansion, sums by
    Fast-Expansion-Sum, all with zero elimination.  Zero elimination keeps expansions of exactly
    representable inputs at one or two components, so the exact stage is also cheap on grid data.
-   Written from the paper's description of the algorithms.
+   Written from the paper's description of the algorithms. Compiled code reaches this stage
+   through object mode, so that it is compiled only when a run first needs it (see the end of
+   the module).
 
 Conventions
 -----------
@@ -59,7 +61,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+from numba import njit, objmode
 
 from ._expansion import (
     dd_add,
@@ -115,6 +117,11 @@ def _is_int(x):
     return x == np.floor(x)
 
 
+@njit(cache=True, no_cpython_wrapper=True)
+def _same(ax, ay, az, bx, by, bz):
+    return ax == bx and ay == by and az == bz
+
+
 # --------------------------------------------------------------------------------------------
 # orient2d (used only to find an initial non-degenerate simplex)
 # --------------------------------------------------------------------------------------------
@@ -156,18 +163,24 @@ def _orient3d_slow(ax, ay, az, bx, by, bz, cx, cy, cz, dx, dy, dz, det, perm):
         if det < 0.0:
             return -1
         return 0
+    # four points on one axis-aligned plane (a face of a bounding box, a plane of voxel
+    # centres) or two of them equal: a column or a row of the differences is exactly zero (a
+    # difference of doubles is zero only when they are equal), so is the determinant; the
+    # double-double stage's certificate cannot see it when the coordinates are not dyadic
+    if ((ax == bx and ax == cx and ax == dx) or (ay == by and ay == cy and ay == dy)
+            or (az == bz and az == cz and az == dz)):
+        return 0
+    if (_same(ax, ay, az, bx, by, bz) or _same(ax, ay, az, cx, cy, cz) or _same(ax, ay, az, dx, dy, dz)
+            or _same(bx, by, bz, cx, cy, cz) or _same(bx, by, bz, dx, dy, dz)
+            or _same(cx, cy, cz, dx, dy, dz)):
+        return 0
     if perm > _DD_MIN_PERM:
         s = _orient3d_dd(ax, ay, az, bx, by, bz, cx, cy, cz, dx, dy, dz, perm)
         if s != 2:
             return s
-    # a larger workspace until it is enough (the allocating orient3d_exact gives the same sign;
-    # not calling it keeps it and the allocating expansion kernels out of every compilation)
-    size = _WS_ORIENT
-    while True:
-        r = orient3d_exact_ws(np.empty(size, np.float64), ax, ay, az, bx, by, bz, cx, cy, cz, dx, dy, dz)
-        if r != 2:
-            return r
-        size *= 16
+    with objmode(r="int64"):  # the expansion stage, compiled on first use (see below)
+        r = _orient3d_expansion_call(ax, ay, az, bx, by, bz, cx, cy, cz, dx, dy, dz)
+    return r
 
 
 @njit(cache=True, no_cpython_wrapper=True)
@@ -308,15 +321,10 @@ def _power_test_slow(ax, ay, az, aw, bx, by, bz, bw, cx, cy, cz, cw, dx, dy, dz,
                            ex, ey, ez, ew, perm)
         if s != 2:
             return s
-    # a larger workspace until it is enough (as in _orient3d_slow: power_test_exact, which
-    # allocates, gives the same sign and stays out of the compilation)
-    size = _WS_POWER
-    while True:
-        r = power_test_exact_ws(np.empty(size, np.float64), ax, ay, az, aw, bx, by, bz, bw, cx, cy, cz, cw,
-                                dx, dy, dz, dw, ex, ey, ez, ew)
-        if r != 2:
-            return r
-        size *= 16
+    with objmode(r="int64"):  # the expansion stage, compiled on first use (see below)
+        r = _power_test_expansion_call(ax, ay, az, aw, bx, by, bz, bw, cx, cy, cz, cw, dx, dy, dz, dw,
+                                       ex, ey, ez, ew)
+    return r
 
 
 @njit(cache=True)
@@ -557,3 +565,54 @@ def power_test_sos(ax, ay, az, aw, ia, bx, by, bz, bw, ib, cx, cy, cz, cw, ic,
                             ex, ey, ez, ie)
 
 
+# --------------------------------------------------------------------------------------------
+# The rare stages, compiled on first use
+# --------------------------------------------------------------------------------------------
+# The expansion stage decides only what the filter, the integer and double-double stages and
+# the zero rules leave open: exact degeneracies (cospherical, coplanar) of coordinates that are
+# not small dyadic numbers, or near-degeneracies beyond double-double precision. Meshing the
+# benchmark images of benchmarks/mesh_image.py never reaches it once the far corners are in
+# general position at integer coordinates (imgmesh.refine.far_corners; counted on 2026-12-24
+# with an empty cache: the box's corners had made 17 to 25 power-test and 2 orient3d
+# expansions per run on the 2 mm head, the partition and the abdomen, then none). Called
+# directly, it would be compiled with every kernel that might reach it (about 2.5 s of CPU on
+# a first run, issue 11). Compiled code reaches it instead through numba's object mode, which
+# calls the plain-Python functions below; they call the kernels, which numba compiles (or loads
+# from the cache) the first time a run needs them. A call through object mode costs about
+# 1.7 us more than a direct call (measured: 2.5 against 0.7 us per orient3d expansion), paid
+# only where the stage is reached. (The symbolic perturbation is called directly: the 2 mm
+# head's voxel-grid seeds are exactly cospherical in places, it is needed there.) With
+# NUMBA_DISABLE_JIT object mode is a plain block.
+
+
+@njit(cache=True)
+def orient3d_expansion(ax, ay, az, bx, by, bz, cx, cy, cz, dx, dy, dz):
+    """The exact stage of :func:`orient3d` alone: the sign by expansion arithmetic, in a
+    workspace that grows until it is enough (:func:`orient3d_exact` gives the same sign)."""
+    size = _WS_ORIENT
+    while True:
+        r = orient3d_exact_ws(np.empty(size, np.float64), ax, ay, az, bx, by, bz, cx, cy, cz, dx, dy, dz)
+        if r != 2:
+            return r
+        size *= 16
+
+
+@njit(cache=True)
+def power_test_expansion(ax, ay, az, aw, bx, by, bz, bw, cx, cy, cz, cw, dx, dy, dz, dw,
+                         ex, ey, ez, ew):
+    """The exact stage of :func:`power_test` alone (as :func:`orient3d_expansion`)."""
+    size = _WS_POWER
+    while True:
+        r = power_test_exact_ws(np.empty(size, np.float64), ax, ay, az, aw, bx, by, bz, bw, cx, cy, cz, cw,
+                                dx, dy, dz, dw, ex, ey, ez, ew)
+        if r != 2:
+            return r
+        size *= 16
+
+
+def _orient3d_expansion_call(*coordinates):
+    return int(orient3d_expansion(*(float(x) for x in coordinates)))
+
+
+def _power_test_expansion_call(*coordinates):
+    return int(power_test_expansion(*(float(x) for x in coordinates)))
