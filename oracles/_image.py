@@ -128,7 +128,7 @@ def label_runs(grid):
     return row_start, k0, k1, lab
 
 
-@njit(cache=True, inline="always", no_cpython_wrapper=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def find_root(parent, x):
     """Root of ``x`` in the union-find forest ``parent`` (path halving)."""
     while parent[x] != x:
@@ -137,7 +137,7 @@ def find_root(parent, x):
     return x
 
 
-@njit(cache=True, inline="always", no_cpython_wrapper=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def union_roots(parent, x, y):
     """Join the sets of ``x`` and ``y``; the smaller root becomes the root."""
     rx = find_root(parent, x)
@@ -171,7 +171,7 @@ def number_sets(parent):
     return comp, n
 
 
-@njit(cache=True, inline="always", no_cpython_wrapper=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def _join_rows(parent, k0, k1, lab, sa, ea, sb, eb, ext):
     """Union the runs of rows ``sa..ea-1`` and ``sb..eb-1`` (each sorted along k) that carry
     the same label and overlap once their ends are extended by ``ext`` (0 or 1)."""
@@ -233,7 +233,7 @@ def run_components(row_start, k0, k1, lab, nj, connectivity):
     return number_sets(parent)
 
 
-@njit(cache=True, inline="always", no_cpython_wrapper=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def _half_box(minv, radius):
     """Half widths, in index units along each axis, of the box around a ball of ``radius``."""
     half = np.empty(3, np.float64)
@@ -242,7 +242,7 @@ def _half_box(minv, radius):
     return half
 
 
-@njit(cache=True, inline="always", no_cpython_wrapper=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def _index_box(x, y, z, t, minv, half, ni, nj, nk):
     """Continuous voxel index ``(v0, v1, v2)`` of world point ``(x, y, z)`` and the index box
     ``i_lo, i_hi, j_lo, j_hi, k_lo, k_hi`` (inclusive, clipped to the grid) of the voxels
@@ -260,7 +260,7 @@ def _index_box(x, y, z, t, minv, half, ni, nj, nk):
     return v0, v1, v2, i_lo, i_hi, j_lo, j_hi, k_lo, k_hi
 
 
-@njit(cache=True, inline="always", no_cpython_wrapper=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def _centre_d2(linear, t, i, j, k, x, y, z):
     """Squared world distance from the centre of voxel ``(i, j, k)`` to ``(x, y, z)``."""
     wx = linear[0, 0] * i + linear[0, 1] * j + linear[0, 2] * k + t[0] - x
@@ -378,7 +378,7 @@ def components_near(row_start, k0, k1, lab, comp, nj, nk, linear, t, minv, point
 PAIR_SLACK = 1e-12
 
 
-@njit(cache=True, inline="always", no_cpython_wrapper=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def _first_at_least(d, lo, hi, x):
     """First index in ``lo..hi`` (``d`` sorted there) with ``d[m] >= x``."""
     while lo < hi:
@@ -390,7 +390,7 @@ def _first_at_least(d, lo, hi, x):
     return lo
 
 
-@njit(cache=True, inline="always", no_cpython_wrapper=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def _first_above(d, lo, hi, x):
     """First index in ``lo..hi`` (``d`` sorted there) with ``d[m] > x``."""
     while lo < hi:
@@ -402,7 +402,7 @@ def _first_above(d, lo, hi, x):
     return lo
 
 
-@njit(cache=True, inline="always", no_cpython_wrapper=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def _split_group(gstart, ga, gb, d, bias, g):
     """Group ``g``'s labels ``a, b``, their offsets, the threshold ``theta = B_b - B_a``, its
     samples ``g0 .. g1 - 1`` and ``lo .. hi - 1``, those within ``PAIR_SLACK`` of ``theta``

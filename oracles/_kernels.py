@@ -33,7 +33,7 @@ SEGMENT_BLOCK = 512
 PARALLEL_POINTS = 32768
 PARALLEL_SEGMENTS = 4096
 
-@njit(cache=True, inline="always", no_cpython_wrapper=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def _to_index(minv, t, x, y, z):
     dx = x - t[0]
     dy = y - t[1]
@@ -44,7 +44,7 @@ def _to_index(minv, t, x, y, z):
     return v0, v1, v2
 
 
-@njit(cache=True, inline="always", no_cpython_wrapper=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def _nearest_at(grid, v0, v1, v2):
     ni, nj, nk = grid.shape
     w0 = v0 + 0.5
@@ -56,7 +56,7 @@ def _nearest_at(grid, v0, v1, v2):
     return 0
 
 
-@njit(cache=True, inline="always", no_cpython_wrapper=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def _in_box(v0, v1, v2, ni, nj, nk):
     """The image's box ``-0.5 <= v < n - 0.5`` (False for NaN). Outside it every labeling is 0;
     the labelled-trilinear rule alone gives that only without offsets (half a voxel out, the
@@ -64,7 +64,7 @@ def _in_box(v0, v1, v2, ni, nj, nk):
     return v0 >= -0.5 and v0 < ni - 0.5 and v1 >= -0.5 and v1 < nj - 0.5 and v2 >= -0.5 and v2 < nk - 0.5
 
 
-@njit(cache=True, inline="always", no_cpython_wrapper=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def _linear_cell(v0, v1, v2, ni, nj, nk):
     """Lower corner ``(i0, j0, k0)`` and fractions of the interpolation cell; ``ok`` is False
     when all 8 corners are outside the image (or a coordinate is NaN)."""
@@ -210,7 +210,7 @@ def _linear_at(grid, v0, v1, v2, labs, ws, bias):
     return _decide(labs, fx, fy, fz, ws, bias)
 
 
-@njit(cache=True, inline="always", no_cpython_wrapper=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def _smooth_at(smoothed, label_ids, v0, v1, v2, vals):
     """Argmax of trilinearly interpolated smoothed indicators; background = 1 - sum."""
     ni, nj, nk, nl = smoothed.shape
@@ -393,7 +393,7 @@ def bisect_smooth(smoothed, label_ids, minv, t, lo, hi, la, lb, steps):
         lb[n] = lab_b
 
 
-@njit(cache=True, inline="always", no_cpython_wrapper=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def _block(b, size, total):
     lo = b * size
     return lo, min(total, lo + size)
@@ -453,7 +453,7 @@ def bisect_smooth_parallel(smoothed, label_ids, minv, t, lo, hi, la, lb, steps):
         bisect_smooth(smoothed, label_ids, minv, t, lo[i:j], hi[i:j], la[i:j], lb[i:j], steps[i:j])
 
 
-@njit(cache=True, inline="always", no_cpython_wrapper=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def _slab_faces(grid, i, axis, lower, index, f):
     """Number the faces whose lower voxel lies in slab ``i`` (from face ``f``, in linear order
     of the lower voxel, then axis) into ``axis``/``lower`` and ``index[i % 3, d, j, k]``;
@@ -483,7 +483,7 @@ def _slab_faces(grid, i, axis, lower, index, f):
     return f
 
 
-@njit(cache=True, inline="always", no_cpython_wrapper=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def _face_at(index, d, i, j, k):
     """Face number of the face normal to ``d`` whose lower voxel is ``(i, j, k)`` (slab ``i - 1``,
     ``i`` or ``i + 1`` of the rolling index; the face must exist)."""
@@ -591,7 +591,7 @@ def interface_face_components(grid):
     lower = np.empty(nf, np.int64)
     index = np.empty((3, 3, nj, nk), np.int32)
     parent = np.arange(nf).astype(np.int32)
-    f = _slab_faces(grid, 0, axis, lower, index, 0)
+    f = _slab_faces(grid, np.int64(0), axis, lower, index, np.int64(0))  # (literals would compile it twice)
     first = 0  # the faces of slab i are first .. last - 1
     for i in range(ni):
         last = f
@@ -684,7 +684,7 @@ def _top3(dl, idx, nd, ws, sums, out_l, out_w):
             out_w[r] = s
 
 
-@njit(cache=True, inline="always", no_cpython_wrapper=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def _calibration_slab(grid, q, margin, i0, seq, m, fixed, count, store, out_l, out_w, labs, ws, tl, tw, dl, idx,
                       sums, col):
     """The cells of slab ``i0`` (all j0, k0) of :func:`linear_calibration_samples`, from sample
@@ -803,8 +803,8 @@ def linear_calibration_samples(grid, q, margin, fixed, max_rows):
     slab = (nj + 1) * (nk + 1) * q * q * q  # the most samples one slab can store
     out_l = np.empty((slab, 3), np.int64)
     out_w = np.empty((slab, 3), np.float64)
-    m = np.int64(0)  # (a literal 0 would compile _room_for once more)
-    seq = 0
+    m = np.int64(0)  # (a literal 0 would compile _room_for and _calibration_slab once more)
+    seq = np.int64(0)
     for i0 in range(-1, ni):
         out_l, out_w = _room_for(out_l, out_w, m, slab, max_rows)
         seq, m = _calibration_slab(grid, q, margin, i0, seq, m, fixed, True, True, out_l, out_w, labs, ws, tl, tw,
@@ -905,7 +905,7 @@ def linear_calibration_samples_parallel(grid, q, margin, fixed, max_rows, window
     return m, out_l, out_w
 
 
-@njit(cache=True, inline="always", no_cpython_wrapper=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def _sample_winner(out_l, out_w, bias, m):
     """Label and weight plus offset that win stored sample ``m`` (ties to the smaller label)."""
     best = out_l[m, 0]
