@@ -36,7 +36,6 @@ vectorised, and is deterministic.
 """
 from __future__ import annotations
 
-import itertools
 import logging
 import math
 import time
@@ -77,61 +76,6 @@ PRESIZE_MAX_TETS = 1 << 22
 # circumradius below 2 (CGAL: 1), at a median 1.4 mm from a junction, and 1.7 times CGAL's
 # vertices.
 SEED_SPACING = 0.5
-
-
-def _det(m):
-    """Exact determinant of a small square matrix of Python integers (Laplace expansion)."""
-    if len(m) == 1:
-        return m[0][0]
-    return sum((-1) ** j * m[0][j] * _det([row[:j] + row[j + 1:] for row in m[1:]])
-               for j in range(len(m)) if m[0][j])
-
-
-def _general_position(points) -> bool:
-    """True when no four of the integer ``points`` are coplanar and no five cospherical (exact)."""
-    pts = [tuple(int(c) for c in p) for p in points]
-    for quad in itertools.combinations(range(len(pts)), 4):
-        a = pts[quad[0]]
-        if _det([[pts[q][k] - a[k] for k in range(3)] for q in quad[1:]]) == 0:
-            return False
-    for five in itertools.combinations(range(len(pts)), 5):
-        e = pts[five[4]]
-        rows = []
-        for q in five[:4]:
-            d = [pts[q][k] - e[k] for k in range(3)]
-            rows.append(d + [d[0] * d[0] + d[1] * d[1] + d[2] * d[2]])
-        if _det(rows) == 0:
-            return False
-    return True
-
-
-def far_corners(lo, hi, unit: float = 1.0) -> np.ndarray:
-    """The eight far vertices around the box ``[lo, hi]``: (8, 3) float64.
-
-    One near each corner of the box, outside it, at integer multiples of ``unit`` (a power of
-    two: rounded outward, then moved further out by one to eight units, a different amount per
-    corner and axis), so that no four are coplanar and no five cospherical, checked in exact
-    arithmetic. Between themselves they then never make a degenerate predicate, which a box's
-    corners (cospherical, four by four coplanar) make at every insertion, and their dyadic
-    coordinates keep the triangulation in its fast stages: a run that meets no other
-    degeneracy never needs (nor compiles) the expansion stage (see
-    imgmesh.delaunay._predicates).
-    """
-    if not (unit > 0 and math.frexp(unit)[0] == 0.5):
-        raise ValueError(f"unit must be a positive power of two, got {unit!r}")
-    lo = np.floor(np.asarray(lo, dtype=np.float64) / unit)
-    hi = np.ceil(np.asarray(hi, dtype=np.float64) / unit)
-    signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], np.float64)
-    base = np.where(signs < 0, lo, hi)
-    index = np.arange(8, dtype=np.float64)[:, None]
-    for step in range(1, 64):
-        # outward offsets, distinct per corner and axis (the corner index times 1, 3 and 5,
-        # plus 1, 2 and 4, modulo 8, plus 1), scaled up until the corners are in general position
-        offset = step * ((index * np.array([1.0, 3.0, 5.0]) + np.array([1.0, 2.0, 4.0])) % 8.0 + 1.0)
-        corners = base + signs * offset
-        if _general_position(corners):
-            return corners * unit
-    raise MeshingError(f"no far corners in general position around the box {lo} - {hi}")  # (not met)
 
 @dataclass
 class RefinementStats:
@@ -645,8 +589,8 @@ class _Refiner:
         crit = self.criteria
         margin = 0.25 * self.diag + 4 * crit.min_size
         lo, hi = self.lo - margin, self.hi + margin
-        # (in units of a power of two about 1/64 of the margin: a few units further out)
-        self._insert(far_corners(lo, hi, 2.0 ** math.floor(math.log2(margin / 64.0))), KIND_FAR)
+        corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+        self._insert(corners, KIND_FAR)
         seeds = np.asarray(seeds, dtype=np.float64).reshape(-1, 3)
         if len(seeds) == 0:
             raise MeshingError("the oracle returned no seed points: it has no interface to mesh")

@@ -310,3 +310,22 @@ def test_expansion_stage_through_object_mode_against_fractions():
         # and a midpoint: coplanar with a face, non-dyadic
         m = [(a[k] + b[k]) / 2 for k in range(3)]
         assert orient3d(*a, *b, *c, *m) == ref_orient3d(a, b, c, m)
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.tuples(_any_coordinate, _any_coordinate, _any_coordinate),
+       st.tuples(*[st.floats(1e-3, 1e3) for _ in range(3)]),
+       st.lists(st.integers(0, 7), min_size=5, max_size=5), st.floats(-5, 5), st.booleans())
+def test_box_corner_rules_against_fractions(lo, size, picks, weight, equal):
+    """Corners of one box (two values per coordinate, not dyadic): orient3d of four of them by
+    the box rule (the sign of a matrix of 0 and +-1), the power test of five with equal weights
+    exactly zero (cospherical); unequal weights go on to the other stages. All exact."""
+    lo = np.array(lo)
+    hi = lo + np.array(size)
+    box = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+    pts = box[picks]
+    a, b, c, d = pts[:4]
+    assert orient3d(*a, *b, *c, *d) == ref_orient3d(a, b, c, d)
+    if ref_orient3d(a, b, c, d) > 0:
+        wts = np.full(5, weight) if equal else np.array([weight, 0.0, 1.0, -weight, 0.5])
+        assert power_test(*_args(pts, wts)) == ref_power(pts, wts)

@@ -464,12 +464,7 @@ def test_a_deferred_seed_whose_component_is_not_seen_is_inserted(monkeypatch):
     m = imgmesh.mesh(image, facet_size=8, facet_distance=2, cell_size=8, optimize=())
     assert m.info["seeds_deferred"] >= 1 and m.info["deferred_seeds_inserted"] >= 1
     volumes = Q.volume_by_label(m)
-    # meshed, near its volume: a 2-voxel blob at facet_size 8 is below the 3 to 6 voxel blobs
-    # that test_thin.py holds to 5%; here the volume fit can be held back by its reach (a
-    # fraction of the shortest edges) where the blob is finely refined: -11% with the far
-    # corners of 2026-12-24 (159 tets in the blob), within 1% in 13 of 14 other placements of
-    # the far corners tried (22 to 58 tets), reported in mesh.info["volume_fit"]
-    assert abs(volumes[2] / 8.0 - 1) < 0.15, volumes
+    assert abs(volumes[2] / 8.0 - 1) < 0.05, volumes
     # without the release the blob is lost, and said so (the thin-structure check's trial fit
     # of a label with no tets left once raised a numpy ValueError here)
     monkeypatch.setattr(R._Refiner, "_release_deferred", lambda self: 0)
@@ -528,56 +523,3 @@ def test_coverage_check_skips_only_seeds_still_covered(monkeypatch):
     full = imgmesh.mesh(image, **kw)
     assert np.array_equal(m.points, full.points) and np.array_equal(m.tets, full.tets)
     assert np.array_equal(m.tet_labels, full.tet_labels)
-
-
-# ------------------------------------------------------------------------------ far corners
-from fractions import Fraction  # noqa: E402
-from itertools import combinations  # noqa: E402
-
-from hypothesis import given, settings  # noqa: E402
-from hypothesis import strategies as st  # noqa: E402
-
-from imgmesh.refine import far_corners  # noqa: E402
-
-
-def _fraction_det(m):
-    m = [[Fraction(x) for x in row] for row in m]
-    n, det = len(m), Fraction(1)
-    for c in range(n):
-        piv = next((r for r in range(c, n) if m[r][c] != 0), None)
-        if piv is None:
-            return Fraction(0)
-        if piv != c:
-            m[c], m[piv], det = m[piv], m[c], -det
-        det *= m[c][c]
-        for r in range(c + 1, n):
-            f = m[r][c] / m[c][c]
-            m[r] = [m[r][k] - f * m[c][k] for k in range(n)]
-    return det
-
-
-@settings(max_examples=25, deadline=None)
-@given(st.tuples(*[st.floats(-1e4, 1e4, allow_nan=False) for _ in range(3)]),
-       st.tuples(*[st.floats(1e-3, 1e4) for _ in range(3)]), st.integers(-12, 4))
-def test_far_corners_are_integer_outside_the_box_and_in_general_position(lo, size, exponent):
-    """The far vertices sit at integer coordinates outside the box, one near each corner, no
-    four coplanar and no five cospherical (exact determinants), so that refinement's first
-    insertions never reach the triangulation's expansion stage or its symbolic perturbation."""
-    lo = np.array(lo)
-    hi = lo + np.array(size)
-    unit = 2.0 ** exponent
-    c = far_corners(lo, hi, unit)
-    assert c.shape == (8, 3) and c.dtype == np.float64
-    c = c / unit  # (exact: a power of two)
-    lo, hi = lo / unit, hi / unit
-    assert np.array_equal(c, np.round(c))
-    signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)])
-    assert ((signs < 0) & (c < lo) | (signs > 0) & (c > hi)).all()
-    pts = [[int(x) for x in p] for p in c]
-    for quad in combinations(pts, 4):
-        assert _fraction_det([[q[k] - quad[0][k] for k in range(3)] for q in quad[1:]]) != 0
-    for five in combinations(pts, 5):
-        rows = [[p[0], p[1], p[2], p[0] ** 2 + p[1] ** 2 + p[2] ** 2, 1] for p in five]
-        assert _fraction_det(rows) != 0
-    with pytest.raises(ValueError, match="power of two"):
-        far_corners(lo, hi, 0.3)

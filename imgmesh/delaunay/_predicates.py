@@ -122,6 +122,29 @@ def _same(ax, ay, az, bx, by, bz):
     return ax == bx and ay == by and az == bz
 
 
+@njit(cache=True, no_cpython_wrapper=True)
+def _box_step(x, a, p, q):
+    """``x - a`` over the extent of the values ``x, a, p, q`` when they take at most two
+    values (0 or +-1, exact), else NaN."""
+    if x == a:
+        return 0.0
+    if not ((p == a or p == x) and (q == a or q == x)):
+        return np.nan
+    return 1.0 if x > a else -1.0
+
+
+@njit(cache=True, no_cpython_wrapper=True)
+def _two_values(a, b, c, d, e):
+    """Whether the five values take at most two distinct values."""
+    other = a
+    for x in (b, c, d, e):
+        if x != a:
+            if other != a and x != other:
+                return False
+            other = x
+    return True
+
+
 # --------------------------------------------------------------------------------------------
 # orient2d (used only to find an initial non-degenerate simplex)
 # --------------------------------------------------------------------------------------------
@@ -173,6 +196,26 @@ def _orient3d_slow(ax, ay, az, bx, by, bz, cx, cy, cz, dx, dy, dz, det, perm):
     if (_same(ax, ay, az, bx, by, bz) or _same(ax, ay, az, cx, cy, cz) or _same(ax, ay, az, dx, dy, dz)
             or _same(bx, by, bz, cx, cy, cz) or _same(bx, by, bz, dx, dy, dz)
             or _same(cx, cy, cz, dx, dy, dz)):
+        return 0
+    # corners of one box (two values per coordinate, as the triangulation's far vertices):
+    # every difference is 0 or +-(the box's extent), so the determinant is the product of
+    # the extents times that of a matrix of 0 and +-1, exact in doubles
+    ux = _box_step(bx, ax, cx, dx)
+    uy = _box_step(by, ay, cy, dy)
+    uz = _box_step(bz, az, cz, dz)
+    vx = _box_step(cx, ax, bx, dx)
+    vy = _box_step(cy, ay, by, dy)
+    vz = _box_step(cz, az, bz, dz)
+    wx = _box_step(dx, ax, bx, cx)
+    wy = _box_step(dy, ay, by, cy)
+    wz = _box_step(dz, az, bz, cz)
+    if not (np.isnan(ux) or np.isnan(uy) or np.isnan(uz) or np.isnan(vx) or np.isnan(vy)
+            or np.isnan(vz) or np.isnan(wx) or np.isnan(wy) or np.isnan(wz)):
+        sign = ux * (vy * wz - vz * wy) - uy * (vx * wz - vz * wx) + uz * (vx * wy - vy * wx)
+        if sign > 0.0:
+            return 1
+        if sign < 0.0:
+            return -1
         return 0
     if perm > _DD_MIN_PERM:
         s = _orient3d_dd(ax, ay, az, bx, by, bz, cx, cy, cz, dx, dy, dz, perm)
@@ -315,6 +358,11 @@ def _power_test_slow(ax, ay, az, aw, bx, by, bz, bw, cx, cy, cz, cw, dx, dy, dz,
             return -1
         if det < 0.0:
             return 1
+        return 0
+    # five corners of one box (two values per coordinate) with equal weights: all on the
+    # box's circumsphere, the test is exactly zero (the triangulation's far vertices)
+    if (aw == bw and aw == cw and aw == dw and aw == ew and _two_values(ax, bx, cx, dx, ex)
+            and _two_values(ay, by, cy, dy, ey) and _two_values(az, bz, cz, dz, ez)):
         return 0
     if perm > _DD_MIN_PERM:
         s = _power_test_dd(ax, ay, az, aw, bx, by, bz, bw, cx, cy, cz, cw, dx, dy, dz, dw,
@@ -569,20 +617,18 @@ def power_test_sos(ax, ay, az, aw, ia, bx, by, bz, bw, ib, cx, cy, cz, cw, ic,
 # The rare stages, compiled on first use
 # --------------------------------------------------------------------------------------------
 # The expansion stage decides only what the filter, the integer and double-double stages and
-# the zero rules leave open: exact degeneracies (cospherical, coplanar) of coordinates that are
-# not small dyadic numbers, or near-degeneracies beyond double-double precision. Meshing the
-# benchmark images of benchmarks/mesh_image.py never reaches it once the far corners are in
-# general position at integer coordinates (imgmesh.refine.far_corners; counted on 2026-12-24
-# with an empty cache: the box's corners had made 17 to 25 power-test and 2 orient3d
-# expansions per run on the 2 mm head, the partition and the abdomen, then none). Called
-# directly, it would be compiled with every kernel that might reach it (about 2.5 s of CPU on
-# a first run, issue 11). Compiled code reaches it instead through numba's object mode, which
-# calls the plain-Python functions below; they call the kernels, which numba compiles (or loads
-# from the cache) the first time a run needs them. A call through object mode costs about
-# 1.7 us more than a direct call (measured: 2.5 against 0.7 us per orient3d expansion), paid
-# only where the stage is reached. (The symbolic perturbation is called directly: the 2 mm
-# head's voxel-grid seeds are exactly cospherical in places, it is needed there.) With
-# NUMBA_DISABLE_JIT object mode is a plain block.
+# the zero and box rules leave open: exact degeneracies (cospherical, coplanar) of coordinates
+# that are not small dyadic numbers, or near-degeneracies beyond double-double precision.
+# Meshing the benchmark images of benchmarks/mesh_image.py never reaches it once the box rules
+# decide the triangulation's far vertices, the corners of a box around the image (counted on
+# 2026-12-24 with an empty cache: they had made 17 to 25 power-test and 2 orient3d expansions
+# per run on the 2 mm head, the partition and the abdomen). Called directly, it would be
+# compiled with every kernel that might reach it (about 2.5 s of CPU on a first run, issue 11).
+# Compiled code reaches it instead through numba's object mode, which calls the plain-Python
+# functions below; they call the kernels, which numba compiles (or loads from the cache) the
+# first time a run needs them. A call through object mode costs about 1.7 us more than a
+# direct call (measured: 2.5 against 0.7 us per orient3d expansion), paid only where the stage
+# is reached. With NUMBA_DISABLE_JIT object mode is a plain block.
 
 
 @njit(cache=True)
