@@ -175,7 +175,8 @@ def orient2d_exact(ax, ay, bx, by, cx, cy):
 # --------------------------------------------------------------------------------------------
 @njit(cache=True, no_cpython_wrapper=True)
 def _orient3d_slow(ax, ay, az, bx, by, bz, cx, cy, cz, dx, dy, dz, det, perm):
-    """Integer stage, then the exact stage, when the filter cannot decide."""
+    """Integer stage, the exact zero and box rules, the double-double stage, then the
+    expansion stage, when the filter cannot decide."""
     if perm < _INT_LIMIT and (
         _is_int(ax) and _is_int(ay) and _is_int(az) and _is_int(bx) and _is_int(by)
         and _is_int(bz) and _is_int(cx) and _is_int(cy) and _is_int(cz) and _is_int(dx)
@@ -345,8 +346,8 @@ def orient3d_filter(ax, ay, az, bx, by, bz, cx, cy, cz, dx, dy, dz):
 @njit(cache=True, no_cpython_wrapper=True)
 def _power_test_slow(ax, ay, az, aw, bx, by, bz, bw, cx, cy, cz, cw, dx, dy, dz, dw,
                      ex, ey, ez, ew, det, perm):
-    """Integer stage, double-double stage, then the exact stage, when the filter cannot
-    decide."""
+    """Integer stage, the box rule, the double-double stage, then the expansion stage, when
+    the filter cannot decide."""
     if perm < _INT_LIMIT and (
         _is_int(ax) and _is_int(ay) and _is_int(az) and _is_int(aw)
         and _is_int(bx) and _is_int(by) and _is_int(bz) and _is_int(bw)
