@@ -52,7 +52,10 @@ class RelabelCache:
     """
 
     def __init__(self):
-        self.triangulation = None
+        self._forget(None)
+
+    def _forget(self, tri) -> None:
+        self.triangulation = tri
         self.vertices = np.zeros((0, 4), np.int64)  # the rows at the last call
         self.label = np.zeros(0, np.int32)  # centroid label per row, -1: not measured
         self.angle = np.zeros(0, np.float64)  # smallest dihedral angle per row, NaN: not measured
@@ -60,11 +63,8 @@ class RelabelCache:
     def sync(self, tri, tv) -> None:
         """Forget what was measured on rows whose vertices changed since the last call."""
         n = len(tv)
-        if self.triangulation is not tri:
-            self.triangulation = tri
-            self.vertices = np.zeros((0, 4), tv.dtype)
-            self.label = np.zeros(0, np.int32)
-            self.angle = np.zeros(0, np.float64)
+        if self.triangulation is not tri:  # another triangulation: nothing measured on it
+            self._forget(tri)
         k = min(n, len(self.vertices))
         changed = ~_rows_equal(self.vertices[:k], tv[:k])
         self.label[:k][changed] = -1

@@ -175,7 +175,9 @@ class LabeledImage(Oracle):
         compact = _byte_labels(arr)
         if compact is arr:
             compact = arr.copy()  # (a writable copy of its own, as the kernels have always been given)
-        values, counts, faces = label_statistics(arr if compact is None else compact)
+        # (the grid already typed: label_statistics would scan it again for its range)
+        values, counts, faces = _typed_label_statistics(
+            compact if compact is not None else np.ascontiguousarray(arr, dtype=np.int32))
         if values.size == 0:
             raise OracleError("array: the volume holds only background (label 0)")
         if interpolation == "smooth" and 4 * arr.size * values.size > MAX_SMOOTH_BYTES:
@@ -722,7 +724,11 @@ def label_statistics(array: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndar
     """
     grid = np.asarray(array)
     compact = _byte_labels(grid)  # (a quarter of the pass's reads; one compilation of it)
-    grid = compact if compact is not None else np.ascontiguousarray(grid, dtype=np.int32)
+    return _typed_label_statistics(compact if compact is not None else np.ascontiguousarray(grid, dtype=np.int32))
+
+
+def _typed_label_statistics(grid: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`label_statistics` of a C-contiguous uint8 or int32 grid, as it is."""
     hi = int(grid.max()) if grid.size else 0
     if hi < LABEL_TABLE_MAX:
         counts = np.zeros(hi + 1, np.int64)

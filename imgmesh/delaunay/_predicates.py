@@ -620,10 +620,11 @@ def power_test_sos(ax, ay, az, aw, ia, bx, by, bz, bw, ib, cx, cy, cz, cw, ic,
 # The expansion stage decides only what the filter, the integer and double-double stages and
 # the zero and box rules leave open: exact degeneracies (cospherical, coplanar) of coordinates
 # that are not small dyadic numbers, or near-degeneracies beyond double-double precision.
-# Meshing the benchmark images of benchmarks/mesh_image.py never reaches it once the box rules
-# decide the triangulation's far vertices, the corners of a box around the image (counted on
-# 2026-12-24 with an empty cache: they had made 17 to 25 power-test and 2 orient3d expansions
-# per run on the 2 mm head, the partition and the abdomen). Called directly, it would be
+# The box rules decide the triangulation's far vertices, the corners of a box around the image,
+# which had made 17 to 25 power-test and 2 orient3d expansions per run (counted on 2026-12-24
+# with an empty cache on the 2 mm head, the partition and the abdomen); after them the abdomen
+# never reaches the stage, the 2 mm head 8 times and the partition 5 (symmetric configurations
+# of far corners and voxel-grid seeds), so those runs still compile it. Called directly, it would be
 # compiled with every kernel that might reach it (about 2.5 s of CPU on a first run, issue 11).
 # Compiled code reaches it instead through numba's object mode, which calls the plain-Python
 # functions below; they call the kernels, which numba compiles (or loads from the cache) the
