@@ -422,8 +422,15 @@ def collect_bad_cells(c_bad, c_stuck, tet_alive, n_tets):
 
 
 @njit(cache=True)
-def collect_restricted_faces(restricted, tet_alive, tet_vertices, tet_neighbors, labels, n_tets):
-    """All restricted facets once, seen from their finite side.
+def collect_restricted_faces(restricted, tet_alive, tet_vertices, tet_neighbors, labels, n_tets, near):
+    """The restricted facets with a vertex in ``near`` (all: every vertex), once each, seen
+    from their finite side, in the order of their smaller tet id and local index.
+
+    Parameters
+    ----------
+    near : (N,) bool
+        Over the vertices: which faces to list (refinement's manifold check lists the faces at
+        the vertices whose stars changed).
 
     Returns
     -------
@@ -431,7 +438,7 @@ def collect_restricted_faces(restricted, tet_alive, tet_vertices, tet_neighbors,
     pairs : (F, 2) int64 sorted label pairs
     fin, fi : (F,) int64 the finite tet and the facet's local index in it
     """
-    count = 0
+    count = 0  # the restricted facets (an upper bound of those listed)
     for t in range(n_tets):
         if not tet_alive[t]:
             continue
@@ -455,8 +462,13 @@ def collect_restricted_faces(restricted, tet_alive, tet_vertices, tet_neighbors,
             if tet_vertices[t, 0] < 0 or tet_vertices[t, 1] < 0 or tet_vertices[t, 2] < 0 or tet_vertices[t, 3] < 0:
                 f = n
                 li = _mirror_index(tet_neighbors, n, t)
+            listed = False
             for c in range(3):
-                faces[k, c] = tet_vertices[f, FACE_VERTICES[li, c]]
+                v = tet_vertices[f, FACE_VERTICES[li, c]]
+                faces[k, c] = v
+                listed = listed or near[v]
+            if not listed:
+                continue
             a = labels[t]
             b = labels[n]
             if a > b:
@@ -466,4 +478,4 @@ def collect_restricted_faces(restricted, tet_alive, tet_vertices, tet_neighbors,
             fin[k] = f
             fi[k] = li
             k += 1
-    return faces, pairs, fin, fi
+    return faces[:k].copy(), pairs[:k].copy(), fin[:k].copy(), fi[:k].copy()

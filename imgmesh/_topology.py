@@ -884,16 +884,18 @@ def repair(tets, neigh, labels, start, tet_of, volumes, orig, comp, n_comp, grow
 
 
 @njit(cache=True)
-def star_problems(faces, patch, n_vertices, edges):
-    """The non-manifold places found around each vertex ``v``, patch by patch.
+def star_problems(faces, patch, n_vertices, edges, check):
+    """The non-manifold places found around each vertex ``v`` with ``check[v]``, patch by patch.
 
-    Returns ``(fans, bad)``: ``fans (F,) int64``, a group id per (vertex, patch) place whose
+    Returns ``(fans, bad, at)``: ``fans (F,) int64``, a group id per (vertex, patch) place whose
     faces around the vertex are not one edge-connected fan, for the faces of that place, else
     -1 (a face in several such places carries the last one, in vertex then patch order); with
     ``edges``, ``bad``, the keys ``(lo * n_vertices + hi) * n_patch + patch`` (by vertex, not
     sorted) of the
     patch edges ``(lo, hi)`` in more than two faces of their patch (found at ``v = lo``: every
-    face of such an edge is in ``lo``'s star), else empty.
+    face of such an edge is in ``lo``'s star), else empty; ``at (n_vertices,) bool``, the
+    vertices where a place was found. A vertex checked must have all its faces in ``faces``;
+    faces of unchecked vertices may be missing (refinement checks only the stars that changed).
     """
     f = faces.shape[0]
     group = np.full(f, -1, np.int64)
@@ -921,10 +923,11 @@ def star_problems(faces, patch, n_vertices, edges):
     ends = np.empty(128, np.int64)
     bad = np.empty(16, np.int64)
     n_bad = 0
+    at = np.zeros(n_vertices, np.bool_)
     for v in range(n_vertices):
         s, e = start[v], start[v + 1]
         m = e - s
-        if m < 2:
+        if m < 2 or not check[v]:
             continue
         if buf.shape[0] < m:
             buf = np.empty(2 * m, np.int64)
@@ -974,6 +977,7 @@ def star_problems(faces, patch, n_vertices, edges):
                 for x in range(a, b):
                     group[inc_f[local[x]]] = n_groups
                 n_groups += 1
+                at[v] = True
             if edges and b - a > 2:
                 # the other ends u > v of the group's edges at v, sorted: a run of 3 or more is
                 # an edge of this patch in more than two faces
@@ -1001,9 +1005,10 @@ def star_problems(faces, patch, n_vertices, edges):
                             bad = grown
                         bad[n_bad] = (v * n_vertices + ends[x]) * n_patch + inc_p[local[a]]
                         n_bad += 1
+                        at[v] = True
                     x = y
             a = b
-    return group, bad[:n_bad]
+    return group, bad[:n_bad], at
 
 
 @njit(cache=True)
@@ -1021,7 +1026,7 @@ def fan_problems(faces, patch, n_vertices):
     (F,) int64: a group id per problem place for the faces of that place, else -1
     (a face in several problem places carries the last one).
     """
-    return star_problems(faces, patch, n_vertices, False)[0]
+    return star_problems(faces, patch, n_vertices, False, np.ones(n_vertices, np.bool_))[0]
 
 
 @njit(cache=True)

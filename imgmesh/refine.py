@@ -49,7 +49,7 @@ from .criteria import Criteria
 from .delaunay import Triangulation
 from .errors import MeshingError
 from .geometry import circumspheres_into
-from .topology import non_manifold_faces
+from .topology import non_manifold_places
 
 logger = logging.getLogger(__name__)
 
@@ -130,6 +130,10 @@ class _Refiner:
         self._round_stamp = 0
         self._forced = None  # tets to judge again at the next update (continuations)
         self._star_cache = None  # the seed links of the last coverage check (see _seed_candidates)
+        # per vertex, for the manifold check (_manifold_candidates): its star changed since the
+        # last check (a vertex of a tet judged since), and a non-manifold place found there then
+        self.v_stale = np.ones(0, np.bool_)
+        self.v_problem = np.zeros(0, np.bool_)
 
     # ------------------------------------------------------------------ storage
     def _ensure_capacity(self) -> None:
@@ -218,6 +222,7 @@ class _Refiner:
         if len(changed) == 0:
             return
         self.tet_new[changed] = True  # (for _unchanged_links)
+        self._mark_stale(tv[changed])
         points = tri.points
         circumspheres_into(tv, points, changed, self.cc, self.r2, self.min_edge2)
         finite = np.isfinite(self.cc[changed, 0])
@@ -298,6 +303,21 @@ class _Refiner:
             self.f_refinable[tt, ii] = refinable & ok
             self.f_stuck[tt, ii] = False
         self._tick("facets", t0)
+
+    def _vertex_marks(self) -> int:
+        """Grow the per-vertex marks to the vertex count (a new vertex is stale); returns it."""
+        nv = self.tri.n_vertices
+        if len(self.v_stale) < nv:
+            size = max(nv, 2 * len(self.v_stale))
+            self.v_stale = np.concatenate([self.v_stale, np.ones(size - len(self.v_stale), np.bool_)])
+            self.v_problem = np.concatenate([self.v_problem, np.zeros(size - len(self.v_problem), np.bool_)])
+        return nv
+
+    def _mark_stale(self, rows) -> None:
+        """The vertices of tet rows ``(K, 4)`` just judged: their stars changed."""
+        self._vertex_marks()
+        ends = rows.reshape(-1)
+        self.v_stale[ends[ends >= 0]] = True
 
     def _cell_badness(self, ids, labels):
         """Circumradius of tets ``ids`` and their badness for ``labels`` (:meth:`Criteria.cell_badness`)."""
@@ -550,17 +570,24 @@ class _Refiner:
         return int((~dup).sum())
 
     # ----------------------------------------------------------------- topology
-    def _restricted_faces(self):
-        """Current interface faces: (F, 3) vertex ids, (F, 2) sorted label pairs, and each face
-        as facet ``fi`` of its finite tet ``fin`` (facet records are kept on both sides)."""
-        return K.collect_restricted_faces(self.restricted, self.tri.tet_alive, self.tri.tet_vertices,
-                                          self.tri.tet_neighbors, self.label, self.cap)
-
     def _manifold_candidates(self):
-        faces, pairs, t, i = self._restricted_faces()
+        """The largest refinable face of each non-manifold place: ``(t, i, n_places)``.
+
+        Only the stars that can have changed since the last call are read again: those of the
+        vertices of tets judged since (a face's status and pair follow from its two tets, and
+        a face that appears or goes has its vertices in new tets) and those of the vertices
+        where a place was found last time. The places found, their ids and so the faces picked
+        are those of a check of every star (``non_manifold_places`` numbers them by vertex).
+        """
+        nv = self._vertex_marks()
+        check = self.v_stale[:nv] | self.v_problem[:nv]
+        faces, pairs, t, i = K.collect_restricted_faces(self.restricted, self.tri.tet_alive, self.tri.tet_vertices,
+                                                        self.tri.tet_neighbors, self.label, self.cap, check)
+        self.v_stale[:nv] = False
+        bad_faces, at = non_manifold_places(faces, pairs, check)
+        self.v_problem[:nv] = at
         if len(faces) == 0:
             return np.zeros(0, np.int64), np.zeros(0, np.int64), 0
-        bad_faces = non_manifold_faces(faces, pairs)
         # below about a voxel a non-manifold place is a property of the labeling itself (a
         # checkerboard of voxels), which refinement cannot change: the repair handles those
         refinable = self.f_refinable[t, i] & ~self.f_stuck[t, i] & (self.f_r2[t, i] >= self.manifold_floor ** 2)

@@ -56,7 +56,7 @@ from .geometry import signed_volumes
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["non_manifold_faces", "repair", "repair_manifold", "manifold_defects"]
+__all__ = ["non_manifold_faces", "non_manifold_places", "repair", "repair_manifold", "manifold_defects"]
 
 # Moves are ranked by relabelled volume per unit of defect removed (on the 2 mm head this
 # relabels about 15 % less volume than ranking by volume alone).
@@ -259,9 +259,38 @@ def non_manifold_faces(faces, pairs) -> np.ndarray:
     faces = np.ascontiguousarray(faces, dtype=np.int64).reshape(-1, 3)
     if len(faces) == 0:
         return np.full(0, -1, np.int64)
+    nv = int(faces.max()) + 1
+    return non_manifold_places(faces, pairs, np.ones(nv, np.bool_))[0]
+
+
+def non_manifold_places(faces, pairs, check) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`non_manifold_faces` at the vertices ``check`` only, and where places were found.
+
+    Parameters
+    ----------
+    faces : (F, 3) int
+        Interface faces, with every face of each checked vertex among them (faces at other
+        vertices only may be missing).
+    pairs : (F, 2) int
+        Their sorted label pairs.
+    check : (N,) bool
+        The vertices to check, ``N`` above every vertex id of ``faces``.
+
+    Returns
+    -------
+    groups : (F,) int64
+        As :func:`non_manifold_faces` numbers the places found (the same ids for the same
+        places, whatever other faces are missing).
+    at : (N,) bool
+        The vertices where a place was found (a patch edge's at its smaller vertex).
+    """
+    faces = np.ascontiguousarray(faces, dtype=np.int64).reshape(-1, 3)
+    check = np.ascontiguousarray(check, dtype=np.bool_)
+    if len(faces) == 0:
+        return np.full(0, -1, np.int64), np.zeros(len(check), np.bool_)
     # one compiled pass over the vertices' stars finds the fans and the patch edges in more
     # than two faces (ids in the order of the edges' keys, as a sort of every edge key gave)
     patch = _patch_ids(pairs)
-    nv = int(faces.max()) + 1
-    fans, bad = K.star_problems(faces, patch, nv, True)
-    return K.edge_groups(faces, patch, nv, np.sort(bad), fans)
+    nv = len(check)
+    fans, bad, at = K.star_problems(faces, patch, nv, True, check)
+    return K.edge_groups(faces, patch, nv, np.sort(bad), fans), at

@@ -637,13 +637,21 @@ def test_collect_restricted_faces(kind_data, seed):
     for (t, i), (n, j) in table.values():
         if labels[t] != labels[n] and not (R.is_infinite_row(tv[t]) and R.is_infinite_row(tv[n])):
             restricted[t, i] = restricted[n, j] = True
-    faces, pairs, fin, fi = K.collect_restricted_faces(restricted, tri.tet_alive, tv, tn, labels, cap)
+    every = np.ones(tri.n_vertices, np.bool_)
+    faces, pairs, fin, fi = K.collect_restricted_faces(restricted, tri.tet_alive, tv, tn, labels, cap, every)
     got = sorted(tuple(f) + tuple(p) + (a, b) for f, p, a, b in
                  zip(faces.tolist(), pairs.tolist(), fin.tolist(), fi.tolist()))
     assert len(got) == int(restricted.sum()) // 2
-    assert got == R.ref_collect_restricted_faces(table, tv, restricted, labels)
+    reference = R.ref_collect_restricted_faces(table, tv, restricted, labels)
+    assert got == reference
     assert (faces >= 0).all() and (pairs[:, 0] <= pairs[:, 1]).all()
     assert not (tv[fin] < 0).any()
+    # the faces at some vertices: those of the list with a vertex among them, in the same order
+    near = rng.random(tri.n_vertices) < 0.3
+    sub = K.collect_restricted_faces(restricted, tri.tet_alive, tv, tn, labels, cap, near)
+    keep = near[faces].any(axis=1)
+    for whole, part in zip((faces, pairs, fin, fi), sub):
+        np.testing.assert_array_equal(part, whole[keep])
 
 
 @SETTINGS

@@ -491,3 +491,30 @@ def test_patch_ids_are_the_ranks_of_the_pairs(top):
     key = pairs[:, 0] * (int(pairs[:, 1].max()) + 1) + pairs[:, 1]
     np.testing.assert_array_equal(_patch_ids(pairs), np.unique(key, return_inverse=True)[1])
     assert len(_patch_ids(np.zeros((0, 2), np.int64))) == 0
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_non_manifold_places_at_changed_stars(seed):
+    """Checking only some stars, with the faces at them, finds what a check of every star
+    finds there, with the same ids, as long as every vertex with a place is checked (the
+    refinement's incremental manifold check relies on this)."""
+    from imgmesh.topology import non_manifold_faces, non_manifold_places
+
+    rng = np.random.default_rng(100 + seed)
+    places = 0
+    for _ in range(40):
+        n_vertices, n_faces = int(rng.integers(4, 14)), int(rng.integers(1, 40))
+        faces = np.array([rng.choice(n_vertices, 3, replace=False) for _ in range(n_faces)], np.int64)
+        pairs = np.sort(rng.integers(0, 3, (n_faces, 2)), axis=1)
+        groups, at = non_manifold_places(faces, pairs, np.ones(n_vertices, np.bool_))
+        np.testing.assert_array_equal(groups, non_manifold_faces(faces, pairs))
+        # a place is at a vertex of each of its faces
+        assert all(at[faces[k]].any() for k in np.flatnonzero(groups >= 0))
+        check = at | (rng.random(n_vertices) < 0.3)
+        keep = check[faces].any(axis=1)
+        assert (groups[~keep] == -1).all()
+        sub_groups, sub_at = non_manifold_places(faces[keep], pairs[keep], check)
+        np.testing.assert_array_equal(sub_groups, groups[keep])
+        np.testing.assert_array_equal(sub_at, at)
+        places += int(at.sum())
+    assert places > 20
