@@ -172,6 +172,49 @@ def facet_shape(rows, tet_vertices, points, centers, vertex_kind, surface_kind):
 
 
 @njit(cache=True)
+def store_facets(rows, ok, centers, rf2, fbad, refinable, restricted, f_center, f_r2, f_bad, f_refinable, f_stuck):
+    """Write the judgement of facets ``rows`` (``t, i, n, j``, each facet once) on both of
+    their sides and return the keys ``t * 4 + i`` (by the smaller tet id) of the bad ones.
+
+    Parameters
+    ----------
+    rows : (R, 4) int64
+    ok : (R,) bool, whether the facet is restricted (its dual segment meets the interface)
+    centers : (R, 3) float64, rf2 : (R,) float64, fbad : (R,) float64 (0: not bad),
+    refinable : (R,) bool
+        What to store; ``f_refinable`` gets ``refinable & ok``, ``f_stuck`` False.
+    restricted, f_center, f_r2, f_bad, f_refinable, f_stuck : (T, 4[, 3]) arrays
+        Refinement's facet records, written in place.
+
+    Returns
+    -------
+    (B,) int64, in the order of ``rows``.
+    """
+    nb = 0
+    for k in range(rows.shape[0]):
+        for side in range(2):
+            t = rows[k, 2 * side]
+            i = rows[k, 2 * side + 1]
+            restricted[t, i] = ok[k]
+            for c in range(3):
+                f_center[t, i, c] = centers[k, c]
+            f_r2[t, i] = rf2[k]
+            f_bad[t, i] = fbad[k]
+            f_refinable[t, i] = refinable[k] and ok[k]
+            f_stuck[t, i] = False
+        if fbad[k] > 0.0:
+            nb += 1
+    keys = np.empty(nb, np.int64)
+    nb = 0
+    for k in range(rows.shape[0]):
+        if fbad[k] > 0.0:
+            low = 0 if rows[k, 0] < rows[k, 2] else 2
+            keys[nb] = rows[k, low] * 4 + rows[k, low + 1]
+            nb += 1
+    return keys
+
+
+@njit(cache=True)
 def select_independent(cand_points, cand_tet, cand_facet, order, use_encroachment,
                        tet_neighbors, cc, r2, restricted, f_center, f_r2,
                        f_refinable, visit, claim, stack, round_stamp, visit_stamp0, claim_limit):

@@ -272,7 +272,7 @@ class _Refiner:
         self._tick("intersect", t0)
         t0 = time.perf_counter()
         ok = np.isfinite(centers).all(axis=1)
-        t_side, i_side, n_side, j_side = rows[:, 0], rows[:, 1], rows[:, 2], rows[:, 3]
+        t_side, n_side = rows[:, 0], rows[:, 2]
         rf2, dist, sin_min, off, fverts = K.facet_shape(rows, tv, points, np.where(ok[:, None], centers, 0.0),
                                                 self.kind, KIND_SURFACE)
         la = self.label[t_side]
@@ -290,18 +290,11 @@ class _Refiner:
         refinable = rf >= self.criteria.min_size
         bad = (badness > 1.0) & refinable & ok
         fbad = np.where(bad, badness, 0.0)
-        # remember the bad ones (by their smaller tet id) for the next candidate collection
-        low = t_side < n_side
-        bt = np.where(low, t_side, n_side)[bad]
-        bi = np.where(low, i_side, j_side)[bad]
-        self.pending_facets.append(bt * 4 + bi)
-        for tt, ii in ((t_side, i_side), (n_side, j_side)):
-            self.restricted[tt, ii] = ok
-            self.f_center[tt, ii] = centers
-            self.f_r2[tt, ii] = rf2
-            self.f_bad[tt, ii] = fbad
-            self.f_refinable[tt, ii] = refinable & ok
-            self.f_stuck[tt, ii] = False
+        # stored on both sides; the bad ones (by their smaller tet id) are remembered for the
+        # next candidate collection
+        self.pending_facets.append(K.store_facets(rows, ok, centers, rf2, fbad, refinable, self.restricted,
+                                                  self.f_center, self.f_r2, self.f_bad, self.f_refinable,
+                                                  self.f_stuck))
         self._tick("facets", t0)
 
     def _vertex_marks(self) -> int:

@@ -702,3 +702,45 @@ def test_seeds_covered_matches_the_numpy_form(seed):
     want = _seeds_covered_reference(*args)
     np.testing.assert_array_equal(got, want)
     assert 0 < want.sum() < todo.sum()  # (both outcomes occur)
+
+
+@SETTINGS
+@given(point_sets, st.integers(0, 2**31))
+def test_store_facets_is_the_numpy_form(kind_data, seed):
+    """store_facets writes both sides of each facet as numpy's fancy assignments did, and lists
+    the bad facets' keys by their smaller tet id, in row order."""
+    tri = triangulate(points_from(*kind_data))
+    rng = np.random.default_rng(seed)
+    tv, tn, cap = tri.tet_vertices, tri.tet_neighbors, tri.capacity
+    table = R.facet_table(tv, tri.tet_alive)
+    sides = [sorted(pair, key=lambda s: rng.random()) for pair in table.values()]
+    pick = [s for s in sides if rng.random() < 0.6]
+    rows = np.array([[t, i, n, j] for (t, i), (n, j) in pick], np.int64).reshape(-1, 4)
+    r = len(rows)
+    ok = rng.random(r) < 0.8
+    centers = np.where(ok[:, None], rng.normal(size=(r, 3)), np.nan)
+    rf2 = rng.random(r)
+    fbad = np.where(rng.random(r) < 0.4, 1.0 + rng.random(r), 0.0)
+    refinable = rng.random(r) < 0.7
+
+    def records():
+        return (rng.random((cap, 4)) < 0.5, rng.normal(size=(cap, 4, 3)), rng.random((cap, 4)),
+                rng.random((cap, 4)), rng.random((cap, 4)) < 0.5, rng.random((cap, 4)) < 0.5)
+
+    got = records()
+    want = tuple(a.copy() for a in got)
+    keys = K.store_facets(rows, ok, centers, rf2, fbad, refinable, *got)
+    restricted, f_center, f_r2, f_bad, f_refinable, f_stuck = want
+    for tt, ii in ((rows[:, 0], rows[:, 1]), (rows[:, 2], rows[:, 3])):
+        restricted[tt, ii] = ok
+        f_center[tt, ii] = centers
+        f_r2[tt, ii] = rf2
+        f_bad[tt, ii] = fbad
+        f_refinable[tt, ii] = refinable & ok
+        f_stuck[tt, ii] = False
+    for a, b in zip(got, want):
+        np.testing.assert_array_equal(a, b)
+    low = rows[:, 0] < rows[:, 2]
+    bad = fbad > 0
+    expect = (np.where(low, rows[:, 0], rows[:, 2]) * 4 + np.where(low, rows[:, 1], rows[:, 3]))[bad]
+    np.testing.assert_array_equal(keys, expect)
