@@ -10,7 +10,7 @@ Facet ``i`` of a tet is the face opposite its local vertex ``i``.
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
+from numba import njit, prange
 
 from ._geometry import triangle_shape
 
@@ -28,34 +28,15 @@ def _mirror_index(tet_neighbors, n, t):
     return -1
 
 
-@njit(cache=True)
-def facet_segments(ids, changed_mark, tet_vertices, tet_neighbors, labels, cc, points,
-                   lo, hi, restricted):
-    """Dual Voronoi segments of the facets of tets ``ids`` whose two sides have different labels.
-
-    Every facet of a changed tet is visited once (pairs of changed tets by the smaller id).
-    Facets with equal labels on both sides are marked not restricted, on both sides. For a
-    restricted facet between a finite tet and an infinite one, the dual Voronoi ray leaves the
-    finite tet's circumcentre along the facet's outward normal and is clipped beyond the box
-    ``[lo, hi]`` (where every label is 0).
-
-    Returns
-    -------
-    rows : (R, 4) int64 array
-        ``t, i, n, j``: the facet as facet ``i`` of tet ``t`` and facet ``j`` of tet ``n``.
-    a, b : (R, 3) float64 arrays
-        Segment ends, ``a`` on the side of ``t`` and ``b`` on the side of ``n``.
-    """
-    cap = ids.shape[0] * 4
-    rows = np.empty((cap, 4), np.int64)
-    a = np.empty((cap, 3), np.float64)
-    b = np.empty((cap, 3), np.float64)
-    r = 0
-    diag = 0.0
-    for c in range(3):
-        diag += (hi[c] - lo[c]) ** 2
-    diag = np.sqrt(diag)
-    for k in range(ids.shape[0]):
+@njit(cache=True, no_cpython_wrapper=True)
+def _segments_range(ids, k0, k1, changed_mark, tet_vertices, tet_neighbors, labels, cc, points, lo, hi, diag,
+                    restricted, rows, a, b, r):
+    """The facets of changed tets ``ids[k0:k1]`` for :func:`facet_segments`: marks those with
+    equal labels (or two infinite sides) not restricted and stores the others' rows and segment
+    ends from row ``r`` on; returns the row after them. Called once per block of tets: a call
+    per tet, even inlined, took twice the time of the loop written out (the arrays' reference
+    counts at every call)."""
+    for k in range(k0, k1):
         t = ids[k]
         for i in range(4):
             n = tet_neighbors[t, i]
@@ -115,7 +96,83 @@ def facet_segments(ids, changed_mark, tet_vertices, tet_neighbors, labels, cc, p
                     a[r, 0], a[r, 1], a[r, 2] = start[0], start[1], start[2]
                     b[r, 0], b[r, 1], b[r, 2] = end0, end1, end2
             r += 1
+    return r
+
+
+@njit(cache=True, no_cpython_wrapper=True)
+def _box_diagonal(lo, hi):
+    diag = 0.0
+    for c in range(3):
+        diag += (hi[c] - lo[c]) ** 2
+    return np.sqrt(diag)
+
+
+@njit(cache=True)
+def facet_segments(ids, changed_mark, tet_vertices, tet_neighbors, labels, cc, points,
+                   lo, hi, restricted):
+    """Dual Voronoi segments of the facets of tets ``ids`` whose two sides have different labels.
+
+    Every facet of a changed tet is visited once (pairs of changed tets by the smaller id).
+    Facets with equal labels on both sides are marked not restricted, on both sides. For a
+    restricted facet between a finite tet and an infinite one, the dual Voronoi ray leaves the
+    finite tet's circumcentre along the facet's outward normal and is clipped beyond the box
+    ``[lo, hi]`` (where every label is 0).
+
+    Returns
+    -------
+    rows : (R, 4) int64 array
+        ``t, i, n, j``: the facet as facet ``i`` of tet ``t`` and facet ``j`` of tet ``n``.
+    a, b : (R, 3) float64 arrays
+        Segment ends, ``a`` on the side of ``t`` and ``b`` on the side of ``n``.
+    """
+    cap = ids.shape[0] * 4
+    rows = np.empty((cap, 4), np.int64)
+    a = np.empty((cap, 3), np.float64)
+    b = np.empty((cap, 3), np.float64)
+    r = 0
+    diag = _box_diagonal(lo, hi)
+    r = _segments_range(ids, 0, ids.shape[0], changed_mark, tet_vertices, tet_neighbors, labels, cc, points, lo, hi,
+                        diag, restricted, rows, a, b, 0)
     return rows[:r], a[:r], b[:r]
+
+
+#: Changed tets per block of the parallel :func:`facet_segments_parallel`.
+SEGMENT_TET_BLOCK = 2048
+
+
+@njit(cache=True, parallel=True)
+def facet_segments_parallel(ids, changed_mark, tet_vertices, tet_neighbors, labels, cc, points,
+                            lo, hi, restricted):
+    """:func:`facet_segments` on blocks of ``ids`` in parallel, with identical results: each
+    block writes its rows from four per tet of the blocks before it, then the rows are moved
+    together (each facet is visited by one tet, so no two iterations write the same record)."""
+    total = ids.shape[0]
+    nblock = (total + SEGMENT_TET_BLOCK - 1) // SEGMENT_TET_BLOCK
+    diag = _box_diagonal(lo, hi)
+    rows = np.empty((4 * total, 4), np.int64)
+    a = np.empty((4 * total, 3), np.float64)
+    b = np.empty((4 * total, 3), np.float64)
+    count = np.zeros(nblock + 1, np.int64)
+    for blk in prange(nblock):
+        first = 4 * blk * SEGMENT_TET_BLOCK
+        count[blk + 1] = _segments_range(ids, blk * SEGMENT_TET_BLOCK, min(total, (blk + 1) * SEGMENT_TET_BLOCK),
+                                         changed_mark, tet_vertices, tet_neighbors, labels, cc, points, lo, hi, diag,
+                                         restricted, rows, a, b, first) - first
+    start = np.zeros(nblock + 1, np.int64)
+    for blk in range(nblock):
+        start[blk + 1] = start[blk] + count[blk + 1]
+    out_rows = np.empty((start[nblock], 4), np.int64)
+    out_a = np.empty((start[nblock], 3), np.float64)
+    out_b = np.empty((start[nblock], 3), np.float64)
+    for blk in prange(nblock):
+        first = 4 * blk * SEGMENT_TET_BLOCK
+        for x in range(count[blk + 1]):
+            for c in range(4):
+                out_rows[start[blk] + x, c] = rows[first + x, c]
+            for c in range(3):
+                out_a[start[blk] + x, c] = a[first + x, c]
+                out_b[start[blk] + x, c] = b[first + x, c]
+    return out_rows, out_a, out_b
 
 
 @njit(cache=True)

@@ -41,6 +41,7 @@ import math
 import time
 from dataclasses import dataclass, field
 
+import numba
 import numpy as np
 
 from . import _refine as K
@@ -59,6 +60,9 @@ __all__ = ["RefinementStats", "refine"]
 # _refine.select_independent). Measured on the 2 mm head: 16 gives the same vertex count as
 # claiming the whole region in 457 rather than 527 rounds (CPU 8.2 s rather than 9.5 s).
 CLAIM_LIMIT = 16
+# Changed tets from which an update finds the facets' dual segments on numba's threads (when
+# it has more than one): a few blocks of _refine.SEGMENT_TET_BLOCK.
+PARALLEL_SEGMENT_TETS = 8192
 # Initial tet capacity from an estimated vertex count (refine(expected_vertices=)): a Delaunay
 # tetrahedralisation has about 6.2 tets per vertex (6.1 to 6.3 on the 2 mm head, abdomen and
 # partition meshes), and the estimate can be low by a quarter (the abdomen phantom: 104,788
@@ -252,7 +256,10 @@ class _Refiner:
         # facets
         t0 = time.perf_counter()
         self.changed_mark[changed] = True
-        rows, a, b = K.facet_segments(changed, self.changed_mark, tv, tn, self.label, self.cc,
+        segments = K.facet_segments
+        if len(changed) >= PARALLEL_SEGMENT_TETS and numba.get_num_threads() > 1:
+            segments = K.facet_segments_parallel  # the same rows, on numba's threads
+        rows, a, b = segments(changed, self.changed_mark, tv, tn, self.label, self.cc,
                                       points, self.lo, self.hi, self.restricted)
         self.changed_mark[changed] = False
         self._tick("facet_segments", t0)

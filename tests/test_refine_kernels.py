@@ -744,3 +744,30 @@ def test_store_facets_is_the_numpy_form(kind_data, seed):
     bad = fbad > 0
     expect = (np.where(low, rows[:, 0], rows[:, 2]) * 4 + np.where(low, rows[:, 1], rows[:, 3]))[bad]
     np.testing.assert_array_equal(keys, expect)
+
+
+@pytest.mark.parametrize("seed", range(2))
+def test_facet_segments_parallel_is_the_serial_kernel(seed):
+    """The parallel form over several blocks gives the serial rows, ends and restricted marks."""
+    rng = np.random.default_rng(seed)
+    tri = Triangulation.from_points(rng.random((1500, 3)))
+    cap = tri.capacity
+    tv, tn = tri.tet_vertices, tri.tet_neighbors
+    alive = np.flatnonzero(tri.tet_alive).astype(np.int64)
+    ids = np.sort(rng.choice(alive, size=int(0.7 * len(alive)), replace=False))
+    assert len(ids) > 2 * K.SEGMENT_TET_BLOCK
+    cc, r2, me = np.full((cap, 3), np.nan), np.full(cap, np.inf), np.full(cap, np.inf)
+    circumspheres_into(tv, tri.points, alive, cc, r2, me)
+    labels = rng.integers(0, 3, cap).astype(np.int32)
+    labels[(tv[:cap] < 0).any(axis=1)] = 0
+    mark = np.zeros(cap, np.bool_)
+    mark[ids] = True
+    lo, hi = np.zeros(3), np.ones(3)
+    start = rng.random((cap, 4)) < 0.5
+    serial, parallel = start.copy(), start.copy()
+    want = K.facet_segments(ids, mark, tv, tn, labels, cc, tri.points, lo, hi, serial)
+    got = K.facet_segments_parallel(ids, mark, tv, tn, labels, cc, tri.points, lo, hi, parallel)
+    for g, w in zip(got, want):
+        np.testing.assert_array_equal(g, w)
+    np.testing.assert_array_equal(parallel, serial)
+    assert len(want[0]) > 0 and not np.array_equal(serial, start)
