@@ -140,54 +140,33 @@ class _Refiner:
         self.v_problem = np.zeros(0, np.bool_)
 
     # ------------------------------------------------------------------ storage
+    #: The per-tet records: name, dtype, shape per tet, and whether a new row starts at zero.
+    #: The others (circumsphere and facet centres) are written when their tet is judged and
+    #: read only for live judged tets and restricted facets, so their rows are never filled:
+    #: the capacity is sized ahead (up to twice the tets a run makes, 2.3 M rows for the 1 mm
+    #: head), and filling rows never used touched 318 MB of memory (0.75 s) for nothing, where
+    #: zeroed rows cost nothing until written.
+    _RECORDS = (
+        ("label", np.int32, (), True), ("cc", np.float64, (3,), False), ("r2", np.float64, (), False),
+        ("min_edge2", np.float64, (), False), ("c_bad", np.float64, (), True), ("c_stuck", np.bool_, (), True),
+        ("restricted", np.bool_, (4,), True), ("f_center", np.float64, (4, 3), False),
+        ("f_r2", np.float64, (4,), True), ("f_bad", np.float64, (4,), True), ("f_refinable", np.bool_, (4,), True),
+        ("f_stuck", np.bool_, (4,), True), ("changed_mark", np.bool_, (), True),
+        # judged since the last seed coverage check
+        ("tet_new", np.bool_, (), True), ("visit", np.int64, (), True), ("claim", np.int64, (), True),
+    )
+
     def _ensure_capacity(self) -> None:
         cap = self.tri.tet_vertices.shape[0]
         if cap == self.cap:
             return
         old = self.cap
-
-        def grow(arr, fill):
-            new = np.empty((cap,) + arr.shape[1:], dtype=arr.dtype)  # (each entry written once)
-            new[:old] = arr[:old]
-            new[old:] = fill
-            return new
-
-        if old == 0:
-            self.label = np.zeros(cap, np.int32)
-            self.cc = np.full((cap, 3), np.nan)
-            self.r2 = np.full(cap, np.inf)
-            self.min_edge2 = np.full(cap, np.inf)
-            self.c_bad = np.zeros(cap)
-            self.c_stuck = np.zeros(cap, np.bool_)
-            self.restricted = np.zeros((cap, 4), np.bool_)
-            self.f_center = np.full((cap, 4, 3), np.nan)
-            self.f_r2 = np.zeros((cap, 4))
-            self.f_bad = np.zeros((cap, 4))
-            self.f_refinable = np.zeros((cap, 4), np.bool_)
-            self.f_stuck = np.zeros((cap, 4), np.bool_)
-            self.changed_mark = np.zeros(cap, np.bool_)
-            self.tet_new = np.zeros(cap, np.bool_)  # judged since the last seed coverage check
-            self.visit = np.zeros(cap, np.int64)
-            self.claim = np.zeros(cap, np.int64)
-            self.stack = np.zeros(cap, np.int64)
-        else:
-            self.label = grow(self.label, 0)
-            self.cc = grow(self.cc, np.nan)
-            self.r2 = grow(self.r2, np.inf)
-            self.min_edge2 = grow(self.min_edge2, np.inf)
-            self.c_bad = grow(self.c_bad, 0.0)
-            self.c_stuck = grow(self.c_stuck, False)
-            self.restricted = grow(self.restricted, False)
-            self.f_center = grow(self.f_center, np.nan)
-            self.f_r2 = grow(self.f_r2, 0.0)
-            self.f_bad = grow(self.f_bad, 0.0)
-            self.f_refinable = grow(self.f_refinable, False)
-            self.f_stuck = grow(self.f_stuck, False)
-            self.changed_mark = grow(self.changed_mark, False)
-            self.tet_new = grow(self.tet_new, False)
-            self.visit = grow(self.visit, 0)
-            self.claim = grow(self.claim, 0)
-            self.stack = np.zeros(cap, np.int64)
+        for name, dtype, shape, zeroed in self._RECORDS:
+            new = (np.zeros if zeroed else np.empty)((cap,) + shape, dtype)
+            if old:
+                new[:old] = getattr(self, name)[:old]
+            setattr(self, name, new)
+        self.stack = np.zeros(cap, np.int64)  # (scratch)
         self.cap = cap
 
     def _insert(self, points: np.ndarray, kind: int | np.ndarray) -> np.ndarray:
