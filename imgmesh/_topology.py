@@ -16,7 +16,7 @@ of the vertices of ``S`` only, which makes the repair local.
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
+from numba import njit, prange
 
 _MASK32 = np.int64(0xFFFFFFFF)
 
@@ -291,8 +291,13 @@ def _largest_star(start):
 
 
 @njit(cache=True, no_cpython_wrapper=True)
+def _work_width(start):
+    return 3 * _largest_star(start) + 3
+
+
+@njit(cache=True, no_cpython_wrapper=True)
 def _work(start):
-    return np.empty((8, 3 * _largest_star(start) + 3), np.int64)
+    return np.empty((8, _work_width(start)), np.int64)
 
 
 @njit(cache=True, no_cpython_wrapper=True)
@@ -333,6 +338,31 @@ def vertex_defects(tets, neigh, labels, start, tet_of):
         out[v, 1] = r[1]
         out[v, 2] = r[2]
         out[v, 3] = r[3]
+    return out
+
+
+#: Vertices per block of :func:`vertex_defects_parallel`.
+DEFECT_BLOCK = 4096
+
+
+@njit(cache=True, parallel=True)
+def vertex_defects_parallel(tets, neigh, labels, start, tet_of):
+    """:func:`vertex_defects` on blocks of vertices in parallel (identical figures: each vertex's
+    are read off its star alone, with a work buffer per block)."""
+    n = start.shape[0] - 1
+    out = np.zeros((n, 4), np.int64)
+    width = _work_width(start)
+    mark = _on_interface(tets, neigh, labels, n)
+    for b in prange((n + DEFECT_BLOCK - 1) // DEFECT_BLOCK):
+        work = np.empty((8, width), np.int64)
+        for v in range(b * DEFECT_BLOCK, min(n, (b + 1) * DEFECT_BLOCK)):
+            if not mark[v]:
+                continue
+            r = _vertex_defect(v, tets, neigh, labels, start, tet_of, work)
+            out[v, 0] = r[0]
+            out[v, 1] = r[1]
+            out[v, 2] = r[2]
+            out[v, 3] = r[3]
     return out
 
 

@@ -48,6 +48,7 @@ from __future__ import annotations
 import logging
 import time
 
+import numba
 import numpy as np
 
 from . import _topology as K
@@ -101,7 +102,7 @@ def manifold_defects(points, tets, labels) -> dict:
     points, tets, labels = _prepare(points, tets, labels)
     start, tet_of = K.star_table(tets, len(points))
     neigh = K.face_neighbours(tets)
-    d = K.vertex_defects(tets, neigh, labels, start, tet_of)
+    d = _vertex_defects(tets, neigh, labels, start, tet_of)
     return {"non_manifold_edges": int(d[:, 3].sum()), "non_fan_vertices": int(d[:, 1].sum())}
 
 
@@ -169,7 +170,7 @@ def _repair(points, tets, labels, max_passes, neighbours, growable):
                                               comp, n_comp, grow, int(max_passes), _SCORE_MODE,
                                               _COMPOUND_DEPTH)
     # the final figures come from every vertex, not only from those the repair looked at
-    d = K.vertex_defects(tets, neigh, new, start, tet_of)
+    d = _vertex_defects(tets, neigh, new, start, tet_of)
     moved = new != orig
     report = {
         "relabelled_tets": int(moved.sum()),
@@ -232,6 +233,17 @@ def repair(complex_: LabelledComplex, *, max_passes: int = 20) -> dict:
                        report["remaining_edges"], report["remaining_vertices"])
     report["seconds"] = time.perf_counter() - start
     return report
+
+
+#: Vertices from which the defect figures are read on numba's threads (when there are several).
+PARALLEL_DEFECT_VERTICES = 32768
+
+
+def _vertex_defects(tets, neigh, labels, start, tet_of) -> np.ndarray:
+    """``K.vertex_defects``, on numba's threads for large meshes (the same figures)."""
+    if len(start) - 1 >= PARALLEL_DEFECT_VERTICES and numba.get_num_threads() > 1:
+        return K.vertex_defects_parallel(tets, neigh, labels, start, tet_of)
+    return K.vertex_defects(tets, neigh, labels, start, tet_of)
 
 
 def _patch_ids(pairs) -> np.ndarray:

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from imgmesh import _topology as K
+from imgmesh.delaunay import Triangulation
 from imgmesh.metrics import interface_faces, non_manifold_patch_edges
 from imgmesh.topology import manifold_defects, repair_manifold
 
@@ -518,3 +519,17 @@ def test_non_manifold_places_at_changed_stars(seed):
         np.testing.assert_array_equal(sub_at, at)
         places += int(at.sum())
     assert places > 20
+
+
+def test_vertex_defects_parallel_is_the_serial_kernel():
+    """Over several blocks of vertices the parallel form gives the serial figures."""
+    rng = np.random.default_rng(11)
+    tri = Triangulation.from_points(rng.random((3 * K.DEFECT_BLOCK, 3)))
+    tets = tri.finite_tets().astype(np.int64)
+    labels = rng.integers(0, 4, len(tets)).astype(np.int32)  # (the dtypes imgmesh.topology passes)
+    start, tet_of = K.star_table(tets, tri.n_vertices)
+    neigh = K.face_neighbours(tets)
+    want = K.vertex_defects(tets, neigh, labels, start, tet_of)
+    got = K.vertex_defects_parallel(tets, neigh, labels, start, tet_of)
+    np.testing.assert_array_equal(got, want)
+    assert want[:, 0].sum() > 0 and want[:, 3].sum() > 0
