@@ -169,12 +169,13 @@ class _Refiner:
         self.stack = np.zeros(cap, np.int64)  # (scratch)
         self.cap = cap
 
-    def _insert(self, points: np.ndarray, kind: int | np.ndarray) -> np.ndarray:
-        """Insert points, record their kinds; returns the vertex ids and the duplicate mask."""
+    def _insert(self, points: np.ndarray, kind: int | np.ndarray, hints=None) -> np.ndarray:
+        """Insert points (each located from its ``hints`` tet when given: one whose
+        circumsphere holds it), record their kinds; returns the vertex ids and the duplicate mask."""
         if len(points) == 0:
             return np.zeros(0, np.int64), np.zeros(0, np.bool_)
         n_before = self.tri.n_vertices
-        ids = np.asarray(self.tri.insert_points(np.ascontiguousarray(points, dtype=np.float64)), np.int64)
+        ids = np.asarray(self.tri.insert_points(np.ascontiguousarray(points, dtype=np.float64), hints=hints), np.int64)
         n_after = self.tri.n_vertices
         if n_after > len(self.kind):
             grown = np.full(max(n_after, 2 * len(self.kind)), KIND_INTERIOR, np.int8)
@@ -357,7 +358,8 @@ class _Refiner:
         start = self._finite_side(t, i)
         accepted, out_points, _, _ = self._select(points, start, self.f_bad[t, i], encroachment=False)
         pts = out_points[accepted]
-        _, dup = self._insert(pts, KIND_SURFACE)
+        # (a point on a facet's dual segment lies in the circumsphere of one of its two tets)
+        _, dup = self._insert(pts, KIND_SURFACE, start[accepted])
         if dup.any():
             self.f_stuck[t[accepted][dup], i[accepted][dup]] = True
         return int((~dup).sum())
@@ -532,7 +534,7 @@ class _Refiner:
                                                                 encroachment=allow_encroachment)
         if not allow_encroachment:
             sel = np.flatnonzero(accepted)
-            _, dup = self._insert(out_points[sel], kind)
+            _, dup = self._insert(out_points[sel], kind, cells[sel])
             return int((~dup).sum())
         if not accepted.any():
             # every candidate encroaches a facet too small to refine: give up on them
@@ -540,7 +542,8 @@ class _Refiner:
             return 0
         sel = np.flatnonzero(accepted)
         kinds = np.where(out_facet[sel, 0] >= 0, KIND_SURFACE, KIND_INTERIOR).astype(np.int8)
-        _, dup = self._insert(out_points[sel], kinds)
+        # each point from the tet it refines, or from the facet's tet when its centre replaced it
+        _, dup = self._insert(out_points[sel], kinds, np.where(out_facet[sel, 0] >= 0, out_facet[sel, 0], cells[sel]))
         if dup.any():
             self.c_stuck[cells[sel[dup]]] = True
         # candidates that encroach a facet too small to refine wait until their tet changes;

@@ -176,3 +176,36 @@ def test_relocate_reports_exactly_the_tets_that_changed(kind):
     np.testing.assert_array_equal(tri.points[v], old)
     check_triangulation(tri, tri.points)
     _same_as_fresh(tri)
+
+
+@pytest.mark.parametrize("kind", ["random", "lattice"])
+def test_insert_points_with_hints_is_the_same_triangulation(kind):
+    """Locating each point from a hint tet (live, dead, far away or -1) builds the triangulation
+    built without hints: exactly the same arrays for points in general position inside the
+    hull (as refinement's are, inside its box of far corners), the same (exactly checked) tets
+    on a lattice, where a point can lie on several tets' faces, and for points outside the
+    hull, which any hull face that sees them locates."""
+    rng = np.random.default_rng(5)
+    if kind == "random":
+        corners = np.array([[x, y, z] for x in (-1.0, 2.0) for y in (-1.0, 2.0) for z in (-1.0, 2.0)])
+        first, more = np.vstack([corners, rng.random((300, 3))]), rng.random((400, 3))
+    else:
+        grid = np.stack(np.meshgrid(*[np.arange(6.0)] * 3, indexing="ij"), -1).reshape(-1, 3)
+        rng.shuffle(grid)
+        first, more = grid[:100], grid[100:]
+    plain = Triangulation.from_points(first)
+    hinted = Triangulation.from_points(first)
+    cap = hinted.capacity
+    hints = np.where(rng.random(len(more)) < 0.2, -1, rng.integers(0, cap, len(more)))
+    assert (~hinted.tet_alive[hints[hints >= 0]]).any()  # some hints are dead slots
+    np.testing.assert_array_equal(hinted.insert_points(more, hints=hints), plain.insert_points(more))
+    check_triangulation(hinted, hinted.points)
+    if kind == "random":
+        np.testing.assert_array_equal(hinted.tet_vertices, plain.tet_vertices)
+        np.testing.assert_array_equal(hinted.tet_neighbors, plain.tet_neighbors)
+    else:
+        def tets(tri):
+            return sorted(map(tuple, np.sort(tri.tet_vertices[tri.tet_alive], axis=1).tolist()))
+        assert tets(hinted) == tets(plain)
+    with pytest.raises(ValueError, match="hints"):
+        hinted.insert_points(more[:3], hints=np.zeros(2, np.int64))

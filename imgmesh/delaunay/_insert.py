@@ -579,8 +579,10 @@ def insert_vertex(pts, wts, rank, vstat, vtet, vmark, tv, tn, alive, mark, meta,
 
 @njit(cache=True)
 def insert_many(pts, wts, rank, vstat, vtet, vmark, tv, tn, alive, mark, meta,
-                cav, bnd, newt, hkey, hval, hstamp, order, start, out, log):
-    """Insert ``order[start:]`` one after the other, each located from the previous one.
+                cav, bnd, newt, hkey, hval, hstamp, order, start, out, log, hints):
+    """Insert ``order[start:]`` one after the other, each located from the previous one, or
+    from ``hints[i]`` (int64, a tet near ``order[i]``'s point; -1: the previous one) when
+    ``hints`` is not empty.
 
     ``out[i]`` receives the id of ``order[i]``'s vertex (the existing vertex for duplicates).
     When ``log`` is not empty, the ids of the tetrahedra created are appended to it from
@@ -589,10 +591,14 @@ def insert_many(pts, wts, rank, vstat, vtet, vmark, tv, tn, alive, mark, meta,
     Returns ``(next_index, code)``; ``code < 0`` asks the caller to grow and call again.
     """
     logging = log.shape[0] > 0
+    hinted = hints.shape[0] > 0
     for i in range(start, order.shape[0]):
         v = order[i]
+        hint = meta[M_LAST]
+        if hinted and hints[i] >= 0:
+            hint = hints[i]
         st, info = insert_vertex(pts, wts, rank, vstat, vtet, vmark, tv, tn, alive, mark, meta,
-                                 cav, bnd, newt, hkey, hval, hstamp, v, meta[M_LAST])
+                                 cav, bnd, newt, hkey, hval, hstamp, v, hint)
         if st < 0:
             return i, st
         out[i] = info if st == R_DUPLICATE else v

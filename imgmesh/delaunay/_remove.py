@@ -104,7 +104,8 @@ def triangulate_small(pts, wts, rank, weighted):
     start = np.int64(0)
     while start < rest.shape[0]:
         start, code = insert_many(pts, wts, rank, vstat, vtet, vmark, tv, tn, alive, mark, meta,
-                                  cav, bnd, newt, hkey, hval, hstamp, rest, start, out, no_log)
+                                  cav, bnd, newt, hkey, hval, hstamp, rest, start, out, no_log,
+                                  np.zeros(0, np.int64))
         if code == R_NEED_TETS:
             tv, tn, alive, mark = _grow_tets(tv, tn, alive, mark)
         elif code == R_NEED_WORK:

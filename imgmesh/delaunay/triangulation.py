@@ -69,6 +69,7 @@ LOG_PER_POINT = 48
 LOG_SLACK = 1024
 LOG_MIN_CAPACITY = 1 << 22
 _NO_LOG = np.zeros(0, dtype=np.int32)
+_NO_HINTS = np.zeros(0, dtype=np.int64)
 
 __all__ = ["INFINITE", "InsertResult", "MoveResult", "Triangulation", "TriangulationError", "delaunay"]
 
@@ -455,11 +456,25 @@ class Triangulation:
         tri._insert_batch(pts, wts, seed=seed)
         return tri
 
-    def insert_points(self, points, weights=None, *, seed: int = 0) -> np.ndarray:
+    def insert_points(self, points, weights=None, *, seed: int = 0, hints=None) -> np.ndarray:
         """Insert a batch of points (BRIO + Hilbert order).
 
         The batch is inserted in spatial order and relabelled afterwards, which costs a pass
         over all tets: for a handful of points call :meth:`insert` instead.
+
+        Parameters
+        ----------
+        points : (N, 3) float array
+        weights : (N,) float array, optional
+        seed : int
+            Of the BRIO rounds.
+        hints : (N,) int array, optional
+            A live tet near each point (-1: none), for instance one whose circumsphere holds
+            it: each point is located from its hint instead of from the point inserted before
+            it, which shortens the walk. The triangulation is the same; for points strictly
+            inside one tet of the hull (the tet found either way) so are the arrays, while a
+            point on a face or outside the hull may be located in another of the tets that
+            hold or see it, which can change the order of the new tets.
 
         Returns
         -------
@@ -469,9 +484,14 @@ class Triangulation:
         """
         pts = _as_points(points)
         wts = _as_weights(weights, pts.shape[0])
-        return self._insert_batch(pts, wts, seed=seed)
+        if hints is not None:
+            hints = np.asarray(hints).reshape(-1)
+            if hints.shape != (pts.shape[0],) or hints.dtype.kind not in "iu":
+                raise ValueError(f"hints must be ({pts.shape[0]},) integers, got {hints.dtype} {hints.shape}")
+            hints = hints.astype(np.int64)
+        return self._insert_batch(pts, wts, seed=seed, hints=hints)
 
-    def _insert_batch(self, pts: np.ndarray, wts: np.ndarray, *, seed: int) -> np.ndarray:
+    def _insert_batch(self, pts: np.ndarray, wts: np.ndarray, *, seed: int, hints=None) -> np.ndarray:
         # The batch is stored and inserted in BRIO/Hilbert order, so that consecutive
         # insertions touch nearby memory, with rank[] = final id so that the symbolic
         # perturbation is the one of the final ids; then the new vertices are relabelled in
@@ -498,7 +518,8 @@ class Triangulation:
         size = LOG_PER_POINT * n + LOG_SLACK
         log = np.empty(size if logged and size <= max(LOG_MIN_CAPACITY, 4 * self._tv.shape[0]) else 0, np.int32)
         self._meta[_k.M_NLOG] = 0
-        res = self._insert_ids(seq, log)
+        # (hints in the insertion order; none while the first tet is still to be built)
+        res = self._insert_ids(seq, log, hints[order] if hints is not None and logged else _NO_HINTS)
         n_log = int(self._meta[_k.M_NLOG]) if log.shape[0] else -1
         # a slot can be made, killed and made again within the batch: each row once
         created = (np.sort(_q.distinct(log, n_log, self._scratch(), False, self._alive)).astype(np.int32)
@@ -582,15 +603,16 @@ class Triangulation:
         keep[sel] = False
         return cand[keep]
 
-    def _insert_ids(self, order: np.ndarray, log: np.ndarray = _NO_LOG) -> np.ndarray:
+    def _insert_ids(self, order: np.ndarray, log: np.ndarray = _NO_LOG, hints: np.ndarray = _NO_HINTS) -> np.ndarray:
         """Insert stored vertices ``order`` (int64) one after the other; returns their ids
-        (the existing vertex for duplicates). A non-empty ``log`` records the tets created
+        (the existing vertex for duplicates). A non-empty ``log`` records the tets created,
+        non-empty ``hints`` (int64, one per entry of ``order``) are tets to locate each from
         (``_k.insert_many``)."""
         res = order.copy()
         start = 0
         while start < order.shape[0]:
             self._reserve_tets(64)
-            start, code = _k.insert_many(*self._state, order, start, res, log)
+            start, code = _k.insert_many(*self._state, order, start, res, log, hints)
             if code < 0:
                 self._grow(code)
         return res
