@@ -19,6 +19,7 @@ import numpy as np
 
 from oracles.base import CheckedOracle, Oracle
 
+from .arrays import unique
 from . import limits
 from .audit import audit
 from .criteria import Criteria
@@ -151,7 +152,7 @@ class _RemappedOracle:
         self._lut = np.arange(top + 1, dtype=np.int32)
         for old, new in mapping.items():
             self._lut[old] = new
-        kept = np.unique(self._lut[values])
+        kept = unique(self._lut[values])
         self._values = kept[kept != 0].astype(np.int32)
 
     @property
@@ -592,7 +593,7 @@ def mesh(
     result.info["criteria_exceptions"] = _exceptions_report(final_audit, refinement, criteria)
     result.info["seconds"]["audit"] = time.perf_counter() - t0
     result.info["thin_structures"] = thin_report(result, thin, criteria, thin_state)
-    present = set(np.unique(result.tet_labels).tolist())
+    present = set(unique(result.tet_labels).tolist())
     lost = [int(v) for v in values if int(v) not in present]
     if lost:
         if not unfinished:  # never an empty or label-less mesh marked complete

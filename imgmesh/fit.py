@@ -51,6 +51,7 @@ import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 from scipy.sparse.linalg import splu
 
+from .arrays import unique
 from .audit import TOLERANCE, element_figures
 from ._topology import face_neighbours, rows_touching
 from .geometry import OUTWARD_FACES, interface_faces, signed_volumes
@@ -312,7 +313,7 @@ def _fit_once(points, tets, tet_labels, faces, face_patches, oracle, criteria, *
     nf = len(fv)
 
     # per-vertex least squares: G_v d = sum_f A_f n_f s_f, G_v = sum_f A_f n_f n_f^T + mu A_v I
-    moving = np.unique(fv)
+    moving = unique(fv)
     local = np.full(n, -1, np.int64)
     local[moving] = np.arange(len(moving))
     lv = local[fv]  # (F', 3)
@@ -525,4 +526,4 @@ def fitted_volume_errors(complex_, oracle, criteria, *, labels=None, min_voxels:
     errors = volume_errors(points, lt.tets, lt.labels, oracle)
     table = report["group_table"]
     off = (table["voxels"] >= min_voxels) & (np.abs(table["error_after"]) > tolerance)
-    return errors, set(np.unique(table["label"][off]).tolist())
+    return errors, set(unique(table["label"][off]).tolist())

@@ -27,6 +27,7 @@ from __future__ import annotations
 import numba
 import numpy as np
 
+from .arrays import unique
 from . import _geometry
 
 __all__ = [
@@ -497,7 +498,7 @@ def vertex_dim(tets, tet_labels, n_points: int, *, interfaces=None) -> np.ndarra
     on_surface = np.zeros(n_points, bool)
     on_surface[faces.ravel()] = True
     # Distinct patches around each vertex (one int64 key per (vertex, patch)).
-    vp = np.unique(faces.ravel() * n_patches + np.repeat(patch_id, 3))
+    vp = unique(faces.ravel() * n_patches + np.repeat(patch_id, 3))
     patches_at_vertex = np.bincount(vp // n_patches, minlength=n_points)
 
     edges = np.sort(face_edges(faces), axis=1)
@@ -506,7 +507,7 @@ def vertex_dim(tets, tet_labels, n_points: int, *, interfaces=None) -> np.ndarra
     n_edges = len(starts)
     edge_of_row = np.empty(len(edges), np.int64)
     edge_of_row[order] = np.repeat(np.arange(n_edges), counts)
-    ep = np.unique(edge_of_row * n_patches + edge_patch)
+    ep = unique(edge_of_row * n_patches + edge_patch)
     patches_at_edge = np.bincount(ep // n_patches, minlength=n_edges)
     junction = (counts != 2) | (patches_at_edge != 1)
     unique_edges = edges[order[starts]]

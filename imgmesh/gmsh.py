@@ -15,6 +15,7 @@ import os
 
 import numpy as np
 
+from .arrays import unique
 from .errors import MeshFormatError
 from .geometry import patch_table
 
@@ -47,7 +48,7 @@ def _physical_groups(mesh, path):
     if len(mesh.tet_labels) and mesh.tet_labels.min() <= 0:
         raise MeshFormatError(f"{os.fspath(path)!r}: Gmsh physical tags must be positive, "
                               f"the mesh has tet label {int(mesh.tet_labels.min())}")
-    labels = np.unique(mesh.tet_labels)
+    labels = unique(mesh.tet_labels)
     pairs, patch_ids = patch_table(mesh.face_patches)
     blocks = [(3, int(lab), f"label_{lab}", mesh.tets[mesh.tet_labels == lab].astype(np.int64))
               for lab in labels]
@@ -121,7 +122,7 @@ def _write_msh41(mesh, path, binary: bool) -> None:
         n_surfaces = len(pairs)
         fh.write(ints([0, 0, n_surfaces, len(labels)], size_t) + end_line())
         for dim, tag, _, cells in sorted(blocks, key=lambda blk: blk[:2]):
-            xyz = mesh.points[np.unique(cells)]
+            xyz = mesh.points[unique(cells)]
             fh.write(ints([tag], c_int) + floats(np.concatenate([xyz.min(axis=0), xyz.max(axis=0)])))
             fh.write(ints([1], size_t) + ints([tag], c_int))
             if dim == 2:

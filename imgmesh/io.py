@@ -47,6 +47,7 @@ import numpy as np
 
 from oracles.files import atomic_path, staged_files
 
+from .arrays import unique
 from .errors import MeshFormatError, MeshReadError
 from .geometry import patch_table
 from .gmsh import check_msh_version, write_gmsh
@@ -123,7 +124,7 @@ def _write_abaqus(mesh, path: Path, **_) -> None:
     import meshio
 
     model = mesh.to_meshio(faces=False, cell_data=())
-    model.cell_sets = {f"label_{lab}": [np.flatnonzero(mesh.tet_labels == lab)] for lab in np.unique(mesh.tet_labels)}
+    model.cell_sets = {f"label_{lab}": [np.flatnonzero(mesh.tet_labels == lab)] for lab in unique(mesh.tet_labels)}
     meshio.abaqus.write(str(path), model)
 
 

@@ -13,6 +13,7 @@ import logging
 
 import numpy as np
 
+from .arrays import unique
 from .errors import NonManifoldSurfaceError
 from .geometry import (
     as_points_tets,
@@ -231,7 +232,7 @@ def _surface_figures(faces: np.ndarray, patches: np.ndarray) -> tuple[list, dict
         sel = faces[inverse == k]
         patch_rows.append({"patch": [int(a), int(b)], **_surface_entry(sel)})
     boundaries = {}
-    for lab in np.unique(patches):
+    for lab in unique(patches):
         if lab != 0:
             boundaries[int(lab)] = _surface_entry(faces[np.any(patches == lab, axis=1)])
     return patch_rows, boundaries
@@ -289,7 +290,7 @@ def quality(mesh, oracle=None, *, dihedral_bins: int = 36, ratio_bins: int = 20)
 
     out: dict = {
         "points": int(len(points)),
-        "vertices": int(len(np.unique(tets))),
+        "vertices": int(len(unique(tets))),
         "tets": int(len(tets)),
         "inverted_or_flat_tets": int((vol <= 0).sum()),
         "min_dihedral": _finite_stat(dih.ravel(), np.min),
@@ -311,7 +312,7 @@ def quality(mesh, oracle=None, *, dihedral_bins: int = 36, ratio_bins: int = 20)
                      "min_per_tet_histogram": _histogram(min_dih, dih_edges)},
         "by_label": {},
     }
-    for lab in np.unique(labels):
+    for lab in unique(labels):
         sel = labels == lab
         out["by_label"][int(lab)] = {
             "tets": int(sel.sum()),

@@ -44,6 +44,7 @@ from dataclasses import dataclass, field
 import numba
 import numpy as np
 
+from .arrays import unique
 from . import _refine as K
 from .complex import KIND_FAR, KIND_INTERIOR, KIND_SURFACE, LabelledComplex
 from .criteria import Criteria
@@ -390,7 +391,7 @@ class _Refiner:
         tri = self.tri
         unchanged = self._unchanged_links(self._judged_vertices())
         check = todo & ~(self.seed_covered & self._in_cache(self.seed_ids, unchanged))
-        todo_v = np.unique(self.seed_ids[check])
+        todo_v = unique(self.seed_ids[check])
         which, star = tri.incident_tets_of(todo_v)
         star = star.astype(np.int64)
         covered = K.seeds_covered(self.seed_ids, self.seed_pairs, check, todo_v, which, star, self.restricted,
@@ -403,7 +404,7 @@ class _Refiner:
         star_v = todo_v[which]
         tv = tri.tet_vertices[star]
         # the finite tets around each pending seed
-        pending = np.unique(self.seed_ids[pending_mask])
+        pending = unique(self.seed_ids[pending_mask])
         finite = (tv >= 0).all(axis=1) & np.isin(star_v, pending)
         verts, tets = star_v[finite], star[finite]
         radius = np.sqrt(self.r2[tets])
@@ -428,7 +429,7 @@ class _Refiner:
         live[self.seed_ids[pending_mask & ~hopeless]] = True
         # shrink the seed's Voronoi cell: refine the tets around it nearly as large as the largest
         pick = live[verts] & (radius >= 0.9 * largest[verts]) & (radius >= self.criteria.min_size)
-        return np.unique(tets[pick]).astype(np.int64)
+        return unique(tets[pick]).astype(np.int64)
 
     def _judged_vertices(self) -> np.ndarray:
         """(n_vertices,) bool: the vertices of the live tets judged since the last coverage
@@ -472,7 +473,7 @@ class _Refiner:
         entry = np.repeat(np.asarray(which, np.int64), 4)
         link = tv.reshape(-1).astype(np.int64)
         finite = link >= 0
-        key = np.unique(entry[finite] * (self.tri.n_vertices + 1) + link[finite])  # each link vertex once
+        key = unique(entry[finite] * (self.tri.n_vertices + 1) + link[finite])  # each link vertex once
         entry_v, link = todo_v[key // (self.tri.n_vertices + 1)], key % (self.tri.n_vertices + 1)
         if self._star_cache is not None and len(self._star_cache[0]):
             cv, cwhich, clink = self._star_cache
@@ -502,7 +503,7 @@ class _Refiner:
             return 0
         tri = self.tri
         anchors = self.deferred_anchor
-        todo_v = np.unique(anchors)
+        todo_v = unique(anchors)
         which, star = tri.incident_tets_of(todo_v)
         seen = K.seeds_covered(anchors, self.deferred_pairs, np.ones(n, np.bool_), todo_v, which,
                                star.astype(np.int64), self.restricted, self.label, tri.tet_neighbors)

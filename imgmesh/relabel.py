@@ -23,6 +23,7 @@ import time
 
 import numpy as np
 
+from .arrays import unique
 from . import _relabel as K
 from .complex import KIND_FAR, LabelledComplex
 from .criteria import Criteria
@@ -185,9 +186,9 @@ def _relabel(tri, tv, ids, finite, label, oracle, criteria, cache) -> tuple[int,
         sorted_keys = np.zeros(0, np.int64)
     else:
         keys = (tv[fin].astype(np.int64) * n_labels + label[fin, None]).ravel()
-        dense, sorted_keys = np.zeros(0, np.bool_), np.unique(keys)
+        dense, sorted_keys = np.zeros(0, np.bool_), unique(keys)
     # slivers among the candidates and their neighbours (see relabel_by_centroid)
-    near = np.unique(np.concatenate([cand, nb.ravel()]))
+    near = unique(np.concatenate([cand, nb.ravel()]))
     near = near[(tv[near] >= 0).all(axis=1)]
     sliver = np.zeros(tri.tet_vertices.shape[0], np.bool_)
     angles = dihedral_angles(tri.points, tv[near]).min(axis=1) if cache is None else cache.smallest_angles(tri, tv, near)

@@ -10,6 +10,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .arrays import unique
 from .io import read_arrays, write_mesh
 from .geometry import interface_faces, patch_table, signed_volumes, vertex_dim
 
@@ -79,7 +80,7 @@ class Mesh:
 
     def labels(self) -> np.ndarray:
         """The distinct tet labels, sorted."""
-        return np.unique(self.tet_labels)
+        return unique(self.tet_labels)
 
     def patch(self, a: int, b: int) -> np.ndarray:
         """Faces of the interface patch between labels ``a`` and ``b`` (in either order), (K, 3)."""

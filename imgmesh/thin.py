@@ -34,6 +34,7 @@ import time
 
 import numpy as np
 
+from .arrays import unique
 from .criteria import Criteria
 from .geometry import signed_volumes
 
@@ -291,7 +292,7 @@ def thin_report(mesh, sizing: ThinSizing | None, given: Criteria, state: dict) -
         sel = binding & (tet_labels == lab)
         if not sel.any():
             continue
-        verts = np.unique(tets[sel])
+        verts = unique(tets[sel])
         marked[verts] = True
         out["by_label"][lab] = int(len(verts))
         pts = mesh.points[verts]

@@ -31,6 +31,7 @@ import time
 
 import numpy as np
 
+from ..arrays import unique
 from ..complex import LabelledComplex
 from ..geometry import dihedral_angles
 from . import _kernels as K
@@ -175,7 +176,7 @@ class Exuder:
             return False
         quads = tri.tet_vertices[star].astype(np.int64)
         pts = tri.points
-        neighbours = np.unique(quads)
+        neighbours = unique(quads)
         neighbours = neighbours[neighbours != v]
         nearest2 = ((pts[neighbours] - pts[v]) ** 2).sum(axis=1).min()
         w_old = float(tri.weights[v])

@@ -80,6 +80,7 @@ import time
 
 import numpy as np
 
+from ..arrays import unique
 from ..complex import KIND_INTERIOR, KIND_SURFACE, LabelledComplex
 from ..geometry import circumspheres_into, dihedral_angles, signed_volumes, triangle_circumcentres
 from ..topology import non_manifold_faces
@@ -238,7 +239,7 @@ class Inserter:
         # tets of another label around the sliver: a point in one of their circumballs would
         # put it in the conflict region
         tri, cx = self.tri, self.cx
-        near = np.unique(np.concatenate([tri.incident_tets(int(x)) for x in quad]))
+        near = unique(np.concatenate([tri.incident_tets(int(x)) for x in quad]))
         quads = tri.tet_vertices[near]
         foreign = near[((quads < 0).any(axis=1)) | (cx.tet_labels[near] != cx.tet_labels[_row_of(tri, quad, near)])]
         fin = foreign[(tri.tet_vertices[foreign] >= 0).all(axis=1)]
@@ -296,7 +297,7 @@ class Inserter:
                 owners.append(labels[sel])
         new = np.concatenate(faces)  # -1 marks p's place
         owners = np.concatenate(owners).astype(np.int64)
-        used = np.unique(quads)
+        used = unique(quads)
         points = np.vstack([tri.points[used], p[None, :]])
         remap = np.full(new.shape, len(used), np.int64)
         remap[new >= 0] = np.searchsorted(used, new[new >= 0])
@@ -368,7 +369,7 @@ class Inserter:
         cx.tet_labels[res.created] = label
         # the insertion made exactly the predicted tets (the same exact conflict region): check
         created_q = _min_dihedral(tri.points, tri.tet_vertices[res.created].astype(np.int64))
-        hidden = (tri.vertex_status[np.unique(old_quads)] != 0).any()
+        hidden = (tri.vertex_status[unique(old_quads)] != 0).any()
         if len(res.created) != len(new_local) or hidden or created_q <= q_old + 1e-9:
             self._revert(res.vertex, old_quads, label)
             return False
@@ -455,7 +456,7 @@ class Inserter:
         ``vertices``: every face through one of them."""
         tri, lab = self.tri, self.cx.tet_labels
         tv, tn = tri.tet_vertices, tri.tet_neighbors
-        near = np.unique(np.concatenate([tri.incident_tets(int(v)) for v in vertices]))
+        near = unique(np.concatenate([tri.incident_tets(int(v)) for v in vertices]))
         faces = {}
         for t in near.tolist():
             mine = int(lab[t])
@@ -475,7 +476,7 @@ class Inserter:
         """Non-manifold places among the interface faces at ``vertices``."""
         faces, pairs = self._local_interface(vertices)
         groups = non_manifold_faces(faces, pairs)
-        return len(np.unique(groups[groups >= 0]))
+        return len(unique(groups[groups >= 0]))
 
     def try_fragment(self, row, facet_angle: float) -> bool:
         """For a sliver whose four neighbours all carry other labels (a piece of its label one
@@ -637,7 +638,7 @@ class Inserter:
         if np.any(np.abs(drift) > MIXED_VOLUME_BUDGET * self.volume + 1e-12):
             self.stats["mixed_refused_volume"] += 1
             return False
-        vertices = np.unique(old)
+        vertices = unique(old)
         before = self._problems(vertices)
         res = self._insert_point(p, row, kind)
         if res is None:
@@ -729,7 +730,7 @@ class Inserter:
         check = out & np.isfinite(limit)
         if self.oracle is None:
             if check.any():
-                check &= _thickness(pts[np.unique(tris[check])]) <= FLIP_THICKNESS * limit.min(where=check, initial=np.inf)
+                check &= _thickness(pts[unique(tris[check])]) <= FLIP_THICKNESS * limit.min(where=check, initial=np.inf)
             return free | check
         if check.any():
             nrm = n[check] / np.sqrt(n2[check])[:, None]
@@ -754,7 +755,7 @@ class Inserter:
         cx.fit()
         labels = np.broadcast_to(np.asarray(labels), (len(old_quads),))
         want = {tuple(sorted(q)): int(lab) for q, lab in zip(old_quads.tolist(), labels.tolist())}
-        for u in np.unique(old_quads):
+        for u in unique(old_quads):
             for t in tri.incident_tets(int(u)):
                 key = tuple(sorted(tri.tet_vertices[t].tolist()))
                 if key in want:

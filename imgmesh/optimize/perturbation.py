@@ -34,6 +34,7 @@ import time
 
 import numpy as np
 
+from ..arrays import unique
 from ..complex import KIND_FAR, LabelledComplex
 from ..geometry import circumspheres_into, group_rows, signed_volumes
 from . import _kernels as K
@@ -143,7 +144,7 @@ class VertexMover:
             steps = np.asarray(effort[0])
             cand = np.concatenate([p + steps[:, None] * (pts[u] - p) for u in along])
             return cand, (self._interface_at(v, star)[2], None)
-        others = np.unique(quads[quads != v])
+        others = unique(quads[quads != v])
         shortest = float(np.sqrt(((pts[others] - p) ** 2).sum(axis=1).min()))
         a, b, c = [int(x) for x in sliver_quad if x != v]
         n = np.cross(pts[b] - pts[a], pts[c] - pts[a])
