@@ -247,8 +247,32 @@ def store_facets(rows, ok, centers, rf2, fbad, refinable, restricted, f_center, 
     -------
     (B,) int64, in the order of ``rows``.
     """
-    nb = 0
-    for k in range(rows.shape[0]):
+    _store_facet_rows(rows, 0, rows.shape[0], ok, centers, rf2, fbad, refinable, restricted, f_center, f_r2, f_bad,
+                      f_refinable, f_stuck)
+    return _bad_facet_keys(rows, fbad)
+
+
+#: Facets per block of :func:`store_facets_parallel`.
+STORE_BLOCK = 4096
+
+
+@njit(cache=True, parallel=True)
+def store_facets_parallel(rows, ok, centers, rf2, fbad, refinable, restricted, f_center, f_r2, f_bad, f_refinable,
+                          f_stuck):
+    """:func:`store_facets` with the records written on numba's threads (each facet's two sides
+    by one iteration: no two write the same record); the same records and keys."""
+    total = rows.shape[0]
+    for b in prange((total + STORE_BLOCK - 1) // STORE_BLOCK):
+        _store_facet_rows(rows, b * STORE_BLOCK, min(total, (b + 1) * STORE_BLOCK), ok, centers, rf2, fbad, refinable,
+                          restricted, f_center, f_r2, f_bad, f_refinable, f_stuck)
+    return _bad_facet_keys(rows, fbad)
+
+
+@njit(cache=True, no_cpython_wrapper=True)
+def _store_facet_rows(rows, k0, k1, ok, centers, rf2, fbad, refinable, restricted, f_center, f_r2, f_bad, f_refinable,
+                      f_stuck):
+    """Both sides of facets ``rows[k0:k1]`` (:func:`store_facets`)."""
+    for k in range(k0, k1):
         for side in range(2):
             t = rows[k, 2 * side]
             i = rows[k, 2 * side + 1]
@@ -259,6 +283,13 @@ def store_facets(rows, ok, centers, rf2, fbad, refinable, restricted, f_center, 
             f_bad[t, i] = fbad[k]
             f_refinable[t, i] = refinable[k] and ok[k]
             f_stuck[t, i] = False
+
+
+@njit(cache=True, no_cpython_wrapper=True)
+def _bad_facet_keys(rows, fbad):
+    """Keys ``t * 4 + i`` (by the smaller tet id) of the facets with ``fbad > 0``, in row order."""
+    nb = 0
+    for k in range(rows.shape[0]):
         if fbad[k] > 0.0:
             nb += 1
     keys = np.empty(nb, np.int64)

@@ -64,6 +64,8 @@ CLAIM_LIMIT = 16
 # Changed tets from which an update finds the facets' dual segments on numba's threads (when
 # it has more than one): a few blocks of _refine.SEGMENT_TET_BLOCK.
 PARALLEL_SEGMENT_TETS = 8192
+# Facets from which an update stores their judgements on numba's threads (when it has more than one).
+PARALLEL_STORE_FACETS = 8192
 # Initial tet capacity from an estimated vertex count (refine(expected_vertices=)): a Delaunay
 # tetrahedralisation has about 6.2 tets per vertex (6.1 to 6.3 on the 2 mm head, abdomen and
 # partition meshes), and the estimate can be low by a quarter (the abdomen phantom: 104,788
@@ -280,9 +282,11 @@ class _Refiner:
         fbad = np.where(bad, badness, 0.0)
         # stored on both sides; the bad ones (by their smaller tet id) are remembered for the
         # next candidate collection
-        self.pending_facets.append(K.store_facets(rows, ok, centers, rf2, fbad, refinable, self.restricted,
-                                                  self.f_center, self.f_r2, self.f_bad, self.f_refinable,
-                                                  self.f_stuck))
+        store = K.store_facets
+        if len(rows) >= PARALLEL_STORE_FACETS and numba.get_num_threads() > 1:
+            store = K.store_facets_parallel  # the same records and keys, on numba's threads
+        self.pending_facets.append(store(rows, ok, centers, rf2, fbad, refinable, self.restricted, self.f_center,
+                                         self.f_r2, self.f_bad, self.f_refinable, self.f_stuck))
         self._tick("facets", t0)
 
     def _vertex_marks(self) -> int:

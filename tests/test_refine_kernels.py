@@ -729,7 +729,11 @@ def test_store_facets_is_the_numpy_form(kind_data, seed):
 
     got = records()
     want = tuple(a.copy() for a in got)
+    parallel = tuple(a.copy() for a in got)
     keys = K.store_facets(rows, ok, centers, rf2, fbad, refinable, *got)
+    np.testing.assert_array_equal(K.store_facets_parallel(rows, ok, centers, rf2, fbad, refinable, *parallel), keys)
+    for a, b in zip(parallel, got):
+        np.testing.assert_array_equal(a, b)
     restricted, f_center, f_r2, f_bad, f_refinable, f_stuck = want
     for tt, ii in ((rows[:, 0], rows[:, 1]), (rows[:, 2], rows[:, 3])):
         restricted[tt, ii] = ok
@@ -771,3 +775,21 @@ def test_facet_segments_parallel_is_the_serial_kernel(seed):
         np.testing.assert_array_equal(g, w)
     np.testing.assert_array_equal(parallel, serial)
     assert len(want[0]) > 0 and not np.array_equal(serial, start)
+
+
+def test_store_facets_parallel_over_several_blocks():
+    rng = np.random.default_rng(3)
+    cap, r = 40_000, 3 * K.STORE_BLOCK + 17
+    slots = rng.choice(4 * cap, size=2 * r, replace=False)  # distinct (tet, facet) records
+    rows = np.stack([slots[:r] // 4, slots[:r] % 4, slots[r:] // 4, slots[r:] % 4], 1).astype(np.int64)
+    ok, refinable = rng.random(r) < 0.9, rng.random(r) < 0.8
+    centers, rf2 = rng.normal(size=(r, 3)), rng.random(r)
+    fbad = np.where(rng.random(r) < 0.3, 1.0 + rng.random(r), 0.0)
+    serial = (np.zeros((cap, 4), np.bool_), np.zeros((cap, 4, 3)), np.zeros((cap, 4)), np.zeros((cap, 4)),
+              np.zeros((cap, 4), np.bool_), np.ones((cap, 4), np.bool_))
+    parallel = tuple(a.copy() for a in serial)
+    want = K.store_facets(rows, ok, centers, rf2, fbad, refinable, *serial)
+    np.testing.assert_array_equal(K.store_facets_parallel(rows, ok, centers, rf2, fbad, refinable, *parallel), want)
+    for a, b in zip(parallel, serial):
+        np.testing.assert_array_equal(a, b)
+    assert len(want) == int((fbad > 0).sum()) > 0
