@@ -11,8 +11,8 @@ import numpy as np
 from numba import njit, prange
 
 #: Tets per block of :func:`tet_geometry_parallel`, and the fewest worth it.
-TET_BLOCK = 4096
-PARALLEL_TETS = 16384
+TET_BLOCK = 2048
+PARALLEL_TETS = 8192
 
 
 @njit(cache=True, no_cpython_wrapper=True)

@@ -137,7 +137,7 @@ def facet_segments(ids, changed_mark, tet_vertices, tet_neighbors, labels, cc, p
 
 
 #: Changed tets per block of the parallel :func:`facet_segments_parallel`.
-SEGMENT_TET_BLOCK = 2048
+SEGMENT_TET_BLOCK = 1024
 
 
 @njit(cache=True, parallel=True)
@@ -253,7 +253,7 @@ def store_facets(rows, ok, centers, rf2, fbad, refinable, restricted, f_center, 
 
 
 #: Facets per block of :func:`store_facets_parallel`.
-STORE_BLOCK = 4096
+STORE_BLOCK = 2048
 
 
 @njit(cache=True, parallel=True)

@@ -63,9 +63,9 @@ __all__ = ["RefinementStats", "refine"]
 CLAIM_LIMIT = 16
 # Changed tets from which an update finds the facets' dual segments on numba's threads (when
 # it has more than one): a few blocks of _refine.SEGMENT_TET_BLOCK.
-PARALLEL_SEGMENT_TETS = 8192
+PARALLEL_SEGMENT_TETS = 2048
 # Facets from which an update stores their judgements on numba's threads (when it has more than one).
-PARALLEL_STORE_FACETS = 8192
+PARALLEL_STORE_FACETS = 4096
 # Initial tet capacity from an estimated vertex count (refine(expected_vertices=)): a Delaunay
 # tetrahedralisation has about 6.2 tets per vertex (6.1 to 6.3 on the 2 mm head, abdomen and
 # partition meshes), and the estimate can be low by a quarter (the abdomen phantom: 104,788

@@ -27,10 +27,12 @@ from numba import njit, prange
 from ._image import number_sets, union_roots
 
 #: Rows per block of the parallel forms.
-POINT_BLOCK = 4096
+POINT_BLOCK = 2048
 SEGMENT_BLOCK = 512
-#: Smallest batches worth the parallel forms (label queries; bisection segments).
-PARALLEL_POINTS = 32768
+#: Smallest batches worth the parallel forms (label queries; bisection segments). Refinement's
+#: rounds on the 1 mm head judge about 9,000 tets each: a threshold above that kept their label
+#: queries serial.
+PARALLEL_POINTS = 8192
 PARALLEL_SEGMENTS = 4096
 
 @njit(cache=True, no_cpython_wrapper=True)
