@@ -133,6 +133,16 @@ def tet_centroids(tet_vertices, points, ids, out):
             out[k, c] = acc / 4.0
 
 
+@njit(cache=True, parallel=True)
+def tet_centroids_parallel(tet_vertices, points, ids, out):
+    """:func:`tet_centroids` on blocks of ``ids``, in parallel (identical values)."""
+    total = ids.shape[0]
+    for b in prange((total + TET_BLOCK - 1) // TET_BLOCK):
+        lo = b * TET_BLOCK
+        hi = min(total, lo + TET_BLOCK)
+        tet_centroids(tet_vertices, points, ids[lo:hi], out[lo:hi])
+
+
 @njit(cache=True, no_cpython_wrapper=True)
 def triangle_shape(ux, uy, uz, vx, vy, vz, wx, wy, wz):
     """Circumcentre offset and smallest angle of a triangle ``(a, b, c)`` from its edge vectors

@@ -187,13 +187,38 @@ def facet_shape(rows, tet_vertices, points, centers, vertex_kind, surface_kind):
     off_surface : (R,) bool, a vertex of the facet is not a surface vertex
     vertices : (R, 3) int64, the facet's vertex ids
     """
-    m = rows.shape[0]
-    rf2 = np.empty(m, np.float64)
-    dist = np.empty(m, np.float64)
-    sin_min = np.empty(m, np.float64)
-    off = np.zeros(m, np.bool_)
-    verts = np.empty((m, 3), np.int64)
-    for k in range(m):
+    rf2, dist, sin_min, off, verts = _facet_shape_outputs(rows.shape[0])
+    _facet_shape_rows(rows, 0, rows.shape[0], tet_vertices, points, centers, vertex_kind, surface_kind, rf2, dist,
+                      sin_min, off, verts)
+    return rf2, dist, sin_min, off, verts
+
+
+#: Facets per block of :func:`facet_shape_parallel`.
+SHAPE_BLOCK = 2048
+
+
+@njit(cache=True, parallel=True)
+def facet_shape_parallel(rows, tet_vertices, points, centers, vertex_kind, surface_kind):
+    """:func:`facet_shape` on blocks of facets in parallel (identical figures: one row each)."""
+    total = rows.shape[0]
+    rf2, dist, sin_min, off, verts = _facet_shape_outputs(total)
+    for b in prange((total + SHAPE_BLOCK - 1) // SHAPE_BLOCK):
+        _facet_shape_rows(rows, b * SHAPE_BLOCK, min(total, (b + 1) * SHAPE_BLOCK), tet_vertices, points, centers,
+                          vertex_kind, surface_kind, rf2, dist, sin_min, off, verts)
+    return rf2, dist, sin_min, off, verts
+
+
+@njit(cache=True, no_cpython_wrapper=True)
+def _facet_shape_outputs(m):
+    return (np.empty(m, np.float64), np.empty(m, np.float64), np.empty(m, np.float64), np.zeros(m, np.bool_),
+            np.empty((m, 3), np.int64))
+
+
+@njit(cache=True, no_cpython_wrapper=True)
+def _facet_shape_rows(rows, k0, k1, tet_vertices, points, centers, vertex_kind, surface_kind, rf2, dist, sin_min,
+                      off, verts):
+    """The figures of facets ``rows[k0:k1]`` (:func:`facet_shape`), written in place."""
+    for k in range(k0, k1):
         t = rows[k, 0]
         i = rows[k, 1]
         if tet_vertices[t, 0] < 0 or tet_vertices[t, 1] < 0 or tet_vertices[t, 2] < 0 or tet_vertices[t, 3] < 0:
@@ -225,7 +250,6 @@ def facet_shape(rows, tet_vertices, points, centers, vertex_kind, surface_kind):
         e1 = centers[k, 1] - (pa[1] + oy)
         e2 = centers[k, 2] - (pa[2] + oz)
         dist[k] = np.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
-    return rf2, dist, sin_min, off, verts
 
 
 @njit(cache=True)

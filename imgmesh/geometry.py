@@ -545,7 +545,10 @@ def centroids_of_rows(tet_vertices, points, ids) -> np.ndarray:
     """
     ids = np.ascontiguousarray(ids, dtype=np.int64)
     out = np.empty((len(ids), 3))
-    _geometry.tet_centroids(tet_vertices, np.ascontiguousarray(points, dtype=np.float64), ids, out)
+    kernel = _geometry.tet_centroids
+    if len(ids) >= _geometry.PARALLEL_TETS and numba.get_num_threads() > 1:
+        kernel = _geometry.tet_centroids_parallel  # the same values, on numba's threads
+    kernel(tet_vertices, np.ascontiguousarray(points, dtype=np.float64), ids, out)
     return out
 
 

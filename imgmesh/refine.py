@@ -64,7 +64,8 @@ CLAIM_LIMIT = 16
 # Changed tets from which an update finds the facets' dual segments on numba's threads (when
 # it has more than one): a few blocks of _refine.SEGMENT_TET_BLOCK.
 PARALLEL_SEGMENT_TETS = 2048
-# Facets from which an update stores their judgements on numba's threads (when it has more than one).
+# Facets from which an update measures and stores their judgements on numba's threads (when it
+# has more than one).
 PARALLEL_STORE_FACETS = 4096
 # Initial tet capacity from an estimated vertex count (refine(expected_vertices=)): a Delaunay
 # tetrahedralisation has about 6.2 tets per vertex (6.1 to 6.3 on the 2 mm head, abdomen and
@@ -263,7 +264,10 @@ class _Refiner:
         t0 = time.perf_counter()
         ok = np.isfinite(centers).all(axis=1)
         t_side, n_side = rows[:, 0], rows[:, 2]
-        rf2, dist, sin_min, off, fverts = K.facet_shape(rows, tv, points, np.where(ok[:, None], centers, 0.0),
+        # large batches on numba's threads when there are several (the same figures and records)
+        parallel = len(rows) >= PARALLEL_STORE_FACETS and numba.get_num_threads() > 1
+        shape = K.facet_shape_parallel if parallel else K.facet_shape
+        rf2, dist, sin_min, off, fverts = shape(rows, tv, points, np.where(ok[:, None], centers, 0.0),
                                                 self.kind, KIND_SURFACE)
         la = self.label[t_side]
         lb = self.label[n_side]
@@ -282,9 +286,7 @@ class _Refiner:
         fbad = np.where(bad, badness, 0.0)
         # stored on both sides; the bad ones (by their smaller tet id) are remembered for the
         # next candidate collection
-        store = K.store_facets
-        if len(rows) >= PARALLEL_STORE_FACETS and numba.get_num_threads() > 1:
-            store = K.store_facets_parallel  # the same records and keys, on numba's threads
+        store = K.store_facets_parallel if parallel else K.store_facets
         self.pending_facets.append(store(rows, ok, centers, rf2, fbad, refinable, self.restricted, self.f_center,
                                          self.f_r2, self.f_bad, self.f_refinable, self.f_stuck))
         self._tick("facets", t0)

@@ -793,3 +793,26 @@ def test_store_facets_parallel_over_several_blocks():
     for a, b in zip(parallel, serial):
         np.testing.assert_array_equal(a, b)
     assert len(want) == int((fbad > 0).sum()) > 0
+
+
+def test_facet_shape_and_centroids_parallel_are_the_serial_kernels():
+    """Over several blocks the parallel forms give the serial figures and centroids, bit for bit."""
+    rng = np.random.default_rng(4)
+    tri = Triangulation.from_points(rng.random((2500, 3)))
+    tv, cap = tri.tet_vertices, tri.capacity
+    alive = np.flatnonzero(tri.tet_alive).astype(np.int64)
+    table = R.facet_table(tv, tri.tet_alive)
+    rows = np.array([[t, i, n, j] for (t, i), (n, j) in table.values()], np.int64)
+    rows = rows[~((tv[rows[:, 0]] < 0).any(axis=1) & (tv[rows[:, 2]] < 0).any(axis=1))]
+    assert len(rows) > 2 * K.SHAPE_BLOCK
+    centers = rng.random((len(rows), 3))
+    kind = rng.integers(0, 3, tri.n_vertices).astype(np.int8)
+    for g, w in zip(K.facet_shape_parallel(rows, tv, tri.points, centers, kind, 1),
+                    K.facet_shape(rows, tv, tri.points, centers, kind, 1)):
+        np.testing.assert_array_equal(g, w)
+    fin = alive[~(tv[alive] < 0).any(axis=1)]
+    assert len(fin) > 2 * _geometry.TET_BLOCK
+    want, got = np.empty((len(fin), 3)), np.empty((len(fin), 3))
+    _geometry.tet_centroids(tv, tri.points, fin, want)
+    _geometry.tet_centroids_parallel(tv, tri.points, fin, got)
+    np.testing.assert_array_equal(got, want)
