@@ -129,7 +129,6 @@ def facet_segments(ids, changed_mark, tet_vertices, tet_neighbors, labels, cc, p
     rows = np.empty((cap, 4), np.int64)
     a = np.empty((cap, 3), np.float64)
     b = np.empty((cap, 3), np.float64)
-    r = 0
     diag = _box_diagonal(lo, hi)
     r = _segments_range(ids, 0, ids.shape[0], changed_mark, tet_vertices, tet_neighbors, labels, cc, points, lo, hi,
                         diag, restricted, rows, a, b, 0)

@@ -328,9 +328,14 @@ def vertex_defects(tets, neigh, labels, start, tet_of):
     """
     n = start.shape[0] - 1
     out = np.zeros((n, 4), np.int64)
-    work = _work(start)
-    mark = _on_interface(tets, neigh, labels, n)
-    for v in range(n):
+    _defects_range(0, n, _on_interface(tets, neigh, labels, n), tets, neigh, labels, start, tet_of, _work(start), out)
+    return out
+
+
+@njit(cache=True, no_cpython_wrapper=True)
+def _defects_range(v0, v1, mark, tets, neigh, labels, start, tet_of, work, out):
+    """The figures of vertices ``v0 .. v1 - 1`` with ``mark`` (on an interface) into ``out``."""
+    for v in range(v0, v1):
         if not mark[v]:
             continue
         r = _vertex_defect(v, tets, neigh, labels, start, tet_of, work)
@@ -338,7 +343,6 @@ def vertex_defects(tets, neigh, labels, start, tet_of):
         out[v, 1] = r[1]
         out[v, 2] = r[2]
         out[v, 3] = r[3]
-    return out
 
 
 #: Vertices per block of :func:`vertex_defects_parallel`.
@@ -354,15 +358,8 @@ def vertex_defects_parallel(tets, neigh, labels, start, tet_of):
     width = _work_width(start)
     mark = _on_interface(tets, neigh, labels, n)
     for b in prange((n + DEFECT_BLOCK - 1) // DEFECT_BLOCK):
-        work = np.empty((8, width), np.int64)
-        for v in range(b * DEFECT_BLOCK, min(n, (b + 1) * DEFECT_BLOCK)):
-            if not mark[v]:
-                continue
-            r = _vertex_defect(v, tets, neigh, labels, start, tet_of, work)
-            out[v, 0] = r[0]
-            out[v, 1] = r[1]
-            out[v, 2] = r[2]
-            out[v, 3] = r[3]
+        _defects_range(b * DEFECT_BLOCK, min(n, (b + 1) * DEFECT_BLOCK), mark, tets, neigh, labels, start, tet_of,
+                       np.empty((8, width), np.int64), out)
     return out
 
 

@@ -24,11 +24,11 @@ Conventions
 """
 from __future__ import annotations
 
-import numba
 import numpy as np
 
 from .arrays import unique
 from . import _geometry
+from .parallel import worth_threads
 
 __all__ = [
     "circumspheres_into",
@@ -546,7 +546,7 @@ def centroids_of_rows(tet_vertices, points, ids) -> np.ndarray:
     ids = np.ascontiguousarray(ids, dtype=np.int64)
     out = np.empty((len(ids), 3))
     kernel = _geometry.tet_centroids
-    if len(ids) >= _geometry.PARALLEL_TETS and numba.get_num_threads() > 1:
+    if worth_threads(len(ids), _geometry.PARALLEL_TETS):
         kernel = _geometry.tet_centroids_parallel  # the same values, on numba's threads
     kernel(tet_vertices, np.ascontiguousarray(points, dtype=np.float64), ids, out)
     return out
@@ -568,6 +568,6 @@ def circumspheres_into(tet_vertices, points, ids, centres, r2, min_edge2) -> Non
         radii and edges; a flat tet (zero determinant) a ``nan`` centre and infinite radius.
     """
     kernel = _geometry.tet_geometry
-    if len(ids) >= _geometry.PARALLEL_TETS and numba.get_num_threads() > 1:
+    if worth_threads(len(ids), _geometry.PARALLEL_TETS):
         kernel = _geometry.tet_geometry_parallel  # the same values, on numba's threads
     kernel(tet_vertices, points, ids, centres, r2, min_edge2)

@@ -16,7 +16,7 @@ import os
 
 from .errors import MeshingError
 
-__all__ = ["DEFAULT_THREADS", "available_cores", "check_threads", "limited_threads", "max_threads"]
+__all__ = ["DEFAULT_THREADS", "available_cores", "check_threads", "limited_threads", "max_threads", "worth_threads"]
 
 #: Threads of one mesh unless told otherwise (``imgmesh.mesh(threads=None)``, ``imgmesh mesh``
 #: without ``--threads``). Measured on the 2-core machine (2 mm head, refinement): 2 threads
@@ -79,3 +79,11 @@ def limited_threads(threads: int | None):
         yield
     finally:
         numba.set_num_threads(previous)
+
+
+def worth_threads(n: int, minimum: int) -> bool:
+    """Whether a batch of ``n`` goes to the parallel form of a kernel: at least ``minimum``
+    large, and numba has more than one thread for this caller (``imgmesh.mesh(threads=)``)."""
+    import numba
+
+    return n >= minimum and numba.get_num_threads() > 1

@@ -41,7 +41,6 @@ import math
 import time
 from dataclasses import dataclass, field
 
-import numba
 import numpy as np
 
 from .arrays import unique
@@ -51,6 +50,7 @@ from .criteria import Criteria
 from .delaunay import Triangulation
 from .errors import MeshingError
 from .geometry import circumspheres_into
+from .parallel import worth_threads
 from .topology import non_manifold_places
 
 logger = logging.getLogger(__name__)
@@ -241,7 +241,7 @@ class _Refiner:
         t0 = time.perf_counter()
         self.changed_mark[changed] = True
         segments = K.facet_segments
-        if len(changed) >= PARALLEL_SEGMENT_TETS and numba.get_num_threads() > 1:
+        if worth_threads(len(changed), PARALLEL_SEGMENT_TETS):
             segments = K.facet_segments_parallel  # the same rows, on numba's threads
         rows, a, b = segments(changed, self.changed_mark, tv, tn, self.label, self.cc,
                                       points, self.lo, self.hi, self.restricted)
@@ -265,7 +265,7 @@ class _Refiner:
         ok = np.isfinite(centers).all(axis=1)
         t_side, n_side = rows[:, 0], rows[:, 2]
         # large batches on numba's threads when there are several (the same figures and records)
-        parallel = len(rows) >= PARALLEL_STORE_FACETS and numba.get_num_threads() > 1
+        parallel = worth_threads(len(rows), PARALLEL_STORE_FACETS)
         shape = K.facet_shape_parallel if parallel else K.facet_shape
         rf2, dist, sin_min, off, fverts = shape(rows, tv, points, np.where(ok[:, None], centers, 0.0),
                                                 self.kind, KIND_SURFACE)

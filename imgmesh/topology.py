@@ -48,12 +48,12 @@ from __future__ import annotations
 import logging
 import time
 
-import numba
 import numpy as np
 
 from . import _topology as K
 from .complex import LabelledComplex
 from .geometry import signed_volumes
+from .parallel import worth_threads
 
 logger = logging.getLogger(__name__)
 
@@ -241,7 +241,7 @@ PARALLEL_DEFECT_VERTICES = 32768
 
 def _vertex_defects(tets, neigh, labels, start, tet_of) -> np.ndarray:
     """``K.vertex_defects``, on numba's threads for large meshes (the same figures)."""
-    if len(start) - 1 >= PARALLEL_DEFECT_VERTICES and numba.get_num_threads() > 1:
+    if worth_threads(len(start) - 1, PARALLEL_DEFECT_VERTICES):
         return K.vertex_defects_parallel(tets, neigh, labels, start, tet_of)
     return K.vertex_defects(tets, neigh, labels, start, tet_of)
 
