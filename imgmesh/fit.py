@@ -51,6 +51,7 @@ import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 from scipy.sparse.linalg import splu
 
+from . import _fit
 from .arrays import unique
 from .audit import TOLERANCE, element_figures
 from ._topology import face_neighbours, rows_touching
@@ -87,6 +88,8 @@ LOSS = 0.75
 BACKOFF_ROUNDS = 6
 #: Tikhonov weight of the per-vertex least squares (relative to the vertex's triangle area).
 REGULARIZATION = 0.02
+#: Sweeps at most in which tets without an image component take a face neighbour's (of their label).
+SWEEPS = 64
 
 
 
@@ -109,24 +112,13 @@ def _groups(points, tets, tet_labels, nb, oracle, subset):
         centroids = (((points[sub[:, 0]] + points[sub[:, 1]]) + points[sub[:, 2]]) + points[sub[:, 3]]) / 4.0
         got, comp_voxels, comp_volumes, _ = components_at(centroids, tet_labels[rows])
         ids[rows] = np.asarray(got, np.int64)
-        # the face-adjacent pairs t < s of subset tets of one label, by t then face (read from
-        # the subset's rows only: a trial fit of a few labels does not scan every tet)
-        t = np.repeat(rows, 4)
-        s = nb[rows].reshape(-1)
-        pair = (s >= 0) & (s > t)
-        t, s = t[pair], s[pair]
-        same = subset[s] & (tet_labels[t] == tet_labels[s])
-        t, s = t[same], s[same]
-        for _ in range(64):  # tets without a component take a neighbour's
-            a = (ids[t] < 0) & (ids[s] >= 0)
-            b = (ids[s] < 0) & (ids[t] >= 0)
-            if not a.any() and not b.any():
-                break
-            ids[t[a]] = ids[s[a]]
-            ids[s[b]] = ids[t[b]]
+        # the face-adjacent pairs t < s of subset tets of one label (read from the subset's rows
+        # only: a trial fit of a few labels does not scan every tet); tets without a component
+        # take a neighbour's; the component pairs that such pairs join
+        joins = _fit.component_sweep(rows, np.ascontiguousarray(nb, np.int64), np.ascontiguousarray(subset, np.bool_),
+                                     np.ascontiguousarray(tet_labels, np.int64), ids, SWEEPS)
         n_comp = len(comp_volumes)
-        join = (ids[t] >= 0) & (ids[s] >= 0) & (ids[t] != ids[s])
-        graph = sp.coo_matrix((np.ones(int(join.sum())), (ids[t][join], ids[s][join])), shape=(n_comp, n_comp))
+        graph = sp.coo_matrix((np.ones(len(joins)), (joins[:, 0], joins[:, 1])), shape=(n_comp, n_comp))
         _, comp_root = connected_components(graph, directed=False)
         reached = np.zeros(n_comp, np.bool_)
         reached[ids[ids >= 0]] = True

@@ -237,3 +237,43 @@ def test_a_round_goes_on_from_where_the_last_one_stopped(blob_meshes, monkeypatc
     points, full = fit.fit_volumes(*args, neighbours=options["neighbours"], groups=True)
     assert full["rounds"] >= 2
     assert np.abs(full["group_table"]["error_after"]).max() <= 0.05
+
+
+def _component_sweep_reference(rows, neighbours, subset, labels, ids, sweeps):
+    """The numpy form of imgmesh._fit.component_sweep (what imgmesh.fit._groups did before)."""
+    t = np.repeat(rows, 4)
+    s = neighbours[rows].reshape(-1)
+    pair = (s >= 0) & (s > t)
+    t, s = t[pair], s[pair]
+    same = subset[s] & (labels[t] == labels[s])
+    t, s = t[same], s[same]
+    for _ in range(sweeps):
+        a = (ids[t] < 0) & (ids[s] >= 0)
+        b = (ids[s] < 0) & (ids[t] >= 0)
+        if not a.any() and not b.any():
+            break
+        ids[t[a]] = ids[s[a]]
+        ids[s[b]] = ids[t[b]]
+    join = (ids[t] >= 0) & (ids[s] >= 0) & (ids[t] != ids[s])
+    return np.stack([ids[t][join], ids[s][join]], axis=1).reshape(-1, 2)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(0, 2 ** 31 - 1), st.integers(0, 6))
+def test_component_sweep_against_numpy(seed, sweeps):
+    """The compiled grouping sweep gives the numpy statements' components (repeated tets in the
+    pairs, where the last write wins, included) and the same component pairs, in the same order."""
+    from imgmesh import _fit
+
+    rng = np.random.default_rng(seed)
+    m = int(rng.integers(1, 60))
+    neighbours = rng.integers(-1, m, (m, 4)).astype(np.int64)
+    labels = rng.integers(1, 3, m).astype(np.int64)
+    subset = rng.random(m) < 0.8
+    ids = np.where(rng.random(m) < 0.4, rng.integers(0, 5, m), -1).astype(np.int64)
+    rows = np.flatnonzero(subset)
+    want_ids = ids.copy()
+    want = _component_sweep_reference(rows, neighbours, subset, labels, want_ids, sweeps)
+    got = _fit.component_sweep(rows, neighbours, subset, labels, ids, sweeps)
+    np.testing.assert_array_equal(ids, want_ids)
+    np.testing.assert_array_equal(got, want)
