@@ -576,7 +576,28 @@ def collect_bad_cells(c_bad, c_stuck, tet_alive, n_tets):
 
 
 @njit(cache=True)
-def collect_restricted_faces(restricted, tet_alive, tet_vertices, tet_neighbors, labels, n_tets, near):
+def restricted_keys(star, tet_neighbors, restricted):
+    """Keys ``4 * t + i`` of the restricted facets of the tets ``star`` (with repeats), each
+    seen from its smaller tet id ``t`` (its local index ``i`` there), for
+    :func:`collect_restricted_faces`: sorted and distinct by the caller."""
+    keys = np.empty(4 * star.shape[0], np.int64)
+    k = 0
+    for h in range(star.shape[0]):
+        s = star[h]
+        for i in range(4):
+            if restricted[s, i]:
+                n = tet_neighbors[s, i]
+                if s < n:
+                    keys[k] = 4 * s + i
+                else:
+                    keys[k] = 4 * n + _mirror_index(tet_neighbors, n, s)
+                k += 1
+    return keys[:k].copy()
+
+
+@njit(cache=True)
+def collect_restricted_faces(restricted, tet_alive, tet_vertices, tet_neighbors, labels, n_tets, near, keys,
+                             from_keys):
     """The restricted facets with a vertex in ``near`` (all: every vertex), once each, seen
     from their finite side, in the order of their smaller tet id and local index.
 
@@ -585,6 +606,10 @@ def collect_restricted_faces(restricted, tet_alive, tet_vertices, tet_neighbors,
     near : (N,) bool
         Over the vertices: which faces to list (refinement's manifold check lists the faces at
         the vertices whose stars changed).
+    keys : (K,) int64, ascending and distinct
+        With ``from_keys``: the facets ``4 * t + i`` to read, among which every restricted
+        facet with a vertex in ``near`` (:func:`restricted_keys` of the stars of those vertices),
+        instead of a pass over every tet: the same lists.
 
     Returns
     -------
@@ -593,43 +618,49 @@ def collect_restricted_faces(restricted, tet_alive, tet_vertices, tet_neighbors,
     fin, fi : (F,) int64 the finite tet and the facet's local index in it
     """
     count = 0  # the restricted facets (an upper bound of those listed)
-    for t in range(n_tets):
-        if not tet_alive[t]:
-            continue
-        for i in range(4):
-            if restricted[t, i] and t < tet_neighbors[t, i]:
-                count += 1
+    if from_keys:
+        count = keys.shape[0]
+    else:
+        for t in range(n_tets):
+            if not tet_alive[t]:
+                continue
+            for i in range(4):
+                if restricted[t, i] and t < tet_neighbors[t, i]:
+                    count += 1
     faces = np.empty((count, 3), np.int64)
     pairs = np.empty((count, 2), np.int64)
     fin = np.empty(count, np.int64)
     fi = np.empty(count, np.int64)
     k = 0
-    for t in range(n_tets):
+    n_rows = keys.shape[0] if from_keys else 4 * n_tets
+    for r in range(n_rows):
+        key = keys[r] if from_keys else r
+        t = key >> 2
+        i = key & 3
         if not tet_alive[t]:
             continue
-        for i in range(4):
-            n = tet_neighbors[t, i]
-            if not (restricted[t, i] and t < n):
-                continue
-            f = t
-            li = i
-            if tet_vertices[t, 0] < 0 or tet_vertices[t, 1] < 0 or tet_vertices[t, 2] < 0 or tet_vertices[t, 3] < 0:
-                f = n
-                li = _mirror_index(tet_neighbors, n, t)
-            listed = False
-            for c in range(3):
-                v = tet_vertices[f, FACE_VERTICES[li, c]]
-                faces[k, c] = v
-                listed = listed or near[v]
-            if not listed:
-                continue
-            a = labels[t]
-            b = labels[n]
-            if a > b:
-                a, b = b, a
-            pairs[k, 0] = a
-            pairs[k, 1] = b
-            fin[k] = f
-            fi[k] = li
-            k += 1
+        n = tet_neighbors[t, i]
+        if not (restricted[t, i] and t < n):
+            continue
+        f = t
+        li = i
+        if tet_vertices[t, 0] < 0 or tet_vertices[t, 1] < 0 or tet_vertices[t, 2] < 0 or tet_vertices[t, 3] < 0:
+            f = n
+            li = _mirror_index(tet_neighbors, n, t)
+        listed = False
+        for c in range(3):
+            v = tet_vertices[f, FACE_VERTICES[li, c]]
+            faces[k, c] = v
+            listed = listed or near[v]
+        if not listed:
+            continue
+        a = labels[t]
+        b = labels[n]
+        if a > b:
+            a, b = b, a
+        pairs[k, 0] = a
+        pairs[k, 1] = b
+        fin[k] = f
+        fi[k] = li
+        k += 1
     return faces[:k].copy(), pairs[:k].copy(), fin[:k].copy(), fi[:k].copy()

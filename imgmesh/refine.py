@@ -84,6 +84,11 @@ PRESIZE_MAX_TETS = 1 << 22
 # circumradius below 2 (CGAL: 1), at a median 1.4 mm from a junction, and 1.7 times CGAL's
 # vertices.
 SEED_SPACING = 0.5
+# The manifold check reads the restricted facets of the changed stars rather than of every tet
+# row when the stars hold fewer tets than the rows (a star has about 25 tets; a read from the
+# stars costs a few times a row's).
+STAR_KEYS_PER_VERTEX = 128
+_NO_KEYS = np.zeros(0, np.int64)
 
 @dataclass
 class RefinementStats:
@@ -570,8 +575,16 @@ class _Refiner:
         """
         nv = self._vertex_marks()
         check = self.v_stale[:nv] | self.v_problem[:nv]
+        near = np.flatnonzero(check)
+        keys, from_keys = _NO_KEYS, False
+        if STAR_KEYS_PER_VERTEX * len(near) < self.cap:
+            # few stars changed: read the restricted facets of their stars, not every tet row
+            # (24 ms a call on the 1 mm head's 2.3 M rows); the same faces, in the same order
+            _, star = self.tri.incident_tets_of(near)
+            keys, from_keys = unique(K.restricted_keys(star, self.tri.tet_neighbors, self.restricted)), True
         faces, pairs, t, i = K.collect_restricted_faces(self.restricted, self.tri.tet_alive, self.tri.tet_vertices,
-                                                        self.tri.tet_neighbors, self.label, self.cap, check)
+                                                        self.tri.tet_neighbors, self.label, self.cap, check,
+                                                        keys, from_keys)
         self.v_stale[:nv] = False
         bad_faces, at = non_manifold_places(faces, pairs, check)
         self.v_problem[:nv] = at

@@ -638,7 +638,9 @@ def test_collect_restricted_faces(kind_data, seed):
         if labels[t] != labels[n] and not (R.is_infinite_row(tv[t]) and R.is_infinite_row(tv[n])):
             restricted[t, i] = restricted[n, j] = True
     every = np.ones(tri.n_vertices, np.bool_)
-    faces, pairs, fin, fi = K.collect_restricted_faces(restricted, tri.tet_alive, tv, tn, labels, cap, every)
+    no_keys = np.zeros(0, np.int64)
+    faces, pairs, fin, fi = K.collect_restricted_faces(restricted, tri.tet_alive, tv, tn, labels, cap, every,
+                                                       no_keys, False)
     got = sorted(tuple(f) + tuple(p) + (a, b) for f, p, a, b in
                  zip(faces.tolist(), pairs.tolist(), fin.tolist(), fi.tolist()))
     assert len(got) == int(restricted.sum()) // 2
@@ -648,10 +650,18 @@ def test_collect_restricted_faces(kind_data, seed):
     assert not (tv[fin] < 0).any()
     # the faces at some vertices: those of the list with a vertex among them, in the same order
     near = rng.random(tri.n_vertices) < 0.3
-    sub = K.collect_restricted_faces(restricted, tri.tet_alive, tv, tn, labels, cap, near)
+    sub = K.collect_restricted_faces(restricted, tri.tet_alive, tv, tn, labels, cap, near, no_keys, False)
     keep = near[faces].any(axis=1)
     for whole, part in zip((faces, pairs, fin, fi), sub):
         np.testing.assert_array_equal(part, whole[keep])
+    # read from the restricted facets of the near vertices' stars (refinement's later checks):
+    # the same lists, in the same order
+    _, star = tri.incident_tets_of(np.flatnonzero(near))
+    keys = np.unique(K.restricted_keys(star, tn, restricted))
+    assert all(restricted[k >> 2, k & 3] for k in keys.tolist())
+    from_stars = K.collect_restricted_faces(restricted, tri.tet_alive, tv, tn, labels, cap, near, keys, True)
+    for want, got in zip(sub, from_stars):
+        np.testing.assert_array_equal(got, want)
 
 
 @SETTINGS
