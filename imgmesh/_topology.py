@@ -780,7 +780,7 @@ def _compound(v, mesh, state, scratch, sel, near, queue, log, score_mode, depth)
 
 @njit(cache=True)
 def repair(tets, neigh, labels, start, tet_of, volumes, orig, comp, n_comp, growable, max_passes,
-           score_mode, depth):
+           score_mode, depth, defects):
     """Greedy local repair: relabel tets while the total defect strictly decreases.
 
     Parameters
@@ -802,6 +802,9 @@ def repair(tets, neigh, labels, start, tet_of, volumes, orig, comp, n_comp, grow
         0: prefer the smallest piece; 1: the smallest volume per unit of defect removed.
     depth : int
         Improving moves allowed after a non-improving first one in a compound move (0: none).
+    defects : (N, 4) int64
+        :func:`vertex_defects` of ``labels`` as given (on numba's threads for large meshes:
+        :func:`vertex_defects_parallel`): each vertex's defect to start from.
 
     Returns
     -------
@@ -813,12 +816,9 @@ def repair(tets, neigh, labels, start, tet_of, volumes, orig, comp, n_comp, grow
     m = tets.shape[0]
     work = _work(start)
     big = _largest_star(start)
-    phi = np.zeros(n, np.int64)
-    mark = _on_interface(tets, neigh, labels, n)
+    phi = np.empty(n, np.int64)
     for v in range(n):
-        if mark[v]:
-            r = _vertex_defect(v, tets, neigh, labels, start, tet_of, work)
-            phi[v] = r[0] + r[2]
+        phi[v] = defects[v, 0] + defects[v, 2]
     comp_left = np.zeros(max(n_comp, 1), np.int64)
     for t in range(m):
         if comp[t] >= 0:

@@ -168,7 +168,7 @@ def _repair(points, tets, labels, max_passes, neighbours, growable):
     comp, n_comp = K.label_components(neigh, orig)
     passes, moves, stuck, restored = K.repair(tets, neigh, new, start, tet_of, volumes, orig,
                                               comp, n_comp, grow, int(max_passes), _SCORE_MODE,
-                                              _COMPOUND_DEPTH)
+                                              _COMPOUND_DEPTH, _vertex_defects(tets, neigh, new, start, tet_of))
     # the final figures come from every vertex, not only from those the repair looked at
     d = _vertex_defects(tets, neigh, new, start, tet_of)
     moved = new != orig

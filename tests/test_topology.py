@@ -385,7 +385,7 @@ def test_repair_kernel_reference():
                                np.cross(P[:, 2] - P[:, 0], P[:, 3] - P[:, 0]))) / 6.0
     new = labels.copy()
     K.repair(tets, neigh, new, start, tet_of, volumes, labels, comp, n_comp,
-             np.zeros(len(tets), np.bool_), 20, 1, 4)
+             np.zeros(len(tets), np.bool_), 20, 1, 4, K.vertex_defects(tets, neigh, labels, start, tet_of))
     total = reference_defects(tets, new, len(points))
     assert total[:, 0].sum() + total[:, 2].sum() < (
         lambda d: d[:, 0].sum() + d[:, 2].sum())(reference_defects(tets, labels, len(points)))
