@@ -249,7 +249,7 @@ class _Refiner:
         if worth_threads(len(changed), PARALLEL_SEGMENT_TETS):
             segments = K.facet_segments_parallel  # the same rows, on numba's threads
         rows, a, b = segments(changed, self.changed_mark, tv, tn, self.label, self.cc,
-                                      points, self.lo, self.hi, self.restricted)
+                              points, self.lo, self.hi, self.restricted)
         self.changed_mark[changed] = False
         self._tick("facet_segments", t0)
         finite_ends = np.isfinite(a).all(axis=1) & np.isfinite(b).all(axis=1)
@@ -273,7 +273,7 @@ class _Refiner:
         parallel = worth_threads(len(rows), PARALLEL_STORE_FACETS)
         shape = K.facet_shape_parallel if parallel else K.facet_shape
         rf2, dist, sin_min, off, fverts = shape(rows, tv, points, np.where(ok[:, None], centers, 0.0),
-                                                self.kind, KIND_SURFACE)
+                                                  self.kind, KIND_SURFACE)
         la = self.label[t_side]
         lb = self.label[n_side]
         rf = np.sqrt(rf2)
