@@ -20,14 +20,15 @@ compact indices instead, see :func:`oracles.image.label_statistics`).
   counts as ``oracles._kernels.calibration_counts`` sample by sample), and :func:`solve_dense`
   for its Newton systems.
 - :func:`to_c_order`: a Fortran-ordered volume (NIfTI's order) copied into a C-ordered int32
-  grid by tiles, several times faster than numpy's strided copy on large volumes.
+  grid by tiles, several times faster than numpy's strided copy on large volumes;
+  :func:`to_c_order_parallel` the same by planes on numba's threads.
 
 The plain-numpy references are in ``tests/test_oracle_voxels.py``.
 """
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
+from numba import njit, prange
 
 #: Side of the square tiles of :func:`to_c_order` (its reads and writes stay within cache).
 COPY_TILE = 32
@@ -711,12 +712,27 @@ def to_c_order(src, out):
     ``i``, ``out`` along ``k``) inside the tile. On the 2-core machine: a 512 x 512 x 200
     uint8 volume in 0.30 s against 0.9 s for ``np.ascontiguousarray(src, dtype=np.int32)``.
     """
-    ni, nj, nk = src.shape
-    for j in range(nj):
-        for i0 in range(0, ni, COPY_TILE):
-            i1 = min(ni, i0 + COPY_TILE)
-            for k0 in range(0, nk, COPY_TILE):
-                k1 = min(nk, k0 + COPY_TILE)
-                for i in range(i0, i1):
-                    for k in range(k0, k1):
-                        out[i, j, k] = src[i, j, k]
+    for j in range(src.shape[1]):
+        _copy_plane(src, out, j)
+
+
+@njit(cache=True, parallel=True)
+def to_c_order_parallel(src, out):
+    """:func:`to_c_order` with the planes ``j`` on numba's threads (the same copy: each plane is
+    written by one thread). Used for large volumes when there are several threads: the copy into a
+    fresh grid is mostly page faults, which the threads take in parallel."""
+    for j in prange(src.shape[1]):
+        _copy_plane(src, out, j)
+
+
+@njit(cache=True, no_cpython_wrapper=True)
+def _copy_plane(src, out, j):
+    """``out[:, j, :] = src[:, j, :]`` by square tiles of ``(i, k)`` (see :func:`to_c_order`)."""
+    ni, nk = src.shape[0], src.shape[2]
+    for i0 in range(0, ni, COPY_TILE):
+        i1 = min(ni, i0 + COPY_TILE)
+        for k0 in range(0, nk, COPY_TILE):
+            k1 = min(nk, k0 + COPY_TILE)
+            for i in range(i0, i1):
+                for k in range(k0, k1):
+                    out[i, j, k] = src[i, j, k]

@@ -11,6 +11,7 @@ import logging
 import math
 from typing import Protocol, runtime_checkable
 
+import numba
 import numpy as np
 
 logger = logging.getLogger(__name__)
@@ -33,6 +34,9 @@ __all__ = [
 INT32_MAX = np.iinfo(np.int32).max
 #: Volumes of at least this many voxels are copied to C order by tiles (``oracles._image``).
 TILED_COPY_VOXELS = 1 << 20
+#: From this many voxels on, the tiled copy runs by planes on numba's threads when it has several
+#: (``_image.to_c_order_parallel``: the same copy).
+PARALLEL_COPY_VOXELS = 1 << 23
 #: The dtypes the tiled copy takes (native byte order; others are copied by numpy; boolean
 #: volumes are converted before, see :func:`as_label_array`).
 _TILED_DTYPES = frozenset(np.dtype(t) for t in (np.uint8, np.int8, np.uint16, np.int16, np.uint32, np.int32,
@@ -161,7 +165,8 @@ def as_label_array(data, name: str = "array", *, allow_empty: bool = False) -> n
         from . import _image
 
         out = np.empty(arr.shape, np.int32)
-        _image.to_c_order(arr, out)
+        parallel = arr.size >= PARALLEL_COPY_VOXELS and numba.get_num_threads() > 1
+        (_image.to_c_order_parallel if parallel else _image.to_c_order)(arr, out)
         return out
     return np.ascontiguousarray(arr, dtype=np.int32)
 

@@ -441,6 +441,20 @@ def test_tiled_copy_to_c_order_is_numpys_copy(shape, dtype, seed):
     np.testing.assert_array_equal(out, np.ascontiguousarray(src, dtype=np.int32))
 
 
+@pytest.mark.parametrize("dtype", ["uint8", "float32"])
+def test_parallel_tiled_copy_is_the_serial_one(dtype):
+    """``_image.to_c_order_parallel`` (large volumes with several threads) writes the serial
+    copy: numpy's, for a shape that is not a multiple of the tile, with 1 and 2 threads."""
+    from imgmesh.parallel import limited_threads
+
+    src = np.asfortranarray(np.random.default_rng(5).integers(0, 250, (75, 9, 41)).astype(dtype))
+    for threads in (1, 2):
+        out = np.full(src.shape, -1, np.int32)
+        with limited_threads(threads):
+            _image.to_c_order_parallel(src, out)
+        np.testing.assert_array_equal(out, np.ascontiguousarray(src, dtype=np.int32))
+
+
 def test_large_fortran_volumes_take_the_tiled_copy(tmp_path):
     """A volume of TILED_COPY_VOXELS or more in Fortran order (as nibabel reads NIfTI, a memmap
     included) comes out of ``as_label_array`` as the same C-ordered int32 grid; a big-endian
