@@ -411,7 +411,8 @@ def _protected(piece, n_piece, labels, orig, comp, comp_left):
 # A move is kept as (score, target, size, delta) in a float64 row, target < 0 for none, and
 # its tets in a row of an int64 array.
 # mesh = (tets, neigh, start, tet_of, volumes, orig, comp, growable): fixed arrays
-# state = (labels, phi, comp_left): labels, defect per vertex, tets left per input component
+# state = (labels, phi, comp_left, defects): labels, defect per vertex, tets left per input
+#   component, the (N, 4) figures of vertex_defects (kept up to date by _apply)
 # scratch = (work, vmark, tmark, pmark, verts, piece, saved): buffers, marks all clear between
 #   calls (vmark, pmark False; tmark -1)
 # sel = (best, best_piece, pool, pool_tets): the best improving move, and the best few
@@ -442,7 +443,7 @@ def _consider(piece, n_piece, target, mesh, state, scratch, sel, score_mode, col
     removed (1); ties go to the larger decrease.
     """
     tets, neigh, volumes, orig, comp, growable = mesh[0], mesh[1], mesh[4], mesh[5], mesh[6], mesh[7]
-    labels, phi, comp_left = state
+    labels, phi, comp_left = state[0], state[1], state[2]
     work, vmark, pmark, verts, saved = scratch[0], scratch[1], scratch[3], scratch[4], scratch[6]
     best, best_piece, pool, pool_tets = sel
     if n_piece == 0 or _protected(piece, n_piece, labels, orig, comp, comp_left):
@@ -682,12 +683,13 @@ def _best_among(verts, nv, skip, mesh, state, scratch, sel, near, score_mode):
 
 @njit(cache=True, no_cpython_wrapper=True)
 def _apply(piece, n_piece, c, v, mesh, state, scratch, queue, log):
-    """Relabel ``piece[:n_piece]`` to ``c``, update the defects and component counts, queue the
+    """Relabel ``piece[:n_piece]`` to ``c``, update the defects (``phi`` and the figures of
+    ``state[3]``) and component counts, queue the
     vertices (other than ``v``) left with a defect, and append the old labels to ``log``
     (``log = (tets, old labels, [count])``, skipped when its count is negative)."""
     tets, neigh, start, tet_of, orig, comp = (mesh[0], mesh[1], mesh[2], mesh[3], mesh[5],
                                               mesh[6])
-    labels, phi, comp_left = state
+    labels, phi, comp_left, defects = state
     work, vmark, verts = scratch[0], scratch[1], scratch[4]
     nxt, counter, queued = queue
     log_t, log_old, log_n = log
@@ -707,6 +709,10 @@ def _apply(piece, n_piece, c, v, mesh, state, scratch, queue, log):
         u = verts[x]
         r = _vertex_defect(u, tets, neigh, labels, start, tet_of, work)
         phi[u] = r[0] + r[2]
+        defects[u, 0] = r[0]
+        defects[u, 1] = r[1]
+        defects[u, 2] = r[2]
+        defects[u, 3] = r[3]
         if u != v and phi[u] > 0 and not queued[u]:
             queued[u] = True
             nxt[counter[0]] = u
@@ -804,7 +810,9 @@ def repair(tets, neigh, labels, start, tet_of, volumes, orig, comp, n_comp, grow
         Improving moves allowed after a non-improving first one in a compound move (0: none).
     defects : (N, 4) int64
         :func:`vertex_defects` of ``labels`` as given (on numba's threads for large meshes:
-        :func:`vertex_defects_parallel`): each vertex's defect to start from.
+        :func:`vertex_defects_parallel`): each vertex's defect to start from. Updated in place:
+        on return, the figures of the repaired labels (a vertex's figures depend on the labels of
+        its star only, and every relabelled tet's vertices are measured again).
 
     Returns
     -------
@@ -824,7 +832,7 @@ def repair(tets, neigh, labels, start, tet_of, volumes, orig, comp, n_comp, grow
         if comp[t] >= 0:
             comp_left[comp[t]] += 1
     mesh = (tets, neigh, start, tet_of, volumes, orig, comp, growable)
-    state = (labels, phi, comp_left)
+    state = (labels, phi, comp_left, defects)
     scratch = (work, np.zeros(n, np.bool_), np.full(m, -1, np.int64), np.zeros(m, np.bool_),
                np.empty(4 * (depth + 1) * (big + 1), np.int64), np.empty(big + 1, np.int64),
                np.empty(big + 1, np.int32))

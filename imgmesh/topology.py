@@ -166,11 +166,12 @@ def _repair(points, tets, labels, max_passes, neighbours, growable):
                              f"{grow.dtype} {grow.shape}")
         grow = grow & (orig == 0)
     comp, n_comp = K.label_components(neigh, orig)
+    # every vertex's figures; the repair keeps them up to date as it relabels (those of the
+    # vertices of every tet it changes are measured again), so they are the final figures after
+    d = _vertex_defects(tets, neigh, new, start, tet_of)
     passes, moves, stuck, restored = K.repair(tets, neigh, new, start, tet_of, volumes, orig,
                                               comp, n_comp, grow, int(max_passes), _SCORE_MODE,
-                                              _COMPOUND_DEPTH, _vertex_defects(tets, neigh, new, start, tet_of))
-    # the final figures come from every vertex, not only from those the repair looked at
-    d = _vertex_defects(tets, neigh, new, start, tet_of)
+                                              _COMPOUND_DEPTH, d)
     moved = new != orig
     report = {
         "relabelled_tets": int(moved.sum()),

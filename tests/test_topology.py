@@ -384,9 +384,13 @@ def test_repair_kernel_reference():
     volumes = np.abs(np.einsum("ij,ij->i", P[:, 1] - P[:, 0],
                                np.cross(P[:, 2] - P[:, 0], P[:, 3] - P[:, 0]))) / 6.0
     new = labels.copy()
+    figures = K.vertex_defects(tets, neigh, labels, start, tet_of)
     K.repair(tets, neigh, new, start, tet_of, volumes, labels, comp, n_comp,
-             np.zeros(len(tets), np.bool_), 20, 1, 4, K.vertex_defects(tets, neigh, labels, start, tet_of))
+             np.zeros(len(tets), np.bool_), 20, 1, 4, figures)
     total = reference_defects(tets, new, len(points))
+    assert (new != labels).any()
+    # the figures passed in are updated to those of the repaired labels, every vertex's
+    np.testing.assert_array_equal(figures, total)
     assert total[:, 0].sum() + total[:, 2].sum() < (
         lambda d: d[:, 0].sum() + d[:, 2].sum())(reference_defects(tets, labels, len(points)))
     assert (new[labels == 0] == 0).all()
