@@ -308,6 +308,71 @@ def _store_facet_rows(rows, k0, k1, ok, centers, rf2, fbad, refinable, restricte
             f_stuck[t, i] = False
 
 
+@njit(cache=True)
+def judge_cells(cells, size, r2, min_edge2, tet_vertices, vertex_kind, far_kind, ratio_bound, min_size, c_bad,
+                bad):
+    """The cell criteria on tets ``cells``: ``c_bad`` written for each, ``bad`` (K,) set.
+
+    As :meth:`imgmesh.criteria.Criteria.cell_badness` (the same arithmetic): ``r =
+    sqrt(r2)``, badness ``max(r / size, (r / sqrt(min_edge2)) / ratio_bound)`` (NaN when either
+    is, as ``np.maximum``); a tet with a vertex of kind ``far_kind`` (a far corner) gets ``1e6 +
+    r`` and is bad whatever its size. A tet is bad when its badness is above 1 (or it has a far
+    vertex) and ``r >= min_size``; ``c_bad`` is its badness then, else 0.
+
+    Parameters
+    ----------
+    cells : (K,) int64, tets with a finite circumcentre and a non-zero label
+    size : (K,) float64, the cell_size bound at each (``inf``: none)
+    r2, min_edge2 : (T,) float64, tet_vertices : (T, 4), vertex_kind : (N,) int8
+    c_bad : (T,) float64, written; bad : (K,) bool, written
+    """
+    _judge_cell_rows(cells, 0, cells.shape[0], size, r2, min_edge2, tet_vertices, vertex_kind, far_kind,
+                     ratio_bound, min_size, c_bad, bad)
+
+
+#: Tets per block of :func:`judge_cells_parallel`.
+CELL_BLOCK = 4096
+
+
+@njit(cache=True, parallel=True)
+def judge_cells_parallel(cells, size, r2, min_edge2, tet_vertices, vertex_kind, far_kind, ratio_bound, min_size,
+                         c_bad, bad):
+    """:func:`judge_cells` on blocks of tets in parallel (the same records: one tet each)."""
+    total = cells.shape[0]
+    for b in prange((total + CELL_BLOCK - 1) // CELL_BLOCK):
+        _judge_cell_rows(cells, b * CELL_BLOCK, min(total, (b + 1) * CELL_BLOCK), size, r2, min_edge2, tet_vertices,
+                         vertex_kind, far_kind, ratio_bound, min_size, c_bad, bad)
+
+
+@njit(cache=True, no_cpython_wrapper=True)
+def _judge_cell_rows(cells, k0, k1, size, r2, min_edge2, tet_vertices, vertex_kind, far_kind, ratio_bound, min_size,
+                     c_bad, bad):
+    """Tets ``cells[k0:k1]`` of :func:`judge_cells`."""
+    for k in range(k0, k1):
+        t = cells[k]
+        r = np.sqrt(r2[t])
+        q = np.sqrt(min_edge2[t])
+        if q != 0.0:
+            ratio = r / q
+        else:  # (numpy's division by zero: inf, or NaN for 0 / 0)
+            ratio = np.inf if r > 0.0 else np.nan
+        x = r / size[k]
+        y = ratio / ratio_bound
+        if x != x or y != y:
+            badness = np.nan
+        elif x >= y:
+            badness = x
+        else:
+            badness = y
+        far = (vertex_kind[tet_vertices[t, 0]] == far_kind or vertex_kind[tet_vertices[t, 1]] == far_kind
+               or vertex_kind[tet_vertices[t, 2]] == far_kind or vertex_kind[tet_vertices[t, 3]] == far_kind)
+        if far:
+            badness = 1e6 + r
+        is_bad = (badness > 1.0 or far) and r >= min_size
+        c_bad[t] = badness if is_bad else 0.0
+        bad[k] = is_bad
+
+
 @njit(cache=True, no_cpython_wrapper=True)
 def _bad_facet_keys(rows, fbad):
     """Keys ``t * 4 + i`` (by the smaller tet id) of the facets with ``fbad > 0``, in row order."""

@@ -67,6 +67,8 @@ PARALLEL_SEGMENT_TETS = 2048
 # Facets from which an update measures and stores their judgements on numba's threads (when it
 # has more than one).
 PARALLEL_STORE_FACETS = 4096
+# Tets judged for the cell criteria on numba's threads (when it has more than one).
+PARALLEL_CELL_TETS = 8192
 # Initial tet capacity from an estimated vertex count (refine(expected_vertices=)): a Delaunay
 # tetrahedralisation has about 6.2 tets per vertex (6.1 to 6.3 on the 2 mm head, abdomen and
 # partition meshes), and the estimate can be low by a quarter (the abdomen phantom: 104,788
@@ -233,11 +235,12 @@ class _Refiner:
         self.c_bad[changed] = 0.0
         cells = fin_ids[self.label[fin_ids] != 0]
         if len(cells):
-            r, badness = self._cell_badness(cells, self.label[cells])
-            has_far = (self.kind[tv[cells]] == KIND_FAR).any(axis=1)
-            badness = np.where(has_far, 1e6 + r, badness)
-            bad = ((badness > 1.0) | has_far) & (r >= self.criteria.min_size)
-            self.c_bad[cells] = np.where(bad, badness, 0.0)
+            crit = self.criteria
+            bad = np.empty(len(cells), np.bool_)
+            judge = K.judge_cells_parallel if worth_threads(len(cells), PARALLEL_CELL_TETS) else K.judge_cells
+            judge(cells, np.asarray(crit.cell_size.evaluate(self.cc[cells], self.label[cells]), np.float64),
+                  self.r2, self.min_edge2, tv, self.kind, KIND_FAR, float(crit.cell_radius_edge_ratio),
+                  float(crit.min_size), self.c_bad, bad)
             if self.pending_cells is not None:  # (None: the next collection scans every tet)
                 self.pending_cells.append(cells[bad])
         self._tick("cells", t0)
@@ -310,10 +313,6 @@ class _Refiner:
         self._vertex_marks()
         ends = rows.reshape(-1)
         self.v_stale[ends[ends >= 0]] = True
-
-    def _cell_badness(self, ids, labels):
-        """Circumradius of tets ``ids`` and their badness for ``labels`` (:meth:`Criteria.cell_badness`)."""
-        return self.criteria.cell_badness(self.cc[ids], self.r2[ids], self.min_edge2[ids], labels)
 
     # ---------------------------------------------------------------- selection
     def _facet_candidates(self):

@@ -826,3 +826,39 @@ def test_facet_shape_and_centroids_parallel_are_the_serial_kernels():
     _geometry.tet_centroids(tv, tri.points, fin, want)
     _geometry.tet_centroids_parallel(tv, tri.points, fin, got)
     np.testing.assert_array_equal(got, want)
+
+
+@pytest.mark.parametrize("ratio_bound", [3.0, math.inf])
+def test_judge_cells_is_the_numpy_criteria(ratio_bound):
+    """``judge_cells`` (the update's cell judgement) against numpy's statements it replaced:
+    ``Criteria.cell_badness``'s arithmetic, far corners bad at ``1e6 + r``, the ``min_size``
+    floor; with the special values (zero shortest edge, zero radius, unbounded sizes, NaN), and
+    its parallel form over several blocks the same records."""
+    rng = np.random.default_rng(8)
+    n_tets, k = 3 * K.CELL_BLOCK + 11, 3 * K.CELL_BLOCK + 5
+    r2 = rng.random(n_tets) * 4.0
+    me2 = rng.random(n_tets) * 0.5
+    me2[:40] = 0.0
+    r2[:20] = 0.0
+    r2[40:45] = np.nan
+    tv = rng.integers(0, 500, (n_tets, 4)).astype(np.int32)
+    kind = np.where(rng.random(500) < 0.01, 2, 1).astype(np.int8)
+    cells = np.sort(rng.choice(n_tets, k, replace=False)).astype(np.int64)
+    cells[:60] = np.arange(60)
+    cells = np.unique(cells)
+    size = np.where(rng.random(len(cells)) < 0.2, np.inf, 0.5 + rng.random(len(cells)))
+    min_size = 0.3
+    with np.errstate(divide="ignore", invalid="ignore"):
+        r = np.sqrt(r2[cells])
+        badness = np.maximum(r / size, (r / np.sqrt(me2[cells])) / ratio_bound)
+    far = (kind[tv[cells]] == 2).any(axis=1)
+    badness = np.where(far, 1e6 + r, badness)
+    want_bad = ((badness > 1.0) | far) & (r >= min_size)
+    want = np.full(n_tets, -7.0)
+    want[cells] = np.where(want_bad, badness, 0.0)
+    for judge in (K.judge_cells, K.judge_cells_parallel):
+        c_bad, bad = np.full(n_tets, -7.0), np.zeros(len(cells), np.bool_)
+        judge(cells, size, r2, me2, tv, kind, 2, ratio_bound, min_size, c_bad, bad)
+        np.testing.assert_array_equal(bad, want_bad)
+        np.testing.assert_array_equal(c_bad, want)
+    assert want_bad.any() and not want_bad.all() and far.any()
