@@ -18,8 +18,9 @@ Usage::
 Both need an otherwise idle machine: on a shared one the second worker or thread competes with
 other processes for the same cores and the ratios say little. The script prints the load
 average before and after each measurement so that a reader can tell. Each configuration runs
-``--repeat`` times (default 1) and the best time counts. A warm-up mesh first loads every numba
-kernel from the disk cache (or compiles it once).
+``--repeat`` times (default 1) and the best time counts; the ``threads`` runs alternate (1, 2, 1,
+2, ...) so that a slower or faster spell of the machine falls on both. A warm-up mesh first loads
+every numba kernel from the disk cache (or compiles it once).
 """
 from __future__ import annotations
 
@@ -139,17 +140,17 @@ def threads_part(repeat: int, optimize: tuple) -> dict:
         return json.loads(out.stdout.strip().splitlines()[-1])
 
     child(1)  # warm-up: the kernels from the disk cache
-    for threads in (1, 2):
-        best = None
-        for k in range(repeat):
+    # the runs alternate (1, 2, 1, 2, ...), so that a slower or faster spell of the machine
+    # falls on both thread counts; the best run of each counts
+    for k in range(repeat):
+        for threads in (1, 2):
             before = load()
             run = child(threads)
             run.update(load_before=before, load_after=load())
             print(f"  {threads} thread(s), run {k + 1}: mesh {run['mesh']:.1f} s, image {run['load']:.1f} s, "
                   f"{run['vertices']} vertices (load {before} -> {run['load_after']})", flush=True)
-            if best is None or run["mesh"] < best["mesh"]:
-                best = run
-        results[threads] = best
+            if threads not in results or run["mesh"] < results[threads]["mesh"]:
+                results[threads] = run
     assert results[1]["vertices"] == results[2]["vertices"] and results[1]["tets"] == results[2]["tets"]
     results["speedup"] = results[1]["mesh"] / results[2]["mesh"]
     return results
