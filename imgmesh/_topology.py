@@ -684,9 +684,9 @@ def _best_among(verts, nv, skip, mesh, state, scratch, sel, near, score_mode):
 @njit(cache=True, no_cpython_wrapper=True)
 def _apply(piece, n_piece, c, v, mesh, state, scratch, queue, log):
     """Relabel ``piece[:n_piece]`` to ``c``, update the defects (``phi`` and the figures of
-    ``state[3]``) and component counts, queue the
-    vertices (other than ``v``) left with a defect, and append the old labels to ``log``
-    (``log = (tets, old labels, [count])``, skipped when its count is negative)."""
+    ``state[3]``) and component counts, queue the vertices (other than ``v``) left with a
+    defect, and append the old labels to ``log`` (``log = (tets, old labels, [count])``,
+    skipped when its count is negative)."""
     tets, neigh, start, tet_of, orig, comp = (mesh[0], mesh[1], mesh[2], mesh[3], mesh[5],
                                               mesh[6])
     labels, phi, comp_left, defects = state
