@@ -504,6 +504,8 @@ def mesh(
         logger.info("thin structures: labels %s are off in volume (%s); their thin places are sampled more "
                     "finely (levels %s)", changed, {lab: round(errors[lab], 4) for lab in changed},
                     {lab: thin.levels[lab] for lab in changed})
+        if relabelled is not None:
+            relabel_cache.keep(cx_now)  # refinement goes on: the next check reads these rows again
         return thin_criteria(criteria, thin), changed
 
     t0 = time.perf_counter()

@@ -47,9 +47,11 @@ class RelabelCache:
     The thin-structure sampling relabels the complex after every continuation of refinement,
     which changes a few percent of the tets: the oracle's label at each tet's centroid and the
     tet's smallest dihedral angle (its sliver test) are kept per row and read again where the
-    row holds the same four vertices, in the same order, as when they were measured. Valid only
-    while no vertex moves (refinement inserts vertices, it never moves one); the results are the
-    same as without the cache.
+    row holds the same four vertices, in the same order, as when :meth:`keep` was last called
+    (after the relabelling, before the triangulation changes). Without a :meth:`keep` since the
+    last call, nothing measured is read again (a run whose refinement ends at its first check
+    never copies the rows). Valid only while no vertex moves (refinement inserts vertices, it
+    never moves one); the results are the same as without the cache.
     """
 
     def __init__(self):
@@ -57,12 +59,13 @@ class RelabelCache:
 
     def _forget(self, tri) -> None:
         self.triangulation = tri
-        self.vertices = np.zeros((0, 4), np.int64)  # the rows at the last call
+        self.vertices = np.zeros((0, 4), np.int64)  # the rows at the last keep()
         self.label = np.zeros(0, np.int32)  # centroid label per row, -1: not measured
         self.angle = np.zeros(0, np.float64)  # smallest dihedral angle per row, NaN: not measured
 
     def sync(self, tri, tv) -> None:
-        """Forget what was measured on rows whose vertices changed since the last call."""
+        """Forget what was measured on rows whose vertices changed since :meth:`keep` (every
+        row when it was not called since the last sync, or for another triangulation)."""
         n = len(tv)
         if self.triangulation is not tri:  # another triangulation: nothing measured on it
             self._forget(tri)
@@ -70,10 +73,17 @@ class RelabelCache:
         changed = ~_rows_equal(self.vertices[:k], tv[:k])
         self.label[:k][changed] = -1
         self.angle[:k][changed] = np.nan
+        self.label[k:] = -1  # (rows the snapshot does not hold)
+        self.angle[k:] = np.nan
         if n > len(self.label):
             self.label = np.concatenate([self.label, np.full(n - len(self.label), -1, np.int32)])
             self.angle = np.concatenate([self.angle, np.full(n - len(self.angle), np.nan)])
-        self.vertices = tv.copy()
+        self.vertices = self.vertices[:0]  # (read once: the next sync needs a new keep)
+
+    def keep(self, complex_: LabelledComplex) -> None:
+        """Remember the rows of ``complex_`` as they are (what was measured on them stays
+        valid where they are the same at the next :func:`relabel`)."""
+        self.vertices = complex_.triangulation.tet_vertices[: complex_.n_rows].copy()
 
     def centroid_labels(self, tri, tv, rows, oracle) -> np.ndarray:
         """The oracle's label at the centroid of tets ``rows`` (finite), measured where not known."""
