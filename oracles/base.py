@@ -29,6 +29,7 @@ __all__ = [
     "check_positive",
     "check_vec3",
     "make_affine",
+    "worth_threads",
 ]
 
 INT32_MAX = np.iinfo(np.int32).max
@@ -115,6 +116,12 @@ def as_points(points, name: str = "points") -> np.ndarray:
     return np.ascontiguousarray(arr)
 
 
+def worth_threads(n: int, minimum: int) -> bool:
+    """Whether a batch of ``n`` goes to the parallel form of a kernel: large enough, and numba
+    has more than one thread for this caller (``imgmesh.mesh(threads=)``)."""
+    return n >= minimum and numba.get_num_threads() > 1
+
+
 def as_label_array(data, name: str = "array", *, allow_empty: bool = False) -> np.ndarray:
     """Validate a label volume and return it as C-contiguous ``(I, J, K) int32``.
 
@@ -165,8 +172,8 @@ def as_label_array(data, name: str = "array", *, allow_empty: bool = False) -> n
         from . import _image
 
         out = np.empty(arr.shape, np.int32)
-        parallel = arr.size >= PARALLEL_COPY_VOXELS and numba.get_num_threads() > 1
-        (_image.to_c_order_parallel if parallel else _image.to_c_order)(arr, out)
+        copy = _image.to_c_order_parallel if worth_threads(arr.size, PARALLEL_COPY_VOXELS) else _image.to_c_order
+        copy(arr, out)
         return out
     return np.ascontiguousarray(arr, dtype=np.int32)
 

@@ -4,7 +4,6 @@ from __future__ import annotations
 import logging
 import os
 
-import numba
 import numpy as np
 
 from . import _image, _kernels
@@ -17,6 +16,7 @@ from .base import (
     check_affine,
     check_segments,
     make_affine,
+    worth_threads,
 )
 
 logger = logging.getLogger(__name__)
@@ -344,7 +344,7 @@ class LabeledImage(Oracle):
         """
         pts = as_points(points)
         out = np.empty(pts.shape[0], dtype=np.int32)
-        par = _parallel(pts.shape[0], _kernels.PARALLEL_POINTS)
+        par = worth_threads(pts.shape[0], _kernels.PARALLEL_POINTS)
         if self._interpolation == "nearest":
             kernel = _kernels.labels_nearest_parallel if par else _kernels.labels_nearest
             kernel(self._grid, self._minv, self._t, pts, out)
@@ -365,7 +365,7 @@ class LabeledImage(Oracle):
         lb = np.empty(pa.shape[0], dtype=np.int32)
         lo = pa.copy()
         hi = pb.copy()
-        par = _parallel(pa.shape[0], _kernels.PARALLEL_SEGMENTS)
+        par = worth_threads(pa.shape[0], _kernels.PARALLEL_SEGMENTS)
         if self._interpolation == "nearest":
             kernel = _kernels.bisect_nearest_parallel if par else _kernels.bisect_nearest
             kernel(self._grid, self._minv, self._t, lo, hi, la, lb, steps)
@@ -682,12 +682,6 @@ class LabeledImage(Oracle):
         )
 
 
-def _parallel(n: int, minimum: int) -> bool:
-    """Whether a batch of ``n`` goes to the parallel form of a kernel: large enough, and numba
-    has more than one thread for this caller (``imgmesh.mesh(threads=)``)."""
-    return n >= minimum and numba.get_num_threads() > 1
-
-
 #: Label values below this index the per-label tables of the voxel passes directly; larger ones
 #: are first renumbered (a sort of the voxels).
 LABEL_TABLE_MAX = 1 << 20
@@ -871,7 +865,7 @@ def _calibrate_linear(grid: np.ndarray, values: np.ndarray, counts: np.ndarray):
     size = int(values[-1]) + 1
     # the same samples either way, in one pass (the buffers grow): serially, or on large grids
     # with several threads by windows of slabs in parallel
-    kernel = (_kernels.linear_calibration_samples_parallel if _parallel(grid.size, CALIBRATION_PARALLEL_VOXELS)
+    kernel = (_kernels.linear_calibration_samples_parallel if worth_threads(grid.size, CALIBRATION_PARALLEL_VOXELS)
               else _kernels.linear_calibration_samples)
     for q in (CALIBRATION_SUBDIVISION, 1):
         fixed = np.zeros(size)
