@@ -412,7 +412,9 @@ def _protected(piece, n_piece, labels, orig, comp, comp_left):
 # its tets in a row of an int64 array.
 # mesh = (tets, neigh, start, tet_of, volumes, orig, comp, growable): fixed arrays
 # state = (labels, phi, comp_left, defects): labels, defect per vertex, tets left per input
-#   component, the (N, 4) figures of vertex_defects (kept up to date by _apply)
+#   component, the (N, 4) figures of vertex_defects (kept up to date by _apply). phi is
+#   defects[:, 0] + defects[:, 2], kept as its own array for the moves' hot loops (reading it
+#   from the rows instead made the 1 mm head's repair 2-10% slower)
 # scratch = (work, vmark, tmark, pmark, verts, piece, saved): buffers, marks all clear between
 #   calls (vmark, pmark False; tmark -1)
 # sel = (best, best_piece, pool, pool_tets): the best improving move, and the best few
