@@ -133,6 +133,24 @@ def _parity(x, y):
     return sign
 
 
+@njit(cache=True, no_cpython_wrapper=True)
+def _triangle_key(a, b, c, kk):
+    """Key of the triangle of local vertices ``a, b, c`` (``< kk``), in any order."""
+    if a > b:
+        a, b = b, a
+    if b > c:
+        b, c = c, b
+    if a > b:
+        a, b = b, a
+    return (a * kk + b) * kk + c
+
+
+@njit(cache=True, no_cpython_wrapper=True)
+def _face_slot(key, mask):
+    """First slot of ``key`` in a table of ``mask + 1`` (a power of two) slots."""
+    return ((key * 0x9E3779B1) ^ (key >> 29)) & mask
+
+
 @njit(cache=True)
 def remove_vertex(pts, wts, rank, vstat, vtet, vmark, tv, tn, alive, mark, meta, cav, newt, v, box):
     """Remove vertex ``v``.  Returns a code: ``RM_OK``, ``R_NEED_TETS`` / ``R_NEED_WORK`` (grow
@@ -197,11 +215,15 @@ def remove_vertex(pts, wts, rank, vstat, vtet, vmark, tv, tn, alive, mark, meta,
     if not ok:
         return RM_DEGENERATE
     sused = smeta[0]
-    # 3. faces of the small triangulation, keyed by their sorted local vertex triple
+    # 3. faces of the small triangulation, keyed by their sorted local vertex triple, in an
+    # open-addressing table (each face is there twice, once per tet; sorting the keys instead
+    # took 60% of a removal)
     kk = nl + 1
-    nf = 0
-    fkeys = np.empty(4 * sused, dtype=np.int64)
-    fcode = np.empty(4 * sused, dtype=np.int64)
+    mask = 15
+    while mask + 1 < 8 * sused:
+        mask = 2 * mask + 1
+    hkeys = np.full(mask + 1, -1, dtype=np.int64)
+    hcode = np.empty(mask + 1, dtype=np.int64)
     tri3 = np.empty(3, dtype=np.int64)
     for t in range(sused):
         if not salive[t]:
@@ -213,15 +235,12 @@ def remove_vertex(pts, wts, rank, vstat, vtet, vmark, tv, tn, alive, mark, meta,
                     u = stv[t, j]
                     tri3[m] = nl if u < 0 else u
                     m += 1
-            tri3.sort()
-            fkeys[nf] = (tri3[0] * kk + tri3[1]) * kk + tri3[2]
-            fcode[nf] = 4 * t + f
-            nf += 1
-    fkeys = fkeys[:nf]
-    fcode = fcode[:nf]
-    order = np.argsort(fkeys)
-    fkeys = fkeys[order]
-    fcode = fcode[order]
+            key = _triangle_key(tri3[0], tri3[1], tri3[2], kk)
+            h = _face_slot(key, mask)
+            while hkeys[h] >= 0:
+                h = (h + 1) & mask
+            hkeys[h] = key
+            hcode[h] = 4 * t + f
     # 4. match every link face to the small tet on v's side
     bout = np.full(4 * sused, -1, dtype=np.int64)  # outside big tet across (T, f)
     bstar = np.full(4 * sused, -1, dtype=np.int64)  # big star tet of that face
@@ -248,12 +267,14 @@ def remove_vertex(pts, wts, rank, vstat, vtet, vmark, tv, tn, alive, mark, meta,
             if j != iv:
                 tri3[m] = nl if x[j] < 0 else x[j]
                 m += 1
-        tri3.sort()
-        key = (tri3[0] * kk + tri3[1]) * kk + tri3[2]
-        pos = np.searchsorted(fkeys, key)
+        key = _triangle_key(tri3[0], tri3[1], tri3[2], kk)
+        h = _face_slot(key, mask)
         found = False
-        while pos < nf and fkeys[pos] == key:
-            c = fcode[pos]
+        while hkeys[h] >= 0:
+            if hkeys[h] != key:
+                h = (h + 1) & mask
+                continue
+            c = hcode[h]
             tt = c >> 2
             f = c & 3
             x[iv] = stv[tt, f]
@@ -270,7 +291,7 @@ def remove_vertex(pts, wts, rank, vstat, vtet, vmark, tv, tn, alive, mark, meta,
                     nq += 1
                 found = True
                 break
-            pos += 1
+            h = (h + 1) & mask
         x[iv] = -3
         if not found:
             return RM_DEGENERATE
