@@ -179,6 +179,53 @@ def test_relocate_reports_exactly_the_tets_that_changed(kind):
 
 
 @pytest.mark.parametrize("kind", ["random", "lattice"])
+def test_undo_relocate_restores_the_triangulation(kind):
+    """Undoing a move gives back exactly the tets before it (their vertex rows as they were) at
+    the rows it reports, the same regular triangulation as moving the vertex back, and every
+    other row untouched; a move followed by a change cannot be undone."""
+    rng = np.random.default_rng(12)
+    if kind == "random":
+        pts, step = rng.random((300, 3)), 0.05
+    else:
+        pts, step = np.mgrid[0:6, 0:6, 0:6].reshape(3, -1).T.astype(float), 0.4
+    tri = Triangulation.from_points(pts)
+    twin = Triangulation.from_points(pts)
+    inner = np.flatnonzero((pts > pts.min(0) + 1e-9).all(axis=1) & (pts < pts.max(0) - 1e-9).all(axis=1))
+    flipped = 0
+    for k in range(80):
+        v = int(rng.choice(inner))
+        before = _all_quads(tri)
+        alive_before = tri.tet_alive.copy()
+        quads_before = tri.tet_vertices.copy()
+        old = tri.points[v].copy()
+        res = tri.relocate(v, old + rng.normal(scale=step, size=3))
+        assert res is not None and res.moved
+        flipped += _all_quads(tri) != before
+        rows = tri.undo_relocate(res, v, old)
+        np.testing.assert_array_equal(tri.points[v], old)
+        np.testing.assert_array_equal(tri.tet_vertices[rows], res.removed)
+        assert np.all(tri.tet_alive[rows]) and len(set(rows.tolist())) == len(rows)
+        assert _all_quads(tri) == before
+        untouched = alive_before.copy()
+        untouched[res.removed_rows] = False
+        untouched[res.created[res.created < len(untouched)]] = False
+        np.testing.assert_array_equal(tri.tet_vertices[: len(untouched)][untouched], quads_before[untouched])
+        # the same as moving back (the twin follows the moves without undo)
+        r2 = twin.relocate(v, old + 0.0)
+        assert r2 is not None
+        if k % 20 == 19:
+            check_triangulation(tri, tri.points)
+            assert _all_quads(tri) == _all_quads(twin)
+    assert flipped > 20  # most moves changed tets: the undo had work to do
+    v = int(inner[0])
+    old = tri.points[v].copy()
+    res = tri.relocate(v, old + 0.3 * step)
+    tri.relocate(v, old - 0.5 * step)  # the vertex moved again: the region is not the move's
+    with pytest.raises(ValueError, match="changed since the move"):
+        tri.undo_relocate(res, v, old)
+
+
+@pytest.mark.parametrize("kind", ["random", "lattice"])
 def test_insert_points_with_hints_is_the_same_triangulation(kind):
     """Locating each point from a hint tet (live, dead, far away or -1) builds the triangulation
     built without hints: exactly the same arrays for points in general position inside the

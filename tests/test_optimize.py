@@ -288,9 +288,10 @@ def test_perturbation_seed_and_time_limit(monkeypatch):
     _check_own_time_limit(monkeypatch, ph, crit, "perturb", "imgmesh.optimize.perturbation")
 
 
-def test_perturbation_survives_a_move_back_that_cannot_be_tracked(monkeypatch):
-    """A vertex whose new star is degenerate for removal cannot be moved back by a tracked
-    relocation; the triangulation then rebuilds and every tet gets its label back by quad."""
+def test_perturbation_survives_moves_that_cannot_be_tracked(monkeypatch):
+    """A vertex whose star is degenerate for removal cannot be relocated (``relocate`` returns
+    None, nothing changed): the vertex is left where it is, and the moves that were made are
+    undone exactly (``undo_relocate``, which needs no removal) when they fail a check."""
     from imgmesh.delaunay import Triangulation
     from imgmesh.topology import manifold_defects
 
@@ -308,7 +309,7 @@ def test_perturbation_survives_a_move_back_that_cannot_be_tracked(monkeypatch):
     crit = dict(facet_size=3.0, facet_distance=0.3, cell_size=4.0)
     m = imgmesh.mesh(ph, optimize=("perturb",), **crit)
     info = m.info["passes"]["perturb"]
-    assert info.get("rebuilt", 0) > 0 and info["moves_kept"] > 0
+    assert calls["n"] >= 3 and info["moves_kept"] > 0 and info["reverted"] > 0
     monkeypatch.setattr(Triangulation, "relocate", real)
     plain = imgmesh.mesh(ph, optimize=(), **crit)
     assert np.all(Q.signed_volumes(m.points, m.tets) > 0)

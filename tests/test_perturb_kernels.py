@@ -651,7 +651,8 @@ def moves_of(scene, rng, n_moves, fractions, margin=1.0):
 
 
 def restore(scene, move, created_labels):
-    """Move the vertex back and give the tets back their labels (as _Perturber._restore)."""
+    """Move the vertex back and give the tets back their labels by quad (the perturbation undoes
+    the move instead, with Triangulation.undo_relocate: the same tets)."""
     scene.labels[move.created] = created_labels
     back = scene.tri.relocate(move.v, move.old_point)
     assert back is not None

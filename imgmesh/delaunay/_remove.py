@@ -20,6 +20,7 @@ from numba import njit
 from ._insert import (
     INF,
     M_LAST,
+    M_NCAV,
     M_NALIVE,
     M_NHIDDEN,
     M_NNEW,
@@ -134,14 +135,21 @@ def _parity(x, y):
 
 
 @njit(cache=True, no_cpython_wrapper=True)
-def _triangle_key(a, b, c, kk):
-    """Key of the triangle of local vertices ``a, b, c`` (``< kk``), in any order."""
+def _sort3(a, b, c):
+    """``a, b, c`` in ascending order."""
     if a > b:
         a, b = b, a
     if b > c:
         b, c = c, b
     if a > b:
         a, b = b, a
+    return a, b, c
+
+
+@njit(cache=True, no_cpython_wrapper=True)
+def _triangle_key(a, b, c, kk):
+    """Key of the triangle of local vertices ``a, b, c`` (``< kk``), in any order."""
+    a, b, c = _sort3(a, b, c)
     return (a * kk + b) * kk + c
 
 
@@ -385,3 +393,130 @@ def forget_hidden(vstat, meta, ids, new_status):
         if vstat[u] == V_HIDDEN:
             meta[M_NHIDDEN] -= 1
         vstat[u] = new_status
+
+
+@njit(cache=True, no_cpython_wrapper=True)
+def _triple_slot(a, b, c, mask):
+    """First slot of the sorted vertex triple ``a <= b <= c`` in a table of ``mask + 1`` slots."""
+    h = (a * 0x9E3779B1) ^ (b * 0x85EBCA77) ^ (c * 0xC2B2AE3D)
+    return (h ^ (h >> 29)) & mask
+
+
+@njit(cache=True, no_cpython_wrapper=True)
+def _put(table, used, h, x, y, z, kind, t, i):
+    """Fill the free slot ``h`` of :func:`refill_region`'s face table."""
+    used[h] = True
+    table[h, 0] = x
+    table[h, 1] = y
+    table[h, 2] = z
+    table[h, 3] = kind
+    table[h, 4] = t
+    table[h, 5] = i
+
+
+@njit(cache=True)
+def refill_region(vtet, tv, tn, alive, mark, meta, region, quads, rows):
+    """Replace the live tets ``region`` (R,) by the tets ``quads`` (Q, 4) that filled the same
+    region before them (both triangulate one polyhedron with the same boundary faces): the
+    inverse of a change such as a vertex move, without any predicate.
+
+    ``quads`` rows are as they were (vertex order, so orientation, kept). Every face of a quad
+    must be either a face of exactly one other quad or a boundary face of the region (a face of
+    a region tet whose neighbour is outside it); every boundary face must be a face of one quad.
+
+    Returns ``RM_OK`` with the new rows of the quads in ``rows[:Q]``, ``R_NEED_TETS`` (grow and
+    retry) or ``RM_DEGENERATE`` when the faces do not match (nothing changed in either case).
+    """
+    nr = region.shape[0]
+    nq = quads.shape[0]
+    if free_slots(tv, meta) + nr < nq:
+        return R_NEED_TETS
+    stamp, ls = tet_stamp(meta, mark)
+    for a in range(nr):
+        mark[region[a]] = ls
+    mask = 15
+    while mask + 1 < 2 * (4 * nr + 4 * nq):
+        mask = 2 * mask + 1
+    # an entry (a row of ``table``: the sorted triple, then 1, outer tet, its index towards the
+    # region, for a boundary face, matched by a quad face; 0, quad, face for a quad face still
+    # unmatched)
+    table = np.empty((mask + 1, 6), np.int64)
+    used = np.zeros(mask + 1, np.bool_)
+    done = np.zeros(mask + 1, np.bool_)
+    nbound = 0
+    for a in range(nr):
+        t = region[a]
+        for f in range(4):
+            n = tn[t, f]
+            if mark[n] == ls:
+                continue
+            j = -1
+            for i in range(4):
+                if tn[n, i] == t:
+                    j = i
+            if j < 0:
+                return RM_DEGENERATE
+            x, y, z = _sort3(tv[t, (f + 1) & 3], tv[t, (f + 2) & 3], tv[t, (f + 3) & 3])
+            h = _triple_slot(x, y, z, mask)
+            while used[h]:
+                h = (h + 1) & mask
+            _put(table, used, h, x, y, z, 1, n, j)
+            nbound += 1
+    # match the quads' faces (nothing written to the triangulation yet)
+    link = np.empty((nq, 4), np.int64)  # >= 0: quad * 4 + face; < 0: -(slot + 1) of a boundary face
+    matched = 0
+    for q in range(nq):
+        for f in range(4):
+            x, y, z = _sort3(quads[q, (f + 1) & 3], quads[q, (f + 2) & 3], quads[q, (f + 3) & 3])
+            h = _triple_slot(x, y, z, mask)
+            found = -1
+            while used[h]:
+                if not done[h] and table[h, 0] == x and table[h, 1] == y and table[h, 2] == z:
+                    found = h
+                    break
+                h = (h + 1) & mask
+            if found >= 0:
+                done[found] = True
+                if table[found, 3] == 1:
+                    link[q, f] = -(found + 1)
+                    matched += 1
+                else:
+                    link[q, f] = table[found, 4] * 4 + table[found, 5]
+                    link[table[found, 4], table[found, 5]] = q * 4 + f
+                continue
+            _put(table, used, h, x, y, z, 0, q, f)
+            link[q, f] = -1  # until its twin comes
+    if matched != nbound:
+        return RM_DEGENERATE
+    for h in range(mask + 1):
+        if used[h] and not done[h]:
+            return RM_DEGENERATE
+    # write: the region's rows go back to the free list, the quads take rows
+    for a in range(nr):
+        release_tet(tn, alive, meta, region[a])
+    for q in range(nq):
+        t = alloc_tet(tn, alive, meta)
+        rows[q] = t
+        for j in range(4):
+            tv[t, j] = quads[q, j]
+    for q in range(nq):
+        t = rows[q]
+        for f in range(4):
+            c = link[q, f]
+            if c >= 0:
+                tn[t, f] = rows[c >> 2]
+            else:
+                h = -c - 1
+                n = table[h, 4]
+                tn[t, f] = n
+                tn[n, table[h, 5]] = t
+        for j in range(4):
+            u = tv[t, j]
+            if u >= 0:
+                vtet[u] = t
+    meta[M_NALIVE] += nq - nr
+    if nq > 0:
+        meta[M_LAST] = rows[0]
+    meta[M_NCAV] = 0
+    meta[M_NNEW] = 0
+    return RM_OK

@@ -876,6 +876,49 @@ class Triangulation:
         return MoveResult(moved, np.concatenate(removed_rows).astype(np.int32),
                           np.concatenate(removed_quads).astype(np.int32), created.astype(np.int32))
 
+    def undo_relocate(self, move: MoveResult, vertex: int, old_point) -> np.ndarray:
+        """Undo the :meth:`relocate` that returned ``move``: ``vertex`` goes back to
+        ``old_point`` and the tets ``move.removed`` replace ``move.created``, without predicates.
+
+        The triangulation must not have changed since that move (the regular triangulation of the
+        points before it is the one it had then, so this equals relocating the vertex back, in
+        the time of copying the tets).
+
+        Returns
+        -------
+        (D,) int32 array
+            The rows of the tets ``move.removed``, in their order.
+
+        Raises
+        ------
+        ValueError
+            ``move.created`` is not the current set of tets of that region (the triangulation
+            changed since the move).
+        """
+        self._untracked()
+        v = self._check_vertex(vertex)
+        p = np.asarray(old_point, dtype=np.float64).reshape(-1)
+        if p.shape != (3,) or not np.all(np.isfinite(p)):
+            raise ValueError(f"old_point must be 3 finite coordinates, got {old_point!r}")
+        created = np.asarray(move.created, np.int64)
+        quads = np.ascontiguousarray(move.removed, np.int64)
+        if len(created) and not self._alive[created].all():
+            raise ValueError("undo_relocate: the tets the move created are no longer all alive (the triangulation "
+                             "changed since the move)")
+        rows = np.empty(len(quads), np.int64)
+        while True:
+            code = _r.refill_region(self._vtet, self._tv, self._tn, self._alive, self._mark, self._meta, created,
+                                    quads, rows)
+            if code == _r.RM_OK:
+                break
+            if code == _k.R_NEED_TETS:
+                self._reserve_tets(len(quads))
+                continue
+            raise ValueError("undo_relocate: the region the move changed does not match its tets before "
+                             "(the triangulation changed since the move)")
+        self._pts[v] = p
+        return rows.astype(np.int32)
+
     def set_weight(self, vertex: int, weight: float) -> None:
         """Change the weight of a vertex (hidden vertices may appear or disappear)."""
         self._untracked()

@@ -223,37 +223,12 @@ class VertexMover:
         return code, out
 
     def _restore(self, v, old_point, res_forward):
-        """Move ``v`` back and give the restored tets their labels from before the move."""
-        back = self.tri.relocate(v, old_point)
-        if back is None:
-            self._restore_rebuilt(v, old_point, res_forward)
-            return
+        """Move ``v`` back: the tets before the move take rows again, with their labels (the
+        move is undone, not made backwards: no predicate, and the same tets)."""
+        rows = self.tri.undo_relocate(res_forward, v, old_point)
         self.cx.fit()
-        # the tets back are those before the forward move: the ones it removed, and any it kept
-        # that the move back removes and makes again (their rows still hold their labels; rows
-        # the forward move made hold none, and the forward move's own record comes first)
-        quads = np.concatenate([res_forward.removed, back.removed])
-        labels = np.concatenate([self.old_labels, self.cx.tet_labels[back.removed_rows]])
-        self.cx.tet_labels[back.created] = labels_by_quad(quads, labels, self.tri.tet_vertices[back.created])
+        self.cx.tet_labels[rows] = self.old_labels
         self.stats["reverted"] += 1
-
-    def _restore_rebuilt(self, v, old_point, res_forward):
-        """Move ``v`` back when its new star is degenerate for removal: the triangulation
-        rebuilds whatever it must, and every tet gets its label back by its vertex quad (the
-        regular triangulation of the old points is the one before the move)."""
-        tri, cx = self.tri, self.cx
-        cx.fit()
-        created = np.zeros(tri.tet_vertices.shape[0], np.bool_)
-        created[res_forward.created] = True
-        keep = np.flatnonzero(tri.tet_alive & ~created[: len(tri.tet_alive)])
-        quads = np.concatenate([tri.tet_vertices[keep], res_forward.removed]).astype(np.int64)
-        labels = np.concatenate([cx.tet_labels[keep], self.old_labels]).astype(np.int32)
-        tri.move(v, old_point)
-        cx.fit()
-        rows = np.flatnonzero(tri.tet_alive)
-        cx.tet_labels[rows] = labels_by_quad(quads, labels, tri.tet_vertices[rows])
-        self.stats["reverted"] += 1
-        self.stats["rebuilt"] = self.stats.get("rebuilt", 0) + 1
 
     def try_vertex(self, v, sliver_quad, effort=(STEP_FRACTIONS, RANDOM_DIRECTIONS, TRIES_PER_VERTEX), *,
                    candidates=None, strict: bool = True) -> bool:
