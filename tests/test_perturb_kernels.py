@@ -6,6 +6,7 @@ int32, labels int32, ids / quads / marks int64, dims int8), so the compiled spec
 the pass uses are the ones tested, against references written here in numpy or pure Python:
 
 - ``member`` against ``np.isin``;
+- ``move_candidates`` against its numpy statement (the circumcentre by a linear solve);
 - ``min_dihedral``, ``tets_min_dihedral``, ``region_min_dihedral``, ``star_quality`` against
   :func:`imgmesh.geometry.dihedral_angles`; the sign decisions of ``star_quality`` (a tet of
   the moved star inverted or flat) against exact :class:`fractions.Fraction` determinants on
@@ -391,6 +392,63 @@ def test_star_quality_random_stars(seed):
         checked += len(cand)
         inverted += int((got == -1).sum())
     assert checked > 100 and 0 < inverted < checked
+
+
+def ref_move_candidates(points, v, quads, a, b, c, g, fractions, normal, surface):
+    """numpy statement of move_candidates (the circumcentre by a linear solve)."""
+    p = points[v]
+    others = np.unique(quads[quads != v])
+    shortest = np.sqrt(((points[others] - p) ** 2).sum(axis=1).min())
+    n = np.cross(points[b] - points[a], points[c] - points[a])
+    if np.dot(n, p - points[a]) < 0:
+        n = -n
+    dirs = [n / np.linalg.norm(n), -n / np.linalg.norm(n)] if np.linalg.norm(n) > 0 else []
+    rel = points[[a, b, c]] - p
+    if abs(np.linalg.det(rel)) > 1e-12:
+        off = np.linalg.solve(2 * rel, (rel ** 2).sum(axis=1))  # |o - x_i| = |o| for every corner
+        if np.linalg.norm(off) > 0:
+            dirs += [-off / np.linalg.norm(off), off / np.linalg.norm(off)]
+    dirs = np.array(dirs + list(g / np.linalg.norm(g, axis=1, keepdims=True))).reshape(-1, 3)
+    if surface:
+        dirs = dirs - np.outer(dirs @ normal, normal)
+        length = np.linalg.norm(dirs, axis=1)
+        dirs = dirs[length > 1e-6] / length[length > 1e-6, None]
+    steps = np.asarray(fractions) * shortest
+    return (p + steps[None, :, None] * dirs[:, None, :]).reshape(-1, 3), np.tile(steps, len(dirs))
+
+
+@pytest.mark.parametrize("seed", [4, 5])
+def test_move_candidates_matches_reference(seed):
+    tri = Triangulation.from_points(random_points(seed, 120))
+    rng = np.random.default_rng(seed)
+    fractions = np.array([0.05, 0.1, 0.2, 0.35])
+    checked = 0
+    for v in range(0, tri.n_vertices, 4):
+        star = tri.incident_tets(v)
+        quads = tri.tet_vertices[star].astype(np.int64)
+        if (quads < 0).any():
+            continue
+        a, b, c = [int(x) for x in quads[rng.integers(len(quads))] if x != v]
+        g = rng.normal(size=(4, 3))
+        normal = rng.normal(size=3)
+        normal /= np.linalg.norm(normal)
+        for surface in (False, True):
+            got, base = K.move_candidates(tri.points, v, quads, a, b, c, g, fractions, normal, surface)
+            want, want_base = ref_move_candidates(tri.points, v, quads, a, b, c, g, fractions, normal, surface)
+            assert got.shape == want.shape == (len(want_base), 3)
+            np.testing.assert_allclose(got, want, rtol=0, atol=1e-9)
+            np.testing.assert_allclose(base, want_base, rtol=1e-12)
+            checked += len(got)
+    # a flat sliver face and a direction along the normal: no normal directions, one dropped
+    pts = np.array([[0.0, 0, 0], [1, 0, 0], [2, 0, 0], [3, 0, 0], [0, 1, 0]])
+    quads = np.array([[0, 1, 2, 4]], np.int64)
+    got, _ = K.move_candidates(pts, 0, quads, 1, 2, 3, np.array([[0.0, 0, 2]]), fractions, np.array([0.0, 0, 1]),
+                               True)
+    assert got.shape == (0, 3)
+    got, _ = K.move_candidates(pts, 0, quads, 1, 2, 3, np.array([[0.0, 0, 2]]), fractions, np.array([0.0, 0, 1]),
+                               False)
+    np.testing.assert_allclose(got, np.outer(fractions, [0, 0, 1]), atol=1e-15)
+    assert checked > 500
 
 
 def test_star_quality_exact_signs_on_the_lattice():

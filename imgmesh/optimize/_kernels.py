@@ -278,6 +278,104 @@ RELABEL_SIZE = 6  # a new interface triangle would be larger than allowed
 
 
 @njit(cache=True)
+def move_candidates(points, v, quads, a, b, c, g, fractions, normal, surface):
+    """Candidate positions of vertex ``v`` of the sliver ``(v, a, b, c)``, for the perturbation.
+
+    Directions, in this order: the unit normal of ``abc`` towards ``v`` and its opposite (none
+    for a flat ``abc``); away from and towards the circumcentre of ``(v, a, b, c)`` (none when it
+    is not finite or is ``v``); the rows of ``g`` (K, 3) normalised. With ``surface``, each
+    direction is projected on the plane of the unit ``normal`` and normalised again, and
+    directions shorter than 1e-6 after the projection are dropped. Each direction is taken at
+    the steps ``fractions * shortest`` (``shortest``: the shortest edge of ``v`` among the
+    vertices of ``quads``, its star (M, 4), all finite).
+
+    Returns
+    -------
+    cand : (C, 3) float64
+        ``p + step * direction``, direction by direction, steps in the order given.
+    base : (C,) float64
+        The step of each candidate.
+    """
+    px, py, pz = points[v, 0], points[v, 1], points[v, 2]
+    best = np.inf
+    for t in range(quads.shape[0]):
+        for j in range(4):
+            u = quads[t, j]
+            if u != v:
+                ex, ey, ez = points[u, 0] - px, points[u, 1] - py, points[u, 2] - pz
+                d2 = ex * ex + ey * ey + ez * ez
+                if d2 < best:
+                    best = d2
+    shortest = math.sqrt(best)
+    dirs = np.empty((4 + g.shape[0], 3), np.float64)
+    nd = 0
+    ux, uy, uz = points[b, 0] - points[a, 0], points[b, 1] - points[a, 1], points[b, 2] - points[a, 2]
+    wx, wy, wz = points[c, 0] - points[a, 0], points[c, 1] - points[a, 1], points[c, 2] - points[a, 2]
+    nx, ny, nz = uy * wz - uz * wy, uz * wx - ux * wz, ux * wy - uy * wx
+    if nx * (px - points[a, 0]) + ny * (py - points[a, 1]) + nz * (pz - points[a, 2]) < 0.0:
+        nx, ny, nz = -nx, -ny, -nz
+    norm = math.sqrt(nx * nx + ny * ny + nz * nz)
+    if norm > 0.0:
+        for sign in (1.0, -1.0):
+            dirs[nd, 0] = sign * nx / norm
+            dirs[nd, 1] = sign * ny / norm
+            dirs[nd, 2] = sign * nz / norm
+            nd += 1
+    # the circumcentre of (v, a, b, c), relative to v: away from it (out of the sliver's
+    # circumsphere, which flips it away: CGAL's squared-radius perturbation) and towards it
+    ax_, ay_, az_ = points[a, 0] - px, points[a, 1] - py, points[a, 2] - pz
+    bx_, by_, bz_ = points[b, 0] - px, points[b, 1] - py, points[b, 2] - pz
+    cx_, cy_, cz_ = points[c, 0] - px, points[c, 1] - py, points[c, 2] - pz
+    la, lb, lc = ax_ * ax_ + ay_ * ay_ + az_ * az_, bx_ * bx_ + by_ * by_ + bz_ * bz_, cx_ * cx_ + cy_ * cy_ + cz_ * cz_
+    bcx, bcy, bcz = by_ * cz_ - bz_ * cy_, bz_ * cx_ - bx_ * cz_, bx_ * cy_ - by_ * cx_
+    cax, cay, caz = cy_ * az_ - cz_ * ay_, cz_ * ax_ - cx_ * az_, cx_ * ay_ - cy_ * ax_
+    abx, aby, abz = ay_ * bz_ - az_ * by_, az_ * bx_ - ax_ * bz_, ax_ * by_ - ay_ * bx_
+    den = 2.0 * (ax_ * bcx + ay_ * bcy + az_ * bcz)
+    if den != 0.0:
+        ox = (la * bcx + lb * cax + lc * abx) / den
+        oy = (la * bcy + lb * cay + lc * aby) / den
+        oz = (la * bcz + lb * caz + lc * abz) / den
+        ol = math.sqrt(ox * ox + oy * oy + oz * oz)
+        if np.isfinite(ol) and ol > 0.0:
+            for sign in (-1.0, 1.0):
+                dirs[nd, 0] = sign * ox / ol
+                dirs[nd, 1] = sign * oy / ol
+                dirs[nd, 2] = sign * oz / ol
+                nd += 1
+    for r in range(g.shape[0]):
+        gl = math.sqrt(g[r, 0] * g[r, 0] + g[r, 1] * g[r, 1] + g[r, 2] * g[r, 2])
+        dirs[nd, 0] = g[r, 0] / gl
+        dirs[nd, 1] = g[r, 1] / gl
+        dirs[nd, 2] = g[r, 2] / gl
+        nd += 1
+    if surface:
+        kept = 0
+        for r in range(nd):
+            dot = dirs[r, 0] * normal[0] + dirs[r, 1] * normal[1] + dirs[r, 2] * normal[2]
+            tx = dirs[r, 0] - dot * normal[0]
+            ty = dirs[r, 1] - dot * normal[1]
+            tz = dirs[r, 2] - dot * normal[2]
+            length = math.sqrt(tx * tx + ty * ty + tz * tz)
+            if length > 1e-6:
+                dirs[kept, 0] = tx / length
+                dirs[kept, 1] = ty / length
+                dirs[kept, 2] = tz / length
+                kept += 1
+        nd = kept
+    ns = fractions.shape[0]
+    cand = np.empty((nd * ns, 3), np.float64)
+    base = np.empty(nd * ns, np.float64)
+    for r in range(nd):
+        for k in range(ns):
+            step = fractions[k] * shortest
+            cand[r * ns + k, 0] = px + step * dirs[r, 0]
+            cand[r * ns + k, 1] = py + step * dirs[r, 1]
+            cand[r * ns + k, 2] = pz + step * dirs[r, 2]
+            base[r * ns + k] = step
+    return cand, base
+
+
+@njit(cache=True)
 def star_quality(points, quads, labels, v, cand):
     """For each candidate position ``cand[k]`` of vertex ``v``: the smallest dihedral angle of
     the labelled tets of ``quads`` (its star, ``labels != 0``) with ``v`` moved there and the

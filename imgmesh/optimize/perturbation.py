@@ -34,7 +34,6 @@ import time
 
 import numpy as np
 
-from ..arrays import unique
 from ..complex import KIND_FAR, LabelledComplex
 from ..geometry import circumspheres_into, group_rows, signed_volumes
 from . import _kernels as K
@@ -144,47 +143,26 @@ class VertexMover:
             steps = np.asarray(effort[0])
             cand = np.concatenate([p + steps[:, None] * (pts[u] - p) for u in along])
             return cand, (self._interface_at(v, star)[2], None)
-        others = unique(quads[quads != v])
-        shortest = float(np.sqrt(((pts[others] - p) ** 2).sum(axis=1).min()))
         a, b, c = [int(x) for x in sliver_quad if x != v]
-        n = np.cross(pts[b] - pts[a], pts[c] - pts[a])
-        if np.dot(n, p - pts[a]) < 0:
-            n = -n
-        norm = np.linalg.norm(n)
-        dirs = [n / norm, -n / norm] if norm > 0 else []
-        # away from (and towards) the sliver's circumcentre: out of its circumsphere, which
-        # flips it away (CGAL's squared-radius perturbation)
-        cc, r2, me2 = np.empty((1, 3)), np.empty(1), np.empty(1)
-        circumspheres_into(np.array([[v, a, b, c]], np.int32), pts, np.zeros(1, np.int64), cc, r2, me2)
-        off = cc[0] - p
-        ol = np.linalg.norm(off)
-        if np.isfinite(ol) and ol > 0:
-            dirs.extend([-off / ol, off / ol])
         g = self.rng.normal(size=(effort[1], 3))
-        dirs.extend(g / np.linalg.norm(g, axis=1, keepdims=True))
-        dirs = np.asarray(dirs)
         surface = self.dims[v] == DIM_SURFACE
+        normal = np.zeros(3)
         if surface:
             pair, fn, face_angle = self._interface_at(v, star)
             if pair is None:
                 return np.zeros((0, 3)), None
-            fl = np.linalg.norm(fn)
+            fl = math.sqrt(float(fn @ fn))
             if fl == 0:
                 return np.zeros((0, 3)), None
             normal = fn / fl
-            dirs = dirs - np.outer(dirs @ normal, normal)
-            length = np.linalg.norm(dirs, axis=1)
-            keep = length > 1e-6
-            dirs = dirs[keep] / length[keep, None]
-        steps = np.asarray(effort[0]) * shortest
-        cand = (p[None, None, :] + steps[None, :, None] * dirs[:, None, :]).reshape(-1, 3)
+        cand, base = K.move_candidates(pts, v, quads, a, b, c, g, np.asarray(effort[0], np.float64), normal,
+                                       surface)
         if not surface:
             return cand, None
         # back onto the interface: bisection along the normal, from the smaller label's side,
         # over a short segment first (a thin layer's other interface is near), then longer
         out = np.full_like(cand, np.nan)
         todo = np.arange(len(cand))
-        base = np.tile(steps, len(dirs))
         for reach in PROJECTION_REACH:
             h = reach * base + 0.05 * self.oracle.resolution
             seg = todo
