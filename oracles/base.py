@@ -515,7 +515,11 @@ class CheckedOracle:
     call's result is checked as a whole, vectorised (a few passes over the returned array).
 
     Construction checks ``bbox``, ``resolution`` and ``label_values``; ``labels``,
-    ``intersect`` and ``seed_points`` are checked at every call. Other attributes
+    ``intersect`` and ``seed_points`` are checked at every call, except the ``labels`` and
+    ``intersect`` of an oracle class that sets ``answers_checked = True`` in its own body (the
+    library's :class:`oracles.LabeledImage`, whose answers meet the protocol by construction:
+    the perturbation asks it for a few crossings per vertex, and checking them cost as much as
+    bisecting). Other attributes
     (``label_thickness``, ``label_volumes``, ``array``, ...) are the wrapped oracle's.
 
     Parameters
@@ -532,6 +536,7 @@ class CheckedOracle:
         self._oracle = oracle
         name = type(oracle).__name__
         self._name = name
+        self._trusted = vars(type(oracle)).get("answers_checked", False) is True
         try:
             lo, hi = oracle.bbox
             lo = np.asarray(lo, dtype=np.float64)
@@ -642,10 +647,14 @@ class CheckedOracle:
     def labels(self, points) -> np.ndarray:
         """The wrapped oracle's labels, checked: ``(N,) int32``, each 0 or in ``label_values``."""
         pts = as_points(points)
+        if self._trusted:
+            return self._oracle.labels(pts)
         return self._check_labels(self._oracle.labels(pts), len(pts), "labels")
 
     def intersect(self, a, b, *, relative_error: float = 1e-3):
         """The wrapped oracle's crossings, checked (shapes, labels, finite where they differ)."""
+        if self._trusted:
+            return self._oracle.intersect(a, b, relative_error=relative_error)  # it checks its arguments
         pa, pb, rel = check_segments(a, b, relative_error)
         n = len(pa)
         try:

@@ -119,6 +119,12 @@ class LabeledImage(Oracle):
     ``linear``. Points with NaN coordinates get label 0.
     """
 
+    #: Its ``labels`` and ``intersect`` answers meet the protocol by construction (int32 labels
+    #: among ``label_values`` or 0, finite crossings; tests/test_oracle_image.py), so
+    #: :class:`oracles.base.CheckedOracle` passes them on unchecked. Not inherited: a subclass
+    #: is checked.
+    answers_checked = True
+
     def __init__(
         self,
         array,

@@ -69,6 +69,41 @@ def test_zero_outside_the_image(interp):
     assert img.labels(np.array([[np.nan, 0.0, 0.0], [np.inf, 0.0, 0.0]])).tolist() == [0, 0]
 
 
+@pytest.mark.parametrize("interp", ["nearest", "linear", "smooth"])
+def test_answers_meet_the_checks_that_checked_oracle_skips(interp):
+    """CheckedOracle passes LabeledImage's labels and crossings on unchecked (answers_checked):
+    they must be what its checks require (int32, 0 or among label_values, finite crossings
+    where the end labels differ, shapes), here on points inside, outside and on NaN; a subclass
+    does not inherit the trust, and the checked and unchecked answers are the same."""
+    from oracles.base import CheckedOracle
+
+    rng = np.random.default_rng(3)
+    arr = rng.integers(0, 4, (9, 8, 7)) * 5
+    img = LabeledImage(arr, affine=rotated_affine(), interpolation=interp)
+    lo, hi = img.bbox
+    pts = lo + rng.random((400, 3)) * (hi - lo) * 1.2 - 0.1 * (hi - lo)
+    pts[:5] = np.nan
+    values = set(img.label_values.tolist()) | {0}
+    lab = img.labels(pts)
+    assert lab.dtype == np.int32 and lab.shape == (400,) and set(lab.tolist()) <= values
+    a, b = pts[5:200], pts[205:]
+    on, la, lb = img.intersect(a, b)
+    assert on.shape == (195, 3) and la.dtype == lb.dtype == np.int32
+    assert set(la.tolist()) | set(lb.tolist()) <= values
+    assert np.isfinite(on[la != lb]).all() and (la != lb).any()
+    trusted = CheckedOracle(img)
+    assert trusted._trusted
+    np.testing.assert_array_equal(trusted.labels(pts), lab)
+    got = trusted.intersect(a, b)
+    for x, y in zip(got, (on, la, lb)):
+        np.testing.assert_array_equal(x, y)
+
+    class Mine(LabeledImage):
+        pass
+
+    assert not CheckedOracle(Mine(arr, interpolation=interp))._trusted
+
+
 def test_nearest_is_exact_voxel_partition():
     arr = np.zeros((3, 3, 3), dtype=np.int32)
     arr[1, 1, 1] = 5

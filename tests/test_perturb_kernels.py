@@ -7,6 +7,7 @@ the pass uses are the ones tested, against references written here in numpy or p
 
 - ``member`` against ``np.isin``;
 - ``move_candidates`` against its numpy statement (the circumcentre by a linear solve);
+- ``volume_change`` against numpy determinants and ``perturbation.volumes_by_label``;
 - ``min_dihedral``, ``tets_min_dihedral``, ``region_min_dihedral``, ``star_quality`` against
   :func:`imgmesh.geometry.dihedral_angles`; the sign decisions of ``star_quality`` (a tet of
   the moved star inverted or flat) against exact :class:`fractions.Fraction` determinants on
@@ -449,6 +450,44 @@ def test_move_candidates_matches_reference(seed):
                                False)
     np.testing.assert_allclose(got, np.outer(fractions, [0, 0, 1]), atol=1e-15)
     assert checked > 500
+
+
+@pytest.mark.parametrize("seed", [6, 7])
+def test_volume_change_matches_volumes_by_label(seed):
+    """volume_change against numpy (per-label sums of numpy determinants, the moved vertex read
+    at its old point in the old tets), on real moves; label 0 counts nowhere and labels past
+    the table count to its last entry."""
+    from imgmesh.optimize.perturbation import volumes_by_label
+
+    tri = Triangulation.from_points(random_points(seed, 150))
+    rng = np.random.default_rng(seed)
+    done = 0
+    for v in rng.choice(tri.n_vertices, 40, replace=False):
+        v = int(v)
+        old = tri.points[v].copy()
+        if (tri.tet_vertices[tri.incident_tets(v)] < 0).any():
+            continue
+        res = tri.relocate(v, old + rng.normal(scale=0.02, size=3))
+        assert res is not None
+        new_quads = tri.tet_vertices[res.created]
+        new_labels = rng.integers(0, 5, len(new_quads)).astype(np.int64)
+        old_labels = rng.integers(0, 5, len(res.removed)).astype(np.int32)
+        got = K.volume_change(tri.points, new_quads, new_labels, res.removed, old_labels, v, old, 4)
+        before = tri.points.copy()
+        before[v] = old
+
+        def ref(points, quads, labels):
+            det = np.linalg.det(points[quads[:, 1:]] - points[quads[:, :1]]) / 6.0
+            keep = labels != 0
+            return np.bincount(np.minimum(labels[keep], 3), weights=det[keep], minlength=4)
+
+        want = ref(tri.points, new_quads, new_labels) - ref(before, res.removed, old_labels)
+        np.testing.assert_allclose(got, want, rtol=0, atol=1e-14)
+        np.testing.assert_allclose(got, volumes_by_label(tri.points, new_quads, new_labels, 4)
+                                   - volumes_by_label(before, res.removed, old_labels, 4), rtol=0, atol=0)
+        tri.undo_relocate(res, v, old)
+        done += 1
+    assert done > 10
 
 
 def test_star_quality_exact_signs_on_the_lattice():

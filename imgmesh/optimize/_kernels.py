@@ -375,6 +375,42 @@ def move_candidates(points, v, quads, a, b, c, g, fractions, normal, surface):
     return cand, base
 
 
+@njit(cache=True, no_cpython_wrapper=True)
+def _add_volumes(points, quads, labels, v, vx, vy, vz, sums):
+    """``sums[min(label, len - 1)] +=`` the signed volume (the expression of
+    ``imgmesh.geometry.signed_volumes``) of each tet of ``quads`` with a non-zero label, in
+    order, vertex ``v`` read at ``(vx, vy, vz)``."""
+    top = sums.shape[0] - 1
+    for m in range(quads.shape[0]):
+        lab = labels[m]
+        if lab == 0:
+            continue
+        c = np.empty((4, 3), np.float64)
+        for i in range(4):
+            u = quads[m, i]
+            if u == v:
+                c[i, 0], c[i, 1], c[i, 2] = vx, vy, vz
+            else:
+                c[i, 0], c[i, 1], c[i, 2] = points[u, 0], points[u, 1], points[u, 2]
+        ux, uy, uz = c[1, 0] - c[0, 0], c[1, 1] - c[0, 1], c[1, 2] - c[0, 2]
+        wx1, wy1, wz1 = c[2, 0] - c[0, 0], c[2, 1] - c[0, 1], c[2, 2] - c[0, 2]
+        wx, wy, wz = c[3, 0] - c[0, 0], c[3, 1] - c[0, 1], c[3, 2] - c[0, 2]
+        vol = (ux * (wy1 * wz - wz1 * wy) + uy * (wz1 * wx - wx1 * wz) + uz * (wx1 * wy - wy1 * wx)) / 6.0
+        sums[min(lab, top)] += vol
+
+
+@njit(cache=True)
+def volume_change(points, new_quads, new_labels, old_quads, old_labels, v, old_point, n_labels):
+    """Per-label volume ``(n_labels,)`` of the tets ``new_quads`` minus that of ``old_quads``
+    (vertex ``v`` at ``old_point`` in the old ones): what a move of ``v`` adds to each label.
+    Tets labelled 0 count nowhere; labels from ``n_labels - 1`` up count to the last entry."""
+    new = np.zeros(n_labels, np.float64)
+    old = np.zeros(n_labels, np.float64)
+    _add_volumes(points, new_quads, new_labels, -1, 0.0, 0.0, 0.0, new)
+    _add_volumes(points, old_quads, old_labels, v, old_point[0], old_point[1], old_point[2], old)
+    return new - old
+
+
 @njit(cache=True)
 def star_quality(points, quads, labels, v, cand):
     """For each candidate position ``cand[k]`` of vertex ``v``: the smallest dihedral angle of

@@ -309,10 +309,8 @@ class VertexMover:
 
     def _volume_change(self, res, new_labels, v, old_point) -> np.ndarray:
         """Per-label volume the move adds (created tets) minus what it removes (old geometry)."""
-        n = len(self.volume)
-        pts = self.tri.points
-        return (volumes_by_label(pts, self.tri.tet_vertices[res.created], new_labels, n)
-                - volumes_by_label(pts, res.removed, self.old_labels, n, moved=(v, old_point)))
+        return K.volume_change(self.tri.points, self.tri.tet_vertices[res.created], new_labels, res.removed,
+                               self.old_labels, v, old_point, len(self.volume))
 
     def _restore_same(self, res):
         """A relocation that did not move (duplicate point): labels back by quad."""
@@ -335,17 +333,15 @@ def labels_by_quad(quads, labels, wanted):
     return out.astype(np.int32)
 
 
-def volumes_by_label(points, quads, labels, n_labels, *, moved=None) -> np.ndarray:
+def volumes_by_label(points, quads, labels, n_labels) -> np.ndarray:
     """Volume of the tets ``quads`` with a non-zero label, summed per label (``n_labels``
-    entries); ``moved=(v, point)`` reads vertex ``v`` at ``point`` instead."""
+    entries)."""
     labels = np.asarray(labels)
     sel = labels != 0
     if not sel.any():
         return np.zeros(n_labels)
     used, local = np.unique(np.asarray(quads)[sel], return_inverse=True)
     corners = points[used]
-    if moved is not None:
-        corners[used == moved[0]] = moved[1]
     vol = signed_volumes(corners, local.reshape(-1, 4))
     return np.bincount(np.minimum(labels[sel], n_labels - 1), weights=vol, minlength=n_labels)[:n_labels]
 
