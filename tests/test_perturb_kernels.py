@@ -385,11 +385,20 @@ def test_star_quality_random_stars(seed):
         h = 0.5 * np.sqrt(((tri.points[others] - tri.points[v]) ** 2).sum(axis=1).min())
         cand = tri.points[v] + rng.normal(size=(12, 3)) * np.repeat([0.02, 0.3, 1.0, 3.0], 3)[:, None] * h
         cand = np.vstack([cand, tri.points[v]])  # the current point: the star's own quality
-        got = K.star_quality(tri.points, quads, labels, v, np.ascontiguousarray(cand))
+        got = K.star_quality(tri.points, quads, labels, v, np.ascontiguousarray(cand), 0)
         want = ref_star_quality(tri.points, quads, labels, v, cand)
         # away from a sign decision at rounding level, the two agree on -1 too
         np.testing.assert_allclose(got, want, rtol=0, atol=1e-7)
         assert got[-1] == pytest.approx(K.region_min_dihedral(tri.points, quads, labels), abs=1e-12)
+        # only the keep best wanted: the same best, scores and order; the others may stop early,
+        # with a partial minimum (not below the exact one) under the keep-th best
+        for keep in (1, 2, 4):
+            part = K.star_quality(tri.points, quads, labels, v, np.ascontiguousarray(cand), keep)
+            best = np.argsort(-got, kind="stable")[:keep]
+            assert np.argsort(-part, kind="stable")[:keep].tolist() == best.tolist()
+            np.testing.assert_array_equal(part[best], got[best])
+            rest = np.setdiff1d(np.arange(len(cand)), best)
+            assert np.all(part[rest] >= got[rest]) and np.all(part[rest] <= got[best[-1]])
         checked += len(cand)
         inverted += int((got == -1).sum())
     assert checked > 100 and 0 < inverted < checked
@@ -505,7 +514,7 @@ def test_star_quality_exact_signs_on_the_lattice():
         labels = rng.integers(0, 2, len(star)).astype(np.int64)
         # candidates on the lattice of half units around v: many on the planes of link faces
         cand = tri.points[v] + rng.integers(-2, 3, (20, 3)) * 0.5
-        got = K.star_quality(tri.points, quads, labels, v, cand)
+        got = K.star_quality(tri.points, quads, labels, v, cand, 0)
         want = ref_star_quality(tri.points, quads, labels, v, cand, exact=True)
         np.testing.assert_array_equal(got == -1.0, want == -1.0)
         np.testing.assert_allclose(got, want, rtol=0, atol=1e-7)
@@ -521,7 +530,7 @@ def test_star_quality_unlabelled_star_is_180():
     v = int(np.argmin(((tri.points - 5.0) ** 2).sum(axis=1)))
     quads = tri.tet_vertices[tri.incident_tets(v)].astype(np.int64)
     assert (quads >= 0).all()
-    got = K.star_quality(tri.points, quads, np.zeros(len(quads), np.int64), v, tri.points[v][None].copy())
+    got = K.star_quality(tri.points, quads, np.zeros(len(quads), np.int64), v, tri.points[v][None].copy(), 0)
     assert got[0] == 180.0
 
 

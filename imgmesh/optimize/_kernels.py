@@ -412,13 +412,20 @@ def volume_change(points, new_quads, new_labels, old_quads, old_labels, v, old_p
 
 
 @njit(cache=True)
-def star_quality(points, quads, labels, v, cand):
+def star_quality(points, quads, labels, v, cand, keep):
     """For each candidate position ``cand[k]`` of vertex ``v``: the smallest dihedral angle of
     the labelled tets of ``quads`` (its star, ``labels != 0``) with ``v`` moved there and the
-    star's combinatorics kept; -1 when a tet of the star would be inverted or flat."""
+    star's combinatorics kept; -1 when a tet of the star would be inverted or flat.
+
+    With ``keep > 0`` only the ``keep`` best candidates are wanted: a candidate whose smallest
+    angle so far is already below the ``keep``-th best score of the candidates before it stops
+    there and gets that partial value, which is below every one of the ``keep`` best. So the
+    ``keep`` best candidates, their scores and their order (ties to the lower index) are the
+    same as with ``keep = 0`` (every score exact)."""
     n = quads.shape[0]
     out = np.empty(cand.shape[0], np.float64)
     P = np.empty((4, 3), np.float64)
+    top = np.full(max(keep, 1), -np.inf)  # the best scores so far, descending
     for c in range(cand.shape[0]):
         q_min = 180.0
         ok = True
@@ -438,7 +445,16 @@ def star_quality(points, quads, labels, v, cand):
                 q = _min_dihedral_xyz(P)
                 if q < q_min:
                     q_min = q
-        out[c] = q_min if ok else -1.0
+                    if keep > 0 and q_min < top[keep - 1]:
+                        break
+        score = q_min if ok else -1.0
+        out[c] = score
+        if keep > 0 and score > top[keep - 1]:
+            j = keep - 1
+            while j > 0 and top[j - 1] < score:
+                top[j] = top[j - 1]
+                j -= 1
+            top[j] = score
     return out
 
 

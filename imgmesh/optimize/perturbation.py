@@ -227,7 +227,9 @@ class VertexMover:
         if len(cand) == 0:
             return False
         old_star_q = K.region_min_dihedral(tri.points, quads, labels)
-        score = K.star_quality(tri.points, quads, labels.astype(np.int64), v, np.ascontiguousarray(cand))
+        # (only the effort[2] best are tried: the others' scores may be partial)
+        score = K.star_quality(tri.points, quads, labels.astype(np.int64), v, np.ascontiguousarray(cand),
+                               int(effort[2]))
         order = np.argsort(-score, kind="stable")
         old_point = tri.points[v].copy()
         old_cell = self._cell_badness(tri.points, quads, labels) if self.criteria is not None else 0.0
