@@ -82,7 +82,7 @@ import numpy as np
 
 from ..arrays import unique
 from ..complex import KIND_INTERIOR, KIND_SURFACE, LabelledComplex
-from ..geometry import circumspheres_into, dihedral_angles, signed_volumes, triangle_circumcentres
+from ..geometry import circumspheres_into, signed_volumes, triangle_circumcentres
 from ..topology import non_manifold_faces
 from . import _kernels as K
 from .perturbation import (CELL_SLACK, DIM_INTERIOR, DIM_JUNCTION, DIM_SURFACE, HARD_EFFORT, VertexMover,
@@ -171,10 +171,11 @@ def _largest_face_normal(p) -> np.ndarray:
 
 
 def _min_dihedral(points, quads) -> float:
-    if len(quads) == 0:
-        return 180.0
-    a = dihedral_angles(points, quads)
-    return float(np.nan_to_num(a, nan=0.0).min())
+    """Smallest dihedral angle (degrees) of the tets ``quads`` (180 if none, 0 for a flat one),
+    compiled: numpy's dihedral_angles per candidate took half of this pass."""
+    quads = np.ascontiguousarray(quads, dtype=np.int64)
+    return float(K.region_min_dihedral(np.ascontiguousarray(points, dtype=np.float64), quads,
+                                       np.ones(len(quads), np.int64)))
 
 
 class Inserter:
