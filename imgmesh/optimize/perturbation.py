@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import logging
 import math
+import sys
 import time
 
 import numpy as np
@@ -306,8 +307,10 @@ class VertexMover:
         n = len(q)
         cc, r2, me2 = np.empty((n, 3)), np.empty(n), np.empty(n)
         circumspheres_into(q, points, np.arange(n, dtype=np.int64), cc, r2, me2)
-        bad = self.criteria.cell_badness(cc, r2, me2, lab)[1]
-        return float(np.nan_to_num(bad, nan=np.inf).max())
+        worst = float(self.criteria.cell_badness(cc, r2, me2, lab)[1].max())
+        # np.nan_to_num(bad, nan=inf).max(), without its copies: a NaN counts as inf, an inf as
+        # the largest float
+        return math.inf if worst != worst else min(worst, sys.float_info.max)
 
     def _volume_change(self, res, new_labels, v, old_point) -> np.ndarray:
         """Per-label volume the move adds (created tets) minus what it removes (old geometry)."""
