@@ -219,7 +219,7 @@ class VertexMover:
         star, quads = self._star(v)
         if len(star) == 0 or (quads < 0).any():
             return False
-        labels = cx.tet_labels[star]
+        labels = cx.tet_labels[star].astype(np.int64)  # (one specialisation of the kernels below)
         if candidates is None:
             cand, surf = self._candidates(v, star, quads, labels, sliver_quad, effort)
         else:
@@ -229,7 +229,7 @@ class VertexMover:
             return False
         old_star_q = K.region_min_dihedral(tri.points, quads, labels)
         # (only the effort[2] best are tried: the others' scores may be partial)
-        score = K.star_quality(tri.points, quads, labels.astype(np.int64), v, np.ascontiguousarray(cand),
+        score = K.star_quality(tri.points, quads, labels, v, np.ascontiguousarray(cand),
                                int(effort[2]))
         order = np.argsort(-score, kind="stable")
         old_point = tri.points[v].copy()
