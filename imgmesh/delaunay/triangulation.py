@@ -840,7 +840,7 @@ class Triangulation:
         if self._vstat[v] != _k.V_IN or not self.dimension_complete or self._meta[_k.M_NHIDDEN] > 0:
             return None
         star = self.incident_tets(v)
-        star_quads = self._tv[star].copy()
+        star_quads = self._tv[star]  # (a copy: fancy indexing)
         if self._meta[_k.M_WEIGHTED]:
             used = star_quads[star_quads >= 0]
             if np.any(self._wts[used] != 0.0):
@@ -864,8 +864,9 @@ class Triangulation:
             if st == _k.R_INSERTED:
                 cav = self._cav[: self._meta[_k.M_NCAV]]
                 gone_old = ~_q.member(cav, created)
-                removed_rows.append(cav[gone_old].copy())
-                removed_quads.append(self._tv[cav[gone_old]].copy())
+                gone = cav[gone_old]  # (copies: boolean and fancy indexing)
+                removed_rows.append(gone)
+                removed_quads.append(self._tv[gone])
                 created = np.concatenate([created[~_q.member(created, cav)], self._newt[: self._meta[_k.M_NNEW]]])
                 if self._meta[_k.M_NHIDDEN] > 0:
                     raise RuntimeError(f"moving vertex {v} hid a vertex (weighted triangulation)")
@@ -873,8 +874,9 @@ class Triangulation:
             if st == _k.R_HIDDEN:
                 raise RuntimeError(f"moving vertex {v} hid it (weighted triangulation)")
             moved = False  # a duplicate: back to the old point
-        return MoveResult(moved, np.concatenate(removed_rows).astype(np.int32),
-                          np.concatenate(removed_quads).astype(np.int32), created.astype(np.int32))
+        return MoveResult(moved, np.concatenate(removed_rows).astype(np.int32, copy=False),
+                          np.concatenate(removed_quads).astype(np.int32, copy=False),
+                          created.astype(np.int32, copy=False))
 
     def undo_relocate(self, move: MoveResult, vertex: int, old_point) -> np.ndarray:
         """Undo the :meth:`relocate` that returned ``move``: ``vertex`` goes back to
