@@ -14,6 +14,8 @@ import contextlib
 import numbers
 import os
 
+from oracles.base import worth_threads  # (one dispatch predicate for both packages)
+
 from .errors import MeshingError
 
 __all__ = ["DEFAULT_THREADS", "available_cores", "check_threads", "limited_threads", "max_threads", "worth_threads"]
@@ -79,11 +81,3 @@ def limited_threads(threads: int | None):
         yield
     finally:
         numba.set_num_threads(previous)
-
-
-def worth_threads(n: int, minimum: int) -> bool:
-    """Whether a batch of ``n`` goes to the parallel form of a kernel: at least ``minimum``
-    large, and numba has more than one thread for this caller (``imgmesh.mesh(threads=)``)."""
-    import numba
-
-    return n >= minimum and numba.get_num_threads() > 1
