@@ -71,7 +71,7 @@ from hypothesis import strategies as st
 
 from imgmesh.delaunay import Triangulation
 from imgmesh.delaunay import _query
-from imgmesh.geometry import dihedral_angles, vertex_dim
+from imgmesh.geometry import circumspheres_into, dihedral_angles, vertex_dim
 from imgmesh.optimize import _kernels as K
 
 SETTINGS = settings(max_examples=30, deadline=None,
@@ -439,11 +439,15 @@ def test_move_candidates_matches_reference(seed):
         if (quads < 0).any():
             continue
         a, b, c = [int(x) for x in quads[rng.integers(len(quads))] if x != v]
+        # the circumcentre as the perturbation gives it (imgmesh.geometry.circumspheres_into)
+        cc, r2, me2 = np.empty((1, 3)), np.empty(1), np.empty(1)
+        circumspheres_into(np.array([[v, a, b, c]], np.int32), tri.points, np.zeros(1, np.int64), cc, r2, me2)
+        centre = cc[0]
         g = rng.normal(size=(4, 3))
         normal = rng.normal(size=3)
         normal /= np.linalg.norm(normal)
         for surface in (False, True):
-            got, base = K.move_candidates(tri.points, v, quads, a, b, c, g, fractions, normal, surface)
+            got, base = K.move_candidates(tri.points, v, quads, a, b, c, centre, g, fractions, normal, surface)
             want, want_base = ref_move_candidates(tri.points, v, quads, a, b, c, g, fractions, normal, surface)
             assert got.shape == want.shape == (len(want_base), 3)
             np.testing.assert_allclose(got, want, rtol=0, atol=1e-9)
@@ -452,11 +456,10 @@ def test_move_candidates_matches_reference(seed):
     # a flat sliver face and a direction along the normal: no normal directions, one dropped
     pts = np.array([[0.0, 0, 0], [1, 0, 0], [2, 0, 0], [3, 0, 0], [0, 1, 0]])
     quads = np.array([[0, 1, 2, 4]], np.int64)
-    got, _ = K.move_candidates(pts, 0, quads, 1, 2, 3, np.array([[0.0, 0, 2]]), fractions, np.array([0.0, 0, 1]),
-                               True)
+    flat = (pts, 0, quads, 1, 2, 3, np.full(3, np.nan), np.array([[0.0, 0, 2]]), fractions, np.array([0.0, 0, 1]))
+    got, _ = K.move_candidates(*flat, True)
     assert got.shape == (0, 3)
-    got, _ = K.move_candidates(pts, 0, quads, 1, 2, 3, np.array([[0.0, 0, 2]]), fractions, np.array([0.0, 0, 1]),
-                               False)
+    got, _ = K.move_candidates(*flat, False)
     np.testing.assert_allclose(got, np.outer(fractions, [0, 0, 1]), atol=1e-15)
     assert checked > 500
 

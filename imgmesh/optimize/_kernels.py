@@ -278,7 +278,7 @@ RELABEL_SIZE = 6  # a new interface triangle would be larger than allowed
 
 
 @njit(cache=True)
-def move_candidates(points, v, quads, a, b, c, g, fractions, normal, surface):
+def move_candidates(points, v, quads, a, b, c, centre, g, fractions, normal, surface):
     """Candidate positions of vertex ``v`` of the sliver ``(v, a, b, c)``, for the perturbation.
 
     Directions, in this order: the unit normal of ``abc`` towards ``v`` and its opposite (none
@@ -321,27 +321,16 @@ def move_candidates(points, v, quads, a, b, c, g, fractions, normal, surface):
             dirs[nd, 1] = sign * ny / norm
             dirs[nd, 2] = sign * nz / norm
             nd += 1
-    # the circumcentre of (v, a, b, c), relative to v: away from it (out of the sliver's
-    # circumsphere, which flips it away: CGAL's squared-radius perturbation) and towards it
-    ax_, ay_, az_ = points[a, 0] - px, points[a, 1] - py, points[a, 2] - pz
-    bx_, by_, bz_ = points[b, 0] - px, points[b, 1] - py, points[b, 2] - pz
-    cx_, cy_, cz_ = points[c, 0] - px, points[c, 1] - py, points[c, 2] - pz
-    la, lb, lc = ax_ * ax_ + ay_ * ay_ + az_ * az_, bx_ * bx_ + by_ * by_ + bz_ * bz_, cx_ * cx_ + cy_ * cy_ + cz_ * cz_
-    bcx, bcy, bcz = by_ * cz_ - bz_ * cy_, bz_ * cx_ - bx_ * cz_, bx_ * cy_ - by_ * cx_
-    cax, cay, caz = cy_ * az_ - cz_ * ay_, cz_ * ax_ - cx_ * az_, cx_ * ay_ - cy_ * ax_
-    abx, aby, abz = ay_ * bz_ - az_ * by_, az_ * bx_ - ax_ * bz_, ax_ * by_ - ay_ * bx_
-    den = 2.0 * (ax_ * bcx + ay_ * bcy + az_ * bcz)
-    if den != 0.0:
-        ox = (la * bcx + lb * cax + lc * abx) / den
-        oy = (la * bcy + lb * cay + lc * aby) / den
-        oz = (la * bcz + lb * caz + lc * abz) / den
-        ol = math.sqrt(ox * ox + oy * oy + oz * oz)
-        if np.isfinite(ol) and ol > 0.0:
-            for sign in (-1.0, 1.0):
-                dirs[nd, 0] = sign * ox / ol
-                dirs[nd, 1] = sign * oy / ol
-                dirs[nd, 2] = sign * oz / ol
-                nd += 1
+    # away from and towards the circumcentre of (v, a, b, c): out of the sliver's circumsphere,
+    # which flips it away (CGAL's squared-radius perturbation)
+    ox, oy, oz = centre[0] - px, centre[1] - py, centre[2] - pz
+    ol = math.sqrt(ox * ox + oy * oy + oz * oz)
+    if np.isfinite(ol) and ol > 0.0:
+        for sign in (-1.0, 1.0):
+            dirs[nd, 0] = sign * ox / ol
+            dirs[nd, 1] = sign * oy / ol
+            dirs[nd, 2] = sign * oz / ol
+            nd += 1
     for r in range(g.shape[0]):
         gl = math.sqrt(g[r, 0] * g[r, 0] + g[r, 1] * g[r, 1] + g[r, 2] * g[r, 2])
         dirs[nd, 0] = g[r, 0] / gl
@@ -381,11 +370,11 @@ def _add_volumes(points, quads, labels, v, vx, vy, vz, sums):
     ``imgmesh.geometry.signed_volumes``) of each tet of ``quads`` with a non-zero label, in
     order, vertex ``v`` read at ``(vx, vy, vz)``."""
     top = sums.shape[0] - 1
+    c = np.empty((4, 3), np.float64)
     for m in range(quads.shape[0]):
         lab = labels[m]
         if lab == 0:
             continue
-        c = np.empty((4, 3), np.float64)
         for i in range(4):
             u = quads[m, i]
             if u == v:

@@ -156,7 +156,9 @@ class VertexMover:
             if fl == 0:
                 return np.zeros((0, 3)), None
             normal = fn / fl
-        cand, base = K.move_candidates(pts, v, quads, a, b, c, g, np.asarray(effort[0], np.float64), normal,
+        cc, r2, me2 = np.empty((1, 3)), np.empty(1), np.empty(1)
+        circumspheres_into(np.array([[v, a, b, c]], np.int32), pts, np.zeros(1, np.int64), cc, r2, me2)
+        cand, base = K.move_candidates(pts, v, quads, a, b, c, cc[0], g, np.asarray(effort[0], np.float64), normal,
                                        surface)
         if not surface:
             return cand, None
