@@ -132,15 +132,30 @@ def _all_quads(tri):
     return {tuple(sorted(q)) for q in tri.tet_vertices[alive].tolist()}
 
 
+def _move_scene(kind, rng, random_step, lattice_step):
+    """``(points, step, inner)``: 300 random points or a 6^3 lattice (cospherical: moves flip
+    tets there), the move scale, and the vertices off the hull."""
+    if kind == "random":
+        pts, step = rng.random((300, 3)), random_step
+    else:
+        pts, step = np.mgrid[0:6, 0:6, 0:6].reshape(3, -1).T.astype(float), lattice_step
+    inner = np.flatnonzero((pts > pts.min(0) + 1e-9).all(axis=1) & (pts < pts.max(0) - 1e-9).all(axis=1))
+    return pts, step, inner
+
+
+def _assert_rows_untouched(tri, res, alive_before, quads_before):
+    """Every row alive before ``res`` and neither removed nor created by it holds its quad."""
+    untouched = alive_before.copy()
+    untouched[res.removed_rows] = False
+    untouched[res.created[res.created < len(untouched)]] = False
+    np.testing.assert_array_equal(tri.tet_vertices[: len(untouched)][untouched], quads_before[untouched])
+
+
 @pytest.mark.parametrize("kind", ["random", "lattice"])
 def test_relocate_reports_exactly_the_tets_that_changed(kind):
     rng = np.random.default_rng(11)
-    if kind == "random":
-        pts, step = rng.random((300, 3)), 0.04
-    else:
-        pts, step = np.mgrid[0:6, 0:6, 0:6].reshape(3, -1).T.astype(float), 0.3
+    pts, step, inner = _move_scene(kind, rng, 0.04, 0.3)
     tri = Triangulation.from_points(pts)
-    inner = np.flatnonzero((pts > pts.min(0) + 1e-9).all(axis=1) & (pts < pts.max(0) - 1e-9).all(axis=1))
     rows_before = {}
     for k in range(60):
         v = int(rng.choice(inner))
@@ -159,12 +174,7 @@ def test_relocate_reports_exactly_the_tets_that_changed(kind):
         assert np.all(alive_before[res.removed_rows])
         np.testing.assert_array_equal(quads_before[res.removed_rows], res.removed)
         assert after == (before - removed) | created
-        # every row not reported is untouched
-        untouched = np.ones(len(alive_before), bool)
-        untouched[res.removed_rows] = False
-        untouched[res.created[res.created < len(untouched)]] = False
-        untouched &= alive_before
-        np.testing.assert_array_equal(tri.tet_vertices[: len(untouched)][untouched], quads_before[untouched])
+        _assert_rows_untouched(tri, res, alive_before, quads_before)  # every row not reported
         if k % 20 == 19:
             check_triangulation(tri, tri.points)
             _same_as_fresh(tri)
@@ -184,13 +194,9 @@ def test_undo_relocate_restores_the_triangulation(kind):
     the rows it reports, the same regular triangulation as moving the vertex back, and every
     other row untouched; a move followed by a change cannot be undone."""
     rng = np.random.default_rng(12)
-    if kind == "random":
-        pts, step = rng.random((300, 3)), 0.05
-    else:
-        pts, step = np.mgrid[0:6, 0:6, 0:6].reshape(3, -1).T.astype(float), 0.4
+    pts, step, inner = _move_scene(kind, rng, 0.05, 0.4)
     tri = Triangulation.from_points(pts)
     twin = Triangulation.from_points(pts)
-    inner = np.flatnonzero((pts > pts.min(0) + 1e-9).all(axis=1) & (pts < pts.max(0) - 1e-9).all(axis=1))
     flipped = 0
     for k in range(80):
         v = int(rng.choice(inner))
@@ -206,10 +212,7 @@ def test_undo_relocate_restores_the_triangulation(kind):
         np.testing.assert_array_equal(tri.tet_vertices[rows], res.removed)
         assert np.all(tri.tet_alive[rows]) and len(set(rows.tolist())) == len(rows)
         assert _all_quads(tri) == before
-        untouched = alive_before.copy()
-        untouched[res.removed_rows] = False
-        untouched[res.created[res.created < len(untouched)]] = False
-        np.testing.assert_array_equal(tri.tet_vertices[: len(untouched)][untouched], quads_before[untouched])
+        _assert_rows_untouched(tri, res, alive_before, quads_before)
         # the same as moving back (the twin follows the moves without undo)
         r2 = twin.relocate(v, old + 0.0)
         assert r2 is not None
