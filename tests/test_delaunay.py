@@ -356,3 +356,33 @@ def test_first_simplex_after_a_long_degenerate_prefix():
         np.testing.assert_array_equal(got, _simplex.find_simplex(pts, cand))
     assert _first_simplex(line, np.arange(n, dtype=np.int64))[2] == -1
     assert _first_simplex(np.r_[line, [[1.0, 0.0, 0.0], [0.0, 0.0, 5.0]]], np.arange(n + 2, dtype=np.int64))[3] == n + 1
+
+
+def test_coordinates_outside_the_exact_range():
+    """The predicates are exact for magnitudes from COORDINATE_MIN (WEIGHT_MIN) to COORDINATE_MAX
+    (WEIGHT_MAX): smaller ones are taken as 0 by every operation that takes points or weights,
+    larger ones refused; the caller's arrays are left as they were."""
+    from imgmesh.delaunay._predicates import COORDINATE_MAX, COORDINATE_MIN, WEIGHT_MIN
+
+    pts = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 1, 1]], dtype=float)
+    given = pts.copy()
+    given[4, 2] = COORDINATE_MIN / 2  # below the range: 0
+    weights = np.array([0.0, 0.0, 0.0, 0.0, WEIGHT_MIN / 3])
+    tri = Triangulation.from_points(given, weights)
+    assert given[4, 2] != 0.0 and weights[4] != 0.0  # (untouched)
+    assert tri.points[4, 2] == 0.0 and tri.weights[4] == 0.0
+    tri.check()
+    v = tri.insert([0.5, 0.5, COORDINATE_MIN / 2]).vertex
+    assert tri.points[v, 2] == 0.0
+    target = np.array([0.25, COORDINATE_MIN / 4, 0.25])
+    tri.move(v, target)
+    assert tri.points[v, 1] == 0.0 and target[1] != 0.0
+    tri.check()
+    for bad in ([[COORDINATE_MAX, 0.0, 0.0]], [[0.0, -2 * COORDINATE_MAX, 0.0]]):
+        with pytest.raises(ValueError, match="exact predicates"):
+            tri.insert_points(np.array(bad))
+    with pytest.raises(ValueError, match="exact predicates"):
+        tri.insert([0.0, 0.0, COORDINATE_MAX])
+    with pytest.raises(ValueError, match="exact predicates"):
+        tri.move(v, [COORDINATE_MAX, 0.0, 0.0])
+    tri.check()

@@ -6,10 +6,12 @@ from fractions import Fraction
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from imgmesh.delaunay._predicates import (
+    COORDINATE_MIN,
+    WEIGHT_MIN,
     insphere,
     orient2d_exact,
     orient3d,
@@ -272,13 +274,20 @@ def test_double_double_stage_on_sphere_points():
 _any_coordinate = st.floats(-1e3, 1e3, allow_nan=False, allow_infinity=False, allow_subnormal=False)
 
 
+def _in_exact_range(values, smallest=COORDINATE_MIN):
+    """``values`` as the triangulation takes them: magnitudes below ``smallest`` become 0 (the
+    predicates are exact from COORDINATE_MIN up, WEIGHT_MIN for weights; see their module)."""
+    values = np.asarray(values, dtype=np.float64)
+    return np.where(np.abs(values) < smallest, 0.0, values)
+
+
 @settings(max_examples=300, deadline=None)
 @given(st.lists(st.tuples(_any_coordinate, _any_coordinate, _any_coordinate), min_size=4, max_size=4), st.integers(0, 2),
        st.sampled_from(["plane", "pair", "none"]), st.integers(0, 3), st.integers(0, 3))
 def test_orient3d_zero_rules_against_fractions(points, axis, kind, i, j):
     """Four points sharing one coordinate exactly (an axis-aligned plane), or two points equal,
     give 0 (the zero rules before the double-double stage); anything else the exact sign."""
-    pts = [list(p) for p in points]
+    pts = [list(_in_exact_range(p)) for p in points]
     if kind == "plane":
         for p in pts:
             p[axis] = pts[0][axis]
@@ -316,11 +325,15 @@ def test_expansion_stage_through_object_mode_against_fractions():
 @given(st.tuples(_any_coordinate, _any_coordinate, _any_coordinate),
        st.tuples(*[st.floats(1e-3, 1e3) for _ in range(3)]),
        st.lists(st.integers(0, 7), min_size=5, max_size=5), st.floats(-5, 5), st.booleans())
+@example(lo=(0.0, 0.0, 5.508054843642055e-289), size=(2.0, 2.3622138502602184, 1.0), picks=[0, 3, 5, 6, 1],
+         weight=0.0, equal=False)  # (found by hypothesis: a coordinate of 1e-289 as it is gave -1 for 0)
 def test_box_corner_rules_against_fractions(lo, size, picks, weight, equal):
     """Corners of one box (two values per coordinate, not dyadic): orient3d of four of them by
     the box rule (the sign of a matrix of 0 and +-1), the power test of five with equal weights
-    exactly zero (cospherical); unequal weights go on to the other stages. All exact."""
-    lo = np.array(lo)
+    exactly zero (cospherical); unequal weights go on to the other stages. All exact, in the
+    predicates' range (coordinates and weights as the triangulation takes them)."""
+    lo = _in_exact_range(lo)
+    weight = float(_in_exact_range(weight, WEIGHT_MIN))
     hi = lo + np.array(size)
     box = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
     pts = box[picks]

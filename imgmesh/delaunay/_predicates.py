@@ -11,8 +11,17 @@ Three predicates are provided, each in three stages:
    Stability of Numerical Algorithms*, §3.1; the same argument as Shewchuk's ``errboundA``).
    For ``orient3d`` ``k + D = 3 + 5 = 8`` and we use ``12 eps``; for the power test
    ``k + D <= 5 + 8 = 13`` and we use ``20 eps``.  The slack also covers the rounding of the
-   permanent itself.  Under- and overflow are not covered (coordinates must stay within
-   ``1e-60 < |x| < 1e60`` or be zero), as in Shewchuk's predicates.
+   permanent itself.  Under- and overflow are not covered, as in Shewchuk's predicates: every
+   stage is exact for coordinates that are zero or of magnitude ``COORDINATE_MIN`` (1e-40) to
+   ``COORDINATE_MAX`` (1e60), and weights zero or of magnitude ``WEIGHT_MIN`` (1e-80) to
+   ``WEIGHT_MAX`` (1e120). Why these: a coordinate difference is an exact multiple of the ulp of
+   its smaller operand (at least ``1e-40 * 2**-52``), so every product of five of them (the
+   power test's terms) and their rounding errors are multiples of ``(1e-40 * 2**-52)**5``, about
+   ``5e-280``: normal doubles, never underflowing (with coordinates of 1e-289, a case found by
+   hypothesis, the squares underflow to zero and a cospherical test came out -1); the largest terms,
+   ``(2e60)**5`` and ``1e120 * (2e60)**3``, stay below the largest double. The triangulation
+   takes coordinates and weights of smaller magnitude as 0 and refuses larger ones
+   (:mod:`imgmesh.delaunay.triangulation`).
 2. **Integer stage.**  When all inputs are integers and the computed permanent is below ``2**53``,
    every intermediate value of the double evaluation is an integer of magnitude at most the
    permanent, hence exactly representable, so the filtered value *is* exact.  This makes integer
@@ -88,6 +97,13 @@ __all__ = [
     "power_test_sos",
     "insphere",
 ]
+
+#: The range in which every stage is exact (module docstring): coordinates 0 or of magnitude
+#: COORDINATE_MIN to COORDINATE_MAX, weights 0 or of magnitude WEIGHT_MIN to WEIGHT_MAX.
+COORDINATE_MIN = 1e-40
+COORDINATE_MAX = 1e60
+WEIGHT_MIN = 1e-80
+WEIGHT_MAX = 1e120
 
 _EPS = 2.0**-53
 _O3D_BOUND = 12.0 * _EPS

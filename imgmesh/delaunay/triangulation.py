@@ -60,6 +60,7 @@ from . import _remove as _r
 
 from ..errors import TriangulationError
 from ..geometry import circumcenter_offsets
+from ._predicates import COORDINATE_MAX, COORDINATE_MIN, WEIGHT_MAX, WEIGHT_MIN
 from ._sort import brio_order
 
 # Creation log of a batch insertion: room for this many tets per point (a refinement point
@@ -127,16 +128,34 @@ class MoveResult(NamedTuple):
     created: np.ndarray
 
 
+def _exact_range(arr: np.ndarray, name: str, smallest: float, largest: float) -> np.ndarray:
+    """``arr`` (float64, finite) with the magnitudes below ``smallest`` made 0 (a copy then), or
+    ValueError for a magnitude of ``largest`` or more: the range in which the predicates are exact
+    (``_predicates.COORDINATE_MIN`` etc.)."""
+    mag = np.abs(arr)
+    if mag.size and float(mag.max()) >= largest:
+        raise ValueError(f"{name}: magnitudes must stay below {largest:g} (the exact predicates' range), "
+                         f"got {float(mag.max()):g}")
+    tiny = (mag < smallest) & (arr != 0.0)
+    if tiny.any():
+        arr = np.where(tiny, 0.0, arr)
+    return arr
+
+
 def _as_points(points, name="points") -> np.ndarray:
+    """``(N, 3)`` finite float64 coordinates, C-contiguous; magnitudes below
+    ``COORDINATE_MIN`` (1e-40) are taken as 0, ``COORDINATE_MAX`` (1e60) or more refused."""
     arr = np.asarray(points, dtype=np.float64)
     if arr.ndim != 2 or arr.shape[1] != 3:
         raise ValueError(f"{name} must have shape (N, 3), got {arr.shape}")
     if not np.all(np.isfinite(arr)):
         raise ValueError(f"{name} must be finite")
-    return np.ascontiguousarray(arr)
+    return np.ascontiguousarray(_exact_range(arr, name, COORDINATE_MIN, COORDINATE_MAX))
 
 
 def _as_weights(weights, n, name="weights") -> np.ndarray:
+    """``(n,)`` finite float64 weights (zeros for None); magnitudes below ``WEIGHT_MIN``
+    (1e-80) are taken as 0, ``WEIGHT_MAX`` (1e120) or more refused."""
     if weights is None:
         return np.zeros(n, dtype=np.float64)
     arr = np.asarray(weights, dtype=np.float64).reshape(-1)
@@ -144,7 +163,26 @@ def _as_weights(weights, n, name="weights") -> np.ndarray:
         raise ValueError(f"{name} must have shape ({n},), got {np.shape(weights)}")
     if not np.all(np.isfinite(arr)):
         raise ValueError(f"{name} must be finite")
-    return np.ascontiguousarray(arr)
+    return np.ascontiguousarray(_exact_range(arr, name, WEIGHT_MIN, WEIGHT_MAX))
+
+
+def _exact_scalar(x: float, name: str, smallest: float, largest: float) -> float:
+    """:func:`_exact_range` of one finite float (no numpy: the single-point operations are
+    called tens of thousands of times by the optimizers)."""
+    a = abs(x)
+    if a >= largest:
+        raise ValueError(f"{name}: magnitudes must stay below {largest:g} (the exact predicates' range), got {x!r}")
+    return 0.0 if a < smallest else x
+
+
+def _as_point(point, name="new_point") -> np.ndarray:
+    """One point as :func:`_as_points` takes it: ``(3,)`` float64."""
+    p = np.asarray(point, dtype=np.float64).reshape(-1)
+    if p.shape != (3,) or not np.all(np.isfinite(p)):
+        raise ValueError(f"{name} must be 3 finite coordinates, got {point!r}")
+    fixed = [_exact_scalar(float(x), name, COORDINATE_MIN, COORDINATE_MAX) for x in p]
+    # (a new array where a coordinate became 0: never the caller's)
+    return p if all(fixed[k] == p[k] for k in range(3)) else np.array(fixed)
 
 
 def _pow2(n: int) -> int:
@@ -649,6 +687,11 @@ class Triangulation:
         if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)
                 and math.isfinite(weight)):
             raise ValueError(f"point and weight must be finite, got {point!r}, {weight!r}")
+        # (the predicates' exact range, as for batches)
+        pts[v, 0] = _exact_scalar(x, "point", COORDINATE_MIN, COORDINATE_MAX)
+        pts[v, 1] = _exact_scalar(y, "point", COORDINATE_MIN, COORDINATE_MAX)
+        pts[v, 2] = _exact_scalar(z, "point", COORDINATE_MIN, COORDINATE_MAX)
+        self._wts[v] = _exact_scalar(weight, "weight", WEIGHT_MIN, WEIGHT_MAX)
         self._nv = v + 1
         if self._meta[_k.M_NALIVE] == 0:
             return self._insert_pending(v)
@@ -798,9 +841,7 @@ class Triangulation:
         """
         self._untracked()
         v = self._check_vertex(vertex)
-        p = np.asarray(new_point, dtype=np.float64).reshape(-1)
-        if p.shape != (3,) or not np.all(np.isfinite(p)):
-            raise ValueError(f"new_point must be 3 finite coordinates, got {new_point!r}")
+        p = _as_point(new_point)
         self._detach(v)
         self._pts[v] = p
         return self._reinsert(v)
@@ -834,9 +875,7 @@ class Triangulation:
         """
         self._untracked()
         v = self._check_vertex(vertex)
-        p = np.asarray(new_point, dtype=np.float64).reshape(-1)
-        if p.shape != (3,) or not np.all(np.isfinite(p)):
-            raise ValueError(f"new_point must be 3 finite coordinates, got {new_point!r}")
+        p = _as_point(new_point)
         if self._vstat[v] != _k.V_IN or not self.dimension_complete or self._meta[_k.M_NHIDDEN] > 0:
             return None
         star = self.incident_tets(v)
@@ -928,6 +967,7 @@ class Triangulation:
         weight = float(weight)
         if not np.isfinite(weight):
             raise ValueError(f"weight must be finite, got {weight!r}")
+        weight = _exact_scalar(weight, "weight", WEIGHT_MIN, WEIGHT_MAX)
         if self._vstat[v] == _k.V_PENDING:
             self._wts[v] = weight
             return
