@@ -24,6 +24,7 @@ __all__ = [
     "Oracle",
     "as_points",
     "as_label_array",
+    "label_grid",
     "bisection_steps",
     "check_affine",
     "check_positive",
@@ -136,6 +137,21 @@ def as_label_array(data, name: str = "array", *, allow_empty: bool = False) -> n
         labels, labels above the int32 range, or (unless ``allow_empty``) a volume with no
         non-zero label.
     """
+    return label_grid(data, name, allow_empty=allow_empty, compact=False)
+
+
+def label_grid(data, name: str = "array", *, allow_empty: bool = False, compact: bool = True) -> np.ndarray:
+    """:func:`as_label_array`, but as ``uint8`` when every label fits in a byte (with ``compact``).
+
+    The image oracle keeps its labels in the smallest of the two types: a byte-sized label map
+    (most are) costs a quarter of the memory and of the voxel passes' reads, and a NIfTI volume
+    stored as bytes is copied to C order once, byte for byte, instead of through an int32 grid.
+    The returned array may be ``data`` itself (C-contiguous and already of the type).
+
+    Returns
+    -------
+    (I, J, K) uint8 or int32, C-contiguous
+    """
     arr = np.asanyarray(data)
     if arr.ndim < 3:
         raise OracleError(f"{name}: expected a 3D label volume, got {arr.ndim}D data of shape {arr.shape}")
@@ -150,7 +166,7 @@ def as_label_array(data, name: str = "array", *, allow_empty: bool = False) -> n
         raise OracleError(f"{name}: the label volume is empty (shape {arr.shape})")
     kind = arr.dtype.kind
     if kind == "b":
-        return np.ascontiguousarray(arr, dtype=np.int32)
+        return np.ascontiguousarray(arr, dtype=np.uint8 if compact else np.int32)
     if kind == "f":
         if not np.all(np.isfinite(arr)):
             raise OracleError(f"{name}: float labels contain NaN or infinite values")
@@ -166,16 +182,18 @@ def as_label_array(data, name: str = "array", *, allow_empty: bool = False) -> n
         raise OracleError(f"{name}: label {hi} does not fit in int32 (max {INT32_MAX})")
     if hi == 0 and not allow_empty:
         raise OracleError(f"{name}: the volume holds only background (label 0)")
+    dtype = np.dtype(np.uint8) if compact and hi <= np.iinfo(np.uint8).max else np.dtype(np.int32)
     if (arr.size >= TILED_COPY_VOXELS and arr.flags.f_contiguous and not arr.flags.c_contiguous
             and arr.dtype in _TILED_DTYPES):
-        # NIfTI volumes come Fortran-ordered: a tiled copy instead of numpy's strided one
+        # NIfTI volumes come Fortran-ordered: a tiled copy instead of numpy's strided one (into
+        # the grid's type directly: the values were checked above)
         from . import _image
 
-        out = np.empty(arr.shape, np.int32)
+        out = np.empty(arr.shape, dtype)
         copy = _image.to_c_order_parallel if worth_threads(arr.size, PARALLEL_COPY_VOXELS) else _image.to_c_order
         copy(arr, out)
         return out
-    return np.ascontiguousarray(arr, dtype=np.int32)
+    return np.ascontiguousarray(arr, dtype=dtype)
 
 
 def _as_vector3(value, name: str) -> np.ndarray:

@@ -10,11 +10,11 @@ from . import _image, _kernels
 from .base import (
     Oracle,
     OracleError,
-    as_label_array,
     as_points,
     bisection_steps,
     check_affine,
     check_segments,
+    label_grid,
     make_affine,
     worth_threads,
 )
@@ -64,6 +64,20 @@ THICKNESS_QUERY_VOXELS = 2
 #: the voxels of the box around them all (larger: that box).
 THICKNESS_MAX_BOXES = 512
 THICKNESS_BOX_RATIO = 1.0
+
+
+#: The keyword options of :class:`LabeledImage` and their defaults.
+_CONSTRUCTOR_DEFAULTS = {"spacing": None, "origin": None, "direction": None, "background": 0,
+                         "interpolation": "linear", "smooth": None, "preserve_volumes": None}
+
+
+def _constructor_options(kwargs: dict) -> dict:
+    """The constructor's keyword options: the defaults, updated by ``kwargs`` (a TypeError for
+    a name the constructor does not take, as the constructor itself would raise)."""
+    unknown = sorted(set(kwargs) - set(_CONSTRUCTOR_DEFAULTS))
+    if unknown:
+        raise TypeError(f"LabeledImage got an unexpected keyword argument {unknown[0]!r}")
+    return {**_CONSTRUCTOR_DEFAULTS, **kwargs}
 
 
 class LabeledImage(Oracle):
@@ -138,19 +152,29 @@ class LabeledImage(Oracle):
         smooth: float | None = None,
         preserve_volumes: bool | None = None,
     ):
-        arr = as_label_array(array, "array", allow_empty=True)
-        if isinstance(array, np.ndarray) and np.shares_memory(arr, array):
-            arr = arr.copy()  # the stored grid is made read-only; never freeze the caller's array
+        self._build(array, affine, spacing=spacing, origin=origin, direction=direction, background=background,
+                    interpolation=interpolation, smooth=smooth, preserve_volumes=preserve_volumes, owned=False)
+
+    def _build(self, array, affine, *, spacing, origin, direction, background, interpolation, smooth,
+               preserve_volumes, owned):
+        """The constructor's work; ``owned``: ``array`` is the oracle's own (read from a file),
+        so a grid that is ``array`` itself is kept without a copy."""
+        # the labels in the smallest of uint8 and int32 that holds them, C-ordered
+        grid = label_grid(array, "array", allow_empty=True)
+        if not owned and isinstance(array, np.ndarray) and np.shares_memory(grid, array):
+            grid = grid.copy()  # the oracle's grid is its own; never hold (or freeze) the caller's array
         if isinstance(background, bool) or not isinstance(background, (int, np.integer)) or background < 0:
             raise OracleError(f"background: expected a non-negative integer label, got {background!r}")
         background = int(background)
         if background != 0:
-            if np.any(arr == 0):
+            if np.any(grid == 0):
                 raise OracleError(
                     f"background: array uses {background} as background but also contains label 0; "
                     "0 is reserved for background"
                 )
-            arr = np.where(arr == background, 0, arr).astype(np.int32)
+            if background <= np.iinfo(grid.dtype).max:  # (else no voxel holds it)
+                grid = label_grid(np.where(grid == background, 0, grid).astype(grid.dtype), "array",
+                                  allow_empty=True)
         if affine is not None:
             if spacing is not None or origin is not None or direction is not None:
                 raise OracleError("affine: give either affine or spacing/origin/direction, not both")
@@ -176,23 +200,20 @@ class LabeledImage(Oracle):
             interpolation = "smooth"
         elif interpolation == "smooth":
             sigma = 1.0
-        # the kernels read a compact copy when labels fit in a byte (4x less memory traffic),
-        # the label statistics' pass too
-        compact = _byte_labels(arr)
-        if compact is arr:
-            compact = arr.copy()  # (a writable copy of its own, as the kernels have always been given)
         # (the grid already typed: label_statistics would scan it again for its range)
-        values, counts, faces = _typed_label_statistics(
-            compact if compact is not None else np.ascontiguousarray(arr, dtype=np.int32))
+        values, counts, faces = _typed_label_statistics(grid)
         if values.size == 0:
             raise OracleError("array: the volume holds only background (label 0)")
-        if interpolation == "smooth" and 4 * arr.size * values.size > MAX_SMOOTH_BYTES:
+        if interpolation == "smooth" and 4 * grid.size * values.size > MAX_SMOOTH_BYTES:
             raise OracleError(
-                f"smooth: {values.size} labels x {arr.size:,} voxels would need "
-                f"{4 * arr.size * values.size / 2**30:.1f} GiB of smoothed indicators (at most "
+                f"smooth: {values.size} labels x {grid.size:,} voxels would need "
+                f"{4 * grid.size * values.size / 2**30:.1f} GiB of smoothed indicators (at most "
                 f"{MAX_SMOOTH_BYTES / 2**30:.0f} GiB); use interpolation='linear' (volume-calibrated) or select labels")
-        arr.flags.writeable = False
-        self._array = arr
+        # one grid, writable for the kernels (numba compiles read-only arrays apart); the int32
+        # array the class shows (:attr:`array`) is a read-only view of it, or made once when asked
+        # for a byte grid
+        self._grid = grid
+        self._array = None
         self._affine = aff
         self._spacing = sp
         self._direction = rot
@@ -203,11 +224,10 @@ class LabeledImage(Oracle):
         self._faces = faces
         self._interpolation = interpolation
         self._sigma = sigma
-        self._grid = compact if compact is not None else np.array(arr)
         self._smoothed = None
         self._runs = {}  # connectivity -> the component runs of the array (components_at), once asked
         if interpolation == "smooth":
-            self._smoothed = _smoothed_indicators(arr, values, sigma)
+            self._smoothed = _smoothed_indicators(grid, values, sigma)
         if preserve_volumes is not None and not isinstance(preserve_volumes, (bool, np.bool_)):
             raise OracleError(f"preserve_volumes: expected True, False or None, got {preserve_volumes!r}")
         if preserve_volumes and interpolation == "smooth":
@@ -239,8 +259,13 @@ class LabeledImage(Oracle):
         """
         from .io import read_labels
 
-        array, affine = read_labels(path, spacing=spacing, origin=origin)
-        return cls(array, affine, **kwargs)
+        array, affine = read_labels(path, spacing=spacing, origin=origin, compact=True)
+        if cls.__init__ is not LabeledImage.__init__:
+            return cls(array, affine, **kwargs)
+        image = cls.__new__(cls)
+        # (the array just read is nobody else's: no defensive copy of it)
+        image._build(array, affine, **_constructor_options(kwargs), owned=True)
+        return image
 
     def _derive(self, array, affine=None) -> "LabeledImage":
         return LabeledImage(
@@ -256,6 +281,11 @@ class LabeledImage(Oracle):
     @property
     def array(self) -> np.ndarray:
         """(I, J, K) int32 label grid (C-contiguous, read-only)."""
+        if self._array is None:
+            # a view of the grid, or for a byte grid an int32 copy made on first use
+            view = self._grid.view() if self._grid.dtype == np.int32 else self._grid.astype(np.int32)
+            view.flags.writeable = False
+            self._array = view
         return self._array
 
     @property
@@ -280,7 +310,7 @@ class LabeledImage(Oracle):
 
     @property
     def shape(self) -> tuple[int, int, int]:
-        return tuple(self._array.shape)
+        return tuple(self._grid.shape)
 
     @property
     def interpolation(self) -> str:
@@ -310,7 +340,7 @@ class LabeledImage(Oracle):
     @property
     def bbox(self) -> tuple[np.ndarray, np.ndarray]:
         """World box of the voxels' full extent (half a voxel beyond the outer centres)."""
-        n = np.array(self._array.shape, dtype=np.float64)
+        n = np.array(self._grid.shape, dtype=np.float64)
         corners = np.array([[x, y, z] for x in (-0.5, n[0] - 0.5) for y in (-0.5, n[1] - 0.5) for z in (-0.5, n[2] - 0.5)])
         world = corners @ self._affine[:3, :3].T + self._affine[:3, 3]
         return world.min(axis=0), world.max(axis=0)
@@ -522,7 +552,7 @@ class LabeledImage(Oracle):
         int64 each, the smallest and largest voxel index per axis (inclusive), from the runs of
         :meth:`components_at` (found once per image)."""
         if 1 not in self._runs:
-            self._runs[1] = _component_runs(self._array, 1)
+            self._runs[1] = _component_runs(self._grid, 1)
         (row_start, k0, k1, _, comp), comp_label, _ = self._runs[1]
         want = np.isin(comp_label, np.asarray(labels, np.int64))
         if not want.any():
@@ -556,7 +586,7 @@ class LabeledImage(Oracle):
 
         One pass over the voxels for all labels (:func:`label_components`).
         """
-        return label_components(self._array, connectivity=connectivity)
+        return label_components(self._grid, connectivity=connectivity)
 
     def components_at(self, points, labels, *, radius: float | None = None,
                       connectivity: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -594,7 +624,7 @@ class LabeledImage(Oracle):
             raise OracleError(f"components_at: {len(pts)} points but {len(labs)} labels")
         if radius is None:
             radius = 1.5 * float(np.linalg.norm(self._affine[:3, :3], axis=0).max())
-        grid = self._array
+        grid = self._grid
         if connectivity not in self._runs:  # the array is read-only: its components never change
             self._runs[connectivity] = _component_runs(grid, connectivity)
         runs, comp_label, sizes = self._runs[connectivity]
@@ -623,12 +653,12 @@ class LabeledImage(Oracle):
     def select(self, labels) -> "LabeledImage":
         """Keep only ``labels``; every other label becomes background."""
         vals = self._check_labels(labels, "labels")
-        return self._derive(np.where(np.isin(self._array, vals), self._array, 0))
+        return self._derive(np.where(np.isin(self._grid, vals), self._grid, 0))
 
     def exclude(self, labels) -> "LabeledImage":
         """Turn ``labels`` into background."""
         vals = self._check_labels(labels, "labels")
-        out = np.where(np.isin(self._array, vals), 0, self._array)
+        out = np.where(np.isin(self._grid, vals), 0, self._grid)
         if not out.any():
             raise OracleError(f"labels: excluding {vals.tolist()} leaves only background")
         return self._derive(out)
@@ -645,7 +675,7 @@ class LabeledImage(Oracle):
             new.append(int(value))
         lut = np.arange(int(self._label_values.max()) + 1, dtype=np.int32)
         lut[old] = np.asarray(new, dtype=np.int32)
-        out = lut[self._array]
+        out = lut[self._grid]
         if not out.any():
             raise OracleError("mapping: the merged volume holds only background")
         return self._derive(out)
@@ -664,12 +694,12 @@ class LabeledImage(Oracle):
             raise OracleError(f"lo, hi: empty box, hi < lo ({blo.tolist()}, {bhi.tolist()})")
         corners = np.array([[x, y, z] for x in (blo[0], bhi[0]) for y in (blo[1], bhi[1]) for z in (blo[2], bhi[2])])
         idx = self.world_to_index(corners)
-        n = np.array(self._array.shape)
+        n = np.array(self._grid.shape)
         start = np.maximum(np.ceil(idx.min(axis=0) - 1e-9).astype(int), 0)
         stop = np.minimum(np.floor(idx.max(axis=0) + 1e-9).astype(int) + 1, n)
         if np.any(stop <= start):
             raise OracleError(f"lo, hi: the box {blo.tolist()}..{bhi.tolist()} holds no voxel centre")
-        block = self._array[start[0] : stop[0], start[1] : stop[1], start[2] : stop[2]].copy()
+        block = self._grid[start[0] : stop[0], start[1] : stop[1], start[2] : stop[2]].copy()
         aff = self._affine.copy()
         aff[:3, 3] = self._affine[:3, :3] @ start + self._affine[:3, 3]
         grid = np.stack(np.meshgrid(*[np.arange(s) for s in block.shape], indexing="ij"), axis=-1).reshape(-1, 3)
@@ -754,7 +784,9 @@ def _check_connectivity(connectivity) -> int:
 
 def _component_runs(array: np.ndarray, connectivity: int):
     """Runs of the non-zero labels and their connected components (see ``oracles._image``)."""
-    grid = np.ascontiguousarray(array, dtype=np.int32)
+    grid = np.asarray(array)
+    if not (grid.dtype in (np.uint8, np.int32) and grid.flags.c_contiguous):  # (an oracle's grid is)
+        grid = np.ascontiguousarray(grid, dtype=np.int32)
     row_start, k0, k1, lab = _image.label_runs(grid)
     comp, ncomp = _image.run_components(row_start, k0, k1, lab, grid.shape[1], connectivity)
     sizes = np.bincount(comp, weights=(k1 - k0 + 1).astype(np.float64), minlength=ncomp).astype(np.int64)

@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .base import ImageReadError, OracleError, as_label_array, check_affine, make_affine
+from .base import ImageReadError, OracleError, as_label_array, check_affine, label_grid, make_affine
 from .files import atomic_path
 
 logger = logging.getLogger(__name__)
@@ -49,7 +49,7 @@ def _extension(path: Path) -> str:
     return path.suffix.lower()
 
 
-def read_labels(path, *, spacing=None, origin=None) -> tuple[np.ndarray, np.ndarray]:
+def read_labels(path, *, spacing=None, origin=None, compact: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """Read a label map.
 
     Parameters
@@ -60,10 +60,13 @@ def read_labels(path, *, spacing=None, origin=None) -> tuple[np.ndarray, np.ndar
     spacing, origin : sequence of 3 floats, optional
         Geometry for files that carry none (``.npy``, and ``.npz`` without ``affine`` or
         ``spacing``); giving them for any other file is an error.
+    compact : bool, default False
+        Return the labels as uint8 when they all fit in a byte (see
+        :func:`oracles.base.label_grid`; what :meth:`oracles.LabeledImage.from_file` reads).
 
     Returns
     -------
-    array : (I, J, K) int32
+    array : (I, J, K) int32 (uint8 with ``compact`` where the labels fit)
         Labels, C-contiguous, in the file's index order.
     affine : (4, 4) float64
         Voxel centre ``(i, j, k)`` to world RAS ``(x, y, z)``.
@@ -114,8 +117,8 @@ def read_labels(path, *, spacing=None, origin=None) -> tuple[np.ndarray, np.ndar
         reason = " ".join(str(exc).split())  # one line: some readers put newlines in their messages
         raise ImageReadError(f"{p}: cannot read the file ({type(exc).__name__}: {reason})") from exc
     affine, _, _ = check_affine(affine, f"{p}: affine")
-    array = as_label_array(data, str(p))
-    logger.debug("read %s: shape %s", p, array.shape)
+    array = label_grid(data, str(p), compact=bool(compact))
+    logger.debug("read %s: shape %s, %s", p, array.shape, array.dtype)
     return array, affine
 
 

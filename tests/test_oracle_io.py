@@ -450,3 +450,53 @@ def test_bad_arguments():
         LabeledImage(np.full((2, 2, 2), "a"))
     with pytest.raises(OracleError, match="spacing/origin"):
         read_labels(ROOT / "sample_volumes" / "mni_head_labels_2mm.nii.gz", spacing=1.0)
+
+
+def test_byte_label_maps_are_kept_as_bytes(tmp_path):
+    """A label map whose labels fit in a byte is read and kept as one byte per voxel (the
+    Fortran-ordered NIfTI copied by tiles straight into uint8); ``array`` is still the int32
+    grid, read-only, equal to the file; ``read_labels`` gives int32 unless asked for bytes; a
+    caller's array is neither frozen nor shared; int32 grids are shown without a copy."""
+    from oracles.base import TILED_COPY_VOXELS
+
+    rng = np.random.default_rng(3)
+    shape = (128, 128, 64)  # 2**20 voxels: the tiled copy
+    assert np.prod(shape) >= TILED_COPY_VOXELS
+    labels = np.zeros(shape, np.uint8)
+    labels[20:100, 30:90, 10:50] = 7
+    labels[40:60, 40:60, 20:30] = 250
+    labels[rng.random(shape) < 0.001] = 3
+    path = write_nifti(labels, np.diag([0.8, 0.8, 2.0, 1.0]), tmp_path / "bytes.nii.gz")
+    arr, _ = read_labels(path)
+    assert arr.dtype == np.int32 and arr.flags.c_contiguous
+    small, _ = read_labels(path, compact=True)
+    assert small.dtype == np.uint8 and small.flags.c_contiguous
+    np.testing.assert_array_equal(small, arr)
+    image = LabeledImage.from_file(path)
+    assert image._grid.dtype == np.uint8  # (one byte per voxel kept)
+    shown = image.array
+    assert shown.dtype == np.int32 and shown.flags.c_contiguous and not shown.flags.writeable
+    np.testing.assert_array_equal(shown, labels)
+    assert image.array is shown  # (made once)
+    twin = LabeledImage(arr, image.affine)
+    np.testing.assert_array_equal(twin.array, shown)
+    assert twin.label_offsets == image.label_offsets  # (the same calibration from either grid)
+    # the caller's array: neither frozen nor read later
+    mine = labels.copy()
+    held = LabeledImage(mine, spacing=1.0, interpolation="nearest")
+    assert mine.flags.writeable
+    centre = np.array([[50.0, 50.0, 25.0]])
+    before = held.labels(centre)
+    mine[:] = 0
+    np.testing.assert_array_equal(held.labels(centre), before)
+    # labels above a byte: int32, and ``array`` a read-only view of the grid
+    wide = labels.astype(np.int32) * 2
+    big = LabeledImage(wide, spacing=1.0)
+    assert big._grid.dtype == np.int32 and np.shares_memory(big.array, big._grid) and not big.array.flags.writeable
+    np.testing.assert_array_equal(big.array, wide)
+    # a background value other than 0, in a byte grid
+    shifted = np.where(labels == 0, 255, labels).astype(np.uint8)
+    shifted[labels == 250] = 200
+    moved = LabeledImage(shifted, spacing=1.0, background=255)
+    assert moved._grid.dtype == np.uint8 and sorted(moved.label_values) == [3, 7, 200]
+    assert int((moved.array == 0).sum()) == int((labels == 0).sum())
