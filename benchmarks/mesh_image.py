@@ -348,7 +348,8 @@ def worker_ours(image_path: str, out: str, criteria: dict, runs: int) -> dict:
 
     import_seconds = time.perf_counter() - t0
     t0 = time.perf_counter()
-    array, affine = read_labels(image_path)
+    # read as LabeledImage.from_file reads it (a byte grid where the labels fit in a byte)
+    array, affine = read_labels(image_path, compact=True)
     read_seconds = time.perf_counter() - t0
     times, cpu, meshes = [], [], []
     for _ in range(runs):
