@@ -158,11 +158,14 @@ class LabeledImage(Oracle):
     def _build(self, array, affine, *, spacing, origin, direction, background, interpolation, smooth,
                preserve_volumes, owned):
         """The constructor's work; ``owned``: ``array`` is the oracle's own (read from a file),
-        so a grid that is ``array`` itself is kept without a copy."""
+        so a grid that is ``array`` itself is kept without a copy when it owns its memory."""
         # the labels in the smallest of uint8 and int32 that holds them, C-ordered
         grid = label_grid(array, "array", allow_empty=True)
-        if not owned and isinstance(array, np.ndarray) and np.shares_memory(grid, array):
-            grid = grid.copy()  # the oracle's grid is its own; never hold (or freeze) the caller's array
+        if (isinstance(array, np.ndarray) and np.shares_memory(grid, array)
+                and not (owned and grid.base is None)):
+            # the oracle's grid is its own: never hold (or freeze) the caller's array, nor a view
+            # of a buffer it does not own (an uncompressed NIfTI that nibabel memory-maps)
+            grid = grid.copy()
         if isinstance(background, bool) or not isinstance(background, (int, np.integer)) or background < 0:
             raise OracleError(f"background: expected a non-negative integer label, got {background!r}")
         background = int(background)

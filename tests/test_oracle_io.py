@@ -500,3 +500,21 @@ def test_byte_label_maps_are_kept_as_bytes(tmp_path):
     moved = LabeledImage(shifted, spacing=1.0, background=255)
     assert moved._grid.dtype == np.uint8 and sorted(moved.label_values) == [3, 7, 200]
     assert int((moved.array == 0).sum()) == int((labels == 0).sum())
+
+
+def test_from_file_does_not_keep_a_memory_map(tmp_path):
+    """An uncompressed NIfTI is memory-mapped by nibabel; where its data are already in C order
+    (here two axes of length 1) the grid would be a view of the file: the oracle copies it, so
+    rewriting the file leaves the oracle as it was."""
+    labels = np.zeros((40, 1, 1), np.uint8)
+    labels[10:20] = 3
+    path = write_nifti(labels, np.eye(4), tmp_path / "thin.nii")
+    image = LabeledImage.from_file(path, interpolation="nearest")
+    assert image._grid.base is None  # (its own memory)
+    offset = os.path.getsize(path) - labels.size  # (the voxels end the single file)
+    with open(path, "r+b") as f:  # the file's voxels rewritten in place
+        f.seek(offset)
+        f.write(bytes([5]) * labels.size)
+    assert int(np.asanyarray(nib.load(path).dataobj).max()) == 5
+    np.testing.assert_array_equal(image.array, labels)
+    np.testing.assert_array_equal(image.labels(np.array([[15.0, 0.0, 0.0], [30.0, 0.0, 0.0]])), [3, 0])
