@@ -176,13 +176,19 @@ def _exact_scalar(x: float, name: str, smallest: float, largest: float) -> float
 
 
 def _as_point(point, name="new_point") -> np.ndarray:
-    """One point as :func:`_as_points` takes it: ``(3,)`` float64."""
+    """One point as :func:`_as_points` takes it: ``(3,)`` float64 (plain float arithmetic: the
+    optimizers move vertices tens of thousands of times)."""
     p = np.asarray(point, dtype=np.float64).reshape(-1)
-    if p.shape != (3,) or not np.all(np.isfinite(p)):
+    if p.shape != (3,):
         raise ValueError(f"{name} must be 3 finite coordinates, got {point!r}")
-    fixed = [_exact_scalar(float(x), name, COORDINATE_MIN, COORDINATE_MAX) for x in p]
-    # (a new array where a coordinate became 0: never the caller's)
-    return p if all(fixed[k] == p[k] for k in range(3)) else np.array(fixed)
+    x, y, z = p.tolist()
+    if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
+        raise ValueError(f"{name} must be 3 finite coordinates, got {point!r}")
+    if (abs(x) >= COORDINATE_MAX or abs(y) >= COORDINATE_MAX or abs(z) >= COORDINATE_MAX
+            or 0.0 < abs(x) < COORDINATE_MIN or 0.0 < abs(y) < COORDINATE_MIN or 0.0 < abs(z) < COORDINATE_MIN):
+        # (a new array where a coordinate becomes 0: never the caller's)
+        return np.array([_exact_scalar(c, name, COORDINATE_MIN, COORDINATE_MAX) for c in (x, y, z)])
+    return p
 
 
 def _pow2(n: int) -> int:
