@@ -21,6 +21,8 @@ The plain-numpy reference implementations are in ``tests/test_oracle_kernels.py`
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numba import njit, prange
 
@@ -318,6 +320,27 @@ def bisect_nearest(grid, minv, t, lo, hi, la, lb, steps):
         lo[n, 0], lo[n, 1], lo[n, 2] = a0, a1, a2
         hi[n, 0], hi[n, 1], hi[n, 2] = b0, b1, b2
         lb[n] = lab_b
+
+
+@njit(cache=True)
+def segment_steps(a, b, tolerance, max_steps, steps):
+    """:func:`oracles.base.bisection_steps` in one compiled pass (the same numbers: the length
+    summed in the same order, the exponent read exactly), into ``steps`` (K,) int32. For the
+    many small batches of the optimizers, where the numpy form's dozen calls cost more than
+    the bisection."""
+    for n in range(a.shape[0]):
+        d0 = b[n, 0] - a[n, 0]
+        d1 = b[n, 1] - a[n, 1]
+        d2 = b[n, 2] - a[n, 2]
+        ratio = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2) / tolerance
+        if ratio >= 1.0:
+            if ratio == math.inf:  # (a length beyond the largest double)
+                steps[n] = max_steps
+            else:
+                _, e = math.frexp(ratio)
+                steps[n] = min(e, max_steps)
+        else:
+            steps[n] = 0
 
 
 @njit(cache=True)

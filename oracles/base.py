@@ -333,20 +333,23 @@ def bisection_steps(a: np.ndarray, b: np.ndarray, tolerance: float) -> np.ndarra
     """Number of halvings that make each segment ``a[k] -> b[k]`` shorter than ``tolerance``.
 
     Shared by every ``intersect`` implementation so that compiled and generic bisection run
-    exactly the same steps.
+    exactly the same steps: the smallest ``n`` with ``2**n > length / tolerance`` (0 below 1),
+    at most ``MAX_BISECTION_STEPS``, read exactly from the ratio's binary exponent
+    (``np.frexp``), not from a rounded ``log2``; ``oracles._kernels.segment_steps`` computes the
+    same numbers in one compiled pass.
 
     Returns
     -------
     (K,) int32
     """
-    length = np.sqrt(np.sum((b - a) ** 2, axis=1))
+    with np.errstate(over="ignore"):  # (a length beyond the largest double: the most steps)
+        length = np.sqrt(np.sum((b - a) ** 2, axis=1))
     ratio = length / tolerance
-    steps = np.zeros(len(a), dtype=np.int32)
-    need = ratio >= 1.0
-    if np.any(need):
-        # 2**n > ratio  <=>  n = floor(log2(ratio)) + 1
-        steps[need] = np.minimum(np.floor(np.log2(ratio[need])) + 1, MAX_BISECTION_STEPS).astype(np.int32)
-    return steps
+    # ratio = m * 2**e with 0.5 <= m < 1: 2**(e - 1) <= ratio < 2**e, so n = e
+    with np.errstate(invalid="ignore"):
+        _, exponent = np.frexp(ratio)
+    steps = np.where(np.isinf(ratio), MAX_BISECTION_STEPS, np.minimum(exponent, MAX_BISECTION_STEPS))
+    return np.where(ratio >= 1.0, steps, 0).astype(np.int32)
 
 
 def check_segments(a, b, relative_error) -> tuple[np.ndarray, np.ndarray, float]:

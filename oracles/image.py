@@ -11,7 +11,7 @@ from .base import (
     Oracle,
     OracleError,
     as_points,
-    bisection_steps,
+    MAX_BISECTION_STEPS,
     check_affine,
     check_segments,
     label_grid,
@@ -399,7 +399,8 @@ class LabeledImage(Oracle):
         """Crossing points by compiled bisection; same result as :meth:`Oracle.intersect`."""
         pa, pb, rel = check_segments(a, b, relative_error)
         tol = rel * self.resolution
-        steps = bisection_steps(pa, pb, tol)
+        steps = np.empty(pa.shape[0], np.int32)
+        _kernels.segment_steps(pa, pb, tol, MAX_BISECTION_STEPS, steps)  # (bisection_steps, compiled)
         la = np.empty(pa.shape[0], dtype=np.int32)
         lb = np.empty(pa.shape[0], dtype=np.int32)
         lo = pa.copy()

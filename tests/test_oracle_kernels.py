@@ -1,6 +1,8 @@
 """The numba kernels of oracles._kernels against plain-numpy reference implementations."""
 from __future__ import annotations
 
+from fractions import Fraction
+
 import numpy as np
 import pytest
 
@@ -278,3 +280,42 @@ def test_interface_components_simple_counts():
     grid[1:3, 1:3, 1:3] = 1
     grid[3:5, 3:5, 1:3] = 1
     assert K.interface_face_components(grid)[3] == 2
+
+
+def test_segment_steps_are_the_generic_bisection_steps():
+    """The compiled step counts of ``LabeledImage.intersect`` are ``bisection_steps``' (numpy),
+    and both are the smallest ``n`` with ``2**n > length / tolerance`` exactly: checked with
+    integers at powers of two and their neighbours, where a rounded log2 can be off by one."""
+    from oracles.base import MAX_BISECTION_STEPS, bisection_steps
+
+    rng = np.random.default_rng(5)
+    for scale in (1e-3, 1.0, 1e3):
+        a = rng.normal(size=(20_000, 3)) * scale
+        b = a + rng.normal(size=a.shape) * 10.0 ** rng.uniform(-6, 3, size=(len(a), 1))
+        for tol in (1e-6, 1e-3, 0.7):
+            got = np.empty(len(a), np.int32)
+            K.segment_steps(a, b, tol, MAX_BISECTION_STEPS, got)
+            np.testing.assert_array_equal(got, bisection_steps(a, b, tol))
+    # lengths 2**k and the doubles next to them, tolerance 1: 2**n > length exactly
+    lengths = [0.0, 0.5, np.nextafter(1.0, 0.0), 1.0]
+    for k in range(1, 140):
+        x = 2.0 ** k
+        lengths += [np.nextafter(x, 0.0), x, np.nextafter(x, np.inf)]
+    lengths += [1e300 * 10]  # (overflows to inf: the most steps)
+    lengths = np.array(lengths)
+    a = np.zeros((len(lengths), 3))
+    b = np.zeros_like(a)
+    b[:, 0] = lengths
+    want = []
+    for x in lengths:
+        if not np.isfinite(x):
+            want.append(MAX_BISECTION_STEPS)
+            continue
+        n = 0  # (exact rationals: 2**n > x decides it)
+        while x >= 1.0 and Fraction(2) ** n <= Fraction(float(x)):
+            n += 1
+        want.append(min(n, MAX_BISECTION_STEPS))
+    got = np.empty(len(a), np.int32)
+    K.segment_steps(a, b, 1.0, MAX_BISECTION_STEPS, got)
+    np.testing.assert_array_equal(got, want)
+    np.testing.assert_array_equal(bisection_steps(a, b, 1.0), want)
