@@ -297,15 +297,21 @@ def test_orient3d_zero_rules_against_fractions(points, axis, kind, i, j):
     assert orient3d(*a, *b, *c, *d) == ref_orient3d(a, b, c, d)
 
 
-def test_expansion_stage_through_object_mode_against_fractions():
-    """Inputs that only the expansion stage decides (non-dyadic, cospherical or coplanar to the
+@pytest.mark.parametrize("rational_calls", [10**9, 0])
+def test_expansion_stage_through_object_mode_against_fractions(monkeypatch, rational_calls):
+    """Inputs that only the exact stage decides (non-dyadic, cospherical or coplanar to the
     last bit, not caught by the zero rules): compiled code reaches it through object mode, and
-    it decides them exactly."""
+    it decides them exactly, in rational arithmetic (a process's first calls) and by the
+    compiled expansion kernels (later ones)."""
     from imgmesh.delaunay import _predicates as P
 
+    monkeypatch.setattr(P, "RATIONAL_CALLS", rational_calls)
+    before = P._stage_calls[0]
     assert orient3d(0.0, 0.0, 0.0, 0.3, 0.1, 0.7, 0.6, 0.2, 1.4, 0.1, 0.5, 0.2) == ref_orient3d(
         (0.0, 0.0, 0.0), (0.3, 0.1, 0.7), (0.6, 0.2, 1.4), (0.1, 0.5, 0.2))
-    assert P.orient3d_expansion.signatures  # (the stage ran, compiled on first use)
+    assert P._stage_calls[0] > before  # (the stage ran)
+    if rational_calls == 0:
+        assert P.orient3d_expansion.signatures  # (compiled on first use)
     rng = np.random.default_rng(7)
     base = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [1.0, 1.0, 1.0]])
     for _ in range(40):
@@ -319,6 +325,26 @@ def test_expansion_stage_through_object_mode_against_fractions():
         # and a midpoint: coplanar with a face, non-dyadic
         m = [(a[k] + b[k]) / 2 for k in range(3)]
         assert orient3d(*a, *b, *c, *m) == ref_orient3d(a, b, c, m)
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.lists(st.tuples(*[st.floats(-100, 100, allow_nan=False, allow_subnormal=False)] * 4), min_size=5, max_size=5),
+       st.integers(0, 3))
+def test_rational_stage_equals_the_expansion_stage(rows, snap):
+    """The two forms of the exact stage give the same signs (the rational one against the
+    compiled expansions), on points snapped to a grid of 2**-snap (cospherical and coplanar
+    cases) and as drawn."""
+    from imgmesh.delaunay import _predicates as P
+
+    pts = np.array(rows, dtype=np.float64)
+    if snap:
+        pts = np.round(pts * 2.0**snap) / 2.0**snap
+    pts = _in_exact_range(pts)
+    weights = _in_exact_range(pts[:, 3], WEIGHT_MIN)
+    coords = [float(x) for x in pts[:4, :3].reshape(-1)]
+    assert P.orient3d_rational(*coords) == int(P.orient3d_expansion(*coords))
+    args = [float(x) for k in range(5) for x in (*pts[k, :3], weights[k])]
+    assert P.power_test_rational(*args) == int(P.power_test_expansion(*args))
 
 
 @settings(max_examples=200, deadline=None)

@@ -68,6 +68,7 @@ triangulations in the same time warm (1.84 s for 300k uniform points either way)
 from __future__ import annotations
 
 import math
+from fractions import Fraction
 
 import numpy as np
 from numba import njit, objmode
@@ -640,13 +641,15 @@ def power_test_sos(ax, ay, az, aw, ia, bx, by, bz, bw, ib, cx, cy, cz, cw, ic,
 # which had made 17 to 25 power-test and 2 orient3d expansions per run (counted on 2026-12-24
 # with an empty cache on the 2 mm head, the partition and the abdomen); after them the abdomen
 # never reaches the stage, the 2 mm head 8 times and the partition 5 (symmetric configurations
-# of far corners and voxel-grid seeds), so those runs still compile it. Called directly, it would be
-# compiled with every kernel that might reach it (about 2.5 s of CPU on a first run, issue 11).
-# Compiled code reaches it instead through numba's object mode, which calls the plain-Python
-# functions below; they call the kernels, which numba compiles (or loads from the cache) the
-# first time a run needs them. A call through object mode costs about 1.7 us more than a
-# direct call (measured: 2.5 against 0.7 us per orient3d expansion), paid only where the stage
-# is reached. With NUMBA_DISABLE_JIT object mode is a plain block.
+# of far corners and voxel-grid seeds). Called directly, it would be compiled with every kernel
+# that might reach it (about 2.5 s of CPU on a first run, issue 11). Compiled code reaches it
+# instead through numba's object mode, which calls the plain-Python functions below: a process's
+# first RATIONAL_CALLS calls are decided in exact rational arithmetic (nothing to compile), the
+# later ones by the expansion kernels, which numba compiles (or loads from the cache) the first
+# time a run needs them. Both are exact, so which one decides changes no result. A call through
+# object mode costs about 1.7 us more than a direct call (measured: 2.5 against 0.7 us per
+# orient3d expansion), paid only where the stage is reached. With NUMBA_DISABLE_JIT object mode
+# is a plain block.
 
 
 @njit(cache=True)
@@ -674,9 +677,58 @@ def power_test_expansion(ax, ay, az, aw, bx, by, bz, bw, cx, cy, cz, cw, dx, dy,
         size *= 16
 
 
+#: The first calls of the exact stage in a process are decided in exact rational arithmetic
+#: (:class:`fractions.Fraction` on the doubles, about 0.1 ms a call), which compiles nothing;
+#: from then on by the compiled expansion kernels. Most runs reach the stage a few times or
+#: never (8 times on the 2 mm head), so their first run does not compile its 18 kernels (about
+#: 3.4 s of CPU, issue 11); a run that reaches it often compiles them once it has.
+RATIONAL_CALLS = 64
+_stage_calls = [0]  # exact-stage calls so far in this process
+
+
+def _rational_first() -> bool:
+    _stage_calls[0] += 1
+    return _stage_calls[0] <= RATIONAL_CALLS
+
+
+def _det3(m):
+    return (m[0][0] * (m[1][1] * m[2][2] - m[1][2] * m[2][1])
+            - m[0][1] * (m[1][0] * m[2][2] - m[1][2] * m[2][0])
+            + m[0][2] * (m[1][0] * m[2][1] - m[1][1] * m[2][0]))
+
+
+def _sign(x) -> int:
+    return (x > 0) - (x < 0)
+
+
+def orient3d_rational(ax, ay, az, bx, by, bz, cx, cy, cz, dx, dy, dz) -> int:
+    """:func:`orient3d`'s sign in exact rational arithmetic (the doubles as fractions)."""
+    a = [Fraction(ax), Fraction(ay), Fraction(az)]
+    rows = [[Fraction(x) - a[k] for k, x in enumerate(p)] for p in ((bx, by, bz), (cx, cy, cz), (dx, dy, dz))]
+    return _sign(_det3(rows))
+
+
+def power_test_rational(ax, ay, az, aw, bx, by, bz, bw, cx, cy, cz, cw, dx, dy, dz, dw, ex, ey, ez, ew) -> int:
+    """:func:`power_test`'s unperturbed sign in exact rational arithmetic: ``-sign`` of the 4 x 4
+    determinant with rows ``(p - e, |p - e|^2 - (w_p - w_e))`` (module docstring)."""
+    e = [Fraction(ex), Fraction(ey), Fraction(ez)]
+    we = Fraction(ew)
+    rows = []
+    for x, y, z, w in ((ax, ay, az, aw), (bx, by, bz, bw), (cx, cy, cz, cw), (dx, dy, dz, dw)):
+        d = [Fraction(x) - e[0], Fraction(y) - e[1], Fraction(z) - e[2]]
+        rows.append(d + [d[0] * d[0] + d[1] * d[1] + d[2] * d[2] - (Fraction(w) - we)])
+    det = Fraction(0)
+    for col in range(4):  # expansion along the last column
+        minor = [[r[k] for k in range(3)] for i, r in enumerate(rows) if i != col]
+        det += (-1) ** (col + 3) * rows[col][3] * _det3(minor)
+    return -_sign(det)
+
+
 def _orient3d_expansion_call(*coordinates):
-    return int(orient3d_expansion(*(float(x) for x in coordinates)))
+    c = [float(x) for x in coordinates]
+    return orient3d_rational(*c) if _rational_first() else int(orient3d_expansion(*c))
 
 
 def _power_test_expansion_call(*coordinates):
-    return int(power_test_expansion(*(float(x) for x in coordinates)))
+    c = [float(x) for x in coordinates]
+    return power_test_rational(*c) if _rational_first() else int(power_test_expansion(*c))
