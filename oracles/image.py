@@ -1,6 +1,7 @@
 """LabeledImage: the oracle of a segmented volume (label map plus voxel-to-world affine)."""
 from __future__ import annotations
 
+import inspect
 import logging
 import os
 
@@ -66,18 +67,15 @@ THICKNESS_MAX_BOXES = 512
 THICKNESS_BOX_RATIO = 1.0
 
 
-#: The keyword options of :class:`LabeledImage` and their defaults.
-_CONSTRUCTOR_DEFAULTS = {"spacing": None, "origin": None, "direction": None, "background": 0,
-                         "interpolation": "linear", "smooth": None, "preserve_volumes": None}
-
-
 def _constructor_options(kwargs: dict) -> dict:
     """The constructor's keyword options: the defaults, updated by ``kwargs`` (a TypeError for
     a name the constructor does not take, as the constructor itself would raise)."""
-    unknown = sorted(set(kwargs) - set(_CONSTRUCTOR_DEFAULTS))
+    defaults = {name: p.default for name, p in inspect.signature(LabeledImage.__init__).parameters.items()
+                if p.kind is inspect.Parameter.KEYWORD_ONLY}
+    unknown = sorted(set(kwargs) - set(defaults))
     if unknown:
         raise TypeError(f"LabeledImage got an unexpected keyword argument {unknown[0]!r}")
-    return {**_CONSTRUCTOR_DEFAULTS, **kwargs}
+    return {**defaults, **kwargs}
 
 
 class LabeledImage(Oracle):
@@ -727,17 +725,6 @@ class LabeledImage(Oracle):
 LABEL_TABLE_MAX = 1 << 20
 
 
-def _byte_labels(array: np.ndarray) -> np.ndarray | None:
-    """``array`` as C-contiguous uint8 when every label fits in a byte (itself when it already is
-    one), else None."""
-    array = np.asarray(array)
-    if array.dtype == np.uint8:
-        return np.ascontiguousarray(array)
-    if array.size and 0 <= int(array.min()) and int(array.max()) <= np.iinfo(np.uint8).max:
-        return array.astype(np.uint8)
-    return None
-
-
 def label_statistics(array: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Non-zero labels, their voxel counts and interface face counts, in one pass over the voxels.
 
@@ -756,9 +743,9 @@ def label_statistics(array: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndar
         ``faces[d, m]``: voxel faces normal to axis ``d`` between label ``values[m]`` and another
         label or the outside of the image.
     """
-    grid = np.asarray(array)
-    compact = _byte_labels(grid)  # (a quarter of the pass's reads; one compilation of it)
-    return _typed_label_statistics(compact if compact is not None else np.ascontiguousarray(grid, dtype=np.int32))
+    # as the oracle keeps it (oracles.base.label_grid): bytes where the labels fit, a quarter of
+    # the pass's reads and one compilation of it
+    return _typed_label_statistics(label_grid(array, "array", allow_empty=True))
 
 
 def _typed_label_statistics(grid: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
