@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 
 from imgmesh.delaunay import Triangulation
+from imgmesh.delaunay.triangulation import SPLIT_MIN_POINTS
 
 from test_delaunay_checks import check_triangulation
 
@@ -231,10 +232,11 @@ def test_undo_relocate_restores_the_triangulation(kind):
 @pytest.mark.parametrize("kind", ["random", "lattice"])
 def test_insert_points_with_hints_is_the_same_triangulation(kind):
     """Locating each point from a hint tet (live, dead, far away or -1) builds the triangulation
-    built without hints: exactly the same arrays for points in general position inside the
-    hull (as refinement's are, inside its box of far corners), the same (exactly checked) tets
-    on a lattice, where a point can lie on several tets' faces, and for points outside the
-    hull, which any hull face that sees them locates."""
+    built without hints: the same (exactly checked) tets, for points in general position (a
+    hinted batch this large is inserted in two halves of space first, which numbers the new
+    tets in another order; a smaller one gives exactly the same arrays), on a lattice, where
+    a point can lie on several tets' faces, and for points outside the hull, which any hull
+    face that sees them locates."""
     rng = np.random.default_rng(5)
     if kind == "random":
         corners = np.array([[x, y, z] for x in (-1.0, 2.0) for y in (-1.0, 2.0) for z in (-1.0, 2.0)])
@@ -250,12 +252,17 @@ def test_insert_points_with_hints_is_the_same_triangulation(kind):
     assert (~hinted.tet_alive[hints[hints >= 0]]).any()  # some hints are dead slots
     np.testing.assert_array_equal(hinted.insert_points(more, hints=hints), plain.insert_points(more))
     check_triangulation(hinted, hinted.points)
+
+    def tets(tri):
+        return sorted(map(tuple, np.sort(tri.tet_vertices[tri.tet_alive], axis=1).tolist()))
+    assert tets(hinted) == tets(plain)
     if kind == "random":
-        np.testing.assert_array_equal(hinted.tet_vertices, plain.tet_vertices)
-        np.testing.assert_array_equal(hinted.tet_neighbors, plain.tet_neighbors)
-    else:
-        def tets(tri):
-            return sorted(map(tuple, np.sort(tri.tet_vertices[tri.tet_alive], axis=1).tolist()))
-        assert tets(hinted) == tets(plain)
+        # a smaller hinted batch, one point after the other: the very same arrays
+        few_plain, few_hinted = Triangulation.from_points(first), Triangulation.from_points(first)
+        few = more[: SPLIT_MIN_POINTS - 1]
+        np.testing.assert_array_equal(few_hinted.insert_points(few, hints=hints[: len(few)]),
+                                      few_plain.insert_points(few))
+        np.testing.assert_array_equal(few_hinted.tet_vertices, few_plain.tet_vertices)
+        np.testing.assert_array_equal(few_hinted.tet_neighbors, few_plain.tet_neighbors)
     with pytest.raises(ValueError, match="hints"):
         hinted.insert_points(more[:3], hints=np.zeros(2, np.int64))

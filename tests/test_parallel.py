@@ -11,6 +11,7 @@ import pytest
 
 import imgmesh
 from imgmesh import _geometry
+from imgmesh.delaunay import _insert
 from imgmesh.errors import MeshingError
 from imgmesh.parallel import check_threads, limited_threads
 from oracles import _kernels as OK
@@ -121,6 +122,57 @@ def test_parallel_circumspheres_equal_serial():
             np.testing.assert_array_equal(x, y)
 
 
+def _canonical_tets(tri):
+    return sorted(map(tuple, np.sort(tri.tet_vertices[tri.tet_alive], axis=1).tolist()))
+
+
+@pytest.mark.parametrize("kind", ["random", "lattice"])
+def test_split_insertion_is_serial_insertion(kind, monkeypatch):
+    """A hinted batch inserted in two halves of space (then the points neither half could take,
+    one after the other) is the triangulation serial insertion gives, exactly (the same tets,
+    checked in integers), and the same arrays on 1 and 2 threads. In general position most
+    points are inserted by the halves; on a lattice every cavity search meets a degenerate
+    power test, which the halves leave to the serial pass."""
+    from imgmesh.delaunay import Triangulation
+    from imgmesh.delaunay import triangulation as T
+    from test_delaunay_checks import check_triangulation
+
+    rng = np.random.default_rng(13)
+    if kind == "random":
+        corners = np.array([[x, y, z] for x in (-1.0, 2.0) for y in (-1.0, 2.0) for z in (-1.0, 2.0)])
+        first, more = np.vstack([corners, rng.random((2000, 3))]), rng.random((1500, 3))
+    else:
+        grid = np.stack(np.meshgrid(*[np.arange(9.0)] * 3, indexing="ij"), -1).reshape(-1, 3)
+        rng.shuffle(grid)
+        first, more = grid[:200], grid[200:]
+
+    def build(split, threads):
+        monkeypatch.setattr(T, "SPLIT_MIN_POINTS", 256 if split else 10 ** 9)
+        tri = Triangulation.from_points(first)
+        tri.track_changes(True)
+        hints = np.array([tri.locate(p) for p in more], np.int64)
+        with limited_threads(threads):
+            ids = tri.insert_points(more, hints=hints)
+        return tri, ids, tri.pop_changed()
+
+    serial, serial_ids, serial_changed = build(False, 1)
+    runs = [build(True, threads) for threads in ((1, 2) if numba.config.NUMBA_NUM_THREADS >= 2 else (1,))]
+    for tri, ids, changed in runs:
+        check_triangulation(tri, tri.points)
+        np.testing.assert_array_equal(ids, serial_ids)
+        assert _canonical_tets(tri) == _canonical_tets(serial)
+        # the tets created, as change tracking reports them: the same tets
+        assert sorted(map(tuple, np.sort(tri.tet_vertices[changed], axis=1).tolist())) == \
+            sorted(map(tuple, np.sort(serial.tet_vertices[serial_changed], axis=1).tolist()))
+        assert np.all(tri.tet_alive[tri.vertex_tet[tri.vertex_status == 0]])
+    n, by_halves = runs[0][0]._split_stats
+    assert n == len(more)
+    assert by_halves > n // 2 if kind == "random" else by_halves == 0
+    for tri, _, _ in runs[1:]:
+        for name in ("tet_vertices", "tet_neighbors", "tet_alive", "vertex_tet", "vertex_status"):
+            np.testing.assert_array_equal(getattr(tri, name), getattr(runs[0][0], name), err_msg=name)
+
+
 def test_thread_option_is_checked_and_restored():
     before = numba.get_num_threads()
     for bad in (0, -1, 1.5, True, "2", numba.config.NUMBA_NUM_THREADS + 1):
@@ -150,7 +202,7 @@ def test_one_and_two_threads_give_identical_meshes(monkeypatch):
     one = imgmesh.mesh(image, threads=1, **criteria)
     assert numba.get_num_threads() == before and one.info["threads"] == 1
 
-    calls = {"labels": 0, "bisect": 0, "spheres": 0}
+    calls = {"labels": 0, "bisect": 0, "spheres": 0, "split insertion": 0}
 
     def counted(name, kernel):
         def call(*args):
@@ -164,6 +216,7 @@ def test_one_and_two_threads_give_identical_meshes(monkeypatch):
     monkeypatch.setattr(OK, "labels_linear_parallel", counted("labels", OK.labels_linear_parallel))
     monkeypatch.setattr(OK, "bisect_linear_parallel", counted("bisect", OK.bisect_linear_parallel))
     monkeypatch.setattr(_geometry, "tet_geometry_parallel", counted("spheres", _geometry.tet_geometry_parallel))
+    monkeypatch.setattr(_insert, "insert_sides_parallel", counted("split insertion", _insert.insert_sides_parallel))
     two = imgmesh.mesh(image, threads=2, **criteria)
     assert numba.get_num_threads() == before and two.info["threads"] == 2
     assert min(calls.values()) > 0, calls

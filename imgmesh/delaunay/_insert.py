@@ -31,10 +31,13 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from numba import prange
+
 from ._predicates import (
     orient3d,
     orient3d_filter,
     power_test,
+    power_test_filter,
     sos_perturbation,
 )
 
@@ -53,6 +56,7 @@ R_HIDDEN = 1
 R_DUPLICATE = 2
 R_NEED_TETS = -1
 R_NEED_WORK = -2
+R_DEFER = -3  # (split insertion: the point is left to the serial pass)
 
 # meta slots
 M_USED = 0  # high-water mark of tetrahedron slots
@@ -190,16 +194,41 @@ def any_alive(alive, meta):
     return -1
 
 
+@njit(cache=True, no_cpython_wrapper=True)
+def on_side(pts, tv, t, axis, split, side):
+    """Whether tet ``t`` lies in half-space ``side`` of the split insertion: four finite
+    vertices, each with coordinate ``axis`` below ``split`` (side 0) or at least ``split``
+    (side 1)."""
+    for i in range(4):
+        u = tv[t, i]
+        if u < 0:
+            return False
+        if (pts[u, axis] >= split) != (side == 1):
+            return False
+    return True
+
+
 # --------------------------------------------------------------------------------------------
 # point location: stochastic visibility walk
 # --------------------------------------------------------------------------------------------
 @njit(cache=True)
-def locate(pts, tv, tn, alive, meta, px, py, pz, hint):
+def locate(pts, tv, tn, alive, meta, px, py, pz, hint, axis, split, side):
     """A live tetrahedron whose closure contains ``p``; an infinite one (whose hull face sees
-    ``p`` strictly) when ``p`` is outside the convex hull.  ``-1`` if there is no tetrahedron."""
+    ``p`` strictly) when ``p`` is outside the convex hull.  ``-1`` if there is no tetrahedron.
+
+    With ``side`` 0 or 1 (the split insertion, :func:`insert_side`) the walk starts from
+    ``hint`` or ``meta[M_LAST]`` and stays on tets of that side (:func:`on_side`), and an
+    orientation the filter cannot decide is not computed exactly: it returns ``-2`` instead
+    (the point is left to the serial pass). ``side`` -1: the whole triangulation."""
     used = meta[M_USED]
     t = hint
-    if t < 0 or t >= used or not alive[t]:
+    if side >= 0:
+        # (the side is checked before ``alive``: a row of the other side may be rewritten)
+        if t < 0 or t >= used or not on_side(pts, tv, t, axis, split, side) or not alive[t]:
+            t = meta[M_LAST]
+            if t < 0 or t >= used or not on_side(pts, tv, t, axis, split, side) or not alive[t]:
+                return -2
+    elif t < 0 or t >= used or not alive[t]:
         t = meta[M_LAST]
         if t < 0 or t >= used or not alive[t]:
             t = any_alive(alive, meta)
@@ -250,6 +279,16 @@ def locate(pts, tv, tn, alive, meta, px, py, pz, hint):
             if o == 2:
                 unsure |= 1 << f
                 n_unsure += 1
+        if side >= 0:
+            if not moved and n_unsure > 0:
+                meta[M_RNG] = rng
+                return -2
+            if moved and not on_side(pts, tv, np.int64(t), axis, split, side):
+                meta[M_RNG] = rng
+                return -2
+            if not moved:
+                break
+            continue
         if not moved and n_unsure > 0:
             for s in range(4):
                 f = (r + s) & 3
@@ -280,11 +319,14 @@ def locate(pts, tv, tn, alive, meta, px, py, pz, hint):
 # cavity search (no mutation of the triangulation)
 # --------------------------------------------------------------------------------------------
 @njit(cache=True, no_cpython_wrapper=True)
-def find_cavity(pts, wts, rank, tv, tn, alive, mark, meta, cav, bnd, px, py, pz, pw, pid, t):
+def find_cavity(pts, wts, rank, tv, tn, alive, mark, meta, cav, bnd, px, py, pz, pw, pid, t, axis, split, side):
     """Breadth-first conflict search from ``t`` (which must be in conflict).
 
     Fills ``cav[:ncav]`` with the conflicting tetrahedra and ``bnd[:nb]`` with the boundary faces
     encoded ``4 * tet + face``.  Returns ``(ncav, nb)``, or ``(R_NEED_WORK, 0)`` on overflow.
+    With ``side`` 0 or 1 (:func:`insert_side`) every tet the search reaches must lie on that
+    side and every power test must be decided by its filter; otherwise ``(R_DEFER, 0)``, with
+    the triangulation untouched. ``side`` -1: the whole triangulation.
     """
     stamp, ls = tet_stamp(meta, mark)
     w = cav.shape[0]
@@ -299,6 +341,8 @@ def find_cavity(pts, wts, rank, tv, tn, alive, mark, meta, cav, bnd, px, py, pz,
         i += 1
         for j in range(4):
             n = tn[c, j]
+            if side >= 0 and not on_side(pts, tv, np.int64(n), axis, split, side):
+                return R_DEFER, 0
             mn = mark[n]
             if mn == ls:
                 continue
@@ -309,7 +353,15 @@ def find_cavity(pts, wts, rank, tv, tn, alive, mark, meta, cav, bnd, px, py, pz,
                 vb = tv[n, 1]
                 vc = tv[n, 2]
                 vd = tv[n, 3]
-                if va >= 0 and vb >= 0 and vc >= 0 and vd >= 0:
+                if side >= 0:
+                    r = power_test_filter(pts[va, 0], pts[va, 1], pts[va, 2], wts[va],
+                                          pts[vb, 0], pts[vb, 1], pts[vb, 2], wts[vb],
+                                          pts[vc, 0], pts[vc, 1], pts[vc, 2], wts[vc],
+                                          pts[vd, 0], pts[vd, 1], pts[vd, 2], wts[vd], px, py, pz, pw)
+                    if r == 2:
+                        return R_DEFER, 0
+                    conflict = r > 0
+                elif va >= 0 and vb >= 0 and vc >= 0 and vd >= 0:
                     r = power_test(pts[va, 0], pts[va, 1], pts[va, 2], wts[va],
                                    pts[vb, 0], pts[vb, 1], pts[vb, 2], wts[vb],
                                    pts[vc, 0], pts[vc, 1], pts[vc, 2], wts[vc],
@@ -375,7 +427,7 @@ def find_cavity(pts, wts, rank, tv, tn, alive, mark, meta, cav, bnd, px, py, pz,
 def _classify(pts, wts, rank, vstat, tv, tn, alive, meta, px, py, pz, pw, pid, hint):
     """Locate ``p`` and classify it: returns ``(status, t)`` with status ``R_INSERTED`` (``t`` in
     conflict), ``R_DUPLICATE`` (``t`` = the existing vertex) or ``R_HIDDEN``."""
-    t = locate(pts, tv, tn, alive, meta, px, py, pz, hint)
+    t = locate(pts, tv, tn, alive, meta, px, py, pz, hint, np.int64(0), 0.0, np.int64(-1))
     if is_finite(tv, t):
         for i in range(4):
             u = tv[t, i]
@@ -395,7 +447,7 @@ def conflict_region(pts, wts, rank, vstat, tv, tn, alive, mark, meta, cav, bnd,
     if st != R_INSERTED:
         return 0
     ncav, nb = find_cavity(pts, wts, rank, tv, tn, alive, mark, meta, cav, bnd,
-                           px, py, pz, pw, pid, t)
+                           px, py, pz, pw, pid, t, np.int64(0), 0.0, np.int64(-1))
     return ncav
 
 
@@ -565,7 +617,7 @@ def insert_vertex(pts, wts, rank, vstat, vtet, vmark, tv, tn, alive, mark, meta,
         meta[M_NHIDDEN] += 1
         return R_HIDDEN, t
     ncav, nb = find_cavity(pts, wts, rank, tv, tn, alive, mark, meta, cav, bnd,
-                           px, py, pz, pw, pid, t)
+                           px, py, pz, pw, pid, t, np.int64(0), 0.0, np.int64(-1))
     if ncav < 0:
         return R_NEED_WORK, 0
     if hkey.shape[0] < 4 * nb or newt.shape[0] < nb:
@@ -575,6 +627,22 @@ def insert_vertex(pts, wts, rank, vstat, vtet, vmark, tv, tn, alive, mark, meta,
     fill_cavity(tv, tn, alive, meta, vstat, vtet, vmark, cav, ncav, bnd, nb, newt,
                 hkey, hval, hstamp, v)
     return R_INSERTED, newt[0]
+
+
+@njit(cache=True, no_cpython_wrapper=True)
+def log_new(log, meta, newt):
+    """Append the last insertion's new tets (``newt[:meta[M_NNEW]]``) to the creation ``log``
+    from ``meta[M_NLOG]`` on; once it would overflow, ``meta[M_NLOG]`` becomes -1 for good."""
+    n = meta[M_NLOG]
+    if n < 0:
+        return
+    m = meta[M_NNEW]
+    if n + m > log.shape[0]:
+        meta[M_NLOG] = -1
+    else:
+        for q in range(m):
+            log[n + q] = newt[q]
+        meta[M_NLOG] = n + m
 
 
 @njit(cache=True)
@@ -602,13 +670,166 @@ def insert_many(pts, wts, rank, vstat, vtet, vmark, tv, tn, alive, mark, meta,
         if st < 0:
             return i, st
         out[i] = info if st == R_DUPLICATE else v
-        if logging and st == R_INSERTED and meta[M_NLOG] >= 0:
-            n = meta[M_NLOG]
-            m = meta[M_NNEW]
-            if n + m > log.shape[0]:
-                meta[M_NLOG] = -1
-            else:
-                for q in range(m):
-                    log[n + q] = newt[q]
-                meta[M_NLOG] = n + m
+        if logging and st == R_INSERTED:
+            log_new(log, meta, newt)
     return order.shape[0], 0
+
+
+# --------------------------------------------------------------------------------------------
+# split insertion: a batch in two half-spaces, the two inserted side by side
+# --------------------------------------------------------------------------------------------
+# A batch is split at a plane ``coordinate axis == split``. Side 0 inserts its points (those
+# below the plane) one after the other, side 1 the others, each touching only tets whose four
+# vertices are on its side (``on_side``): the walk, every tet of the cavity and every tet
+# across its boundary. A point whose walk or cavity reaches another tet, or needs an exact
+# predicate, is left for the serial pass after both sides (``R_DEFER``). So neither side reads
+# anything the other writes (the other side's rows, old or new, hold only vertices of its own
+# side, which ``on_side`` rejects before anything else is read from them, and tets across the
+# plane are never changed), each side allocates from a pool of fresh rows of its own and uses
+# its own stamps, and the result is the same whether the sides run one after the other or at
+# once. The triangulation is the same set of simplices as serial insertion gives (Delaunay
+# triangulations in general position are unique; every degenerate test goes to the serial
+# pass, which perturbs symbolically by the vertices' ranks).
+@njit(cache=True, no_cpython_wrapper=True)
+def _classify_side(pts, wts, tv, tn, alive, meta, px, py, pz, pw, hint, axis, split, side):
+    """:func:`_classify` on one side: ``(R_INSERTED, t)``, ``(R_DUPLICATE, vertex)`` or
+    ``(R_DEFER, 0)`` (the walk left the side, or a predicate needs an exact stage)."""
+    t = locate(pts, tv, tn, alive, meta, px, py, pz, hint, axis, split, side)
+    if t < 0:
+        return R_DEFER, 0
+    for i in range(4):
+        u = tv[t, i]
+        if pts[u, 0] == px and pts[u, 1] == py and pts[u, 2] == pz:
+            return R_DUPLICATE, u
+    a = tv[t, 0]
+    b = tv[t, 1]
+    c = tv[t, 2]
+    d = tv[t, 3]
+    r = power_test_filter(pts[a, 0], pts[a, 1], pts[a, 2], wts[a], pts[b, 0], pts[b, 1], pts[b, 2], wts[b],
+                          pts[c, 0], pts[c, 1], pts[c, 2], wts[c], pts[d, 0], pts[d, 1], pts[d, 2], wts[d],
+                          px, py, pz, pw)
+    if r != 1:
+        return R_DEFER, 0
+    return R_INSERTED, t
+
+
+@njit(cache=True, no_cpython_wrapper=True)
+def insert_side(pts, wts, rank, vstat, vtet, vmark, tv, tn, alive, mark, meta, cav, bnd, newt, hkey, hval,
+                hstamp, order, sides, side, axis, split, hints, out, deferred, log):
+    """Insert, one after the other, the points ``order[i]`` with ``sides[i] == side`` that stay
+    on that side (see the notes above); the others get ``deferred[i] = True``.
+
+    ``meta`` is this side's copy of the scalars: its free list is its pool of rows (and the
+    rows its cavities free), ``M_USED`` the capacity (no other row is taken), its stamps a
+    range of its own. ``hints[i]`` is the tet to locate from (-1: the side's last new tet); the
+    caller gives only tets alive before the split (a row of the other side's pool is never a
+    hint: its old contents could pass for a tet of this side while that side rewrites it). ``out[i]`` gets the vertex id
+    (the existing vertex for a duplicate); the tets created are appended to ``log`` from
+    ``meta[M_NLOG]`` on (-1 once it is full), as :func:`insert_many` does. Unweighted
+    triangulations only (no vertex becomes hidden).
+    """
+    logging = log.shape[0] > 0
+    hinted = hints.shape[0] > 0
+    for i in range(order.shape[0]):
+        if sides[i] != side:
+            continue
+        v = order[i]
+        px = pts[v, 0]
+        py = pts[v, 1]
+        pz = pts[v, 2]
+        pw = wts[v]
+        hint = meta[M_LAST]
+        if hinted and hints[i] >= 0:
+            hint = hints[i]
+        st, t = _classify_side(pts, wts, tv, tn, alive, meta, px, py, pz, pw, hint, axis, split, side)
+        if st == R_DEFER:
+            deferred[i] = True
+            continue
+        if st == R_DUPLICATE:
+            vstat[v] = V_DUPLICATE
+            vtet[v] = -1
+            out[i] = t
+            continue
+        ncav, nb = find_cavity(pts, wts, rank, tv, tn, alive, mark, meta, cav, bnd, px, py, pz, pw, rank[v], t,
+                               axis, split, side)
+        if ncav < 0 or hkey.shape[0] < 4 * nb or newt.shape[0] < nb or free_slots(tv, meta) < nb:
+            deferred[i] = True
+            continue
+        meta[M_NCAV] = 0
+        meta[M_NNEW] = 0
+        fill_cavity(tv, tn, alive, meta, vstat, vtet, vmark, cav, ncav, bnd, nb, newt, hkey, hval, hstamp, v)
+        out[i] = v
+        if logging:
+            log_new(log, meta, newt)
+
+
+@njit(cache=True)
+def insert_sides(pts, wts, rank, vstat, vtet, vmark, tv, tn, alive, mark, metas, cav, bnd, newt, hkey, hval,
+                 hstamp, order, sides, axis, split, hints, out, deferred, logs):
+    """Both sides of a split insertion, one after the other (:func:`insert_side`; row ``s`` of
+    ``metas``, of the work arrays and of ``logs`` is side ``s``'s)."""
+    for s in range(2):
+        insert_side(pts, wts, rank, vstat, vtet, vmark, tv, tn, alive, mark, metas[s], cav[s], bnd[s], newt[s],
+                    hkey[s], hval[s], hstamp[s], order, sides, s, axis, split, hints, out, deferred,
+                    logs[s])
+
+
+@njit(cache=True, parallel=True)
+def insert_sides_parallel(pts, wts, rank, vstat, vtet, vmark, tv, tn, alive, mark, metas, cav, bnd, newt, hkey,
+                          hval, hstamp, order, sides, axis, split, hints, out, deferred, logs):
+    """:func:`insert_sides` with the two sides on numba's threads (identical arrays)."""
+    for s in prange(2):
+        insert_side(pts, wts, rank, vstat, vtet, vmark, tv, tn, alive, mark, metas[s], cav[s], bnd[s], newt[s],
+                    hkey[s], hval[s], hstamp[s], order, sides, s, axis, split, hints, out, deferred,
+                    logs[s])
+
+
+@njit(cache=True)
+def split_pools(tn, alive, meta, metas, sizes, stamp_span):
+    """Prepare the two sides of a split insertion: side ``s`` gets ``sizes[s]`` rows of its own
+    as its free list (chained through ``tn[:, 0]``): rows of the free list first, then fresh
+    rows from ``meta[M_USED]`` on (the caller made room). Each side's ``M_USED`` is the capacity
+    (so it takes no other row), its stamps start at ``meta[M_STAMP] + s * stamp_span``, and it
+    has its own random walk state, no last tet and an empty log."""
+    cap = tn.shape[0]
+    for s in range(2):
+        for k in range(META_SIZE):
+            metas[s, k] = meta[k]
+        head = -1
+        for q in range(sizes[s]):
+            t = alloc_tet(tn, alive, meta)  # (a free row, else a fresh one)
+            alive[t] = False
+            tn[t, 0] = head
+            head = t
+        metas[s, M_FREE] = head
+        metas[s, M_NFREE] = sizes[s]
+        metas[s, M_USED] = cap
+        metas[s, M_STAMP] = meta[M_STAMP] + s * stamp_span
+        metas[s, M_RNG] = meta[M_RNG] + _LCG_C * (s + 1)
+        metas[s, M_LAST] = -1
+        metas[s, M_NALIVE] = 0
+        metas[s, M_NHIDDEN] = 0
+        metas[s, M_NLOG] = 0
+
+
+@njit(cache=True)
+def merge_sides(tn, meta, metas):
+    """After a split insertion: the rows left in each side's free list join the free list
+    (side 1's, then side 0's in front), the live-tet count and the stamps follow the sides,
+    and the last tet is side 0's (side 1's when side 0 made none)."""
+    for s in (1, 0):
+        head = metas[s, M_FREE]
+        if head < 0:
+            continue
+        tail = head
+        while tn[tail, 0] >= 0:
+            tail = tn[tail, 0]
+        tn[tail, 0] = meta[M_FREE]
+        meta[M_FREE] = head
+        meta[M_NFREE] += metas[s, M_NFREE]
+    meta[M_NALIVE] += metas[0, M_NALIVE] + metas[1, M_NALIVE]
+    meta[M_STAMP] = max(metas[0, M_STAMP], metas[1, M_STAMP])
+    if metas[0, M_LAST] >= 0:
+        meta[M_LAST] = metas[0, M_LAST]
+    elif metas[1, M_LAST] >= 0:
+        meta[M_LAST] = metas[1, M_LAST]

@@ -476,14 +476,11 @@ def _power_test_dd(ax, ay, az, aw, bx, by, bz, bw, cx, cy, cz, cw, dx, dy, dz, d
     return 2
 
 
-@njit(cache=True)
-def power_test(ax, ay, az, aw, bx, by, bz, bw, cx, cy, cz, cw, dx, dy, dz, dw,
+@njit(cache=True, no_cpython_wrapper=True)
+def _power_det(ax, ay, az, aw, bx, by, bz, bw, cx, cy, cz, cw, dx, dy, dz, dw,
                ex, ey, ez, ew):
-    """Exact unperturbed power test: +1 if ``e`` is in conflict with ``(a, b, c, d)``.
-
-    ``(a, b, c, d)`` must be positively oriented; ``*w`` are the weights.  Zero when ``e`` lies
-    on the orthosphere.  See the module docstring for the derivation of the filter bound.
-    """
+    """The power test's floating-point determinant and its permanent ``(det, perm)``: the sign
+    of ``det`` is certain when ``|det| > _POW_BOUND * perm`` (the filter of :func:`power_test`)."""
     xa = ax - ex
     ya = ay - ey
     za = az - ez
@@ -549,13 +546,44 @@ def power_test(ax, ay, az, aw, bx, by, bz, bw, cx, cy, cz, cw, dx, dy, dz, dw,
 
     det = (lb * m_acd + ld * m_abc) - (la * m_bcd + lc * m_abd)
     perm = (plb * p_acd + pld * p_abc) + (pla * p_bcd + plc * p_abd)
+    return det, perm
+
+
+@njit(cache=True, no_cpython_wrapper=True)
+def _power_sign(det, perm):
+    """The power test's sign from its filter (:func:`_power_det`): +1 (conflict) / -1 when
+    certain, 2 when it needs the exact stages."""
     bound = _POW_BOUND * perm
     if det > bound:
         return -1
     if -det > bound:
         return 1
+    return 2
+
+
+@njit(cache=True)
+def power_test(ax, ay, az, aw, bx, by, bz, bw, cx, cy, cz, cw, dx, dy, dz, dw,
+               ex, ey, ez, ew):
+    """Exact unperturbed power test: +1 if ``e`` is in conflict with ``(a, b, c, d)``.
+
+    ``(a, b, c, d)`` must be positively oriented; ``*w`` are the weights.  Zero when ``e`` lies
+    on the orthosphere.  See the module docstring for the derivation of the filter bound.
+    """
+    det, perm = _power_det(ax, ay, az, aw, bx, by, bz, bw, cx, cy, cz, cw, dx, dy, dz, dw, ex, ey, ez, ew)
+    s = _power_sign(det, perm)
+    if s != 2:
+        return s
     return _power_test_slow(ax, ay, az, aw, bx, by, bz, bw, cx, cy, cz, cw, dx, dy, dz, dw,
                             ex, ey, ez, ew, det, perm)
+
+
+@njit(cache=True, no_cpython_wrapper=True)
+def power_test_filter(ax, ay, az, aw, bx, by, bz, bw, cx, cy, cz, cw, dx, dy, dz, dw,
+                      ex, ey, ez, ew):
+    """The floating-point filter of :func:`power_test` alone: +1 / -1 when it is certain, 2
+    when the sign needs the exact stages (which the split insertion leaves to serial code)."""
+    det, perm = _power_det(ax, ay, az, aw, bx, by, bz, bw, cx, cy, cz, cw, dx, dy, dz, dw, ex, ey, ez, ew)
+    return _power_sign(det, perm)
 
 
 @njit(cache=True)

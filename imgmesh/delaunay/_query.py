@@ -202,7 +202,7 @@ def check_hidden(pts, wts, rank, vstat, tv, tn, alive, meta, nv):
     for v in range(nv):
         if vstat[v] != V_HIDDEN:
             continue
-        t = locate(pts, tv, tn, alive, meta, pts[v, 0], pts[v, 1], pts[v, 2], -1)
+        t = locate(pts, tv, tn, alive, meta, pts[v, 0], pts[v, 1], pts[v, 2], -1, np.int64(0), 0.0, np.int64(-1))
         if in_conflict(pts, wts, rank, tv, tn, t, pts[v, 0], pts[v, 1], pts[v, 2], wts[v],
                        rank[v]):
             return v

@@ -62,6 +62,7 @@ from ..errors import TriangulationError
 from ..geometry import circumcenter_offsets
 from ._predicates import COORDINATE_MAX, COORDINATE_MIN, WEIGHT_MAX, WEIGHT_MIN
 from ._sort import brio_order
+from ..parallel import worth_threads
 
 # Creation log of a batch insertion: room for this many tets per point (a refinement point
 # creates about 20, some of which die again within the batch); batches larger than the log
@@ -69,6 +70,12 @@ from ._sort import brio_order
 LOG_PER_POINT = 48
 LOG_SLACK = 1024
 LOG_MIN_CAPACITY = 1 << 22
+#: Hinted batches of at least this many points are inserted in two halves of space first
+#: (:meth:`Triangulation._insert_split`); the halves run on numba's threads from this many.
+SPLIT_MIN_POINTS = 256
+SPLIT_PARALLEL_POINTS = 256
+#: Rows of its own each half may fill, per point (an insertion adds about six tets net).
+SPLIT_ROWS_PER_POINT = 10
 _NO_LOG = np.zeros(0, dtype=np.int32)
 _NO_HINTS = np.zeros(0, dtype=np.int64)
 
@@ -348,6 +355,8 @@ class Triangulation:
         self._track_logs: list[np.ndarray] = []
         self._track_mode = "log"
         self._flags = np.zeros(0, np.bool_)  # scratch flags per tet slot (_scratch)
+        self._split_work = None  # per-side work arrays of _insert_split
+        self._split_stats = (0, 0)  # points of the last split batch, and those its halves inserted
 
     # ---------------------------------------------------------------- storage management
     def _alloc_vertices(self, cap: int) -> None:
@@ -651,7 +660,15 @@ class Triangulation:
         """Insert stored vertices ``order`` (int64) one after the other; returns their ids
         (the existing vertex for duplicates). A non-empty ``log`` records the tets created,
         non-empty ``hints`` (int64, one per entry of ``order``) are tets to locate each from
-        (``_k.insert_many``)."""
+        (``_k.insert_many``). A large hinted batch of an unweighted triangulation is inserted
+        in two halves of space first (:meth:`_insert_split`)."""
+        if (order.shape[0] >= SPLIT_MIN_POINTS and hints.shape[0] == order.shape[0] and self.dimension_complete
+                and self._meta[_k.M_WEIGHTED] == 0):
+            return self._insert_split(order, log, hints)
+        return self._insert_serial(order, log, hints)
+
+    def _insert_serial(self, order: np.ndarray, log: np.ndarray, hints: np.ndarray) -> np.ndarray:
+        """:meth:`_insert_ids` one point after the other (``_k.insert_many``)."""
         res = order.copy()
         start = 0
         while start < order.shape[0]:
@@ -659,6 +676,67 @@ class Triangulation:
             start, code = _k.insert_many(*self._state, order, start, res, log, hints)
             if code < 0:
                 self._grow(code)
+        return res
+
+    def _insert_split(self, order: np.ndarray, log: np.ndarray, hints: np.ndarray) -> np.ndarray:
+        """Insert ``order`` as two halves of space side by side, then the points neither half
+        could insert alone, one after the other.
+
+        The batch is split at the median of its points' coordinate along the axis of their
+        largest extent; each side inserts its points in batch order touching only tets whose
+        four vertices are on its side (``_k.insert_side``, on numba's threads when there are
+        several: the arrays are the same either way), and a point whose walk or cavity crosses
+        the plane, or needs an exact predicate, is inserted after both sides, in batch order,
+        by the serial kernel. The triangulation is the one serial insertion gives.
+        """
+        n = order.shape[0]
+        res = order.copy()
+        meta = self._meta
+        used = int(meta[_k.M_USED])
+        # only tets alive now are hints: a dead row may join a side's pool (see _k.insert_side)
+        live = (hints >= 0) & (hints < used)
+        live[live] = self._alive[hints[live]]
+        side_hints = np.where(live, hints, -1)
+        coords = self._pts[order]
+        axis = int(np.argmax(coords.max(axis=0) - coords.min(axis=0)))
+        split = float(np.median(coords[:, axis]))
+        sides = (coords[:, axis] >= split).astype(np.int8)
+        n1 = int(sides.sum())
+        sizes = np.array([SPLIT_ROWS_PER_POINT * (n - n1) + 64, SPLIT_ROWS_PER_POINT * n1 + 64], np.int64)
+        fresh = int(sizes.sum()) - int(meta[_k.M_NFREE])  # (the pools take the free rows first)
+        if self._tv.shape[0] - used < fresh:
+            self._alloc_tets(max(2 * self._tv.shape[0], used + fresh + 64))
+        span = 2 * (n + 4)  # (each cavity search takes one stamp: two values)
+        if int(meta[_k.M_STAMP]) + 2 * span + 4 - int(meta[_k.M_MARKBASE]) > 2_000_000_000:
+            self._mark[:] = 0  # (as _k.tet_stamp does when the stamps reach the int32 range)
+            meta[_k.M_MARKBASE] = meta[_k.M_STAMP]
+        work = self._split_work
+        if work is None or work[0].shape[1] != self._cav.shape[0] or work[4].shape[1] != self._hkey.shape[0]:
+            work = self._split_work = tuple(np.zeros((2,) + a.shape, a.dtype) for a in
+                                            (self._cav, self._bnd, self._newt, self._hkey, self._hval, self._hstamp))
+        metas = np.zeros((2, _k.META_SIZE), np.int64)
+        _k.split_pools(self._tn, self._alive, meta, metas, sizes, span)
+        logs = np.empty((2, LOG_PER_POINT * max(n - n1, n1) + LOG_SLACK if log.shape[0] else 0), np.int32)
+        deferred = np.zeros(n, np.bool_)
+        kernel = _k.insert_sides_parallel if worth_threads(n, SPLIT_PARALLEL_POINTS) else _k.insert_sides
+        (pts, wts, rank, vstat, vtet, vmark, tv, tn, alive, mark) = self._state[:10]
+        kernel(pts, wts, rank, vstat, vtet, vmark, tv, tn, alive, mark, metas, *work, order, sides, axis, split,
+               side_hints, res, deferred, logs)
+        _k.merge_sides(self._tn, meta, metas)
+        if log.shape[0] and meta[_k.M_NLOG] >= 0:
+            at = int(meta[_k.M_NLOG])
+            made = [logs[s, : int(metas[s, _k.M_NLOG])] for s in range(2)]
+            if min(metas[:, _k.M_NLOG]) < 0 or at + sum(len(m) for m in made) > log.shape[0]:
+                meta[_k.M_NLOG] = -1  # (the caller then scans for the new tets)
+            else:
+                for m in made:
+                    log[at: at + len(m)] = m
+                    at += len(m)
+                meta[_k.M_NLOG] = at
+        later = np.flatnonzero(deferred)
+        if len(later):
+            res[later] = self._insert_serial(order[later], log, hints[later])
+        self._split_stats = (n, n - len(later))
         return res
 
     def insert(self, point, weight: float = 0.0, *, hint: int = -1) -> InsertResult:
@@ -988,7 +1066,7 @@ class Triangulation:
         if len(point) != 3:
             raise ValueError(f"point must have 3 coordinates, got {point!r}")
         return int(_k.locate(self._pts, self._tv, self._tn, self._alive, self._meta,
-                             float(point[0]), float(point[1]), float(point[2]), int(hint)))
+                             float(point[0]), float(point[1]), float(point[2]), int(hint), 0, 0.0, -1))
 
     def conflict_region(self, point, weight: float = 0.0, *, hint: int = -1) -> np.ndarray:
         """Tets that inserting ``(point, weight)`` would delete, without inserting it.
