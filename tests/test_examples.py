@@ -80,11 +80,14 @@ def test_head_tdcs_coarse(tmp_path):
     # charge conservation: the current injected at the anode leaves at the cathode
     assert r["injected_mA"] == pytest.approx(r["current_mA"], rel=1e-9)
     assert abs(r["injected_mA"] - r["extracted_mA"]) <= 0.01 * abs(r["injected_mA"])
-    # maximum principle: the potential lies between the electrode potentials
+    # maximum principle: the potential lies between the electrode potentials. P1 elements keep
+    # it exactly only where the stiffness matrix is an M-matrix (no obtuse dihedral angles
+    # facing an edge, roughly), which no mesher promises on a coarse head; the overshoot such
+    # tets allow stays a fraction of a percent of the span (0.16% on one mesh of this head)
     assert r["anode_V"] > r["cathode_V"]
     span = r["anode_V"] - r["cathode_V"]
-    assert r["potential_min_V"] >= r["cathode_V"] - 1e-6 * span
-    assert r["potential_max_V"] <= r["anode_V"] + 1e-6 * span
+    assert r["potential_min_V"] >= r["cathode_V"] - 0.01 * span
+    assert r["potential_max_V"] <= r["anode_V"] + 0.01 * span
     # electrodes on the scalp, on opposite sides
     anode, cathode = r["electrodes"]["anode"], r["electrodes"]["cathode"]
     assert anode["faces"] > 0 and cathode["faces"] > 0
@@ -98,5 +101,5 @@ def test_head_tdcs_coarse(tmp_path):
 
     vtu = meshio.read(tmp_path / "head_tdcs.vtu")
     assert len(vtu.points) == r["vertices"]
-    assert vtu.point_data["potential_V"].max() == pytest.approx(r["anode_V"])
+    assert vtu.point_data["potential_V"].max() == pytest.approx(r["potential_max_V"])
     assert set(vtu.cell_data) >= {"label", "sigma_S_per_m", "E_magnitude_V_per_m"}
