@@ -524,10 +524,14 @@ class Triangulation:
         hints : (N,) int array, optional
             A live tet near each point (-1: none), for instance one whose circumsphere holds
             it: each point is located from its hint instead of from the point inserted before
-            it, which shortens the walk. The triangulation is the same; for points strictly
-            inside one tet of the hull (the tet found either way) so are the arrays, while a
-            point on a face or outside the hull may be located in another of the tets that
-            hold or see it, which can change the order of the new tets.
+            it, which shortens the walk. The triangulation is the same. For a batch below
+            ``SPLIT_MIN_POINTS`` of points strictly inside one tet of the hull (the tet found
+            either way) so are the arrays, while a point on a face or outside the hull may be
+            located in another of the tets that hold or see it, which can change the order of
+            the new tets. A hinted batch of ``SPLIT_MIN_POINTS`` or more points of an unweighted
+            triangulation is inserted in two halves of space first (on numba's threads when
+            there are several, with the same arrays), which numbers the new tets in another
+            order than serial insertion.
 
         Returns
         -------
