@@ -173,6 +173,31 @@ def test_split_insertion_is_serial_insertion(kind, monkeypatch):
             np.testing.assert_array_equal(getattr(tri, name), getattr(runs[0][0], name), err_msg=name)
 
 
+def test_weighted_batches_are_not_split():
+    """A batch with a weighted point may hide vertices, which the halves do not handle: it is
+    inserted one point after the other: the same arrays as with the split turned off."""
+    from imgmesh.delaunay import Triangulation
+    from imgmesh.delaunay import triangulation as T
+
+    rng = np.random.default_rng(17)
+    first, more = rng.random((500, 3)), rng.random((400, 3))
+    weights = np.zeros(len(more))
+    weights[7] = 0.01
+    tris = []
+    for limit in (T.SPLIT_MIN_POINTS, 10 ** 9):
+        tri = Triangulation.from_points(first)
+        hints = np.array([tri.locate(p) for p in more], np.int64)
+        old, T.SPLIT_MIN_POINTS = T.SPLIT_MIN_POINTS, limit
+        try:
+            tri.insert_points(more, weights, hints=hints)
+        finally:
+            T.SPLIT_MIN_POINTS = old
+        tris.append(tri)
+    assert tris[0]._split_stats == (0, 0)  # never split
+    for name in ("tet_vertices", "tet_neighbors", "vertex_status"):
+        np.testing.assert_array_equal(getattr(tris[0], name), getattr(tris[1], name), err_msg=name)
+
+
 def test_thread_option_is_checked_and_restored():
     before = numba.get_num_threads()
     for bad in (0, -1, 1.5, True, "2", numba.config.NUMBA_NUM_THREADS + 1):

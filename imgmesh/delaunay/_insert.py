@@ -424,16 +424,29 @@ def find_cavity(pts, wts, rank, tv, tn, alive, mark, meta, cav, bnd, px, py, pz,
 
 
 @njit(cache=True, no_cpython_wrapper=True)
-def _classify(pts, wts, rank, vstat, tv, tn, alive, meta, px, py, pz, pw, pid, hint):
+def _classify(pts, wts, rank, vstat, tv, tn, alive, meta, px, py, pz, pw, pid, hint, axis, split, side):
     """Locate ``p`` and classify it: returns ``(status, t)`` with status ``R_INSERTED`` (``t`` in
-    conflict), ``R_DUPLICATE`` (``t`` = the existing vertex) or ``R_HIDDEN``."""
-    t = locate(pts, tv, tn, alive, meta, px, py, pz, hint, np.int64(0), 0.0, np.int64(-1))
+    conflict), ``R_DUPLICATE`` (``t`` = the existing vertex) or ``R_HIDDEN``. With ``side`` 0 or
+    1 (:func:`insert_side`) the walk stays on that side and the conflict test is the filter's:
+    ``(R_DEFER, 0)`` when either cannot decide."""
+    t = locate(pts, tv, tn, alive, meta, px, py, pz, hint, axis, split, side)
+    if side >= 0 and t < 0:
+        return R_DEFER, 0
     if is_finite(tv, t):
         for i in range(4):
             u = tv[t, i]
             if pts[u, 0] == px and pts[u, 1] == py and pts[u, 2] == pz:
                 return R_DUPLICATE, u
-        if not in_conflict(pts, wts, rank, tv, tn, t, px, py, pz, pw, pid):
+        if side >= 0:
+            a = tv[t, 0]
+            b = tv[t, 1]
+            c = tv[t, 2]
+            d = tv[t, 3]
+            if power_test_filter(pts[a, 0], pts[a, 1], pts[a, 2], wts[a], pts[b, 0], pts[b, 1], pts[b, 2], wts[b],
+                                 pts[c, 0], pts[c, 1], pts[c, 2], wts[c], pts[d, 0], pts[d, 1], pts[d, 2], wts[d],
+                                 px, py, pz, pw) != 1:
+                return R_DEFER, 0
+        elif not in_conflict(pts, wts, rank, tv, tn, t, px, py, pz, pw, pid):
             return R_HIDDEN, t
     return R_INSERTED, t
 
@@ -443,7 +456,8 @@ def conflict_region(pts, wts, rank, vstat, tv, tn, alive, mark, meta, cav, bnd,
                     px, py, pz, pw, pid, hint):
     """Tetrahedra that inserting ``p`` would delete: returns ``ncav`` (``cav[:ncav]``), ``0`` for
     duplicate or hidden points, or ``R_NEED_WORK``."""
-    st, t = _classify(pts, wts, rank, vstat, tv, tn, alive, meta, px, py, pz, pw, pid, hint)
+    st, t = _classify(pts, wts, rank, vstat, tv, tn, alive, meta, px, py, pz, pw, pid, hint,
+                      np.int64(0), 0.0, np.int64(-1))
     if st != R_INSERTED:
         return 0
     ncav, nb = find_cavity(pts, wts, rank, tv, tn, alive, mark, meta, cav, bnd,
@@ -589,12 +603,14 @@ def fill_cavity(tv, tn, alive, meta, vstat, vtet, vmark, cav, ncav, bnd, nb, new
 
 @njit(cache=True, inline="always")
 def insert_vertex(pts, wts, rank, vstat, vtet, vmark, tv, tn, alive, mark, meta,
-                  cav, bnd, newt, hkey, hval, hstamp, v, hint):
+                  cav, bnd, newt, hkey, hval, hstamp, v, hint, axis, split, side):
     """Insert vertex ``v`` (coordinates already in ``pts[v]``).
 
     Returns ``(status, info)``: ``(R_INSERTED, first new tet)``, ``(R_DUPLICATE, existing
     vertex)``, ``(R_HIDDEN, containing tet)``, or ``(R_NEED_TETS | R_NEED_WORK, 0)`` with the
-    triangulation unchanged.  Cavity in ``cav[:meta[M_NCAV]]``, new tets in
+    triangulation unchanged. With ``side`` 0 or 1 (:func:`insert_side`: the point stays on that
+    side of the split or is left alone) also ``(R_DEFER, 0)``, unchanged; ``side`` -1: the
+    whole triangulation.  Cavity in ``cav[:meta[M_NCAV]]``, new tets in
     ``newt[:meta[M_NNEW]]``; the deleted tets keep their ``tv`` rows until they are reused.
     """
     px = pts[v, 0]
@@ -606,7 +622,9 @@ def insert_vertex(pts, wts, rank, vstat, vtet, vmark, tv, tn, alive, mark, meta,
     meta[M_NCAV] = 0
     meta[M_NNEW] = 0
     pid = rank[v]
-    st, t = _classify(pts, wts, rank, vstat, tv, tn, alive, meta, px, py, pz, pw, pid, hint)
+    st, t = _classify(pts, wts, rank, vstat, tv, tn, alive, meta, px, py, pz, pw, pid, hint, axis, split, side)
+    if st == R_DEFER:
+        return R_DEFER, 0
     if st == R_DUPLICATE:
         vstat[v] = V_DUPLICATE
         vtet[v] = -1
@@ -617,9 +635,9 @@ def insert_vertex(pts, wts, rank, vstat, vtet, vmark, tv, tn, alive, mark, meta,
         meta[M_NHIDDEN] += 1
         return R_HIDDEN, t
     ncav, nb = find_cavity(pts, wts, rank, tv, tn, alive, mark, meta, cav, bnd,
-                           px, py, pz, pw, pid, t, np.int64(0), 0.0, np.int64(-1))
-    if ncav < 0:
-        return R_NEED_WORK, 0
+                           px, py, pz, pw, pid, t, axis, split, side)
+    if ncav < 0:  # (R_NEED_WORK, or R_DEFER on a side)
+        return ncav, 0
     if hkey.shape[0] < 4 * nb or newt.shape[0] < nb:
         return R_NEED_WORK, 0
     if free_slots(tv, meta) < nb:
@@ -666,7 +684,7 @@ def insert_many(pts, wts, rank, vstat, vtet, vmark, tv, tn, alive, mark, meta,
         if hinted and hints[i] >= 0:
             hint = hints[i]
         st, info = insert_vertex(pts, wts, rank, vstat, vtet, vmark, tv, tn, alive, mark, meta,
-                                 cav, bnd, newt, hkey, hval, hstamp, v, hint)
+                                 cav, bnd, newt, hkey, hval, hstamp, v, hint, np.int64(0), 0.0, np.int64(-1))
         if st < 0:
             return i, st
         out[i] = info if st == R_DUPLICATE else v
@@ -685,34 +703,11 @@ def insert_many(pts, wts, rank, vstat, vtet, vmark, tv, tn, alive, mark, meta,
 # predicate, is left for the serial pass after both sides (``R_DEFER``). So neither side reads
 # anything the other writes (the other side's rows, old or new, hold only vertices of its own
 # side, which ``on_side`` rejects before anything else is read from them, and tets across the
-# plane are never changed), each side allocates from a pool of fresh rows of its own and uses
-# its own stamps, and the result is the same whether the sides run one after the other or at
+# plane are never changed), each side allocates from a pool of rows of its own (taken from the
+# free list, then fresh) and uses its own stamps, and the result is the same whether the sides run one after the other or at
 # once. The triangulation is the same set of simplices as serial insertion gives (Delaunay
 # triangulations in general position are unique; every degenerate test goes to the serial
 # pass, which perturbs symbolically by the vertices' ranks).
-@njit(cache=True, no_cpython_wrapper=True)
-def _classify_side(pts, wts, tv, tn, alive, meta, px, py, pz, pw, hint, axis, split, side):
-    """:func:`_classify` on one side: ``(R_INSERTED, t)``, ``(R_DUPLICATE, vertex)`` or
-    ``(R_DEFER, 0)`` (the walk left the side, or a predicate needs an exact stage)."""
-    t = locate(pts, tv, tn, alive, meta, px, py, pz, hint, axis, split, side)
-    if t < 0:
-        return R_DEFER, 0
-    for i in range(4):
-        u = tv[t, i]
-        if pts[u, 0] == px and pts[u, 1] == py and pts[u, 2] == pz:
-            return R_DUPLICATE, u
-    a = tv[t, 0]
-    b = tv[t, 1]
-    c = tv[t, 2]
-    d = tv[t, 3]
-    r = power_test_filter(pts[a, 0], pts[a, 1], pts[a, 2], wts[a], pts[b, 0], pts[b, 1], pts[b, 2], wts[b],
-                          pts[c, 0], pts[c, 1], pts[c, 2], wts[c], pts[d, 0], pts[d, 1], pts[d, 2], wts[d],
-                          px, py, pz, pw)
-    if r != 1:
-        return R_DEFER, 0
-    return R_INSERTED, t
-
-
 @njit(cache=True, no_cpython_wrapper=True)
 def insert_side(pts, wts, rank, vstat, vtet, vmark, tv, tn, alive, mark, meta, cav, bnd, newt, hkey, hval,
                 hstamp, order, sides, side, axis, split, hints, out, deferred, log):
@@ -723,10 +718,10 @@ def insert_side(pts, wts, rank, vstat, vtet, vmark, tv, tn, alive, mark, meta, c
     rows its cavities free), ``M_USED`` the capacity (no other row is taken), its stamps a
     range of its own. ``hints[i]`` is the tet to locate from (-1: the side's last new tet); the
     caller gives only tets alive before the split (a row of the other side's pool is never a
-    hint: its old contents could pass for a tet of this side while that side rewrites it). ``out[i]`` gets the vertex id
-    (the existing vertex for a duplicate); the tets created are appended to ``log`` from
-    ``meta[M_NLOG]`` on (-1 once it is full), as :func:`insert_many` does. Unweighted
-    triangulations only (no vertex becomes hidden).
+    hint: its old contents could pass for a tet of this side while that side rewrites it).
+    ``out[i]`` gets the vertex id (the existing vertex for a duplicate); the tets created are
+    appended to ``log`` from ``meta[M_NLOG]`` on (-1 once it is full), as :func:`insert_many`
+    does. Unweighted triangulations and points only (no vertex becomes hidden).
     """
     logging = log.shape[0] > 0
     hinted = hints.shape[0] > 0
@@ -734,32 +729,16 @@ def insert_side(pts, wts, rank, vstat, vtet, vmark, tv, tn, alive, mark, meta, c
         if sides[i] != side:
             continue
         v = order[i]
-        px = pts[v, 0]
-        py = pts[v, 1]
-        pz = pts[v, 2]
-        pw = wts[v]
         hint = meta[M_LAST]
         if hinted and hints[i] >= 0:
             hint = hints[i]
-        st, t = _classify_side(pts, wts, tv, tn, alive, meta, px, py, pz, pw, hint, axis, split, side)
-        if st == R_DEFER:
+        st, info = insert_vertex(pts, wts, rank, vstat, vtet, vmark, tv, tn, alive, mark, meta,
+                                 cav, bnd, newt, hkey, hval, hstamp, v, hint, axis, split, side)
+        if st < 0:  # (left to the serial pass: off the side, undecided, or beyond the pool)
             deferred[i] = True
             continue
-        if st == R_DUPLICATE:
-            vstat[v] = V_DUPLICATE
-            vtet[v] = -1
-            out[i] = t
-            continue
-        ncav, nb = find_cavity(pts, wts, rank, tv, tn, alive, mark, meta, cav, bnd, px, py, pz, pw, rank[v], t,
-                               axis, split, side)
-        if ncav < 0 or hkey.shape[0] < 4 * nb or newt.shape[0] < nb or free_slots(tv, meta) < nb:
-            deferred[i] = True
-            continue
-        meta[M_NCAV] = 0
-        meta[M_NNEW] = 0
-        fill_cavity(tv, tn, alive, meta, vstat, vtet, vmark, cav, ncav, bnd, nb, newt, hkey, hval, hstamp, v)
-        out[i] = v
-        if logging:
+        out[i] = info if st == R_DUPLICATE else v
+        if logging and st == R_INSERTED:
             log_new(log, meta, newt)
 
 

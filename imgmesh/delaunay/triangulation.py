@@ -528,8 +528,8 @@ class Triangulation:
             ``SPLIT_MIN_POINTS`` of points strictly inside one tet of the hull (the tet found
             either way) so are the arrays, while a point on a face or outside the hull may be
             located in another of the tets that hold or see it, which can change the order of
-            the new tets. A hinted batch of ``SPLIT_MIN_POINTS`` or more points of an unweighted
-            triangulation is inserted in two halves of space first (on numba's threads when
+            the new tets. A hinted batch of ``SPLIT_MIN_POINTS`` or more unweighted points into an
+            unweighted triangulation is inserted in two halves of space first (on numba's threads when
             there are several, with the same arrays), which numbers the new tets in another
             order than serial insertion.
 
@@ -664,10 +664,10 @@ class Triangulation:
         """Insert stored vertices ``order`` (int64) one after the other; returns their ids
         (the existing vertex for duplicates). A non-empty ``log`` records the tets created,
         non-empty ``hints`` (int64, one per entry of ``order``) are tets to locate each from
-        (``_k.insert_many``). A large hinted batch of an unweighted triangulation is inserted
-        in two halves of space first (:meth:`_insert_split`)."""
+        (``_k.insert_many``). A large hinted batch of unweighted points into an unweighted
+        triangulation is inserted in two halves of space first (:meth:`_insert_split`)."""
         if (order.shape[0] >= SPLIT_MIN_POINTS and hints.shape[0] == order.shape[0] and self.dimension_complete
-                and self._meta[_k.M_WEIGHTED] == 0):
+                and self._meta[_k.M_WEIGHTED] == 0 and not self._wts[order].any()):
             return self._insert_split(order, log, hints)
         return self._insert_serial(order, log, hints)
 
@@ -786,7 +786,7 @@ class Triangulation:
         while True:
             if self._tv.shape[0] - self._meta[_k.M_USED] + self._meta[_k.M_NFREE] < 256:
                 self._reserve_tets(256)
-            st, info = _k.insert_vertex(*self._state, v, hint)
+            st, info = _k.insert_vertex(*self._state, v, hint, 0, 0.0, -1)
             if st >= 0:
                 break
             self._grow(st)
@@ -911,7 +911,7 @@ class Triangulation:
             return v
         while True:
             self._reserve_tets(256)
-            st, info = _k.insert_vertex(*self._state, v, hint)
+            st, info = _k.insert_vertex(*self._state, v, hint, 0, 0.0, -1)
             if st >= 0:
                 break
             self._grow(st)
@@ -984,7 +984,7 @@ class Triangulation:
             self._vtet[v] = -1
             while True:
                 self._reserve_tets(256)
-                st, info = _k.insert_vertex(*self._state, v, int(created[0]) if len(created) else -1)
+                st, info = _k.insert_vertex(*self._state, v, int(created[0]) if len(created) else -1, 0, 0.0, -1)
                 if st >= 0:
                     break
                 self._grow(st)
