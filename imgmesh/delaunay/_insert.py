@@ -216,7 +216,7 @@ def locate(pts, tv, tn, alive, meta, px, py, pz, hint, axis, split, side):
     """A live tetrahedron whose closure contains ``p``; an infinite one (whose hull face sees
     ``p`` strictly) when ``p`` is outside the convex hull.  ``-1`` if there is no tetrahedron.
 
-    With ``side`` 0 or 1 (the split insertion, :func:`insert_side`) the walk starts from
+    With ``side`` 0 or 1 (the split insertion, :func:`insert_many` with a side) the walk starts from
     ``hint`` or ``meta[M_LAST]`` and stays on tets of that side (:func:`on_side`), and an
     orientation the filter cannot decide is not computed exactly: it returns ``-2`` instead
     (the point is left to the serial pass). ``side`` -1: the whole triangulation."""
@@ -324,7 +324,7 @@ def find_cavity(pts, wts, rank, tv, tn, alive, mark, meta, cav, bnd, px, py, pz,
 
     Fills ``cav[:ncav]`` with the conflicting tetrahedra and ``bnd[:nb]`` with the boundary faces
     encoded ``4 * tet + face``.  Returns ``(ncav, nb)``, or ``(R_NEED_WORK, 0)`` on overflow.
-    With ``side`` 0 or 1 (:func:`insert_side`) every tet the search reaches must lie on that
+    With ``side`` 0 or 1 (:func:`insert_many` with a side) every tet the search reaches must lie on that
     side and every power test must be decided by its filter; otherwise ``(R_DEFER, 0)``, with
     the triangulation untouched. ``side`` -1: the whole triangulation.
     """
@@ -427,7 +427,7 @@ def find_cavity(pts, wts, rank, tv, tn, alive, mark, meta, cav, bnd, px, py, pz,
 def _classify(pts, wts, rank, vstat, tv, tn, alive, meta, px, py, pz, pw, pid, hint, axis, split, side):
     """Locate ``p`` and classify it: returns ``(status, t)`` with status ``R_INSERTED`` (``t`` in
     conflict), ``R_DUPLICATE`` (``t`` = the existing vertex) or ``R_HIDDEN``. With ``side`` 0 or
-    1 (:func:`insert_side`) the walk stays on that side and the conflict test is the filter's:
+    1 (:func:`insert_many` with a side) the walk stays on that side and the conflict test is the filter's:
     ``(R_DEFER, 0)`` when either cannot decide."""
     t = locate(pts, tv, tn, alive, meta, px, py, pz, hint, axis, split, side)
     if side >= 0 and t < 0:
@@ -608,7 +608,7 @@ def insert_vertex(pts, wts, rank, vstat, vtet, vmark, tv, tn, alive, mark, meta,
 
     Returns ``(status, info)``: ``(R_INSERTED, first new tet)``, ``(R_DUPLICATE, existing
     vertex)``, ``(R_HIDDEN, containing tet)``, or ``(R_NEED_TETS | R_NEED_WORK, 0)`` with the
-    triangulation unchanged. With ``side`` 0 or 1 (:func:`insert_side`: the point stays on that
+    triangulation unchanged. With ``side`` 0 or 1 (:func:`insert_many` with a side: the point stays on that
     side of the split or is left alone) also ``(R_DEFER, 0)``, unchanged; ``side`` -1: the
     whole triangulation.  Cavity in ``cav[:meta[M_NCAV]]``, new tets in
     ``newt[:meta[M_NNEW]]``; the deleted tets keep their ``tv`` rows until they are reused.
@@ -665,7 +665,8 @@ def log_new(log, meta, newt):
 
 @njit(cache=True)
 def insert_many(pts, wts, rank, vstat, vtet, vmark, tv, tn, alive, mark, meta,
-                cav, bnd, newt, hkey, hval, hstamp, order, start, out, log, hints):
+                cav, bnd, newt, hkey, hval, hstamp, order, start, out, log, hints, sides, side, axis, split,
+                deferred):
     """Insert ``order[start:]`` one after the other, each located from the previous one, or
     from ``hints[i]`` (int64, a tet near ``order[i]``'s point; -1: the previous one) when
     ``hints`` is not empty.
@@ -675,18 +676,35 @@ def insert_many(pts, wts, rank, vstat, vtet, vmark, tv, tn, alive, mark, meta,
     ``meta[M_NLOG]`` on (some of them may die again within the batch); once it is full,
     ``meta[M_NLOG]`` becomes -1 and logging stops (the caller then scans instead).
     Returns ``(next_index, code)``; ``code < 0`` asks the caller to grow and call again.
+
+    With ``side`` 0 or 1, one side of a split insertion (see the notes below): only the points
+    with ``sides[i] == side`` are inserted, each only if it stays on that side (``axis``,
+    ``split``), and the others of that side get ``deferred[i] = True`` (off the side, undecided
+    by the filters, or beyond the side's pool); it returns ``(order.shape[0], 0)``. ``meta`` is
+    then the side's copy of the scalars (:func:`split_pools`: its free list is its pool of rows,
+    and the rows its cavities free, ``M_USED`` its capacity, its stamps a range of its own), and
+    ``hints`` must hold only tets alive before the split (a row of the other side's pool is
+    never a hint: its old contents could pass for a tet of this side while that side rewrites
+    it). Unweighted triangulations and points only (no vertex becomes hidden). ``side`` -1 (with ``sides`` and
+    ``deferred`` empty): the whole triangulation. (One kernel for both: the insertion inlined
+    into it is compiled once.)
     """
     logging = log.shape[0] > 0
     hinted = hints.shape[0] > 0
     for i in range(start, order.shape[0]):
+        if side >= 0 and sides[i] != side:
+            continue
         v = order[i]
         hint = meta[M_LAST]
         if hinted and hints[i] >= 0:
             hint = hints[i]
         st, info = insert_vertex(pts, wts, rank, vstat, vtet, vmark, tv, tn, alive, mark, meta,
-                                 cav, bnd, newt, hkey, hval, hstamp, v, hint, np.int64(0), 0.0, np.int64(-1))
+                                 cav, bnd, newt, hkey, hval, hstamp, v, hint, axis, split, side)
         if st < 0:
-            return i, st
+            if side < 0:
+                return i, st
+            deferred[i] = True  # (left to the serial pass)
+            continue
         out[i] = info if st == R_DUPLICATE else v
         if logging and st == R_INSERTED:
             log_new(log, meta, newt)
@@ -708,59 +726,16 @@ def insert_many(pts, wts, rank, vstat, vtet, vmark, tv, tn, alive, mark, meta,
 # once. The triangulation is the same set of simplices as serial insertion gives (Delaunay
 # triangulations in general position are unique; every degenerate test goes to the serial
 # pass, which perturbs symbolically by the vertices' ranks).
-@njit(cache=True, no_cpython_wrapper=True)
-def insert_side(pts, wts, rank, vstat, vtet, vmark, tv, tn, alive, mark, meta, cav, bnd, newt, hkey, hval,
-                hstamp, order, sides, side, axis, split, hints, out, deferred, log):
-    """Insert, one after the other, the points ``order[i]`` with ``sides[i] == side`` that stay
-    on that side (see the notes above); the others get ``deferred[i] = True``.
-
-    ``meta`` is this side's copy of the scalars: its free list is its pool of rows (and the
-    rows its cavities free), ``M_USED`` the capacity (no other row is taken), its stamps a
-    range of its own. ``hints[i]`` is the tet to locate from (-1: the side's last new tet); the
-    caller gives only tets alive before the split (a row of the other side's pool is never a
-    hint: its old contents could pass for a tet of this side while that side rewrites it).
-    ``out[i]`` gets the vertex id (the existing vertex for a duplicate); the tets created are
-    appended to ``log`` from ``meta[M_NLOG]`` on (-1 once it is full), as :func:`insert_many`
-    does. Unweighted triangulations and points only (no vertex becomes hidden).
-    """
-    logging = log.shape[0] > 0
-    hinted = hints.shape[0] > 0
-    for i in range(order.shape[0]):
-        if sides[i] != side:
-            continue
-        v = order[i]
-        hint = meta[M_LAST]
-        if hinted and hints[i] >= 0:
-            hint = hints[i]
-        st, info = insert_vertex(pts, wts, rank, vstat, vtet, vmark, tv, tn, alive, mark, meta,
-                                 cav, bnd, newt, hkey, hval, hstamp, v, hint, axis, split, side)
-        if st < 0:  # (left to the serial pass: off the side, undecided, or beyond the pool)
-            deferred[i] = True
-            continue
-        out[i] = info if st == R_DUPLICATE else v
-        if logging and st == R_INSERTED:
-            log_new(log, meta, newt)
-
-
-@njit(cache=True)
-def insert_sides(pts, wts, rank, vstat, vtet, vmark, tv, tn, alive, mark, metas, cav, bnd, newt, hkey, hval,
-                 hstamp, order, sides, axis, split, hints, out, deferred, logs):
-    """Both sides of a split insertion, one after the other (:func:`insert_side`; row ``s`` of
-    ``metas``, of the work arrays and of ``logs`` is side ``s``'s)."""
-    for s in range(2):
-        insert_side(pts, wts, rank, vstat, vtet, vmark, tv, tn, alive, mark, metas[s], cav[s], bnd[s], newt[s],
-                    hkey[s], hval[s], hstamp[s], order, sides, s, axis, split, hints, out, deferred,
-                    logs[s])
-
-
 @njit(cache=True, parallel=True)
 def insert_sides_parallel(pts, wts, rank, vstat, vtet, vmark, tv, tn, alive, mark, metas, cav, bnd, newt, hkey,
                           hval, hstamp, order, sides, axis, split, hints, out, deferred, logs):
-    """:func:`insert_sides` with the two sides on numba's threads (identical arrays)."""
+    """Both sides of a split insertion on numba's threads (:func:`insert_many` with ``side`` 0
+    and 1; row ``s`` of ``metas``, of the work arrays and of ``logs`` is side ``s``'s): the same
+    arrays as the two calls one after the other."""
     for s in prange(2):
-        insert_side(pts, wts, rank, vstat, vtet, vmark, tv, tn, alive, mark, metas[s], cav[s], bnd[s], newt[s],
-                    hkey[s], hval[s], hstamp[s], order, sides, s, axis, split, hints, out, deferred,
-                    logs[s])
+        insert_many(pts, wts, rank, vstat, vtet, vmark, tv, tn, alive, mark, metas[s], cav[s], bnd[s], newt[s],
+                    hkey[s], hval[s], hstamp[s], order, np.int64(0), out, logs[s], hints, sides, np.int64(s),
+                    axis, split, deferred)
 
 
 @njit(cache=True)

@@ -106,7 +106,8 @@ def triangulate_small(pts, wts, rank, weighted):
     while start < rest.shape[0]:
         start, code = insert_many(pts, wts, rank, vstat, vtet, vmark, tv, tn, alive, mark, meta,
                                   cav, bnd, newt, hkey, hval, hstamp, rest, start, out, no_log,
-                                  np.zeros(0, np.int64))
+                                  np.zeros(0, np.int64), np.zeros(0, np.int8), np.int64(-1), np.int64(0), 0.0,
+                                  np.zeros(0, np.bool_))
         if code == R_NEED_TETS:
             tv, tn, alive, mark = _grow_tets(tv, tn, alive, mark)
         elif code == R_NEED_WORK:

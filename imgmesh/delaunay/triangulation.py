@@ -78,6 +78,8 @@ SPLIT_PARALLEL_POINTS = 256
 SPLIT_ROWS_PER_POINT = 10
 _NO_LOG = np.zeros(0, dtype=np.int32)
 _NO_HINTS = np.zeros(0, dtype=np.int64)
+_NO_SIDES = np.zeros(0, dtype=np.int8)  # (insert_many on the whole triangulation: no side)
+_NO_DEFERRED = np.zeros(0, dtype=np.bool_)
 
 __all__ = ["INFINITE", "InsertResult", "MoveResult", "Triangulation", "TriangulationError", "delaunay"]
 
@@ -677,7 +679,8 @@ class Triangulation:
         start = 0
         while start < order.shape[0]:
             self._reserve_tets(64)
-            start, code = _k.insert_many(*self._state, order, start, res, log, hints)
+            start, code = _k.insert_many(*self._state, order, start, res, log, hints, _NO_SIDES, -1, 0, 0.0,
+                                         _NO_DEFERRED)
             if code < 0:
                 self._grow(code)
         return res
@@ -688,7 +691,7 @@ class Triangulation:
 
         The batch is split at the median of its points' coordinate along the axis of their
         largest extent; each side inserts its points in batch order touching only tets whose
-        four vertices are on its side (``_k.insert_side``, on numba's threads when there are
+        four vertices are on its side (``_k.insert_many`` with a side, on numba's threads when there are
         several: the arrays are the same either way), and a point whose walk or cavity crosses
         the plane, or needs an exact predicate, is inserted after both sides, in batch order,
         by the serial kernel. The triangulation is the one serial insertion gives.
@@ -697,7 +700,7 @@ class Triangulation:
         res = order.copy()
         meta = self._meta
         used = int(meta[_k.M_USED])
-        # only tets alive now are hints: a dead row may join a side's pool (see _k.insert_side)
+        # only tets alive now are hints: a dead row may join a side's pool (see _k.insert_many)
         live = (hints >= 0) & (hints < used)
         live[live] = self._alive[hints[live]]
         side_hints = np.where(live, hints, -1)
@@ -722,10 +725,15 @@ class Triangulation:
         _k.split_pools(self._tn, self._alive, meta, metas, sizes, span)
         logs = np.empty((2, LOG_PER_POINT * max(n - n1, n1) + LOG_SLACK if log.shape[0] else 0), np.int32)
         deferred = np.zeros(n, np.bool_)
-        kernel = _k.insert_sides_parallel if worth_threads(n, SPLIT_PARALLEL_POINTS) else _k.insert_sides
         (pts, wts, rank, vstat, vtet, vmark, tv, tn, alive, mark) = self._state[:10]
-        kernel(pts, wts, rank, vstat, vtet, vmark, tv, tn, alive, mark, metas, *work, order, sides, axis, split,
-               side_hints, res, deferred, logs)
+        if worth_threads(n, SPLIT_PARALLEL_POINTS):
+            _k.insert_sides_parallel(pts, wts, rank, vstat, vtet, vmark, tv, tn, alive, mark, metas, *work, order,
+                                     sides, axis, split, side_hints, res, deferred, logs)
+        else:  # the same two calls, one after the other
+            for s in range(2):
+                _k.insert_many(pts, wts, rank, vstat, vtet, vmark, tv, tn, alive, mark, metas[s],
+                               *(w[s] for w in work), order, 0, res, logs[s], side_hints, sides, s, axis, split,
+                               deferred)
         _k.merge_sides(self._tn, meta, metas)
         if log.shape[0] and meta[_k.M_NLOG] >= 0:
             at = int(meta[_k.M_NLOG])
