@@ -28,14 +28,19 @@ def _mirror_index(tet_neighbors, n, t):
     return -1
 
 
-@njit(cache=True, no_cpython_wrapper=True)
-def _segments_range(ids, k0, k1, changed_mark, tet_vertices, tet_neighbors, labels, cc, points, lo, hi, diag,
-                    restricted, rows, a, b, r):
+@njit(cache=True)
+def segments_range(ids, k0, k1, changed_mark, tet_vertices, tet_neighbors, labels, cc, points, lo, hi,
+                   restricted, rows, a, b, r):
     """The facets of changed tets ``ids[k0:k1]`` for :func:`facet_segments`: marks those with
     equal labels (or two infinite sides) not restricted and stores the others' rows and segment
     ends from row ``r`` on; returns the row after them. Called once per block of tets: a call
     per tet, even inlined, took twice the time of the loop written out (the arrays' reference
-    counts at every call)."""
+    counts at every call). (The serial form calls it from Python on every tet, the parallel
+    form on blocks: one compiled kernel for both.)"""
+    diag = 0.0  # the box's diagonal
+    for c in range(3):
+        diag += (hi[c] - lo[c]) * (hi[c] - lo[c])
+    diag = np.sqrt(diag)
     for k in range(k0, k1):
         t = ids[k]
         for i in range(4):
@@ -99,15 +104,6 @@ def _segments_range(ids, k0, k1, changed_mark, tet_vertices, tet_neighbors, labe
     return r
 
 
-@njit(cache=True, no_cpython_wrapper=True)
-def _box_diagonal(lo, hi):
-    diag = 0.0
-    for c in range(3):
-        diag += (hi[c] - lo[c]) ** 2
-    return np.sqrt(diag)
-
-
-@njit(cache=True)
 def facet_segments(ids, changed_mark, tet_vertices, tet_neighbors, labels, cc, points,
                    lo, hi, restricted):
     """Dual Voronoi segments of the facets of tets ``ids`` whose two sides have different labels.
@@ -129,9 +125,8 @@ def facet_segments(ids, changed_mark, tet_vertices, tet_neighbors, labels, cc, p
     rows = np.empty((cap, 4), np.int64)
     a = np.empty((cap, 3), np.float64)
     b = np.empty((cap, 3), np.float64)
-    diag = _box_diagonal(lo, hi)
-    r = _segments_range(ids, 0, ids.shape[0], changed_mark, tet_vertices, tet_neighbors, labels, cc, points, lo, hi,
-                        diag, restricted, rows, a, b, 0)
+    r = segments_range(ids, 0, ids.shape[0], changed_mark, tet_vertices, tet_neighbors, labels, cc, points, lo, hi,
+                       restricted, rows, a, b, 0)
     return rows[:r], a[:r], b[:r]
 
 
@@ -147,16 +142,15 @@ def facet_segments_parallel(ids, changed_mark, tet_vertices, tet_neighbors, labe
     together (each facet is visited by one tet, so no two iterations write the same record)."""
     total = ids.shape[0]
     nblock = (total + SEGMENT_TET_BLOCK - 1) // SEGMENT_TET_BLOCK
-    diag = _box_diagonal(lo, hi)
     rows = np.empty((4 * total, 4), np.int64)
     a = np.empty((4 * total, 3), np.float64)
     b = np.empty((4 * total, 3), np.float64)
     count = np.zeros(nblock + 1, np.int64)
     for blk in prange(nblock):
         first = 4 * blk * SEGMENT_TET_BLOCK
-        count[blk + 1] = _segments_range(ids, blk * SEGMENT_TET_BLOCK, min(total, (blk + 1) * SEGMENT_TET_BLOCK),
-                                         changed_mark, tet_vertices, tet_neighbors, labels, cc, points, lo, hi, diag,
-                                         restricted, rows, a, b, first) - first
+        count[blk + 1] = segments_range(ids, blk * SEGMENT_TET_BLOCK, min(total, (blk + 1) * SEGMENT_TET_BLOCK),
+                                        changed_mark, tet_vertices, tet_neighbors, labels, cc, points, lo, hi,
+                                        restricted, rows, a, b, first) - first
     start = np.zeros(nblock + 1, np.int64)
     for blk in range(nblock):
         start[blk + 1] = start[blk] + count[blk + 1]
@@ -174,7 +168,6 @@ def facet_segments_parallel(ids, changed_mark, tet_vertices, tet_neighbors, labe
     return out_rows, out_a, out_b
 
 
-@njit(cache=True)
 def facet_shape(rows, tet_vertices, points, centers, vertex_kind, surface_kind):
     """Shape figures of restricted facets.
 
@@ -186,9 +179,11 @@ def facet_shape(rows, tet_vertices, points, centers, vertex_kind, surface_kind):
     off_surface : (R,) bool, a vertex of the facet is not a surface vertex
     vertices : (R, 3) int64, the facet's vertex ids
     """
-    rf2, dist, sin_min, off, verts = _facet_shape_outputs(rows.shape[0])
-    _facet_shape_rows(rows, 0, rows.shape[0], tet_vertices, points, centers, vertex_kind, surface_kind, rf2, dist,
-                      sin_min, off, verts)
+    m = rows.shape[0]
+    rf2, dist, sin_min = np.empty(m, np.float64), np.empty(m, np.float64), np.empty(m, np.float64)
+    off, verts = np.zeros(m, np.bool_), np.empty((m, 3), np.int64)  # (as _facet_shape_outputs)
+    facet_shape_rows(rows, 0, m, tet_vertices, points, centers, vertex_kind, surface_kind, rf2, dist, sin_min, off,
+                     verts)
     return rf2, dist, sin_min, off, verts
 
 
@@ -202,8 +197,8 @@ def facet_shape_parallel(rows, tet_vertices, points, centers, vertex_kind, surfa
     total = rows.shape[0]
     rf2, dist, sin_min, off, verts = _facet_shape_outputs(total)
     for b in prange((total + SHAPE_BLOCK - 1) // SHAPE_BLOCK):
-        _facet_shape_rows(rows, b * SHAPE_BLOCK, min(total, (b + 1) * SHAPE_BLOCK), tet_vertices, points, centers,
-                          vertex_kind, surface_kind, rf2, dist, sin_min, off, verts)
+        facet_shape_rows(rows, b * SHAPE_BLOCK, min(total, (b + 1) * SHAPE_BLOCK), tet_vertices, points, centers,
+                         vertex_kind, surface_kind, rf2, dist, sin_min, off, verts)
     return rf2, dist, sin_min, off, verts
 
 
@@ -213,10 +208,11 @@ def _facet_shape_outputs(m):
             np.empty((m, 3), np.int64))
 
 
-@njit(cache=True, no_cpython_wrapper=True)
-def _facet_shape_rows(rows, k0, k1, tet_vertices, points, centers, vertex_kind, surface_kind, rf2, dist, sin_min,
-                      off, verts):
-    """The figures of facets ``rows[k0:k1]`` (:func:`facet_shape`), written in place."""
+@njit(cache=True)
+def facet_shape_rows(rows, k0, k1, tet_vertices, points, centers, vertex_kind, surface_kind, rf2, dist, sin_min,
+                     off, verts):
+    """The figures of facets ``rows[k0:k1]`` (:func:`facet_shape`), written in place (from
+    Python for all of them, from :func:`facet_shape_parallel` by blocks: one compiled kernel)."""
     for k in range(k0, k1):
         t = rows[k, 0]
         i = rows[k, 1]
@@ -251,7 +247,6 @@ def _facet_shape_rows(rows, k0, k1, tet_vertices, points, centers, vertex_kind, 
         dist[k] = np.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
 
 
-@njit(cache=True)
 def store_facets(rows, ok, centers, rf2, fbad, refinable, restricted, f_center, f_r2, f_bad, f_refinable, f_stuck):
     """Write the judgement of facets ``rows`` (``t, i, n, j``, each facet once) on both of
     their sides and return the keys ``t * 4 + i`` (by the smaller tet id) of the bad ones.
@@ -270,9 +265,9 @@ def store_facets(rows, ok, centers, rf2, fbad, refinable, restricted, f_center, 
     -------
     (B,) int64, in the order of ``rows``.
     """
-    _store_facet_rows(rows, 0, rows.shape[0], ok, centers, rf2, fbad, refinable, restricted, f_center, f_r2, f_bad,
-                      f_refinable, f_stuck)
-    return _bad_facet_keys(rows, fbad)
+    store_facet_rows(rows, 0, rows.shape[0], ok, centers, rf2, fbad, refinable, restricted, f_center, f_r2, f_bad,
+                     f_refinable, f_stuck)
+    return bad_facet_keys(rows, fbad)
 
 
 #: Facets per block of :func:`store_facets_parallel`.
@@ -286,15 +281,16 @@ def store_facets_parallel(rows, ok, centers, rf2, fbad, refinable, restricted, f
     by one iteration: no two write the same record); the same records and keys."""
     total = rows.shape[0]
     for b in prange((total + STORE_BLOCK - 1) // STORE_BLOCK):
-        _store_facet_rows(rows, b * STORE_BLOCK, min(total, (b + 1) * STORE_BLOCK), ok, centers, rf2, fbad, refinable,
-                          restricted, f_center, f_r2, f_bad, f_refinable, f_stuck)
-    return _bad_facet_keys(rows, fbad)
+        store_facet_rows(rows, b * STORE_BLOCK, min(total, (b + 1) * STORE_BLOCK), ok, centers, rf2, fbad, refinable,
+                         restricted, f_center, f_r2, f_bad, f_refinable, f_stuck)
+    return bad_facet_keys(rows, fbad)
 
 
-@njit(cache=True, no_cpython_wrapper=True)
-def _store_facet_rows(rows, k0, k1, ok, centers, rf2, fbad, refinable, restricted, f_center, f_r2, f_bad, f_refinable,
-                      f_stuck):
-    """Both sides of facets ``rows[k0:k1]`` (:func:`store_facets`)."""
+@njit(cache=True)
+def store_facet_rows(rows, k0, k1, ok, centers, rf2, fbad, refinable, restricted, f_center, f_r2, f_bad, f_refinable,
+                     f_stuck):
+    """Both sides of facets ``rows[k0:k1]`` (:func:`store_facets`; from Python for all of them,
+    from :func:`store_facets_parallel` by blocks: one compiled kernel)."""
     for k in range(k0, k1):
         for side in range(2):
             t = rows[k, 2 * side]
@@ -308,7 +304,6 @@ def _store_facet_rows(rows, k0, k1, ok, centers, rf2, fbad, refinable, restricte
             f_stuck[t, i] = False
 
 
-@njit(cache=True)
 def judge_cells(cells, size, r2, min_edge2, tet_vertices, vertex_kind, far_kind, ratio_bound, min_size, c_bad,
                 bad):
     """The cell criteria on tets ``cells``: ``c_bad`` written for each, ``bad`` (K,) set.
@@ -326,8 +321,8 @@ def judge_cells(cells, size, r2, min_edge2, tet_vertices, vertex_kind, far_kind,
     r2, min_edge2 : (T,) float64, tet_vertices : (T, 4), vertex_kind : (N,) int8
     c_bad : (T,) float64, written; bad : (K,) bool, written
     """
-    _judge_cell_rows(cells, 0, cells.shape[0], size, r2, min_edge2, tet_vertices, vertex_kind, far_kind,
-                     ratio_bound, min_size, c_bad, bad)
+    judge_cell_rows(cells, 0, cells.shape[0], size, r2, min_edge2, tet_vertices, vertex_kind, far_kind,
+                    ratio_bound, min_size, c_bad, bad)
 
 
 #: Tets per block of :func:`judge_cells_parallel`.
@@ -340,14 +335,15 @@ def judge_cells_parallel(cells, size, r2, min_edge2, tet_vertices, vertex_kind, 
     """:func:`judge_cells` on blocks of tets in parallel (the same records: one tet each)."""
     total = cells.shape[0]
     for b in prange((total + CELL_BLOCK - 1) // CELL_BLOCK):
-        _judge_cell_rows(cells, b * CELL_BLOCK, min(total, (b + 1) * CELL_BLOCK), size, r2, min_edge2, tet_vertices,
-                         vertex_kind, far_kind, ratio_bound, min_size, c_bad, bad)
+        judge_cell_rows(cells, b * CELL_BLOCK, min(total, (b + 1) * CELL_BLOCK), size, r2, min_edge2, tet_vertices,
+                        vertex_kind, far_kind, ratio_bound, min_size, c_bad, bad)
 
 
-@njit(cache=True, no_cpython_wrapper=True)
-def _judge_cell_rows(cells, k0, k1, size, r2, min_edge2, tet_vertices, vertex_kind, far_kind, ratio_bound, min_size,
-                     c_bad, bad):
-    """Tets ``cells[k0:k1]`` of :func:`judge_cells`."""
+@njit(cache=True)
+def judge_cell_rows(cells, k0, k1, size, r2, min_edge2, tet_vertices, vertex_kind, far_kind, ratio_bound, min_size,
+                    c_bad, bad):
+    """Tets ``cells[k0:k1]`` of :func:`judge_cells` (from Python for all of them, from
+    :func:`judge_cells_parallel` by blocks: one compiled kernel)."""
     for k in range(k0, k1):
         t = cells[k]
         r = np.sqrt(r2[t])
@@ -373,8 +369,8 @@ def _judge_cell_rows(cells, k0, k1, size, r2, min_edge2, tet_vertices, vertex_ki
         bad[k] = is_bad
 
 
-@njit(cache=True, no_cpython_wrapper=True)
-def _bad_facet_keys(rows, fbad):
+@njit(cache=True)
+def bad_facet_keys(rows, fbad):
     """Keys ``t * 4 + i`` (by the smaller tet id) of the facets with ``fbad > 0``, in row order."""
     nb = 0
     for k in range(rows.shape[0]):

@@ -256,7 +256,7 @@ def run_kernels(inp: dict) -> dict:
 
 def kernels_are_python() -> bool:
     return all(isinstance(f, types.FunctionType) for f in
-               (P.power_test_sos, _geometry.tet_geometry, _refine.facet_shape, _refine.select_independent,
+               (P.power_test_sos, _geometry.tet_geometry, _refine.facet_shape_rows, _refine.select_independent,
                 OK.labels_linear, _topology.star_table))
 
 
