@@ -19,7 +19,9 @@ Both need an otherwise idle machine: on a shared one the second worker or thread
 other processes for the same cores and the ratios say little. The script prints the load
 average before and after each measurement so that a reader can tell. Each configuration runs
 ``--repeat`` times (default 1) and the best time counts; the ``threads`` runs alternate (1, 2, 1,
-2, ...) so that a slower or faster spell of the machine falls on both. A warm-up mesh first loads
+2, ...) so that a slower or faster spell of the machine falls on both, and each pair's ratio and
+their median are printed as well (on a machine whose speed wanders by a third from run to run,
+the spread of the pairs says how far the best-against-best figure can be trusted). A warm-up mesh first loads
 every numba kernel from the disk cache (or compiles it once).
 """
 from __future__ import annotations
@@ -141,8 +143,11 @@ def threads_part(repeat: int, optimize: tuple) -> dict:
 
     child(1)  # warm-up: the kernels from the disk cache
     # the runs alternate (1, 2, 1, 2, ...), so that a slower or faster spell of the machine
-    # falls on both thread counts; the best run of each counts
+    # falls on both thread counts; the best run of each counts, and the ratio of each pair (a
+    # run with 1 thread and the run with 2 right after it) is reported too, with their median
+    pairs = []
     for k in range(repeat):
+        pair = {}
         for threads in (1, 2):
             before = load()
             run = child(threads)
@@ -151,8 +156,12 @@ def threads_part(repeat: int, optimize: tuple) -> dict:
                   f"{run['vertices']} vertices (load {before} -> {run['load_after']})", flush=True)
             if threads not in results or run["mesh"] < results[threads]["mesh"]:
                 results[threads] = run
+            pair[threads] = run["mesh"]
+        pairs.append(pair[1] / pair[2])
     assert results[1]["vertices"] == results[2]["vertices"] and results[1]["tets"] == results[2]["tets"]
     results["speedup"] = results[1]["mesh"] / results[2]["mesh"]
+    results["pair_speedups"] = pairs
+    results["median_pair_speedup"] = float(np.median(pairs))
     return results
 
 
@@ -176,7 +185,8 @@ def main(argv=None) -> int:
         print("the 1 mm head, imgmesh.mesh(threads=1 or 2), each in a fresh process:", flush=True)
         report["threads"] = t = threads_part(args.repeat, optimize)
         print(f"  1 thread {t[1]['mesh']:.1f} s, 2 threads {t[2]['mesh']:.1f} s: {t['speedup']:.2f}x "
-              "(target 1.3x)", flush=True)
+              f"(target 1.3x); pair by pair {', '.join(f'{x:.2f}x' for x in t['pair_speedups'])}, median "
+              f"{t['median_pair_speedup']:.2f}x", flush=True)
     if args.json:
         print(json.dumps(report, indent=1, default=str))
     return 0
