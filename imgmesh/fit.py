@@ -55,7 +55,7 @@ from . import _fit
 from .arrays import unique
 from .audit import TOLERANCE, element_figures
 from ._topology import face_neighbours, rows_touching
-from .geometry import OUTWARD_FACES, interface_faces, signed_volumes
+from .geometry import OUTWARD_FACES, centroids_of_rows, interface_faces, signed_volumes
 from .thin import volume_errors
 
 logger = logging.getLogger(__name__)
@@ -108,8 +108,10 @@ def _groups(points, tets, tet_labels, nb, oracle, subset):
     if callable(components_at):
         ids = np.full(m, -1, np.int64)
         rows = np.flatnonzero(subset)
-        sub = tets[rows]
-        centroids = (((points[sub[:, 0]] + points[sub[:, 1]]) + points[sub[:, 2]]) + points[sub[:, 3]]) / 4.0
+        # (compiled, on numba's threads for large meshes: the values of
+        # (((p0 + p1) + p2) + p3) / 4 without four gathered copies; int32 rows as the
+        # triangulation's, so that the kernel is compiled once)
+        centroids = centroids_of_rows(tets.astype(np.int32), points, rows)
         got, comp_voxels, comp_volumes, _ = components_at(centroids, tet_labels[rows])
         ids[rows] = np.asarray(got, np.int64)
         # the face-adjacent pairs t < s of subset tets of one label (read from the subset's rows
