@@ -300,8 +300,8 @@ def _work(start):
     return np.empty((8, _work_width(start)), np.int64)
 
 
-@njit(cache=True, no_cpython_wrapper=True)
-def _on_interface(tets, neigh, labels, n_points):
+@njit(cache=True)
+def on_interface(tets, neigh, labels, n_points):
     """Vertices of at least one interface face (the only ones that can have a defect)."""
     mark = np.zeros(n_points, np.bool_)
     for t in range(tets.shape[0]):
@@ -316,7 +316,6 @@ def _on_interface(tets, neigh, labels, n_points):
     return mark
 
 
-@njit(cache=True)
 def vertex_defects(tets, neigh, labels, start, tet_of):
     """Defect figures of every vertex.
 
@@ -328,13 +327,17 @@ def vertex_defects(tets, neigh, labels, start, tet_of):
     """
     n = start.shape[0] - 1
     out = np.zeros((n, 4), np.int64)
-    _defects_range(0, n, _on_interface(tets, neigh, labels, n), tets, neigh, labels, start, tet_of, _work(start), out)
+    # (a Python call of the loop the parallel form runs by blocks: one compiled kernel for both;
+    # the work buffer as _work gives it)
+    work = np.empty((8, 3 * int(np.diff(start).max(initial=0)) + 3), np.int64)
+    defects_range(0, n, on_interface(tets, neigh, labels, n), tets, neigh, labels, start, tet_of, work, out)
     return out
 
 
-@njit(cache=True, no_cpython_wrapper=True)
-def _defects_range(v0, v1, mark, tets, neigh, labels, start, tet_of, work, out):
-    """The figures of vertices ``v0 .. v1 - 1`` with ``mark`` (on an interface) into ``out``."""
+@njit(cache=True)
+def defects_range(v0, v1, mark, tets, neigh, labels, start, tet_of, work, out):
+    """The figures of vertices ``v0 .. v1 - 1`` with ``mark`` (on an interface) into ``out``
+    (:func:`vertex_defects`)."""
     for v in range(v0, v1):
         if not mark[v]:
             continue
@@ -356,10 +359,10 @@ def vertex_defects_parallel(tets, neigh, labels, start, tet_of):
     n = start.shape[0] - 1
     out = np.zeros((n, 4), np.int64)
     width = _work_width(start)
-    mark = _on_interface(tets, neigh, labels, n)
+    mark = on_interface(tets, neigh, labels, n)
     for b in prange((n + DEFECT_BLOCK - 1) // DEFECT_BLOCK):
-        _defects_range(b * DEFECT_BLOCK, min(n, (b + 1) * DEFECT_BLOCK), mark, tets, neigh, labels, start, tet_of,
-                       np.empty((8, width), np.int64), out)
+        defects_range(b * DEFECT_BLOCK, min(n, (b + 1) * DEFECT_BLOCK), mark, tets, neigh, labels, start, tet_of,
+                      np.empty((8, width), np.int64), out)
     return out
 
 
