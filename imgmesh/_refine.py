@@ -180,8 +180,7 @@ def facet_shape(rows, tet_vertices, points, centers, vertex_kind, surface_kind):
     vertices : (R, 3) int64, the facet's vertex ids
     """
     m = rows.shape[0]
-    rf2, dist, sin_min = np.empty(m, np.float64), np.empty(m, np.float64), np.empty(m, np.float64)
-    off, verts = np.zeros(m, np.bool_), np.empty((m, 3), np.int64)  # (as _facet_shape_outputs)
+    rf2, dist, sin_min, off, verts = facet_shape_outputs(m)
     facet_shape_rows(rows, 0, m, tet_vertices, points, centers, vertex_kind, surface_kind, rf2, dist, sin_min, off,
                      verts)
     return rf2, dist, sin_min, off, verts
@@ -195,15 +194,16 @@ SHAPE_BLOCK = 2048
 def facet_shape_parallel(rows, tet_vertices, points, centers, vertex_kind, surface_kind):
     """:func:`facet_shape` on blocks of facets in parallel (identical figures: one row each)."""
     total = rows.shape[0]
-    rf2, dist, sin_min, off, verts = _facet_shape_outputs(total)
+    rf2, dist, sin_min, off, verts = facet_shape_outputs(total)
     for b in prange((total + SHAPE_BLOCK - 1) // SHAPE_BLOCK):
         facet_shape_rows(rows, b * SHAPE_BLOCK, min(total, (b + 1) * SHAPE_BLOCK), tet_vertices, points, centers,
                          vertex_kind, surface_kind, rf2, dist, sin_min, off, verts)
     return rf2, dist, sin_min, off, verts
 
 
-@njit(cache=True, no_cpython_wrapper=True)
-def _facet_shape_outputs(m):
+@njit(cache=True)
+def facet_shape_outputs(m):
+    """The output arrays of :func:`facet_shape` for ``m`` facets (from Python and from the parallel form)."""
     return (np.empty(m, np.float64), np.empty(m, np.float64), np.empty(m, np.float64), np.zeros(m, np.bool_),
             np.empty((m, 3), np.int64))
 

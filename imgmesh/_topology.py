@@ -181,7 +181,7 @@ def _patch_key(a, b):
 def _vertex_defect(v, tets, neigh, labels, start, tet_of, work):
     """Defect of vertex ``v`` (see the module notes).
 
-    ``work`` is an (8, K) int64 buffer from :func:`_work`, K >= 3 * (star size) + 3; the other
+    ``work`` is an (8, K) int64 buffer from :func:`work_buffer`, K >= 3 * (star size) + 3; the other
     ends ``w`` of the non-manifold patch edges ``(v, w)`` are left in ``work[7, :bad_edges]``.
 
     Returns
@@ -295,8 +295,9 @@ def _work_width(start):
     return 3 * _largest_star(start) + 3
 
 
-@njit(cache=True, no_cpython_wrapper=True)
-def _work(start):
+@njit(cache=True)
+def work_buffer(start):
+    """Scratch rows for reading the stars of the table ``start`` (:func:`_vertex_defect`)."""
     return np.empty((8, _work_width(start)), np.int64)
 
 
@@ -327,10 +328,9 @@ def vertex_defects(tets, neigh, labels, start, tet_of):
     """
     n = start.shape[0] - 1
     out = np.zeros((n, 4), np.int64)
-    # (a Python call of the loop the parallel form runs by blocks: one compiled kernel for both;
-    # the work buffer as _work gives it)
-    work = np.empty((8, 3 * int(np.diff(start).max(initial=0)) + 3), np.int64)
-    defects_range(0, n, on_interface(tets, neigh, labels, n), tets, neigh, labels, start, tet_of, work, out)
+    # (a Python call of the loop the parallel form runs by blocks: one compiled kernel for both)
+    defects_range(0, n, on_interface(tets, neigh, labels, n), tets, neigh, labels, start, tet_of, work_buffer(start),
+                  out)
     return out
 
 
@@ -827,7 +827,7 @@ def repair(tets, neigh, labels, start, tet_of, volumes, orig, comp, n_comp, grow
     """
     n = start.shape[0] - 1
     m = tets.shape[0]
-    work = _work(start)
+    work = work_buffer(start)
     big = _largest_star(start)
     phi = np.empty(n, np.int64)
     for v in range(n):

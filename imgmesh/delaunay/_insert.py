@@ -29,9 +29,7 @@ orientation convention.
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
-
-from numba import prange
+from numba import njit, prange
 
 from ._predicates import (
     orient3d,
